@@ -1,0 +1,1 @@
+"""busenergy_ros.core."""
