@@ -1,0 +1,535 @@
+"""Reading and writing rosbag2 trip bags with ``rosbags`` (no rclpy).
+
+A *trip bag* (CONTRACT section 2) is a rosbag2 directory (MCAP by default, SQLite3 readable
+too) holding the input topics of the estimator under absolute names:
+
+=========================  =====================================
+topic                      type
+=========================  =====================================
+``/velocity``              ``geometry_msgs/msg/TwistStamped``
+``/powertrain/dc_power``   ``std_msgs/msg/Float64``
+``/weather/temperature``   ``sensor_msgs/msg/Temperature``
+``/weather/pressure``      ``sensor_msgs/msg/FluidPressure``
+``/weather/humidity``      ``sensor_msgs/msg/RelativeHumidity``
+``/battery`` (optional)    ``sensor_msgs/msg/BatteryState``
+=========================  =====================================
+
+Other topics are ignored. Times in :class:`TripData` are float seconds relative to
+``t0_ns``, the log time of the first message in the bag. The velocity sample time is its
+``header.stamp``; a ``Float64`` sample's time is its log time (CONTRACT section 2); the
+weather and battery messages use ``header.stamp`` when it is nonzero, else the log time.
+
+For speed, the little-endian CDR of the five known message types is decoded by hand
+(``struct``); big-endian payloads fall back to ``typestore.deserialize_cdr``. A test checks
+the hand decoder against rosbags' deserializer.
+
+Writers go through ``rosbags.rosbag2.Writer(..., version=9, storage_plugin=MCAP)`` into a
+temporary sibling directory which is renamed into place only when complete, so no
+half-written bag is ever left behind.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import struct
+import tempfile
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.interfaces import Connection
+from rosbags.rosbag2 import ReaderError, StoragePlugin, Writer, WriterError
+from rosbags.serde import SerdeError
+from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys.store import Typestore
+
+FloatArray = npt.NDArray[np.float64]
+
+VELOCITY_TOPIC = '/velocity'
+POWER_TOPIC = '/powertrain/dc_power'
+TEMPERATURE_TOPIC = '/weather/temperature'
+PRESSURE_TOPIC = '/weather/pressure'
+HUMIDITY_TOPIC = '/weather/humidity'
+BATTERY_TOPIC = '/battery'
+
+TWIST_STAMPED = 'geometry_msgs/msg/TwistStamped'
+FLOAT64 = 'std_msgs/msg/Float64'
+TEMPERATURE = 'sensor_msgs/msg/Temperature'
+FLUID_PRESSURE = 'sensor_msgs/msg/FluidPressure'
+RELATIVE_HUMIDITY = 'sensor_msgs/msg/RelativeHumidity'
+BATTERY_STATE = 'sensor_msgs/msg/BatteryState'
+
+#: Input topics of a trip bag and the message type each must have.
+INPUT_TOPICS: dict[str, str] = {
+    VELOCITY_TOPIC: TWIST_STAMPED,
+    POWER_TOPIC: FLOAT64,
+    TEMPERATURE_TOPIC: TEMPERATURE,
+    PRESSURE_TOPIC: FLUID_PRESSURE,
+    HUMIDITY_TOPIC: RELATIVE_HUMIDITY,
+    BATTERY_TOPIC: BATTERY_STATE,
+}
+
+VELOCITY_FRAME_ID = 'base_link'
+WEATHER_FRAME_ID = 'weather_station'
+
+_CDR_LE = b'\x00\x01\x00\x00'
+_U32 = struct.Struct('<I')
+_STAMP = struct.Struct('<iI')
+_F64 = struct.Struct('<d')
+
+_TYPESTORE: Typestore | None = None
+
+# Exceptions a broken, truncated or foreign bag may raise inside rosbags.
+_READ_ERRORS = (AnyReaderError, ReaderError, SerdeError, OSError, ValueError, KeyError,
+                IndexError, EOFError, struct.error, AssertionError, UnicodeDecodeError)
+
+
+class BagError(Exception):
+    """A bag cannot be read or written; the message names the problem in one line."""
+
+
+def typestore() -> Typestore:
+    """Return the shared ROS 2 Jazzy typestore (created once)."""
+    global _TYPESTORE  # noqa: PLW0603
+    if _TYPESTORE is None:
+        _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+    return _TYPESTORE
+
+
+def _empty() -> FloatArray:
+    return np.zeros(0, dtype=np.float64)
+
+
+@dataclass
+class TripData:
+    """Input signals of one trip, as float64 arrays; times in s relative to ``t0_ns``.
+
+    Arrays keep the order in which the messages were logged (not re-sorted), so a consumer
+    can see stamps going backwards. Any signal whose topic is absent is an empty array.
+
+    Attributes:
+        velocity_t_s: Velocity sample times (``header.stamp``) [s].
+        velocity_mps: Longitudinal speed ``twist.linear.x`` [m/s].
+        power_t_s: DC power sample times (log time) [s].
+        power_w: Measured DC power, positive = drawn from the battery [W].
+        temperature_t_s: Temperature sample times [s].
+        temperature_c: Ambient temperature [degC].
+        pressure_t_s: Pressure sample times [s].
+        pressure_pa: Ambient static pressure [Pa].
+        humidity_t_s: Humidity sample times [s].
+        humidity_rel: Relative humidity [0..1].
+        t0_ns: Log time of the first message of the bag [ns since the epoch].
+        has_power: Whether ``/powertrain/dc_power`` holds at least one message.
+        path: The bag path read ('' for data not read from a bag).
+        topics: Topic name -> message type for every topic found in the bag.
+        battery_t_s: Battery state sample times [s] (optional topic ``/battery``).
+        battery_soc: ``BatteryState.percentage`` [0..1] (NaN where not reported).
+    """
+
+    velocity_t_s: FloatArray
+    velocity_mps: FloatArray
+    power_t_s: FloatArray = field(default_factory=_empty)
+    power_w: FloatArray = field(default_factory=_empty)
+    temperature_t_s: FloatArray = field(default_factory=_empty)
+    temperature_c: FloatArray = field(default_factory=_empty)
+    pressure_t_s: FloatArray = field(default_factory=_empty)
+    pressure_pa: FloatArray = field(default_factory=_empty)
+    humidity_t_s: FloatArray = field(default_factory=_empty)
+    humidity_rel: FloatArray = field(default_factory=_empty)
+    t0_ns: int = 0
+    has_power: bool = False
+    path: str = ''
+    topics: dict[str, str] = field(default_factory=dict)
+    battery_t_s: FloatArray = field(default_factory=_empty)
+    battery_soc: FloatArray = field(default_factory=_empty)
+
+    @property
+    def duration_s(self) -> float:
+        """Time span of the velocity samples [s] (0 for fewer than two)."""
+        if self.velocity_t_s.size < 2:
+            return 0.0
+        return float(self.velocity_t_s[-1] - self.velocity_t_s[0])
+
+
+# --------------------------------------------------------------------------------------------
+# Hand-written CDR (little-endian) for the known types
+# --------------------------------------------------------------------------------------------
+
+def _align8(offset: int) -> int:
+    """Align a buffer offset to 8 bytes relative to the CDR body (after the 4-byte header)."""
+    body = offset - 4
+    return 4 + ((body + 7) & ~7)
+
+
+def decode_header_and_first_f64(raw: bytes | memoryview) -> tuple[int, int, float]:
+    """Decode ``std_msgs/Header`` followed by a float64 from a little-endian CDR payload.
+
+    Covers ``TwistStamped`` (first float64 = ``twist.linear.x``), ``Temperature``,
+    ``FluidPressure`` and ``RelativeHumidity`` (first float64 = the measured value).
+
+    Args:
+        raw: The serialized message, including the 4-byte encapsulation header.
+
+    Returns:
+        ``(stamp_sec, stamp_nanosec, value)``.
+
+    Raises:
+        ValueError: Not little-endian CDR.
+        struct.error: Payload too short.
+    """
+    if raw[1] != 1:
+        raise ValueError('not little-endian CDR')
+    sec, nsec = _STAMP.unpack_from(raw, 4)
+    (strlen,) = _U32.unpack_from(raw, 12)
+    offset = _align8(16 + strlen)
+    (value,) = _F64.unpack_from(raw, offset)
+    return sec, nsec, value
+
+
+def decode_float64(raw: bytes | memoryview) -> float:
+    """Decode a little-endian CDR ``std_msgs/msg/Float64`` (the value sits at offset 4)."""
+    if raw[1] != 1:
+        raise ValueError('not little-endian CDR')
+    return float(_F64.unpack_from(raw, 4)[0])
+
+
+def encode_float64(value: float) -> bytes:
+    """Serialize ``std_msgs/msg/Float64`` as little-endian CDR."""
+    return _CDR_LE + _F64.pack(value)
+
+
+def _encode_header(stamp_ns: int, frame_id: str) -> bytes:
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    name = frame_id.encode() + b'\x00'
+    return _CDR_LE + _STAMP.pack(sec, nsec) + _U32.pack(len(name)) + name
+
+
+def _pad8(buf: bytes) -> bytes:
+    return buf + b'\x00' * (_align8(len(buf)) - len(buf))
+
+
+def encode_twist_stamped(stamp_ns: int, speed_mps: float,
+                         frame_id: str = VELOCITY_FRAME_ID) -> bytes:
+    """Serialize ``geometry_msgs/msg/TwistStamped`` with ``linear.x`` = speed, rest 0."""
+    return _pad8(_encode_header(stamp_ns, frame_id)) + struct.pack('<6d', speed_mps, 0, 0, 0,
+                                                                   0, 0)
+
+
+def encode_scalar_with_variance(stamp_ns: int, value: float, frame_id: str = WEATHER_FRAME_ID,
+                                variance: float = 0.0) -> bytes:
+    """Serialize a Temperature / FluidPressure / RelativeHumidity message (same layout)."""
+    return _pad8(_encode_header(stamp_ns, frame_id)) + struct.pack('<2d', value, variance)
+
+
+# --------------------------------------------------------------------------------------------
+# Reading
+# --------------------------------------------------------------------------------------------
+
+def _check_path(path: Path) -> None:
+    if not path.exists():
+        raise BagError(f'{path}: no such bag (path does not exist)')
+    if path.is_dir() and not (path / 'metadata.yaml').exists():
+        raise BagError(f'{path}: not a rosbag2 directory (no metadata.yaml)')
+
+
+def _input_connections(reader: AnyReader, path: Path) -> list[Connection]:
+    """Known input connections; raise BagError on a known topic with an unexpected type."""
+    conns = []
+    for conn in reader.connections:
+        expected = INPUT_TOPICS.get(conn.topic)
+        if expected is None:
+            continue
+        if conn.msgtype != expected:
+            raise BagError(f'{path}: topic {conn.topic} must be {expected}, '
+                           f'found {conn.msgtype}')
+        conns.append(conn)
+    return conns
+
+
+def _open_reader(path: Path) -> AnyReader:
+    """Create (not yet open) an AnyReader; the caller opens it with ``with``."""
+    try:
+        reader = AnyReader([path], default_typestore=typestore())
+    except _READ_ERRORS as err:
+        raise BagError(f'{path}: unreadable bag ({type(err).__name__}: {err})') from err
+    return reader
+
+
+def _stamp_or_log(sec: int, nsec: int, log_ns: int) -> int:
+    return sec * 1_000_000_000 + nsec if (sec or nsec) else log_ns
+
+
+def read_trip(path: str | os.PathLike[str],
+              progress: Callable[[float], None] | None = None) -> TripData:
+    """Read the input topics of a trip bag.
+
+    Args:
+        path: rosbag2 directory (MCAP or SQLite3), or a single ``.mcap``/``.db3`` file.
+        progress: Optional callable, called with the fraction of messages done (0..1).
+
+    Returns:
+        The trip's signals; times in s relative to the bag's first message log time.
+
+    Raises:
+        BagError: Missing path, not a bag, unreadable/truncated file, no messages, no
+            ``/velocity`` messages, or a known topic with an unexpected message type.
+    """
+    bag = Path(path)
+    _check_path(bag)
+    reader = _open_reader(bag)
+    store = typestore()
+    # Per topic: lists of (time_ns, value).
+    times: dict[str, list[int]] = {t: [] for t in INPUT_TOPICS}
+    values: dict[str, list[float]] = {t: [] for t in INPUT_TOPICS}
+    try:
+        with reader:
+            total = reader.message_count
+            topics = {c.topic: c.msgtype for c in reader.connections}
+            if total == 0:
+                raise BagError(f'{bag}: bag holds no messages')
+            conns = _input_connections(reader, bag)
+            if VELOCITY_TOPIC not in {c.topic for c in conns}:
+                raise BagError(f'{bag}: no {VELOCITY_TOPIC} topic in the bag')
+            t0_ns = int(reader.start_time)
+            done = 0
+            step = max(1, total // 100)
+            for conn, log_ns, raw in reader.messages(connections=conns):
+                topic = conn.topic
+                if topic == POWER_TOPIC:
+                    if raw[1] == 1:
+                        value = _F64.unpack_from(raw, 4)[0]
+                    else:
+                        value = store.deserialize_cdr(raw, FLOAT64).data
+                    times[topic].append(log_ns)
+                    values[topic].append(value)
+                elif topic == BATTERY_TOPIC:
+                    msg = store.deserialize_cdr(raw, BATTERY_STATE)
+                    times[topic].append(_stamp_or_log(msg.header.stamp.sec,
+                                                      msg.header.stamp.nanosec, log_ns))
+                    values[topic].append(float(msg.percentage))
+                else:
+                    if raw[1] == 1:
+                        sec, nsec, value = decode_header_and_first_f64(raw)
+                    else:
+                        sec, nsec, value = _decode_generic(store, raw, conn.msgtype)
+                    if topic == VELOCITY_TOPIC:
+                        times[topic].append(sec * 1_000_000_000 + nsec)
+                    else:
+                        times[topic].append(_stamp_or_log(sec, nsec, log_ns))
+                    values[topic].append(value)
+                done += 1
+                if progress is not None and done % step == 0:
+                    progress(done / total)
+    except BagError:
+        raise
+    except _READ_ERRORS as err:
+        raise BagError(f'{bag}: corrupt or truncated bag ({type(err).__name__}: {err})') \
+            from err
+    if not times[VELOCITY_TOPIC]:
+        raise BagError(f'{bag}: topic {VELOCITY_TOPIC} has no messages')
+    if progress is not None:
+        progress(1.0)
+
+    def rel(topic: str) -> FloatArray:
+        return (np.asarray(times[topic], dtype=np.int64) - t0_ns).astype(np.float64) * 1e-9
+
+    def val(topic: str) -> FloatArray:
+        return np.asarray(values[topic], dtype=np.float64)
+
+    return TripData(
+        velocity_t_s=rel(VELOCITY_TOPIC), velocity_mps=val(VELOCITY_TOPIC),
+        power_t_s=rel(POWER_TOPIC), power_w=val(POWER_TOPIC),
+        temperature_t_s=rel(TEMPERATURE_TOPIC), temperature_c=val(TEMPERATURE_TOPIC),
+        pressure_t_s=rel(PRESSURE_TOPIC), pressure_pa=val(PRESSURE_TOPIC),
+        humidity_t_s=rel(HUMIDITY_TOPIC), humidity_rel=val(HUMIDITY_TOPIC),
+        t0_ns=t0_ns, has_power=bool(times[POWER_TOPIC]), path=str(bag), topics=topics,
+        battery_t_s=rel(BATTERY_TOPIC), battery_soc=val(BATTERY_TOPIC))
+
+
+def _decode_generic(store: Typestore, raw: bytes | memoryview,
+                    msgtype: str) -> tuple[int, int, float]:
+    """Decode a stamped message with rosbags (big-endian fallback of the hand decoder)."""
+    msg: Any = store.deserialize_cdr(bytes(raw), msgtype)
+    stamp = msg.header.stamp
+    if msgtype == TWIST_STAMPED:
+        value = msg.twist.linear.x
+    elif msgtype == TEMPERATURE:
+        value = msg.temperature
+    elif msgtype == FLUID_PRESSURE:
+        value = msg.fluid_pressure
+    else:
+        value = msg.relative_humidity
+    return int(stamp.sec), int(stamp.nanosec), float(value)
+
+
+def read_messages_in_log_order(path: str | os.PathLike[str]
+                               ) -> Iterator[tuple[int, str, str, Any]]:
+    """Yield the input-topic messages of a bag in log-time order.
+
+    Args:
+        path: rosbag2 directory or file.
+
+    Yields:
+        ``(log_time_ns, topic, msg_type, msg)`` with ``msg`` decoded by rosbags
+        (``typestore.deserialize_cdr``).
+
+    Raises:
+        BagError: As :func:`read_trip` (the type and emptiness checks happen before the
+            first message is yielded).
+    """
+    bag = Path(path)
+    _check_path(bag)
+    reader = _open_reader(bag)
+    store = typestore()
+    try:
+        with reader:
+            if reader.message_count == 0:
+                raise BagError(f'{bag}: bag holds no messages')
+            conns = _input_connections(reader, bag)
+            if VELOCITY_TOPIC not in {c.topic for c in conns}:
+                raise BagError(f'{bag}: no {VELOCITY_TOPIC} topic in the bag')
+            for conn, log_ns, raw in reader.messages(connections=conns):
+                yield int(log_ns), conn.topic, conn.msgtype, store.deserialize_cdr(
+                    raw, conn.msgtype)
+    except BagError:
+        raise
+    except _READ_ERRORS as err:
+        raise BagError(f'{bag}: corrupt or truncated bag ({type(err).__name__}: {err})') \
+            from err
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+# --------------------------------------------------------------------------------------------
+
+def _to_ns(t0_ns: int, t_s: npt.ArrayLike) -> npt.NDArray[np.int64]:
+    return int(t0_ns) + np.round(np.asarray(t_s, dtype=np.float64) * 1e9).astype(np.int64)
+
+
+def _write_atomic(path: Path, streams: list[tuple[str, str, npt.NDArray[np.int64],
+                                                   list[bytes]]],
+                  overwrite: bool) -> None:
+    """Write ``(topic, type, log_times_ns, payloads)`` streams merged in log-time order.
+
+    Ties in log time keep the order of the streams as given.
+    """
+    if path.exists() and not overwrite:
+        raise BagError(f'{path}: exists already, not overwriting')
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmpdir = Path(tempfile.mkdtemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent))
+    tmp = tmpdir / 'bag'
+    all_t = np.concatenate([s[2] for s in streams]) if streams else np.zeros(0, np.int64)
+    which = np.concatenate([np.full(len(s[2]), i, dtype=np.int64)
+                            for i, s in enumerate(streams)]) if streams else all_t
+    index = np.concatenate([np.arange(len(s[2])) for s in streams]) if streams else all_t
+    order = np.lexsort((index, which, all_t))
+    try:
+        with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+            conns = [writer.add_connection(topic, msgtype, typestore=typestore())
+                     for topic, msgtype, _, _ in streams]
+            for k in order.tolist():
+                i = int(which[k])
+                j = int(index[k])
+                writer.write(conns[i], int(all_t[k]), streams[i][3][j])
+        if path.exists():
+            old = tmpdir / 'old'
+            path.rename(old)
+        tmp.rename(path)
+    except (WriterError, OSError, ValueError) as err:
+        raise BagError(f'{path}: cannot write bag ({err})') from err
+    finally:
+        shutil.rmtree(tmpdir, ignore_errors=True)
+
+
+def write_float64_topics(path: str | os.PathLike[str], t0_ns: int,
+                         topics: Mapping[str, tuple[npt.ArrayLike, npt.ArrayLike]],
+                         overwrite: bool = False) -> None:
+    """Write ``std_msgs/msg/Float64`` topics into a new MCAP rosbag2 directory.
+
+    Args:
+        path: Output bag directory (must not exist unless ``overwrite``).
+        t0_ns: Time origin [ns since the epoch]; log time = ``t0_ns + t_s``.
+        topics: Topic name -> ``(t_s, values)`` arrays (times [s] relative to ``t0_ns``).
+        overwrite: Replace an existing ``path`` (only once the new bag is complete).
+
+    Raises:
+        BagError: ``path`` exists (without ``overwrite``), mismatched arrays, write failure.
+    """
+    streams = []
+    for topic, (t_s, value) in topics.items():
+        t_arr = np.asarray(t_s, dtype=np.float64)
+        v_arr = np.asarray(value, dtype=np.float64)
+        if t_arr.shape != v_arr.shape or t_arr.ndim != 1:
+            raise BagError(f'{topic}: times and values must be 1-D arrays of equal length')
+        payload = [_CDR_LE + _F64.pack(v) for v in v_arr.tolist()]
+        streams.append((topic, FLOAT64, _to_ns(t0_ns, t_arr), payload))
+    _write_atomic(Path(path), streams, overwrite)
+
+
+def write_trip_bag(path: str | os.PathLike[str], trip: TripData, t0_ns: int | None = None,
+                   overwrite: bool = False) -> None:
+    """Write a trip's input topics (CONTRACT section 2) into a new MCAP rosbag2 directory.
+
+    ``/velocity`` gets ``header.stamp`` = log time = sample time; ``/powertrain/dc_power``
+    log time = sample time; weather messages get ``header.stamp`` = log time = sample time.
+    Empty signals are not written (no connection). ``battery_*`` is written as
+    ``sensor_msgs/msg/BatteryState`` with only ``percentage`` set.
+
+    Args:
+        path: Output bag directory (must not exist unless ``overwrite``).
+        trip: The signals; times [s] relative to the time origin.
+        t0_ns: Time origin [ns since the epoch]; default ``trip.t0_ns``.
+        overwrite: Replace an existing ``path`` (only once the new bag is complete).
+
+    Raises:
+        BagError: ``path`` exists (without ``overwrite``), mismatched arrays, write failure.
+    """
+    origin = trip.t0_ns if t0_ns is None else int(t0_ns)
+    streams: list[tuple[str, str, npt.NDArray[np.int64], list[bytes]]] = []
+
+    def arrays(t_s: FloatArray, value: FloatArray, name: str) -> tuple[npt.NDArray[np.int64],
+                                                                        list[float]]:
+        t_arr = np.asarray(t_s, dtype=np.float64)
+        v_arr = np.asarray(value, dtype=np.float64)
+        if t_arr.shape != v_arr.shape or t_arr.ndim != 1:
+            raise BagError(f'{name}: times and values must be 1-D arrays of equal length')
+        return _to_ns(origin, t_arr), v_arr.tolist()
+
+    t_ns, vals = arrays(trip.velocity_t_s, trip.velocity_mps, 'velocity')
+    streams.append((VELOCITY_TOPIC, TWIST_STAMPED, t_ns,
+                    [encode_twist_stamped(t, v) for t, v in zip(t_ns.tolist(), vals)]))
+    t_ns, vals = arrays(trip.power_t_s, trip.power_w, 'power')
+    if vals:
+        streams.append((POWER_TOPIC, FLOAT64, t_ns, [_CDR_LE + _F64.pack(v) for v in vals]))
+    for topic, msgtype, t_s, value in (
+            (TEMPERATURE_TOPIC, TEMPERATURE, trip.temperature_t_s, trip.temperature_c),
+            (PRESSURE_TOPIC, FLUID_PRESSURE, trip.pressure_t_s, trip.pressure_pa),
+            (HUMIDITY_TOPIC, RELATIVE_HUMIDITY, trip.humidity_t_s, trip.humidity_rel)):
+        t_ns, vals = arrays(t_s, value, topic)
+        if vals:
+            streams.append((topic, msgtype, t_ns, [encode_scalar_with_variance(t, v)
+                                                   for t, v in zip(t_ns.tolist(), vals)]))
+    t_ns, vals = arrays(trip.battery_t_s, trip.battery_soc, 'battery')
+    if vals:
+        store = typestore()
+        cls = store.types[BATTERY_STATE]
+        hdr = store.types['std_msgs/msg/Header']
+        stamp = store.types['builtin_interfaces/msg/Time']
+        payload = []
+        for t, v in zip(t_ns.tolist(), vals):
+            sec, nsec = divmod(t, 1_000_000_000)
+            msg = cls(header=hdr(stamp=stamp(sec=sec, nanosec=nsec), frame_id='battery'),
+                      voltage=float('nan'), temperature=float('nan'), current=float('nan'),
+                      charge=float('nan'), capacity=float('nan'),
+                      design_capacity=float('nan'), percentage=v,
+                      power_supply_status=0, power_supply_health=0,
+                      power_supply_technology=0, present=True,
+                      cell_voltage=np.zeros(0, np.float32),
+                      cell_temperature=np.zeros(0, np.float32), location='', serial_number='')
+            payload.append(bytes(store.serialize_cdr(msg, BATTERY_STATE)))
+        streams.append((BATTERY_TOPIC, BATTERY_STATE, t_ns, payload))
+    _write_atomic(Path(path), streams, overwrite)
