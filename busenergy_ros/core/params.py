@@ -1,0 +1,273 @@
+"""The parameter table: one record per parameter, shared by the node, the tools and the README.
+
+A parameters file is a ROS 2 parameters YAML (``estimator: ros__parameters: ...``, nested or
+dotted keys). The same file works for ``ros2 run busenergy_ros estimator --ros-args
+--params-file F`` and for the command-line tools, because both check it against :data:`PARAMS`.
+
+Typing rule (pinned in ``test/test_params.py``): like ROS 2 Jazzy, a ``double`` parameter refuses
+an integer literal (write ``12000.0``, not ``12000``) so that a file accepted by the tools is also
+accepted by the node; an ``int`` parameter refuses a float. Unknown names are refused (Jazzy
+would silently ignore them, hiding typos such as ``vehicle.mass``).
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+NODE_NAME = 'estimator'
+
+
+class ParamError(ValueError):
+    """A parameter is unknown, missing, wrongly typed or out of range; the message names it."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: name (dotted), type, default, unit, range and meaning.
+
+    ``ptype`` is one of ``'double'``, ``'int'``, ``'bool'``, ``'string'``. ``default`` is
+    ``None`` for a required parameter. ``read_only`` parameters cannot change while the node runs.
+    """
+
+    name: str
+    ptype: str
+    default: Any
+    unit: str
+    min: float | None
+    max: float | None
+    description: str
+    read_only: bool = True
+
+    @property
+    def required(self) -> bool:
+        """True when the parameter has no default and must be given."""
+        return self.default is None
+
+
+def _d(name: str, default: float | None, unit: str, lo: float, hi: float, text: str,
+       read_only: bool = True) -> ParamSpec:
+    return ParamSpec(name, 'double', default, unit, lo, hi, text, read_only)
+
+
+PARAMS: tuple[ParamSpec, ...] = (
+    # --- vehicle (CONTRACT section 3) ---
+    _d('vehicle.mass_kg', None, 'kg', 1000.0, 60000.0,
+       'Vehicle mass m as declared (curb + driver + nominal load); online adaptation refines it.'),
+    _d('vehicle.rotating_mass_factor', 1.02, '-', 1.0, 1.5,
+       'm_eff / m: rotating inertia of wheels and driveline as extra mass (paper eq. 1: 1.02).'),
+    _d('vehicle.frontal_area_m2', None, 'm^2', 0.5, 20.0, 'Frontal area A_f.'),
+    _d('vehicle.drag_coefficient', None, '-', 0.05, 2.0,
+       'Aerodynamic drag coefficient C_d (from coastdown: fit_coastdown).'),
+    _d('vehicle.rolling_resistance_coefficient', None, '-', 0.0005, 0.05,
+       'Rolling resistance coefficient f_r (from coastdown: fit_coastdown).'),
+    _d('vehicle.wheel_radius_m', None, 'm', 0.1, 1.5, 'Dynamic rolling radius of the driven wheels.'),
+    _d('vehicle.gear_ratio', None, '-', 0.5, 50.0,
+       'Total reduction between motor and wheel (motor turns per wheel turn).'),
+    _d('vehicle.max_payload_kg', 6000.0, 'kg', 0.0, 40000.0,
+       'Largest passenger load above the declared mass; bounds the online mass estimate.'),
+    # --- powertrain ---
+    ParamSpec('powertrain.loss_map_file', 'string', '', '', None, None,
+              'Loss-map CSV (motor_speed_rad_s,motor_torque_nm,loss_w); empty: use the two '
+              'constant efficiencies. Relative to the parameters file.'),
+    _d('powertrain.drive_efficiency', 0.90, '-', 0.3, 1.0,
+       'Battery-to-wheel efficiency when driving (constant-efficiency mode only).'),
+    _d('powertrain.regen_efficiency', 0.85, '-', 0.0, 1.0,
+       'Wheel-to-battery efficiency when regenerating (constant-efficiency mode only).'),
+    _d('powertrain.max_regen_power_w', 150000.0, 'W', 0.0, 2.0e6,
+       'Cap on the net power into the battery as dc_power measures it (after aux_power_w); '
+       'the friction brakes take the rest.'),
+    _d('powertrain.regen_min_speed_mps', 1.5, 'm/s', 0.0, 15.0,
+       'Below this speed nothing is regenerated (hard cut; friction brakes stop the bus).'),
+    _d('powertrain.aux_power_w', 0.0, 'W', 0.0, 2.0e5,
+       'Constant auxiliary load on the same DC link, included in the measured dc_power.'),
+    _d('powertrain.max_motor_torque_nm', 2500.0, 'N m', 1.0, 1.0e5,
+       'Peak motor torque (torque-limit curve: min(T_max, P_max / omega)).'),
+    _d('powertrain.max_motor_power_w', 250000.0, 'W', 1.0, 5.0e6,
+       'Peak motor shaft power (torque-limit curve).'),
+    # --- environment ---
+    _d('environment.headwind_mps', 0.0, 'm/s', -30.0, 30.0,
+       'Mean wind component against the bus (positive = headwind) in the drag term.'),
+    _d('environment.gravity_mps2', 9.81, 'm/s^2', 9.7, 9.9, 'Gravitational acceleration g.'),
+    # --- route ---
+    ParamSpec('route_file', 'string', '', '', None, None,
+              'Route CSV (s_m,elevation_m,speed_limit_mps,stop_dwell_s); empty: no route, no '
+              'energy_to_go. Relative to the parameters file.'),
+    _d('route.grade_smoothing_m', 40.0, 'm', 0.0, 1000.0,
+       'Width of the moving-average window applied to the route elevation before the grade '
+       'is taken (suppresses height-map steps).'),
+    # --- estimator (streaming state) ---
+    ParamSpec('estimator.derivative_window_samples', 'int', 11, 'samples', 2, 200,
+              'Causal derivative filter: speed and acceleration are the value and slope, at '
+              'the newest sample, of a least-squares line through the last N accepted speed '
+              'samples (11 = 1.0 s at 10 Hz). Unbiased for constant acceleration; lags about '
+              'half the window when the acceleration changes.'),
+    _d('estimator.negative_speed_tolerance_mps', 0.2, 'm/s', 0.0, 5.0,
+       'Speeds in (-tolerance, 0) are sensor noise at standstill and read as 0; more negative '
+       'speeds are rejected.'),
+    _d('estimator.max_speed_mps', 40.0, 'm/s', 1.0, 100.0,
+       'Speed samples above this (or negative, NaN, inf) are rejected.'),
+    _d('estimator.max_gap_s', 1.0, 's', 0.01, 3600.0,
+       'A gap between speed samples longer than this is not integrated across; the filter '
+       'restarts.'),
+    _d('estimator.max_abs_power_w', 1.0e6, 'W', 1.0e3, 1.0e8,
+       'Measured dc_power samples with a larger magnitude (or NaN, inf) are rejected.'),
+)
+
+PARAMS_BY_NAME: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMS}
+
+
+def flatten_yaml_params(tree: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
+    """Flatten nested YAML mappings into dotted names (``{'a': {'b': 1}} -> {'a.b': 1}``)."""
+    flat: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f'{prefix}{key}'
+        if isinstance(value, Mapping):
+            flat.update(flatten_yaml_params(value, name + '.'))
+        else:
+            flat[name] = value
+    return flat
+
+
+def _check_type(spec: ParamSpec, value: Any) -> Any:
+    kind = spec.ptype
+    if kind == 'double':
+        if isinstance(value, bool) or not isinstance(value, float):
+            if isinstance(value, int) and not isinstance(value, bool):
+                raise ParamError(f'{spec.name}: expected a floating-point number, got the '
+                                 f'integer {value!r} (ROS 2 refuses it too: write {value}.0)')
+            raise ParamError(f'{spec.name}: expected a floating-point number [{spec.unit}], '
+                             f'got {value!r}')
+        if not math.isfinite(value):
+            raise ParamError(f'{spec.name}: must be finite, got {value!r}')
+    elif kind == 'int':
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ParamError(f'{spec.name}: expected an integer, got {value!r}')
+    elif kind == 'bool':
+        if not isinstance(value, bool):
+            raise ParamError(f'{spec.name}: expected true or false, got {value!r}')
+    elif kind == 'string':
+        if not isinstance(value, str):
+            raise ParamError(f'{spec.name}: expected a string, got {value!r}')
+    if spec.min is not None and spec.max is not None and kind in ('double', 'int'):
+        if not spec.min <= value <= spec.max:
+            raise ParamError(f'{spec.name}: {value!r} is outside the allowed range '
+                             f'[{spec.min:g}, {spec.max:g}] {spec.unit}'.rstrip())
+    return value
+
+
+def validate_params(given: Mapping[str, Any]) -> dict[str, Any]:
+    """Check dotted-name parameters against :data:`PARAMS` and fill in defaults.
+
+    Args:
+        given: Parameter name -> value (as YAML or ROS 2 delivers them).
+
+    Returns:
+        A complete mapping of every parameter in :data:`PARAMS`.
+
+    Raises:
+        ParamError: naming the first unknown, missing, wrongly typed or out-of-range parameter.
+    """
+    unknown = sorted(set(given) - set(PARAMS_BY_NAME) - {'use_sim_time'})
+    if unknown:
+        raise ParamError(f'{unknown[0]}: unknown parameter (known: see README "Parameters")')
+    out: dict[str, Any] = {}
+    for spec in PARAMS:
+        if spec.name in given:
+            out[spec.name] = _check_type(spec, given[spec.name])
+        elif spec.required:
+            raise ParamError(f'{spec.name}: required parameter is missing '
+                             f'({spec.description})')
+        else:
+            out[spec.name] = spec.default
+    return out
+
+
+@dataclass(frozen=True)
+class ParamsFile:
+    """A validated parameters file: complete values and the folder relative paths refer to."""
+
+    values: dict[str, Any]
+    base_dir: Path
+    path: Path | None = None
+
+    def __getitem__(self, name: str) -> Any:
+        return self.values[name]
+
+    def resolve(self, name: str) -> Path | None:
+        """Absolute path of a file parameter (relative to the parameters file), None if empty."""
+        value = self.values[name]
+        if not value:
+            return None
+        candidate = Path(os.path.expanduser(value))
+        return candidate if candidate.is_absolute() else (self.base_dir / candidate)
+
+
+def extract_node_params(doc: Any, node_name: str = NODE_NAME) -> dict[str, Any]:
+    """Pick the ``ros__parameters`` of ``node_name`` (or of the ``/**`` wildcard) from a YAML doc.
+
+    Raises:
+        ParamError: if the document has no ``ros__parameters`` section for the node.
+    """
+    if not isinstance(doc, Mapping):
+        raise ParamError('parameters file: expected a mapping "estimator: ros__parameters: ..."')
+    merged: dict[str, Any] = {}
+    found = False
+    for key in ('/**', node_name, '/' + node_name):
+        section = doc.get(key)
+        if isinstance(section, Mapping) and isinstance(section.get('ros__parameters'), Mapping):
+            merged.update(flatten_yaml_params(section['ros__parameters']))
+            found = True
+    if not found:
+        raise ParamError(f'parameters file: no "{node_name}: ros__parameters:" section')
+    return merged
+
+
+def load_params_file(path: str | os.PathLike[str], node_name: str = NODE_NAME,
+                     overrides: Mapping[str, Any] | None = None) -> ParamsFile:
+    """Load and validate a ROS 2 parameters YAML; the one loader the node and the tools share.
+
+    Args:
+        path: The parameters YAML.
+        node_name: Node whose ``ros__parameters`` are read (``/**`` is merged in too).
+        overrides: Dotted-name values that replace the file's (e.g. from the command line).
+
+    Raises:
+        ParamError: the file is missing or unreadable, or a parameter is bad (named).
+    """
+    file_path = Path(path)
+    try:
+        text = file_path.read_text(encoding='utf-8')
+    except OSError as err:
+        raise ParamError(f'parameters file {file_path}: cannot read ({err.strerror})') from err
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ParamError(f'parameters file {file_path}: not valid YAML ({err})'
+                         .replace('\n', ' ')) from err
+    given = extract_node_params(doc, node_name)
+    if overrides:
+        given.update(overrides)
+    values = validate_params(given)
+    return ParamsFile(values=values, base_dir=file_path.resolve().parent, path=file_path)
+
+
+def params_to_yaml(values: Mapping[str, Any], node_name: str = NODE_NAME,
+                   comments: str = '') -> str:
+    """Render dotted parameters as a ROS 2 parameters YAML (nested), loadable by both sides."""
+    tree: dict[str, Any] = {}
+    for name, value in values.items():
+        if name not in PARAMS_BY_NAME:
+            continue
+        node = tree
+        parts = name.split('.')
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = float(value) if PARAMS_BY_NAME[name].ptype == 'double' else value
+    body = yaml.safe_dump({node_name: {'ros__parameters': tree}}, sort_keys=False)
+    header = ''.join(f'# {line}\n' for line in comments.splitlines()) if comments else ''
+    return header + body

@@ -1,0 +1,222 @@
+"""Powertrain: wheel force and speed to DC power, through a loss map or constant efficiencies.
+
+The loss map gives ``P_ptloss(omega_m, T_m) = P_DC - P_wheel`` (inverter, motor, gears and axle
+together; paper eq. 7) on a rectangular grid at the motor shaft. Motor speed and torque follow
+from the wheel through ``gear_ratio`` G and ``wheel_radius_m`` r: ``omega_m = V G / r``,
+``T_m = F r / G``, so that ``P_wheel = T_m omega_m`` exactly.
+
+Branches (paper eq. 8): driving (``P_wheel > 0``) ``P_DC = P_wheel + P_loss`` so
+``eta_drv = P_wheel / (P_wheel + P_loss)``; regenerating (``P_wheel < 0``)
+``P_DC = -(|P_wheel| - P_loss)`` so ``eta_brk = (|P_wheel| - P_loss) / |P_wheel|``.
+
+Outside the measured grid (flagged by :meth:`LossMap.outside`):
+- torque beyond the grid's largest |torque| on that side: the loss at the edge torque, scaled by
+  ``(T / T_edge)^2`` (copper losses, which grow with the square of the current, dominate there);
+- speed above the grid's highest speed: the loss at the top speed, scaled by ``omega / omega_max``;
+- speed below the lowest grid speed: held at the lowest speed's value.
+
+Every function has a scalar twin (plain floats) for per-message use; both perform the same
+arithmetic in the same order, so streaming and vectorised results agree to rounding.
+"""
+from __future__ import annotations
+
+import bisect
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+LOSS_MAP_HEADER = ('motor_speed_rad_s', 'motor_torque_nm', 'loss_w')
+
+
+class LossMapError(ValueError):
+    """The loss-map file is missing, malformed, not a rectangular grid, or has bad values."""
+
+
+def _uniform_step(axis: FloatArray) -> float:
+    """Return the grid step if ``axis`` is uniformly spaced (to 1e-9 relative), else 0."""
+    steps = np.diff(axis)
+    step = float(steps.mean())
+    if np.all(np.abs(steps - step) <= 1e-9 * max(abs(step), 1.0)):
+        return step
+    return 0.0
+
+
+@dataclass
+class LossMap:
+    """Powertrain loss P_ptloss [W] on a grid of motor speed [rad/s] x motor torque [N m]."""
+
+    speeds_rad_s: FloatArray
+    torques_nm: FloatArray
+    loss_w: FloatArray  # shape (len(speeds), len(torques))
+
+    def __post_init__(self) -> None:
+        self.speeds_rad_s = np.ascontiguousarray(self.speeds_rad_s, dtype=np.float64)
+        self.torques_nm = np.ascontiguousarray(self.torques_nm, dtype=np.float64)
+        self.loss_w = np.ascontiguousarray(self.loss_w, dtype=np.float64)
+        ns, nt = len(self.speeds_rad_s), len(self.torques_nm)
+        if ns < 2 or nt < 2:
+            raise LossMapError('loss map: needs at least 2 speeds and 2 torques')
+        if self.loss_w.shape != (ns, nt):
+            raise LossMapError(f'loss map: loss grid has shape {self.loss_w.shape}, '
+                               f'expected ({ns}, {nt})')
+        if np.any(np.diff(self.speeds_rad_s) <= 0) or np.any(np.diff(self.torques_nm) <= 0):
+            raise LossMapError('loss map: speeds and torques must be strictly increasing')
+        if not np.all(np.isfinite(self.loss_w)) or np.any(self.loss_w < 0):
+            raise LossMapError('loss map: every loss_w must be finite and >= 0')
+        if self.speeds_rad_s[0] < 0:
+            raise LossMapError('loss map: motor speeds must be >= 0')
+        if not (self.torques_nm[0] < 0 < self.torques_nm[-1]):
+            raise LossMapError('loss map: torques must span regeneration (< 0) and driving (> 0)')
+        self._w = self.speeds_rad_s.tolist()
+        self._t = self.torques_nm.tolist()
+        self._l = self.loss_w.tolist()
+        self._w0, self._w_max = self._w[0], self._w[-1]
+        self._t_min, self._t_max = self._t[0], self._t[-1]
+        self._dw = _uniform_step(self.speeds_rad_s)
+        self._dt = _uniform_step(self.torques_nm)
+        self._flat = self.loss_w.ravel()
+
+    # ---- scalar path -------------------------------------------------------------------
+    @staticmethod
+    def _index(axis: list[float], step: float, x: float) -> int:
+        n = len(axis)
+        if step > 0.0:
+            i = int((x - axis[0]) / step)
+        else:
+            i = bisect.bisect_right(axis, x) - 1
+        return 0 if i < 0 else (n - 2 if i > n - 2 else i)
+
+    def _bilinear_scalar(self, w: float, t: float) -> float:
+        i = self._index(self._w, self._dw, w)
+        j = self._index(self._t, self._dt, t)
+        w_lo, w_hi = self._w[i], self._w[i + 1]
+        t_lo, t_hi = self._t[j], self._t[j + 1]
+        fx = (w - w_lo) / (w_hi - w_lo)
+        fy = (t - t_lo) / (t_hi - t_lo)
+        row0, row1 = self._l[i], self._l[i + 1]
+        return ((row0[j] * (1.0 - fx) + row1[j] * fx) * (1.0 - fy)
+                + (row0[j + 1] * (1.0 - fx) + row1[j + 1] * fx) * fy)
+
+    def loss_scalar(self, omega_rad_s: float, torque_nm: float) -> float:
+        """Loss [W] at one operating point (plain floats); see module docstring outside grid."""
+        w = omega_rad_s
+        scale = 1.0
+        if w > self._w_max:
+            scale = w / self._w_max
+            w = self._w_max
+        elif w < self._w0:
+            w = self._w0
+        t = torque_nm
+        if t > self._t_max:
+            r = t / self._t_max
+            scale *= r * r
+            t = self._t_max
+        elif t < self._t_min:
+            r = t / self._t_min
+            scale *= r * r
+            t = self._t_min
+        return self._bilinear_scalar(w, t) * scale
+
+    # ---- vector path -------------------------------------------------------------------
+    def _indices(self, axis: FloatArray, step: float, x: FloatArray) -> npt.NDArray[np.intp]:
+        n = len(axis)
+        if step > 0.0:
+            idx = ((x - axis[0]) / step).astype(np.intp)
+        else:
+            idx = np.searchsorted(axis, x, side='right') - 1
+        np.clip(idx, 0, n - 2, out=idx)
+        return idx
+
+    def loss(self, omega_rad_s: npt.ArrayLike, torque_nm: npt.ArrayLike) -> FloatArray:
+        """Loss [W] at arrays of operating points (vectorised twin of :meth:`loss_scalar`)."""
+        w = np.asarray(omega_rad_s, dtype=np.float64)
+        t = np.asarray(torque_nm, dtype=np.float64)
+        w_hi = w > self._w_max
+        t_hi = t > self._t_max
+        t_lo = t < self._t_min
+        extrapolate = bool(w_hi.any() or t_hi.any() or t_lo.any())
+        if extrapolate:
+            scale = np.where(w_hi, w / self._w_max, 1.0)
+            r_hi = t / self._t_max
+            r_lo = t / self._t_min
+            scale = np.where(t_hi, scale * (r_hi * r_hi),
+                             np.where(t_lo, scale * (r_lo * r_lo), scale))
+        w = np.clip(w, self._w0, self._w_max)
+        t = np.clip(t, self._t_min, self._t_max)
+        i = self._indices(self.speeds_rad_s, self._dw, w)
+        j = self._indices(self.torques_nm, self._dt, t)
+        w_lo = self.speeds_rad_s[i]
+        t_lo_grid = self.torques_nm[j]
+        fx = (w - w_lo) / (self.speeds_rad_s[i + 1] - w_lo)
+        fy = (t - t_lo_grid) / (self.torques_nm[j + 1] - t_lo_grid)
+        nt = len(self.torques_nm)
+        k = i * nt + j
+        flat = self._flat
+        gx = 1.0 - fx
+        out: FloatArray = ((flat[k] * gx + flat[k + nt] * fx) * (1.0 - fy)
+                           + (flat[k + 1] * gx + flat[k + nt + 1] * fx) * fy)
+        if extrapolate:
+            out *= scale
+        return out
+
+    def outside(self, omega_rad_s: npt.ArrayLike, torque_nm: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+        """True where an operating point lies outside the measured grid (extrapolated)."""
+        w = np.asarray(omega_rad_s, dtype=np.float64)
+        t = np.asarray(torque_nm, dtype=np.float64)
+        return ((w < self._w0) | (w > self._w_max) | (t < self._t_min) | (t > self._t_max))
+
+    # ---- files -------------------------------------------------------------------------
+    @classmethod
+    def from_csv(cls, path: str | Path) -> LossMap:
+        """Read the CONTRACT section 3 CSV ``motor_speed_rad_s,motor_torque_nm,loss_w``.
+
+        Raises:
+            LossMapError: naming the file and what is wrong with it.
+        """
+        file_path = Path(path)
+        try:
+            with file_path.open(newline='', encoding='utf-8') as handle:
+                rows = list(csv.reader(handle))
+        except OSError as err:
+            raise LossMapError(f'loss map {file_path}: cannot read ({err.strerror})') from err
+        if not rows or tuple(c.strip() for c in rows[0]) != LOSS_MAP_HEADER:
+            raise LossMapError(f'loss map {file_path}: header must be '
+                               f'{",".join(LOSS_MAP_HEADER)}')
+        points: dict[tuple[float, float], float] = {}
+        for line_no, row in enumerate(rows[1:], start=2):
+            if not row or all(not c.strip() for c in row):
+                continue
+            try:
+                w, t, loss = (float(c) for c in row)
+            except ValueError as err:
+                raise LossMapError(f'loss map {file_path}: line {line_no}: expected three '
+                                   f'numbers, got {row!r}') from err
+            if not (math.isfinite(w) and math.isfinite(t) and math.isfinite(loss)):
+                raise LossMapError(f'loss map {file_path}: line {line_no}: non-finite value')
+            points[(w, t)] = loss
+        speeds = sorted({k[0] for k in points})
+        torques = sorted({k[1] for k in points})
+        if len(points) != len(speeds) * len(torques):
+            raise LossMapError(f'loss map {file_path}: not a rectangular grid '
+                               f'({len(points)} points for {len(speeds)} speeds x '
+                               f'{len(torques)} torques)')
+        grid = np.array([[points[(w, t)] for t in torques] for w in speeds])
+        try:
+            return cls(np.array(speeds), np.array(torques), grid)
+        except LossMapError as err:
+            raise LossMapError(f'{err} (file {file_path})') from err
+
+    def to_csv(self, path: str | Path) -> None:
+        """Write the map in the CONTRACT section 3 format (caller handles atomic rename)."""
+        with Path(path).open('w', newline='', encoding='utf-8') as handle:
+            writer = csv.writer(handle)
+            writer.writerow(LOSS_MAP_HEADER)
+            for i, w in enumerate(self._w):
+                for j, t in enumerate(self._t):
+                    writer.writerow([f'{w:.6g}', f'{t:.6g}', f'{self._l[i][j]:.6g}'])

@@ -1,0 +1,194 @@
+"""Route: distance along the route -> elevation, grade, speed limit and stops.
+
+The route CSV (CONTRACT section 3) has header ``s_m,elevation_m,speed_limit_mps,stop_dwell_s``,
+rows ordered by ``s_m`` from the start terminal (``s_m = 0``) to the end of the route.
+
+Grade: the known elevations are interpolated linearly onto a uniform grid of
+:data:`GRADE_GRID_STEP_M`, smoothed with a centred moving average of ``route.grade_smoothing_m``
+(height maps and GPS have steps that would otherwise become spikes in the grade), and
+differentiated. Where an elevation is unknown (empty cell) the road is treated as flat: the grade
+there is 0. Beyond either end the grade is 0. The grade at a position is interpolated linearly
+between grid points, by :meth:`Route.grade_at` (vectorised) and :meth:`Route.grade_scalar`
+(plain floats) with the same arithmetic.
+"""
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+ROUTE_HEADER = ('s_m', 'elevation_m', 'speed_limit_mps', 'stop_dwell_s')
+GRADE_GRID_STEP_M = 5.0
+
+
+class RouteError(ValueError):
+    """The route file is missing or malformed; the message names the file and the line."""
+
+
+def _moving_average(values: FloatArray, width: int) -> FloatArray:
+    """Centred moving average over ``width`` samples (odd), window shrunk at the ends."""
+    if width <= 1 or len(values) < 3:
+        return values.copy()
+    half = width // 2
+    csum = np.concatenate(([0.0], np.cumsum(values)))
+    idx = np.arange(len(values))
+    lo = np.maximum(idx - half, 0)
+    hi = np.minimum(idx + half + 1, len(values))
+    out: FloatArray = (csum[hi] - csum[lo]) / (hi - lo)
+    return out
+
+
+@dataclass
+class Route:
+    """A route profile over distance with its derived grade grid."""
+
+    s_m: FloatArray
+    elevation_m: FloatArray  # NaN = unknown
+    speed_limit_mps: FloatArray
+    stop_dwell_s: FloatArray
+    grade_smoothing_m: float = 40.0
+    source: str = ''
+    grade_grid: FloatArray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.s_m = np.asarray(self.s_m, dtype=np.float64)
+        self.elevation_m = np.asarray(self.elevation_m, dtype=np.float64)
+        self.speed_limit_mps = np.asarray(self.speed_limit_mps, dtype=np.float64)
+        self.stop_dwell_s = np.asarray(self.stop_dwell_s, dtype=np.float64)
+        where = f'route {self.source}: ' if self.source else 'route: '
+        if len(self.s_m) < 2:
+            raise RouteError(where + 'needs at least two rows (start and end)')
+        if self.s_m[0] != 0.0:
+            raise RouteError(where + f'first row must be s_m = 0, got {self.s_m[0]:g}')
+        if np.any(np.diff(self.s_m) <= 0):
+            bad = int(np.argmax(np.diff(self.s_m) <= 0)) + 1
+            raise RouteError(where + f'row {bad + 2}: s_m must increase '
+                             f'({self.s_m[bad - 1]:g} then {self.s_m[bad]:g})')
+        if np.any(~np.isfinite(self.speed_limit_mps[:-1])) or np.any(
+                self.speed_limit_mps[:-1] <= 0):
+            raise RouteError(where + 'speed_limit_mps must be > 0 on every row but the last')
+        if np.any(~np.isfinite(self.stop_dwell_s)) or np.any(self.stop_dwell_s < 0):
+            raise RouteError(where + 'stop_dwell_s must be >= 0')
+        self._build_grade()
+
+    @property
+    def length_m(self) -> float:
+        """Length of the route [m]."""
+        return float(self.s_m[-1])
+
+    def _build_grade(self) -> None:
+        n = int(math.ceil(self.length_m / GRADE_GRID_STEP_M)) + 1
+        grid_s = np.arange(n) * GRADE_GRID_STEP_M
+        known = np.isfinite(self.elevation_m)
+        grade = np.zeros(n)
+        if known.sum() >= 2:
+            elev = np.interp(grid_s, self.s_m[known], self.elevation_m[known])
+            width = int(round(self.grade_smoothing_m / GRADE_GRID_STEP_M)) | 1
+            smooth = _moving_average(elev, width)
+            grade = np.gradient(smooth, GRADE_GRID_STEP_M)
+            # Unknown stretches (a row with empty elevation on either side) are flat.
+            row = np.clip(np.searchsorted(self.s_m, grid_s, side='right') - 1, 0,
+                          len(self.s_m) - 2)
+            both_known = known[row] & known[row + 1]
+            grade[~both_known] = 0.0
+        self.grade_grid = grade
+        self._grade_list = grade.tolist()
+        self._n = n
+
+    def grade_scalar(self, s_m: float) -> float:
+        """Grade (rise over run) at one position; 0 outside the route."""
+        x = s_m / GRADE_GRID_STEP_M
+        if x < 0.0 or x >= self._n - 1:
+            return 0.0
+        i = int(x)
+        f = x - i
+        g = self._grade_list
+        return g[i] * (1.0 - f) + g[i + 1] * f
+
+    def grade_at(self, s_m: npt.ArrayLike) -> FloatArray:
+        """Grade (rise over run) at positions (vectorised twin of :meth:`grade_scalar`)."""
+        x = np.asarray(s_m, dtype=np.float64) / GRADE_GRID_STEP_M
+        inside = (x >= 0.0) & (x < self._n - 1)
+        xc = np.where(inside, x, 0.0)
+        i = xc.astype(np.intp)
+        f = xc - i
+        g = self.grade_grid
+        out: FloatArray = np.where(inside, g[i] * (1.0 - f) + g[np.minimum(i + 1, self._n - 1)]
+                                   * f, 0.0)
+        return out
+
+    def elevation_profile(self) -> tuple[FloatArray, FloatArray]:
+        """Smoothed elevation implied by the grade grid (integrated), for plots [m]."""
+        grid_s = np.arange(self._n) * GRADE_GRID_STEP_M
+        elev = np.concatenate(([0.0], np.cumsum(0.5 * (self.grade_grid[1:] +
+                                                       self.grade_grid[:-1]))
+                               * GRADE_GRID_STEP_M))
+        return grid_s, elev
+
+    def speed_limit_at(self, s_m: npt.ArrayLike) -> FloatArray:
+        """Speed limit [m/s] in force at positions (a row's limit holds until the next row)."""
+        idx = np.clip(np.searchsorted(self.s_m, np.asarray(s_m, dtype=np.float64),
+                                      side='right') - 1, 0, len(self.s_m) - 2)
+        out: FloatArray = self.speed_limit_mps[idx]
+        return out
+
+    @property
+    def stops(self) -> tuple[FloatArray, FloatArray]:
+        """Positions [m] and planned dwell times [s] of the stops (stop_dwell_s > 0)."""
+        mask = self.stop_dwell_s > 0
+        return self.s_m[mask], self.stop_dwell_s[mask]
+
+    @classmethod
+    def from_csv(cls, path: str | Path, grade_smoothing_m: float = 40.0) -> Route:
+        """Read a CONTRACT section 3 route CSV.
+
+        Raises:
+            RouteError: naming the file and the bad line.
+        """
+        file_path = Path(path)
+        try:
+            with file_path.open(newline='', encoding='utf-8') as handle:
+                rows = list(csv.reader(handle))
+        except OSError as err:
+            raise RouteError(f'route {file_path}: cannot read ({err.strerror})') from err
+        if not rows or tuple(c.strip() for c in rows[0]) != ROUTE_HEADER:
+            raise RouteError(f'route {file_path}: header must be {",".join(ROUTE_HEADER)}')
+        cols: list[list[float]] = [[], [], [], []]
+        for line_no, row in enumerate(rows[1:], start=2):
+            if not row or all(not c.strip() for c in row):
+                continue
+            if len(row) != 4:
+                raise RouteError(f'route {file_path}: line {line_no}: expected 4 fields, '
+                                 f'got {len(row)}')
+            for k, cell in enumerate(row):
+                cell = cell.strip()
+                if k == 1 and cell == '':
+                    cols[k].append(math.nan)
+                    continue
+                try:
+                    value = float(cell)
+                except ValueError as err:
+                    raise RouteError(f'route {file_path}: line {line_no}: '
+                                     f'{ROUTE_HEADER[k]} {cell!r} is not a number') from err
+                if not math.isfinite(value):
+                    raise RouteError(f'route {file_path}: line {line_no}: '
+                                     f'{ROUTE_HEADER[k]} must be finite')
+                cols[k].append(value)
+        return cls(np.array(cols[0]), np.array(cols[1]), np.array(cols[2]), np.array(cols[3]),
+                   grade_smoothing_m=grade_smoothing_m, source=str(file_path))
+
+    def to_csv(self, path: str | Path) -> None:
+        """Write the route in the CONTRACT format (NaN elevation as an empty cell)."""
+        with Path(path).open('w', newline='', encoding='utf-8') as handle:
+            writer = csv.writer(handle)
+            writer.writerow(ROUTE_HEADER)
+            for s, e, v, d in zip(self.s_m, self.elevation_m, self.speed_limit_mps,
+                                  self.stop_dwell_s):
+                writer.writerow([f'{s:.3f}', '' if not math.isfinite(e) else f'{e:.3f}',
+                                 f'{v:.4f}', f'{d:.1f}'])

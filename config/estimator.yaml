@@ -1,0 +1,54 @@
+# busenergy_ros estimator parameters for the bundled (SYNTHETIC) demonstrator-like 12 m city bus.
+# The same file works for `ros2 run busenergy_ros estimator --ros-args --params-file F` and for
+# the command-line tools (`replay`, `diagnose`, ...). Doubles must be written with a decimal
+# point (ROS 2 Jazzy refuses 15000 for a double). Relative file names are resolved against the
+# folder of this file. Every parameter is documented in README.md ("Parameters").
+estimator:
+  ros__parameters:
+    vehicle:
+      # Declared mass [kg]: curb mass + driver + a nominal passenger load. The real load varies
+      # from stop to stop; the node's online adaptation estimates it.
+      mass_kg: 15000.0
+      # m_eff / m: rotating inertia of wheels and driveline (paper: 1.02 for buses).
+      rotating_mass_factor: 1.02
+      # Frontal area A_f [m^2] (2.55 m wide x ~3.2 m high).
+      frontal_area_m2: 8.2
+      # Hand-set drag coefficient and rolling resistance (before calibration; see
+      # fit_coastdown for values from coastdown runs).
+      drag_coefficient: 0.70
+      rolling_resistance_coefficient: 0.0085
+      # Dynamic rolling radius of the driven wheels [m] (275/70 R22.5).
+      wheel_radius_m: 0.48
+      # Motor turns per wheel turn (central motor, rear-axle reduction).
+      gear_ratio: 6.2
+      # Largest passenger load above the declared mass [kg] (bounds the online mass estimate).
+      max_payload_kg: 6000.0
+    powertrain:
+      # Dynamometer loss map P_ptloss(motor speed, motor torque) [W]; empty = constant
+      # efficiencies below.
+      loss_map_file: loss_map.csv
+      drive_efficiency: 0.90
+      regen_efficiency: 0.85
+      # Net power into the battery is capped here [W]; friction brakes take the rest.
+      max_regen_power_w: 150000.0
+      # Below this speed nothing is regenerated [m/s].
+      regen_min_speed_mps: 1.5
+      # Constant auxiliary load counted in the measured dc_power [W].
+      aux_power_w: 0.0
+      # Torque-limit curve min(T_max, P_max / omega).
+      max_motor_torque_nm: 2500.0
+      max_motor_power_w: 250000.0
+    environment:
+      headwind_mps: 0.0
+      gravity_mps2: 9.81
+    # Route profile (distance, elevation from a height map, speed limits, stops).
+    route_file: reference_route.csv
+    route:
+      grade_smoothing_m: 40.0
+    estimator:
+      # Causal derivative filter: least-squares line through the last N speed samples.
+      derivative_window_samples: 11
+      negative_speed_tolerance_mps: 0.2
+      max_speed_mps: 40.0
+      max_gap_s: 1.0
+      max_abs_power_w: 1000000.0
