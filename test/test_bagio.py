@@ -1,0 +1,179 @@
+"""Tests of busenergy_ros.bagio: round trip, hand CDR decoder, independent MCAP reader, errors."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import StoragePlugin, Writer
+
+from busenergy_ros import bagio
+from busenergy_ros.bagio import BagError, TripData
+
+T0_NS = 1_728_977_400_000_000_000
+
+
+def _trip(n: int = 200) -> TripData:
+    rng = np.random.default_rng(3)
+    t = np.arange(n) * 0.1 + np.r_[0.0, rng.uniform(-0.002, 0.002, n - 1)]
+    tw = np.arange(0.0, n * 0.1, 1.0)
+    return TripData(velocity_t_s=t, velocity_mps=np.round(rng.uniform(0, 15, n), 2),
+                    power_t_s=t + 0.001, power_w=rng.normal(0, 5e4, n),
+                    temperature_t_s=tw, temperature_c=12.0 + 0.1 * tw,
+                    pressure_t_s=tw, pressure_pa=101200.0 + tw,
+                    humidity_t_s=tw, humidity_rel=np.full(tw.size, 0.75), t0_ns=T0_NS)
+
+
+def test_round_trip(tmp_path: Path) -> None:
+    trip = _trip()
+    bag = tmp_path / 'trip'
+    bagio.write_trip_bag(bag, trip)
+    got = bagio.read_trip(bag)
+    assert got.t0_ns == T0_NS
+    assert got.has_power
+    for name in ('velocity', 'power', 'temperature', 'pressure', 'humidity'):
+        np.testing.assert_allclose(getattr(got, f'{name}_t_s'), getattr(trip, f'{name}_t_s'),
+                                   atol=1e-9)
+    np.testing.assert_array_equal(got.velocity_mps, trip.velocity_mps)
+    np.testing.assert_array_equal(got.power_w, trip.power_w)
+    np.testing.assert_array_equal(got.temperature_c, trip.temperature_c)
+    np.testing.assert_array_equal(got.pressure_pa, trip.pressure_pa)
+    np.testing.assert_array_equal(got.humidity_rel, trip.humidity_rel)
+    assert got.topics['/velocity'] == 'geometry_msgs/msg/TwistStamped'
+    with pytest.raises(BagError, match='exists'):
+        bagio.write_trip_bag(bag, trip)
+    bagio.write_trip_bag(bag, trip, overwrite=True)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith('.')]
+
+
+def test_log_order_and_progress(tmp_path: Path) -> None:
+    bag = tmp_path / 'trip'
+    bagio.write_trip_bag(bag, _trip())
+    stamps = [m[0] for m in bagio.read_messages_in_log_order(bag)]
+    assert stamps == sorted(stamps)
+    seen: list[float] = []
+    bagio.read_trip(bag, progress=seen.append)
+    assert seen and seen[-1] == 1.0
+
+
+def test_hand_decoder_matches_rosbags() -> None:
+    store = bagio.typestore()
+    for frame in ('', 'a', 'base_link', 'weather_station_0123'):
+        raw = bagio.encode_twist_stamped(T0_NS + 123_456_789, 7.25, frame)
+        msg = store.deserialize_cdr(raw, bagio.TWIST_STAMPED)
+        sec, nsec, value = bagio.decode_header_and_first_f64(raw)
+        assert (sec, nsec, value) == (msg.header.stamp.sec, msg.header.stamp.nanosec,
+                                      msg.twist.linear.x)
+        assert msg.header.frame_id == frame
+        # Our encoder equals rosbags' serializer.
+        assert bytes(store.serialize_cdr(msg, bagio.TWIST_STAMPED)) == raw
+        for msgtype, attr in ((bagio.TEMPERATURE, 'temperature'),
+                              (bagio.FLUID_PRESSURE, 'fluid_pressure'),
+                              (bagio.RELATIVE_HUMIDITY, 'relative_humidity')):
+            raw = bagio.encode_scalar_with_variance(T0_NS + 5, 1.5, frame)
+            msg = store.deserialize_cdr(raw, msgtype)
+            assert bagio.decode_header_and_first_f64(raw)[2] == getattr(msg, attr) == 1.5
+    raw = bagio.encode_float64(-12345.678)
+    assert bagio.decode_float64(raw) == store.deserialize_cdr(raw, bagio.FLOAT64).data
+    msg = store.deserialize_cdr(raw, bagio.FLOAT64)
+    big = bytes(store.serialize_cdr(msg, bagio.FLOAT64, little_endian=False))
+    with pytest.raises(ValueError):
+        bagio.decode_float64(big)
+
+
+def test_independent_mcap_reader(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    trip = _trip(50)
+    bag = tmp_path / 'trip'
+    bagio.write_trip_bag(bag, trip)
+    bagio.write_float64_topics(tmp_path / 'out', T0_NS,
+                               {'/predicted_power': (trip.velocity_t_s, trip.power_w)})
+    speeds = []
+    (mcap_file,) = bag.glob('*.mcap')
+    with mcap_file.open('rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _, channel, message, ros in reader.iter_decoded_messages():
+            if channel.topic == '/velocity':
+                speeds.append(ros.twist.linear.x)
+                assert message.log_time == ros.header.stamp.sec * 10**9 \
+                    + ros.header.stamp.nanosec
+    np.testing.assert_array_equal(speeds, trip.velocity_mps)
+    (mcap_file,) = (tmp_path / 'out').glob('*.mcap')
+    with mcap_file.open('rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        values = [ros.data for *_, ros in reader.iter_decoded_messages()]
+    np.testing.assert_array_equal(values, trip.power_w)
+
+
+def _write_raw(path: Path, storage: StoragePlugin, topics: dict[str, str],
+               n: int = 5) -> None:
+    store = bagio.typestore()
+    with Writer(path, version=9, storage_plugin=storage) as writer:
+        for topic, msgtype in topics.items():
+            conn = writer.add_connection(topic, msgtype, typestore=store)
+            for k in range(n):
+                if msgtype == bagio.TWIST_STAMPED:
+                    raw = bagio.encode_twist_stamped(T0_NS + k * 10**8, float(k))
+                elif msgtype == bagio.FLOAT64:
+                    raw = bagio.encode_float64(float(k))
+                else:
+                    raw = bagio.encode_scalar_with_variance(T0_NS + k * 10**8, float(k))
+                writer.write(conn, T0_NS + k * 10**8, raw)
+
+
+def test_sqlite3_bag_readable(tmp_path: Path) -> None:
+    bag = tmp_path / 'sq'
+    _write_raw(bag, StoragePlugin.SQLITE3, {'/velocity': bagio.TWIST_STAMPED,
+                                            '/powertrain/dc_power': bagio.FLOAT64,
+                                            '/other': bagio.FLOAT64})
+    trip = bagio.read_trip(bag)
+    np.testing.assert_array_equal(trip.velocity_mps, np.arange(5.0))
+    np.testing.assert_allclose(trip.power_t_s, np.arange(5) * 0.1)
+    assert trip.temperature_c.size == 0
+    assert '/other' in trip.topics
+
+
+def test_errors(tmp_path: Path) -> None:
+    with pytest.raises(BagError, match='does not exist'):
+        bagio.read_trip(tmp_path / 'missing')
+    (tmp_path / 'plain').mkdir()
+    with pytest.raises(BagError, match='not a rosbag2'):
+        bagio.read_trip(tmp_path / 'plain')
+    empty = tmp_path / 'empty'
+    with Writer(empty, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        writer.add_connection('/velocity', bagio.TWIST_STAMPED, typestore=bagio.typestore())
+    with pytest.raises(BagError, match='no messages'):
+        bagio.read_trip(empty)
+    novel = tmp_path / 'novel'
+    _write_raw(novel, StoragePlugin.MCAP, {'/powertrain/dc_power': bagio.FLOAT64})
+    with pytest.raises(BagError, match='/velocity'):
+        bagio.read_trip(novel)
+    wrong = tmp_path / 'wrong'
+    _write_raw(wrong, StoragePlugin.MCAP, {'/velocity': bagio.FLOAT64})
+    with pytest.raises(BagError, match='TwistStamped'):
+        bagio.read_trip(wrong)
+    with pytest.raises(BagError, match='TwistStamped'):
+        list(bagio.read_messages_in_log_order(wrong))
+
+
+def test_truncated_mcap(tmp_path: Path) -> None:
+    bag = tmp_path / 'trip'
+    bagio.write_trip_bag(bag, _trip(2000))
+    cut = tmp_path / 'cut'
+    shutil.copytree(bag, cut)
+    (mcap_file,) = cut.glob('*.mcap')
+    data = mcap_file.read_bytes()
+    mcap_file.write_bytes(data[:len(data) // 2])
+    with pytest.raises(BagError):
+        bagio.read_trip(cut)
+
+
+def test_bundled_reference_bag_decodes() -> None:
+    bag = Path(__file__).resolve().parents[1] / 'bags' / 'reference_trip'
+    if not bag.exists():
+        pytest.skip('bundled bag not generated')
+    trip = bagio.read_trip(bag)
+    assert trip.velocity_t_s.size > 10000 and trip.has_power
+    assert trip.velocity_t_s[0] == 0.0
