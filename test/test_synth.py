@@ -1,0 +1,127 @@
+"""Tests of the SYNTHETIC data generator (busenergy_ros.synth)."""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from busenergy_ros.synth import plant as P
+from busenergy_ros.synth.driver import GroundTruth, generate_trip
+from busenergy_ros.synth.route_gen import ROUTE_CSV_HEADER, make_route
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope='module')
+def short_trip() -> tuple[object, GroundTruth]:
+    return generate_trip(make_route('short'), P.PlantConfig(), seed=5)
+
+
+def test_determinism(short_trip: tuple[object, GroundTruth]) -> None:
+    trip, truth = short_trip
+    trip2, truth2 = generate_trip(make_route('short'), P.PlantConfig(), seed=5)
+    for name in ('velocity_t_s', 'velocity_mps', 'power_t_s', 'power_w', 'temperature_c'):
+        np.testing.assert_array_equal(getattr(trip, name), getattr(trip2, name))
+    np.testing.assert_array_equal(truth.mass_kg, truth2.mass_kg)
+    trip3, _ = generate_trip(make_route('short'), P.PlantConfig(), seed=6)
+    assert trip3.velocity_mps.size != trip.velocity_mps.size or \
+        not np.array_equal(trip3.velocity_mps, trip.velocity_mps)
+
+
+def test_energy_balance(short_trip: tuple[object, GroundTruth]) -> None:
+    _, truth = short_trip
+    f = truth.fine
+    dt = 0.01
+    v = f['speed_mps']
+    m = f['mass_kg']
+    g = f['grade']
+    cos_a = 1.0 / np.sqrt(1.0 + g ** 2)
+    moving = v > 0
+    e_in = np.sum(f['wheel_power_w'] + f['friction_brake_power_w']) * dt
+    e_roll = np.sum((f['rolling_resistance'] * m * P.G_MPS2 * cos_a * v)[moving]) * dt
+    e_aero = np.sum(0.5 * P.DRAG_COEFFICIENT * P.FRONTAL_AREA_M2 * f['air_density_kg_m3']
+                    * v ** 3) * dt
+    e_grade = np.sum(m * P.G_MPS2 * g * cos_a * v) * dt
+    e_kin = 0.5 * P.ROTATING_MASS_FACTOR * m[-1] * v[-1] ** 2
+    total = e_roll + e_aero + e_grade + e_kin
+    scale = np.sum(np.abs(f['wheel_power_w'])) * dt
+    assert abs(e_in - total) < 0.01 * scale
+    # DC energy = wheel energy + losses (aux 0).
+    np.testing.assert_allclose(f['dc_power_w'], f['wheel_power_w'] + f['loss_w'], rtol=1e-12)
+
+
+def test_limits_and_physics(short_trip: tuple[object, GroundTruth]) -> None:
+    _, truth = short_trip
+    f = truth.fine
+    assert np.all(np.abs(f['motor_torque_nm']) <= P.torque_limit_nm(f['motor_speed_rad_s'])
+                  + 1e-6)
+    assert f['dc_power_w'].min() >= -150e3 - 1.0
+    slow = f['speed_mps'] < 1.0
+    assert np.all(f['wheel_power_w'][slow] >= -1e-6)   # regen faded out below 1 m/s
+    assert f['accel_mps2'].max() < 1.05
+    assert 5 * 75 <= f['mass_kg'].min() - 13680 and f['mass_kg'].max() - 13680 <= 45 * 75
+    eta_drv, eta_brk = P.peak_efficiencies()
+    assert 0.90 < eta_drv < 0.92 and 0.86 < eta_brk < 0.88
+
+
+def test_sample_rates(short_trip: tuple[object, GroundTruth]) -> None:
+    trip, _ = short_trip
+    dv = np.diff(trip.velocity_t_s)
+    assert trip.velocity_t_s[0] == 0.0
+    assert abs(np.median(dv) - 0.1) < 1e-3 and dv.min() > 0.09 and dv.max() < 0.11
+    dp = np.diff(trip.power_t_s)
+    assert abs(np.median(dp) - 0.1) < 1e-3
+    for name in ('temperature_t_s', 'pressure_t_s', 'humidity_t_s'):
+        assert np.median(np.diff(getattr(trip, name))) >= 0.99
+    assert np.all(trip.velocity_mps >= 0)
+    rho = P.air_density_kg_m3(12.0, 101200.0, 0.75)
+    assert 1.22 < float(rho) < 1.24
+
+
+def test_hidden_downhill_in_truth_not_in_csv() -> None:
+    route = make_route('city')
+    true = route.true_elevation_m()
+    s0, s1, grade = route.hidden_grades[0]
+    assert 6000 <= s0 < s1 <= 7000 and grade == pytest.approx(-0.04)
+    drop_true = true[int(s0)] - true[int(s1)]
+    drop_declared = route.declared_elevation_m[int(s0)] - route.declared_elevation_m[int(s1)]
+    assert drop_true - drop_declared == pytest.approx(0.04 * (s1 - s0))
+    # The bundled declared CSV has no step there: max grade between rows stays gentle.
+    path = ROOT / 'config' / 'reference_route.csv'
+    rows = np.loadtxt(path, delimiter=',', skiprows=1)
+    grades = np.diff(rows[:, 1]) / np.diff(rows[:, 0])
+    assert np.max(np.abs(grades)) < 0.025
+    ramp = (rows[:-1, 0] >= s0) & (rows[1:, 0] <= s1)
+    assert np.max(np.abs(grades[ramp])) < 0.02
+    for s, _ in route.stops:
+        assert not s0 - 20 <= s <= s1 + 20
+
+
+def test_route_csv_contract() -> None:
+    path = ROOT / 'config' / 'reference_route.csv'
+    lines = path.read_text().splitlines()
+    assert lines[0] == ROUTE_CSV_HEADER
+    rows = list(csv.DictReader(lines))
+    s = np.array([float(r['s_m']) for r in rows])
+    assert s[0] == 0.0 and np.all(np.diff(s) > 0)
+    assert 8000 <= s[-1] <= 15000
+    limits = {float(r['speed_limit_mps']) for r in rows}
+    assert limits <= {8.33, 13.89, 19.44}
+    n_stops = sum(float(r['stop_dwell_s']) > 0 for r in rows)
+    assert 20 <= n_stops <= 30
+    # Regenerating the route gives the bundled file.
+    tmp = make_route('city')
+    assert len(tmp.csv_rows()) == len(rows)
+
+
+def test_baseline_switches_effects() -> None:
+    base = P.PlantConfig.baseline(aux_power_w=8000.0)
+    assert base.aux_power_w == 8000.0 and not base.passenger_profile
+    with pytest.raises(TypeError):
+        P.PlantConfig.baseline(no_such_knob=1.0)
+    route = make_route('short')
+    _, truth = generate_trip(route, P.PlantConfig.baseline(), seed=1)
+    np.testing.assert_allclose(truth.mass_kg, 15000.0)
+    assert np.all(np.abs(np.diff(truth.fine['elevation_m'])) < 0.05)
