@@ -116,6 +116,43 @@ PARAMS: tuple[ParamSpec, ...] = (
        'restarts.'),
     _d('estimator.max_abs_power_w', 1.0e6, 'W', 1.0e3, 1.0e8,
        'Measured dc_power samples with a larger magnitude (or NaN, inf) are rejected.'),
+    # --- live estimator: trip reset, online adaptation, energy to go, diagnostics, battery ---
+    _d('estimator.reset_backwards_s', 2.0, 's', 0.01, 3600.0,
+       'A velocity (or dc_power) stamp more than this far before the previous one (a bag '
+       'restarted, the clock jumped) resets the trip state (position, energies, filter); '
+       'smaller backward steps are rejected samples.'),
+    ParamSpec('adaptation.enabled', 'bool', True, '', None, None,
+              'Adapt mass and rolling resistance online (recursive least squares on the wheel '
+              'force from the measured dc_power); the adapted model feeds energy_to_go only, '
+              'predicted_power stays the declared model.'),
+    _d('adaptation.forgetting_factor', 0.999, '-', 0.9, 1.0,
+       'RLS exponential forgetting factor per used sample (memory about 1 / (1 - lambda) '
+       'samples: 0.999 = 1000 driving samples, 100 s at 10 Hz); 1.0 = no forgetting.'),
+    _d('adaptation.initial_mass_std_kg', 3000.0, 'kg', 1.0, 50000.0,
+       'Prior standard deviation of the mass around vehicle.mass_kg when adaptation starts.'),
+    _d('energy_to_go.accel_mps2', 1.0, 'm/s^2', 0.05, 5.0,
+       'Acceleration of the planned speed profile (away from stops and up to speed limits).'),
+    _d('energy_to_go.decel_mps2', 1.1, 'm/s^2', 0.05, 5.0,
+       'Deceleration of the planned speed profile (into stops, the route end and lower limits).'),
+    _d('energy_to_go.step_m', 10.0, 'm', 0.5, 500.0,
+       'Distance step of the planned speed profile and of the energy-to-go table.'),
+    _d('energy_to_go.stop_dwell_scale', 1.0, '-', 0.0, 10.0,
+       'Multiplier on the route stop_dwell_s for the auxiliary energy spent standing at stops.'),
+    _d('energy_to_go.recompute_period_s', 10.0, 's', 0.1, 3600.0,
+       'The energy-to-go table is recomputed with the adapted model and the current air '
+       'density this often (and at once when the mass estimate moves by more than 2 %).'),
+    _d('energy_to_go.publish_rate_hz', 1.0, 'Hz', 1.0, 100.0,
+       'Rate of the energy_to_go and soc_at_route_end topics while a route is loaded.'),
+    _d('energy_to_go.model_error_pct', 5.0, '%', 0.0, 100.0,
+       'Stated model error share: the energy_to_go band half-width is at least this '
+       'percentage of the prediction (the adaptation uncertainty widens it further).'),
+    _d('diagnostics.stale_timeout_s', 2.0, 's', 0.05, 3600.0,
+       'An input not received for longer than this is reported stale (velocity: WARN).'),
+    _d('diagnostics.window_s', 10.0, 's', 0.5, 3600.0,
+       'Window of the "in window" diagnostics figures (input rates, rejected samples).'),
+    _d('battery.usable_energy_kwh', 0.0, 'kWh', 0.0, 10000.0,
+       'Usable traction battery energy for soc_at_route_end; 0 = derive it from the battery '
+       'topic as capacity [Ah] x voltage [V].'),
 )
 
 PARAMS_BY_NAME: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMS}
@@ -271,3 +308,30 @@ def params_to_yaml(values: Mapping[str, Any], node_name: str = NODE_NAME,
     body = yaml.safe_dump({node_name: {'ros__parameters': tree}}, sort_keys=False)
     header = ''.join(f'# {line}\n' for line in comments.splitlines()) if comments else ''
     return header + body
+
+
+def _default_text(spec: ParamSpec) -> str:
+    if spec.required:
+        return 'required'
+    if isinstance(spec.default, bool):
+        return str(spec.default).lower()
+    if spec.default == '':
+        return '(empty)'
+    return repr(spec.default).strip("'")
+
+
+def params_markdown_table() -> str:
+    """The README parameters table, generated from :data:`PARAMS` (a test keeps them equal)."""
+    lines = ['| name | type | default | unit | range | meaning |',
+             '|---|---|---|---|---|---|']
+    for spec in PARAMS:
+        rng = (f'[{spec.min:g}, {spec.max:g}]' if spec.min is not None and spec.max is not None
+               else '')
+        ro = '' if spec.read_only else ' (may change at run time)'
+        lines.append(f'| `{spec.name}` | {spec.ptype} | {_default_text(spec)} | {spec.unit} | '
+                     f'{rng} | {spec.description}{ro} |')
+    return '\n'.join(lines) + '\n'
+
+
+if __name__ == '__main__':
+    print(params_markdown_table(), end='')

@@ -1,0 +1,151 @@
+"""Streaming estimator vs its vectorised twin; acceptance, gaps and energy accounting."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from busenergy_ros.core.estimator import (EnergyTotals, FilterSettings, StreamingEstimator,
+                                          predict_trip, rho_at)
+from busenergy_ros.core.model import VehicleModel
+from busenergy_ros.core.powertrain import LossMap
+from busenergy_ros.core.route import Route
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def model_with_map(**changes: float) -> VehicleModel:
+    w = np.linspace(0.0, 420.0, 22)
+    t = np.linspace(-2500.0, 2500.0, 41)
+    ww, tt = np.meshgrid(w, t, indexing='ij')
+    lm = LossMap(w, t, 400.0 + 6.0 * ww + 0.15 * ww ** 1.5 + 0.004 * tt ** 2)
+    base = dict(mass_kg=15000.0, rotating_mass_factor=1.02, frontal_area_m2=8.2,
+                drag_coefficient=0.7, rolling_resistance_coefficient=0.0085,
+                wheel_radius_m=0.48, gear_ratio=6.2, drive_efficiency=0.9,
+                regen_efficiency=0.85, max_regen_power_w=150e3, regen_min_speed_mps=1.5,
+                aux_power_w=2000.0, max_motor_torque_nm=2500.0, max_motor_power_w=250e3,
+                loss_map=lm)
+    base.update(changes)
+    return VehicleModel(**base)  # type: ignore[arg-type]
+
+
+def hilly_route() -> Route:
+    s = np.arange(0.0, 12001.0, 25.0)
+    elev = 5.0 * np.sin(s / 700.0) - np.clip((s - 6000.0) * 0.04, 0.0, 14.0)
+    elev[(s > 9000) & (s < 9500)] = np.nan  # an unknown stretch: flat
+    limit = np.where((s // 1000) % 2 == 0, 13.89, 8.33)
+    dwell = np.where(s % 500 == 0, 20.0, 0.0)
+    return Route(s, elev, limit, dwell)
+
+
+def synthetic_trip(n: int = 30000, seed: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    t = np.cumsum(0.1 + rng.uniform(-0.003, 0.003, n))
+    v = np.clip(7.0 + 7.5 * np.sin(t / 25.0) + 2 * np.sin(t / 3.0), 0.0, None)
+    v = v + rng.normal(0.0, 0.03, n)
+    v[(t > 600) & (t < 640)] = 0.0  # a stop
+    # Bad samples the estimator must reject identically in both modes.
+    v[[50, 777, 4000]] = [np.nan, -3.0, 99.0]
+    t[9000] = t[8990]  # stamp going backwards
+    t[15000:] += 5.0  # a gap longer than max_gap_s
+    return t, v
+
+
+def test_streaming_equals_vectorised_over_a_trip() -> None:
+    model = model_with_map()
+    route = hilly_route()
+    settings = FilterSettings()
+    t, v = synthetic_trip()
+    w_t = np.arange(0.0, t[-1], 1.0)  # weather at 1 Hz
+    temp = 12.0 + 3.0 * np.sin(w_t / 500.0)
+    pres = 101200.0 + 50.0 * np.cos(w_t / 300.0)
+    hum = 0.7 + 0.1 * np.sin(w_t / 200.0)
+    temp[100] = np.nan  # rejected weather sample, both modes hold the previous value
+    est = StreamingEstimator(model, route, settings)
+    out = []
+    k = 0
+    for ti, vi in zip(t.tolist(), v.tolist()):
+        while k < len(w_t) and w_t[k] <= ti:
+            est.on_temperature(float(temp[k]))
+            est.on_pressure(float(pres[k]))
+            est.on_humidity(float(hum[k]))
+            k += 1
+        res = est.on_velocity(ti, vi)
+        if res is not None:
+            out.append((res.predicted_power_w, res.position_m, res.accel_mps2))
+    rho = rho_at(t, (w_t, temp), (w_t, pres), (w_t, hum))
+    vec = predict_trip(model, t, v, rho, route, settings)
+    stream = np.array(out)
+    assert len(stream) == len(vec.power_w) == len(t) - 4
+    np.testing.assert_allclose(stream[:, 0], vec.power_w, rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(stream[:, 1], vec.position_m, rtol=1e-12)
+    np.testing.assert_allclose(stream[:, 2], vec.accel_mps2, rtol=1e-9, atol=1e-9)
+    assert est.predicted.discharged_j == pytest.approx(vec.predicted.discharged_j, rel=1e-9)
+    assert est.predicted.regenerated_j == pytest.approx(vec.predicted.regenerated_j, rel=1e-9)
+    assert est.counters.velocity_rejected == 4
+    assert est.counters.weather_rejected == 1
+    assert est.counters.gaps == 1 and int(vec.restarted.sum()) == 2
+    # The route grade really entered the prediction (downhill at 6-6.35 km).
+    assert vec.grade.min() < -0.03
+
+
+def test_derivative_filter_is_exact_for_constant_acceleration() -> None:
+    est = StreamingEstimator(model_with_map())
+    for k in range(40):
+        t = 0.1 * k + 0.002 * (k % 3)
+        res = est.on_velocity(t, 2.0 + 0.8 * t)
+        assert res is not None
+    assert res.accel_mps2 == pytest.approx(0.8, rel=1e-9)
+    assert res.speed_mps == pytest.approx(2.0 + 0.8 * t, rel=1e-12)
+    assert est.position_m == pytest.approx(2.0 * t + 0.4 * t * t, rel=1e-3)
+
+
+def test_rejections_are_counted_and_never_raise() -> None:
+    est = StreamingEstimator(model_with_map())
+    for t, v in [(0.0, 5.0), (0.1, math.nan), (0.2, math.inf), (0.3, -1.0), (0.4, 500.0),
+                 (math.nan, 5.0), (0.0, 5.0), (0.1, 5.0), (0.2, -0.05)]:
+        est.on_velocity(t, v)
+    assert est.counters.velocity_rejected == 6
+    assert est.counters.velocity_accepted == 3  # -0.05 m/s is standstill noise -> 0
+    assert not est.on_power(0.0, math.nan)
+    assert not est.on_power(0.0, 5e7)
+    assert est.on_power(0.0, 1000.0)
+    assert not est.on_power(0.0, 1000.0)
+    assert est.counters.power_rejected == 3
+    assert not est.on_pressure(5.0) and not est.on_humidity(1.5)
+    assert not est.on_temperature(math.inf)
+    assert est.weather_source == 'standard'
+    assert est.on_temperature(20.0) and est.weather_source == 'partial'
+
+
+def test_energy_accounting_keeps_discharge_and_regen_apart() -> None:
+    est = StreamingEstimator(model_with_map())
+    # Measured power: +50 kW for 10 s, then -20 kW for 5 s, at 10 Hz.
+    t = 0.0
+    est.on_power(t, 50e3)
+    for _ in range(100):
+        t += 0.1
+        est.on_power(t, 50e3)
+    for _ in range(50):
+        t += 0.1
+        est.on_power(t, -20e3)
+    # A gap is not integrated across.
+    est.on_power(t + 10.0, -20e3)
+    assert est.measured.discharged_j == pytest.approx(500e3, rel=1e-9)
+    assert est.measured.regenerated_j == pytest.approx(100e3, rel=1e-9)
+    assert est.measured.net_j == pytest.approx(400e3, rel=1e-9)
+    totals = EnergyTotals()
+    totals.add(-10.0, 2.0)
+    assert totals.regenerated_j == 20.0 and totals.net_j == -20.0
+
+
+def test_standstill_predicts_aux_power_from_the_bundled_params() -> None:
+    from busenergy_ros.core.params import load_params_file
+    params = load_params_file(ROOT / 'config' / 'estimator.yaml',
+                              overrides={'powertrain.aux_power_w': 4000.0})
+    est = StreamingEstimator.from_params(params, load_route=False)
+    for k in range(20):
+        res = est.on_velocity(0.1 * k, 0.0)
+    assert res is not None and res.predicted_power_w == 4000.0

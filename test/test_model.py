@@ -1,0 +1,140 @@
+"""Every physical term of the DC-power model against hand calculations."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
+from busenergy_ros.core.powertrain import LossMap
+
+G = 9.81
+RHO = 1.2
+
+
+def const_eff_model(**changes: float) -> VehicleModel:
+    base = dict(mass_kg=15000.0, rotating_mass_factor=1.02, frontal_area_m2=8.2,
+                drag_coefficient=0.7, rolling_resistance_coefficient=0.008, wheel_radius_m=0.5,
+                gear_ratio=10.0, drive_efficiency=0.9, regen_efficiency=0.8,
+                max_regen_power_w=150e3, regen_min_speed_mps=1.5, aux_power_w=0.0,
+                max_motor_torque_nm=2500.0, max_motor_power_w=250e3)
+    base.update(changes)
+    return VehicleModel(**base)  # type: ignore[arg-type]
+
+
+def both(model: VehicleModel, v: float, a: float, grade: float = 0.0) -> float:
+    """Evaluate vector and scalar paths; they must agree; return the value."""
+    vec = float(model.power_w(np.array([v]), np.array([a]), np.array([grade]),
+                              np.array([RHO]))[0])
+    scal = model.power_scalar(v, a, grade, RHO)
+    assert vec == pytest.approx(scal, rel=1e-12, abs=1e-9)
+    return scal
+
+
+def test_constant_speed_flat() -> None:
+    m = const_eff_model()
+    v = 10.0
+    force = 0.008 * 15000 * G + 0.5 * RHO * 0.7 * 8.2 * v * v  # 1177.2 + 344.4 = 1521.6 N
+    assert force == pytest.approx(1521.6, abs=1e-9)
+    assert both(m, v, 0.0) == pytest.approx(force * v / 0.9, rel=1e-12)  # 16 906.7 W
+
+
+def test_constant_acceleration_uses_effective_mass() -> None:
+    m = const_eff_model()
+    v, a = 5.0, 1.0
+    force = 1.02 * 15000 * a + 0.008 * 15000 * G + 0.5 * RHO * 0.7 * 8.2 * v * v
+    assert both(m, v, a) == pytest.approx(force * v / 0.9, rel=1e-12)
+
+
+def test_known_slope() -> None:
+    m = const_eff_model()
+    v, grade = 8.0, 0.05
+    alpha = math.atan(grade)
+    force = (0.008 * 15000 * G * math.cos(alpha) + 0.5 * RHO * 0.7 * 8.2 * v * v
+             + 15000 * G * math.sin(alpha))
+    assert both(m, v, 0.0, grade) == pytest.approx(force * v / 0.9, rel=1e-12)
+    # Downhill at 4 %: gravity exceeds rolling + aero -> regeneration at regen_efficiency.
+    force_down = (0.008 * 15000 * G * math.cos(math.atan(-0.04)) + 0.5 * RHO * 0.7 * 8.2 * 64
+                  + 15000 * G * math.sin(math.atan(-0.04)))
+    assert force_down < 0
+    assert both(m, v, 0.0, -0.04) == pytest.approx(force_down * v * 0.8, rel=1e-12)
+
+
+def test_regen_cap_includes_aux() -> None:
+    m = const_eff_model(aux_power_w=5000.0, max_regen_power_w=100e3, max_motor_power_w=1e6,
+                        max_motor_torque_nm=1e5)
+    # Hard braking at 15 m/s: wheel power about -15000*1.02*2*15 = -459 kW -> capped.
+    assert both(m, 15.0, -2.0) == pytest.approx(-100e3)
+    # Gentle braking stays below the cap: powertrain regen + aux.
+    v, a = 10.0, -0.3
+    force = 1.02 * 15000 * a + 0.008 * 15000 * G + 0.5 * RHO * 0.7 * 8.2 * v * v
+    assert both(m, v, a) == pytest.approx(force * v * 0.8 + 5000.0, rel=1e-12)
+
+
+def test_regen_speed_cut_and_torque_limit() -> None:
+    m = const_eff_model(aux_power_w=1000.0)
+    assert both(m, 1.4, -1.0) == pytest.approx(1000.0)  # below 1.5 m/s: friction brakes only
+    assert both(m, 1.6, -1.0) < 1000.0
+    # Torque limit: at 5 m/s omega = 100 rad/s, T_lim = min(2500, 2500) = 2500 N m
+    # -> at most 2500 * 100 * 0.8 = 200 kW of regeneration; then the 150 kW cap applies.
+    assert both(m, 5.0, -3.0) == pytest.approx(-150e3)
+    m2 = const_eff_model(max_regen_power_w=1e6, max_motor_torque_nm=1000.0)
+    assert both(m2, 5.0, -3.0) == pytest.approx(-1000.0 * 100.0 * 0.8)
+
+
+def test_standstill_is_aux_power() -> None:
+    m = const_eff_model(aux_power_w=7500.0)
+    assert both(m, 0.0, 0.0) == 7500.0
+    assert both(m, STANDSTILL_SPEED_MPS / 2, 0.3) == 7500.0
+    assert both(m, -0.1, 0.0) == 7500.0
+
+
+def test_headwind_adds_relative_air_speed() -> None:
+    m = const_eff_model(headwind_mps=3.0)
+    v = 10.0
+    force = 0.008 * 15000 * G + 0.5 * RHO * 0.7 * 8.2 * 13.0 * 13.0
+    assert both(m, v, 0.0) == pytest.approx(force * v / 0.9, rel=1e-12)
+
+
+def _linear_loss_map() -> LossMap:
+    w = np.linspace(0.0, 400.0, 9)
+    t = np.linspace(-2000.0, 2000.0, 9)
+    ww, tt = np.meshgrid(w, t, indexing='ij')
+    return LossMap(w, t, 300.0 + 4.0 * ww + 0.5 * np.abs(tt))  # piecewise linear: exact
+
+
+def test_loss_map_driving_and_regenerating_branches() -> None:
+    m = const_eff_model(loss_map=_linear_loss_map(), max_regen_power_w=1e6)
+    ratio = 10.0 / 0.5
+    v, a = 10.0, 0.5
+    force = 1.02 * 15000 * a + 0.008 * 15000 * G + 0.5 * RHO * 0.7 * 8.2 * v * v
+    w, t = v * ratio, force / ratio
+    loss = 300 + 4 * w + 0.5 * abs(t)
+    p = both(m, v, a)
+    assert p == pytest.approx(force * v + loss, rel=1e-12)
+    eta_drv = force * v / p  # paper eq. 8
+    assert 0.8 < eta_drv < 1.0
+    a = -0.8
+    force = 1.02 * 15000 * a + 0.008 * 15000 * G + 0.5 * RHO * 0.7 * 8.2 * v * v
+    t = force / ratio
+    loss = 300 + 4 * w + 0.5 * abs(t)
+    p = both(m, v, a)
+    assert p == pytest.approx(force * v + loss, rel=1e-12)  # = -(|P_wheel| - P_loss)
+    eta_brk = -p / abs(force * v)
+    assert eta_brk == pytest.approx((abs(force * v) - loss) / abs(force * v))
+
+
+def test_loss_map_losses_exceeding_regen_give_zero() -> None:
+    m = const_eff_model(loss_map=_linear_loss_map())
+    # Very gentle braking at speed: |P_wheel| smaller than the losses -> nothing returns.
+    v = 15.0
+    drag = 0.008 * 15000 * G + 0.5 * RHO * 0.7 * 8.2 * v * v
+    a = -(drag + 50.0) / (1.02 * 15000)  # P_wheel = -750 W < 1505 W loss
+    assert both(m, v, a) == 0.0
+
+
+def test_torque_limit_curve() -> None:
+    m = const_eff_model()
+    np.testing.assert_allclose(m.torque_limit_nm([0.0, 50.0, 100.0, 200.0]),
+                               [2500.0, 2500.0, 2500.0, 1250.0])

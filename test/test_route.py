@@ -1,0 +1,70 @@
+"""Route CSV parsing, grade from elevation (smoothed, unknown = flat), speed limits."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from busenergy_ros.core.route import Route, RouteError
+
+
+def write(tmp_path: Path, rows: list[str]) -> Path:
+    path = tmp_path / 'route.csv'
+    path.write_text('s_m,elevation_m,speed_limit_mps,stop_dwell_s\n' + '\n'.join(rows) + '\n')
+    return path
+
+
+def test_constant_slope_and_flat_unknown(tmp_path: Path) -> None:
+    rows = [f'{s},{0.03 * s:.3f},13.89,0' for s in range(0, 1001, 50)]
+    rows += [f'{s},,13.89,0' for s in range(1050, 2001, 50)]
+    route = Route.from_csv(write(tmp_path, rows), grade_smoothing_m=40.0)
+    assert route.length_m == 2000.0
+    # Well inside the known stretch the grade is the slope; in the unknown part it is 0.
+    assert route.grade_scalar(500.0) == pytest.approx(0.03, rel=1e-9)
+    np.testing.assert_allclose(route.grade_at([200.0, 700.0]), 0.03, rtol=1e-9)
+    assert route.grade_scalar(1500.0) == 0.0
+    assert route.grade_scalar(-5.0) == 0.0 and route.grade_scalar(5000.0) == 0.0
+    s = np.linspace(-10, 2010, 777)
+    np.testing.assert_allclose(route.grade_at(s), [route.grade_scalar(x) for x in s.tolist()],
+                               rtol=1e-13, atol=1e-15)
+
+
+def test_smoothing_spreads_a_step(tmp_path: Path) -> None:
+    rows = ['0,10,13.89,0', '500,10,13.89,0', '505,12,13.89,0', '1000,12,13.89,0']
+    route = Route.from_csv(write(tmp_path, rows), grade_smoothing_m=40.0)
+    peak = route.grade_at(np.arange(450, 560, 1.0)).max()
+    assert peak == pytest.approx(2.0 / 45.0, rel=0.15)  # 2 m spread over ~45 m
+    _, elev = route.elevation_profile()
+    assert elev[-1] == pytest.approx(2.0, abs=0.05)
+
+
+def test_speed_limits_and_stops(tmp_path: Path) -> None:
+    rows = ['0,,8.33,0', '300,,13.89,20', '900,,19.44,0', '1200,,13.89,30']
+    route = Route.from_csv(write(tmp_path, rows))
+    np.testing.assert_allclose(route.speed_limit_at([0, 299, 300, 950, 1200]),
+                               [8.33, 8.33, 13.89, 19.44, 19.44])
+    s, dwell = route.stops
+    assert s.tolist() == [300.0, 1200.0] and dwell.tolist() == [20.0, 30.0]
+
+
+@pytest.mark.parametrize(('rows', 'pattern'), [
+    (['5,,10,0', '10,,10,0'], 'first row must be s_m = 0'),
+    (['0,,10,0', '100,,10,0', '50,,10,0'], 's_m must increase'),
+    (['0,,10,0', '100,abc,10,0'], "line 3: elevation_m 'abc'"),
+    (['0,,0,0', '100,,10,0'], 'speed_limit_mps must be > 0'),
+    (['0,,10,0'], 'at least two rows'),
+    (['0,,10', '100,,10,0'], 'expected 4 fields'),
+])
+def test_bad_route_files(tmp_path: Path, rows: list[str], pattern: str) -> None:
+    with pytest.raises(RouteError, match=pattern):
+        Route.from_csv(write(tmp_path, rows))
+
+
+def test_bad_header_and_missing(tmp_path: Path) -> None:
+    path = tmp_path / 'r.csv'
+    path.write_text('s,elev\n0,1\n')
+    with pytest.raises(RouteError, match='header must be'):
+        Route.from_csv(path)
+    with pytest.raises(RouteError, match='cannot read'):
+        Route.from_csv(tmp_path / 'none.csv')
