@@ -3,15 +3,15 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 2168398053395
+    nanoseconds: 2168101437646
   files:
   - duration:
-      nanoseconds: 2168398053395
-    message_count: 49876
+      nanoseconds: 2168101437646
+    message_count: 49871
     path: bag.mcap
     starting_time:
       nanoseconds_since_epoch: 1728977400000000000
-  message_count: 49876
+  message_count: 49871
   relative_file_paths:
   - bag.mcap
   ros_distro: rosbags
@@ -19,7 +19,7 @@ rosbag2_bagfile_information:
     nanoseconds_since_epoch: 1728977400000000000
   storage_identifier: mcap
   topics_with_message_count:
-  - message_count: 21684
+  - message_count: 21682
     topic_metadata:
       name: /velocity
       offered_qos_profiles: []
@@ -27,7 +27,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/TwistStamped
       type_description_hash: 
         RIHS01_5f0fcd4f81d5d06ad9b4c4c63e3ea51b82d6ae4d0558f1d475229b1121db6f64
-  - message_count: 21685
+  - message_count: 21682
     topic_metadata:
       name: /powertrain/dc_power
       offered_qos_profiles: []

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
+from scipy.signal import lfilter
 
 from busenergy_ros.bagio import TripData
 from busenergy_ros.synth import plant as P
@@ -353,8 +354,8 @@ def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int
         out['motor_torque_nm'].append(torque)
         s = min(s + 0.5 * (v + v_new) * DT_S, route.length_m)
         v = v_new
-        t += DT_S
         step += 1
+        t = step * DT_S
         if t > duration_guess + 1700.0:
             raise RuntimeError('synthetic trip did not reach the end of the route')
     fine = {k: np.asarray(val, dtype=np.float64) for k, val in out.items()}
@@ -398,7 +399,6 @@ def generate_trip(route: RouteTruth, plant: P.PlantConfig | None = None, seed: i
     p = fine['dc_power_w']
     if plant.power_sensor_tau_s > 0:
         alpha = DT_S / (plant.power_sensor_tau_s + DT_S)
-        from scipy.signal import lfilter
         p = lfilter([alpha], [1.0, alpha - 1.0], p, zi=[p[0] * (1 - alpha)])[0]
     tp = _sample_times(duration, SAMPLE_PERIOD_S, plant.stamp_jitter_s, rng)
     p_meas = np.interp(tp - plant.power_lag_s, t_fine, p, left=p[0])

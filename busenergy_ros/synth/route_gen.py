@@ -14,7 +14,8 @@ Two routes exist:
     and ONE undeclared descent from a flyover: -4 % over 350 m at s = 6380..6730 m (14 m
     drop; the true road after it is 14 m lower than the declared elevation says).
 ``short``
-    3 km, 6 stops, 4 lights, with an undeclared -4 % descent at s = 1840..2120 m (11.2 m); for tests.
+    3 km, 6 stops, 4 lights, with an undeclared -4 % descent at s = 1840..2120 m
+    (11.2 m drop); for tests.
 """
 from __future__ import annotations
 
