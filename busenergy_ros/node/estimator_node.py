@@ -1,0 +1,458 @@
+"""The live estimator node (``ros2 run busenergy_ros estimator``, CONTRACT section 1).
+
+Thin rclpy glue around :class:`busenergy_ros.core.live.LiveEstimator`: the constructor only
+declares parameters, builds the core and wires topics and timers; each callback converts the
+message to floats (:mod:`busenergy_ros.node.conversions`), calls the core and publishes. No
+callback ever raises: an unexpected exception is counted, logged (throttled) and reported in
+``/diagnostics``.
+
+Topics (relative names, so ``__ns:=`` and ``-r`` remapping work):
+
+* in (``qos_profile_sensor_data`` with a deeper queue, so both reliable and best-effort
+  publishers connect): ``velocity``, ``powertrain/dc_power``, ``weather/temperature``,
+  ``weather/pressure``, ``weather/humidity``, ``battery`` (optional).
+* out: ``predicted_power`` (reliable, depth 10), ``energy_to_go``, ``energy_to_go_band``
+  and ``soc_at_route_end`` (reliable + transient-local, depth 1: a late subscriber gets the
+  latest value at once), ``/diagnostics`` (reliable, 1 Hz).
+
+Time: a velocity, weather or battery sample's time is its ``header.stamp`` (the node clock's
+now when the stamp is zero); a ``dc_power`` sample's time is its receive time on the node clock
+(ROS time from ``/clock`` with ``use_sim_time``). Timers run on the node clock. When the clock
+jumps backwards (a looped bag) the trip state is reset and a WARN says so.
+"""
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from rclpy.clock import ClockChange, JumpThreshold, TimeJump
+from rclpy.duration import Duration
+from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
+                              ParameterException, ParameterUninitializedException)
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                       qos_profile_sensor_data)
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType)
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import TwistStamped
+from sensor_msgs.msg import BatteryState, FluidPressure, RelativeHumidity, Temperature
+from std_msgs.msg import Float64, Float64MultiArray
+
+from busenergy_ros.core.params import (NODE_NAME, PARAMS, PARAMS_BY_NAME, ParamError,
+                                       ParamsFile, ParamSpec, validate_params)
+from busenergy_ros.core.powertrain import LossMapError
+from busenergy_ros.core.route import RouteError
+from busenergy_ros.node import conversions as conv
+from busenergy_ros.node.diagnostics import make_array, status_to_msg
+
+EXIT_OK = 0
+EXIT_BAD_CONFIG = 2
+
+#: Depth of the input queues: 2 s of 100 Hz speed samples, so a burst (a bag replayed faster
+#: than real time, a slow callback) is absorbed instead of dropped.
+INPUT_QUEUE_DEPTH = 200
+#: Period of the energy_to_go / soc_at_route_end publication [s] on the node clock (>= 1 Hz).
+ENERGY_TO_GO_PERIOD_S = 0.5
+#: Period of /diagnostics [s] on the node clock.
+DIAGNOSTICS_PERIOD_S = 1.0
+#: Minimum wall time between two identical WARN log lines [s].
+WARN_REPEAT_S = 30.0
+#: Throttle for per-sample log lines (rejected samples, callback errors) [s].
+SAMPLE_LOG_THROTTLE_S = 5.0
+
+#: Parameters the ROS 2 client library itself understands; not ours to refuse.
+ROS_PARAMETER_NAMES = frozenset({'use_sim_time', 'start_type_description_service'})
+ROS_PARAMETER_PREFIXES = ('qos_overrides.',)
+
+TASK = 'energy prediction'
+
+INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=INPUT_QUEUE_DEPTH,
+                       reliability=qos_profile_sensor_data.reliability,
+                       durability=qos_profile_sensor_data.durability)
+PREDICTED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                           reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.VOLATILE)
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+
+_PTYPES = {'double': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAMETER_INTEGER,
+           'bool': ParameterType.PARAMETER_BOOL, 'string': ParameterType.PARAMETER_STRING}
+
+
+def find_params_file(*arg_lists: Sequence[str] | None) -> Path | None:
+    """The last ``--params-file F`` inside a ``--ros-args`` block of the given argument lists.
+
+    Later lists win (pass the global arguments first, the node's own ``cli_args`` last).
+    """
+    found: Path | None = None
+    for args in arg_lists:
+        if not args:
+            continue
+        inside = False
+        items = list(args)
+        for i, arg in enumerate(items):
+            if arg == '--ros-args':
+                inside = True
+            elif arg == '--':
+                inside = False
+            elif inside and arg == '--params-file' and i + 1 < len(items):
+                found = Path(items[i + 1])
+            elif inside and arg.startswith('--params-file='):
+                found = Path(arg.split('=', 1)[1])
+    return found
+
+
+def descriptor_for(spec: ParamSpec) -> ParameterDescriptor:
+    """The ``ParameterDescriptor`` of one :data:`PARAMS` entry (unit, range, read-only)."""
+    unit = f' [{spec.unit}]' if spec.unit and spec.unit != '-' else ''
+    default = 'required' if spec.required else f'default {spec.default!r}'
+    desc = ParameterDescriptor(name=spec.name, type=_PTYPES[spec.ptype],
+                               description=f'{spec.description}{unit} ({default})',
+                               read_only=spec.read_only)
+    if spec.min is not None and spec.max is not None:
+        if spec.ptype == 'double':
+            desc.floating_point_range = [FloatingPointRange(
+                from_value=float(spec.min), to_value=float(spec.max), step=0.0)]
+        elif spec.ptype == 'int':
+            desc.integer_range = [IntegerRange(
+                from_value=int(spec.min), to_value=int(spec.max), step=1)]
+    return desc
+
+
+def is_ros_parameter(name: str) -> bool:
+    """True for parameters of the client library itself (``use_sim_time``, QoS overrides)."""
+    return name in ROS_PARAMETER_NAMES or name.startswith(ROS_PARAMETER_PREFIXES)
+
+
+def _finite(value: float | None) -> bool:
+    return value is not None and math.isfinite(value)
+
+
+class EstimatorNode(Node):
+    """The ``estimator`` node: parameters -> :class:`LiveEstimator`; topics in and out.
+
+    Args:
+        node_name: Node name (the parameters file section it reads).
+        context: rclpy context (tests use a private one).
+        cli_args: Node-specific ROS arguments (``['--ros-args', '--params-file', F]``).
+        namespace: Node namespace.
+        global_args: The process arguments given to ``rclpy.init`` (searched for
+            ``--params-file`` to resolve relative file parameters); default ``sys.argv``.
+
+    Raises:
+        ParamError: a parameter is unknown, missing, wrongly typed or out of range (named).
+        RouteError, LossMapError: the route or loss-map file cannot be used.
+    """
+
+    def __init__(self, node_name: str = NODE_NAME, *, context: Any = None,
+                 cli_args: list[str] | None = None, namespace: str | None = None,
+                 global_args: Sequence[str] | None = None) -> None:
+        super().__init__(node_name, context=context, cli_args=cli_args, namespace=namespace)
+        try:
+            self._setup(cli_args, sys.argv if global_args is None else global_args)
+        except BaseException:
+            self.destroy_node()
+            raise
+
+    # ---- construction ---------------------------------------------------------------------
+    def _setup(self, cli_args: Sequence[str] | None, global_args: Sequence[str]) -> None:
+        from busenergy_ros.core.live import LiveEstimator
+
+        params_path = find_params_file(global_args, cli_args)
+        self.params = self._declare_and_read_parameters(params_path)
+        self.live = LiveEstimator(self.params)
+        self.callback_errors = 0
+        self.clock_resets = 0
+        self._last_warning = ''
+        self._last_warning_wall_s = -math.inf
+        self._waiting_for_clock_logged = False
+
+        self._pub_power = self.create_publisher(Float64, 'predicted_power', PREDICTED_QOS)
+        self._pub_etg = self.create_publisher(Float64, 'energy_to_go', LATCHED_QOS)
+        self._pub_band = self.create_publisher(Float64MultiArray, 'energy_to_go_band',
+                                               LATCHED_QOS)
+        self._pub_soc = self.create_publisher(Float64, 'soc_at_route_end', LATCHED_QOS)
+        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAGNOSTICS_QOS)
+        self._power_msg = Float64()
+
+        self.create_subscription(TwistStamped, 'velocity', self._on_velocity, INPUT_QOS)
+        self.create_subscription(Float64, 'powertrain/dc_power', self._on_power, INPUT_QOS)
+        self.create_subscription(Temperature, 'weather/temperature', self._on_temperature,
+                                 INPUT_QOS)
+        self.create_subscription(FluidPressure, 'weather/pressure', self._on_pressure, INPUT_QOS)
+        self.create_subscription(RelativeHumidity, 'weather/humidity', self._on_humidity,
+                                 INPUT_QOS)
+        self.create_subscription(BatteryState, 'battery', self._on_battery, INPUT_QOS)
+
+        self._etg_timer = self.create_timer(ENERGY_TO_GO_PERIOD_S, self._on_energy_timer)
+        self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._on_diagnostics_timer)
+        self._jump_handle = self.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1),
+                          on_clock_change=True),
+            post_callback=self._on_clock_jump)
+        self._log_configuration(params_path)
+
+    def _declare_and_read_parameters(self, params_path: Path | None) -> ParamsFile:
+        """Declare every :data:`PARAMS` entry with its descriptor; validate what the node got.
+
+        Rule (pinned in ``test/test_node_inprocess.py``): an override for a name that is not in
+        :data:`PARAMS` (and not a client-library parameter such as ``use_sim_time``) is refused
+        by name, although rclpy itself would ignore it silently; types follow Jazzy (a double
+        refuses an integer).
+        """
+        given = {name: param.value for name, param in self._parameter_overrides.items()
+                 if not is_ros_parameter(name)}
+        validate_params(given)  # names the first unknown / missing / mistyped / out of range
+        for spec in PARAMS:
+            value = given.get(spec.name, spec.default)
+            try:
+                self.declare_parameter(spec.name, value, descriptor_for(spec))
+            except (InvalidParameterTypeException, InvalidParameterValueException,
+                    ParameterUninitializedException, ParameterException) as err:
+                raise ParamError(f'{spec.name}: {err}') from err
+        got = {spec.name: self.get_parameter(spec.name).value for spec in PARAMS}
+        values = validate_params(got)
+        base_dir = params_path.resolve().parent if params_path is not None else Path.cwd()
+        return ParamsFile(values=values, base_dir=base_dir, path=params_path)
+
+    def _log_configuration(self, params_path: Path | None) -> None:
+        values = self.params.values
+        est = self.live.estimator
+        route = getattr(est, 'route', None)
+        loss_map = self.params.resolve('powertrain.loss_map_file')
+        sim = self.get_parameter('use_sim_time').value
+        route_text = (f'route {self.params.resolve("route_file")} ({route.length_m:.0f} m, '
+                      f'{len(route.stops)} stops)' if route is not None else 'no route')
+        powertrain = (f'loss map {loss_map}' if loss_map is not None else
+                      f'constant efficiencies drive {values["powertrain.drive_efficiency"]:g} '
+                      f'regen {values["powertrain.regen_efficiency"]:g}')
+        self.get_logger().info(
+            f'configuration: params file {params_path or "(none)"}; mass '
+            f'{values["vehicle.mass_kg"]:g} kg, A_f {values["vehicle.frontal_area_m2"]:g} m^2, '
+            f'C_d {values["vehicle.drag_coefficient"]:g}, f_r '
+            f'{values["vehicle.rolling_resistance_coefficient"]:g}; {powertrain}; {route_text}; '
+            f'use_sim_time {sim}; inputs {self.resolve_topic_name("velocity")}, '
+            f'{self.resolve_topic_name("powertrain/dc_power")}')
+        if route is None:
+            self.get_logger().warn('route_file is empty: no energy_to_go or soc_at_route_end '
+                                   'will be published')
+
+    # ---- helpers --------------------------------------------------------------------------
+    def now_s(self) -> float:
+        """The node clock (ROS time with ``use_sim_time``) in float seconds."""
+        return conv.time_to_s(self.get_clock().now().nanoseconds)
+
+    def _sample_time_s(self, stamp: Any) -> float:
+        return self.now_s() if conv.stamp_is_zero(stamp) else conv.stamp_to_s(stamp)
+
+    def _callback_failed(self, where: str, err: BaseException) -> None:
+        self.callback_errors += 1
+        self.get_logger().error(f'{where} callback failed ({type(err).__name__}: {err}); '
+                                f'sample dropped, node keeps running',
+                                throttle_duration_sec=SAMPLE_LOG_THROTTLE_S)
+
+    def _rejected(self, what: str) -> None:
+        reason = self.live.estimator.counters.last_reject_reason
+        self.get_logger().warn(f'{what} sample rejected: {reason}',
+                               throttle_duration_sec=SAMPLE_LOG_THROTTLE_S)
+
+    # ---- input callbacks ------------------------------------------------------------------
+    def _on_velocity(self, msg: TwistStamped) -> None:
+        try:
+            stamp = msg.header.stamp
+            t_s = (self.now_s() if stamp.sec == 0 and stamp.nanosec == 0
+                   else stamp.sec + stamp.nanosec * 1e-9)
+            result = self.live.on_velocity(t_s, msg.twist.linear.x)
+            if result is None:
+                self._rejected('velocity')
+                return
+            self._power_msg.data = float(result.predicted_power_w)
+            self._pub_power.publish(self._power_msg)
+        except Exception as err:  # noqa: BLE001 - a callback never raises
+            self._callback_failed('velocity', err)
+
+    def _on_power(self, msg: Float64) -> None:
+        try:
+            now_ns = self.get_clock().now().nanoseconds
+            if now_ns == 0:  # use_sim_time and no /clock yet: the sample has no time
+                if not self._waiting_for_clock_logged:
+                    self._waiting_for_clock_logged = True
+                    self.get_logger().warn('dc_power received before /clock: ignored until '
+                                           'the simulated clock runs')
+                return
+            if not self.live.on_power(conv.time_to_s(now_ns), float(msg.data)):
+                self._rejected('dc_power')
+        except Exception as err:  # noqa: BLE001
+            self._callback_failed('dc_power', err)
+
+    def _on_temperature(self, msg: Temperature) -> None:
+        try:
+            self.live.on_temperature(self._sample_time_s(msg.header.stamp),
+                                     conv.temperature_c(msg))
+        except Exception as err:  # noqa: BLE001
+            self._callback_failed('temperature', err)
+
+    def _on_pressure(self, msg: FluidPressure) -> None:
+        try:
+            self.live.on_pressure(self._sample_time_s(msg.header.stamp), conv.pressure_pa(msg))
+        except Exception as err:  # noqa: BLE001
+            self._callback_failed('pressure', err)
+
+    def _on_humidity(self, msg: RelativeHumidity) -> None:
+        try:
+            self.live.on_humidity(self._sample_time_s(msg.header.stamp),
+                                  conv.relative_humidity(msg))
+        except Exception as err:  # noqa: BLE001
+            self._callback_failed('humidity', err)
+
+    def _on_battery(self, msg: BatteryState) -> None:
+        try:
+            if not self.live.on_battery(self._sample_time_s(msg.header.stamp),
+                                        *conv.battery_fields(msg)):
+                self.get_logger().warn('battery sample unusable (no percentage, no charge and '
+                                       'capacity, or out of range)',
+                                       throttle_duration_sec=SAMPLE_LOG_THROTTLE_S)
+        except Exception as err:  # noqa: BLE001
+            self._callback_failed('battery', err)
+
+    # ---- clock ----------------------------------------------------------------------------
+    def _on_clock_jump(self, jump: TimeJump) -> None:
+        try:
+            if jump.clock_change in (ClockChange.ROS_TIME_ACTIVATED,
+                                     ClockChange.ROS_TIME_DEACTIVATED):
+                reason = f'clock source changed ({jump.clock_change.name})'
+            elif jump.delta.nanoseconds < 0:
+                reason = (f'time went backwards by {-jump.delta.nanoseconds * 1e-9:.3f} s '
+                          f'(looped bag?)')
+            else:
+                return
+            self.clock_resets += 1
+            self.live.reset(reason)
+            self.get_logger().warn(f'{reason}: trip state reset')
+        except Exception as err:  # noqa: BLE001
+            self._callback_failed('clock jump', err)
+
+    # ---- timers ---------------------------------------------------------------------------
+    def _on_energy_timer(self) -> None:
+        try:
+            self.live.maybe_recompute(self.now_s())
+            etg = self.live.energy_to_go_j()
+            if _finite(etg):
+                self._pub_etg.publish(Float64(data=float(etg)))  # type: ignore[arg-type]
+            band = self.live.energy_to_go_band_j()
+            if band is not None and all(_finite(x) for x in band):
+                self._pub_band.publish(Float64MultiArray(data=[float(band[0]), float(band[1])]))
+            soc = self.live.soc_at_route_end()
+            if _finite(soc):
+                self._pub_soc.publish(Float64(data=float(soc)))  # type: ignore[arg-type]
+        except Exception as err:  # noqa: BLE001
+            self._callback_failed('energy_to_go timer', err)
+
+    def _on_diagnostics_timer(self) -> None:
+        try:
+            now = self.get_clock().now()
+            record = self.live.status(conv.time_to_s(now.nanoseconds))
+            status = status_to_msg(record, TASK, node_name=self.get_name())
+            extra = {'callback_errors': str(self.callback_errors),
+                     'clock_resets': str(self.clock_resets)}
+            status.values.extend(_key_values(extra))
+            if self.callback_errors and status.level == b'\x00':
+                status.level = b'\x01'
+                status.message = f'{self.callback_errors} callback errors'
+            self._pub_diag.publish(make_array([status], now.to_msg()))
+            self._log_status(int.from_bytes(status.level, 'little'), status.message)
+        except Exception as err:  # noqa: BLE001
+            self._callback_failed('diagnostics timer', err)
+
+    def _log_status(self, level: int, message: str) -> None:
+        """WARN/ERROR when the status message changes, and again every WARN_REPEAT_S."""
+        if level == 0:
+            self._last_warning = ''
+            return
+        wall = time.monotonic()
+        if message == self._last_warning and wall - self._last_warning_wall_s < WARN_REPEAT_S:
+            return
+        self._last_warning = message
+        self._last_warning_wall_s = wall
+        log = self.get_logger().error if level >= 2 else self.get_logger().warn
+        log(f'status: {message}')
+
+
+def _key_values(values: dict[str, str]) -> list[Any]:
+    from diagnostic_msgs.msg import KeyValue
+    return [KeyValue(key=k, value=v) for k, v in values.items()]
+
+
+USAGE = ('usage: estimator [--help] [--ros-args --params-file FILE [-p NAME:=VALUE ...] '
+         '[-r FROM:=TO ...]]\n'
+         'The live energy estimator node (CONTRACT section 1); parameters as in '
+         'config/estimator.yaml.')
+
+
+def _non_ros_args(args: Sequence[str]) -> list[str]:
+    out: list[str] = []
+    inside = False
+    for arg in args:
+        if arg == '--ros-args':
+            inside = True
+        elif inside and arg == '--':
+            inside = False
+        elif not inside:
+            out.append(arg)
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the node until SIGINT/SIGTERM; 0 on a clean stop, 2 on a bad configuration.
+
+    Args:
+        argv: Arguments without the program name (default ``sys.argv[1:]``).
+    """
+    args = list(sys.argv[1:] if argv is None else argv)
+    extra = _non_ros_args(args)
+    if '-h' in extra or '--help' in extra:
+        print(USAGE)
+        return EXIT_OK
+    if extra:
+        print(f'estimator: unexpected argument {extra[0]!r} (ROS arguments go after '
+              f'--ros-args)', file=sys.stderr)
+        return EXIT_BAD_CONFIG
+    try:
+        rclpy.init(args=[os.path.basename(sys.argv[0]) or 'estimator', *args])
+    except Exception as err:  # noqa: BLE001 - bad --ros-args
+        print(f'estimator: bad ROS arguments: {str(err).splitlines()[0]}', file=sys.stderr)
+        return EXIT_BAD_CONFIG
+    node: EstimatorNode | None = None
+    code = EXIT_OK
+    try:
+        node = EstimatorNode(global_args=args)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (ParamError, RouteError, LossMapError) as err:
+        message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        print(f'estimator: {message}', file=sys.stderr)
+        code = EXIT_BAD_CONFIG
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())
