@@ -50,6 +50,8 @@ from rosbags.typesys.store import Typestore
 FloatArray = npt.NDArray[np.float64]
 
 VELOCITY_TOPIC = '/velocity'
+# rosbag2 metadata custom_data key set on every bag the synthetic generator writes.
+SYNTHETIC_KEY = 'busenergy_ros.synthetic'
 POWER_TOPIC = '/powertrain/dc_power'
 TEMPERATURE_TOPIC = '/weather/temperature'
 PRESSURE_TOPIC = '/weather/pressure'
@@ -128,6 +130,9 @@ class TripData:
         topics: Topic name -> message type for every topic found in the bag.
         battery_t_s: Battery state sample times [s] (optional topic ``/battery``).
         battery_soc: ``BatteryState.percentage`` [0..1] (NaN where not reported).
+        velocity_log_t_s: Log times of the velocity messages [s] (the replay feeds inputs
+            in log-time order).
+        custom_data: rosbag2 ``metadata.yaml`` ``custom_data`` (e.g. the synthetic marker).
     """
 
     velocity_t_s: FloatArray
@@ -146,6 +151,13 @@ class TripData:
     topics: dict[str, str] = field(default_factory=dict)
     battery_t_s: FloatArray = field(default_factory=_empty)
     battery_soc: FloatArray = field(default_factory=_empty)
+    velocity_log_t_s: FloatArray = field(default_factory=_empty)
+    custom_data: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def synthetic(self) -> bool:
+        """True when the bag's metadata marks it as generated (``busenergy_ros.synthetic``)."""
+        return self.custom_data.get(SYNTHETIC_KEY, '').lower() == 'true'
 
     @property
     def duration_s(self) -> float:
@@ -285,6 +297,7 @@ def read_trip(path: str | os.PathLike[str],
     # Per topic: lists of (time_ns, value).
     times: dict[str, list[int]] = {t: [] for t in INPUT_TOPICS}
     values: dict[str, list[float]] = {t: [] for t in INPUT_TOPICS}
+    velocity_log_ns: list[int] = []
     try:
         with reader:
             total = reader.message_count
@@ -318,6 +331,7 @@ def read_trip(path: str | os.PathLike[str],
                         sec, nsec, value = _decode_generic(store, raw, conn.msgtype)
                     if topic == VELOCITY_TOPIC:
                         times[topic].append(sec * 1_000_000_000 + nsec)
+                        velocity_log_ns.append(log_ns)
                     else:
                         times[topic].append(_stamp_or_log(sec, nsec, log_ns))
                     values[topic].append(value)
@@ -347,7 +361,22 @@ def read_trip(path: str | os.PathLike[str],
         pressure_t_s=rel(PRESSURE_TOPIC), pressure_pa=val(PRESSURE_TOPIC),
         humidity_t_s=rel(HUMIDITY_TOPIC), humidity_rel=val(HUMIDITY_TOPIC),
         t0_ns=t0_ns, has_power=bool(times[POWER_TOPIC]), path=str(bag), topics=topics,
-        battery_t_s=rel(BATTERY_TOPIC), battery_soc=val(BATTERY_TOPIC))
+        battery_t_s=rel(BATTERY_TOPIC), battery_soc=val(BATTERY_TOPIC),
+        velocity_log_t_s=(np.asarray(velocity_log_ns, dtype=np.int64) - t0_ns
+                          ).astype(np.float64) * 1e-9,
+        custom_data=_custom_data(bag))
+
+
+def _custom_data(bag: Path) -> dict[str, str]:
+    """The ``custom_data`` mapping of a rosbag2 directory's ``metadata.yaml`` ({} if none)."""
+    meta = bag / 'metadata.yaml' if bag.is_dir() else bag.parent / 'metadata.yaml'
+    try:
+        import yaml
+        doc = yaml.safe_load(meta.read_text(encoding='utf-8'))
+        data = doc['rosbag2_bagfile_information'].get('custom_data') or {}
+    except (OSError, KeyError, TypeError, AttributeError, ValueError):
+        return {}
+    return {str(k): str(v) for k, v in data.items()} if isinstance(data, dict) else {}
 
 
 def _decode_generic(store: Typestore, raw: bytes | memoryview,
@@ -412,7 +441,7 @@ def _to_ns(t0_ns: int, t_s: npt.ArrayLike) -> npt.NDArray[np.int64]:
 
 def _write_atomic(path: Path, streams: list[tuple[str, str, npt.NDArray[np.int64],
                                                    list[bytes]]],
-                  overwrite: bool) -> None:
+                  overwrite: bool, custom_data: Mapping[str, str] | None = None) -> None:
     """Write ``(topic, type, log_times_ns, payloads)`` streams merged in log-time order.
 
     Ties in log time keep the order of the streams as given.
@@ -429,6 +458,8 @@ def _write_atomic(path: Path, streams: list[tuple[str, str, npt.NDArray[np.int64
     order = np.lexsort((index, which, all_t))
     try:
         with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+            for key, value in (custom_data or {}).items():
+                writer.set_custom_data(key, value)
             conns = [writer.add_connection(topic, msgtype, typestore=typestore())
                      for topic, msgtype, _, _ in streams]
             for k in order.tolist():
@@ -447,7 +478,8 @@ def _write_atomic(path: Path, streams: list[tuple[str, str, npt.NDArray[np.int64
 
 def write_float64_topics(path: str | os.PathLike[str], t0_ns: int,
                          topics: Mapping[str, tuple[npt.ArrayLike, npt.ArrayLike]],
-                         overwrite: bool = False) -> None:
+                         overwrite: bool = False,
+                         custom_data: Mapping[str, str] | None = None) -> None:
     """Write ``std_msgs/msg/Float64`` topics into a new MCAP rosbag2 directory.
 
     Args:
@@ -467,11 +499,12 @@ def write_float64_topics(path: str | os.PathLike[str], t0_ns: int,
             raise BagError(f'{topic}: times and values must be 1-D arrays of equal length')
         payload = [_CDR_LE + _F64.pack(v) for v in v_arr.tolist()]
         streams.append((topic, FLOAT64, _to_ns(t0_ns, t_arr), payload))
-    _write_atomic(Path(path), streams, overwrite)
+    _write_atomic(Path(path), streams, overwrite, custom_data)
 
 
 def write_trip_bag(path: str | os.PathLike[str], trip: TripData, t0_ns: int | None = None,
-                   overwrite: bool = False) -> None:
+                   overwrite: bool = False,
+                   custom_data: Mapping[str, str] | None = None) -> None:
     """Write a trip's input topics (CONTRACT section 2) into a new MCAP rosbag2 directory.
 
     ``/velocity`` gets ``header.stamp`` = log time = sample time; ``/powertrain/dc_power``
@@ -532,4 +565,4 @@ def write_trip_bag(path: str | os.PathLike[str], trip: TripData, t0_ns: int | No
                       cell_temperature=np.zeros(0, np.float32), location='', serial_number='')
             payload.append(bytes(store.serialize_cdr(msg, BATTERY_STATE)))
         streams.append((BATTERY_TOPIC, BATTERY_STATE, t_ns, payload))
-    _write_atomic(Path(path), streams, overwrite)
+    _write_atomic(Path(path), streams, overwrite, custom_data)

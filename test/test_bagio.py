@@ -177,3 +177,14 @@ def test_bundled_reference_bag_decodes() -> None:
     trip = bagio.read_trip(bag)
     assert trip.velocity_t_s.size > 10000 and trip.has_power
     assert trip.velocity_t_s[0] == 0.0
+
+
+def test_custom_data_marks_synthetic_bags_and_log_times(tmp_path: Path) -> None:
+    trip = _trip()
+    bagio.write_trip_bag(tmp_path / 'syn', trip, custom_data={bagio.SYNTHETIC_KEY: 'true'})
+    bagio.write_trip_bag(tmp_path / 'plain', trip)
+    syn = bagio.read_trip(tmp_path / 'syn')
+    assert syn.synthetic and not bagio.read_trip(tmp_path / 'plain').synthetic
+    np.testing.assert_allclose(syn.velocity_log_t_s, syn.velocity_t_s, atol=1e-9)
+    root = Path(__file__).resolve().parents[1]
+    assert bagio.read_trip(root / 'bags' / 'reference_trip').synthetic

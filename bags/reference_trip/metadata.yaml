@@ -1,7 +1,10 @@
 rosbag2_bagfile_information:
   compression_format: ''
   compression_mode: ''
-  custom_data: null
+  custom_data:
+    busenergy_ros.generator: busenergy_ros.synth.generate seed 101 (synthetic 
+      plant, not a measurement)
+    busenergy_ros.synthetic: 'true'
   duration:
     nanoseconds: 2168101437646
   files:

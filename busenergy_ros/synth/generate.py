@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from busenergy_ros.bagio import write_trip_bag
+from busenergy_ros.bagio import SYNTHETIC_KEY, write_trip_bag
 from busenergy_ros.synth import calibration_data
 from busenergy_ros.synth.driver import GroundTruth, T0_NS_REFERENCE, generate_trip, truth_table
 from busenergy_ros.synth.plant import PlantConfig
@@ -88,7 +88,10 @@ def generate_all(out: Path, log: bool = True) -> dict[str, dict[str, object]]:
     summaries = {}
     for name, (seed, t0_ns) in TRIPS.items():
         trip, truth = generate_trip(route, PlantConfig(), seed=seed, t0_ns=t0_ns)
-        write_trip_bag(out / 'bags' / name, trip, overwrite=True)
+        write_trip_bag(out / 'bags' / name, trip, overwrite=True, custom_data={
+            SYNTHETIC_KEY: 'true',
+            'busenergy_ros.generator': f'busenergy_ros.synth.generate seed {seed} '
+                                       '(synthetic plant, not a measurement)'})
         _write_truth_csv(out / 'bags' / f'{name}_truth.csv.gz', truth)
         summary = trip_summary(name, route, truth, trip.power_w, trip.power_t_s)
         (out / 'bags' / f'{name}_truth.json').write_text(json.dumps(summary, indent=1) + '\n')
