@@ -52,3 +52,36 @@ estimator:
       max_speed_mps: 40.0
       max_gap_s: 1.0
       max_abs_power_w: 1000000.0
+      # A stamp more than this [s] before the previous one (bag restarted, clock jump) resets
+      # the trip state; smaller backward steps are just rejected samples.
+      reset_backwards_s: 2.0
+    adaptation:
+      # Online RLS adaptation of mass and rolling resistance from the measured dc_power (feeds
+      # energy_to_go; predicted_power always uses the declared model above).
+      enabled: true
+      # Forgetting factor per used (driving) sample: memory ~1000 samples = 100 s at 10 Hz.
+      forgetting_factor: 0.999
+      # Prior standard deviation of the mass around vehicle.mass_kg [kg].
+      initial_mass_std_kg: 3000.0
+    energy_to_go:
+      # Planned speed profile: acceleration and deceleration [m/s^2], distance step [m].
+      accel_mps2: 1.0
+      decel_mps2: 1.1
+      step_m: 10.0
+      # Multiplier on the route's stop_dwell_s (aux energy while standing at stops).
+      stop_dwell_scale: 1.0
+      # Recompute the energy-to-go table with the adapted model this often [s].
+      recompute_period_s: 10.0
+      # energy_to_go / soc_at_route_end publish rate [Hz] (at least 1 Hz).
+      publish_rate_hz: 1.0
+      # Floor of the energy_to_go band half-width [% of the prediction].
+      model_error_pct: 5.0
+    diagnostics:
+      # An input silent for longer than this [s] is stale (velocity: WARN).
+      stale_timeout_s: 2.0
+      # Window [s] of the "in window" figures (rates, rejected samples).
+      window_s: 10.0
+    battery:
+      # Usable battery energy [kWh] for soc_at_route_end; 0.0 = capacity [Ah] x voltage [V]
+      # from the battery topic.
+      usable_energy_kwh: 0.0

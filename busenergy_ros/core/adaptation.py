@@ -1,0 +1,242 @@
+"""Online adaptation of mass and rolling resistance from the measured DC power (paper section 6).
+
+The paper's outlook: with the vehicle's velocity and energy data available online, adapt the
+model's parameters while it runs. The passenger load (mass) and the rolling resistance are the
+two parameters of its Table 1 that vary most from trip to trip; both enter the wheel force
+linearly, so a recursive least-squares (RLS) estimator with exponential forgetting tracks them.
+
+Measured wheel force. On a driving sample (``P_DC > 5 kW``, ``V > 3 m/s``) the declared
+powertrain is inverted: the powertrain share ``P_pt = P_DC - aux_power_w`` satisfies
+``P_pt = P_wheel + P_loss(omega, T)`` with ``omega = V G / r`` and ``T = P_wheel / omega``; a few
+Newton steps on ``P_wheel + P_loss(omega, P_wheel / omega) - P_pt = 0`` solve it (a plain
+fixed-point iteration contracts too slowly at high torque, where the copper loss is steep).
+Constant-efficiency mode: ``P_wheel = P_pt * drive_efficiency``. Samples whose motor torque
+lies outside the loss map's grid or above the torque-limit curve are not used. ``F_meas = P_wheel / V``.
+
+Regression. With the (known) aerodynamic force removed,
+
+    y = F_meas - 1/2 rho C_d A_f (V + w)|V + w|
+      = m (k a + g sin alpha) + (m f_r) g cos alpha = phi^T theta,
+    theta = [m, m f_r],   phi = [k a + g sin alpha, g cos alpha]
+
+(``k`` = rotating-mass factor). RLS with forgetting factor lambda, written as a Kalman update
+so that ``P`` is a covariance in physical units:
+
+    P- = P / lambda,  S = phi^T P- phi + R,  K = P- phi / S,
+    theta += K (y - phi^T theta),  P = P- - K phi^T P-
+
+``R`` (residual variance) is an exponentially weighted mean of the squared a-priori residuals
+minus their predicted share, floored; the reported standard deviations are ``sqrt(diag P)``
+(``f_r`` by the delta method). Forgetting is suspended while the covariance is above its prior
+(no wind-up on long stretches without excitation, e.g. cruising on the flat).
+
+Safeguards: a sample whose a-priori residual exceeds 5 sqrt(S) is an outlier (counted, not
+used); the estimate is clamped to ``m`` in ``[0.7 m_declared, m_declared + max_payload_kg]`` and
+``f_r`` in ``[0.5, 2.0] f_r,declared``. Everything per sample is plain Python arithmetic.
+"""
+from __future__ import annotations
+
+import math
+
+from busenergy_ros.core.model import VehicleModel
+
+MIN_DRIVE_POWER_W = 5000.0
+MIN_SPEED_MPS = 3.0
+OUTLIER_SIGMA = 5.0
+MASS_LOWER_FACTOR = 0.7
+FR_BOUNDS_FACTOR = (0.5, 2.0)
+INITIAL_FR_STD_SHARE = 0.25
+INITIAL_NOISE_STD_N = 1500.0
+MIN_NOISE_STD_N = 50.0
+NOISE_AVERAGING = 0.01
+NEWTON_ITERATIONS = 6
+WARMUP_SAMPLES = 20
+
+
+class OnlineAdapter:
+    """RLS estimate of mass and rolling resistance (see module docstring).
+
+    Args:
+        model: The declared model (mass, f_r, powertrain, aero).
+        max_payload_kg: Upper bound on the load above the declared mass [kg].
+        forgetting_factor: lambda per used sample (1.0 = no forgetting).
+        initial_mass_std_kg: Prior standard deviation of the mass [kg].
+    """
+
+    def __init__(self, model: VehicleModel, max_payload_kg: float = 6000.0,
+                 forgetting_factor: float = 0.999, initial_mass_std_kg: float = 3000.0) -> None:
+        self.declared = model
+        self.forgetting_factor = forgetting_factor
+        self.initial_mass_std_kg = initial_mass_std_kg
+        self.mass_bounds_kg = (MASS_LOWER_FACTOR * model.mass_kg,
+                               model.mass_kg + max_payload_kg)
+        fr = model.rolling_resistance_coefficient
+        self.fr_bounds = (FR_BOUNDS_FACTOR[0] * fr, FR_BOUNDS_FACTOR[1] * fr)
+        self._ratio = model.gear_ratio / model.wheel_radius_m
+        self._aero_k = 0.5 * model.drag_coefficient * model.frontal_area_m2
+        lm = model.loss_map
+        self._map_w = ((float(lm.speeds_rad_s[0]), float(lm.speeds_rad_s[-1]))
+                       if lm is not None else (0.0, math.inf))
+        self._map_t_max = float(lm.torques_nm[-1]) if lm is not None else math.inf
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the declared parameters and the prior covariance."""
+        m = self.declared.mass_kg
+        fr = self.declared.rolling_resistance_coefficient
+        self._th0 = m
+        self._th1 = m * fr
+        var_m = self.initial_mass_std_kg ** 2
+        var_fr = (INITIAL_FR_STD_SHARE * fr) ** 2
+        # theta_1 = m f_r: var = f_r^2 var_m + m^2 var_fr, covariance f_r var_m.
+        self._p00 = var_m
+        self._p01 = fr * var_m
+        self._p11 = fr * fr * var_m + m * m * var_fr
+        self._trace0 = self._p00 + self._p11
+        self._prior = (self._p00, self._p11)
+        self._r = INITIAL_NOISE_STD_N ** 2
+        self.samples_used = 0
+        self.samples_rejected = 0
+        self.outliers = 0
+        self.last_residual_n = 0.0
+
+    # ---- estimates ---------------------------------------------------------------------
+    @property
+    def mass_kg(self) -> float:
+        """Estimated mass [kg]."""
+        return self._th0
+
+    @property
+    def mass_std_kg(self) -> float:
+        """Standard deviation of the mass estimate [kg]."""
+        return math.sqrt(max(self._p00, 0.0))
+
+    @property
+    def rolling_resistance(self) -> float:
+        """Estimated rolling resistance coefficient f_r [-]."""
+        return self._th1 / self._th0
+
+    @property
+    def rolling_resistance_std(self) -> float:
+        """Standard deviation of f_r (delta method on theta_1 / theta_0) [-]."""
+        m, c = self._th0, self._th1
+        var = (self._p11 / (m * m) + (c * c) * self._p00 / m ** 4
+               - 2.0 * c * self._p01 / m ** 3)
+        return math.sqrt(max(var, 0.0))
+
+    @property
+    def noise_std_n(self) -> float:
+        """Current residual standard deviation of the wheel-force regression [N]."""
+        return math.sqrt(self._r)
+
+    def adapted_model(self) -> VehicleModel:
+        """The declared model with the adapted mass and rolling resistance."""
+        return self.declared.with_changes(mass_kg=self._th0,
+                                          rolling_resistance_coefficient=self.rolling_resistance)
+
+    def model_at_sigma(self, n_sigma: float) -> VehicleModel:
+        """Adapted model with mass and f_r both moved by ``n_sigma`` standard deviations."""
+        m = min(max(self._th0 + n_sigma * self.mass_std_kg, 1.0), 1.0e6)
+        fr = min(max(self.rolling_resistance + n_sigma * self.rolling_resistance_std, 1e-5), 0.2)
+        return self.declared.with_changes(mass_kg=m, rolling_resistance_coefficient=fr)
+
+    # ---- measurement -------------------------------------------------------------------
+    def measured_wheel_force_n(self, v_mps: float, measured_power_w: float) -> float | None:
+        """Wheel force [N] from a driving DC-power sample, None when the sample is unusable."""
+        model = self.declared
+        if not (measured_power_w > MIN_DRIVE_POWER_W and v_mps > MIN_SPEED_MPS):
+            return None
+        p_pt = measured_power_w - model.aux_power_w
+        if p_pt <= 0.0:
+            return None
+        omega = v_mps * self._ratio
+        t_lim = model.max_motor_torque_nm
+        by_power = model.max_motor_power_w / omega
+        if by_power < t_lim:
+            t_lim = by_power
+        loss_map = model.loss_map
+        if loss_map is None:
+            p_wheel = p_pt * model.drive_efficiency
+        else:
+            if omega > self._map_w[1] or omega < self._map_w[0]:
+                return None
+            # Newton on g(P_w) = P_w + loss(omega, P_w / omega) - P_pt (the loss is bilinear in
+            # torque inside a grid cell, so this converges in two or three steps).
+            p_wheel = p_pt * 0.9
+            for _ in range(NEWTON_ITERATIONS):
+                torque = p_wheel / omega
+                if torque > self._map_t_max or torque <= 0.0:
+                    return None
+                loss = loss_map.loss_scalar(omega, torque)
+                slope = (loss_map.loss_scalar(omega, torque + 1.0) - loss) / omega
+                step = (p_wheel + loss - p_pt) / (1.0 + slope)
+                p_wheel -= step
+                if -1.0 < step < 1.0:
+                    break
+            if p_wheel <= 0.0:
+                return None
+        torque = p_wheel / omega
+        if torque > t_lim * 1.02 or torque > self._map_t_max:
+            return None
+        return p_wheel / v_mps
+
+    def update(self, v: float, a: float, grade: float, rho: float,
+               measured_power_w: float) -> bool:
+        """Use one sample (speed [m/s], accel [m/s^2], grade, rho [kg/m^3], DC power [W]).
+
+        Returns:
+            True if the sample updated the estimate; False on regen, standstill, low power,
+            torque outside the map, non-finite input or an outlier.
+        """
+        if not (math.isfinite(v) and math.isfinite(a) and math.isfinite(grade)
+                and math.isfinite(rho) and math.isfinite(measured_power_w)):
+            self.samples_rejected += 1
+            return False
+        force = self.measured_wheel_force_n(v, measured_power_w)
+        if force is None:
+            self.samples_rejected += 1
+            return False
+        model = self.declared
+        g = model.gravity_mps2
+        inv = 1.0 / math.sqrt(1.0 + grade * grade)
+        sin_a, cos_a = grade * inv, inv
+        rel = v + model.headwind_mps
+        y = force - self._aero_k * rho * rel * abs(rel)
+        phi0 = model.rotating_mass_factor * a + g * sin_a
+        phi1 = g * cos_a
+        lam = self.forgetting_factor
+        if self._p00 + self._p11 > self._trace0 or self._p00 > self._prior[0]:
+            lam = 1.0
+        p00, p01, p11 = self._p00 / lam, self._p01 / lam, self._p11 / lam
+        pp0 = p00 * phi0 + p01 * phi1
+        pp1 = p01 * phi0 + p11 * phi1
+        s_pred = phi0 * pp0 + phi1 * pp1
+        s = s_pred + self._r
+        e = y - (phi0 * self._th0 + phi1 * self._th1)
+        self.last_residual_n = e
+        if self.samples_used >= WARMUP_SAMPLES and e * e > (OUTLIER_SIGMA ** 2) * s:
+            self.outliers += 1
+            self.samples_rejected += 1
+            # A persistent level shift must not lock the filter out: let R grow slowly.
+            self._r += NOISE_AVERAGING * (e * e / (OUTLIER_SIGMA ** 2) - self._r)
+            return False
+        k0, k1 = pp0 / s, pp1 / s
+        th0 = self._th0 + k0 * e
+        th1 = self._th1 + k1 * e
+        self._p00 = p00 - k0 * pp0
+        self._p01 = p01 - k0 * pp1
+        self._p11 = p11 - k1 * pp1
+        # Residual variance: EW mean of e^2 minus the parameter share, floored.
+        r_new = e * e - s_pred
+        floor = MIN_NOISE_STD_N ** 2
+        self._r += NOISE_AVERAGING * ((r_new if r_new > floor else floor) - self._r)
+        # Sanity bounds.
+        lo_m, hi_m = self.mass_bounds_kg
+        th0 = lo_m if th0 < lo_m else (hi_m if th0 > hi_m else th0)
+        fr = th1 / th0
+        lo_f, hi_f = self.fr_bounds
+        fr = lo_f if fr < lo_f else (hi_f if fr > hi_f else fr)
+        self._th0 = th0
+        self._th1 = fr * th0
+        self.samples_used += 1
+        return True

@@ -1,0 +1,448 @@
+"""The live core that the ``estimator`` node and ``replay`` both run (pure Python/numpy, no rclpy).
+
+:class:`LiveEstimator` wraps the shared :class:`~busenergy_ros.core.estimator.StreamingEstimator`
+(whose ``predicted_power`` is always the *declared* physics model) and adds:
+
+- online adaptation of mass and rolling resistance from the measured ``dc_power``
+  (:class:`~busenergy_ros.core.adaptation.OnlineAdapter`), fed on every accepted velocity sample
+  that has a measured power sample within :data:`POWER_MATCH_S`;
+- energy to go along the route (:class:`~busenergy_ros.core.energy_to_go.EnergyToGoPredictor`),
+  recomputed with the adapted model and the current air density every
+  ``energy_to_go.recompute_period_s`` or when the mass estimate moved by more than 2 %; reading
+  it at the current position is an O(1) plain-Python lookup;
+- the predicted state of charge at the route end from the ``battery`` topic;
+- trip resets when the time goes backwards by more than ``estimator.reset_backwards_s`` (a bag
+  restarted, a sim clock looped);
+- the status record behind ``/diagnostics`` (:meth:`LiveEstimator.status`).
+
+Per-message methods (``on_*``) are plain Python arithmetic; numpy runs only in
+:meth:`LiveEstimator.maybe_recompute` when a recompute is due. No method raises on bad input:
+bad samples are rejected, counted and reported.
+
+Times: ``t_s`` of the ``on_*`` methods is the sample time the node has for the message (header
+stamp, or the receive time for ``std_msgs/Float64``); ``now_s`` is the node clock (sim time in
+replay). Staleness is ``now_s`` minus the last received sample time.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+from busenergy_ros.core.adaptation import WARMUP_SAMPLES, OnlineAdapter
+from busenergy_ros.core.energy_to_go import EnergyToGoPredictor, ProfileSettings
+from busenergy_ros.core.estimator import SampleResult, StreamingEstimator
+from busenergy_ros.core.model import VehicleModel
+from busenergy_ros.core.params import ParamsFile
+from busenergy_ros.core.route import Route
+
+OK, WARN, ERROR = 0, 1, 2
+LEVEL_NAMES = ('OK', 'WARN', 'ERROR')
+POWER_MATCH_S = 0.15
+MASS_RECOMPUTE_SHARE = 0.02
+BAND_SIGMA = 2.0
+INPUTS = ('velocity', 'dc_power', 'temperature', 'pressure', 'humidity', 'battery')
+J_PER_KWH = 3.6e6
+
+
+@dataclass
+class StatusRecord:
+    """Data for one ``/diagnostics`` status.
+
+    Attributes:
+        level: 0 OK, 1 WARN, 2 ERROR (the worst contributor).
+        message: The non-OK reasons joined by ``'; '`` (``'OK'`` when there are none).
+        values: Key values; every key carries its unit (``energy_used_kwh``); values are strings.
+    """
+
+    level: int
+    message: str
+    values: dict[str, str] = field(default_factory=dict)
+
+
+def _fmt(x: float | None) -> str:
+    if x is None or not math.isfinite(x):
+        return 'nan'
+    return f'{x:.6g}'
+
+
+@dataclass
+class _Snapshot:
+    t_s: float
+    received: tuple[int, ...]
+    rejected: tuple[int, ...]
+    resets: int
+
+
+class LiveEstimator:
+    """Streaming estimator + adaptation + energy to go + status (see module docstring).
+
+    Args:
+        params: Validated parameters.
+        route: The route, or None to load ``route_file`` (when ``load_route``).
+        adaptation: Override ``adaptation.enabled``.
+        load_route: Load ``route_file`` when ``route`` is None.
+
+    Raises:
+        ParamError, LossMapError, RouteError: from loading the model and the route.
+    """
+
+    def __init__(self, params: ParamsFile, route: Route | None = None, *,
+                 adaptation: bool | None = None, load_route: bool = True) -> None:
+        v = params.values
+        self.params = params
+        self.estimator = StreamingEstimator.from_params(params, route, load_route)
+        self.route: Route | None = self.estimator.route
+        self.model: VehicleModel = self.estimator.model
+        self.adaptation_enabled = bool(v['adaptation.enabled'] if adaptation is None
+                                       else adaptation)
+        self.adapter = OnlineAdapter(self.model, v['vehicle.max_payload_kg'],
+                                     v['adaptation.forgetting_factor'],
+                                     v['adaptation.initial_mass_std_kg'])
+        self.reset_backwards_s: float = v['estimator.reset_backwards_s']
+        self.recompute_period_s: float = v['energy_to_go.recompute_period_s']
+        self.model_error_pct: float = v['energy_to_go.model_error_pct']
+        self.stale_timeout_s: float = v['diagnostics.stale_timeout_s']
+        self.window_s: float = v['diagnostics.window_s']
+        self.usable_energy_j: float | None = (v['battery.usable_energy_kwh'] * J_PER_KWH
+                                              if v['battery.usable_energy_kwh'] > 0.0 else None)
+        self.profile_settings = ProfileSettings.from_params(params)
+        self._window_samples: int = self.estimator.settings.window_samples
+        self.resets = 0
+        self.last_reset_reason = ''
+        # Input bookkeeping (lasting, never reset).
+        self._received = dict.fromkeys(INPUTS, 0)
+        self._last_t: dict[str, float | None] = dict.fromkeys(INPUTS, None)
+        self._t_first: float | None = None
+        self._weather_ok = {'temperature': False, 'pressure': False, 'humidity': False}
+        self._battery_rejected = 0
+        self._offsets = [0, 0, 0]  # velocity, dc_power, weather rejected before resets
+        self._gaps_offset = 0
+        self._snapshots: deque[_Snapshot] = deque()
+        self._run = 0  # accepted velocity samples since the last filter restart
+        # Battery state.
+        self.soc_now: float | None = None
+        self.capacity_ah: float | None = None
+        self.voltage_v: float | None = None
+        # Energy to go.
+        self.predictor: EnergyToGoPredictor | None = None
+        self._t_recompute: float | None = None
+        self._mass_used_kg = self.model.mass_kg
+        self.recomputes = 0
+        if self.route is not None:
+            self.predictor = EnergyToGoPredictor(self.route, self.model, self.profile_settings)
+            self._recompute(None)
+
+    # ---- trip state --------------------------------------------------------------------
+    def reset(self, reason: str) -> None:
+        """Reset the trip state (filter, position, energies); the adaptation is kept.
+
+        Rejection counts survive in the "since start" figures.
+        """
+        c = self.estimator.counters
+        self._offsets[0] += c.velocity_rejected
+        self._offsets[1] += c.power_rejected
+        self._offsets[2] += c.weather_rejected
+        self._gaps_offset += c.gaps
+        self.estimator.reset()
+        self._run = 0
+        self.resets += 1
+        self.last_reset_reason = reason
+
+    def _check_backwards(self, t_s: float, t_last: float | None) -> None:
+        if t_last is not None and t_s < t_last - self.reset_backwards_s:
+            self.reset(f'time went backwards by {t_last - t_s:.3g} s: trip state reset')
+
+    def _seen(self, name: str, t_s: float) -> None:
+        self._received[name] += 1
+        if math.isfinite(t_s):
+            self._last_t[name] = t_s
+            if self._t_first is None:
+                self._t_first = t_s
+
+    # ---- inputs ------------------------------------------------------------------------
+    def on_velocity(self, t_s: float, v_mps: float) -> SampleResult | None:
+        """One speed sample [m/s] at ``t_s`` [s]; the prediction, or None if rejected.
+
+        Also feeds the adapter with the latest measured power when its stamp is within
+        :data:`POWER_MATCH_S` of ``t_s`` and the derivative filter's window is full.
+        """
+        est = self.estimator
+        if math.isfinite(t_s):
+            self._check_backwards(t_s, est.t_last_s)
+        self._seen('velocity', t_s)
+        res = est.on_velocity(t_s, v_mps)
+        if res is None:
+            return None
+        self._run = 1 if res.restarted else self._run + 1
+        p_meas = est.last_measured_power_w
+        t_p = est.power_t_last_s
+        if (self.adaptation_enabled and p_meas is not None and t_p is not None
+                and self._run >= self._window_samples and -POWER_MATCH_S <= t_s - t_p
+                <= POWER_MATCH_S):
+            self.adapter.update(res.speed_mps, res.accel_mps2, res.grade, est.rho_kg_m3, p_meas)
+        return res
+
+    def on_power(self, t_s: float, p_w: float) -> bool:
+        """Measured DC power [W] at ``t_s``; False if rejected (counted)."""
+        if math.isfinite(t_s):
+            self._check_backwards(t_s, self.estimator.power_t_last_s)
+        self._seen('dc_power', t_s)
+        return self.estimator.on_power(t_s, p_w)
+
+    def on_temperature(self, t_s: float, c: float) -> bool:
+        """Ambient temperature [degC]; False if implausible (counted)."""
+        self._seen('temperature', t_s)
+        ok = self.estimator.on_temperature(c)
+        self._weather_ok['temperature'] |= ok
+        return ok
+
+    def on_pressure(self, t_s: float, pa: float) -> bool:
+        """Ambient static pressure [Pa]; False if implausible (counted)."""
+        self._seen('pressure', t_s)
+        ok = self.estimator.on_pressure(pa)
+        self._weather_ok['pressure'] |= ok
+        return ok
+
+    def on_humidity(self, t_s: float, rh: float) -> bool:
+        """Relative humidity [0..1]; False if implausible (counted)."""
+        self._seen('humidity', t_s)
+        ok = self.estimator.on_humidity(rh)
+        self._weather_ok['humidity'] |= ok
+        return ok
+
+    def on_battery(self, t_s: float, percentage: float | None, charge_ah: float | None,
+                   capacity_ah: float | None, voltage_v: float | None) -> bool:
+        """Traction battery state (``sensor_msgs/BatteryState``: NaN or None = unknown).
+
+        The state of charge is ``percentage`` [0..1] if known, else ``charge / capacity``.
+        Known capacity [Ah] and voltage [V] are kept for the usable energy.
+
+        Returns:
+            False (counted as rejected) if no state of charge follows from the message.
+        """
+        self._seen('battery', t_s)
+
+        def known(x: float | None, lo: float, hi: float) -> float | None:
+            return x if (x is not None and math.isfinite(x) and lo <= x <= hi) else None
+
+        pct = known(percentage, 0.0, 1.0)
+        charge = known(charge_ah, 0.0, 1.0e6)
+        capacity = known(capacity_ah, 1.0e-6, 1.0e6)
+        voltage = known(voltage_v, 1.0e-3, 1.0e5)
+        if capacity is not None:
+            self.capacity_ah = capacity
+        if voltage is not None:
+            self.voltage_v = voltage
+        soc = pct
+        if soc is None and charge is not None and capacity is not None:
+            soc = charge / capacity
+        if soc is None:
+            self._battery_rejected += 1
+            return False
+        self.soc_now = soc
+        return True
+
+    # ---- outputs -----------------------------------------------------------------------
+    def energy_to_go_j(self) -> float | None:
+        """Predicted net energy from the current position to the route end [J]; None: no route."""
+        if self.predictor is None:
+            return None
+        return self.predictor.energy_to_go_j(self.estimator.position_m)
+
+    def energy_to_go_band_j(self) -> tuple[float, float] | None:
+        """(lower, upper) energy to go [J]; None without a route.
+
+        The tables of the adapted model at -2 sigma and +2 sigma of mass and f_r (both together)
+        bound it, widened to at least ``energy_to_go.model_error_pct`` of the prediction on
+        either side.
+        """
+        if self.predictor is None:
+            return None
+        pos = self.estimator.position_m
+        e = self.predictor.energy_to_go_j(pos)
+        lo, hi = self.predictor.energy_to_go_band_j(pos)
+        floor = abs(e) * self.model_error_pct / 100.0
+        return (min(lo, e - floor), max(hi, e + floor))
+
+    def usable_energy(self) -> float | None:
+        """Usable battery energy [J]: the parameter, else capacity x voltage; None if unknown."""
+        if self.usable_energy_j is not None:
+            return self.usable_energy_j
+        if self.capacity_ah is not None and self.voltage_v is not None:
+            return self.capacity_ah * self.voltage_v * 3600.0
+        return None
+
+    def soc_at_route_end(self) -> float | None:
+        """Predicted state of charge at the route end: ``SoC_now - E_to_go / E_usable``.
+
+        Not clamped: a value below 0 means the battery will not make it to the end. None without
+        a route, without a battery state of charge or without a usable energy.
+        """
+        e = self.energy_to_go_j()
+        usable = self.usable_energy()
+        if e is None or self.soc_now is None or usable is None:
+            return None
+        return self.soc_now - e / usable
+
+    # ---- energy-to-go recompute --------------------------------------------------------
+    def _model_for_prediction(self) -> VehicleModel:
+        if self.adaptation_enabled and self.adapter.samples_used >= WARMUP_SAMPLES:
+            return self.adapter.adapted_model()
+        return self.model
+
+    def _recompute(self, now_s: float | None) -> None:
+        assert self.predictor is not None
+        model = self._model_for_prediction()
+        self.predictor.recompute(model, self.estimator.rho_kg_m3,
+                                 band_models=(self.adapter.model_at_sigma(-BAND_SIGMA),
+                                              self.adapter.model_at_sigma(BAND_SIGMA)))
+        self._mass_used_kg = model.mass_kg
+        self._t_recompute = now_s
+        self.recomputes += 1
+
+    def maybe_recompute(self, now_s: float) -> bool:
+        """Recompute the energy-to-go table when due; True if it was recomputed.
+
+        Due every ``energy_to_go.recompute_period_s`` of node time (and when the clock went
+        backwards), or at once when the mass estimate moved by more than 2 % from the mass of
+        the last table.
+        """
+        if self.predictor is None:
+            return False
+        t_last = self._t_recompute
+        due = (t_last is None or now_s - t_last >= self.recompute_period_s or now_s < t_last)
+        if not due and self.adaptation_enabled and self.adapter.samples_used >= WARMUP_SAMPLES:
+            due = (abs(self.adapter.mass_kg - self._mass_used_kg)
+                   > MASS_RECOMPUTE_SHARE * self._mass_used_kg)
+        if not due:
+            return False
+        self._recompute(now_s)
+        return True
+
+    # ---- status ------------------------------------------------------------------------
+    def _rejected_totals(self) -> tuple[int, int, int, int]:
+        c = self.estimator.counters
+        return (self._offsets[0] + c.velocity_rejected, self._offsets[1] + c.power_rejected,
+                self._offsets[2] + c.weather_rejected, self._battery_rejected)
+
+    def _window_reference(self, now_s: float) -> _Snapshot:
+        snaps = self._snapshots
+        if snaps and now_s < snaps[-1].t_s:  # node clock went backwards (sim time loop)
+            snaps.clear()
+        while len(snaps) >= 2 and snaps[1].t_s <= now_s - self.window_s:
+            snaps.popleft()
+        if snaps and snaps[0].t_s < now_s:
+            return snaps[0]
+        t0 = self._t_first if self._t_first is not None else now_s
+        return _Snapshot(min(t0, now_s), (0,) * len(INPUTS), (0, 0, 0, 0), 0)
+
+    def status(self, now_s: float) -> StatusRecord:
+        """Status record for ``/diagnostics`` at node time ``now_s`` [s].
+
+        Windowed figures ("in window": input rates, rejected samples, resets) cover the time
+        since the oldest status call at least ``diagnostics.window_s`` ago (or since the first
+        message); lasting figures count since start.
+        """
+        est = self.estimator
+        reasons: list[tuple[int, str]] = []
+        values: dict[str, str] = {}
+        ref = self._window_reference(now_s)
+        span = now_s - ref.t_s
+        received = tuple(self._received[name] for name in INPUTS)
+        rejected = self._rejected_totals()
+        values['window_s'] = _fmt(span)
+        for k, name in enumerate(INPUTS):
+            rate = (received[k] - ref.received[k]) / span if span > 0.0 else 0.0
+            values[f'{name}_rate_hz'] = _fmt(rate)
+            t_last = self._last_t[name]
+            values[f'{name}_staleness_s'] = _fmt(None if t_last is None
+                                                 else max(now_s - t_last, 0.0))
+            values[f'{name}_received'] = str(received[k])
+        # velocity
+        t_v = self._last_t['velocity']
+        if t_v is None:
+            reasons.append((ERROR, 'no velocity received'))
+        elif now_s - t_v > self.stale_timeout_s:
+            reasons.append((WARN, f'velocity stale ({now_s - t_v:.1f} s)'))
+        # dc_power
+        t_p = self._last_t['dc_power']
+        if t_p is None:
+            reasons.append((WARN, 'no dc_power: predict only, no adaptation'))
+        elif now_s - t_p > self.stale_timeout_s:
+            reasons.append((WARN, f'dc_power stale ({now_s - t_p:.1f} s): no adaptation'))
+        # weather (lasting)
+        source = est.weather_source
+        values['weather_source'] = source
+        if source == 'standard':
+            reasons.append((WARN, 'no weather: standard atmosphere'))
+        elif source == 'partial':
+            missing = ', '.join(k for k, ok in self._weather_ok.items() if not ok)
+            reasons.append((WARN, f'partial weather: standard value for {missing}'))
+        # rejected samples
+        names = ('velocity', 'dc_power', 'weather', 'battery')
+        in_window = [rejected[k] - ref.rejected[k] for k in range(4)]
+        for k, name in enumerate(names):
+            values[f'rejected_{name}_in_window'] = str(in_window[k])
+            values[f'rejected_{name}_since_start'] = str(rejected[k])
+        values['rejected_in_window'] = str(sum(in_window))
+        values['rejected_since_start'] = str(sum(rejected))
+        values['gaps_since_start'] = str(self._gaps_offset + est.counters.gaps)
+        if sum(in_window) > 0:
+            last = est.counters.last_reject_reason or 'battery state without a state of charge'
+            reasons.append((WARN, f'{sum(in_window)} rejected samples in the last '
+                                  f'{span:.0f} s (last: {last})'))
+        # resets
+        values['resets'] = str(self.resets)
+        values['last_reset_reason'] = self.last_reset_reason
+        if self.resets - ref.resets > 0:
+            reasons.append((WARN, self.last_reset_reason))
+        # route and energy to go
+        values['route_position_m'] = _fmt(est.position_m)
+        values['distance_m'] = _fmt(est.distance_m)
+        if self.route is None:
+            reasons.append((WARN, 'no route: no energy_to_go'))
+            values['route_length_m'] = 'nan'
+        else:
+            length = self.route.length_m
+            values['route_length_m'] = _fmt(length)
+            if est.position_m > 1.02 * length + 50.0:
+                reasons.append((WARN, 'position beyond the route end (wrong route or the trip '
+                                      'was not reset)'))
+        # energies
+        meas = est.measured.net_j
+        pred = est.predicted.net_j
+        values['energy_used_kwh'] = _fmt(meas / J_PER_KWH)
+        values['energy_predicted_kwh'] = _fmt(pred / J_PER_KWH)
+        have_meas = est.counters.power_accepted > 0 and abs(meas) > 1.0e3
+        values['energy_error_pct'] = _fmt(100.0 * (pred - meas) / meas if have_meas else None)
+        values['air_density_kg_m3'] = _fmt(est.rho_kg_m3)
+        # adaptation
+        ad = self.adapter
+        values['adaptation_enabled'] = str(self.adaptation_enabled).lower()
+        values['mass_declared_kg'] = _fmt(self.model.mass_kg)
+        values['mass_estimate_kg'] = _fmt(ad.mass_kg)
+        values['mass_std_kg'] = _fmt(ad.mass_std_kg)
+        values['rolling_resistance_estimate'] = _fmt(ad.rolling_resistance)
+        values['rolling_resistance_std'] = _fmt(ad.rolling_resistance_std)
+        values['adaptation_samples_used'] = str(ad.samples_used)
+        values['adaptation_outliers'] = str(ad.outliers)
+        values['adaptation_residual_std_n'] = _fmt(ad.noise_std_n)
+        # energy to go and battery
+        etg = self.energy_to_go_j()
+        band = self.energy_to_go_band_j()
+        values['energy_to_go_kwh'] = _fmt(None if etg is None else etg / J_PER_KWH)
+        values['energy_to_go_lower_kwh'] = _fmt(None if band is None else band[0] / J_PER_KWH)
+        values['energy_to_go_upper_kwh'] = _fmt(None if band is None else band[1] / J_PER_KWH)
+        values['energy_to_go_mass_kg'] = _fmt(self._mass_used_kg if self.predictor else None)
+        values['soc_now'] = _fmt(self.soc_now)
+        soc_end = self.soc_at_route_end()
+        values['soc_at_route_end'] = _fmt(soc_end)
+        if soc_end is not None and soc_end < 0.0:
+            reasons.append((WARN, 'predicted state of charge at the route end is below 0: '
+                                  'the route cannot be completed'))
+        # keep a snapshot for the windowed figures
+        self._snapshots.append(_Snapshot(now_s, received, rejected, self.resets))
+        level = max((lvl for lvl, _ in reasons), default=OK)
+        message = '; '.join(text for _, text in reasons) or 'OK'
+        return StatusRecord(level=level, message=message, values=values)
