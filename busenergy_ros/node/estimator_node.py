@@ -59,8 +59,6 @@ EXIT_BAD_CONFIG = 2
 #: Depth of the input queues: 2 s of 100 Hz speed samples, so a burst (a bag replayed faster
 #: than real time, a slow callback) is absorbed instead of dropped.
 INPUT_QUEUE_DEPTH = 200
-#: Period of the energy_to_go / soc_at_route_end publication [s] on the node clock (>= 1 Hz).
-ENERGY_TO_GO_PERIOD_S = 0.5
 #: Period of /diagnostics [s] on the node clock.
 DIAGNOSTICS_PERIOD_S = 1.0
 #: Minimum wall time between two identical WARN log lines [s].
@@ -196,7 +194,8 @@ class EstimatorNode(Node):
                                  INPUT_QOS)
         self.create_subscription(BatteryState, 'battery', self._on_battery, INPUT_QOS)
 
-        self._etg_timer = self.create_timer(ENERGY_TO_GO_PERIOD_S, self._on_energy_timer)
+        self._etg_timer = self.create_timer(
+            1.0 / self.params['energy_to_go.publish_rate_hz'], self._on_energy_timer)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._on_diagnostics_timer)
         self._jump_handle = self.get_clock().create_jump_callback(
             JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1),

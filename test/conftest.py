@@ -1,0 +1,17 @@
+"""Shared test set-up: keep DDS traffic of a test session on loopback, on its own domain.
+
+A random ``ROS_DOMAIN_ID`` (1..100) per session so that concurrent test runs on one machine do
+not see each other's topics; ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` so nothing leaves the
+machine. Set before any test module creates an rclpy context (and inherited by the processes
+the tests start).
+"""
+from __future__ import annotations
+
+import os
+import random
+
+
+def pytest_configure(config: object) -> None:
+    """Pick the session's DDS domain before tests import rclpy contexts."""
+    os.environ['ROS_DOMAIN_ID'] = str(random.SystemRandom().randint(1, 100))
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
