@@ -39,6 +39,7 @@ from busenergy_ros.core.route import Route
 OK, WARN, ERROR = 0, 1, 2
 LEVEL_NAMES = ('OK', 'WARN', 'ERROR')
 POWER_MATCH_S = 0.15
+POWER_BUFFER = 64
 MASS_RECOMPUTE_SHARE = 0.02
 BAND_SIGMA = 2.0
 INPUTS = ('velocity', 'dc_power', 'temperature', 'pressure', 'humidity', 'battery')
@@ -119,7 +120,9 @@ class LiveEstimator:
         self._offsets = [0, 0, 0]  # velocity, dc_power, weather rejected before resets
         self._gaps_offset = 0
         self._snapshots: deque[_Snapshot] = deque()
-        self._run = 0  # accepted velocity samples since the last filter restart
+        # Times of the derivative filter's window and recent accepted power samples (t, p).
+        self._win_t: deque[float] = deque(maxlen=self._window_samples)
+        self._power_buf: deque[tuple[float, float]] = deque(maxlen=POWER_BUFFER)
         # Battery state.
         self.soc_now: float | None = None
         self.capacity_ah: float | None = None
@@ -145,7 +148,8 @@ class LiveEstimator:
         self._offsets[2] += c.weather_rejected
         self._gaps_offset += c.gaps
         self.estimator.reset()
-        self._run = 0
+        self._win_t.clear()
+        self._power_buf.clear()
         self.resets += 1
         self.last_reset_reason = reason
 
@@ -164,8 +168,9 @@ class LiveEstimator:
     def on_velocity(self, t_s: float, v_mps: float) -> SampleResult | None:
         """One speed sample [m/s] at ``t_s`` [s]; the prediction, or None if rejected.
 
-        Also feeds the adapter with the latest measured power when its stamp is within
-        :data:`POWER_MATCH_S` of ``t_s`` and the derivative filter's window is full.
+        Once the derivative filter's window is full, also feeds the adapter: speed and
+        acceleration of the filter's line at the centroid time of its window, with the measured
+        power interpolated at that time (a power sample within :data:`POWER_MATCH_S` needed).
         """
         est = self.estimator
         if math.isfinite(t_s):
@@ -174,21 +179,54 @@ class LiveEstimator:
         res = est.on_velocity(t_s, v_mps)
         if res is None:
             return None
-        self._run = 1 if res.restarted else self._run + 1
-        p_meas = est.last_measured_power_w
-        t_p = est.power_t_last_s
-        if (self.adaptation_enabled and p_meas is not None and t_p is not None
-                and self._run >= self._window_samples and -POWER_MATCH_S <= t_s - t_p
-                <= POWER_MATCH_S):
-            self.adapter.update(res.speed_mps, res.accel_mps2, res.grade, est.rho_kg_m3, p_meas)
+        window = self._win_t
+        if res.restarted:
+            window.clear()
+        window.append(t_s)
+        if self.adaptation_enabled and len(window) == self._window_samples:
+            # The filter's line is exact at the centroid of its window (value = mean speed,
+            # slope = acceleration there, no lag): pair it with the power measured then.
+            t_c = sum(window) / self._window_samples
+            p_meas = self._power_at(t_c)
+            if p_meas is not None:
+                v_c = res.speed_mps + res.accel_mps2 * (t_c - t_s)
+                grade = (self.route.grade_scalar(res.position_m - v_c * (t_s - t_c))
+                         if self.route is not None else 0.0)
+                self.adapter.update(v_c, res.accel_mps2, grade, est.rho_kg_m3, p_meas)
         return res
+
+    def _power_at(self, t_s: float) -> float | None:
+        """Measured power at ``t_s``, linear between the buffered samples around it.
+
+        None unless a buffered sample lies within :data:`POWER_MATCH_S` of ``t_s``.
+        """
+        buf = self._power_buf
+        k = len(buf) - 1
+        while k >= 0 and buf[k][0] > t_s:
+            k -= 1
+        after = buf[k + 1] if k + 1 < len(buf) else None
+        before = buf[k] if k >= 0 else None
+        if before is not None and after is not None:
+            t0, p0 = before
+            t1, p1 = after
+            if t1 - t0 <= 2.0 * POWER_MATCH_S:
+                return p0 + (p1 - p0) * (t_s - t0) / (t1 - t0)
+        best = None
+        for sample in (before, after):
+            if sample is not None and abs(sample[0] - t_s) <= POWER_MATCH_S:
+                if best is None or abs(sample[0] - t_s) < abs(best[0] - t_s):
+                    best = sample
+        return None if best is None else best[1]
 
     def on_power(self, t_s: float, p_w: float) -> bool:
         """Measured DC power [W] at ``t_s``; False if rejected (counted)."""
         if math.isfinite(t_s):
             self._check_backwards(t_s, self.estimator.power_t_last_s)
         self._seen('dc_power', t_s)
-        return self.estimator.on_power(t_s, p_w)
+        ok = self.estimator.on_power(t_s, p_w)
+        if ok:
+            self._power_buf.append((t_s, p_w))
+        return ok
 
     def on_temperature(self, t_s: float, c: float) -> bool:
         """Ambient temperature [degC]; False if implausible (counted)."""
