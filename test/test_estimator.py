@@ -74,7 +74,7 @@ def test_streaming_equals_vectorised_over_a_trip() -> None:
             k += 1
         res = est.on_velocity(ti, vi)
         if res is not None:
-            out.append((res.predicted_power_w, res.position_m, res.accel_mps2))
+            out.append((res.predicted_power_w, res.position_m, res.accel_mps2, res.t_model_s))
     rho = rho_at(t, (w_t, temp), (w_t, pres), (w_t, hum))
     vec = predict_trip(model, t, v, rho, route, settings)
     stream = np.array(out)
@@ -82,6 +82,7 @@ def test_streaming_equals_vectorised_over_a_trip() -> None:
     np.testing.assert_allclose(stream[:, 0], vec.power_w, rtol=1e-9, atol=1e-6)
     np.testing.assert_allclose(stream[:, 1], vec.position_m, rtol=1e-12)
     np.testing.assert_allclose(stream[:, 2], vec.accel_mps2, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(stream[:, 3], vec.t_model_s, rtol=1e-12)
     assert est.predicted.discharged_j == pytest.approx(vec.predicted.discharged_j, rel=1e-9)
     assert est.predicted.regenerated_j == pytest.approx(vec.predicted.regenerated_j, rel=1e-9)
     assert est.counters.velocity_rejected == 4
@@ -98,7 +99,9 @@ def test_derivative_filter_is_exact_for_constant_acceleration() -> None:
         res = est.on_velocity(t, 2.0 + 0.8 * t)
         assert res is not None
     assert res.accel_mps2 == pytest.approx(0.8, rel=1e-9)
-    assert res.speed_mps == pytest.approx(2.0 + 0.8 * t, rel=1e-12)
+    # Speed is the window mean: exact at the window's centre time, 0.5 s before the sample.
+    assert res.t_model_s == pytest.approx(t - 0.5, abs=0.01)
+    assert res.speed_mps == pytest.approx(2.0 + 0.8 * res.t_model_s, rel=1e-12)
     assert est.position_m == pytest.approx(2.0 * t + 0.4 * t * t, rel=1e-3)
 
 

@@ -6,11 +6,20 @@ derivative filter, the position along the route, cumulative predicted and measur
 rejection counters. :func:`predict_trip` evaluates a whole trip at once with numpy and gives the
 same predictions (test: equal to 1e-9 relative).
 
-Causal derivative filter: at each accepted speed sample k, fit a least-squares line
-``v(t) = v_hat + a_hat (t - t_k)`` through the last N accepted samples of the current segment
-(``estimator.derivative_window_samples``); ``v_hat`` and ``a_hat`` are the model's speed and
-acceleration. A new segment (filter restart) begins after a gap longer than
-``estimator.max_gap_s``; nothing is integrated across a gap.
+Causal derivative filter: at each accepted speed sample k, fit a least-squares line through
+the last N accepted samples of the current segment (``estimator.derivative_window_samples``).
+The model is evaluated at the centre of that window, ``t_model = mean(t_window)``: speed = the
+window's mean speed, acceleration = the line's slope, position = the position at ``t_model``.
+Speed and acceleration are then exact for a constant acceleration, and they belong to the same
+instant: a causal filter cannot avoid a delay, but a *consistent* delay of (N - 1)/2 sample
+periods (0.5 s with N = 11 at 10 Hz) shifts the predicted power in time without biasing the
+energy. Pairing the end-of-window speed with the (necessarily delayed) slope instead was measured
+on the bundled synthetic trip to over-predict discharged energy by +7.2 % and under-predict
+regenerated energy by -11.5 % (centre: +2.1 % and -4.7 %; power RMSE 21 vs 12 kW): at a braking
+onset the stale acceleration is paired with the high current speed. Every prediction carries
+its ``t_model_s``; comparisons with measured power are made at that time.
+A new segment (filter restart) begins after a gap longer than ``estimator.max_gap_s``; nothing
+is integrated across a gap.
 
 Position along the route: trapezoidal integral of the accepted (clamped) speed samples.
 
@@ -117,9 +126,10 @@ def reject_speed_reason(t_s: float, v_mps: float, settings: FilterSettings) -> s
 
 @dataclass
 class SampleResult:
-    """What one accepted speed sample produced."""
+    """What one accepted speed sample produced (the model is evaluated at ``t_model_s``)."""
 
     t_s: float
+    t_model_s: float
     predicted_power_w: float
     speed_mps: float
     accel_mps2: float
@@ -259,8 +269,9 @@ class StreamingEstimator:
             self.position_m += step
             self.distance_m += step
         self._window.append((t_s, v))
-        v_hat, a_hat = _line_fit_end(self._window, t_s)
-        grade = self.route.grade_scalar(self.position_m) if self.route is not None else 0.0
+        v_hat, a_hat, lag = _line_fit_centre(self._window, t_s)
+        s_model = self.position_m + lag * v_hat
+        grade = self.route.grade_scalar(s_model) if self.route is not None else 0.0
         power = self.model.power_scalar(v_hat, a_hat, grade, self.rho_kg_m3)
         if not restarted:
             self.predicted.add(power, dt)
@@ -268,18 +279,19 @@ class StreamingEstimator:
         self.v_last_mps = v
         self.last_predicted_power_w = power
         self.counters.velocity_accepted += 1
-        return SampleResult(t_s, power, v_hat, a_hat, self.position_m, grade, restarted)
+        return SampleResult(t_s, t_s + lag, power, v_hat, a_hat, s_model, grade, restarted)
 
 
-def _line_fit_end(window: deque[tuple[float, float]], t_end: float) -> tuple[float, float]:
-    """Value and slope at ``t_end`` of the least-squares line through the window samples.
+def _line_fit_centre(window: deque[tuple[float, float]],
+                     t_end: float) -> tuple[float, float, float]:
+    """Mean speed, least-squares slope and centre time (relative to ``t_end``, <= 0) of a window.
 
     One pass over the window with times taken relative to ``t_end`` (so the sums stay small
     and the single-pass variance formula loses no precision).
     """
     n = len(window)
     if n == 1:
-        return window[0][1], 0.0
+        return window[0][1], 0.0, 0.0
     sx = sy = sxx = sxy = 0.0
     for t, v in window:
         x = t - t_end
@@ -289,8 +301,7 @@ def _line_fit_end(window: deque[tuple[float, float]], t_end: float) -> tuple[flo
         sxy += x * v
     mean_x = sx / n
     mean_y = sy / n
-    slope = (sxy - sx * mean_y) / (sxx - sx * mean_x)
-    return mean_y - slope * mean_x, slope
+    return mean_y, (sxy - sx * mean_y) / (sxx - sx * mean_x), mean_x
 
 
 # ---- whole-trip (vectorised) evaluation ----------------------------------------------------
@@ -300,6 +311,7 @@ class TripPrediction:
 
     accepted: npt.NDArray[np.bool_]  # over the input samples
     t_s: FloatArray
+    t_model_s: FloatArray
     speed_mps: FloatArray
     accel_mps2: FloatArray
     position_m: FloatArray
@@ -323,9 +335,10 @@ def accept_speed_samples(t_s: FloatArray, v_mps: FloatArray,
     return accepted
 
 
-def line_fit_end_vectorized(t_s: FloatArray, v_mps: FloatArray, restarted: npt.NDArray[np.bool_],
-                            window: int) -> tuple[FloatArray, FloatArray]:
-    """Vectorised twin of the streaming derivative filter over accepted samples."""
+def line_fit_centre_vectorized(t_s: FloatArray, v_mps: FloatArray,
+                               restarted: npt.NDArray[np.bool_],
+                               window: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Vectorised twin of the streaming derivative filter: mean speed, slope, centre offset."""
     n = len(t_s)
     seg_start = np.maximum.accumulate(np.where(restarted, np.arange(n), 0))
     offsets = np.arange(window - 1, -1, -1)  # oldest first, newest last
@@ -344,7 +357,7 @@ def line_fit_end_vectorized(t_s: FloatArray, v_mps: FloatArray, restarted: npt.N
     single = count < 2
     denom = np.where(single, 1.0, sxx - sx * mean_x)
     slope = np.where(single, 0.0, (sxy - sx * mean_y) / denom)
-    return mean_y - slope * mean_x, slope
+    return mean_y, slope, np.where(single, 0.0, mean_x)
 
 
 def weather_at(t_query_s: FloatArray, t_s: FloatArray, values: FloatArray,
@@ -398,11 +411,12 @@ def predict_trip(model: VehicleModel, t_s: npt.ArrayLike, v_mps: npt.ArrayLike,
     step = np.where(restarted, 0.0, 0.5 * (np.concatenate(([0.0], v[:-1])) + v)
                     * np.where(restarted, 0.0, dt))
     position = np.cumsum(step)
-    v_hat, a_hat = line_fit_end_vectorized(t, v, restarted, settings.window_samples)
+    v_hat, a_hat, lag = line_fit_centre_vectorized(t, v, restarted, settings.window_samples)
+    position = position + lag * v_hat
     grade = route.grade_at(position) if route is not None else np.zeros_like(t)
     power = model.power_w(v_hat, a_hat, grade, rho)
     held = np.where(restarted, 0.0, dt)
     totals = EnergyTotals(float(np.sum(np.maximum(power, 0.0) * held)),
                           float(np.sum(np.maximum(-power, 0.0) * held)))
-    return TripPrediction(accepted, t, v_hat, a_hat, position, grade, rho, power, restarted,
-                          totals)
+    return TripPrediction(accepted, t, t + lag, v_hat, a_hat, position, grade, rho, power,
+                          restarted, totals)

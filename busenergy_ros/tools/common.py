@@ -84,9 +84,16 @@ def run_tool(prog: str, body: Callable[[list[str]], int], argv: Sequence[str] | 
         return EXIT_BAD_INPUT
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _tmp_sibling(path: Path, suffix: str = '') -> Path:
     fd, name = tempfile.mkstemp(prefix=f'.{path.name}.', suffix=suffix + '.tmp', dir=path.parent)
     os.close(fd)
+    os.chmod(name, 0o666 & ~_umask())  # mkstemp makes 0600; outputs get the usual mode
     return Path(name)
 
 
@@ -132,6 +139,7 @@ def atomic_output_dir(path: str | os.PathLike[str]) -> Iterator[Path]:
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f'.{target.name}.', suffix='.tmp', dir=target.parent))
+    os.chmod(tmp, 0o777 & ~_umask())
     try:
         if target.is_dir():
             shutil.copytree(target, tmp, dirs_exist_ok=True)

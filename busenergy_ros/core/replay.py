@@ -1,0 +1,294 @@
+"""The replay harness core: feed a recorded trip through the node's estimator, score it.
+
+:func:`run_replay` takes the trip's signals (arrays, as :func:`busenergy_ros.bagio.read_trip`
+returns them), merges every input into one stream in time order, and feeds it message by
+message through :class:`busenergy_ros.core.live.LiveEstimator` — the class the ROS node runs —
+so a replayed bag and the live bus execute the same code. :func:`score` turns the result into
+the CONTRACT section 5 report blocks.
+
+Order of the stream: log time (the velocity messages' log times when the bag has them, else
+their stamps); at equal times weather first, then measured power, then speed (a prediction at
+time t sees every input logged up to t). The estimator itself gets each sample's own time
+(``header.stamp`` for speed, log time for ``Float64``), as the node does.
+
+Metrics:
+- energy: cumulative discharged and regenerated (positive magnitude) energy, measured and
+  predicted, ``error_pct = 100 (predicted - measured) / measured``; net likewise.
+- power: residual ``measured - predicted`` at each speed sample, against the measured power
+  sample nearest in time (at most :data:`POWER_PAIRING_S` away); RMSE, MAE [kW] and R^2.
+- energy_to_go: at 1 Hz, predicted energy to the end of the route vs the measured net energy
+  from then to the end of the trip; mean absolute error as a percentage of the trip's
+  measured net energy.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from busenergy_ros.core.live import LiveEstimator
+from busenergy_ros.core.params import ParamsFile
+from busenergy_ros.core.route import Route
+
+FloatArray = npt.NDArray[np.float64]
+
+POWER_PAIRING_S = 0.15
+ENERGY_TO_GO_PERIOD_S = 1.0
+J_PER_KWH = 3.6e6
+
+_TEMPERATURE, _PRESSURE, _HUMIDITY, _POWER, _VELOCITY = range(5)
+
+
+class TripSignals(Protocol):
+    """What :func:`run_replay` needs of a trip (``bagio.TripData`` satisfies it)."""
+
+    velocity_t_s: FloatArray
+    velocity_mps: FloatArray
+    power_t_s: FloatArray
+    power_w: FloatArray
+    temperature_t_s: FloatArray
+    temperature_c: FloatArray
+    pressure_t_s: FloatArray
+    pressure_pa: FloatArray
+    humidity_t_s: FloatArray
+    humidity_rel: FloatArray
+
+
+@dataclass
+class ReplayResult:
+    """Time series and totals of one replay (arrays over the accepted speed samples).
+
+    ``t_s`` holds the times the predictions refer to (each sample's ``t_model_s``, the centre
+    of the derivative window); ``measured_w`` is the measured power nearest to them.
+    """
+
+    t_s: FloatArray
+    predicted_w: FloatArray
+    measured_w: FloatArray  # NaN where no measured sample is close enough
+    position_m: FloatArray
+    speed_mps: FloatArray
+    cum_pred_discharged_j: FloatArray
+    cum_pred_regenerated_j: FloatArray
+    power_t_s: FloatArray  # accepted measured power samples
+    cum_meas_discharged_j: FloatArray
+    cum_meas_regenerated_j: FloatArray
+    etg_t_s: FloatArray
+    etg_predicted_j: FloatArray
+    etg_measured_net_so_far_j: FloatArray
+    live: LiveEstimator
+    has_power: bool
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def duration_s(self) -> float:
+        """Span of the accepted speed samples [s]."""
+        return float(self.t_s[-1] - self.t_s[0]) if len(self.t_s) > 1 else 0.0
+
+
+def merged_order(trip: TripSignals) -> tuple[npt.NDArray[np.int8], npt.NDArray[np.intp],
+                                             FloatArray]:
+    """Kinds, per-stream indices and sample times of every input, merged in log order."""
+    log_t = getattr(trip, 'velocity_log_t_s', None)
+    velocity_order_t = (log_t if log_t is not None and len(log_t) == len(trip.velocity_t_s)
+                        else trip.velocity_t_s)
+    streams = [trip.temperature_t_s, trip.pressure_t_s, trip.humidity_t_s, trip.power_t_s,
+               velocity_order_t]
+    kinds = np.concatenate([np.full(len(s), k, dtype=np.int8) for k, s in enumerate(streams)])
+    index = np.concatenate([np.arange(len(s)) for s in streams])
+    times = np.concatenate([np.asarray(s, dtype=np.float64) for s in streams])
+    # NaN stamps sort last; the estimator rejects them and counts them.
+    order = np.lexsort((kinds, np.where(np.isfinite(times), times, np.inf)))
+    sample_times = np.concatenate([np.asarray(s, dtype=np.float64) for s in streams[:-1]]
+                                  + [np.asarray(trip.velocity_t_s, dtype=np.float64)])
+    return kinds[order], index[order], sample_times[order]
+
+
+def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None, *,
+               adaptation: bool | None = None,
+               progress: Callable[[float], None] | None = None,
+               live: LiveEstimator | None = None) -> ReplayResult:
+    """Feed a trip through the node's estimator in time order (see module docstring).
+
+    Args:
+        trip: The trip's input signals.
+        params: Validated parameters (the node's).
+        route: Route to use instead of the parameters' ``route_file``.
+        adaptation: Force online adaptation on/off (None: ``adaptation.enabled``).
+        progress: Called with the fraction done, about 100 times.
+        live: An already configured estimator to use (e.g. with learned effects).
+    """
+    if live is None:
+        live = LiveEstimator(params, route, adaptation=adaptation)
+    est = live.estimator
+    kinds, index, times = merged_order(trip)
+    velocity = trip.velocity_mps.tolist()
+    power = trip.power_w.tolist()
+    weather = [trip.temperature_c.tolist(), trip.pressure_pa.tolist(),
+               trip.humidity_rel.tolist()]
+    handlers = [live.on_temperature, live.on_pressure, live.on_humidity]
+    t_out: list[float] = []
+    p_pred: list[float] = []
+    pos: list[float] = []
+    spd: list[float] = []
+    cum_pd: list[float] = []
+    cum_pr: list[float] = []
+    pw_t: list[float] = []
+    cum_md: list[float] = []
+    cum_mr: list[float] = []
+    etg_t: list[float] = []
+    etg_pred: list[float] = []
+    etg_meas: list[float] = []
+    pw_v: list[float] = []
+    next_etg = -math.inf
+    resets_seen = live.resets
+    n = len(kinds)
+    step = max(1, n // 100)
+    kinds_l, index_l, times_l = kinds.tolist(), index.tolist(), times.tolist()
+    for k in range(n):
+        kind, i, t = kinds_l[k], index_l[k], times_l[k]
+        if kind == _VELOCITY:
+            res = live.on_velocity(t, velocity[i])
+            if live.resets != resets_seen:  # time went backwards: a new trip starts
+                resets_seen = live.resets
+                next_etg = -math.inf
+            if res is None:
+                continue
+            t_out.append(res.t_model_s)
+            p_pred.append(res.predicted_power_w)
+            pos.append(res.position_m)
+            spd.append(res.speed_mps)
+            cum_pd.append(est.predicted.discharged_j)
+            cum_pr.append(est.predicted.regenerated_j)
+            if t >= next_etg:
+                live.maybe_recompute(t)
+                value = live.energy_to_go_j()
+                if value is not None:
+                    etg_t.append(t)
+                    etg_pred.append(value)
+                    etg_meas.append(est.measured.net_j)
+                next_etg = t + ENERGY_TO_GO_PERIOD_S
+        elif kind == _POWER:
+            if live.on_power(t, power[i]):
+                pw_t.append(t)
+                pw_v.append(power[i])
+                cum_md.append(est.measured.discharged_j)
+                cum_mr.append(est.measured.regenerated_j)
+        else:
+            handlers[kind](t, weather[kind][i])
+        if progress is not None and k % step == 0:
+            progress(k / n)
+    if progress is not None:
+        progress(1.0)
+
+    def arr(x: list[float]) -> FloatArray:
+        return np.asarray(x, dtype=np.float64)
+
+    notes: list[str] = []
+    has_power = est.counters.power_accepted > 0
+    if not has_power:
+        notes.append('no usable /powertrain/dc_power: power and energy comparisons skipped')
+    if live.resets:
+        notes.append(f'time went backwards {live.resets} time(s): trip state reset; '
+                     'the figures cover the last pass')
+    t_arr = arr(t_out)
+    measured = nearest_samples(t_arr, arr(pw_t), arr(pw_v), POWER_PAIRING_S)
+    return ReplayResult(t_arr, arr(p_pred), measured, arr(pos), arr(spd), arr(cum_pd),
+                        arr(cum_pr), arr(pw_t), arr(cum_md), arr(cum_mr), arr(etg_t),
+                        arr(etg_pred), arr(etg_meas), live, has_power, notes)
+
+
+def nearest_samples(t_query: FloatArray, t_s: FloatArray, values: FloatArray,
+                    max_dt_s: float) -> FloatArray:
+    """Value of the sample nearest in time to each query (NaN if none within ``max_dt_s``)."""
+    if len(t_s) == 0:
+        return np.full(len(t_query), np.nan)
+    hi = np.clip(np.searchsorted(t_s, t_query), 1, max(len(t_s) - 1, 1))
+    lo = hi - 1
+    pick = np.where(np.abs(t_s[hi] - t_query) < np.abs(t_query - t_s[lo]), hi, lo)
+    out: FloatArray = np.where(np.abs(t_s[pick] - t_query) <= max_dt_s, values[pick], np.nan)
+    return out
+
+
+def _pct(predicted: float, measured: float) -> float | None:
+    return None if measured == 0.0 else 100.0 * (predicted - measured) / measured
+
+
+def energy_block(result: ReplayResult) -> dict[str, Any]:
+    """CONTRACT ``energy`` block [kWh, %] (measured values None without a power topic)."""
+    est = result.live.estimator
+    pd, pr = est.predicted.discharged_j, est.predicted.regenerated_j
+    block: dict[str, Any] = {
+        'predicted_discharged_kwh': pd / J_PER_KWH,
+        'predicted_regenerated_kwh': pr / J_PER_KWH,
+        'predicted_net_kwh': (pd - pr) / J_PER_KWH,
+    }
+    if result.has_power:
+        md, mr = est.measured.discharged_j, est.measured.regenerated_j
+        block.update({
+            'measured_discharged_kwh': md / J_PER_KWH,
+            'measured_regenerated_kwh': mr / J_PER_KWH,
+            'measured_net_kwh': (md - mr) / J_PER_KWH,
+            'discharged_error_pct': _pct(pd, md),
+            'regenerated_error_pct': _pct(pr, mr),
+            'net_error_pct': _pct(pd - pr, md - mr),
+        })
+    else:
+        block.update({k: None for k in ('measured_discharged_kwh', 'measured_regenerated_kwh',
+                                        'measured_net_kwh', 'discharged_error_pct',
+                                        'regenerated_error_pct', 'net_error_pct')})
+    return block
+
+
+def power_block(result: ReplayResult) -> dict[str, Any] | None:
+    """CONTRACT ``power`` block: RMSE, MAE [kW] and R^2 of the paired samples."""
+    ok = np.isfinite(result.measured_w)
+    if not result.has_power or ok.sum() < 2:
+        return None
+    meas = result.measured_w[ok]
+    resid = meas - result.predicted_w[ok]
+    ss_tot = float(np.sum((meas - meas.mean()) ** 2))
+    return {'rmse_kw': float(np.sqrt(np.mean(resid ** 2))) / 1e3,
+            'mae_kw': float(np.mean(np.abs(resid))) / 1e3,
+            'bias_kw': float(np.mean(resid)) / 1e3,
+            'r2': 1.0 - float(np.sum(resid ** 2)) / ss_tot if ss_tot > 0 else None,
+            'paired_samples': int(ok.sum())}
+
+
+def energy_to_go_block(result: ReplayResult) -> dict[str, Any] | None:
+    """CONTRACT ``energy_to_go`` block, None without a route or measured power."""
+    if not result.has_power or len(result.etg_t_s) == 0:
+        return None
+    total = result.live.estimator.measured.net_j
+    if total == 0.0:
+        return None
+    actual = total - result.etg_measured_net_so_far_j
+    err = result.etg_predicted_j - actual
+    return {'mae_pct_of_trip': 100.0 * float(np.mean(np.abs(err))) / abs(total),
+            'start_error_pct': 100.0 * float(err[0]) / abs(total),
+            'max_abs_error_pct': 100.0 * float(np.max(np.abs(err))) / abs(total),
+            'samples': int(len(err))}
+
+
+def score(result: ReplayResult, bag: str) -> dict[str, Any]:
+    """The CONTRACT section 5 replay report for a result."""
+    est = result.live.estimator
+    return {
+        'bag': bag,
+        'duration_s': result.duration_s,
+        'distance_m': est.distance_m,
+        'samples': int(len(result.t_s)),
+        'energy': energy_block(result),
+        'power': power_block(result),
+        'energy_to_go': energy_to_go_block(result),
+        'rejected_samples': int(est.counters.rejected),
+        'rejected': {'velocity': est.counters.velocity_rejected,
+                     'dc_power': est.counters.power_rejected,
+                     'weather': est.counters.weather_rejected,
+                     'gaps': est.counters.gaps},
+        'weather_source': est.weather_source,
+        'notes': list(result.notes),
+    }
