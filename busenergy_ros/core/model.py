@@ -90,6 +90,8 @@ class VehicleModel:
     headwind_mps: float = 0.0
     gravity_mps2: float = 9.81
     loss_map: LossMap | None = None
+    drive_efficiency_scale: float = 1.0
+    regen_efficiency_scale: float = 1.0
 
     @classmethod
     def from_params(cls, params: ParamsFile | Mapping[str, Any],
@@ -118,6 +120,8 @@ class VehicleModel:
             headwind_mps=v['environment.headwind_mps'],
             gravity_mps2=v['environment.gravity_mps2'],
             loss_map=loss_map,
+            drive_efficiency_scale=v.get('powertrain.drive_efficiency_scale', 1.0),
+            regen_efficiency_scale=v.get('powertrain.regen_efficiency_scale', 1.0),
         )
 
     def with_changes(self, **changes: Any) -> VehicleModel:
@@ -175,6 +179,10 @@ class VehicleModel:
             p_pt = p_mech / self.drive_efficiency
             regen = p_mech * self.regen_efficiency
         regen[v < self.regen_min_speed_mps] = 0.0
+        if self.drive_efficiency_scale != 1.0:
+            p_pt = p_pt / self.drive_efficiency_scale
+        if self.regen_efficiency_scale != 1.0:
+            regen = regen * self.regen_efficiency_scale
         out: FloatArray = np.where(driving, p_pt, regen)
         out[v < STANDSTILL_SPEED_MPS] = 0.0
         return out
@@ -230,6 +238,8 @@ class VehicleModel:
                 p_pt = torque * omega + self.loss_map.loss_scalar(omega, torque)
             else:
                 p_pt = torque * omega / self.drive_efficiency
+            if self.drive_efficiency_scale != 1.0:
+                p_pt = p_pt / self.drive_efficiency_scale
         elif v >= self.regen_min_speed_mps:
             t_brake = torque if torque > -t_lim else -t_lim
             if self.loss_map is not None:
@@ -238,6 +248,8 @@ class VehicleModel:
                     p_pt = 0.0
             else:
                 p_pt = t_brake * omega * self.regen_efficiency
+            if self.regen_efficiency_scale != 1.0:
+                p_pt = p_pt * self.regen_efficiency_scale
         else:
             p_pt = 0.0
         p_dc = p_pt + self.aux_power_w

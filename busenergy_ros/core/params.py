@@ -153,6 +153,13 @@ PARAMS: tuple[ParamSpec, ...] = (
     _d('battery.usable_energy_kwh', 0.0, 'kWh', 0.0, 10000.0,
        'Usable traction battery energy for soc_at_route_end; 0 = derive it from the battery '
        'topic as capacity [Ah] x voltage [V].'),
+    # --- learned effects (diagnose) ---
+    _d('powertrain.drive_efficiency_scale', 1.0, '-', 0.5, 1.5,
+       'Multiplier on the powertrain efficiency when driving: the powertrain DC power (loss '
+       'map or drive_efficiency, without aux) is divided by it (diagnose effect efficiency).'),
+    _d('powertrain.regen_efficiency_scale', 1.0, '-', 0.0, 1.5,
+       'Multiplier on the powertrain efficiency when regenerating: the regenerated DC power '
+       '(without aux) is multiplied by it (diagnose effect efficiency).'),
 )
 
 PARAMS_BY_NAME: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMS}
