@@ -455,6 +455,22 @@ def test_relative_files_resolve_against_params_file_folder(context: Context,
         node.destroy_node()
 
 
+def test_extra_params_file_does_not_move_relative_files(context: Context,
+                                                        tmp_path: Path) -> None:
+    """As launch_ros does: the bundled file, then a generated one with other parameters."""
+    extra = tmp_path / 'launch_params.yaml'
+    extra.write_text(yaml.safe_dump({'/**': {'ros__parameters': {'use_sim_time': False,
+                                                                 'vehicle.mass_kg': 16000.0}}}))
+    node = make_node(context, CONFIG, extra=['--params-file', str(extra)])
+    try:
+        assert node.params['vehicle.mass_kg'] == 16000.0
+        assert node.params.resolve('route_file') == REPO / 'config' / 'reference_route.csv'
+        assert (node.params.resolve('powertrain.loss_map_file')
+                == REPO / 'config' / 'loss_map.csv')
+    finally:
+        node.destroy_node()
+
+
 def test_find_params_file() -> None:
     assert find_params_file(['x', '--ros-args', '--params-file', 'a.yaml']) == Path('a.yaml')
     assert find_params_file(['--ros-args', '--params-file', 'a.yaml'],

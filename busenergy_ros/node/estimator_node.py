@@ -71,6 +71,8 @@ ROS_PARAMETER_NAMES = frozenset({'use_sim_time', 'start_type_description_service
 ROS_PARAMETER_PREFIXES = ('qos_overrides.',)
 
 TASK = 'energy prediction'
+#: Parameters that name files (relative: against the parameters file that set them).
+FILE_PARAMETERS = ('route_file', 'powertrain.loss_map_file')
 
 INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=INPUT_QUEUE_DEPTH,
                        reliability=qos_profile_sensor_data.reliability,
@@ -89,27 +91,81 @@ _PTYPES = {'double': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAME
            'bool': ParameterType.PARAMETER_BOOL, 'string': ParameterType.PARAMETER_STRING}
 
 
+def _ros_arg_blocks(args: Sequence[str] | None) -> list[list[str]]:
+    blocks: list[list[str]] = []
+    inside = False
+    for arg in args or ():
+        if arg == '--ros-args':
+            inside = True
+            blocks.append([])
+        elif arg == '--':
+            inside = False
+        elif inside:
+            blocks[-1].append(arg)
+    return blocks
+
+
+def find_params_files(*arg_lists: Sequence[str] | None) -> list[Path]:
+    """Every ``--params-file F`` inside ``--ros-args`` blocks, in order (later ones win)."""
+    found: list[Path] = []
+    for args in arg_lists:
+        for block in _ros_arg_blocks(args):
+            for i, arg in enumerate(block):
+                if arg == '--params-file' and i + 1 < len(block):
+                    found.append(Path(block[i + 1]))
+                elif arg.startswith('--params-file='):
+                    found.append(Path(arg.split('=', 1)[1]))
+    return found
+
+
 def find_params_file(*arg_lists: Sequence[str] | None) -> Path | None:
     """The last ``--params-file F`` inside a ``--ros-args`` block of the given argument lists.
 
     Later lists win (pass the global arguments first, the node's own ``cli_args`` last).
     """
-    found: Path | None = None
+    files = find_params_files(*arg_lists)
+    return files[-1] if files else None
+
+
+def command_line_params(*arg_lists: Sequence[str] | None) -> set[str]:
+    """Names given with ``-p NAME:=VALUE`` / ``--param NAME:=VALUE`` (they beat files)."""
+    names: set[str] = set()
     for args in arg_lists:
-        if not args:
+        for block in _ros_arg_blocks(args):
+            for i, arg in enumerate(block):
+                if arg in ('-p', '--param') and i + 1 < len(block) and ':=' in block[i + 1]:
+                    names.add(block[i + 1].split(':=', 1)[0])
+    return names
+
+
+def file_param_folders(files: Sequence[Path], names: Sequence[str], node_name: str,
+                       fqn: str) -> dict[str, Path]:
+    """For each file parameter, the folder of the last parameters file that sets it.
+
+    A file sets it in a section that applies to this node: ``/**``, ``/**/<name>``, the node
+    name or its fully qualified name (with or without the leading slash).
+    """
+    import yaml
+
+    from busenergy_ros.core.params import flatten_yaml_params
+    keys = {'/**', f'/**/{node_name}', node_name, f'/{node_name}', fqn, fqn.lstrip('/')}
+    folders: dict[str, Path] = {}
+    for path in files:
+        try:
+            doc = yaml.safe_load(path.read_text(encoding='utf-8'))
+        except (OSError, yaml.YAMLError):
+            continue  # rcl already refused or read it; nothing to resolve from here
+        if not isinstance(doc, dict):
             continue
-        inside = False
-        items = list(args)
-        for i, arg in enumerate(items):
-            if arg == '--ros-args':
-                inside = True
-            elif arg == '--':
-                inside = False
-            elif inside and arg == '--params-file' and i + 1 < len(items):
-                found = Path(items[i + 1])
-            elif inside and arg.startswith('--params-file='):
-                found = Path(arg.split('=', 1)[1])
-    return found
+        for key, section in doc.items():
+            if key not in keys or not isinstance(section, dict):
+                continue
+            tree = section.get('ros__parameters')
+            if isinstance(tree, dict):
+                for name in flatten_yaml_params(tree):
+                    if name in names:
+                        folders[name] = path.resolve().parent
+    return folders
 
 
 def descriptor_for(spec: ParamSpec) -> ParameterDescriptor:
@@ -168,8 +224,10 @@ class EstimatorNode(Node):
     def _setup(self, cli_args: Sequence[str] | None, global_args: Sequence[str]) -> None:
         from busenergy_ros.core.live import LiveEstimator
 
-        params_path = find_params_file(global_args, cli_args)
-        self.params = self._declare_and_read_parameters(params_path)
+        params_files = find_params_files(global_args, cli_args)
+        params_path = params_files[-1] if params_files else None
+        self.params = self._declare_and_read_parameters(
+            params_files, command_line_params(global_args, cli_args))
         self.live = LiveEstimator(self.params)
         self.callback_errors = 0
         self.clock_resets = 0
@@ -203,13 +261,19 @@ class EstimatorNode(Node):
             post_callback=self._on_clock_jump)
         self._log_configuration(params_path)
 
-    def _declare_and_read_parameters(self, params_path: Path | None) -> ParamsFile:
+    def _declare_and_read_parameters(self, params_files: Sequence[Path],
+                                     from_command_line: set[str]) -> ParamsFile:
         """Declare every :data:`PARAMS` entry with its descriptor; validate what the node got.
 
         Rule (pinned in ``test/test_node_inprocess.py``): an override for a name that is not in
         :data:`PARAMS` (and not a client-library parameter such as ``use_sim_time``) is refused
         by name, although rclpy itself would ignore it silently; types follow Jazzy (a double
         refuses an integer).
+
+        File parameters (``route_file``, ``powertrain.loss_map_file``) given relative are made
+        absolute against the folder of the parameters file that set them (the CWD when set
+        with ``-p`` or not at all), so that a launch file's extra generated parameters file
+        does not move them.
         """
         given = {name: param.value for name, param in self._parameter_overrides.items()
                  if not is_ros_parameter(name)}
@@ -223,8 +287,17 @@ class EstimatorNode(Node):
                 raise ParamError(f'{spec.name}: {err}') from err
         got = {spec.name: self.get_parameter(spec.name).value for spec in PARAMS}
         values = validate_params(got)
-        base_dir = params_path.resolve().parent if params_path is not None else Path.cwd()
-        return ParamsFile(values=values, base_dir=base_dir, path=params_path)
+        cwd = Path.cwd()
+        folders = file_param_folders(params_files, FILE_PARAMETERS, self.get_name(),
+                                     self.get_fully_qualified_name())
+        for name in FILE_PARAMETERS:
+            value = values[name]
+            if value and not Path(os.path.expanduser(value)).is_absolute():
+                base = cwd if name in from_command_line else folders.get(name, cwd)
+                values[name] = str(base / value)
+        base_dir = params_files[-1].resolve().parent if params_files else cwd
+        return ParamsFile(values=values, base_dir=base_dir,
+                          path=params_files[-1] if params_files else None)
 
     def _log_configuration(self, params_path: Path | None) -> None:
         values = self.params.values
