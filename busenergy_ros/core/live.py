@@ -120,8 +120,8 @@ class LiveEstimator:
         self._offsets = [0, 0, 0]  # velocity, dc_power, weather rejected before resets
         self._gaps_offset = 0
         self._snapshots: deque[_Snapshot] = deque()
-        # Times of the derivative filter's window and recent accepted power samples (t, p).
-        self._win_t: deque[float] = deque(maxlen=self._window_samples)
+        self._run = 0  # accepted velocity samples since the last filter restart
+        # Recent accepted power samples (t, p) for pairing with the filter's centre time.
         self._power_buf: deque[tuple[float, float]] = deque(maxlen=POWER_BUFFER)
         # Battery state.
         self.soc_now: float | None = None
@@ -148,7 +148,7 @@ class LiveEstimator:
         self._offsets[2] += c.weather_rejected
         self._gaps_offset += c.gaps
         self.estimator.reset()
-        self._win_t.clear()
+        self._run = 0
         self._power_buf.clear()
         self.resets += 1
         self.last_reset_reason = reason
@@ -168,9 +168,10 @@ class LiveEstimator:
     def on_velocity(self, t_s: float, v_mps: float) -> SampleResult | None:
         """One speed sample [m/s] at ``t_s`` [s]; the prediction, or None if rejected.
 
-        Once the derivative filter's window is full, also feeds the adapter: speed and
-        acceleration of the filter's line at the centroid time of its window, with the measured
-        power interpolated at that time (a power sample within :data:`POWER_MATCH_S` needed).
+        Once the derivative filter's window is full, also feeds the adapter: the estimator's
+        speed, acceleration and grade (all at its window centre ``t_model_s``) with the measured
+        power interpolated at ``t_model_s`` (a power sample within :data:`POWER_MATCH_S` of it
+        is needed).
         """
         est = self.estimator
         if math.isfinite(t_s):
@@ -179,20 +180,14 @@ class LiveEstimator:
         res = est.on_velocity(t_s, v_mps)
         if res is None:
             return None
-        window = self._win_t
-        if res.restarted:
-            window.clear()
-        window.append(t_s)
-        if self.adaptation_enabled and len(window) == self._window_samples:
-            # The filter's line is exact at the centroid of its window (value = mean speed,
-            # slope = acceleration there, no lag): pair it with the power measured then.
-            t_c = sum(window) / self._window_samples
-            p_meas = self._power_at(t_c)
+        self._run = 1 if res.restarted else self._run + 1
+        if self.adaptation_enabled and self._run >= self._window_samples:
+            # The estimator evaluates its line at the window centre t_model_s (mean speed and
+            # slope belong to that instant): pair them with the power measured then.
+            p_meas = self._power_at(res.t_model_s)
             if p_meas is not None:
-                v_c = res.speed_mps + res.accel_mps2 * (t_c - t_s)
-                grade = (self.route.grade_scalar(res.position_m - v_c * (t_s - t_c))
-                         if self.route is not None else 0.0)
-                self.adapter.update(v_c, res.accel_mps2, grade, est.rho_kg_m3, p_meas)
+                self.adapter.update(res.speed_mps, res.accel_mps2, res.grade, est.rho_kg_m3,
+                                    p_meas)
         return res
 
     def _power_at(self, t_s: float) -> float | None:

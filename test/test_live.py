@@ -1,0 +1,198 @@
+"""LiveEstimator: status levels and messages, trip resets, SoC arithmetic, energy-to-go band."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from busenergy_ros.core.live import ERROR, OK, WARN, LiveEstimator
+from busenergy_ros.core.params import ParamsFile, validate_params
+from busenergy_ros.core.route import Route
+
+BASE = {
+    'vehicle.mass_kg': 15000.0, 'vehicle.frontal_area_m2': 8.2,
+    'vehicle.drag_coefficient': 0.7, 'vehicle.rolling_resistance_coefficient': 0.0085,
+    'vehicle.wheel_radius_m': 0.48, 'vehicle.gear_ratio': 6.2,
+}
+
+
+def params(tmp_path: Path, **over: object) -> ParamsFile:
+    return ParamsFile(values=validate_params({**BASE, **over}), base_dir=tmp_path)
+
+
+def flat_route(length: float = 2000.0) -> Route:
+    return Route(np.array([0.0, 1000.0, length]), np.array([0.0, 0.0, 0.0]),
+                 np.array([12.0, 12.0, 12.0]), np.array([0.0, 20.0, 0.0]))
+
+
+def feed(live: LiveEstimator, t0: float, n: int, speed: float = 10.0, power: bool = True,
+         weather: bool = True) -> float:
+    """n samples at 10 Hz of constant speed (and power, weather); returns the last time."""
+    t = t0
+    for k in range(n):
+        t = t0 + 0.1 * k
+        if power:
+            live.on_power(t, 40_000.0)
+        live.on_velocity(t, speed)
+        if weather and k % 10 == 0:
+            live.on_temperature(t, 15.0)
+            live.on_pressure(t, 101_325.0)
+            live.on_humidity(t, 0.5)
+    return t
+
+
+def test_all_inputs_and_route_is_ok(tmp_path: Path) -> None:
+    live = LiveEstimator(params(tmp_path), route=flat_route())
+    t = feed(live, 0.0, 100)
+    st = live.status(t)
+    assert (st.level, st.message) == (OK, 'OK')
+    assert st.values['weather_source'] == 'measured'
+    assert float(st.values['velocity_rate_hz']) == pytest.approx(10.0, rel=0.05)
+    assert float(st.values['route_position_m']) == pytest.approx(99.0, rel=1e-6)
+    assert float(st.values['route_length_m']) == 2000.0
+    assert float(st.values['energy_to_go_kwh']) > 0.0
+    assert all(any(unit in key for unit in ('_hz', '_s', '_m', '_kwh', '_pct', '_kg', '_n',
+                                            '_m3', 'received', 'window', 'start', 'source',
+                                            'resets', 'reason', 'enabled', 'estimate',
+                                            'std', 'used', 'outliers', 'soc'))
+               for key in st.values)
+
+
+def test_missing_weather_is_a_lasting_warn(tmp_path: Path) -> None:
+    live = LiveEstimator(params(tmp_path), route=flat_route())
+    t = feed(live, 0.0, 50, weather=False)
+    st = live.status(t)
+    assert st.level == WARN
+    assert st.message == 'no weather: standard atmosphere'
+    assert st.values['weather_source'] == 'standard'
+    assert float(st.values['air_density_kg_m3']) == pytest.approx(1.2, abs=0.03)
+    live.on_temperature(t, 10.0)
+    st = live.status(t + 1.0)
+    assert 'partial weather: standard value for pressure, humidity' in st.message
+
+
+def test_no_power_and_no_route(tmp_path: Path) -> None:
+    live = LiveEstimator(params(tmp_path))
+    t = feed(live, 0.0, 50, power=False)
+    st = live.status(t)
+    assert st.level == WARN
+    assert st.message == 'no dc_power: predict only, no adaptation; no route: no energy_to_go'
+    assert live.energy_to_go_j() is None and live.energy_to_go_band_j() is None
+    assert st.values['energy_to_go_kwh'] == 'nan' and st.values['energy_error_pct'] == 'nan'
+    assert live.adapter.samples_used == 0
+
+
+def test_stale_and_never_received_velocity(tmp_path: Path) -> None:
+    live = LiveEstimator(params(tmp_path), route=flat_route())
+    st = live.status(5.0)
+    assert st.level == ERROR and 'no velocity received' in st.message
+    t = feed(live, 0.0, 20)
+    assert live.status(t + 1.0).level == OK
+    st = live.status(t + 3.0)  # timeout 2 s
+    assert st.level == WARN
+    assert 'velocity stale (3.0 s)' in st.message
+    assert 'dc_power stale (3.0 s): no adaptation' in st.message
+    assert float(st.values['velocity_staleness_s']) == pytest.approx(3.0)
+
+
+def test_rejected_samples_in_window_then_only_since_start(tmp_path: Path) -> None:
+    live = LiveEstimator(params(tmp_path, **{'diagnostics.window_s': 5.0}), route=flat_route())
+    t = feed(live, 0.0, 20)
+    live.on_velocity(t + 0.05, math.nan)
+    live.on_velocity(t + 0.06, -5.0)
+    st = live.status(t + 0.1)
+    assert st.level == WARN and '2 rejected samples' in st.message
+    assert st.values['rejected_velocity_in_window'] == '2'
+    t = feed(live, t + 0.1, 100)  # 10 s of good data; status calls every second
+    for k in range(1, 11):
+        st = live.status(t - 10.0 + k)
+    assert st.level == OK
+    assert st.values['rejected_in_window'] == '0'
+    assert st.values['rejected_since_start'] == '2'
+
+
+def test_time_going_backwards_resets_the_trip(tmp_path: Path) -> None:
+    live = LiveEstimator(params(tmp_path), route=flat_route())
+    t = feed(live, 100.0, 50)
+    assert live.estimator.position_m > 40.0
+    # a small backwards step is a rejected sample
+    assert live.on_velocity(t - 1.0, 10.0) is None
+    assert live.resets == 0
+    # a large one (bag restarted) resets position and energies
+    assert live.on_velocity(10.0, 10.0) is not None
+    assert live.resets == 1
+    assert live.last_reset_reason == f'time went backwards by {t - 10.0:.3g} s: trip state reset'
+    assert live.estimator.position_m == 0.0
+    st = live.status(10.0)
+    assert 'trip state reset' in st.message and st.values['resets'] == '1'
+    assert st.values['rejected_since_start'] == '1'  # survives the reset
+
+
+def test_soc_at_route_end_arithmetic(tmp_path: Path) -> None:
+    live = LiveEstimator(params(tmp_path), route=flat_route())
+    etg = live.energy_to_go_j()
+    assert etg is not None and etg > 0.0
+    assert live.soc_at_route_end() is None  # no battery yet
+    # percentage unknown (NaN): charge / capacity, energy from capacity x voltage
+    assert live.on_battery(0.0, math.nan, 150.0, 300.0, 600.0)
+    usable = 300.0 * 600.0 * 3600.0
+    assert live.soc_at_route_end() == pytest.approx(0.5 - etg / usable, rel=1e-12)
+    assert live.on_battery(1.0, 0.8, math.nan, math.nan, math.nan)  # keeps capacity, voltage
+    assert live.soc_at_route_end() == pytest.approx(0.8 - etg / usable, rel=1e-12)
+    assert not live.on_battery(2.0, math.nan, math.nan, math.nan, math.nan)
+    # usable energy from the parameter; below 0 = will not make it (not clamped)
+    small = LiveEstimator(params(tmp_path, **{'battery.usable_energy_kwh': 0.5}),
+                          route=flat_route())
+    assert small.on_battery(0.0, 0.1, math.nan, math.nan, math.nan)
+    soc_end = small.soc_at_route_end()
+    assert soc_end == pytest.approx(0.1 - etg / 1.8e6, rel=1e-12) and soc_end < 0.0
+    assert 'cannot be completed' in small.status(0.0).message
+
+
+def test_energy_to_go_band_contains_the_point_estimate(tmp_path: Path) -> None:
+    live = LiveEstimator(params(tmp_path), route=flat_route())
+    feed(live, 0.0, 30)
+    e = live.energy_to_go_j()
+    band = live.energy_to_go_band_j()
+    assert e is not None and band is not None
+    lo, hi = band
+    assert lo < e < hi
+    # at least the stated model error share on each side
+    assert e - lo >= 0.05 * e - 1e-6 and hi - e >= 0.05 * e - 1e-6
+
+
+def test_maybe_recompute_period_and_mass_change(tmp_path: Path) -> None:
+    live = LiveEstimator(params(tmp_path), route=flat_route())
+    assert live.maybe_recompute(0.0)  # first call: no table time yet
+    assert not live.maybe_recompute(5.0)
+    assert live.maybe_recompute(10.0)
+    assert not live.maybe_recompute(11.0)
+    # a mass estimate 5 % away from the table's mass triggers at once
+    live.adapter.samples_used = 100
+    live.adapter._th0 = 15750.0
+    live.adapter._th1 = 15750.0 * 0.0085
+    assert live.maybe_recompute(12.0)
+    assert live._mass_used_kg == 15750.0
+    assert not live.maybe_recompute(13.0)
+
+
+def test_adaptation_runs_on_live_data(tmp_path: Path) -> None:
+    p = params(tmp_path)
+    live = LiveEstimator(p)
+    true = live.model.with_changes(mass_kg=17000.0)
+    # smooth stop-and-go (finite jerk): v = 7.5 (1 - cos(2 pi t / 60)), 0..15 m/s
+    w = 2.0 * math.pi / 60.0
+    for k in range(3000):
+        t = 0.1 * k
+        v = 7.5 * (1.0 - math.cos(w * t))
+        a = 7.5 * w * math.sin(w * t)
+        live.on_power(t, true.power_scalar(v, a, 0.0, live.estimator.rho_kg_m3))
+        live.on_velocity(t, v)
+    assert live.adapter.samples_used > 500
+    # the filter's line at its window centroid has no lag: the only error is the line fit's
+    # curvature bias over 1 s of a 60 s cycle
+    assert live.adapter.mass_kg == pytest.approx(17000.0, rel=0.01)
+    off = LiveEstimator(p, adaptation=False)
+    assert not off.adaptation_enabled
