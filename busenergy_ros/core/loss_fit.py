@@ -16,8 +16,8 @@ extrapolation to high torque); the lowest mean out-of-fold squared error wins.
 The fitted model is evaluated on a rectangular grid up to ``max_motor_torque_nm`` (the
 torque-limit curve ``min(T_max, P_max / w)`` is drawn and reported, cells beyond it are still
 filled because the CONTRACT section 3 map is rectangular). A grid cell or an operating point is
-*extrapolated* when it lies outside the convex hull of the measured points of its branch (in
-axes scaled to the measured ranges). Efficiencies follow eq. 8:
+*extrapolated* when it lies outside the convex hull of the measured points of its branch in the
+axes (speed, torque / torque limit at that speed) — the axes dynamometer plans are laid out in. Efficiencies follow eq. 8:
 ``eta_drv = P_wheel / (P_wheel + P_loss)``, ``eta_brk = (|P_wheel| - P_loss) / |P_wheel|``.
 """
 from __future__ import annotations
@@ -154,14 +154,21 @@ def fit_branch(omega_rad_s: FloatArray, torque_nm: FloatArray, loss_w: FloatArra
 
 
 class MeasuredRegion:
-    """Convex hull of the measured (w, T) points of one branch, in range-scaled axes."""
+    """Convex hull of the measured points of one branch in (speed, torque / torque limit).
 
-    def __init__(self, omega_rad_s: FloatArray, torque_nm: FloatArray) -> None:
+    Dynamometer plans are laid out in fractions of the torque limit; in those axes the
+    measured area is convex, while in plain torque the hyperbolic power limit would make a hull
+    reach far beyond the measured points. Speed is scaled to the measured range.
+    """
+
+    def __init__(self, omega_rad_s: FloatArray, torque_nm: FloatArray, max_torque_nm: float,
+                 max_power_w: float) -> None:
         from scipy.spatial import ConvexHull, Delaunay, QhullError
 
+        self.max_torque_nm = max_torque_nm
+        self.max_power_w = max_power_w
         self.w_scale = max(float(np.ptp(omega_rad_s)), 1e-9)
-        self.t_scale = max(float(np.ptp(torque_nm)), 1e-9)
-        pts = np.column_stack([omega_rad_s / self.w_scale, torque_nm / self.t_scale])
+        pts = self._scaled(omega_rad_s, torque_nm)
         try:
             self._tri = Delaunay(pts)
             hull = ConvexHull(pts)
@@ -169,13 +176,24 @@ class MeasuredRegion:
             raise LossFitError('the measured points of a branch are collinear (no speed or '
                                'torque range)') from err
         verts = pts[hull.vertices]
-        self.outline = np.column_stack([verts[:, 0] * self.w_scale, verts[:, 1] * self.t_scale])
+        closed = np.vstack([verts, verts[:1]])
+        dense = np.vstack([np.linspace(a, b, 25, endpoint=False)
+                           for a, b in zip(closed[:-1], closed[1:])] + [closed[:1]])
+        w = dense[:, 0] * self.w_scale
+        #: Closed outline (speed [rad/s], torque [N m]) of the region, for plots.
+        self.outline = np.column_stack([w, dense[:, 1] * self._limit(w)])
+
+    def _limit(self, w: FloatArray) -> FloatArray:
+        return torque_limit_nm(w, self.max_torque_nm, self.max_power_w)
+
+    def _scaled(self, w: FloatArray, t: FloatArray) -> FloatArray:
+        return np.column_stack([w / self.w_scale, t / self._limit(w)])
 
     def contains(self, omega_rad_s: npt.ArrayLike, torque_nm: npt.ArrayLike) -> BoolArray:
         """True where a point lies inside (or on) the hull."""
         w, t = np.broadcast_arrays(np.asarray(omega_rad_s, dtype=np.float64),
                                    np.asarray(torque_nm, dtype=np.float64))
-        pts = np.column_stack([w.ravel() / self.w_scale, t.ravel() / self.t_scale])
+        pts = self._scaled(w.ravel(), t.ravel())
         inside: BoolArray = (self._tri.find_simplex(pts, tol=1e-9) >= 0).reshape(w.shape)
         return inside
 
@@ -212,8 +230,14 @@ class LossFit:
 
 
 def check_points(omega_rad_s: FloatArray, torque_nm: FloatArray, p_dc_w: FloatArray,
-                 p_wheel_w: FloatArray, max_torque_nm: float, max_power_w: float) -> None:
+                 p_wheel_w: FloatArray, max_torque_nm: float, max_power_w: float,
+                 max_speed_rad_s: float | None = None) -> None:
     """Refuse points that are NaN, too few, physically impossible or inconsistent.
+
+    Speed and torque swapped keep ``w T`` (and so the power) unchanged; they show up as a
+    negative speed (regenerating points), a speed the vehicle cannot reach
+    (``max_speed_rad_s``: top vehicle speed through the gear ratio) or a torque beyond the
+    torque-limit curve.
 
     Raises:
         LossFitError: naming the first offending point (0-based index) and the problem;
@@ -231,6 +255,11 @@ def check_points(omega_rad_s: FloatArray, torque_nm: FloatArray, p_dc_w: FloatAr
         raise LossFitError(f'point {i}: negative motor speed {w[i]:g} rad/s (negative torque '
                            'is regeneration, speed is >= 0): columns look swapped / '
                            'inconsistent')
+    if max_speed_rad_s is not None and (w > max_speed_rad_s * TORQUE_LIMIT_TOL).any():
+        i = int(np.argmax(w > max_speed_rad_s * TORQUE_LIMIT_TOL))
+        raise LossFitError(f'point {i}: motor speed {w[i]:g} rad/s is above the top motor '
+                           f'speed of the vehicle ({max_speed_rad_s:.0f} rad/s; impossible '
+                           'operating point): columns look swapped / inconsistent')
     limit = torque_limit_nm(w, max_torque_nm, max_power_w) * TORQUE_LIMIT_TOL
     over = np.abs(t) > limit
     if over.any():
@@ -269,7 +298,7 @@ def check_points(omega_rad_s: FloatArray, torque_nm: FloatArray, p_dc_w: FloatAr
 
 def fit_loss(omega_rad_s: npt.ArrayLike, torque_nm: npt.ArrayLike, p_dc_w: npt.ArrayLike,
              p_wheel_w: npt.ArrayLike, max_torque_nm: float, max_power_w: float,
-             folds: int = DEFAULT_FOLDS) -> LossFit:
+             folds: int = DEFAULT_FOLDS, max_speed_rad_s: float | None = None) -> LossFit:
     """Check the points and fit both branches (see the module docstring).
 
     Args:
@@ -280,6 +309,7 @@ def fit_loss(omega_rad_s: npt.ArrayLike, torque_nm: npt.ArrayLike, p_dc_w: npt.A
         max_torque_nm: Peak motor torque of the torque-limit curve [N m].
         max_power_w: Peak motor power of the torque-limit curve [W].
         folds: Number of cross-validation folds.
+        max_speed_rad_s: Top motor speed the vehicle can reach [rad/s] (None: not checked).
     """
     w = np.asarray(omega_rad_s, dtype=np.float64)
     t = np.asarray(torque_nm, dtype=np.float64)
@@ -287,7 +317,7 @@ def fit_loss(omega_rad_s: npt.ArrayLike, torque_nm: npt.ArrayLike, p_dc_w: npt.A
     pwh = np.asarray(p_wheel_w, dtype=np.float64)
     if not (w.shape == t.shape == pdc.shape == pwh.shape) or w.ndim != 1:
         raise LossFitError('speed, torque and power columns differ in length')
-    check_points(w, t, pdc, pwh, max_torque_nm, max_power_w)
+    check_points(w, t, pdc, pwh, max_torque_nm, max_power_w, max_speed_rad_s)
     loss = pdc - pwh
     models: dict[str, BranchModel] = {}
     regions: dict[str, MeasuredRegion] = {}
@@ -299,7 +329,7 @@ def fit_loss(omega_rad_s: npt.ArrayLike, torque_nm: npt.ArrayLike, p_dc_w: npt.A
         model, table = fit_branch(w[mask], t[mask], loss[mask], folds)
         res = model.predict(w[mask], t[mask]) - loss[mask]
         models[name], tables[name] = model, table
-        regions[name] = MeasuredRegion(w[mask], t[mask])
+        regions[name] = MeasuredRegion(w[mask], t[mask], max_torque_nm, max_power_w)
         rmse[name] = float(np.sqrt(np.mean(res ** 2)))
         worst[name] = float(np.max(np.abs(res)))
         points[name] = int(mask.sum())

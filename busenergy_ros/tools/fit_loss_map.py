@@ -143,7 +143,8 @@ def build_report(fit: Any, grid: Any, rated_power_w: float, trip: dict[str, Any]
                  'cells_beyond_torque_limit': int(grid.beyond_torque_limit.sum()),
                  'extrapolated_share_of_grid_cells': float(grid.extrapolated[feasible].mean()),
                  'extrapolated_rule': 'outside the convex hull of the measured points of '
-                                      'the branch (cells within the torque-limit curve)'},
+                                      'the branch in (speed, torque / torque limit); share '
+                                      'among the cells within the torque-limit curve'},
         'extrapolated_share_of_trip_points': None,
         'trip': None,
     }
@@ -213,9 +214,11 @@ def _body(argv: list[str]) -> int:
     pts = read_points(Path(args.points))
     t_max = params['powertrain.max_motor_torque_nm']
     p_max = params['powertrain.max_motor_power_w']
+    top_speed = (params['estimator.max_speed_mps'] * params['vehicle.gear_ratio']
+                 / params['vehicle.wheel_radius_m'])
     try:
         fit = fit_loss(pts['motor_speed_rad_s'], pts['motor_torque_nm'], pts['p_dc_w'],
-                       pts['p_wheel_w'], t_max, p_max, args.folds)
+                       pts['p_wheel_w'], t_max, p_max, args.folds, top_speed)
     except LossFitError as err:
         message = str(err)
         if message.startswith('point '):
