@@ -11,7 +11,8 @@ powertrain is inverted: the powertrain share ``P_pt = P_DC - aux_power_w`` satis
 Newton steps on ``P_wheel + P_loss(omega, P_wheel / omega) - P_pt = 0`` solve it (a plain
 fixed-point iteration contracts too slowly at high torque, where the copper loss is steep).
 Constant-efficiency mode: ``P_wheel = P_pt * drive_efficiency``. Samples whose motor torque
-lies outside the loss map's grid or above the torque-limit curve are not used. ``F_meas = P_wheel / V``.
+lies outside the loss map's grid or above the torque-limit curve are not used.
+``F_meas = P_wheel / V``.
 
 Regression. With the (known) aerodynamic force removed,
 

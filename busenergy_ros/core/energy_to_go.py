@@ -114,7 +114,7 @@ def speed_profile(route: Route, settings: ProfileSettings) -> tuple[FloatArray, 
 
 
 def _segment_times(s: FloatArray, v: FloatArray, accel: float,
-                   decel: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+                   decel: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Per-segment length [m], mean speed [m/s], acceleration [m/s^2] and time [s]."""
     ds = np.diff(s)
     v0, v1 = v[:-1], v[1:]
