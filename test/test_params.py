@@ -112,7 +112,7 @@ def test_table_is_complete_and_consistent() -> None:
 
 def test_readme_parameter_table_agrees_with_the_code() -> None:
     readme = (ROOT / 'README.md').read_text(encoding='utf-8')
-    rows = {m.group(1): m.group(0) for m in re.finditer(r'^\| `([a-z_.]+)` \|.*$', readme,
+    rows = {m.group(1): m.group(0) for m in re.finditer(r'^\| `([a-z0-9_.]+)` \|.*$', readme,
                                                          re.MULTILINE)}
     for spec in PARAMS:
         assert spec.name in rows, f'{spec.name} missing from the README parameters table'

@@ -340,5 +340,24 @@ def params_markdown_table() -> str:
     return '\n'.join(lines) + '\n'
 
 
+README_BEGIN = '<!-- PARAMS:BEGIN (generated: python -m busenergy_ros.core.params --update-readme) -->'
+README_END = '<!-- PARAMS:END -->'
+
+
+def update_readme(path: str | os.PathLike[str]) -> bool:
+    """Rewrite the generated parameters table between the README markers; True if changed."""
+    readme = Path(path)
+    text = readme.read_text(encoding='utf-8')
+    start, end = text.index(README_BEGIN) + len(README_BEGIN), text.index(README_END)
+    new = text[:start] + '\n' + params_markdown_table() + text[end:]
+    if new != text:
+        readme.write_text(new, encoding='utf-8')
+    return new != text
+
+
 if __name__ == '__main__':
-    print(params_markdown_table(), end='')
+    import sys
+    if sys.argv[1:2] == ['--update-readme']:
+        update_readme(sys.argv[2] if len(sys.argv) > 2 else 'README.md')
+    else:
+        print(params_markdown_table(), end='')

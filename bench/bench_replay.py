@@ -1,0 +1,77 @@
+"""Replay benchmark: whole-command real-time factor and model time per hour of trip.
+
+- ``replay_realtime_factor``: bundled (SYNTHETIC) reference trip duration divided by the wall
+  time of the whole ``python -m busenergy_ros replay`` command (process start, imports, bag
+  reading, estimator, report), best of 3; target >= 1000.
+- ``replay_model_time_per_hour``: in-process time of the estimator loop (``run_replay``, no bag
+  reading) per hour of 10 Hz trip, measured on the two bundled trips joined into one of
+  70 minutes; target well under 1 s.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from busenergy_ros import bagio  # noqa: E402
+from busenergy_ros.core.params import load_params_file  # noqa: E402
+from busenergy_ros.core.replay import run_replay  # noqa: E402
+
+
+def joined_trip() -> bagio.TripData:
+    """The reference and second trips back to back (second shifted after the first)."""
+    a = bagio.read_trip(ROOT / 'bags' / 'reference_trip')
+    b = bagio.read_trip(ROOT / 'bags' / 'second_trip')
+    shift = a.velocity_t_s[-1] + 0.1
+    fields = {}
+    for name in ('velocity', 'power', 'temperature', 'pressure', 'humidity'):
+        t_name = f'{name}_t_s'
+        v_name = {'velocity': 'velocity_mps', 'power': 'power_w', 'temperature': 'temperature_c',
+                  'pressure': 'pressure_pa', 'humidity': 'humidity_rel'}[name]
+        fields[t_name] = np.concatenate([getattr(a, t_name), getattr(b, t_name) + shift])
+        fields[v_name] = np.concatenate([getattr(a, v_name), getattr(b, v_name)])
+    return bagio.TripData(t0_ns=a.t0_ns, has_power=True, **fields)
+
+
+def main() -> None:
+    params_path = ROOT / 'config' / 'estimator.yaml'
+    duration = bagio.read_trip(ROOT / 'bags' / 'reference_trip').duration_s
+    walls = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(3):
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, '-m', 'busenergy_ros', 'replay',
+                            str(ROOT / 'bags' / 'reference_trip'), '--params', str(params_path),
+                            '--report', str(Path(tmp) / 'r.json'), '--quiet'],
+                           check=True, cwd=ROOT)
+            walls.append(time.perf_counter() - t0)
+    factor = duration / min(walls)
+    trip = joined_trip()
+    params = load_params_file(params_path)
+    loops = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        run_replay(trip, params)
+        loops.append(time.perf_counter() - t0)
+    hours = trip.duration_s / 3600.0
+    per_hour = min(loops) / hours
+    print(f'# replay of the bundled SYNTHETIC reference trip ({duration:.0f} s): whole command '
+          f'{min(walls):.2f} s -> real-time factor {factor:.0f} (target >= 1000)')
+    print(f'# estimator loop on a {trip.duration_s / 60:.0f} min joined trip: {min(loops):.2f} s '
+          f'-> {per_hour:.2f} s per hour of 10 Hz trip (target well under 1 s)')
+    print(json.dumps({'name': 'replay_realtime_factor', 'value': round(factor, 1),
+                      'unit': 'trip s / wall s'}))
+    print(json.dumps({'name': 'replay_model_time_per_hour', 'value': round(per_hour, 3),
+                      'unit': 's per trip hour'}))
+
+
+if __name__ == '__main__':
+    main()
