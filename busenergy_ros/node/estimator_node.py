@@ -231,6 +231,7 @@ class EstimatorNode(Node):
         self.live = LiveEstimator(self.params)
         self.callback_errors = 0
         self.clock_resets = 0
+        self._last_log_wall_s: dict[str, float] = {}
         self._last_warning = ''
         self._last_warning_wall_s = -math.inf
         self._waiting_for_clock_logged = False
@@ -329,16 +330,27 @@ class EstimatorNode(Node):
     def _sample_time_s(self, stamp: Any) -> float:
         return self.now_s() if conv.stamp_is_zero(stamp) else conv.stamp_to_s(stamp)
 
+    def _throttled(self, key: str) -> bool:
+        """True if a log line of kind ``key`` may be written now (cheap: rclpy's own
+        ``throttle_duration_sec`` costs ~0.2 ms per call, too much per rejected sample)."""
+        wall = time.monotonic()
+        if wall - self._last_log_wall_s.get(key, -math.inf) < SAMPLE_LOG_THROTTLE_S:
+            return False
+        self._last_log_wall_s[key] = wall
+        return True
+
     def _callback_failed(self, where: str, err: BaseException) -> None:
         self.callback_errors += 1
-        self.get_logger().error(f'{where} callback failed ({type(err).__name__}: {err}); '
-                                f'sample dropped, node keeps running',
-                                throttle_duration_sec=SAMPLE_LOG_THROTTLE_S)
+        if self._throttled('error ' + where):
+            self.get_logger().error(f'{where} callback failed ({type(err).__name__}: {err}); '
+                                    f'sample dropped, node keeps running')
 
     def _rejected(self, what: str) -> None:
-        reason = self.live.estimator.counters.last_reject_reason
-        self.get_logger().warn(f'{what} sample rejected: {reason}',
-                               throttle_duration_sec=SAMPLE_LOG_THROTTLE_S)
+        if self._throttled('rejected ' + what):
+            reason = self.live.estimator.counters.last_reject_reason
+            self.get_logger().warn(f'{what} sample rejected: {reason} (repeats are counted in '
+                                   f'/diagnostics, logged at most every '
+                                   f'{SAMPLE_LOG_THROTTLE_S:g} s)')
 
     # ---- input callbacks ------------------------------------------------------------------
     def _on_velocity(self, msg: TwistStamped) -> None:
@@ -391,11 +403,11 @@ class EstimatorNode(Node):
 
     def _on_battery(self, msg: BatteryState) -> None:
         try:
-            if not self.live.on_battery(self._sample_time_s(msg.header.stamp),
-                                        *conv.battery_fields(msg)):
+            if (not self.live.on_battery(self._sample_time_s(msg.header.stamp),
+                                         *conv.battery_fields(msg))
+                    and self._throttled('battery')):
                 self.get_logger().warn('battery sample unusable (no percentage, no charge and '
-                                       'capacity, or out of range)',
-                                       throttle_duration_sec=SAMPLE_LOG_THROTTLE_S)
+                                       'capacity, or out of range)')
         except Exception as err:  # noqa: BLE001
             self._callback_failed('battery', err)
 
