@@ -113,7 +113,7 @@ def test_recovers_truth_with_paired_grade_and_wind() -> None:
 
 
 def test_unpaired_grade_is_what_pairing_cancels() -> None:
-    """Without the opposite direction a 0.3 % grade biases f_r by ~0.003 / f_r; pairing fixes it."""
+    """One way, a 0.3 % grade adds ~0.003 to the fitted f_r; pairing directions cancels it."""
     rng = np.random.default_rng(5)
     t1, v1 = simulate(0.008, 0.65, 1.22, 0.003, 0.0, rng)
     t2, v2 = simulate(0.008, 0.65, 1.22, -0.003, 0.0, rng)

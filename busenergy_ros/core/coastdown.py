@@ -336,7 +336,7 @@ def fit_coastdown(runs: list[CoastdownRun], mass_kg: float, rotating_mass_factor
         den += float(r @ r)
     r1 = num / den if den > 0 else 0.0
     inflation = (1.0 + r1) / (1.0 - r1) if 0.0 < r1 < 1.0 else 1.0
-    u_, sv, vt = np.linalg.svd(jac, full_matrices=False)
+    _, sv, vt = np.linalg.svd(jac, full_matrices=False)
     if sv[-1] <= sv[0] * 1e-12:
         raise CoastdownError('the runs cannot separate rolling resistance, drag and the '
                              'direction offsets (singular fit; add runs with a wider speed '

@@ -17,7 +17,8 @@ The fitted model is evaluated on a rectangular grid up to ``max_motor_torque_nm`
 torque-limit curve ``min(T_max, P_max / w)`` is drawn and reported, cells beyond it are still
 filled because the CONTRACT section 3 map is rectangular). A grid cell or an operating point is
 *extrapolated* when it lies outside the convex hull of the measured points of its branch in the
-axes (speed, torque / torque limit at that speed) — the axes dynamometer plans are laid out in. Efficiencies follow eq. 8:
+axes (speed, torque / torque limit at that speed), the axes dynamometer plans are laid out in.
+Efficiencies follow eq. 8:
 ``eta_drv = P_wheel / (P_wheel + P_loss)``, ``eta_brk = (|P_wheel| - P_loss) / |P_wheel|``.
 """
 from __future__ import annotations
