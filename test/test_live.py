@@ -196,3 +196,28 @@ def test_adaptation_runs_on_live_data(tmp_path: Path) -> None:
     assert live.adapter.mass_kg == pytest.approx(17000.0, rel=0.01)
     off = LiveEstimator(p, adaptation=False)
     assert not off.adaptation_enabled
+
+
+def test_observed_consumption_ratio_scales_the_remaining_energy(tmp_path: Path) -> None:
+    off = LiveEstimator(params(tmp_path, **{'energy_to_go.observed_ratio_prior_fraction': 0.0,
+                                            'adaptation.enabled': False}), route=flat_route())
+    on = LiveEstimator(params(tmp_path, **{'adaptation.enabled': False}), route=flat_route())
+    for live in (off, on):
+        feed(live, 0.0, 1000)  # 999 m at 10 m/s with a measured 40 kW
+        live.maybe_recompute(100.0)
+    pos = on.estimator.position_m
+    planned = on.predictor.energy_to_go_j(pos)
+    planned_so_far = on.predictor.total_j - planned
+    r = on.estimator.measured.net_j / planned_so_far
+    assert on.estimator.measured.net_j == pytest.approx(40e3 * 99.9, rel=1e-6)
+    f = pos / 2000.0
+    expected = 1.0 + (min(max(r, 0.5), 2.0) - 1.0) * f / (f + 0.1)
+    assert on.observed_ratio(pos, planned) == pytest.approx(expected, rel=1e-12)
+    assert on.energy_to_go_j() == pytest.approx(planned * expected, rel=1e-12)
+    assert off.energy_to_go_j() == pytest.approx(planned, rel=1e-12)
+    lo, hi = on.energy_to_go_band_j()
+    assert lo <= on.energy_to_go_j() <= hi
+    # Without measured power there is nothing to learn from: ratio 1.
+    quiet = LiveEstimator(params(tmp_path), route=flat_route())
+    feed(quiet, 0.0, 1000, power=False)
+    assert quiet.observed_ratio(quiet.estimator.position_m, 1e6) == 1.0

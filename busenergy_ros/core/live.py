@@ -39,6 +39,7 @@ from busenergy_ros.core.route import Route
 OK, WARN, ERROR = 0, 1, 2
 LEVEL_NAMES = ('OK', 'WARN', 'ERROR')
 POWER_MATCH_S = 0.15
+OBSERVED_MIN_PLANNED_J = 0.2 * 3.6e6
 POWER_BUFFER = 64
 MASS_RECOMPUTE_SHARE = 0.02
 BAND_SIGMA = 2.0
@@ -103,6 +104,7 @@ class LiveEstimator:
         self.reset_backwards_s: float = v['estimator.reset_backwards_s']
         self.recompute_period_s: float = v['energy_to_go.recompute_period_s']
         self.model_error_pct: float = v['energy_to_go.model_error_pct']
+        self.observed_prior_fraction: float = v['energy_to_go.observed_ratio_prior_fraction']
         self.stale_timeout_s: float = v['diagnostics.stale_timeout_s']
         self.window_s: float = v['diagnostics.window_s']
         self.usable_energy_j: float | None = (v['battery.usable_energy_kwh'] * J_PER_KWH
@@ -281,7 +283,30 @@ class LiveEstimator:
         """Predicted net energy from the current position to the route end [J]; None: no route."""
         if self.predictor is None:
             return None
-        return self.predictor.energy_to_go_j(self.estimator.position_m)
+        pos = self.estimator.position_m
+        e = self.predictor.energy_to_go_j(pos)
+        return e * self.observed_ratio(pos, e)
+
+    def observed_ratio(self, position_m: float, energy_to_go_j: float) -> float:
+        """Scale for the planned energy to go from the consumption observed so far.
+
+        ``r`` = measured net energy since the trip start / planned net energy from the route
+        start to ``position_m`` (same model and table as ``energy_to_go_j``), clamped to
+        [0.5, 2]; shrunk towards 1 by the covered share ``f`` of the route:
+        ``1 + (r - 1) f / (f + f0)`` (``f0`` = ``energy_to_go.observed_ratio_prior_fraction``).
+        1 without measured power, before 0.2 kWh of planned energy, or with ``f0 = 0``.
+        """
+        if (self.predictor is None or self.observed_prior_fraction <= 0.0
+                or self.estimator.counters.power_accepted == 0 or self.route is None):
+            return 1.0
+        planned_so_far = self.predictor.total_j - energy_to_go_j
+        if planned_so_far < OBSERVED_MIN_PLANNED_J:
+            return 1.0
+        r = self.estimator.measured.net_j / planned_so_far
+        r = 0.5 if r < 0.5 else (2.0 if r > 2.0 else r)
+        f = position_m / self.route.length_m
+        f = 0.0 if f < 0.0 else (1.0 if f > 1.0 else f)
+        return 1.0 + (r - 1.0) * f / (f + self.observed_prior_fraction)
 
     def energy_to_go_band_j(self) -> tuple[float, float] | None:
         """(lower, upper) energy to go [J]; None without a route.
@@ -294,7 +319,9 @@ class LiveEstimator:
             return None
         pos = self.estimator.position_m
         e = self.predictor.energy_to_go_j(pos)
+        ratio = self.observed_ratio(pos, e)
         lo, hi = self.predictor.energy_to_go_band_j(pos)
+        e, lo, hi = e * ratio, lo * ratio, hi * ratio
         floor = abs(e) * self.model_error_pct / 100.0
         return (min(lo, e - floor), max(hi, e + floor))
 

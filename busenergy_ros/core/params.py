@@ -143,6 +143,12 @@ PARAMS: tuple[ParamSpec, ...] = (
        'density this often (and at once when the mass estimate moves by more than 2 %).'),
     _d('energy_to_go.publish_rate_hz', 1.0, 'Hz', 1.0, 100.0,
        'Rate of the energy_to_go and soc_at_route_end topics while a route is loaded.'),
+    _d('energy_to_go.observed_ratio_prior_fraction', 0.1, '-', 0.0, 10.0,
+       'Blend of the planned-profile energy to go with the consumption observed so far: the '
+       'remaining prediction is scaled by 1 + (r - 1) f / (f + f0), r = measured net energy so '
+       'far / planned energy for the distance covered, f = covered share of the route, f0 = '
+       'this value (0 disables the correction). Absorbs what the planned profile cannot know '
+       '(traffic, driver style).'),
     _d('energy_to_go.model_error_pct', 5.0, '%', 0.0, 100.0,
        'Stated model error share: the energy_to_go band half-width is at least this '
        'percentage of the prediction (the adaptation uncertainty widens it further).'),
