@@ -76,6 +76,10 @@ estimator:
       publish_rate_hz: 1.0
       # Floor of the energy_to_go band half-width [% of the prediction].
       model_error_pct: 5.0
+      # Blend with the consumption observed so far: scale the remaining energy by
+      # 1 + (r - 1) f / (f + f0), r = measured / planned energy of the covered distance,
+      # f = covered share of the route, f0 = this value (0.0 disables).
+      observed_ratio_prior_fraction: 0.1
     diagnostics:
       # An input silent for longer than this [s] is stale (velocity: WARN).
       stale_timeout_s: 2.0
