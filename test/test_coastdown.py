@@ -131,7 +131,7 @@ def test_confidence_intervals_cover_truth_at_nominal_rate() -> None:
     """Over 40 noise seeds the 95 % CIs cover the truth ~95 % and match the seed spread."""
     truth = {'a': 0.0075, 'b': 0.0095}
     cd_true = 0.65
-    clean = make_runs(np.random.default_rng(99), truth, cd_true, rate_hz=5.0, noise_mps=0.0,
+    clean = make_runs(np.random.default_rng(99), truth, cd_true, rate_hz=2.0, noise_mps=0.0,
                       quantum_mps=0.0, v0=20.0, v_end=5.0)
     hits = {'cd': 0, 'a': 0, 'b': 0}
     cd_vals, cd_se = [], []
