@@ -1,0 +1,419 @@
+"""``diagnose BAG --params P --report OUT.json [--route R] [--learned DIR] [--evaluate BAG2]``.
+
+Closes the loop (CONTRACT sections 4 and 5): finds where the power residual of trip ``BAG`` is
+significant, attributes it to physical effects (method: :mod:`busenergy_ros.core.diagnose`),
+adds them to the model and reports the error before and after, on ``BAG2`` when given.
+
+- ``--learned DIR`` writes ``DIR/params.yaml``: the complete parameters file with the learned
+  effect(s) added (loss map path made absolute), and ``DIR/route.csv`` (then ``route_file:
+  route.csv``) when a grade was learned. ``estimator`` and ``replay`` load it as it is.
+- ``--evaluate BAG2``: the learned model replayed on another trip over the same route.
+  Route/vehicle effects (``road_grade``, ``regen_limit``, ``efficiency``, ``time_shift``)
+  carry over with their values; trip effects (``mass``, ``aux_power``, ``headwind``,
+  ``rolling_resistance``) carry over as structure: their value starts at the declared one and
+  is re-estimated causally from ``BAG2``'s own measured power while it replays.
+- ``--summary OUT.md``: a human summary with PNG figures beside it.
+
+Before/after figures come from the replay harness (the node's estimator code), so they are
+what the bus would see. All outputs are built in memory or a temporary directory and moved
+into place at the end: on any error nothing is written.
+"""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any, Sequence
+
+from busenergy_ros.tools.common import (ToolError, atomic_output_dir, atomic_write_text,
+                                        make_parser, run_tool, use_agg_backend)
+
+PROG = 'diagnose'
+
+
+def _parser() -> Any:
+    p = make_parser(PROG, 'Find the physical effect behind the power residual of a trip, '
+                    'learn it, and report the error before and after.')
+    p.add_argument('bag', help='trip bag (rosbag2 directory)')
+    p.add_argument('--params', required=True, help='parameters YAML (the declared model)')
+    p.add_argument('--report', required=True, help='output JSON report (CONTRACT section 5)')
+    p.add_argument('--route', default=None, help='route CSV (default: route_file of --params)')
+    p.add_argument('--learned', default=None, metavar='DIR',
+                   help='write DIR/params.yaml (+ DIR/route.csv) with the learned effects')
+    p.add_argument('--evaluate', default=None, metavar='BAG2',
+                   help='apply what was learned to this trip and report before/after on it')
+    p.add_argument('--summary', default=None, metavar='OUT.md',
+                   help='human summary (markdown) with PNG figures beside it')
+    p.add_argument('--seed', type=int, default=0,
+                   help='seed (reserved: the method is deterministic)')
+    p.add_argument('--quiet', action='store_true', help='no summary on stdout')
+    return p
+
+
+def _load_trip(path: str) -> Any:
+    from busenergy_ros import bagio
+    trip = bagio.read_trip(path)
+    if len(trip.velocity_t_s) < 2:
+        raise ToolError(f'{path}: fewer than two /velocity messages')
+    if not trip.has_power or len(trip.power_t_s) == 0:
+        raise ToolError(f'{path}: no /powertrain/dc_power messages: nothing to diagnose')
+    return trip
+
+
+def _blocks(result: Any, bag: str) -> dict[str, Any]:
+    from busenergy_ros.core.replay import score
+    rep = score(result, bag)
+    return {'bag': bag, 'energy': rep['energy'], 'power': rep['power'],
+            'energy_to_go': rep['energy_to_go'], 'rejected_samples': rep['rejected_samples']}
+
+
+def _finite(x: Any) -> Any:
+    """JSON-safe copy: non-finite floats become None."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if hasattr(x, 'item'):
+        return _finite(x.item())
+    return x
+
+
+def _drop_pct(before: float | None, after: float | None) -> float | None:
+    if before is None or after is None or before == 0.0:
+        return None
+    return 100.0 * (abs(before) - abs(after)) / abs(before)
+
+
+def _body(argv: list[str]) -> int:
+    args = _parser().parse_args(argv)
+    import numpy as np
+
+    from busenergy_ros.core import diagnose as D
+    from busenergy_ros.core.estimator import FilterSettings
+    from busenergy_ros.core.model import VehicleModel
+    from busenergy_ros.core.params import (ParamsFile, load_params_file, params_to_yaml,
+                                           validate_params)
+    from busenergy_ros.core.replay import run_replay
+    from busenergy_ros.core.route import Route
+
+    params = load_params_file(args.params)
+    route_path = Path(args.route) if args.route else params.resolve('route_file')
+    route = (Route.from_csv(route_path, params['route.grade_smoothing_m'])
+             if route_path is not None else None)
+    trip = _load_trip(args.bag)
+    trip2 = _load_trip(args.evaluate) if args.evaluate else None
+    settings = FilterSettings.from_params(params)
+    model = VehicleModel.from_params(params)
+    try:
+        series = D.build_series(trip, settings)
+        series2 = D.build_series(trip2, settings) if trip2 is not None else None
+    except D.DiagnoseError as err:
+        raise ToolError(f'{args.evaluate if "evaluate" in str(err) else args.bag}: {err}'
+                        ) from err
+    del series2
+    base = D.Spec(model, route)
+    diag = D.diagnose(series, base)
+    dt = float(np.median(np.diff(series.t_s)))
+
+    # ---- learned parameters -------------------------------------------------------------
+    values = D.learned_values(params.values, diag, dt)
+    lm = params.resolve('powertrain.loss_map_file')
+    values['powertrain.loss_map_file'] = str(lm.resolve()) if lm is not None else ''
+    grade_fit = next((f for f in diag.effects if f.name == 'road_grade'), None)
+    learned_route = diag.spec.route if grade_fit is not None else route
+    if grade_fit is not None:
+        values['route_file'] = 'route.csv'
+    else:
+        values['route_file'] = str(Path(route_path).resolve()) if route_path else ''
+    values = validate_params(values)
+    learned_pf = ParamsFile(values=values, base_dir=Path.cwd())
+
+    # ---- before / after -----------------------------------------------------------------
+    eval_trip = trip2 if trip2 is not None else trip
+    eval_bag = args.evaluate or args.bag
+    before_res = run_replay(eval_trip, params, route)
+    trip_names = [f.name for f in diag.effects if f.kind == D.TRIP_KIND]
+    reestimated: dict[str, float] = {}
+    if trip2 is not None and trip_names:
+        rmse = (before_res.predicted_w - before_res.measured_w)
+        rmse = rmse[np.isfinite(rmse)]
+        noise = float(np.sqrt(np.mean(rmse ** 2))) if rmse.size else 5000.0
+        live = D.causal_live(learned_pf, learned_route, trip_names, noise, declared=model)
+        after_res = run_replay(eval_trip, learned_pf, learned_route, live=live)
+        for tr in live.trackers:
+            reestimated[tr.field] = float(tr.theta)
+        if live.track_mass:
+            reestimated['mass_kg'] = float(live.adapter.mass_kg)
+    else:
+        after_res = run_replay(eval_trip, learned_pf, learned_route)
+    before = _blocks(before_res, eval_bag)
+    after = _blocks(after_res, eval_bag)
+    eb, ea = before['energy'], after['energy']
+    improvement = {k: _drop_pct(eb.get(k), ea.get(k))
+                   for k in ('discharged_error_pct', 'regenerated_error_pct', 'net_error_pct')}
+    if before['power'] and after['power']:
+        improvement['rmse_kw'] = _drop_pct(before['power']['rmse_kw'],
+                                           after['power']['rmse_kw'])
+
+    effects = []
+    for f in diag.effects:
+        item: dict[str, Any] = {'name': f.name, 'kind': f.kind,
+                                'parameters': {k: float(v) for k, v in f.parameters.items()},
+                                'windows': f.windows, 'evidence': f.evidence}
+        if f.name == 'mass':
+            item['segment_delta_mass_kg'] = f.extra.get('segment_delta_mass_kg', [])
+        if f.kind == D.TRIP_KIND:
+            item['carry_over'] = ('structure: value re-estimated causally on the evaluation '
+                                  'trip' if trip2 is not None else 'structure')
+        else:
+            item['carry_over'] = 'value'
+        effects.append(item)
+    if not effects:
+        effects = [{'name': 'none', 'kind': 'none', 'parameters': {}, 'windows': [],
+                    'evidence': {'candidates_tested': float(len(D.EFFECTS))}}]
+    report = {
+        'bag': args.bag,
+        'diagnosed_on': args.bag,
+        'evaluated_on': eval_bag,
+        'before': before,
+        'after': after,
+        'improvement_pct': improvement,
+        'effects': effects,
+        'carry_over': {f.name: f.kind for f in diag.effects},
+        'reestimated_on_evaluation': reestimated,
+        'noise_std_w': diag.noise_w,
+        'residual_autocorrelation_s': diag.tau_s,
+        'residual_segments': [s for s in diag.residual_segments if s['significant']],
+        'candidates': diag.candidates,
+        'learned_parameters': {k: values[k] for k in values
+                               if values[k] != params.values.get(k)},
+    }
+    report = _finite(report)
+    text = json.dumps(report, indent=2, allow_nan=False) + '\n'
+
+    # ---- build every output in a temporary directory, then move ---------------------------
+    stage = Path(tempfile.mkdtemp(prefix='.diagnose.'))
+    try:
+        learned_dir = stage / 'learned'
+        if args.learned:
+            learned_dir.mkdir()
+            comments = (f'Learned by diagnose from {args.bag}: '
+                        + ', '.join(diag.names) + '\nbased on ' + str(args.params))
+            (learned_dir / 'params.yaml').write_text(params_to_yaml(values, comments=comments),
+                                                     encoding='utf-8')
+            if grade_fit is not None:
+                learned_route.to_csv(learned_dir / 'route.csv')
+            # The file must load as it is.
+            load_params_file(learned_dir / 'params.yaml')
+        summary_dir = stage / 'summary'
+        if args.summary:
+            summary_dir.mkdir()
+            stem = Path(args.summary).stem
+            md = _summary(report, diag, series, before_res, after_res, summary_dir, stem)
+            (summary_dir / Path(args.summary).name).write_text(md, encoding='utf-8')
+        # Move into place (report last).
+        if args.learned:
+            with atomic_output_dir(args.learned) as tmp:
+                for item in learned_dir.iterdir():
+                    shutil.copy2(item, tmp / item.name)
+        if args.summary:
+            dest = Path(args.summary).parent
+            dest.mkdir(parents=True, exist_ok=True)
+            for item in summary_dir.iterdir():
+                if item.suffix == '.png':
+                    shutil.copy2(item, dest / (item.name + '.tmp'))
+                    (dest / (item.name + '.tmp')).replace(dest / item.name)
+            atomic_write_text(args.summary, (summary_dir / Path(args.summary).name).read_text())
+        atomic_write_text(args.report, text)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    if not args.quiet:
+        print(_stdout_summary(report))
+    return 0
+
+
+def _stdout_summary(report: dict[str, Any]) -> str:
+    lines = [f"diagnose {report['diagnosed_on']}: effects "
+             + ', '.join(e['name'] for e in report['effects'])]
+    for e in report['effects']:
+        if e['name'] == 'none':
+            continue
+        par = ', '.join(f'{k}={v:.4g}' for k, v in e['parameters'].items())
+        lines.append(f"  {e['name']} ({e['kind']}): {par}; {len(e['windows'])} window(s)")
+    lines.append(f"evaluated on {report['evaluated_on']}:")
+    lines.append(_table(report))
+    return '\n'.join(lines)
+
+
+def _fmt(x: Any, unit: str = '') -> str:
+    return '—' if x is None else f'{x:+.1f}{unit}'
+
+
+def _table(report: dict[str, Any]) -> str:
+    b, a = report['before'], report['after']
+    rows = ['| figure | before | after |', '|---|---:|---:|']
+    for key, label in (('discharged_error_pct', 'discharged energy error'),
+                       ('regenerated_error_pct', 'regenerated energy error'),
+                       ('net_error_pct', 'net energy error')):
+        rows.append(f"| {label} | {_fmt(b['energy'][key], ' %')} | "
+                    f"{_fmt(a['energy'][key], ' %')} |")
+    if b['power'] and a['power']:
+        rows.append(f"| power RMSE | {b['power']['rmse_kw']:.2f} kW | "
+                    f"{a['power']['rmse_kw']:.2f} kW |")
+        rows.append(f"| power R² | {b['power']['r2']:.3f} | {a['power']['r2']:.3f} |")
+    return '\n'.join(rows)
+
+
+def _summary(report: dict[str, Any], diag: Any, series: Any, before: Any, after: Any,
+             out: Path, stem: str) -> str:
+    """Write the figures into ``out`` and return the markdown text."""
+    import numpy as np
+
+    from busenergy_ros.core import diagnose as D
+    plt = use_agg_backend()
+    figs: list[tuple[str, str]] = []
+    r0 = series.meas_w - D.predict(series, diag.base)
+    r1 = series.meas_w - D.predict(series, diag.spec)
+    s_windows = [(w['s_start_m'], w['s_end_m']) for e in report['effects']
+                 for w in e['windows'] if e['name'] in ('road_grade',)]
+    t_windows = [(w['t_start_s'], w['t_end_s']) for e in report['effects']
+                 for w in e['windows'] if e['name'] in ('road_grade', 'mass')]
+
+    # 1. Residual over time and over distance.
+    fig, (ax_t, ax_s) = plt.subplots(2, 1, figsize=(10, 7))
+    ok = series.ok
+    k = max(1, int(round(1.0 / max(float(np.median(np.diff(series.t_s))), 1e-3))))
+    ax_t.plot(series.t_s[ok], r0[ok] / 1e3, color='0.6', lw=0.4, label='residual, declared')
+    ax_t.plot(series.t_s[ok], r1[ok] / 1e3, color='C0', lw=0.4, label='residual, learned')
+    for seg in report['residual_segments']:
+        ax_t.hlines(seg['mean_residual_w'] / 1e3, seg['t_start_s'], seg['t_end_s'],
+                    colors='C3', lw=2)
+    for a, b in t_windows:
+        ax_t.axvspan(a, b, color='C1', alpha=0.15)
+    ax_t.set_xlabel('time [s]')
+    ax_t.set_ylabel('measured − predicted [kW]')
+    ax_t.legend(loc='upper right', fontsize=8)
+    ax_t.set_title('Residual (red: significant segments of the 1-s mean; shaded: windows)')
+    dt = series.dt_s
+    e0 = np.cumsum(np.nan_to_num(r0) * dt) / 3.6e6
+    e1 = np.cumsum(np.nan_to_num(r1) * dt) / 3.6e6
+    ax_s.plot(series.s_m, e0, color='0.4', label='declared')
+    ax_s.plot(series.s_m, e1, color='C0', label='learned')
+    for a, b in s_windows:
+        ax_s.axvspan(a, b, color='C1', alpha=0.2)
+    ax_s.set_xlabel('distance along the route [m]')
+    ax_s.set_ylabel('cumulative residual energy [kWh]')
+    ax_s.legend(fontsize=8)
+    del k
+    fig.tight_layout()
+    name = f'{stem}_residual.png'
+    fig.savefig(out / name, dpi=110)
+    plt.close(fig)
+    figs.append((name, 'Residual over time and as energy over distance (diagnosed trip)'))
+
+    # 2. Cumulative energies before/after on the evaluation trip.
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    kwh = 1 / 3.6e6
+    ax.plot(before.power_t_s, before.cum_meas_discharged_j * kwh, 'k-', lw=1.5,
+            label='discharged, measured')
+    ax.plot(before.power_t_s, before.cum_meas_regenerated_j * kwh, 'k--', lw=1.5,
+            label='regenerated, measured')
+    ax.plot(before.t_s, before.cum_pred_discharged_j * kwh, color='C3', lw=1,
+            label='discharged, before')
+    ax.plot(before.t_s, before.cum_pred_regenerated_j * kwh, color='C3', ls='--', lw=1,
+            label='regenerated, before')
+    ax.plot(after.t_s, after.cum_pred_discharged_j * kwh, color='C2', lw=1,
+            label='discharged, after')
+    ax.plot(after.t_s, after.cum_pred_regenerated_j * kwh, color='C2', ls='--', lw=1,
+            label='regenerated, after')
+    ax.set_xlabel('time [s]')
+    ax.set_ylabel('energy [kWh]')
+    ax.set_title(f"Cumulative energy on {report['evaluated_on']}: before / after")
+    ax.legend(fontsize=8, ncol=3)
+    fig.tight_layout()
+    name = f'{stem}_energy.png'
+    fig.savefig(out / name, dpi=110)
+    plt.close(fig)
+    figs.append((name, 'Cumulative discharged and regenerated energy, before and after'))
+
+    # 3. The learned parameter against the data.
+    fig, ax = plt.subplots(figsize=(10, 4))
+    names = [e['name'] for e in report['effects']]
+    if diag.profile is not None:
+        c, g, info = diag.profile
+        have = info > 0
+        ax.plot(c[have], 100 * g[have], color='0.5', lw=0.8,
+                label='grade correction the residual asks for (regularized profile)')
+        for f in diag.effects:
+            if f.name == 'road_grade':
+                for a, b, gr in f.extra['stretches']:
+                    ax.plot([a, a, b, b], [0, 100 * gr, 100 * gr, 0], color='C1', lw=2,
+                            label='learned grade stretch')
+        ax.set_xlabel('distance along the route [m]')
+        ax.set_ylabel('grade correction [%]')
+        ax.set_title('Grade: learned stretches against the profile from the data')
+        ax.legend(fontsize=8)
+    elif 'mass' in names:
+        f = next(x for x in diag.effects if x.name == 'mass')
+        d = f.extra.get('segment_delta_mass_kg', [])
+        ax.bar(range(len(d)), d, color='C0', label='fitted per stop-to-stop segment')
+        ax.axhline(f.parameters['delta_mass_kg'], color='C1', label='learned (trip mean)')
+        ax.set_xlabel('segment')
+        ax.set_ylabel('Δ mass [kg]')
+        ax.legend(fontsize=8)
+    else:
+        bins = np.arange(0.0, float(np.nanmax(series.v_mps)) + 1.0, 1.0)
+        idx = np.digitize(series.v_mps, bins)
+        for r, lab, col in ((r0, 'declared', '0.4'), (r1, 'learned', 'C0')):
+            m = [np.nanmean(r[(idx == i) & ok]) / 1e3 if np.any((idx == i) & ok) else np.nan
+                 for i in range(1, len(bins))]
+            ax.plot(bins[:-1] + 0.5, m, 'o-', color=col, label=f'mean residual, {lab}')
+        ax.axhline(0.0, color='k', lw=0.5)
+        ax.set_xlabel('speed [m/s]')
+        ax.set_ylabel('mean residual [kW]')
+        ax.set_title('Residual against speed, before and after the learned effect')
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    name = f'{stem}_parameter.png'
+    fig.savefig(out / name, dpi=110)
+    plt.close(fig)
+    figs.append((name, 'The learned effect against the data'))
+
+    lines = [f"# diagnose: {report['diagnosed_on']}", '',
+             f"Effects found: **{', '.join(names)}**. Evaluated on `{report['evaluated_on']}`.",
+             '']
+    for e in report['effects']:
+        if e['name'] == 'none':
+            lines.append('Nothing significant: no candidate effect passed the cross-validated '
+                         'and energy-relevance tests.')
+            continue
+        par = ', '.join(f'`{k}` = {v:.4g}' for k, v in e['parameters'].items())
+        lines.append(f"- **{e['name']}** ({e['kind']}, carry-over: {e['carry_over']}): {par}")
+        for w in e['windows'][:8]:
+            lines.append(f"  - window t {w['t_start_s']:.1f}–{w['t_end_s']:.1f} s, "
+                         f"s {w['s_start_m']:.0f}–{w['s_end_m']:.0f} m")
+        ev = ', '.join(f'{k} {v:.3g}' for k, v in e['evidence'].items() if v is not None)
+        lines.append(f'  - evidence: {ev}')
+    if report['reestimated_on_evaluation']:
+        lines.append('')
+        lines.append('Re-estimated causally on the evaluation trip (final values): '
+                     + ', '.join(f'`{k}` = {v:.4g}'
+                                 for k, v in report['reestimated_on_evaluation'].items()))
+    lines += ['', _table(report), '']
+    for name, caption in figs:
+        lines += [f'![{caption}]({name})', '']
+    return '\n'.join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point (``ros2 run busenergy_ros diagnose`` / ``python -m busenergy_ros diagnose``)."""
+    return run_tool(PROG, _body, argv)
+
+
+if __name__ == '__main__':
+    sys.exit(main())
