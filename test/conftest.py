@@ -10,6 +10,10 @@ from __future__ import annotations
 import os
 import random
 
+# One BLAS thread: the 2-core machines run tests side by side, and OpenBLAS's default thread
+# pool made the small least-squares fits 10x slower. Set before numpy is imported.
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+
 
 def pytest_configure(config: object) -> None:
     """Pick the session's DDS domain before tests import rclpy contexts."""
