@@ -1126,3 +1126,42 @@ def causal_live(params: Any, route: Route | None, trip_effects: Sequence[str],
             return res
 
     return CausalLive()
+
+
+def before_after(trip: Any, params: Any, route: Route | None, learned: Any,
+                 learned_route: Route | None, diag: Diagnosis, causal: bool
+                 ) -> tuple[Any, Any, dict[str, float]]:
+    """Replay ``trip`` with the declared and with the learned parameters (the node's code).
+
+    Args:
+        trip: The trip to evaluate on.
+        params: Declared parameters (``ParamsFile``).
+        route: Declared route.
+        learned: Learned parameters (``ParamsFile``).
+        learned_route: Learned route (or the declared one).
+        diag: The diagnosis (which effects are trip-tied).
+        causal: Re-estimate the trip-tied effects causally on ``trip`` (an evaluation trip),
+            starting from the declared values; False: use the learned values as they are.
+
+    Returns:
+        ``(before, after, reestimated)``: two ``ReplayResult`` and the trip effects' final
+        causal estimates.
+    """
+    from busenergy_ros.core.replay import run_replay
+    before = run_replay(trip, params, route)
+    trip_names = [f.name for f in diag.effects if f.kind == TRIP_KIND]
+    reestimated: dict[str, float] = {}
+    if causal and trip_names:
+        resid = before.predicted_w - before.measured_w
+        resid = resid[np.isfinite(resid)]
+        noise = float(np.sqrt(np.mean(resid ** 2))) if resid.size else 5000.0
+        live = causal_live(learned, learned_route, trip_names, noise,
+                           declared=diag.base.model)
+        after = run_replay(trip, learned, learned_route, live=live)
+        for tr in live.trackers:
+            reestimated[tr.field] = float(tr.theta)
+        if live.track_mass:
+            reestimated['mass_kg'] = float(live.adapter.mass_kg)
+    else:
+        after = run_replay(trip, learned, learned_route)
+    return before, after, reestimated

@@ -98,7 +98,6 @@ def _body(argv: list[str]) -> int:
     from busenergy_ros.core.model import VehicleModel
     from busenergy_ros.core.params import (ParamsFile, load_params_file, params_to_yaml,
                                            validate_params)
-    from busenergy_ros.core.replay import run_replay
     from busenergy_ros.core.route import Route
 
     params = load_params_file(args.params)
@@ -136,21 +135,8 @@ def _body(argv: list[str]) -> int:
     # ---- before / after -----------------------------------------------------------------
     eval_trip = trip2 if trip2 is not None else trip
     eval_bag = args.evaluate or args.bag
-    before_res = run_replay(eval_trip, params, route)
-    trip_names = [f.name for f in diag.effects if f.kind == D.TRIP_KIND]
-    reestimated: dict[str, float] = {}
-    if trip2 is not None and trip_names:
-        rmse = (before_res.predicted_w - before_res.measured_w)
-        rmse = rmse[np.isfinite(rmse)]
-        noise = float(np.sqrt(np.mean(rmse ** 2))) if rmse.size else 5000.0
-        live = D.causal_live(learned_pf, learned_route, trip_names, noise, declared=model)
-        after_res = run_replay(eval_trip, learned_pf, learned_route, live=live)
-        for tr in live.trackers:
-            reestimated[tr.field] = float(tr.theta)
-        if live.track_mass:
-            reestimated['mass_kg'] = float(live.adapter.mass_kg)
-    else:
-        after_res = run_replay(eval_trip, learned_pf, learned_route)
+    before_res, after_res, reestimated = D.before_after(
+        eval_trip, params, route, learned_pf, learned_route, diag, causal=trip2 is not None)
     before = _blocks(before_res, eval_bag)
     after = _blocks(after_res, eval_bag)
     eb, ea = before['energy'], after['energy']
