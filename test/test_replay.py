@@ -45,6 +45,26 @@ def test_report_has_the_contract_keys(reference_report: dict) -> None:
     assert isinstance(reference_report['energy_to_go']['mae_pct_of_trip'], float)
     assert reference_report['rejected_samples'] == 0
     assert 'SYNTHETIC' in reference_report['data']
+    ops = reference_report['operating_points']
+    # The bundled map covers the whole torque-limit envelope: nothing is extrapolated; the
+    # demanded torque exceeds the declared limit only in a handful of hard accelerations.
+    assert ops['moving_samples'] > 10000
+    assert ops['loss_map_extrapolated_share'] == 0.0
+    assert 0.0 <= ops['torque_limit_exceeded_share'] < 0.005
+
+
+def test_operating_points_flag_extrapolation_with_a_small_map(tmp_path: Path) -> None:
+    from busenergy_ros.core.powertrain import LossMap
+    from busenergy_ros.core.replay import operating_point_block
+    params = load_params_file(PARAMS)
+    full = LossMap.from_csv(params.resolve('powertrain.loss_map_file'))
+    keep = np.abs(full.torques_nm) <= 1000.0  # a dyno that measured up to 1000 N m only
+    small = tmp_path / 'small.csv'
+    LossMap(full.speeds_rad_s, full.torques_nm[keep], full.loss_w[:, keep]).to_csv(small)
+    narrow = load_params_file(PARAMS, overrides={'powertrain.loss_map_file': str(small)})
+    trip = bagio.read_trip(REFERENCE)
+    share = operating_point_block(run_replay(trip, narrow))['loss_map_extrapolated_share']
+    assert 0.05 < share < 0.6
 
 
 def test_bundled_trip_error_bands(reference_report: dict) -> None:

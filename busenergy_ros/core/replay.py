@@ -71,6 +71,9 @@ class ReplayResult:
     measured_w: FloatArray  # NaN where no measured sample is close enough
     position_m: FloatArray
     speed_mps: FloatArray
+    accel_mps2: FloatArray
+    grade: FloatArray
+    rho_kg_m3: FloatArray
     cum_pred_discharged_j: FloatArray
     cum_pred_regenerated_j: FloatArray
     power_t_s: FloatArray  # accepted measured power samples
@@ -134,6 +137,9 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
     p_pred: list[float] = []
     pos: list[float] = []
     spd: list[float] = []
+    acc: list[float] = []
+    grd: list[float] = []
+    rho: list[float] = []
     cum_pd: list[float] = []
     cum_pr: list[float] = []
     pw_t: list[float] = []
@@ -161,6 +167,9 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
             p_pred.append(res.predicted_power_w)
             pos.append(res.position_m)
             spd.append(res.speed_mps)
+            acc.append(res.accel_mps2)
+            grd.append(res.grade)
+            rho.append(est.rho_kg_m3)
             cum_pd.append(est.predicted.discharged_j)
             cum_pr.append(est.predicted.regenerated_j)
             if t >= next_etg:
@@ -196,7 +205,8 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
                      'the figures cover the last pass')
     t_arr = arr(t_out)
     measured = nearest_samples(t_arr, arr(pw_t), arr(pw_v), POWER_PAIRING_S)
-    return ReplayResult(t_arr, arr(p_pred), measured, arr(pos), arr(spd), arr(cum_pd),
+    return ReplayResult(t_arr, arr(p_pred), measured, arr(pos), arr(spd), arr(acc), arr(grd),
+                        arr(rho), arr(cum_pd),
                         arr(cum_pr), arr(pw_t), arr(cum_md), arr(cum_mr), arr(etg_t),
                         arr(etg_pred), arr(etg_meas), live, has_power, notes)
 
@@ -273,6 +283,32 @@ def energy_to_go_block(result: ReplayResult) -> dict[str, Any] | None:
             'samples': int(len(err))}
 
 
+def operating_point_block(result: ReplayResult) -> dict[str, Any]:
+    """Where the trip's motor operating points lie: loss-map extrapolation, torque limit.
+
+    Shares of the moving samples (speed above 0.5 m/s) whose operating point lies outside the
+    loss map's grid (the loss there is extrapolated, see ``core.powertrain``) and whose
+    demanded driving torque exceeds the torque-limit curve (the measured speed then asks for
+    more than the declared motor can give: a sign of a wrong mass, grade or limit).
+    """
+    model = result.live.estimator.model
+    moving = result.speed_mps > 0.5
+    n = int(moving.sum())
+    if n == 0:
+        return {'moving_samples': 0, 'loss_map_extrapolated_share': None,
+                'torque_limit_exceeded_share': None}
+    v = result.speed_mps[moving]
+    force = model.tractive_force_n(v, result.accel_mps2[moving], result.grade[moving],
+                                   result.rho_kg_m3[moving])
+    omega, torque = model.motor_operating_point(v, force)
+    limit = model.torque_limit_nm(omega)
+    outside = (model.loss_map.outside(omega, np.maximum(torque, -limit))
+               if model.loss_map is not None else None)
+    return {'moving_samples': n,
+            'loss_map_extrapolated_share': None if outside is None else float(outside.mean()),
+            'torque_limit_exceeded_share': float(np.mean(torque > limit))}
+
+
 def score(result: ReplayResult, bag: str) -> dict[str, Any]:
     """The CONTRACT section 5 replay report for a result."""
     est = result.live.estimator
@@ -290,5 +326,6 @@ def score(result: ReplayResult, bag: str) -> dict[str, Any]:
                      'weather': est.counters.weather_rejected,
                      'gaps': est.counters.gaps},
         'weather_source': est.weather_source,
+        'operating_points': operating_point_block(result),
         'notes': list(result.notes),
     }
