@@ -416,6 +416,9 @@ class EstimatorNode(Node):
         try:
             if jump.clock_change in (ClockChange.ROS_TIME_ACTIVATED,
                                      ClockChange.ROS_TIME_DEACTIVATED):
+                est = self.live.estimator
+                if est.t_last_s is None and est.power_t_last_s is None:
+                    return  # nothing to reset (start-up with use_sim_time)
                 reason = f'clock source changed ({jump.clock_change.name})'
             elif jump.delta.nanoseconds < 0:
                 reason = (f'time went backwards by {-jump.delta.nanoseconds * 1e-9:.3f} s '
