@@ -115,7 +115,8 @@ def test_rejections_are_counted_and_never_raise() -> None:
     assert not est.on_power(0.0, math.nan)
     assert not est.on_power(0.0, 5e7)
     assert est.on_power(0.0, 1000.0)
-    assert not est.on_power(0.0, 1000.0)
+    assert est.on_power(0.0, 1000.0)  # same receive time (a slow sim clock): kept, dt = 0
+    assert not est.on_power(-0.5, 1000.0)
     assert est.counters.power_rejected == 3
     assert not est.on_pressure(5.0) and not est.on_humidity(1.5)
     assert not est.on_temperature(math.inf)

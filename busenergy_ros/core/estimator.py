@@ -232,8 +232,10 @@ class StreamingEstimator:
             reason = 'non-finite dc_power sample'
         elif abs(power_w) > self.settings.max_abs_power_w:
             reason = f'dc_power spike {power_w:.3g} W'
-        elif self.power_t_last_s is not None and t_s <= self.power_t_last_s:
-            reason = 'dc_power stamp not increasing'
+        elif self.power_t_last_s is not None and t_s < self.power_t_last_s:
+            # Equal times are kept (dt = 0): a Float64 has no stamp, and two samples received
+            # between two ticks of a simulated clock share one receive time.
+            reason = 'dc_power time going backwards'
         if reason:
             self.counters.power_rejected += 1
             self.counters.last_reject_reason = reason

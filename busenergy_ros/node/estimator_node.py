@@ -39,6 +39,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
+from rclpy.qos_overriding_options import QoSOverridingOptions
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
 from diagnostic_msgs.msg import DiagnosticArray
@@ -244,14 +245,19 @@ class EstimatorNode(Node):
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAGNOSTICS_QOS)
         self._power_msg = Float64()
 
-        self.create_subscription(TwistStamped, 'velocity', self._on_velocity, INPUT_QOS)
-        self.create_subscription(Float64, 'powertrain/dc_power', self._on_power, INPUT_QOS)
-        self.create_subscription(Temperature, 'weather/temperature', self._on_temperature,
-                                 INPUT_QOS)
-        self.create_subscription(FluidPressure, 'weather/pressure', self._on_pressure, INPUT_QOS)
-        self.create_subscription(RelativeHumidity, 'weather/humidity', self._on_humidity,
-                                 INPUT_QOS)
-        self.create_subscription(BatteryState, 'battery', self._on_battery, INPUT_QOS)
+        # Sensor-data QoS by default (takes reliable and best-effort publishers); the standard
+        # ROS 2 QoS overrides may make an input reliable for lossless bag replay, e.g.
+        # -p qos_overrides./velocity.subscription.reliability:=reliable
+        inputs = ((TwistStamped, 'velocity', self._on_velocity),
+                  (Float64, 'powertrain/dc_power', self._on_power),
+                  (Temperature, 'weather/temperature', self._on_temperature),
+                  (FluidPressure, 'weather/pressure', self._on_pressure),
+                  (RelativeHumidity, 'weather/humidity', self._on_humidity),
+                  (BatteryState, 'battery', self._on_battery))
+        for msg_type, topic, callback in inputs:
+            self.create_subscription(
+                msg_type, topic, callback, INPUT_QOS,
+                qos_overriding_options=QoSOverridingOptions.with_default_policies())
 
         self._etg_timer = self.create_timer(
             1.0 / self.params['energy_to_go.publish_rate_hz'], self._on_energy_timer)
