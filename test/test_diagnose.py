@@ -172,10 +172,11 @@ def test_one_undeclared_effect(setup: Setup, control_eval: dict[str, float], nam
                                           learned_route, diag, causal=True)
     eb, ea = _errors(before), _errors(after)
     if name == 'time_shift':
-        # A lag moves no energy; the learned artifact (a longer causal derivative window)
-        # delays the acceleration but not the speed, so the power error drops only a little
-        # (KNOWN WEAKNESS, doc/diagnose.md): pinned as "drops by at least 3 %".
-        assert ea['rmse_kw'] <= 0.97 * eb['rmse_kw'], (eb, ea)
+        # A lag moves no energy: the effect shows in the power error. The learned artifact
+        # (estimator.power_lag_s) labels each prediction with the lagged time, so replay pairs
+        # it with the power measured then.
+        # Measured: 35.6 -> 6.4 kW. Pinned: the power error drops by >= 70 %.
+        assert ea['rmse_kw'] <= 0.3 * eb['rmse_kw'], (eb, ea)
         return
     checked = 0
     for key in ('net', 'regenerated', 'discharged'):

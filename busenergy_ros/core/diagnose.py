@@ -956,8 +956,7 @@ def _finish(series: Series, base: Spec, spec: Spec, fit: Fit,
 
 
 # ---- learned parameters ----------------------------------------------------------------------
-def learned_values(values: dict[str, Any], diag: Diagnosis, derivative_dt_s: float = 0.1
-                   ) -> dict[str, Any]:
+def learned_values(values: dict[str, Any], diag: Diagnosis) -> dict[str, Any]:
     """The parameters with the found effects added (dotted names; route handled by caller)."""
     out = dict(values)
     m = diag.spec.model
@@ -978,11 +977,9 @@ def learned_values(values: dict[str, Any], diag: Diagnosis, derivative_dt_s: flo
             out['powertrain.drive_efficiency_scale'] = float(m.drive_efficiency_scale)
             out['powertrain.regen_efficiency_scale'] = float(m.regen_efficiency_scale)
         elif fit.name == 'time_shift':
-            # The diagnosis measures the lag against a zero-lag prediction; the causal filter
-            # matches it when its own acceleration lag equals it.
-            # A window of N samples delays the acceleration by (N - 1) / 2 samples.
-            n1 = int(round(2.0 * diag.spec.lag_s / derivative_dt_s)) + 1
-            out['estimator.derivative_window_samples'] = int(min(max(n1, 3), 200))
+            # The diagnosis measures the lag against a prediction at the state's own time; the
+            # estimator labels each prediction with its state time plus estimator.power_lag_s.
+            out['estimator.power_lag_s'] = float(min(max(diag.spec.lag_s, -5.0), 5.0))
     return out
 
 

@@ -17,7 +17,8 @@ energy. Pairing the end-of-window speed with the (necessarily delayed) slope ins
 on the bundled synthetic trip to over-predict discharged energy by +7.2 % and under-predict
 regenerated energy by -11.5 % (centre: +2.1 % and -4.7 %; power RMSE 21 vs 12 kW): at a braking
 onset the stale acceleration is paired with the high current speed. Every prediction carries
-its ``t_model_s``; comparisons with measured power are made at that time.
+its ``t_model_s`` (plus ``estimator.power_lag_s`` when the measured power is known to lag the
+speed signal); comparisons with measured power are made at that time.
 A new segment (filter restart) begins after a gap longer than ``estimator.max_gap_s``; nothing
 is integrated across a gap.
 
@@ -61,6 +62,7 @@ class FilterSettings:
     max_speed_mps: float = 40.0
     negative_speed_tolerance_mps: float = 0.2
     max_abs_power_w: float = 1.0e6
+    power_lag_s: float = 0.0
 
     @classmethod
     def from_params(cls, params: ParamsFile | Mapping[str, Any]) -> FilterSettings:
@@ -70,7 +72,8 @@ class FilterSettings:
                    max_gap_s=v['estimator.max_gap_s'],
                    max_speed_mps=v['estimator.max_speed_mps'],
                    negative_speed_tolerance_mps=v['estimator.negative_speed_tolerance_mps'],
-                   max_abs_power_w=v['estimator.max_abs_power_w'])
+                   max_abs_power_w=v['estimator.max_abs_power_w'],
+                   power_lag_s=v['estimator.power_lag_s'])
 
 
 @dataclass
@@ -281,7 +284,8 @@ class StreamingEstimator:
         self.v_last_mps = v
         self.last_predicted_power_w = power
         self.counters.velocity_accepted += 1
-        return SampleResult(t_s, t_s + lag, power, v_hat, a_hat, s_model, grade, restarted)
+        return SampleResult(t_s, t_s + lag + self.settings.power_lag_s, power, v_hat, a_hat,
+                            s_model, grade, restarted)
 
 
 def _line_fit_centre(window: deque[tuple[float, float]],
@@ -420,5 +424,5 @@ def predict_trip(model: VehicleModel, t_s: npt.ArrayLike, v_mps: npt.ArrayLike,
     held = np.where(restarted, 0.0, dt)
     totals = EnergyTotals(float(np.sum(np.maximum(power, 0.0) * held)),
                           float(np.sum(np.maximum(-power, 0.0) * held)))
-    return TripPrediction(accepted, t, t + lag, v_hat, a_hat, position, grade, rho, power,
-                          restarted, totals)
+    return TripPrediction(accepted, t, t + lag + settings.power_lag_s, v_hat, a_hat, position,
+                          grade, rho, power, restarted, totals)

@@ -114,6 +114,10 @@ PARAMS: tuple[ParamSpec, ...] = (
     _d('estimator.max_gap_s', 1.0, 's', 0.01, 3600.0,
        'A gap between speed samples longer than this is not integrated across; the filter '
        'restarts.'),
+    _d('estimator.power_lag_s', 0.0, 's', -5.0, 5.0,
+       'Lag of the measured dc_power behind the speed signal (sensor or ECU latency; diagnose '
+       'learns it as time_shift): each prediction refers to its state time plus this lag, and '
+       'replay and the online adaptation pair it with the power measured then.'),
     _d('estimator.max_abs_power_w', 1.0e6, 'W', 1.0e3, 1.0e8,
        'Measured dc_power samples with a larger magnitude (or NaN, inf) are rejected.'),
     # --- live estimator: trip reset, online adaptation, energy to go, diagnostics, battery ---

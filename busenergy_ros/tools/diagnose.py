@@ -117,10 +117,9 @@ def _body(argv: list[str]) -> int:
     del series2
     base = D.Spec(model, route)
     diag = D.diagnose(series, base)
-    dt = float(np.median(np.diff(series.t_s)))
 
     # ---- learned parameters -------------------------------------------------------------
-    values = D.learned_values(params.values, diag, dt)
+    values = D.learned_values(params.values, diag)
     lm = params.resolve('powertrain.loss_map_file')
     values['powertrain.loss_map_file'] = str(lm.resolve()) if lm is not None else ''
     grade_fit = next((f for f in diag.effects if f.name == 'road_grade'), None)
