@@ -379,6 +379,54 @@ def _custom_data(bag: Path) -> dict[str, str]:
     return {str(k): str(v) for k, v in data.items()} if isinstance(data, dict) else {}
 
 
+def read_float64_topics(path: str | os.PathLike[str], topics: tuple[str, ...],
+                        required: tuple[str, ...] | None = None
+                        ) -> dict[str, tuple[FloatArray, FloatArray]]:
+    """Read ``std_msgs/msg/Float64`` topics of a bag: ``{topic: (t_s, values)}``.
+
+    Times are log times [s] relative to the bag's first message. Topics not in the bag map to
+    empty arrays unless they are ``required`` (default: all of ``topics``).
+
+    Raises:
+        BagError: missing or unreadable bag, no messages, a required topic absent or empty,
+            or one of ``topics`` with another message type.
+    """
+    bag = Path(path)
+    _check_path(bag)
+    reader = _open_reader(bag)
+    store = typestore()
+    times: dict[str, list[int]] = {t: [] for t in topics}
+    values: dict[str, list[float]] = {t: [] for t in topics}
+    try:
+        with reader:
+            if reader.message_count == 0:
+                raise BagError(f'{bag}: bag holds no messages')
+            conns = []
+            for conn in reader.connections:
+                if conn.topic not in times:
+                    continue
+                if conn.msgtype != FLOAT64:
+                    raise BagError(f'{bag}: topic {conn.topic} must be {FLOAT64}, '
+                                   f'found {conn.msgtype}')
+                conns.append(conn)
+            t0_ns = int(reader.start_time)
+            for conn, log_ns, raw in reader.messages(connections=conns):
+                value = (_F64.unpack_from(raw, 4)[0] if raw[1] == 1
+                         else store.deserialize_cdr(raw, FLOAT64).data)
+                times[conn.topic].append(log_ns)
+                values[conn.topic].append(value)
+    except BagError:
+        raise
+    except _READ_ERRORS as err:
+        raise BagError(f'{bag}: corrupt or truncated bag ({type(err).__name__}: {err})') \
+            from err
+    for topic in (topics if required is None else required):
+        if not times[topic]:
+            raise BagError(f'{bag}: no {topic} messages (std_msgs/msg/Float64)')
+    return {t: ((np.asarray(times[t], dtype=np.int64) - t0_ns).astype(np.float64) * 1e-9,
+                np.asarray(values[t], dtype=np.float64)) for t in topics}
+
+
 def _decode_generic(store: Typestore, raw: bytes | memoryview,
                     msgtype: str) -> tuple[int, int, float]:
     """Decode a stamped message with rosbags (big-endian fallback of the hand decoder)."""

@@ -366,6 +366,18 @@ def line_fit_centre_vectorized(t_s: FloatArray, v_mps: FloatArray,
     return mean_y, slope, np.where(single, 0.0, mean_x)
 
 
+def nearest_samples(t_query: FloatArray, t_s: FloatArray, values: FloatArray,
+                    max_dt_s: float) -> FloatArray:
+    """Value of the sample nearest in time to each query (NaN if none within ``max_dt_s``)."""
+    if len(t_s) == 0:
+        return np.full(len(t_query), np.nan)
+    hi = np.clip(np.searchsorted(t_s, t_query), 1, max(len(t_s) - 1, 1))
+    lo = hi - 1
+    pick = np.where(np.abs(t_s[hi] - t_query) < np.abs(t_query - t_s[lo]), hi, lo)
+    out: FloatArray = np.where(np.abs(t_s[pick] - t_query) <= max_dt_s, values[pick], np.nan)
+    return out
+
+
 def weather_at(t_query_s: FloatArray, t_s: FloatArray, values: FloatArray,
                bounds: tuple[float, float], standard: float) -> FloatArray:
     """Zero-order hold of the latest plausible weather sample at or before each query time."""

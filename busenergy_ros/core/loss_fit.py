@@ -394,3 +394,69 @@ def peak_efficiency(fit: LossFit, speed_max_rad_s: float, max_torque_nm: float,
         eta = efficiency(ww, sign * tt, fit.loss(ww, sign * tt))
         out[name] = float(np.nanmax(np.where(ok, eta, np.nan))) if ok.any() else math.nan
     return out
+
+
+# ---- steady-state points from a recorded dyno run -------------------------------------------
+DYNO_TOPICS = {'motor_speed_rad_s': '/motor/speed', 'motor_torque_nm': '/motor/torque',
+               'p_dc_w': '/powertrain/dc_power', 'p_wheel_w': '/dyno/wheel_power'}
+
+
+def steady_state_points(series: dict[str, tuple[FloatArray, FloatArray]],
+                        min_steady_s: float = 2.0, settle_s: float = 0.5,
+                        speed_tol_rad_s: float = 1.0, speed_tol_rel: float = 0.01,
+                        torque_tol_nm: float = 10.0, torque_tol_rel: float = 0.02,
+                        pairing_s: float = 0.15) -> dict[str, FloatArray]:
+    """Average the steady-state holds of a dyno run into points (``fit_loss`` input).
+
+    All four signals (keys of :data:`DYNO_TOPICS`: ``(t_s, values)``) are put on the speed
+    signal's time base (nearest sample within ``pairing_s``). A hold is a run of samples whose
+    speed and torque stay within ``max(tol, rel * |value|, 5 sigma)`` of the hold's first
+    samples (median of the first ``settle_s``; sigma = the sensor noise, from the median
+    absolute first difference); a hold of at least ``settle_s + min_steady_s`` gives one point:
+    the means after the first ``settle_s`` (the transient) and before the last 0.2 s (where
+    the next ramp may begin within the tolerance).
+
+    Raises:
+        LossFitError: a signal is missing or no hold is long enough.
+    """
+    from busenergy_ros.core.estimator import nearest_samples
+    t, w = series['motor_speed_rad_s']
+    if len(t) < 2:
+        raise LossFitError('dyno run: fewer than two motor speed samples')
+    cols = {'motor_speed_rad_s': w}
+    for key in ('motor_torque_nm', 'p_dc_w', 'p_wheel_w'):
+        ts, vs = series[key]
+        cols[key] = nearest_samples(t, ts, vs, pairing_s)
+    ok = np.all([np.isfinite(c) for c in cols.values()], axis=0)
+    points: dict[str, list[float]] = {k: [] for k in cols}
+    speed, torque = cols['motor_speed_rad_s'], cols['motor_torque_nm']
+    # Sensor noise from the data (MAD of first differences): holds are not broken by noise.
+    sigma_w = 1.4826 * float(np.median(np.abs(np.diff(speed[ok])))) / math.sqrt(2.0)
+    sigma_t = 1.4826 * float(np.median(np.abs(np.diff(torque[ok])))) / math.sqrt(2.0)
+    start = 0
+    n = len(t)
+    while start < n:
+        if not ok[start]:
+            start += 1
+            continue
+        ref_end = start
+        while ref_end < n and t[ref_end] - t[start] < settle_s and ok[ref_end]:
+            ref_end += 1
+        w_ref = float(np.median(speed[start:max(ref_end, start + 1)]))
+        t_ref = float(np.median(torque[start:max(ref_end, start + 1)]))
+        w_tol = max(speed_tol_rad_s, speed_tol_rel * abs(w_ref), 5.0 * sigma_w)
+        t_tol = max(torque_tol_nm, torque_tol_rel * abs(t_ref), 5.0 * sigma_t)
+        end = start
+        while (end < n and ok[end] and abs(speed[end] - w_ref) <= w_tol
+               and abs(torque[end] - t_ref) <= t_tol):
+            end += 1
+        if end - 1 > start and t[end - 1] - t[start] >= settle_s + min_steady_s:
+            seg = np.arange(start, end)
+            keep = seg[(t[seg] - t[start] >= settle_s) & (t[end - 1] - t[seg] >= 0.2)]
+            for key, col in cols.items():
+                points[key].append(float(np.mean(col[keep])))
+        start = max(end, start + 1)
+    if not points['motor_speed_rad_s']:
+        raise LossFitError(f'dyno run: no steady hold of at least {settle_s + min_steady_s:g} s '
+                           '(speed and torque constant within tolerance)')
+    return {k: np.asarray(v, dtype=np.float64) for k, v in points.items()}

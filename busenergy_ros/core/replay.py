@@ -30,6 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from busenergy_ros.core.estimator import nearest_samples
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.route import Route
@@ -209,18 +210,6 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
                         arr(rho), arr(cum_pd),
                         arr(cum_pr), arr(pw_t), arr(cum_md), arr(cum_mr), arr(etg_t),
                         arr(etg_pred), arr(etg_meas), live, has_power, notes)
-
-
-def nearest_samples(t_query: FloatArray, t_s: FloatArray, values: FloatArray,
-                    max_dt_s: float) -> FloatArray:
-    """Value of the sample nearest in time to each query (NaN if none within ``max_dt_s``)."""
-    if len(t_s) == 0:
-        return np.full(len(t_query), np.nan)
-    hi = np.clip(np.searchsorted(t_s, t_query), 1, max(len(t_s) - 1, 1))
-    lo = hi - 1
-    pick = np.where(np.abs(t_s[hi] - t_query) < np.abs(t_query - t_s[lo]), hi, lo)
-    out: FloatArray = np.where(np.abs(t_s[pick] - t_query) <= max_dt_s, values[pick], np.nan)
-    return out
 
 
 def _pct(predicted: float, measured: float) -> float | None:

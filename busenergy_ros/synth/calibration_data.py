@@ -150,6 +150,51 @@ def write_dyno(out_dir: Path, seed: int = 777) -> None:
     (out_dir / 'truth.json').write_text(json.dumps(truth, indent=2) + '\n')
 
 
+def dyno_run(seed: int = 778, hold_s: float = 3.0, ramp_s: float = 1.0, rate_hz: float = 10.0
+             ) -> dict[str, tuple[FloatArray, FloatArray]]:
+    """A SYNTHETIC dyno run as time series: ramp to each setpoint, hold, next setpoint.
+
+    The setpoints are those of :func:`write_dyno`. Per-sample sensor noise: speed 0.2 rad/s,
+    torque 5 N m, powers 1 % + 300 W (1 sigma); the averaged holds are then about as precise
+    as the CSV points. Returns ``{topic: (t_s, values)}`` for the dyno-bag topics of
+    ``fit_loss_map``.
+    """
+    rng = np.random.default_rng(seed)
+    setpoints = [(w, sign * frac * float(P.torque_limit_nm(w)))
+                 for w in np.arange(20.0, 381.0, 20.0) for sign in (1.0, -1.0)
+                 for frac in (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)]
+    dt = 1.0 / rate_hz
+    w_prev, t_prev = 0.0, 0.0
+    ts: list[float] = []
+    ws: list[float] = []
+    tq: list[float] = []
+    now = 0.0
+    for w_set, t_set in setpoints:
+        n_ramp, n_hold = int(round(ramp_s * rate_hz)), int(round(hold_s * rate_hz))
+        for k in range(n_ramp):
+            f = (k + 1) / n_ramp
+            ts.append(now)
+            ws.append(w_prev + (w_set - w_prev) * f)
+            tq.append(t_prev + (t_set - t_prev) * f)
+            now += dt
+        for _ in range(n_hold):
+            ts.append(now)
+            ws.append(w_set)
+            tq.append(t_set)
+            now += dt
+        w_prev, t_prev = w_set, t_set
+    t_arr, w_arr, q_arr = np.array(ts), np.array(ws), np.array(tq)
+    p_wheel = w_arr * q_arr
+    p_dc = p_wheel + P.true_loss_w(w_arr, q_arr)
+
+    def noisy(x: FloatArray, rel: float, floor: float) -> FloatArray:
+        return x + (rel * np.abs(x) + floor) * rng.standard_normal(x.size)
+    return {'/motor/speed': (t_arr, w_arr + 0.2 * rng.standard_normal(t_arr.size)),
+            '/motor/torque': (t_arr, q_arr + 5.0 * rng.standard_normal(t_arr.size)),
+            '/powertrain/dc_power': (t_arr + 0.002, noisy(p_dc, 0.01, 300.0)),
+            '/dyno/wheel_power': (t_arr + 0.004, noisy(p_wheel, 0.01, 300.0))}
+
+
 def write_loss_map(path: Path) -> None:
     """Write the declared loss map (true loss x 1.03) in CONTRACT section 3 format."""
     lines = ['motor_speed_rad_s,motor_torque_nm,loss_w']

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from busenergy_ros.bagio import SYNTHETIC_KEY, write_trip_bag
+from busenergy_ros.bagio import SYNTHETIC_KEY, write_float64_topics, write_trip_bag
 from busenergy_ros.synth import calibration_data
 from busenergy_ros.synth.driver import GroundTruth, T0_NS_REFERENCE, generate_trip, truth_table
 from busenergy_ros.synth.plant import PlantConfig
@@ -103,6 +103,11 @@ def generate_all(out: Path, log: bool = True) -> dict[str, dict[str, object]]:
                   f'{summary["mass_kg"]["mean"]:.0f} kg')  # type: ignore[index]
     calibration_data.write_coastdown(out / 'bags' / 'coastdown')
     calibration_data.write_dyno(out / 'bags' / 'dyno')
+    write_float64_topics(out / 'bags' / 'dyno' / 'dyno_run', T0_NS_REFERENCE - 86_400 * 10**9,
+                         calibration_data.dyno_run(), overwrite=True,
+                         custom_data={SYNTHETIC_KEY: 'true',
+                                      'busenergy_ros.generator': 'busenergy_ros.synth dyno_run '
+                                      'seed 778 (synthetic plant, not a measurement)'})
     return summaries
 
 

@@ -1,7 +1,10 @@
 """``fit_loss_map POINTS.csv --params P --out DIR [--bag TRIP]``: loss map from dyno points.
 
 ``POINTS.csv`` has the header ``motor_speed_rad_s,motor_torque_nm,p_dc_w,p_wheel_w`` (steady
-state, driving and regenerating points). The method is in :mod:`busenergy_ros.core.loss_fit`.
+state, driving and regenerating points). Instead of the CSV, a rosbag2 of the dyno run may be
+given (an extension of the CONTRACT: ``std_msgs/msg/Float64`` topics ``/motor/speed``
+[rad/s], ``/motor/torque`` [N m], ``/powertrain/dc_power`` [W], ``/dyno/wheel_power`` [W]);
+its steady holds are averaged into points (``core.loss_fit.steady_state_points``). The method is in :mod:`busenergy_ros.core.loss_fit`.
 ``P`` gives the torque-limit curve (``powertrain.max_motor_torque_nm``,
 ``powertrain.max_motor_power_w``) and, for ``--bag``, the vehicle and route used to turn the
 trip's speed into motor operating points.
@@ -30,7 +33,13 @@ POINTS_HEADER = ('motor_speed_rad_s', 'motor_torque_nm', 'p_dc_w', 'p_wheel_w')
 def _parser() -> Any:
     parser = make_parser(PROG, 'Fit the powertrain loss P_DC - P_wheel to dynamometer points; '
                          'write loss_map.csv, loss_map.json and efficiency_map.png.')
-    parser.add_argument('points', help='CSV motor_speed_rad_s,motor_torque_nm,p_dc_w,p_wheel_w')
+    parser.add_argument('points', help='CSV motor_speed_rad_s,motor_torque_nm,p_dc_w,p_wheel_w, '
+                        'or a rosbag2 of a dyno run (Float64 /motor/speed [rad/s], '
+                        '/motor/torque [N m], /powertrain/dc_power [W], /dyno/wheel_power [W]) '
+                        'whose steady holds become the points')
+    parser.add_argument('--min-steady-s', type=float, default=2.0,
+                        help='bag input: shortest steady hold used as a point, after a 0.5 s '
+                        'settling time (default 2.0)')
     parser.add_argument('--params', required=True,
                         help='parameters YAML (torque-limit curve; vehicle and route for --bag)')
     parser.add_argument('--out', required=True, help='output directory')
@@ -83,6 +92,20 @@ def read_points(path: Path) -> dict[str, np.ndarray]:
         raise ToolError(f'{path}: no data rows')
     arr = np.asarray(data, dtype=np.float64)
     return {c: arr[:, k] for k, c in enumerate(POINTS_HEADER)}
+
+
+def read_dyno_bag(path: Path, min_steady_s: float) -> dict[str, np.ndarray]:
+    """Steady-state points of a recorded dyno run (see ``core.loss_fit.steady_state_points``)."""
+    from busenergy_ros import bagio
+    from busenergy_ros.core.loss_fit import DYNO_TOPICS, LossFitError, steady_state_points
+    if not min_steady_s > 0:
+        raise ToolError(f'--min-steady-s: must be > 0, got {min_steady_s!r}')
+    topics = bagio.read_float64_topics(path, tuple(DYNO_TOPICS.values()))
+    try:
+        return steady_state_points({key: topics[topic] for key, topic in DYNO_TOPICS.items()},
+                                   min_steady_s=min_steady_s)
+    except LossFitError as err:
+        raise ToolError(f'{path}: {err}') from err
 
 
 def trip_operating_points(bag: Path, params: Any) -> dict[str, np.ndarray]:
@@ -211,7 +234,11 @@ def _body(argv: list[str]) -> int:
     params = load_params_file(args.params)
     if args.folds < 2:
         raise ToolError(f'--folds: need at least 2, got {args.folds}')
-    pts = read_points(Path(args.points))
+    source = Path(args.points)
+    if source.is_dir() or source.suffix in ('.mcap', '.db3'):
+        pts = read_dyno_bag(source, args.min_steady_s)
+    else:
+        pts = read_points(source)
     t_max = params['powertrain.max_motor_torque_nm']
     p_max = params['powertrain.max_motor_power_w']
     top_speed = (params['estimator.max_speed_mps'] * params['vehicle.gear_ratio']
