@@ -9,16 +9,19 @@ Prints, as its last lines, one JSON object per figure (CONTRACT section 6).
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from busenergy_ros.core.energy_to_go import EnergyToGoPredictor, ProfileSettings
-from busenergy_ros.core.model import VehicleModel
-from busenergy_ros.core.params import ParamError, load_params_file, validate_params
-from busenergy_ros.core.powertrain import LossMapError
-from busenergy_ros.core.route import Route
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from busenergy_ros.core.energy_to_go import EnergyToGoPredictor, ProfileSettings  # noqa: E402
+from busenergy_ros.core.model import VehicleModel  # noqa: E402
+from busenergy_ros.core.params import ParamError, load_params_file, validate_params  # noqa: E402
+from busenergy_ros.core.powertrain import LossMapError  # noqa: E402
+from busenergy_ros.core.route import Route  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parent.parent / 'config' / 'estimator.yaml'
 

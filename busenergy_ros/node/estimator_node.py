@@ -53,6 +53,7 @@ from busenergy_ros.core.powertrain import LossMapError
 from busenergy_ros.core.route import RouteError
 from busenergy_ros.node import conversions as conv
 from busenergy_ros.node.diagnostics import make_array, status_to_msg
+from busenergy_ros.tools.common import strip_ros_args
 
 EXIT_OK = 0
 EXIT_BAD_CONFIG = 2
@@ -313,7 +314,7 @@ class EstimatorNode(Node):
         loss_map = self.params.resolve('powertrain.loss_map_file')
         sim = self.get_parameter('use_sim_time').value
         route_text = (f'route {self.params.resolve("route_file")} ({route.length_m:.0f} m, '
-                      f'{len(route.stops)} stops)' if route is not None else 'no route')
+                      f'{len(route.stops[0])} stops)' if route is not None else 'no route')
         powertrain = (f'loss map {loss_map}' if loss_map is not None else
                       f'constant efficiencies drive {values["powertrain.drive_efficiency"]:g} '
                       f'regen {values["powertrain.regen_efficiency"]:g}')
@@ -494,19 +495,6 @@ USAGE = ('usage: estimator [--help] [--ros-args --params-file FILE [-p NAME:=VAL
          'config/estimator.yaml.')
 
 
-def _non_ros_args(args: Sequence[str]) -> list[str]:
-    out: list[str] = []
-    inside = False
-    for arg in args:
-        if arg == '--ros-args':
-            inside = True
-        elif inside and arg == '--':
-            inside = False
-        elif not inside:
-            out.append(arg)
-    return out
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the node until SIGINT/SIGTERM; 0 on a clean stop, 2 on a bad configuration.
 
@@ -514,7 +502,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         argv: Arguments without the program name (default ``sys.argv[1:]``).
     """
     args = list(sys.argv[1:] if argv is None else argv)
-    extra = _non_ros_args(args)
+    extra = strip_ros_args(args)
     if '-h' in extra or '--help' in extra:
         print(USAGE)
         return EXIT_OK

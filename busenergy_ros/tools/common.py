@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import csv
 import json
+import math
 import os
 import shutil
 import sys
@@ -82,6 +84,53 @@ def run_tool(prog: str, body: Callable[[list[str]], int], argv: Sequence[str] | 
         print(f'{prog}: {err.filename or ""}: {err.strerror or err}'.replace(': :', ':'),
               file=sys.stderr)
         return EXIT_BAD_INPUT
+
+
+def read_numeric_csv(path: Path, required: Sequence[str], optional: Sequence[str] = (),
+                     header_hint: str = 'must contain') -> dict[str, Any]:
+    """Read a CSV of numbers by column name; every value must be a finite number.
+
+    Returns ``{column: float64 array}`` for the ``required`` columns and those ``optional``
+    ones the header has.
+
+    Raises:
+        ToolError: naming the file, and the line and column of the first bad value.
+    """
+    import numpy as np
+    try:
+        with path.open(newline='', encoding='utf-8') as handle:
+            rows = list(csv.reader(handle))
+    except OSError as err:
+        raise ToolError(f'{path}: cannot read ({err.strerror})') from err
+    if not rows:
+        raise ToolError(f'{path}: empty file')
+    header = [c.strip() for c in rows[0]]
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise ToolError(f'{path}: missing column {missing[0]!r} (header {header_hint} '
+                        f'{",".join(required)})')
+    cols = list(required) + [c for c in optional if c in header]
+    index = [header.index(c) for c in cols]
+    data: list[list[float]] = []
+    for line_no, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        values = []
+        for col, i in zip(cols, index):
+            text = row[i].strip() if i < len(row) else ''
+            try:
+                value = float(text)
+            except ValueError:
+                value = math.nan
+            if not math.isfinite(value):
+                raise ToolError(f'{path}: line {line_no}: column {col} is {text!r} '
+                                '(NaN or not a number)')
+            values.append(value)
+        data.append(values)
+    if not data:
+        raise ToolError(f'{path}: no data rows')
+    arr = np.asarray(data, dtype=np.float64)
+    return {c: arr[:, k] for k, c in enumerate(cols)}
 
 
 def _umask() -> int:

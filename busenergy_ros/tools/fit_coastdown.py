@@ -22,8 +22,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from busenergy_ros.tools.common import (ToolError, atomic_output_dir, make_parser, run_tool,
-                                        use_agg_backend)
+from busenergy_ros.tools.common import (ToolError, atomic_output_dir, make_parser,
+                                        read_numeric_csv, run_tool, use_agg_backend)
 
 PROG = 'fit_coastdown'
 RUNS_HEADER = ('file', 'surface', 'direction')
@@ -58,41 +58,9 @@ def read_run_csv(path: Path) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarr
     Raises:
         ToolError: naming the file, line and column of the first problem.
     """
-    try:
-        with path.open(newline='', encoding='utf-8') as handle:
-            rows = list(csv.reader(handle))
-    except OSError as err:
-        raise ToolError(f'{path}: cannot read ({err.strerror})') from err
-    if not rows:
-        raise ToolError(f'{path}: empty file')
-    header = [c.strip() for c in rows[0]]
-    missing = [c for c in CSV_REQUIRED if c not in header]
-    if missing:
-        raise ToolError(f'{path}: missing column {missing[0]!r} (header must start '
-                        f'{",".join(CSV_REQUIRED)})')
-    cols = [c for c in CSV_REQUIRED + CSV_WEATHER if c in header]
-    index = [header.index(c) for c in cols]
-    data: list[list[float]] = []
-    for line_no, row in enumerate(rows[1:], start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        values = []
-        for col, i in zip(cols, index):
-            text = row[i].strip() if i < len(row) else ''
-            try:
-                value = float(text)
-            except ValueError:
-                value = math.nan
-            if not math.isfinite(value):
-                raise ToolError(f'{path}: line {line_no}: column {col} is {text!r} '
-                                '(NaN or not a number)')
-            values.append(value)
-        data.append(values)
-    if not data:
-        raise ToolError(f'{path}: no data rows')
-    arr = np.asarray(data, dtype=np.float64)
-    weather = {c: arr[:, k] for k, c in enumerate(cols) if c in CSV_WEATHER}
-    return arr[:, 0], arr[:, 1], weather
+    cols = read_numeric_csv(path, CSV_REQUIRED, CSV_WEATHER, header_hint='must start')
+    weather = {c: v for c, v in cols.items() if c in CSV_WEATHER}
+    return cols[CSV_REQUIRED[0]], cols[CSV_REQUIRED[1]], weather
 
 
 def load_runs(runs_csv: Path) -> list[Any]:

@@ -16,7 +16,6 @@ Writes (atomically, all or nothing) ``DIR/loss_map.csv`` (CONTRACT section 3),
 """
 from __future__ import annotations
 
-import csv
 import math
 from pathlib import Path
 from typing import Any, Sequence
@@ -24,7 +23,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from busenergy_ros.tools.common import (ToolError, atomic_output_dir, atomic_write_json,
-                                        make_parser, run_tool, use_agg_backend)
+                                        make_parser, read_numeric_csv, run_tool,
+                                        use_agg_backend)
 
 PROG = 'fit_loss_map'
 POINTS_HEADER = ('motor_speed_rad_s', 'motor_torque_nm', 'p_dc_w', 'p_wheel_w')
@@ -59,39 +59,7 @@ def _parser() -> Any:
 
 def read_points(path: Path) -> dict[str, np.ndarray]:
     """Read the dyno points CSV; every value must be a finite number (line named otherwise)."""
-    try:
-        with path.open(newline='', encoding='utf-8') as handle:
-            rows = list(csv.reader(handle))
-    except OSError as err:
-        raise ToolError(f'{path}: cannot read ({err.strerror})') from err
-    if not rows:
-        raise ToolError(f'{path}: empty file')
-    header = [c.strip() for c in rows[0]]
-    missing = [c for c in POINTS_HEADER if c not in header]
-    if missing:
-        raise ToolError(f'{path}: missing column {missing[0]!r} (header must be '
-                        f'{",".join(POINTS_HEADER)})')
-    index = [header.index(c) for c in POINTS_HEADER]
-    data = []
-    for line_no, row in enumerate(rows[1:], start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        values = []
-        for col, i in zip(POINTS_HEADER, index):
-            text = row[i].strip() if i < len(row) else ''
-            try:
-                value = float(text)
-            except ValueError:
-                value = math.nan
-            if not math.isfinite(value):
-                raise ToolError(f'{path}: line {line_no}: column {col} is {text!r} '
-                                '(NaN or not a number)')
-            values.append(value)
-        data.append(values)
-    if not data:
-        raise ToolError(f'{path}: no data rows')
-    arr = np.asarray(data, dtype=np.float64)
-    return {c: arr[:, k] for k, c in enumerate(POINTS_HEADER)}
+    return read_numeric_csv(path, POINTS_HEADER, header_hint='must be')
 
 
 def read_dyno_bag(path: Path, min_steady_s: float) -> dict[str, np.ndarray]:
