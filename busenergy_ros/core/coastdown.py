@@ -304,7 +304,8 @@ def fit_coastdown(runs: list[CoastdownRun], mass_kg: float, rotating_mass_factor
         return out
 
     def residuals(theta: FloatArray) -> FloatArray:
-        return np.concatenate(model_speeds(theta)) - meas
+        res: FloatArray = np.concatenate(model_speeds(theta)) - meas
+        return res
 
     theta0 = _initial_guess(windows, runs, lay, mass_kg, m_eff, frontal_area_m2, gravity_mps2)
     lo = np.full(lay.n_params, -np.inf)

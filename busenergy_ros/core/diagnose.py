@@ -313,7 +313,7 @@ def segment_residual(t_s: FloatArray, r_w: FloatArray, noise_w: float,
     cuts = [0, y.size]
 
     def cost(a: int, b: int) -> float:
-        s = cs[b] - cs[a]
+        s = float(cs[b] - cs[a])
         return -s * s / (b - a)
 
     changed = True
@@ -365,7 +365,7 @@ def grade_profile(series: Series, spec: Spec, mask: npt.NDArray[np.bool_] | None
     length = float(np.nanmax(series.s_m)) + bin_m
     nb = int(math.ceil(length / bin_m))
     b = np.clip((series.s_m / bin_m).astype(np.intp), 0, nb - 1)
-    info = np.bincount(b[use], jac[use] ** 2, minlength=nb)
+    info: FloatArray = np.bincount(b[use], jac[use] ** 2, minlength=nb).astype(np.float64)
     rhs = np.bincount(b[use], (jac * np.nan_to_num(r))[use], minlength=nb)
     med = float(np.median(info[info > 0])) if np.any(info > 0) else 1.0
     lam = smooth * med
@@ -379,8 +379,8 @@ def grade_profile(series: Series, spec: Spec, mask: npt.NDArray[np.bool_] | None
     ab[0, 1:] = off
     ab[1] = diag
     ab[2, :-1] = off
-    g = solve_banded((1, 1), ab, rhs)
-    centres = (np.arange(nb) + 0.5) * bin_m
+    g: FloatArray = solve_banded((1, 1), ab, rhs)
+    centres: FloatArray = (np.arange(nb, dtype=np.float64) + 0.5) * bin_m
     return centres, g, info
 
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import numpy.typing as npt
@@ -71,10 +71,12 @@ def design_matrix(omega_rad_s: npt.ArrayLike, torque_nm: npt.ArrayLike,
     """Columns of the loss basis for the given terms (see the module docstring)."""
     w = np.abs(np.asarray(omega_rad_s, dtype=np.float64))
     t = np.abs(np.asarray(torque_nm, dtype=np.float64))
-    cols = {'const': lambda: np.ones_like(w), 'friction': lambda: w,
-            'iron': lambda: w ** iron_exponent, 'copper': lambda: t * t,
-            'cross': lambda: w * t, 'current': lambda: t}
-    return np.column_stack([cols[name]() for name in terms])
+    cols: dict[str, Callable[[], FloatArray]] = {
+        'const': lambda: np.ones_like(w), 'friction': lambda: w,
+        'iron': lambda: w ** iron_exponent, 'copper': lambda: t * t,
+        'cross': lambda: w * t, 'current': lambda: t}
+    out: FloatArray = np.column_stack([cols[name]() for name in terms])
+    return out
 
 
 def _nnls(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -134,7 +136,7 @@ def fit_branch(omega_rad_s: FloatArray, torque_nm: FloatArray, loss_w: FloatArra
     order = np.random.default_rng(seed).permutation(n)
     fold_of = np.empty(n, dtype=np.intp)
     fold_of[order] = np.arange(n) % k
-    table = []
+    table: list[dict[str, Any]] = []
     for terms, expo in _candidates():
         a = design_matrix(omega_rad_s, torque_nm, terms, expo)
         sq = 0.0

@@ -65,7 +65,8 @@ PARAMS: tuple[ParamSpec, ...] = (
        'Aerodynamic drag coefficient C_d (from coastdown: fit_coastdown).'),
     _d('vehicle.rolling_resistance_coefficient', None, '-', 0.0005, 0.05,
        'Rolling resistance coefficient f_r (from coastdown: fit_coastdown).'),
-    _d('vehicle.wheel_radius_m', None, 'm', 0.1, 1.5, 'Dynamic rolling radius of the driven wheels.'),
+    _d('vehicle.wheel_radius_m', None, 'm', 0.1, 1.5,
+       'Dynamic rolling radius of the driven wheels.'),
     _d('vehicle.gear_ratio', None, '-', 0.5, 50.0,
        'Total reduction between motor and wheel (motor turns per wheel turn).'),
     _d('vehicle.max_payload_kg', 6000.0, 'kg', 0.0, 40000.0,
@@ -322,7 +323,7 @@ def params_to_yaml(values: Mapping[str, Any], node_name: str = NODE_NAME,
         for part in parts[:-1]:
             node = node.setdefault(part, {})
         node[parts[-1]] = float(value) if PARAMS_BY_NAME[name].ptype == 'double' else value
-    body = yaml.safe_dump({node_name: {'ros__parameters': tree}}, sort_keys=False)
+    body: str = yaml.safe_dump({node_name: {'ros__parameters': tree}}, sort_keys=False)
     header = ''.join(f'# {line}\n' for line in comments.splitlines()) if comments else ''
     return header + body
 
@@ -350,7 +351,8 @@ def params_markdown_table() -> str:
     return '\n'.join(lines) + '\n'
 
 
-README_BEGIN = '<!-- PARAMS:BEGIN (generated: python -m busenergy_ros.core.params --update-readme) -->'
+README_BEGIN = ('<!-- PARAMS:BEGIN (generated: python -m busenergy_ros.core.params '
+                '--update-readme) -->')
 README_END = '<!-- PARAMS:END -->'
 
 

@@ -100,8 +100,9 @@ class LossMap:
         fx = (w - w_lo) / (w_hi - w_lo)
         fy = (t - t_lo) / (t_hi - t_lo)
         row0, row1 = self._l[i], self._l[i + 1]
-        return ((row0[j] * (1.0 - fx) + row1[j] * fx) * (1.0 - fy)
-                + (row0[j + 1] * (1.0 - fx) + row1[j + 1] * fx) * fy)
+        value: float = ((row0[j] * (1.0 - fx) + row1[j] * fx) * (1.0 - fy)
+                        + (row0[j + 1] * (1.0 - fx) + row1[j + 1] * fx) * fy)
+        return value
 
     def loss_scalar(self, omega_rad_s: float, torque_nm: float) -> float:
         """Loss [W] at one operating point (plain floats); see module docstring outside grid."""
@@ -126,6 +127,7 @@ class LossMap:
     # ---- vector path -------------------------------------------------------------------
     def _indices(self, axis: FloatArray, step: float, x: FloatArray) -> npt.NDArray[np.intp]:
         n = len(axis)
+        idx: npt.NDArray[np.intp]
         if step > 0.0:
             idx = ((x - axis[0]) / step).astype(np.intp)
         else:
@@ -165,11 +167,14 @@ class LossMap:
             out *= scale
         return out
 
-    def outside(self, omega_rad_s: npt.ArrayLike, torque_nm: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+    def outside(self, omega_rad_s: npt.ArrayLike,
+                torque_nm: npt.ArrayLike) -> npt.NDArray[np.bool_]:
         """True where an operating point lies outside the measured grid (extrapolated)."""
         w = np.asarray(omega_rad_s, dtype=np.float64)
         t = np.asarray(torque_nm, dtype=np.float64)
-        return ((w < self._w0) | (w > self._w_max) | (t < self._t_min) | (t > self._t_max))
+        flag: npt.NDArray[np.bool_] = ((w < self._w0) | (w > self._w_max) | (t < self._t_min)
+                                       | (t > self._t_max))
+        return flag
 
     # ---- files -------------------------------------------------------------------------
     @classmethod

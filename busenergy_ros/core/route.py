@@ -125,8 +125,8 @@ class Route:
 
     def elevation_profile(self) -> tuple[FloatArray, FloatArray]:
         """Smoothed elevation implied by the grade grid (integrated), for plots [m]."""
-        grid_s = np.arange(self._n) * GRADE_GRID_STEP_M
-        elev = np.concatenate(([0.0], np.cumsum(0.5 * (self.grade_grid[1:] +
+        grid_s: FloatArray = np.arange(self._n, dtype=np.float64) * GRADE_GRID_STEP_M
+        elev: FloatArray = np.concatenate(([0.0], np.cumsum(0.5 * (self.grade_grid[1:] +
                                                        self.grade_grid[:-1]))
                                * GRADE_GRID_STEP_M))
         return grid_s, elev

@@ -47,7 +47,7 @@ from geometry_msgs.msg import TwistStamped
 from sensor_msgs.msg import BatteryState, FluidPressure, RelativeHumidity, Temperature
 from std_msgs.msg import Float64, Float64MultiArray
 
-from busenergy_ros.core.params import (NODE_NAME, PARAMS, PARAMS_BY_NAME, ParamError,
+from busenergy_ros.core.params import (NODE_NAME, PARAMS, ParamError,
                                        ParamsFile, ParamSpec, validate_params)
 from busenergy_ros.core.powertrain import LossMapError
 from busenergy_ros.core.route import RouteError

@@ -91,7 +91,6 @@ def _drop_pct(before: float | None, after: float | None) -> float | None:
 
 def _body(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
-    import numpy as np
 
     from busenergy_ros.core import diagnose as D
     from busenergy_ros.core.estimator import FilterSettings

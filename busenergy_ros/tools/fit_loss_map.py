@@ -4,7 +4,8 @@
 state, driving and regenerating points). Instead of the CSV, a rosbag2 of the dyno run may be
 given (an extension of the CONTRACT: ``std_msgs/msg/Float64`` topics ``/motor/speed``
 [rad/s], ``/motor/torque`` [N m], ``/powertrain/dc_power`` [W], ``/dyno/wheel_power`` [W]);
-its steady holds are averaged into points (``core.loss_fit.steady_state_points``). The method is in :mod:`busenergy_ros.core.loss_fit`.
+its steady holds are averaged into points (``core.loss_fit.steady_state_points``). The
+method is in :mod:`busenergy_ros.core.loss_fit`.
 ``P`` gives the torque-limit curve (``powertrain.max_motor_torque_nm``,
 ``powertrain.max_motor_power_w``) and, for ``--bag``, the vehicle and route used to turn the
 trip's speed into motor operating points.

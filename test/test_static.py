@@ -1,0 +1,26 @@
+"""Static checks: ruff (pyflakes + pycodestyle, 99 columns) everywhere, mypy --strict on core."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+pytestmark = pytest.mark.slow
+
+
+def test_ruff_clean() -> None:
+    result = subprocess.run([sys.executable, '-m', 'ruff', 'check', '--no-cache', '--select',
+                             'E,F,W', '--line-length', '99', 'busenergy_ros', 'test', 'bench',
+                             'launch', 'setup.py'], cwd=ROOT, capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_mypy_strict_on_the_core() -> None:
+    result = subprocess.run([sys.executable, '-m', 'mypy', '--strict', '--ignore-missing-imports',
+                             '--no-incremental', '--cache-dir', '/dev/null',
+                             'busenergy_ros/core'], cwd=ROOT, capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
