@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from busenergy_ros.core.csvfile import read_csv_rows
+
 FloatArray = npt.NDArray[np.float64]
 
 LOSS_MAP_HEADER = ('motor_speed_rad_s', 'motor_torque_nm', 'loss_w')
@@ -185,14 +187,7 @@ class LossMap:
             LossMapError: naming the file and what is wrong with it.
         """
         file_path = Path(path)
-        try:
-            with file_path.open(newline='', encoding='utf-8') as handle:
-                rows = list(csv.reader(handle))
-        except OSError as err:
-            raise LossMapError(f'loss map {file_path}: cannot read ({err.strerror})') from err
-        if not rows or tuple(c.strip() for c in rows[0]) != LOSS_MAP_HEADER:
-            raise LossMapError(f'loss map {file_path}: header must be '
-                               f'{",".join(LOSS_MAP_HEADER)}')
+        rows = read_csv_rows(file_path, LOSS_MAP_HEADER, LossMapError, 'loss map ')
         points: dict[tuple[float, float], float] = {}
         for line_no, row in enumerate(rows[1:], start=2):
             if not row or all(not c.strip() for c in row):

@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from busenergy_ros.core.csvfile import read_csv_rows
+
 FloatArray = npt.NDArray[np.float64]
 
 ROUTE_HEADER = ('s_m', 'elevation_m', 'speed_limit_mps', 'stop_dwell_s')
@@ -152,13 +154,7 @@ class Route:
             RouteError: naming the file and the bad line.
         """
         file_path = Path(path)
-        try:
-            with file_path.open(newline='', encoding='utf-8') as handle:
-                rows = list(csv.reader(handle))
-        except OSError as err:
-            raise RouteError(f'route {file_path}: cannot read ({err.strerror})') from err
-        if not rows or tuple(c.strip() for c in rows[0]) != ROUTE_HEADER:
-            raise RouteError(f'route {file_path}: header must be {",".join(ROUTE_HEADER)}')
+        rows = read_csv_rows(file_path, ROUTE_HEADER, RouteError, 'route ')
         cols: list[list[float]] = [[], [], [], []]
         for line_no, row in enumerate(rows[1:], start=2):
             if not row or all(not c.strip() for c in row):

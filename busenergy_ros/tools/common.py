@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import json
 import math
 import os
@@ -97,11 +96,9 @@ def read_numeric_csv(path: Path, required: Sequence[str], optional: Sequence[str
         ToolError: naming the file, and the line and column of the first bad value.
     """
     import numpy as np
-    try:
-        with path.open(newline='', encoding='utf-8') as handle:
-            rows = list(csv.reader(handle))
-    except OSError as err:
-        raise ToolError(f'{path}: cannot read ({err.strerror})') from err
+
+    from busenergy_ros.core.csvfile import read_csv_rows
+    rows = read_csv_rows(path, None, ToolError)
     if not rows:
         raise ToolError(f'{path}: empty file')
     header = [c.strip() for c in rows[0]]

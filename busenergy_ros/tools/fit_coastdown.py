@@ -14,7 +14,6 @@ parameters file ``P2`` with the two fitted values replaced.
 """
 from __future__ import annotations
 
-import csv
 import math
 import os
 from pathlib import Path
@@ -70,13 +69,8 @@ def load_runs(runs_csv: Path) -> list[Any]:
     from busenergy_ros.core.coastdown import CoastdownRun
     from busenergy_ros.core.estimator import rho_at
 
-    try:
-        with runs_csv.open(newline='', encoding='utf-8') as handle:
-            rows = list(csv.reader(handle))
-    except OSError as err:
-        raise ToolError(f'{runs_csv}: cannot read ({err.strerror})') from err
-    if not rows or tuple(c.strip() for c in rows[0]) != RUNS_HEADER:
-        raise ToolError(f'{runs_csv}: header must be {",".join(RUNS_HEADER)}')
+    from busenergy_ros.core.csvfile import read_csv_rows
+    rows = read_csv_rows(runs_csv, RUNS_HEADER, ToolError)
     runs = []
     base = runs_csv.parent
     for line_no, row in enumerate(rows[1:], start=2):
