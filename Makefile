@@ -20,7 +20,7 @@ venv: $(STAMP)
 demo: $(STAMP)
 	@mkdir -p out
 	$(PY) -m busenergy_ros replay bags/reference_trip --params config/estimator.yaml \
-	    --report out/reference_report.json --plot out/reference_trip.png --table
+	    --report out/reference_report.json --plot out/reference_trip.png
 
 test: $(STAMP)
 	$(PY) -m pytest
