@@ -153,3 +153,37 @@ def test_standstill_predicts_aux_power_from_the_bundled_params() -> None:
     for k in range(20):
         res = est.on_velocity(0.1 * k, 0.0)
     assert res is not None and res.predicted_power_w == 4000.0
+
+
+def test_arrival_clock_removes_delivery_jitter_from_the_energy() -> None:
+    from busenergy_ros.core.estimator import ArrivalClock
+    rng = np.random.default_rng(5)
+    n = 3000
+    t_true = np.arange(n) * 0.1
+    power = 60e3 + 50e3 * np.sin(t_true / 3.0)
+    # Delivered in bursts: each sample's receive time is the next 0.4 s tick of a clock.
+    receive = np.ceil((t_true + rng.uniform(0.0, 0.05, n)) / 0.4) * 0.4
+    exact = StreamingEstimator(model_with_map())
+    raw = StreamingEstimator(model_with_map())
+    smooth = StreamingEstimator(model_with_map())
+    clock = ArrivalClock()
+    for t, r, p in zip(t_true.tolist(), receive.tolist(), power.tolist()):
+        exact.on_power(t, p)
+        raw.on_power(r, p)
+        stamped = clock.stamp(r)
+        assert abs(stamped - r) <= 0.5 + 1e-12
+        smooth.on_power(stamped, p)
+    e_exact = exact.measured.discharged_j
+    assert smooth.measured.discharged_j == pytest.approx(e_exact, rel=0.005)
+    # Per sample, raw receive times give a whole tick to one sample of each burst and nothing
+    # to the others; the clock gives each sample about its period.
+    raw_dt = np.diff(receive)
+    assert np.mean(raw_dt == 0.0) > 0.5
+    stamps = []
+    clock.reset()
+    for r in receive.tolist():
+        stamps.append(clock.stamp(r))
+    assert np.std(np.diff(stamps)[100:]) < 0.5 * np.std(raw_dt[100:])
+    # A gap or a step back restarts the clock at the receive time.
+    assert clock.stamp(receive[-1] + 5.0) == receive[-1] + 5.0
+    assert clock.stamp(1.0) == 1.0

@@ -438,3 +438,49 @@ def predict_trip(model: VehicleModel, t_s: npt.ArrayLike, v_mps: npt.ArrayLike,
                           float(np.sum(np.maximum(-power, 0.0) * held)))
     return TripPrediction(accepted, t, t + lag + settings.power_lag_s, v_hat, a_hat, position,
                           grade, rho, power, restarted, totals)
+
+
+class ArrivalClock:
+    """Sample times for a stream without stamps (``std_msgs/Float64``) from its receive times.
+
+    A receive time carries the delivery jitter: under load, or with a simulated clock that
+    advances in ticks, samples arrive in bursts and several share one receive time, so the
+    energy integral ``sum(p_k (t_k - t_(k-1)))`` gives the wrong samples the time. This clock
+    advances by the stream's own period instead — an exponential average (weight
+    ``smoothing``) of the receive intervals — and stays within ``max_lag_s`` of the receive
+    time (it is pulled back to that band, so it cannot drift). A receive time more than
+    ``max_gap_s`` after the last one, or before it, restarts it at the receive time.
+    """
+
+    def __init__(self, smoothing: float = 1.0 / 16.0, max_lag_s: float = 0.5,
+                 max_gap_s: float = 1.0) -> None:
+        self.smoothing = smoothing
+        self.max_lag_s = max_lag_s
+        self.max_gap_s = max_gap_s
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the stream (e.g. after a trip reset)."""
+        self._t: float | None = None
+        self._last_receive = 0.0
+        self._period: float | None = None
+
+    def stamp(self, receive_s: float) -> float:
+        """The sample time [s] for a sample received at ``receive_s`` [s]."""
+        t = self._t
+        if (t is None or receive_s - self._last_receive > self.max_gap_s
+                or receive_s < self._last_receive):
+            self._t = receive_s
+            self._last_receive = receive_s
+            self._period = None
+            return receive_s
+        interval = receive_s - self._last_receive
+        period = self._period
+        period = interval if period is None else period + self.smoothing * (interval - period)
+        self._period = period
+        self._last_receive = receive_s
+        t_new = t + period
+        lo, hi = receive_s - self.max_lag_s, receive_s + self.max_lag_s
+        t_new = lo if t_new < lo else (hi if t_new > hi else t_new)
+        self._t = t_new
+        return t_new

@@ -47,6 +47,7 @@ from geometry_msgs.msg import TwistStamped
 from sensor_msgs.msg import BatteryState, FluidPressure, RelativeHumidity, Temperature
 from std_msgs.msg import Float64, Float64MultiArray
 
+from busenergy_ros.core.estimator import ArrivalClock
 from busenergy_ros.core.params import (NODE_NAME, PARAMS, ParamError,
                                        ParamsFile, ParamSpec, validate_params)
 from busenergy_ros.core.powertrain import LossMapError
@@ -231,6 +232,8 @@ class EstimatorNode(Node):
         self.params = self._declare_and_read_parameters(
             params_files, command_line_params(global_args, cli_args))
         self.live = LiveEstimator(self.params)
+        # dc_power has no stamp: its sample times come from the receive times, de-jittered.
+        self._power_clock = ArrivalClock(max_gap_s=self.params['estimator.max_gap_s'])
         self.callback_errors = 0
         self.clock_resets = 0
         self._last_log_wall_s: dict[str, float] = {}
@@ -383,7 +386,8 @@ class EstimatorNode(Node):
                     self.get_logger().warn('dc_power received before /clock: ignored until '
                                            'the simulated clock runs')
                 return
-            if not self.live.on_power(conv.time_to_s(now_ns), float(msg.data)):
+            t_s = self._power_clock.stamp(conv.time_to_s(now_ns))
+            if not self.live.on_power(t_s, float(msg.data)):
                 self._rejected('dc_power')
         except Exception as err:  # noqa: BLE001
             self._callback_failed('dc_power', err)
@@ -434,6 +438,7 @@ class EstimatorNode(Node):
                 return
             self.clock_resets += 1
             self.live.reset(reason)
+            self._power_clock.reset()
             self.get_logger().warn(f'{reason}: trip state reset')
         except Exception as err:  # noqa: BLE001
             self._callback_failed('clock jump', err)
