@@ -75,11 +75,8 @@ def load_inputs(bag: str, params_path: str, route_path: str | None,
     from busenergy_ros.core.params import load_params_file
     from busenergy_ros.core.route import Route
     params = load_params_file(params_path)
-    route = None
-    if route_path:
-        route = Route.from_csv(route_path, params['route.grade_smoothing_m'])
-    elif params.resolve('route_file') is not None:
-        route = Route.from_csv(params.resolve('route_file'), params['route.grade_smoothing_m'])
+    # --route replaces the parameters' route_file; without it the estimator loads route_file.
+    route = Route.from_csv(route_path, params['route.grade_smoothing_m']) if route_path else None
     trip = bagio.read_trip(bag, progress=progress)
     if len(trip.velocity_t_s) < 2:
         raise ToolError(f'{bag}: fewer than two /velocity messages')
