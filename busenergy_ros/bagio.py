@@ -276,12 +276,14 @@ def _stamp_or_log(sec: int, nsec: int, log_ns: int) -> int:
 
 
 def read_trip(path: str | os.PathLike[str],
-              progress: Callable[[float], None] | None = None) -> TripData:
+              progress: Callable[[float], None] | None = None,
+              min_velocity_messages: int = 1) -> TripData:
     """Read the input topics of a trip bag.
 
     Args:
         path: rosbag2 directory (MCAP or SQLite3), or a single ``.mcap``/``.db3`` file.
         progress: Optional callable, called with the fraction of messages done (0..1).
+        min_velocity_messages: Fewer ``/velocity`` messages than this is a BagError.
 
     Returns:
         The trip's signals; times in s relative to the bag's first message log time.
@@ -345,6 +347,9 @@ def read_trip(path: str | os.PathLike[str],
             from err
     if not times[VELOCITY_TOPIC]:
         raise BagError(f'{bag}: topic {VELOCITY_TOPIC} has no messages')
+    if len(times[VELOCITY_TOPIC]) < min_velocity_messages:
+        raise BagError(f'{bag}: only {len(times[VELOCITY_TOPIC])} {VELOCITY_TOPIC} messages '
+                       f'(need at least {min_velocity_messages})')
     if progress is not None:
         progress(1.0)
 

@@ -107,6 +107,16 @@ def test_degenerate_trips_exit_2_and_write_nothing(bags: dict[str, Path], tmp_pa
     assert list(tmp_path.iterdir()) == []
 
 
+def test_degenerate_evaluation_trip_is_named(bags: dict[str, Path], tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    rep = tmp_path / 'r.json'
+    rc = main([str(bags['trip1']), '--params', str(bags['params']), '--report', str(rep),
+               '--evaluate', str(bags['still'])])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and f"diagnose: {bags['still']}: " in err and 'no motion' in err, err
+    assert not rep.exists()
+
+
 def test_bad_usage_and_missing_files_exit_2(bags: dict[str, Path], tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
     rep = tmp_path / 'r.json'

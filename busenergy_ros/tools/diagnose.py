@@ -55,9 +55,7 @@ def _parser() -> Any:
 
 def _load_trip(path: str) -> Any:
     from busenergy_ros import bagio
-    trip = bagio.read_trip(path)
-    if len(trip.velocity_t_s) < 2:
-        raise ToolError(f'{path}: fewer than two /velocity messages')
+    trip = bagio.read_trip(path, min_velocity_messages=2)
     if not trip.has_power or len(trip.power_t_s) == 0:
         raise ToolError(f'{path}: no /powertrain/dc_power messages: nothing to diagnose')
     return trip
@@ -107,13 +105,16 @@ def _body(argv: list[str]) -> int:
     trip2 = _load_trip(args.evaluate) if args.evaluate else None
     settings = FilterSettings.from_params(params)
     model = VehicleModel.from_params(params)
-    try:
-        series = D.build_series(trip, settings)
-        series2 = D.build_series(trip2, settings) if trip2 is not None else None
-    except D.DiagnoseError as err:
-        raise ToolError(f'{args.evaluate if "evaluate" in str(err) else args.bag}: {err}'
-                        ) from err
-    del series2
+
+    def checked_series(bag: str, data: Any) -> Any:
+        try:
+            return D.build_series(data, settings)
+        except D.DiagnoseError as err:
+            raise ToolError(f'{bag}: {err}') from err
+
+    series = checked_series(args.bag, trip)
+    if trip2 is not None:  # the evaluation trip must be usable too (checked, not kept)
+        checked_series(args.evaluate, trip2)
     base = D.Spec(model, route)
     diag = D.diagnose(series, base)
 
