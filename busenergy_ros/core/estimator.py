@@ -183,6 +183,11 @@ class StreamingEstimator:
         self.last_predicted_power_w: float | None = None
         self.counters = Counters()
 
+    @property
+    def window_full(self) -> bool:
+        """True once the derivative filter holds N samples since its last restart."""
+        return len(self._window) == self.settings.window_samples
+
     # ---- weather -----------------------------------------------------------------------
     @property
     def weather_source(self) -> str:

@@ -110,7 +110,6 @@ class LiveEstimator:
         self.usable_energy_j: float | None = (v['battery.usable_energy_kwh'] * J_PER_KWH
                                               if v['battery.usable_energy_kwh'] > 0.0 else None)
         self.profile_settings = ProfileSettings.from_params(params)
-        self._window_samples: int = self.estimator.settings.window_samples
         self.resets = 0
         self.last_reset_reason = ''
         # Input bookkeeping (lasting, never reset).
@@ -122,7 +121,6 @@ class LiveEstimator:
         self._offsets = [0, 0, 0]  # velocity, dc_power, weather rejected before resets
         self._gaps_offset = 0
         self._snapshots: deque[_Snapshot] = deque()
-        self._run = 0  # accepted velocity samples since the last filter restart
         # Recent accepted power samples (t, p) for pairing with the filter's centre time.
         self._power_buf: deque[tuple[float, float]] = deque(maxlen=POWER_BUFFER)
         # Battery state.
@@ -150,7 +148,6 @@ class LiveEstimator:
         self._offsets[2] += c.weather_rejected
         self._gaps_offset += c.gaps
         self.estimator.reset()
-        self._run = 0
         self._power_buf.clear()
         self.resets += 1
         self.last_reset_reason = reason
@@ -182,8 +179,7 @@ class LiveEstimator:
         res = est.on_velocity(t_s, v_mps)
         if res is None:
             return None
-        self._run = 1 if res.restarted else self._run + 1
-        if self.adaptation_enabled and self._run >= self._window_samples:
+        if self.adaptation_enabled and est.window_full:
             # The estimator evaluates its line at the window centre t_model_s (mean speed and
             # slope belong to that instant): pair them with the power measured then.
             p_meas = self._power_at(res.t_model_s)
