@@ -132,9 +132,10 @@ class VehicleModel:
     def torque_limit_nm(self, omega_rad_s: npt.ArrayLike) -> FloatArray:
         """Torque-limit curve min(T_max, P_max / omega) [N m]."""
         w = np.asarray(omega_rad_s, dtype=np.float64)
-        with np.errstate(divide='ignore'):
-            by_power = np.where(w > 0, self.max_motor_power_w / np.maximum(w, 1e-300), np.inf)
-        return np.minimum(self.max_motor_torque_nm, by_power)
+        # At standstill P_max / omega is huge, so the peak torque applies.
+        limit: FloatArray = np.minimum(self.max_motor_torque_nm,
+                                       self.max_motor_power_w / np.maximum(w, 1e-300))
+        return limit
 
     def motor_operating_point(self, speed_mps: npt.ArrayLike,
                               force_n: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -167,9 +168,7 @@ class VehicleModel:
         torque = f / ratio
         # Regenerating torque beyond the torque-limit curve goes to the friction brakes;
         # driving torque is never below -t_lim, so one maximum serves both branches.
-        t_lim = np.minimum(self.max_motor_torque_nm,
-                           self.max_motor_power_w / np.maximum(omega, 1e-300))
-        t_motor = np.maximum(torque, -t_lim)
+        t_motor = np.maximum(torque, -self.torque_limit_nm(omega))
         p_mech = t_motor * omega
         driving = f > 0.0
         if self.loss_map is not None:
