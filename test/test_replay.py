@@ -265,3 +265,31 @@ def test_output_never_half_written(tmp_path: Path) -> None:
     assert code == 2
     assert not report.exists()
     shutil.rmtree(tmp_path / 'r', ignore_errors=True)
+
+
+def test_looped_trip_reports_the_last_pass_consistently() -> None:
+    params = load_params_file(PARAMS)
+    one = _small_trip(n=600)
+    # A bag recorded from a player that looped: the speed stamps start again at 0, the log
+    # times (and so the Float64 sample times) go on, 60 s later.
+    again = one.velocity_t_s + 60.0
+    looped = bagio.TripData(
+        velocity_t_s=np.concatenate([one.velocity_t_s, one.velocity_t_s]),
+        velocity_mps=np.concatenate([one.velocity_mps, one.velocity_mps]),
+        power_t_s=np.concatenate([one.power_t_s, again]),
+        power_w=np.concatenate([one.power_w, one.power_w]), t0_ns=T0,
+        velocity_log_t_s=np.concatenate([one.velocity_t_s, again]))
+    single = run_replay(one, params)
+    result = run_replay(looped, params)
+    assert result.live.resets == 1
+    assert any('backwards' in note for note in result.notes)
+    # Series and totals cover the last pass only: like a single pass.
+    assert len(result.t_s) == len(single.t_s)
+    np.testing.assert_allclose(result.predicted_w, single.predicted_w, rtol=1e-12)
+    assert result.cum_pred_discharged_j[-1] == pytest.approx(
+        result.live.estimator.predicted.discharged_j)
+    assert len(result.power_t_s) < len(looped.power_t_s) / 2 + 2
+    # The power sample logged together with the first speed sample of the second pass is
+    # still counted in the first: one 0.1 s interval of 600 differs.
+    assert result.live.estimator.measured.net_j == pytest.approx(
+        single.live.estimator.measured.net_j, rel=0.01)

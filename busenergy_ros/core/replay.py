@@ -134,68 +134,60 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
     weather = [trip.temperature_c.tolist(), trip.pressure_pa.tolist(),
                trip.humidity_rel.tolist()]
     handlers = [live.on_temperature, live.on_pressure, live.on_humidity]
-    t_out: list[float] = []
-    p_pred: list[float] = []
-    pos: list[float] = []
-    spd: list[float] = []
-    acc: list[float] = []
-    grd: list[float] = []
-    rho: list[float] = []
-    cum_pd: list[float] = []
-    cum_pr: list[float] = []
-    pw_t: list[float] = []
-    cum_md: list[float] = []
-    cum_mr: list[float] = []
-    etg_t: list[float] = []
-    etg_pred: list[float] = []
-    etg_meas: list[float] = []
-    pw_v: list[float] = []
+    # One list per recorded series; cleared when the trip resets (time went backwards), so the
+    # series and the estimator's totals always cover the same pass.
+    names = ('t', 'pred', 'pos', 'spd', 'acc', 'grd', 'rho', 'cum_pd', 'cum_pr', 'pw_t', 'pw_v',
+             'cum_md', 'cum_mr', 'etg_t', 'etg_pred', 'etg_meas')
+    col: dict[str, list[float]] = {name: [] for name in names}
     next_etg = -math.inf
     resets_seen = live.resets
     n = len(kinds)
     step = max(1, n // 100)
     kinds_l, index_l, times_l = kinds.tolist(), index.tolist(), times.tolist()
     for k in range(n):
+        if progress is not None and k % step == 0:
+            progress(k / n)
         kind, i, t = kinds_l[k], index_l[k], times_l[k]
         if kind == _VELOCITY:
             res = live.on_velocity(t, velocity[i])
-            if live.resets != resets_seen:  # time went backwards: a new trip starts
-                resets_seen = live.resets
-                next_etg = -math.inf
+        elif kind == _POWER:
+            ok = live.on_power(t, power[i])
+        else:
+            handlers[kind](t, weather[kind][i])
+            continue
+        if live.resets != resets_seen:  # a new pass starts with this sample
+            resets_seen = live.resets
+            next_etg = -math.inf
+            for values in col.values():
+                values.clear()
+        if kind == _VELOCITY:
             if res is None:
                 continue
-            t_out.append(res.t_model_s)
-            p_pred.append(res.predicted_power_w)
-            pos.append(res.position_m)
-            spd.append(res.speed_mps)
-            acc.append(res.accel_mps2)
-            grd.append(res.grade)
-            rho.append(est.rho_kg_m3)
-            cum_pd.append(est.predicted.discharged_j)
-            cum_pr.append(est.predicted.regenerated_j)
+            col['t'].append(res.t_model_s)
+            col['pred'].append(res.predicted_power_w)
+            col['pos'].append(res.position_m)
+            col['spd'].append(res.speed_mps)
+            col['acc'].append(res.accel_mps2)
+            col['grd'].append(res.grade)
+            col['rho'].append(est.rho_kg_m3)
+            col['cum_pd'].append(est.predicted.discharged_j)
+            col['cum_pr'].append(est.predicted.regenerated_j)
             if t >= next_etg:
                 live.maybe_recompute(t)
                 value = live.energy_to_go_j()
                 if value is not None:
-                    etg_t.append(t)
-                    etg_pred.append(value)
-                    etg_meas.append(est.measured.net_j)
+                    col['etg_t'].append(t)
+                    col['etg_pred'].append(value)
+                    col['etg_meas'].append(est.measured.net_j)
                 next_etg = t + ENERGY_TO_GO_PERIOD_S
-        elif kind == _POWER:
-            if live.on_power(t, power[i]):
-                pw_t.append(t)
-                pw_v.append(power[i])
-                cum_md.append(est.measured.discharged_j)
-                cum_mr.append(est.measured.regenerated_j)
-        else:
-            handlers[kind](t, weather[kind][i])
-        if progress is not None and k % step == 0:
-            progress(k / n)
+        elif ok:
+            col['pw_t'].append(t)
+            col['pw_v'].append(power[i])
+            col['cum_md'].append(est.measured.discharged_j)
+            col['cum_mr'].append(est.measured.regenerated_j)
     if progress is not None:
         progress(1.0)
-
-    def arr(x: list[float]) -> FloatArray:
-        return np.asarray(x, dtype=np.float64)
+    a = {name: np.asarray(values, dtype=np.float64) for name, values in col.items()}
 
     notes: list[str] = []
     has_power = est.counters.power_accepted > 0
@@ -204,12 +196,11 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
     if live.resets:
         notes.append(f'time went backwards {live.resets} time(s): trip state reset; '
                      'the figures cover the last pass')
-    t_arr = arr(t_out)
-    measured = nearest_samples(t_arr, arr(pw_t), arr(pw_v), POWER_PAIRING_S)
-    return ReplayResult(t_arr, arr(p_pred), measured, arr(pos), arr(spd), arr(acc), arr(grd),
-                        arr(rho), arr(cum_pd),
-                        arr(cum_pr), arr(pw_t), arr(cum_md), arr(cum_mr), arr(etg_t),
-                        arr(etg_pred), arr(etg_meas), live, has_power, notes)
+    measured = nearest_samples(a['t'], a['pw_t'], a['pw_v'], POWER_PAIRING_S)
+    return ReplayResult(a['t'], a['pred'], measured, a['pos'], a['spd'], a['acc'], a['grd'],
+                        a['rho'], a['cum_pd'], a['cum_pr'], a['pw_t'], a['cum_md'],
+                        a['cum_mr'], a['etg_t'], a['etg_pred'], a['etg_meas'], live,
+                        has_power, notes)
 
 
 def _pct(predicted: float, measured: float) -> float | None:
