@@ -172,7 +172,6 @@ def _body(argv: list[str]) -> int:
     if not trip.has_power:
         print(f'{PROG}: {args.bag}: no /powertrain/dc_power topic: power comparisons skipped',
               file=sys.stderr)
-    # Produce every output into temporary siblings first; rename only when all succeeded.
     title = args.label or f'{Path(args.bag).name}'
     if trip.synthetic and 'SYNTHETIC' not in title.upper():
         title += ' — SYNTHETIC data (generated, not measured)'
