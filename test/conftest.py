@@ -3,8 +3,8 @@
 A random ``ROS_DOMAIN_ID`` (1..100) per session so that concurrent test runs on one machine do
 not see each other's topics (``BUSENERGY_TEST_DOMAIN_ID`` pins it instead, for developers who
 run several suites side by side and want them on distinct domains for sure);
-``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` so nothing leaves the machine. Set before any test module creates an rclpy context (and inherited by the processes
-the tests start).
+``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` so nothing leaves the machine. Set before any test
+module creates an rclpy context (and inherited by the processes the tests start).
 """
 from __future__ import annotations
 
