@@ -32,7 +32,6 @@ from __future__ import annotations
 import os
 import shutil
 import struct
-import tempfile
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,6 +45,8 @@ from rosbags.rosbag2 import ReaderError, StoragePlugin, Writer, WriterError
 from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
+
+from busenergy_ros import tempfiles
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -331,8 +332,8 @@ def read_trip(path: str | os.PathLike[str],
                         sec, nsec, value = decode_header_and_first_f64(raw)
                     else:
                         sec, nsec, value = _decode_generic(store, raw, conn.msgtype)
-                    if topic == VELOCITY_TOPIC:
-                        times[topic].append(sec * 1_000_000_000 + nsec)
+                    if topic == VELOCITY_TOPIC:  # stamp 0 = unstamped: the log time
+                        times[topic].append(_stamp_or_log(sec, nsec, log_ns))
                         velocity_log_ns.append(log_ns)
                     else:
                         times[topic].append(_stamp_or_log(sec, nsec, log_ns))
@@ -502,7 +503,9 @@ def _write_atomic(path: Path, streams: list[tuple[str, str, npt.NDArray[np.int64
     if path.exists() and not overwrite:
         raise BagError(f'{path}: exists already, not overwriting')
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmpdir = Path(tempfile.mkdtemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent))
+    tempfiles.remove_stale(path.parent, path.name)
+    tmpdir = path.parent / tempfiles.temp_name(path.name)
+    tmpdir.mkdir()
     tmp = tmpdir / 'bag'
     all_t = np.concatenate([s[2] for s in streams]) if streams else np.zeros(0, np.int64)
     which = np.concatenate([np.full(len(s[2]), i, dtype=np.int64)

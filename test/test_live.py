@@ -120,12 +120,16 @@ def test_time_going_backwards_resets_the_trip(tmp_path: Path) -> None:
     # a small backwards step is a rejected sample
     assert live.on_velocity(t - 1.0, 10.0) is None
     assert live.resets == 0
-    # a large one (bag restarted) resets position and energies
-    assert live.on_velocity(10.0, 10.0) is not None
+    # a large one (bag restarted) resets position and energies, once three consecutive
+    # samples confirm the new timeline
+    assert live.on_velocity(10.0, 10.0) is None
+    assert live.on_velocity(10.1, 10.0) is None
+    assert live.resets == 0
+    assert live.on_velocity(10.2, 10.0) is not None
     assert live.resets == 1
     assert live.last_reset_reason == f'time went backwards by {t - 10.0:.3g} s: trip state reset'
-    assert live.estimator.position_m == 0.0
-    st = live.status(10.0)
+    assert live.estimator.position_m == pytest.approx(2.0)  # 10.0 -> 10.2 s at 10 m/s
+    st = live.status(10.2)
     assert 'trip state reset' in st.message and st.values['resets'] == '1'
     assert st.values['rejected_since_start'] == '1'  # survives the reset
 
@@ -221,3 +225,36 @@ def test_observed_consumption_ratio_scales_the_remaining_energy(tmp_path: Path) 
     quiet = LiveEstimator(params(tmp_path), route=flat_route())
     feed(quiet, 0.0, 1000, power=False)
     assert quiet.observed_ratio(quiet.estimator.position_m, 1e6) == 1.0
+
+
+def test_one_outlier_stamp_does_not_reset_the_trip(tmp_path: Path) -> None:
+    """Issue 9: one stamp in the future (or the past) must not reset the trip."""
+    for jump_s in (3.0, 1e6, -1e6, -50.0):
+        live = LiveEstimator(params(tmp_path), route=flat_route())
+        t = feed(live, 100.0, 50)
+        position, energy = live.estimator.position_m, live.estimator.predicted.net_j
+        live.on_velocity(t + jump_s, 10.0)  # a jump: taken back when the old timeline goes on
+        t = feed(live, t + 0.1, 20)
+        assert live.resets == 0, jump_s
+        assert live.estimator.position_m > position + 15.0
+        assert live.estimator.predicted.net_j > energy
+        assert live.estimator.counters.velocity_rejected == 1
+        assert 'outlier' in live.estimator.counters.last_reject_reason
+
+
+def test_stamp_ahead_of_the_clock_is_rejected(tmp_path: Path) -> None:
+    live = LiveEstimator(params(tmp_path), route=flat_route())
+    t = feed(live, 100.0, 20)
+    assert live.on_velocity(t + 5.2, 10.0, now_s=t) is None
+    assert 'ahead of the clock' in live.estimator.counters.last_reject_reason
+    # within estimator.max_future_s (5 s) of the clock: accepted
+    assert live.on_velocity(t + 0.1, 10.0, now_s=t - 4.0) is not None
+    # a forward gap that the following samples confirm is a real gap, not an outlier: every
+    # sample gets its prediction at once
+    assert live.on_velocity(t + 30.0, 10.0, now_s=t + 30.0) is not None
+    assert live.on_velocity(t + 30.1, 10.0, now_s=t + 30.1) is not None
+    assert live.on_velocity(t + 30.2, 10.0, now_s=t + 30.2) is not None
+    assert live.on_velocity(t + 0.2, 10.0, now_s=t + 30.3) is None  # the old timeline is over
+    assert live.estimator.counters.gaps == 1
+    assert live.estimator.counters.velocity_rejected == 1
+    assert live.resets == 0

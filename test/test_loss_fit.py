@@ -253,8 +253,9 @@ def test_tool_bad_input_exits_2_and_writes_nothing(tmp_path: Path,
                     '--out', str(out)])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1
-    assert err.startswith('fit_loss_map: ') and 'columns look swapped / inconsistent' in err
-    assert 'line ' in err
+    # A negative motor speed is outside the physical range of the column: refused at reading.
+    assert err.startswith('fit_loss_map: ') and 'motor_speed_rad_s -' in err
+    assert 'outside the physical range' in err and 'line ' in err
     assert not out.exists()
     text = _write(tmp_path / 'nan.csv', pts).read_text().splitlines()
     text[4] = 'nan,' + text[4].split(',', 1)[1]

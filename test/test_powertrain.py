@@ -60,7 +60,7 @@ def test_csv_round_trip_and_errors(tmp_path: Path) -> None:
     with pytest.raises(LossMapError, match='not a rectangular grid'):
         LossMap.from_csv(bad)
     bad.write_text(lines[0] + '\n0,-1,5\n0,1,5\n1,-1,-5\n1,1,5\n')
-    with pytest.raises(LossMapError, match='finite and >= 0'):
+    with pytest.raises(LossMapError, match='loss_w -5 is outside the physical range'):
         LossMap.from_csv(bad)
     bad.write_text(lines[0] + '\n0,-1,5\n0,1,x\n')
     with pytest.raises(LossMapError, match='line 3'):

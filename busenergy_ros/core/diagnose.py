@@ -1101,10 +1101,10 @@ def causal_live(params: Any, route: Route | None, trip_effects: Sequence[str],
                 changes['mass_kg'] = self.adapter.mass_kg
             return self.base_model.with_changes(**changes) if changes else self.base_model
 
-        def on_velocity(self, t_s: float, v_mps: float) -> Any:
+        def on_velocity(self, t_s: float, v_mps: float, now_s: float | None = None) -> Any:
             est = self.estimator
             est.model = self._current()
-            res = super().on_velocity(t_s, v_mps)
+            res = super().on_velocity(t_s, v_mps, now_s)
             if res is None:
                 return None
             p = est.last_measured_power_w

@@ -30,6 +30,7 @@ parts to ``regenerated`` (kept as a positive magnitude); ``net = discharged - re
 """
 from __future__ import annotations
 
+import copy
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -169,6 +170,20 @@ class StreamingEstimator:
         return cls(model=model, route=route, settings=FilterSettings.from_params(params))
 
     # ---- state -------------------------------------------------------------------------
+    _SHARED = ('model', 'route', 'settings')
+
+    def snapshot(self) -> dict[str, Any]:
+        """A copy of the trip state (filter, position, energies, counters, weather).
+
+        Model, route and settings are shared, not copied. :meth:`restore` undoes every sample
+        processed since (the live estimator uses it to take back an outlier stamp).
+        """
+        return {k: copy.copy(v) for k, v in self.__dict__.items() if k not in self._SHARED}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Return to a :meth:`snapshot` (which stays usable)."""
+        self.__dict__.update({k: copy.copy(v) for k, v in state.items()})
+
     def reset(self) -> None:
         """Forget the trip: filter, position, energies, counters (weather is kept)."""
         self._window: deque[tuple[float, float]] = deque(maxlen=self.settings.window_samples)
@@ -376,6 +391,9 @@ def nearest_samples(t_query: FloatArray, t_s: FloatArray, values: FloatArray,
     """Value of the sample nearest in time to each query (NaN if none within ``max_dt_s``)."""
     if len(t_s) == 0:
         return np.full(len(t_query), np.nan)
+    if len(t_s) == 1:
+        single: FloatArray = np.where(np.abs(t_s[0] - t_query) <= max_dt_s, values[0], np.nan)
+        return single
     hi = np.clip(np.searchsorted(t_s, t_query), 1, max(len(t_s) - 1, 1))
     lo = hi - 1
     pick = np.where(np.abs(t_s[hi] - t_query) < np.abs(t_query - t_s[lo]), hi, lo)

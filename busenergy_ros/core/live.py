@@ -12,7 +12,17 @@
   it at the current position is an O(1) plain-Python lookup;
 - the predicted state of charge at the route end from the ``battery`` topic;
 - trip resets when the time goes backwards by more than ``estimator.reset_backwards_s`` (a bag
-  restarted, a sim clock looped);
+  restarted, a sim clock looped) -- but only on a consistent new timeline, never on one
+  outlier: a sample that goes back that far is held until :data:`TIMELINE_CONFIRM_SAMPLES`
+  consecutive samples continue from it (each after the previous by at most
+  ``estimator.max_gap_s``); then the trip resets and the held samples are processed. Held
+  samples followed by one that continues the old timeline were outliers: rejected, counted.
+  A velocity sample that jumps forwards by more than ``max_gap_s`` is processed at once (a
+  real gap: one prediction per message), but the estimator state before it is kept: if a
+  later sample continues the old timeline (it lies between the two), the jump was an outlier
+  and is taken back (:meth:`StreamingEstimator.restore`, the outlier counted as rejected).
+  A velocity stamp more than ``estimator.max_future_s`` ahead of the clock (``now_s``) is
+  rejected at once;
 - the status record behind ``/diagnostics`` (:meth:`LiveEstimator.status`).
 
 Per-message methods (``on_*``) are plain Python arithmetic; numpy runs only in
@@ -27,11 +37,13 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from busenergy_ros.core.adaptation import WARMUP_SAMPLES, OnlineAdapter
 from busenergy_ros.core.energy_to_go import EnergyToGoPredictor, ProfileSettings
-from busenergy_ros.core.estimator import SampleResult, StreamingEstimator
+from busenergy_ros.core.estimator import SampleResult, StreamingEstimator, reject_speed_reason
 from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.route import Route
@@ -45,6 +57,8 @@ MASS_RECOMPUTE_SHARE = 0.02
 BAND_SIGMA = 2.0
 INPUTS = ('velocity', 'dc_power', 'temperature', 'pressure', 'humidity', 'battery')
 J_PER_KWH = 3.6e6
+#: Consecutive samples that must continue a jumped-to timeline before it is believed.
+TIMELINE_CONFIRM_SAMPLES = 3
 
 
 @dataclass
@@ -102,6 +116,20 @@ class LiveEstimator:
                                      v['adaptation.forgetting_factor'],
                                      v['adaptation.initial_mass_std_kg'])
         self.reset_backwards_s: float = v['estimator.reset_backwards_s']
+        self.max_future_s: float = v['estimator.max_future_s']
+        # Samples held after a jump of their time, until the new timeline is confirmed.
+        self._held_velocity: list[tuple[float, float]] = []
+        self._held_power: list[tuple[float, float]] = []
+        # After a forward jump of the velocity time: (state before it, time before it, time of
+        # the jump, samples since that continued from the jump).
+        self._jump: tuple[dict[str, Any], float, float, int] | None = None
+        #: Called as ``listener(input, t_s, value, result)`` for every velocity sample the
+        #: estimator accepted (``result``: its :class:`SampleResult`) and every accepted
+        #: dc_power sample (``result`` None), in processing order -- including samples held
+        #: and released at once when a new timeline is confirmed (replay records its series
+        #: with it).
+        self.sample_listener: Callable[[str, float, float, SampleResult | None], None] | None \
+            = None
         self.recompute_period_s: float = v['energy_to_go.recompute_period_s']
         self.model_error_pct: float = v['energy_to_go.model_error_pct']
         self.observed_prior_fraction: float = v['energy_to_go.observed_ratio_prior_fraction']
@@ -152,9 +180,44 @@ class LiveEstimator:
         self.resets += 1
         self.last_reset_reason = reason
 
-    def _check_backwards(self, t_s: float, t_last: float | None) -> None:
-        if t_last is not None and t_s < t_last - self.reset_backwards_s:
-            self.reset(f'time went backwards by {t_last - t_s:.3g} s: trip state reset')
+    def _timeline(self, held: list[tuple[float, float]], t_s: float, value: float,
+                  t_last: float | None, forward_jump_s: float | None = None
+                  ) -> tuple[list[tuple[float, float]], int, bool]:
+        """Decide what to do with a sample at ``t_s`` given the stream's last accepted time.
+
+        Returns:
+            ``(samples to process now, outliers dropped, reset first)``; an empty list with
+            ``reset first`` False means the sample is held.
+        """
+        gap_s = self.estimator.settings.max_gap_s
+        back = t_last is not None and t_s < t_last - self.reset_backwards_s
+        fwd = (t_last is not None and forward_jump_s is not None
+               and t_s > t_last + forward_jump_s)
+        dropped = 0
+        if t_last is None and held:  # the trip was reset meanwhile: the held ones are kept
+            if 0.0 < t_s - held[-1][0] <= gap_s:
+                samples = [*held, (t_s, value)]
+                held.clear()
+                return samples, 0, False
+            dropped = len(held)
+            held.clear()
+        if not (back or fwd):
+            dropped = len(held)  # the held samples were outliers: the old timeline goes on
+            held.clear()
+            return [(t_s, value)], dropped, False
+        if held and not 0.0 < t_s - held[-1][0] <= gap_s:
+            dropped = len(held)
+            held.clear()
+        held.append((t_s, value))
+        if len(held) < TIMELINE_CONFIRM_SAMPLES:
+            return [], dropped, False
+        samples = list(held)
+        held.clear()
+        return samples, dropped, back
+
+    def _timeline_reset(self, t_last: float | None, t_new: float) -> None:
+        if t_last is not None:
+            self.reset(f'time went backwards by {t_last - t_new:.3g} s: trip state reset')
 
     def _seen(self, name: str, t_s: float) -> None:
         self._received[name] += 1
@@ -164,8 +227,13 @@ class LiveEstimator:
                 self._t_first = t_s
 
     # ---- inputs ------------------------------------------------------------------------
-    def on_velocity(self, t_s: float, v_mps: float) -> SampleResult | None:
-        """One speed sample [m/s] at ``t_s`` [s]; the prediction, or None if rejected.
+    def on_velocity(self, t_s: float, v_mps: float,
+                    now_s: float | None = None) -> SampleResult | None:
+        """One speed sample [m/s] at ``t_s`` [s]; the prediction, or None if rejected or held.
+
+        ``now_s`` is the clock of the receiver (the node clock; the log time in replay): a
+        stamp more than ``estimator.max_future_s`` ahead of it is rejected. A stamp that jumps
+        is held until the new timeline is confirmed (module docstring).
 
         Once the derivative filter's window is full, also feeds the adapter: the estimator's
         speed, acceleration and grade (all at its window centre ``t_model_s``) with the measured
@@ -173,12 +241,54 @@ class LiveEstimator:
         is needed).
         """
         est = self.estimator
-        if math.isfinite(t_s):
-            self._check_backwards(t_s, est.t_last_s)
-        self._seen('velocity', t_s)
+        if (now_s is not None and math.isfinite(t_s) and math.isfinite(now_s)
+                and t_s > now_s + self.max_future_s):
+            self._seen('velocity', now_s)
+            est.counters.velocity_rejected += 1
+            est.counters.last_reject_reason = (f'velocity stamp {t_s - now_s:.3g} s ahead of '
+                                               'the clock')
+            return None
+        if reject_speed_reason(t_s, v_mps, est.settings):
+            self._seen('velocity', t_s)
+            return est.on_velocity(t_s, v_mps)  # rejected and counted there
+        if self._jump is not None:
+            state, t_before, t_jump, continued = self._jump
+            if t_s > t_jump:
+                continued += 1
+                self._jump = (None if continued >= TIMELINE_CONFIRM_SAMPLES - 1
+                              else (state, t_before, t_jump, continued))
+            elif t_s > t_before:  # back to the old timeline: the jump was one outlier
+                rejected = est.counters.velocity_rejected
+                est.restore(state)
+                est.counters.velocity_rejected = rejected + 1
+                est.counters.last_reject_reason = 'velocity stamp off the timeline (outlier)'
+                self._jump = None
+        t_last = est.t_last_s
+        samples, dropped, back = self._timeline(self._held_velocity, t_s, v_mps, t_last, None)
+        if dropped:
+            est.counters.velocity_rejected += dropped
+            est.counters.last_reject_reason = 'velocity stamp off the timeline (outlier)'
+        if not samples:
+            self._received['velocity'] += 1
+            return None
+        if back:
+            self._jump = None
+            self._timeline_reset(t_last, samples[0][0])
+        t_last = est.t_last_s
+        if t_last is not None and samples[0][0] > t_last + est.settings.max_gap_s:
+            self._jump = (est.snapshot(), t_last, samples[0][0], len(samples) - 1)
+        for t, v in samples[:-1]:  # earlier samples of a confirmed timeline (already counted)
+            self._velocity_sample(t, v)
+        self._seen('velocity', samples[-1][0])
+        return self._velocity_sample(*samples[-1])
+
+    def _velocity_sample(self, t_s: float, v_mps: float) -> SampleResult | None:
+        est = self.estimator
         res = est.on_velocity(t_s, v_mps)
         if res is None:
             return None
+        if self.sample_listener is not None:
+            self.sample_listener('velocity', t_s, v_mps, res)
         if self.adaptation_enabled and est.window_full:
             # The estimator evaluates its line at the window centre t_model_s (mean speed and
             # slope belong to that instant): pair them with the power measured then.
@@ -212,13 +322,33 @@ class LiveEstimator:
         return None if best is None else best[1]
 
     def on_power(self, t_s: float, p_w: float) -> bool:
-        """Measured DC power [W] at ``t_s``; False if rejected (counted)."""
-        if math.isfinite(t_s):
-            self._check_backwards(t_s, self.estimator.power_t_last_s)
-        self._seen('dc_power', t_s)
-        ok = self.estimator.on_power(t_s, p_w)
-        if ok:
-            self._power_buf.append((t_s, p_w))
+        """Measured DC power [W] at ``t_s``; False if rejected (counted) or held.
+
+        A time going backwards by more than ``reset_backwards_s`` resets the trip only on a
+        consistent new timeline (module docstring).
+        """
+        est = self.estimator
+        if not math.isfinite(t_s):
+            self._seen('dc_power', t_s)
+            return est.on_power(t_s, p_w)
+        t_last = est.power_t_last_s
+        samples, dropped, back = self._timeline(self._held_power, t_s, p_w, t_last, None)
+        if dropped:
+            est.counters.power_rejected += dropped
+        if not samples:
+            self._received['dc_power'] += 1
+            return False
+        if back:
+            self._timeline_reset(t_last, samples[0][0])
+        ok = False
+        for k, (t, p) in enumerate(samples):
+            if k == len(samples) - 1:
+                self._seen('dc_power', t)
+            ok = est.on_power(t, p)
+            if ok:
+                self._power_buf.append((t, p))
+                if self.sample_listener is not None:
+                    self.sample_listener('dc_power', t, p, None)
         return ok
 
     def on_temperature(self, t_s: float, c: float) -> bool:

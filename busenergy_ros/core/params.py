@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import math
 import os
+import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -103,10 +105,10 @@ PARAMS: tuple[ParamSpec, ...] = (
        'is taken (suppresses height-map steps).'),
     # --- estimator (streaming state) ---
     ParamSpec('estimator.derivative_window_samples', 'int', 11, 'samples', 2, 200,
-              'Causal derivative filter: speed and acceleration are the value and slope, at '
-              'the newest sample, of a least-squares line through the last N accepted speed '
-              'samples (11 = 1.0 s at 10 Hz). Unbiased for constant acceleration; lags about '
-              'half the window when the acceleration changes.'),
+              'Causal derivative filter: speed and acceleration are the mean and slope of a '
+              'least-squares line through the last N accepted speed samples (11 = 1.0 s at '
+              '10 Hz), evaluated at the centre of that window, where they are unbiased; the '
+              'prediction refers to the window centre, (N - 1) / 2 samples back.'),
     _d('estimator.negative_speed_tolerance_mps', 0.2, 'm/s', 0.0, 5.0,
        'Speeds in (-tolerance, 0) are sensor noise at standstill and read as 0; more negative '
        'speeds are rejected.'),
@@ -124,8 +126,13 @@ PARAMS: tuple[ParamSpec, ...] = (
     # --- live estimator: trip reset, online adaptation, energy to go, diagnostics, battery ---
     _d('estimator.reset_backwards_s', 2.0, 's', 0.01, 3600.0,
        'A velocity (or dc_power) stamp more than this far before the previous one (a bag '
-       'restarted, the clock jumped) resets the trip state (position, energies, filter); '
+       'restarted, the clock jumped) resets the trip state (position, energies, filter) once '
+       'three consecutive samples confirm the new timeline (a single outlier is rejected); '
        'smaller backward steps are rejected samples.'),
+    _d('estimator.max_future_s', 5.0, 's', 0.0, 3600.0,
+       'A velocity stamp more than this far ahead of the node clock (replay: the log time) is '
+       'rejected (a sensor clock gone wrong must not become the trip\'s time; the margin '
+       'covers a coarse /clock under sim time).'),
     ParamSpec('adaptation.enabled', 'bool', True, '', None, None,
               'Adapt mass and rolling resistance online (recursive least squares on the wheel '
               'force from the measured dc_power); the adapted model feeds energy_to_go only, '
@@ -174,6 +181,99 @@ PARAMS: tuple[ParamSpec, ...] = (
 )
 
 PARAMS_BY_NAME: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMS}
+
+
+_RCL_TRUE = frozenset(('Y', 'y', 'yes', 'Yes', 'YES', 'true', 'True', 'TRUE', 'on', 'On', 'ON'))
+_RCL_FALSE = frozenset(('N', 'n', 'no', 'No', 'NO', 'false', 'False', 'FALSE', 'off', 'Off',
+                        'OFF'))
+_RCL_SPECIAL = {f'{sign}.{word}': float(f'{sign or "+"}{word}') for sign in ('', '+', '-')
+                for word in ('inf', 'Inf', 'INF')}
+_RCL_SPECIAL.update({'.nan': math.nan, '.NaN': math.nan, '.NAN': math.nan})
+_C_INT = re.compile(r'[ \t\n\v\f\r]*[+-]?(0[xX][0-9a-fA-F]+|0[0-7]*|[1-9][0-9]*)')
+_C_DEC = re.compile(r'[ \t\n\v\f\r]*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?')
+_C_HEX = re.compile(r'[ \t\n\v\f\r]*([+-]?)0[xX]([0-9a-fA-F]+\.?[0-9a-fA-F]*|\.[0-9a-fA-F]+)'
+                    r'([pP][+-]?\d+)?')
+_C_WORD = re.compile(r'[ \t\n\v\f\r]*[+-]?(inf|infinity|nan(\([0-9A-Za-z_]*\))?)',
+                     re.IGNORECASE)
+
+
+def rcl_scalar(text: str) -> bool | int | float | str:
+    """An unquoted YAML scalar as ROS 2's parameter parser reads it (``rcl_yaml_param_parser``).
+
+    rcl (``get_value`` in ``parse.c``) tries, in order: its boolean words, C ``strtol`` with
+    base 0 (decimal, ``0x`` hex, leading-``0`` octal; the whole text, no overflow) -> int64,
+    C ``strtod`` (decimal with any exponent form such as ``1.0e6`` or ``1e6``, hex floats,
+    ``inf``/``nan``; no overflow or underflow) or ``.inf``/``.nan`` -> double, else string.
+    PyYAML's YAML 1.1 rules differ (``1.0e6`` is a string there, ``~`` is null, ``0x`` and
+    ``08`` differ), so a file could mean one thing to the node and another to the tools;
+    reading it this way makes one file mean the same everywhere.
+    """
+    if text in _RCL_TRUE:
+        return True
+    if text in _RCL_FALSE:
+        return False
+    if (match := _C_INT.fullmatch(text)) is not None:
+        digits = match.group(1)
+        sign = -1 if text.strip().startswith('-') else 1
+        base = 16 if digits[:2] in ('0x', '0X') else (8 if digits.startswith('0') else 10)
+        value = sign * int(digits[2:] if base == 16 else digits, base)
+        if -2**63 <= value < 2**63:
+            return value
+    if text in _RCL_SPECIAL:
+        return _RCL_SPECIAL[text]
+    number: float | None = None
+    if _C_DEC.fullmatch(text):
+        number = float(text)
+        mantissa = re.sub(r'[eE].*', '', text)
+        if math.isinf(number) or (abs(number) < sys.float_info.min
+                                  and any(c in '123456789' for c in mantissa)):
+            return text  # strtod: ERANGE (overflow or underflow) -> rcl reads a string
+    elif (match := _C_HEX.fullmatch(text)) is not None:
+        body = match.group(2) + (match.group(3) or 'p0')
+        number = float.fromhex(match.group(1) + '0x' + body)
+        if math.isinf(number):
+            return text
+    elif _C_WORD.fullmatch(text):
+        number = float('nan') if 'nan' in text.lower() else float(
+            '-inf' if text.strip().startswith('-') else 'inf')
+    return text if number is None else number
+
+
+class _RclLoader(yaml.SafeLoader):  # type: ignore[misc]  # (no PyYAML stubs)
+    """PyYAML safe loader whose plain scalars are typed as rcl types them (keys stay text)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        self.flatten_mapping(node)
+        mapping: dict[Any, Any] = {}
+        for key_node, value_node in node.value:
+            key = (self.construct_scalar(key_node) if isinstance(key_node, yaml.ScalarNode)
+                   else self.construct_object(key_node, deep=deep))
+            mapping[key] = self.construct_object(value_node, deep=deep)
+        return mapping
+
+
+_RclLoader.yaml_implicit_resolvers = {}
+
+
+def _construct_rcl_str(loader: yaml.SafeLoader, node: yaml.ScalarNode) -> Any:
+    value = loader.construct_scalar(node)
+    if node.style is None and node.tag == 'tag:yaml.org,2002:str' and isinstance(value, str):
+        return rcl_scalar(value) if value != '' else None
+    return value
+
+
+_RclLoader.add_constructor('tag:yaml.org,2002:str', _construct_rcl_str)
+
+
+def load_ros_yaml(text: str) -> Any:
+    """Parse a ROS 2 parameters YAML with rcl's scalar typing (see :func:`rcl_scalar`).
+
+    An empty unquoted value (``name:``) reads as None (rcl refuses it: "No value").
+
+    Raises:
+        yaml.YAMLError: not valid YAML.
+    """
+    return yaml.load(text, Loader=_RclLoader)  # noqa: S506 (a SafeLoader subclass)
 
 
 def flatten_yaml_params(tree: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
@@ -299,8 +399,11 @@ def load_params_file(path: str | os.PathLike[str], node_name: str = NODE_NAME,
         text = file_path.read_text(encoding='utf-8')
     except OSError as err:
         raise ParamError(f'parameters file {file_path}: cannot read ({err.strerror})') from err
+    except UnicodeDecodeError as err:
+        raise ParamError(f'parameters file {file_path}: not a UTF-8 text file (byte '
+                         f'{err.start})') from err
     try:
-        doc = yaml.safe_load(text)
+        doc = load_ros_yaml(text)
     except yaml.YAMLError as err:
         raise ParamError(f'parameters file {file_path}: not valid YAML ({err})'
                          .replace('\n', ' ')) from err
@@ -309,6 +412,43 @@ def load_params_file(path: str | os.PathLike[str], node_name: str = NODE_NAME,
         given.update(overrides)
     values = validate_params(given)
     return ParamsFile(values=values, base_dir=file_path.resolve().parent, path=file_path)
+
+
+def check_params_yaml(path: str | os.PathLike[str]) -> None:
+    """Check a parameters file as far as rcl's parser would refuse it, without rcl.
+
+    The node calls this before ``rclpy.init`` so that a missing, unreadable or unparsable
+    file is refused with one line naming it (rcl would print its own error first).
+
+    Raises:
+        ParamError: the file is missing, unreadable, not UTF-8, not YAML, not a mapping of
+            node sections, or has a parameter without a value.
+    """
+    file_path = Path(path)
+    try:
+        text = file_path.read_text(encoding='utf-8')
+    except OSError as err:
+        raise ParamError(f'parameters file {file_path}: cannot read ({err.strerror})') from err
+    except UnicodeDecodeError as err:
+        raise ParamError(f'parameters file {file_path}: not a UTF-8 text file (byte '
+                         f'{err.start})') from err
+    try:
+        doc = load_ros_yaml(text)
+    except yaml.YAMLError as err:
+        raise ParamError(f'parameters file {file_path}: not valid YAML ({err})'
+                         .replace('\n', ' ')) from err
+    if not isinstance(doc, Mapping) or not all(isinstance(v, Mapping) for v in doc.values()):
+        raise ParamError(f'parameters file {file_path}: expected node sections '
+                         '("estimator: ros__parameters: ...")')
+    for section in doc.values():
+        tree = section.get('ros__parameters')
+        if tree is None:
+            continue
+        if not isinstance(tree, Mapping):
+            raise ParamError(f'parameters file {file_path}: ros__parameters must be a mapping')
+        for name, value in flatten_yaml_params(tree).items():
+            if value is None:
+                raise ParamError(f'{name}: no value in parameters file {file_path}')
 
 
 def params_to_yaml(values: Mapping[str, Any], node_name: str = NODE_NAME,

@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from busenergy_ros.core.csvfile import read_csv_rows
+from busenergy_ros.core.constants import CSV_BOUNDS
+from busenergy_ros.core.csvfile import check_bounds, read_csv_rows
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -69,8 +70,10 @@ class LossMap:
                                f'expected ({ns}, {nt})')
         if np.any(np.diff(self.speeds_rad_s) <= 0) or np.any(np.diff(self.torques_nm) <= 0):
             raise LossMapError('loss map: speeds and torques must be strictly increasing')
-        if not np.all(np.isfinite(self.loss_w)) or np.any(self.loss_w < 0):
-            raise LossMapError('loss map: every loss_w must be finite and >= 0')
+        lo, hi = CSV_BOUNDS['loss_w']
+        if not np.all(np.isfinite(self.loss_w)) or np.any(self.loss_w < lo) or np.any(
+                self.loss_w > hi):
+            raise LossMapError(f'loss map: every loss_w must be finite and in [{lo:g}, {hi:g}] W')
         if self.speeds_rad_s[0] < 0:
             raise LossMapError('loss map: motor speeds must be >= 0')
         if not (self.torques_nm[0] < 0 < self.torques_nm[-1]):
@@ -199,6 +202,9 @@ class LossMap:
                                    f'numbers, got {row!r}') from err
             if not (math.isfinite(w) and math.isfinite(t) and math.isfinite(loss)):
                 raise LossMapError(f'loss map {file_path}: line {line_no}: non-finite value')
+            for column, value in zip(LOSS_MAP_HEADER, (w, t, loss)):
+                check_bounds(value, column, f'loss map {file_path}: line {line_no}',
+                             LossMapError)
             points[(w, t)] = loss
         speeds = sorted({k[0] for k in points})
         torques = sorted({k[1] for k in points})

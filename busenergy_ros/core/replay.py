@@ -30,7 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from busenergy_ros.core.estimator import nearest_samples
+from busenergy_ros.core.estimator import SampleResult, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.route import Route
@@ -130,6 +130,10 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
     est = live.estimator
     kinds, index, times = merged_order(trip)
     velocity = trip.velocity_mps.tolist()
+    log_t = getattr(trip, 'velocity_log_t_s', None)
+    # The receiver's clock for the future-stamp check: the log time (when the recorder got it).
+    velocity_log = (log_t.tolist() if log_t is not None and len(log_t) == len(velocity)
+                    else None)
     power = trip.power_w.tolist()
     weather = [trip.temperature_c.tolist(), trip.pressure_pa.tolist(),
                trip.humidity_rel.tolist()]
@@ -139,30 +143,15 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
     names = ('t', 'pred', 'pos', 'spd', 'acc', 'grd', 'rho', 'cum_pd', 'cum_pr', 'pw_t', 'pw_v',
              'cum_md', 'cum_mr', 'etg_t', 'etg_pred', 'etg_meas')
     col: dict[str, list[float]] = {name: [] for name in names}
-    next_etg = -math.inf
-    resets_seen = live.resets
-    n = len(kinds)
-    step = max(1, n // 100)
-    kinds_l, index_l, times_l = kinds.tolist(), index.tolist(), times.tolist()
-    for k in range(n):
-        if progress is not None and k % step == 0:
-            progress(k / n)
-        kind, i, t = kinds_l[k], index_l[k], times_l[k]
-        if kind == _VELOCITY:
-            res = live.on_velocity(t, velocity[i])
-        elif kind == _POWER:
-            ok = live.on_power(t, power[i])
-        else:
-            handlers[kind](t, weather[kind][i])
-            continue
-        if live.resets != resets_seen:  # a new pass starts with this sample
-            resets_seen = live.resets
-            next_etg = -math.inf
+    state = {'resets': live.resets, 'next_etg': -math.inf}
+
+    def record(kind: str, t: float, value: float, res: SampleResult | None) -> None:
+        if live.resets != state['resets']:  # a new pass starts with this sample
+            state['resets'] = live.resets
+            state['next_etg'] = -math.inf
             for values in col.values():
                 values.clear()
-        if kind == _VELOCITY:
-            if res is None:
-                continue
+        if res is not None:
             col['t'].append(res.t_model_s)
             col['pred'].append(res.predicted_power_w)
             col['pos'].append(res.position_m)
@@ -172,19 +161,38 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
             col['rho'].append(est.rho_kg_m3)
             col['cum_pd'].append(est.predicted.discharged_j)
             col['cum_pr'].append(est.predicted.regenerated_j)
-            if t >= next_etg:
+            if t >= state['next_etg']:
                 live.maybe_recompute(t)
-                value = live.energy_to_go_j()
-                if value is not None:
+                etg = live.energy_to_go_j()
+                if etg is not None:
                     col['etg_t'].append(t)
-                    col['etg_pred'].append(value)
+                    col['etg_pred'].append(etg)
                     col['etg_meas'].append(est.measured.net_j)
-                next_etg = t + ENERGY_TO_GO_PERIOD_S
-        elif ok:
+                state['next_etg'] = t + ENERGY_TO_GO_PERIOD_S
+        elif kind == 'dc_power':
             col['pw_t'].append(t)
-            col['pw_v'].append(power[i])
+            col['pw_v'].append(value)
             col['cum_md'].append(est.measured.discharged_j)
             col['cum_mr'].append(est.measured.regenerated_j)
+
+    live.sample_listener = record
+    n = len(kinds)
+    step = max(1, n // 100)
+    kinds_l, index_l, times_l = kinds.tolist(), index.tolist(), times.tolist()
+    try:
+        for k in range(n):
+            if progress is not None and k % step == 0:
+                progress(k / n)
+            kind, i, t = kinds_l[k], index_l[k], times_l[k]
+            if kind == _VELOCITY:
+                live.on_velocity(t, velocity[i],
+                                 now_s=velocity_log[i] if velocity_log is not None else None)
+            elif kind == _POWER:
+                live.on_power(t, power[i])
+            else:
+                handlers[kind](t, weather[kind][i])
+    finally:
+        live.sample_listener = None
     if progress is not None:
         progress(1.0)
     a = {name: np.asarray(values, dtype=np.float64) for name, values in col.items()}

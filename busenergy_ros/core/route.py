@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from busenergy_ros.core.csvfile import read_csv_rows
+from busenergy_ros.core.constants import CSV_BOUNDS
+from busenergy_ros.core.csvfile import check_bounds, read_csv_rows
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -66,6 +67,9 @@ class Route:
         where = f'route {self.source}: ' if self.source else 'route: '
         if len(self.s_m) < 2:
             raise RouteError(where + 'needs at least two rows (start and end)')
+        if not np.all(np.isfinite(self.s_m)) or self.s_m[-1] > CSV_BOUNDS['s_m'][1]:
+            raise RouteError(where + f'length must be finite and at most '
+                             f'{CSV_BOUNDS["s_m"][1]:g} m')
         if self.s_m[0] != 0.0:
             raise RouteError(where + f'first row must be s_m = 0, got {self.s_m[0]:g}')
         if np.any(np.diff(self.s_m) <= 0):
@@ -175,6 +179,8 @@ class Route:
                 if not math.isfinite(value):
                     raise RouteError(f'route {file_path}: line {line_no}: '
                                      f'{ROUTE_HEADER[k]} must be finite')
+                check_bounds(value, ROUTE_HEADER[k], f'route {file_path}: line {line_no}',
+                             RouteError)
                 cols[k].append(value)
         return cls(np.array(cols[0]), np.array(cols[1]), np.array(cols[2]), np.array(cols[3]),
                    grade_smoothing_m=grade_smoothing_m, source=str(file_path))

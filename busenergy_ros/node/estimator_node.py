@@ -54,7 +54,7 @@ from busenergy_ros.core.powertrain import LossMapError
 from busenergy_ros.core.route import RouteError
 from busenergy_ros.node import conversions as conv
 from busenergy_ros.node.diagnostics import make_array, status_to_msg
-from busenergy_ros.tools.common import strip_ros_args
+from busenergy_ros.node.rosargs import strip_ros_args
 
 EXIT_OK = 0
 EXIT_BAD_CONFIG = 2
@@ -150,13 +150,13 @@ def file_param_folders(files: Sequence[Path], names: Sequence[str], node_name: s
     """
     import yaml
 
-    from busenergy_ros.core.params import flatten_yaml_params
+    from busenergy_ros.core.params import flatten_yaml_params, load_ros_yaml
     keys = {'/**', f'/**/{node_name}', node_name, f'/{node_name}', fqn, fqn.lstrip('/')}
     folders: dict[str, Path] = {}
     for path in files:
         try:
-            doc = yaml.safe_load(path.read_text(encoding='utf-8'))
-        except (OSError, yaml.YAMLError):
+            doc = load_ros_yaml(path.read_text(encoding='utf-8'))
+        except (OSError, ValueError, yaml.YAMLError):
             continue  # rcl already refused or read it; nothing to resolve from here
         if not isinstance(doc, dict):
             continue
@@ -366,9 +366,10 @@ class EstimatorNode(Node):
     def _on_velocity(self, msg: TwistStamped) -> None:
         try:
             stamp = msg.header.stamp
-            t_s = (self.now_s() if stamp.sec == 0 and stamp.nanosec == 0
+            now_s = self.now_s()
+            t_s = (now_s if stamp.sec == 0 and stamp.nanosec == 0
                    else stamp.sec + stamp.nanosec * 1e-9)
-            result = self.live.on_velocity(t_s, msg.twist.linear.x)
+            result = self.live.on_velocity(t_s, msg.twist.linear.x, now_s=now_s)
             if result is None:
                 self._rejected('velocity')
                 return
@@ -515,6 +516,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f'estimator: unexpected argument {extra[0]!r} (ROS arguments go after '
               f'--ros-args)', file=sys.stderr)
         return EXIT_BAD_CONFIG
+    from busenergy_ros.core.params import check_params_yaml
+    for path in find_params_files(args):
+        try:  # before rcl sees the file, so that its error is ours, in one line
+            check_params_yaml(path)
+        except ParamError as err:
+            print(f'estimator: {err}', file=sys.stderr)
+            return EXIT_BAD_CONFIG
     try:
         rclpy.init(args=[os.path.basename(sys.argv[0]) or 'estimator', *args])
     except Exception as err:  # noqa: BLE001 - bad --ros-args

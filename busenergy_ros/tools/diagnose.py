@@ -28,8 +28,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, Sequence
 
-from busenergy_ros.tools.common import (ToolError, atomic_output_dir, atomic_write_text,
-                                        make_parser, run_tool, use_agg_backend)
+from busenergy_ros import tempfiles
+from busenergy_ros.tools.common import Outputs, ToolError, make_parser, run_tool, use_agg_backend
 
 PROG = 'diagnose'
 
@@ -181,42 +181,45 @@ def _body(argv: list[str]) -> int:
     report = _finite(report)
     text = json.dumps(report, indent=2, allow_nan=False) + '\n'
 
-    # ---- build every output in a temporary directory, then move ---------------------------
-    stage = Path(tempfile.mkdtemp(prefix='.diagnose.'))
-    try:
-        learned_dir = stage / 'learned'
+    # ---- every output under a hidden name, all renamed into place together --------------
+    from busenergy_ros.core.route import ROUTE_HEADER
+    with Outputs(PROG, inputs=[args.bag, args.evaluate, args.params, args.route,
+                               params.resolve('powertrain.loss_map_file'),
+                               params.resolve('route_file')]) as out:
+        out.file(args.report, 'json')
         if args.learned:
-            learned_dir.mkdir()
+            learned_dir = Path(args.learned)
+            params_tmp = out.file(learned_dir / 'params.yaml', 'yaml')
             comments = (f'Learned by diagnose from {args.bag}: '
                         + ', '.join(diag.names) + '\nbased on ' + str(args.params))
-            (learned_dir / 'params.yaml').write_text(params_to_yaml(values, comments=comments),
-                                                     encoding='utf-8')
+            params_tmp.write_text(params_to_yaml(values, comments=comments), encoding='utf-8')
             if grade_fit is not None:
-                learned_route.to_csv(learned_dir / 'route.csv')
-            # The file must load as it is.
-            load_params_file(learned_dir / 'params.yaml')
-        summary_dir = stage / 'summary'
+                route_tmp = out.file(learned_dir / 'route.csv', 'csv', header=ROUTE_HEADER)
+                learned_route.to_csv(route_tmp)
+                # The file must load as it is (its route_file is the sibling route.csv).
+                check = Path(params_tmp.parent) / tempfiles.temp_name('check')
+                check.mkdir()
+                try:
+                    shutil.copy2(params_tmp, check / 'params.yaml')
+                    shutil.copy2(route_tmp, check / 'route.csv')
+                    load_params_file(check / 'params.yaml')
+                finally:
+                    shutil.rmtree(check, ignore_errors=True)
+            else:
+                load_params_file(params_tmp)
         if args.summary:
-            summary_dir.mkdir()
-            stem = Path(args.summary).stem
-            md = _summary(report, diag, series, before_res, after_res, summary_dir, stem)
-            (summary_dir / Path(args.summary).name).write_text(md, encoding='utf-8')
-        # Move into place (report last).
-        if args.learned:
-            with atomic_output_dir(args.learned) as tmp:
-                for item in learned_dir.iterdir():
-                    shutil.copy2(item, tmp / item.name)
-        if args.summary:
-            dest = Path(args.summary).parent
-            dest.mkdir(parents=True, exist_ok=True)
-            for item in summary_dir.iterdir():
-                if item.suffix == '.png':
-                    shutil.copy2(item, dest / (item.name + '.tmp'))
-                    (dest / (item.name + '.tmp')).replace(dest / item.name)
-            atomic_write_text(args.summary, (summary_dir / Path(args.summary).name).read_text())
-        atomic_write_text(args.report, text)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
+            summary = Path(args.summary)
+            md_tmp = out.file(summary, 'text', signature='# diagnose')
+            stage = Path(tempfile.mkdtemp(prefix=tempfiles.temp_name('diagnose-summary')))
+            try:
+                md = _summary(report, diag, series, before_res, after_res, stage, summary.stem)
+                md_tmp.write_text(md, encoding='utf-8')
+                for item in sorted(stage.iterdir()):
+                    if item.suffix == '.png':
+                        shutil.copy2(item, out.file(summary.parent / item.name, 'png'))
+            finally:
+                shutil.rmtree(stage, ignore_errors=True)
+        out.write_text(args.report, text)
     if not args.quiet:
         print(_stdout_summary(report))
     return 0

@@ -15,13 +15,12 @@ parameters file ``P2`` with the two fitted values replaced.
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from busenergy_ros.tools.common import (ToolError, atomic_output_dir, make_parser,
+from busenergy_ros.tools.common import (Outputs, ToolError, make_parser, merged_params,
                                         read_numeric_csv, run_tool, use_agg_backend)
 
 PROG = 'fit_coastdown'
@@ -180,26 +179,6 @@ def params_fragment(result: Any, manufacturer_fr: float | None) -> str:
                           comments='\n'.join(lines))
 
 
-def merged_params(base_path: Path, changes: dict[str, Any], out_dir: Path,
-                  comments: str) -> str:
-    """A complete parameters file: ``base_path`` with ``changes``; file names re-based.
-
-    File parameters of the base are rewritten relative to ``out_dir`` (where the new file will
-    live) so they still point at the same files. ``changes`` file names are taken as given.
-    """
-    from busenergy_ros.core.params import PARAMS, load_params_file, params_to_yaml
-
-    base = load_params_file(base_path)
-    values = dict(base.values)
-    for spec in PARAMS:
-        if spec.ptype == 'string' and spec.name.endswith('_file') and values[spec.name]:
-            target = base.resolve(spec.name)
-            assert target is not None
-            values[spec.name] = os.path.relpath(target.resolve(), out_dir.resolve())
-    values.update(changes)
-    return params_to_yaml(values, comments=comments)
-
-
 def plot(path: Path, result: Any, runs: list[Any], manufacturer_fr: float | None) -> None:
     """Measured vs fitted speed per run; f_r per surface (normalized to the manufacturer)."""
     plt = use_agg_backend()
@@ -260,29 +239,36 @@ def _body(argv: list[str]) -> int:
              'rotating_mass_factor': params['vehicle.rotating_mass_factor'],
              'frontal_area_m2': params['vehicle.frontal_area_m2'],
              'gravity_mps2': params['environment.gravity_mps2']}
-    try:
-        result = fit_coastdown(runs, fixed['mass_kg'], fixed['rotating_mass_factor'],
-                               fixed['frontal_area_m2'], fixed['gravity_mps2'],
-                               args.min_speed_mps)
-    except CoastdownError as err:
-        raise ToolError(str(err)) from err
-    report = build_report(result, runs, fixed, args.manufacturer_fr)
-    fragment = params_fragment(result, args.manufacturer_fr)
     out = Path(args.out)
-    merged = None
-    if args.merge_into:
-        merged = merged_params(Path(args.merge_into), {
-            'vehicle.drag_coefficient': result.drag_coefficient.value,
-            'vehicle.rolling_resistance_coefficient': result.rolling_resistance_pooled.value},
-            out, f'{Path(args.merge_into).name} with C_d and f_r from fit_coastdown '
-                 f'({Path(args.runs).name}).')
-    from busenergy_ros.tools.common import atomic_write_json
-    with atomic_output_dir(out) as tmp:
-        atomic_write_json(tmp / 'coastdown.json', report)
-        (tmp / 'coastdown_params.yaml').write_text(fragment, encoding='utf-8')
-        if merged is not None:
-            (tmp / 'params.yaml').write_text(merged, encoding='utf-8')
-        plot(tmp / 'coastdown.png', result, runs, args.manufacturer_fr)
+    inputs = [args.runs, args.params, args.merge_into,
+              *(Path(args.runs).parent / run.name for run in runs)]
+    with Outputs(PROG, inputs=inputs) as outputs:
+        outputs.file(out / 'coastdown.json', 'json')
+        outputs.file(out / 'coastdown_params.yaml', 'yaml')
+        png = outputs.file(out / 'coastdown.png', 'png')
+        if args.merge_into:
+            outputs.file(out / 'params.yaml', 'yaml')
+        try:
+            with np.errstate(all='ignore'):
+                result = fit_coastdown(runs, fixed['mass_kg'], fixed['rotating_mass_factor'],
+                                       fixed['frontal_area_m2'], fixed['gravity_mps2'],
+                                       args.min_speed_mps)
+        except CoastdownError as err:
+            raise ToolError(str(err)) from err
+        report = build_report(result, runs, fixed, args.manufacturer_fr)
+        outputs.write_json(out / 'coastdown.json', report)
+        outputs.write_text(out / 'coastdown_params.yaml',
+                           params_fragment(result, args.manufacturer_fr))
+        if args.merge_into:
+            outputs.write_text(out / 'params.yaml', merged_params(
+                Path(args.merge_into),
+                {'vehicle.drag_coefficient': result.drag_coefficient.value,
+                 'vehicle.rolling_resistance_coefficient':
+                     result.rolling_resistance_pooled.value},
+                out, f'{Path(args.merge_into).name} with C_d and f_r from fit_coastdown '
+                     f'({Path(args.runs).name}).'))
+        with np.errstate(all='ignore'):
+            plot(png, result, runs, args.manufacturer_fr)
     cd, fr = result.drag_coefficient, result.rolling_resistance_pooled
     print(f'C_d = {cd.value:.4f} [{cd.ci95[0]:.4f}, {cd.ci95[1]:.4f}]; '
           f'f_r = {fr.value:.5f} [{fr.ci95[0]:.5f}, {fr.ci95[1]:.5f}] '

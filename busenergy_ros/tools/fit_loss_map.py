@@ -23,9 +23,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from busenergy_ros.tools.common import (ToolError, atomic_output_dir, atomic_write_json,
-                                        make_parser, read_numeric_csv, run_tool,
-                                        use_agg_backend)
+from busenergy_ros.core.powertrain import LOSS_MAP_HEADER
+from busenergy_ros.tools.common import (Outputs, ToolError, make_parser, merged_params,
+                                        read_numeric_csv, run_tool, use_agg_backend)
 
 PROG = 'fit_loss_map'
 POINTS_HEADER = ('motor_speed_rad_s', 'motor_torque_nm', 'p_dc_w', 'p_wheel_w')
@@ -244,19 +244,19 @@ def _body(argv: list[str]) -> int:
     peak_measured = peak_efficiency(fit, speed_max, t_max, p_max, measured_only=True)
     report = build_report(fit, grid, p_max, trip, peak, peak_measured)
     out = Path(args.out)
-    merged = None
-    if args.merge_into:
-        from busenergy_ros.tools.fit_coastdown import merged_params
-        merged = merged_params(Path(args.merge_into), {'powertrain.loss_map_file':
-                                                       'loss_map.csv'}, out,
-                               f'{Path(args.merge_into).name} with the loss map from '
-                               f'fit_loss_map ({Path(args.points).name}).')
-    with atomic_output_dir(out) as tmp:
-        grid.loss_map.to_csv(tmp / 'loss_map.csv')
-        atomic_write_json(tmp / 'loss_map.json', report)
-        if merged is not None:
-            (tmp / 'params.yaml').write_text(merged, encoding='utf-8')
-        plot(tmp / 'efficiency_map.png', fit, speed_max, t_max, p_max, trip_pts, pts)
+    with Outputs(PROG, inputs=[args.points, args.params, args.bag, args.merge_into]) as outputs:
+        csv_tmp = outputs.file(out / 'loss_map.csv', 'csv', header=LOSS_MAP_HEADER)
+        outputs.file(out / 'loss_map.json', 'json')
+        png = outputs.file(out / 'efficiency_map.png', 'png')
+        if args.merge_into:
+            outputs.file(out / 'params.yaml', 'yaml')
+            outputs.write_text(out / 'params.yaml', merged_params(
+                Path(args.merge_into), {'powertrain.loss_map_file': 'loss_map.csv'}, out,
+                f'{Path(args.merge_into).name} with the loss map from fit_loss_map '
+                f'({Path(args.points).name}).'))
+        grid.loss_map.to_csv(csv_tmp)
+        outputs.write_json(out / 'loss_map.json', report)
+        plot(png, fit, speed_max, t_max, p_max, trip_pts, pts)
     share = report['extrapolated_share_of_trip_points']
     print(f'loss map: rmse drive {fit.rmse_w["drive"]:.0f} W, regen {fit.rmse_w["regen"]:.0f} W'
           f'; peak efficiency drive {peak["drive"]:.3f}, regen {peak["regen"]:.3f}'
