@@ -508,3 +508,52 @@ def test_diagnostics_merge_worst_level_and_joined_messages() -> None:
                                                   'estimator: energy prediction')
     assert [(kv.key, kv.value) for kv in msg.values] == [('x', '1')]
     assert msg.hardware_id == 'busenergy_ros'
+
+
+def test_status_crosses_error_warn_ok_without_callback_errors(context: Context) -> None:
+    """ERROR (no velocity) -> WARN (velocity only) -> OK (every input), logged at each change.
+
+    rclpy pins the severity of a logging call site: one call site logging ERROR and then WARN
+    raised ``ValueError`` in the diagnostics timer (counted in ``callback_errors``).
+    """
+    node = make_node(context)
+    h = Harness(context, node)
+    try:
+        diags = h.subscribe('/diagnostics', DiagnosticArray, RELIABLE)
+        vel = h.publisher('velocity', TwistStamped)
+        power = h.publisher('powertrain/dc_power', Float64)
+        temp = h.publisher('weather/temperature', Temperature)
+        pres = h.publisher('weather/pressure', FluidPressure)
+        hum = h.publisher('weather/humidity', RelativeHumidity)
+        levels: list[bytes] = []
+
+        def worst() -> bytes:
+            return max(s.level for s in diags[-1].status) if diags else b'\xff'
+
+        def feed_until(level: bytes, everything: bool, what: str) -> None:
+            end = time.monotonic() + 15.0
+            while worst() != level:
+                if time.monotonic() > end:
+                    raise AssertionError(f'timed out waiting for {what}: last '
+                                         f'{[(s.level, s.message) for s in diags[-1].status]}')
+                now = node.now_s()
+                vel.publish(twist(now, 8.0))
+                if everything:
+                    header = twist(now, 0.0).header
+                    power.publish(Float64(data=60_000.0))
+                    temp.publish(Temperature(header=header, temperature=15.0))
+                    pres.publish(FluidPressure(header=header, fluid_pressure=101_000.0))
+                    hum.publish(RelativeHumidity(header=header, relative_humidity=0.5))
+                h.spin_for(0.05)
+            levels.append(worst())
+
+        h.spin_until(lambda: len(diags) > 0, timeout_s=5.0, what='/diagnostics')
+        levels.append(worst())
+        feed_until(b'\x01', everything=False, what='WARN (velocity only)')
+        feed_until(b'\x00', everything=True, what='OK (every input)')
+        assert levels[0] >= b'\x02' and levels[1:] == [b'\x01', b'\x00']
+        assert node.callback_errors == 0
+        values = {kv.key: kv.value for s in diags[-1].status for kv in s.values}
+        assert values['callback_errors'] == '0'
+    finally:
+        h.close()

@@ -478,6 +478,8 @@ class EstimatorNode(Node):
     def _log_status(self, level: int, message: str) -> None:
         """WARN/ERROR when the status message changes, and again every WARN_REPEAT_S."""
         if level == 0:
+            if self._last_warning:
+                self.get_logger().info('status: OK')
             self._last_warning = ''
             return
         wall = time.monotonic()
@@ -485,8 +487,12 @@ class EstimatorNode(Node):
             return
         self._last_warning = message
         self._last_warning_wall_s = wall
-        log = self.get_logger().error if level >= 2 else self.get_logger().warn
-        log(f'status: {message}')
+        # One call site per severity: rclpy pins the severity of each call site and raises
+        # ValueError when one call site logs at two severities.
+        if level >= 2:
+            self.get_logger().error(f'status: {message}')
+        else:
+            self.get_logger().warn(f'status: {message}')
 
 
 def _key_values(values: dict[str, str]) -> list[Any]:
