@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from busenergy_ros.core.live import ERROR, OK, WARN, LiveEstimator
+from busenergy_ros.core.live import ERROR, OK, STALE, TASKS, WARN, LiveEstimator
 from busenergy_ros.core.params import ParamsFile, validate_params
 from busenergy_ros.core.route import Route
 
@@ -56,7 +56,7 @@ def test_all_inputs_and_route_is_ok(tmp_path: Path) -> None:
     assert all(any(unit in key for unit in ('_hz', '_s', '_m', '_kwh', '_pct', '_kg', '_n',
                                             '_m3', 'received', 'window', 'start', 'source',
                                             'resets', 'reason', 'enabled', 'estimate',
-                                            'std', 'used', 'outliers', 'soc'))
+                                            'std', 'used', 'outliers', 'soc', '_w', 'file'))
                for key in st.values)
 
 
@@ -70,15 +70,17 @@ def test_missing_weather_is_a_lasting_warn(tmp_path: Path) -> None:
     assert float(st.values['air_density_kg_m3']) == pytest.approx(1.2, abs=0.03)
     live.on_temperature(t, 10.0)
     st = live.status(t + 1.0)
-    assert 'partial weather: standard value for pressure, humidity' in st.message
+    assert 'partial weather: standard values for the missing ones' in st.message
+    assert st.values['weather_missing'] == 'pressure,humidity'
 
 
 def test_no_power_and_no_route(tmp_path: Path) -> None:
     live = LiveEstimator(params(tmp_path))
     t = feed(live, 0.0, 50, power=False)
     st = live.status(t)
-    assert st.level == WARN
-    assert st.message == 'no dc_power: predict only, no adaptation; no route: no energy_to_go'
+    assert st.message == ('dc_power never received; no dc_power: not adapting; '
+                          'no route: no energy_to_go')
+    assert st.level == STALE
     assert live.energy_to_go_j() is None and live.energy_to_go_band_j() is None
     assert st.values['energy_to_go_kwh'] == 'nan' and st.values['energy_error_pct'] == 'nan'
     assert live.adapter.samples_used == 0
@@ -86,15 +88,24 @@ def test_no_power_and_no_route(tmp_path: Path) -> None:
 
 def test_stale_and_never_received_velocity(tmp_path: Path) -> None:
     live = LiveEstimator(params(tmp_path), route=flat_route())
-    st = live.status(5.0)
-    assert st.level == ERROR and 'no velocity received' in st.message
+    tasks = live.task_statuses(5.0)
+    assert tuple(tasks) == TASKS
+    assert tasks['inputs'].level == STALE  # never received: STALE, not ERROR
+    assert tasks['inputs'].message == ('velocity never received; dc_power never received; '
+                                       'no weather: standard atmosphere')
+    assert tasks['estimation'].level == STALE
     t = feed(live, 0.0, 20)
     assert live.status(t + 1.0).level == OK
-    st = live.status(t + 3.0)  # timeout 2 s
-    assert st.level == WARN
-    assert 'velocity stale (3.0 s)' in st.message
-    assert 'dc_power stale (3.0 s): no adaptation' in st.message
-    assert float(st.values['velocity_staleness_s']) == pytest.approx(3.0)
+    tasks = live.task_statuses(t + 3.0)  # timeout 2 s
+    assert tasks['inputs'].level == STALE
+    assert tasks['inputs'].message == 'velocity no longer arriving; dc_power no longer arriving'
+    assert tasks['adaptation'].level == WARN
+    assert tasks['estimation'].level == OK
+    assert float(tasks['inputs'].values['velocity_staleness_s']) == pytest.approx(3.0)
+    # the messages are stable: the numbers are in the values only
+    later = live.task_statuses(t + 7.5)
+    assert later['inputs'].message == tasks['inputs'].message
+    assert float(later['inputs'].values['velocity_staleness_s']) == pytest.approx(7.5)
 
 
 def test_rejected_samples_in_window_then_only_since_start(tmp_path: Path) -> None:
@@ -103,7 +114,8 @@ def test_rejected_samples_in_window_then_only_since_start(tmp_path: Path) -> Non
     live.on_velocity(t + 0.05, math.nan)
     live.on_velocity(t + 0.06, -5.0)
     st = live.status(t + 0.1)
-    assert st.level == WARN and '2 rejected samples' in st.message
+    assert st.level == WARN and st.message == 'rejected samples in window'
+    assert st.values['last_reject_reason']
     assert st.values['rejected_velocity_in_window'] == '2'
     t = feed(live, t + 0.1, 100)  # 10 s of good data; status calls every second
     for k in range(1, 11):
@@ -126,7 +138,8 @@ def test_time_going_backwards_resets_the_trip(tmp_path: Path) -> None:
     assert live.last_reset_reason == f'time went backwards by {t - 10.0:.3g} s: trip state reset'
     assert live.estimator.position_m == 0.0
     st = live.status(10.0)
-    assert 'trip state reset' in st.message and st.values['resets'] == '1'
+    assert 'trip state reset: time went backwards' in st.message
+    assert st.values['resets'] == '1'
     assert st.values['rejected_since_start'] == '1'  # survives the reset
 
 
@@ -148,7 +161,8 @@ def test_soc_at_route_end_arithmetic(tmp_path: Path) -> None:
     assert small.on_battery(0.0, 0.1, math.nan, math.nan, math.nan)
     soc_end = small.soc_at_route_end()
     assert soc_end == pytest.approx(0.1 - etg / 1.8e6, rel=1e-12) and soc_end < 0.0
-    assert 'cannot be completed' in small.status(0.0).message
+    etg_status = small.task_statuses(0.0)['energy to go']
+    assert etg_status.level == ERROR and 'cannot be completed' in etg_status.message
 
 
 def test_energy_to_go_band_contains_the_point_estimate(tmp_path: Path) -> None:

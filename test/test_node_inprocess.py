@@ -324,9 +324,13 @@ def test_diagnostics_message(context: Context) -> None:
     try:
         diags = h.subscribe('/diagnostics', DiagnosticArray, RELIABLE)
         h.spin_until(lambda: len(diags) > 0, timeout_s=5.0, what='/diagnostics')
-        first = diags[-1].status[0]
-        assert first.level == b'\x02'  # no velocity at all: ERROR
-        assert 'no velocity received' in first.message
+        first = {st.name: st for st in diags[-1].status}
+        assert list(first) == ['/estimator: inputs', '/estimator: estimation',
+                               '/estimator: adaptation', '/estimator: energy to go']
+        inputs = first['/estimator: inputs']
+        assert inputs.level == b'\x03'  # no velocity at all: STALE, not ERROR
+        assert inputs.message.startswith('velocity never received; dc_power never received')
+        assert {st.hardware_id for st in diags[-1].status} == {'/estimator'}
         vel = h.publisher('velocity', TwistStamped)
         t0 = node.now_s()
         for k in range(20):
@@ -336,14 +340,14 @@ def test_diagnostics_message(context: Context) -> None:
                      what='samples')
         count = len(diags)
         h.spin_until(lambda: len(diags) > count, timeout_s=5.0, what='/diagnostics')
-        status = diags[-1].status[0]
-        assert status.name == 'estimator: energy prediction'
-        assert status.hardware_id == 'busenergy_ros'
-        assert status.level == b'\x01'  # no weather, no power, a rejected sample: WARN
-        assert 'standard atmosphere' in status.message
-        assert 'no dc_power' in status.message
-        assert '1 rejected samples' in status.message
-        values = {kv.key: kv.value for kv in status.values}
+        by_name = {st.name: st for st in diags[-1].status}
+        status = by_name['/estimator: inputs']
+        assert status.level == b'\x03'  # dc_power never received: STALE
+        assert status.message == ('dc_power never received; no weather: standard atmosphere; '
+                                  'rejected samples in window')
+        assert by_name['/estimator: adaptation'].message == 'no dc_power: not adapting'
+        assert by_name['/estimator: estimation'].level == b'\x00'
+        values = {kv.key: kv.value for st in diags[-1].status for kv in st.values}
         assert values['weather_source'] == 'standard'
         assert values['rejected_velocity_since_start'] == '1'
         assert values['velocity_received'] == '21'
@@ -366,7 +370,8 @@ def test_no_route_publishes_no_energy_to_go(context: Context, tmp_path: Path) ->
         h.spin_until(lambda: len(diags) > 0, timeout_s=5.0, what='/diagnostics')
         h.spin_for(0.6)
         assert etg == []
-        assert diags[-1].status[0].level >= b'\x01'
+        etg_status = [st for st in diags[-1].status if st.name.endswith(': energy to go')][0]
+        assert (etg_status.level, etg_status.message) == (b'\x01', 'no route: no energy_to_go')
         assert node.live.energy_to_go_j() is None
     finally:
         h.close()
@@ -378,7 +383,9 @@ def test_parameters_declared_with_descriptors(context: Context) -> None:
     try:
         for spec in PARAMS:
             desc = node.describe_parameter(spec.name)
-            assert desc.read_only == spec.read_only, spec.name
+            assert not desc.read_only, spec.name  # refused by the node's callback, with why
+            assert desc.additional_constraints.startswith(
+                'may change at run time' if not spec.read_only else 'fixed at start-up'), spec.name
             assert spec.description.split(' ')[0] in desc.description, spec.name
             if spec.ptype == 'double' and spec.min is not None:
                 rng = desc.floating_point_range[0]
@@ -389,7 +396,9 @@ def test_parameters_declared_with_descriptors(context: Context) -> None:
         assert '[kg]' in node.describe_parameter('vehicle.mass_kg').description
         assert node.get_parameter('vehicle.mass_kg').value == 15000.0
         result = node.set_parameters([Parameter('vehicle.mass_kg', value=16000.0)])[0]
-        assert not result.successful  # read-only while running
+        assert not result.successful  # fixed at start-up: refused, and the reason says why
+        assert result.reason.startswith('vehicle.mass_kg cannot change at run time: the '
+                                        'vehicle model')
         assert node.get_parameter('vehicle.mass_kg').value == 15000.0
     finally:
         node.destroy_node()
@@ -511,7 +520,7 @@ def test_diagnostics_merge_worst_level_and_joined_messages() -> None:
 
 
 def test_status_crosses_error_warn_ok_without_callback_errors(context: Context) -> None:
-    """ERROR (no velocity) -> WARN (velocity only) -> OK (every input), logged at each change.
+    """STALE (nothing yet) -> ERROR (battery too low for the route) -> WARN (no weather) -> OK.
 
     rclpy pins the severity of a logging call site: one call site logging ERROR and then WARN
     raised ``ValueError`` in the diagnostics timer (counted in ``callback_errors``).
@@ -522,6 +531,7 @@ def test_status_crosses_error_warn_ok_without_callback_errors(context: Context) 
         diags = h.subscribe('/diagnostics', DiagnosticArray, RELIABLE)
         vel = h.publisher('velocity', TwistStamped)
         power = h.publisher('powertrain/dc_power', Float64)
+        battery = h.publisher('battery', BatteryState)
         temp = h.publisher('weather/temperature', Temperature)
         pres = h.publisher('weather/pressure', FluidPressure)
         hum = h.publisher('weather/humidity', RelativeHumidity)
@@ -530,17 +540,20 @@ def test_status_crosses_error_warn_ok_without_callback_errors(context: Context) 
         def worst() -> bytes:
             return max(s.level for s in diags[-1].status) if diags else b'\xff'
 
-        def feed_until(level: bytes, everything: bool, what: str) -> None:
+        def feed_until(level: bytes, soc: float, weather: bool, what: str) -> None:
             end = time.monotonic() + 15.0
             while worst() != level:
                 if time.monotonic() > end:
                     raise AssertionError(f'timed out waiting for {what}: last '
                                          f'{[(s.level, s.message) for s in diags[-1].status]}')
                 now = node.now_s()
+                header = twist(now, 0.0).header
                 vel.publish(twist(now, 8.0))
-                if everything:
-                    header = twist(now, 0.0).header
-                    power.publish(Float64(data=60_000.0))
+                power.publish(Float64(data=60_000.0))
+                battery.publish(BatteryState(header=header, percentage=soc, voltage=650.0,
+                                             capacity=400.0, charge=float('nan'),
+                                             design_capacity=float('nan')))
+                if weather:
                     temp.publish(Temperature(header=header, temperature=15.0))
                     pres.publish(FluidPressure(header=header, fluid_pressure=101_000.0))
                     hum.publish(RelativeHumidity(header=header, relative_humidity=0.5))
@@ -549,11 +562,156 @@ def test_status_crosses_error_warn_ok_without_callback_errors(context: Context) 
 
         h.spin_until(lambda: len(diags) > 0, timeout_s=5.0, what='/diagnostics')
         levels.append(worst())
-        feed_until(b'\x01', everything=False, what='WARN (velocity only)')
-        feed_until(b'\x00', everything=True, what='OK (every input)')
-        assert levels[0] >= b'\x02' and levels[1:] == [b'\x01', b'\x00']
+        feed_until(b'\x02', soc=0.01, weather=False, what='ERROR (route cannot be completed)')
+        feed_until(b'\x01', soc=0.9, weather=False, what='WARN (no weather)')
+        feed_until(b'\x00', soc=0.9, weather=True, what='OK (every input)')
+        assert levels == [b'\x03', b'\x02', b'\x01', b'\x00']
         assert node.callback_errors == 0
         values = {kv.key: kv.value for s in diags[-1].status for kv in s.values}
         assert values['callback_errors'] == '0'
+    finally:
+        h.close()
+
+
+# ---- fleet identity and run-time control ---------------------------------------------------
+def _steady(h: Harness, vel: Any, power_box: list[Any], v_mps: float, n: int) -> float:
+    """Publish n samples of constant speed (10 Hz stamps, going on from the last ones); the
+    last predicted power."""
+    last = h.node.live.estimator.t_last_s
+    t0 = h.node.now_s() if last is None else last + 0.1
+    start = len(power_box)
+    for k in range(n):
+        vel.publish(twist(t0 + 0.1 * k, v_mps))
+        h.executor.spin_once(timeout_sec=0.0)
+    h.spin_until(lambda: len(power_box) >= start + n, what='predicted_power')
+    return float(power_box[-1].data)
+
+
+def test_vehicle_id_reset_trip_and_run_time_parameters(context: Context, tmp_path: Path) -> None:
+    from rclpy.parameter_client import AsyncParameterClient
+    from std_srvs.srv import Trigger
+
+    flat = tmp_path / 'flat_route.csv'  # flat: at steady speed only aux_power_w changes
+    flat.write_text('s_m,elevation_m,speed_limit_mps,stop_dwell_s\n0,0,12,0\n5000,0,12,0\n')
+    params = write_params(tmp_path / 'bus.yaml', {'vehicle_id': 'bus-17',
+                                                  'route_file': str(flat)}, section='/**')
+    node = make_node(context, params, extra=['-r', '__ns:=/bus_17'])
+    h = Harness(context, node)
+    try:
+        diags = h.subscribe('/diagnostics', DiagnosticArray, RELIABLE)
+        power = h.subscribe('/bus_17/predicted_power', Float64, RELIABLE)
+        vel = h.publisher('/bus_17/velocity', TwistStamped)
+        h.spin_until(lambda: len(diags) > 0, timeout_s=5.0, what='/diagnostics')
+        assert {st.hardware_id for st in diags[-1].status} == {'bus-17'}
+        assert all(st.name.startswith('/bus_17/estimator: ') for st in diags[-1].status)
+
+        # aux_power_w at run time: at steady speed the prediction rises by exactly that much
+        before = _steady(h, vel, power, 10.0, 30)
+        client = AsyncParameterClient(h.probe, '/bus_17/estimator')
+        assert client.wait_for_services(timeout_sec=10.0)
+
+        def set_param(name: str, value: Any) -> Any:
+            future = client.set_parameters([Parameter(name, value=value)])
+            h.spin_until(future.done, what=f'set {name}')
+            return future.result().results[0]
+
+        assert set_param('powertrain.aux_power_w', 12_000.0).successful
+        after = _steady(h, vel, power, 10.0, 30)
+        assert after - before == pytest.approx(12_000.0, rel=1e-9)
+        assert node.live.model.aux_power_w == 12_000.0
+
+        # a start-up parameter is refused with the reason; the value stays
+        refused = set_param('vehicle.mass_kg', 16_000.0)
+        assert not refused.successful and 'cannot change at run time' in refused.reason
+        assert node.get_parameter('vehicle.mass_kg').value == 15_000.0
+        # out of range is refused by name
+        assert not set_param('powertrain.aux_power_w', -5.0).successful
+        assert node.live.model.aux_power_w == 12_000.0
+
+        # route_file: an unreadable file is refused with the reason, the old route stays
+        old_route = node.live.route
+        bad = tmp_path / 'bad_route.csv'
+        bad.write_text('s_m,elevation_m\n0,1\n')
+        result = set_param('route_file', str(bad))
+        assert not result.successful
+        assert result.reason.startswith('route_file: ') and 'old route stays' in result.reason
+        assert node.live.route is old_route
+        short = tmp_path / 'short_route.csv'
+        short.write_text('s_m,elevation_m,speed_limit_mps,stop_dwell_s\n0,0,12,0\n'
+                         '500,0,12,0\n1000,0,12,0\n')
+        assert set_param('route_file', 'short_route.csv').successful  # relative: params dir
+        assert node.live.route is not None and node.live.route.length_m == 1000.0
+        assert node.get_parameter('route_file').value == 'short_route.csv'
+
+        # adaptation.enabled and a diagnostics setting
+        assert set_param('adaptation.enabled', False).successful
+        assert node.live.adaptation_enabled is False
+        assert set_param('diagnostics.stale_timeout_s', 30.0).successful
+        assert node.live.stale_timeout_s == 30.0
+
+        # ~/reset_trip: a new trip (position and energies back to 0), success: true
+        assert node.live.estimator.position_m > 0.0
+        reset = h.probe.create_client(Trigger, '/bus_17/estimator/reset_trip')
+        assert reset.wait_for_service(timeout_sec=10.0)
+        future = reset.call_async(Trigger.Request())
+        h.spin_until(future.done, what='reset_trip')
+        assert future.result().success
+        assert node.live.estimator.position_m == 0.0
+        assert node.live.estimator.predicted.net_j == 0.0
+        assert node.live.trips_started == 2 and node.live.resets == 0
+    finally:
+        h.close()
+
+
+def test_shared_fleet_file_unknown_key_warns_own_section_refuses(context: Context,
+                                                                 tmp_path: Path) -> None:
+    shared = write_params(tmp_path / 'fleet.yaml', {'other_node.gain': 2.0}, section='/**')
+    node = make_node(context, shared, extra=['-r', '__ns:=/bus_3'])
+    try:
+        assert node.get_fully_qualified_name() == '/bus_3/estimator'
+        assert node.params['vehicle.mass_kg'] == 15000.0
+    finally:
+        node.destroy_node()
+    own = write_params(tmp_path / 'own.yaml', {'other_node.gain': 2.0},
+                       section='/bus_3/estimator')
+    with pytest.raises(ParamError, match=r'^other_node\.gain: unknown parameter'):
+        make_node(context, own, extra=['-r', '__ns:=/bus_3'])
+
+
+def test_section_not_matching_the_namespaced_node_is_named(context: Context) -> None:
+    with pytest.raises(ParamError) as err:
+        make_node(context, CONFIG, extra=['-r', '__ns:=/bus_17'])
+    text = str(err.value)
+    assert text.startswith('vehicle.mass_kg: required parameter is missing')
+    assert '"estimator:" in estimator.yaml do not apply' in text and '/bus_17/estimator' in text
+
+
+def test_odometry_velocity_and_battery_state_power(context: Context, tmp_path: Path) -> None:
+    from nav_msgs.msg import Odometry
+
+    params = write_params(tmp_path / 'p.yaml', {'inputs.velocity_type': 'odometry',
+                                                'inputs.dc_power_source': 'battery_state'})
+    node = make_node(context, params)
+    h = Harness(context, node)
+    try:
+        power = h.subscribe('predicted_power', Float64, RELIABLE)
+        odom = h.publisher('velocity', Odometry)
+        battery = h.publisher('battery', BatteryState)
+        for t_s, v in speed_profile(20):
+            msg = Odometry()
+            msg.header.stamp = stamp(t_s)
+            msg.twist.twist.linear.x = v
+            odom.publish(msg)
+            bat = BatteryState(voltage=650.0, current=-100.0, percentage=0.8,
+                               charge=float('nan'), capacity=400.0,
+                               design_capacity=float('nan'))
+            bat.header.stamp = stamp(t_s)
+            battery.publish(bat)
+        h.spin_until(lambda: len(power) >= 20 and node.live.estimator.counters.power_accepted
+                     >= 20, what='odometry and battery power')
+        assert node.live.estimator.last_measured_power_w == pytest.approx(65_000.0)
+        assert node.live.soc_now == pytest.approx(0.8)
+        names = {name for name, _ in h.probe.get_topic_names_and_types()}
+        assert '/powertrain/dc_power' not in names  # not subscribed in this mode
     finally:
         h.close()

@@ -36,8 +36,10 @@ from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.route import Route
 
-OK, WARN, ERROR = 0, 1, 2
-LEVEL_NAMES = ('OK', 'WARN', 'ERROR')
+OK, WARN, ERROR, STALE = 0, 1, 2, 3
+LEVEL_NAMES = ('OK', 'WARN', 'ERROR', 'STALE')
+#: The diagnostics tasks, one ``/diagnostics`` status each (``<node FQN>: <task>``).
+TASKS = ('inputs', 'estimation', 'adaptation', 'energy to go')
 POWER_MATCH_S = 0.15
 OBSERVED_MIN_PLANNED_J = 0.2 * 3.6e6
 POWER_BUFFER = 64
@@ -52,7 +54,8 @@ class StatusRecord:
     """Data for one ``/diagnostics`` status.
 
     Attributes:
-        level: 0 OK, 1 WARN, 2 ERROR (the worst contributor).
+        level: 0 OK, 1 WARN, 2 ERROR, 3 STALE (the worst contributor; STALE ranks above
+            ERROR as in ``diagnostic_msgs``).
         message: The non-OK reasons joined by ``'; '`` (``'OK'`` when there are none).
         values: Key values; every key carries its unit (``energy_used_kwh``); values are strings.
     """
@@ -111,7 +114,11 @@ class LiveEstimator:
                                               if v['battery.usable_energy_kwh'] > 0.0 else None)
         self.profile_settings = ProfileSettings.from_params(params)
         self.resets = 0
+        self.trips_started = 1
         self.last_reset_reason = ''
+        #: Where the route came from (diagnostics value ``route_file``): the file, '(given)'.
+        self.route_source = ('' if self.route is None else '(given)' if route is not None
+                             else str(params.resolve('route_file')))
         # Input bookkeeping (lasting, never reset).
         self._received = dict.fromkeys(INPUTS, 0)
         self._last_t: dict[str, float | None] = dict.fromkeys(INPUTS, None)
@@ -151,6 +158,55 @@ class LiveEstimator:
         self._power_buf.clear()
         self.resets += 1
         self.last_reset_reason = reason
+
+    # ---- run-time control (``~/reset_trip`` and parameter changes of the node) ---------
+    def reset_trip(self) -> None:
+        """Start a new trip: position, energies and filter (as :meth:`reset`) and the
+        trip-specific online estimates (mass and rolling resistance back to the declared
+        values); the energy-to-go table is rebuilt for the whole route. Not counted in
+        ``resets`` (those are unexpected time jumps)."""
+        self.reset('new trip (reset_trip)')
+        self.resets -= 1
+        self.trips_started += 1
+        self.adapter.reset()
+        if self.predictor is not None:
+            self._recompute(self._t_recompute)
+
+    def set_aux_power_w(self, aux_power_w: float) -> None:
+        """Change the constant auxiliary load [W] of the model (prediction, adaptation and
+        energy to go); the energy-to-go table is rebuilt at once."""
+        self._set_model(self.model.with_changes(aux_power_w=float(aux_power_w)))
+
+    def _set_model(self, model: VehicleModel) -> None:
+        self.model = model
+        self.estimator.model = model
+        self.adapter.declared = model
+        if self.predictor is not None:
+            self._recompute(self._t_recompute)
+
+    def set_adaptation_enabled(self, enabled: bool) -> None:
+        """Switch the online adaptation on or off (off: energy to go uses the declared model;
+        the estimate is kept and resumes when switched on again)."""
+        self.adaptation_enabled = bool(enabled)
+        if self.predictor is not None:
+            self._recompute(self._t_recompute)
+
+    def set_route(self, route: Route | None, source: str = '') -> None:
+        """Use another route (None: no route, no energy to go); the position along the route
+        and the trip energies are kept. ``source`` names it in the diagnostics."""
+        self.route = route
+        self.estimator.route = route
+        self.route_source = source
+        self.predictor = None
+        if route is not None:
+            self.predictor = EnergyToGoPredictor(route, self.model, self.profile_settings)
+            self._recompute(self._t_recompute)
+
+    def set_profile_settings(self, settings: ProfileSettings) -> None:
+        """New planned-speed-profile settings (``energy_to_go.accel_mps2`` ...): rebuilds the
+        profile and the table."""
+        self.profile_settings = settings
+        self.set_route(self.route, self.route_source)
 
     def _check_backwards(self, t_s: float, t_last: float | None) -> None:
         if t_last is not None and t_s < t_last - self.reset_backwards_s:
@@ -394,111 +450,155 @@ class LiveEstimator:
         return _Snapshot(min(t0, now_s), (0,) * len(INPUTS), (0, 0, 0, 0), 0)
 
     def status(self, now_s: float) -> StatusRecord:
-        """Status record for ``/diagnostics`` at node time ``now_s`` [s].
+        """All tasks of :meth:`task_statuses` merged into one record (worst level, reasons
+        joined by ``'; '``, values united)."""
+        records = self.task_statuses(now_s).values()
+        level = max(r.level for r in records)
+        reasons = [part for r in records if r.level > OK for part in r.message.split('; ')]
+        values = {k: v for r in records for k, v in r.values.items()}
+        return StatusRecord(level=level, message='; '.join(reasons) or 'OK', values=values)
 
-        Windowed figures ("in window": input rates, rejected samples, resets) cover the time
-        since the oldest status call at least ``diagnostics.window_s`` ago (or since the first
-        message); lasting figures count since start.
+    def task_statuses(self, now_s: float) -> dict[str, StatusRecord]:
+        """One status record per task of :data:`TASKS` at node time ``now_s`` [s].
+
+        Messages are stable texts (a dashboard can match them); every number goes into the
+        values. Windowed figures ("in window": input rates, rejected samples, resets) cover the
+        time since the oldest call at least ``diagnostics.window_s`` ago (or since the first
+        message); lasting figures count since start. An input never received or no longer
+        arriving (silent for ``diagnostics.stale_timeout_s``) is STALE.
         """
         est = self.estimator
-        reasons: list[tuple[int, str]] = []
-        values: dict[str, str] = {}
         ref = self._window_reference(now_s)
         span = now_s - ref.t_s
         received = tuple(self._received[name] for name in INPUTS)
         rejected = self._rejected_totals()
-        values['window_s'] = _fmt(span)
+        tasks = {name: _Task() for name in TASKS}
+
+        # ---- inputs
+        inputs = tasks['inputs']
+        iv = inputs.values
+        iv['window_s'] = _fmt(span)
         for k, name in enumerate(INPUTS):
             rate = (received[k] - ref.received[k]) / span if span > 0.0 else 0.0
-            values[f'{name}_rate_hz'] = _fmt(rate)
+            iv[f'{name}_rate_hz'] = _fmt(rate)
             t_last = self._last_t[name]
-            values[f'{name}_staleness_s'] = _fmt(None if t_last is None
-                                                 else max(now_s - t_last, 0.0))
-            values[f'{name}_received'] = str(received[k])
-        # velocity
-        t_v = self._last_t['velocity']
-        if t_v is None:
-            reasons.append((ERROR, 'no velocity received'))
-        elif now_s - t_v > self.stale_timeout_s:
-            reasons.append((WARN, f'velocity stale ({now_s - t_v:.1f} s)'))
-        # dc_power
-        t_p = self._last_t['dc_power']
-        if t_p is None:
-            reasons.append((WARN, 'no dc_power: predict only, no adaptation'))
-        elif now_s - t_p > self.stale_timeout_s:
-            reasons.append((WARN, f'dc_power stale ({now_s - t_p:.1f} s): no adaptation'))
-        # weather (lasting)
+            iv[f'{name}_staleness_s'] = _fmt(None if t_last is None
+                                             else max(now_s - t_last, 0.0))
+            iv[f'{name}_received'] = str(received[k])
+        iv['stale_timeout_s'] = _fmt(self.stale_timeout_s)
+        for name in ('velocity', 'dc_power'):
+            t_last = self._last_t[name]
+            if t_last is None:
+                inputs.add(STALE, f'{name} never received')
+            elif now_s - t_last > self.stale_timeout_s:
+                inputs.add(STALE, f'{name} no longer arriving')
         source = est.weather_source
-        values['weather_source'] = source
+        iv['weather_source'] = source
         if source == 'standard':
-            reasons.append((WARN, 'no weather: standard atmosphere'))
+            inputs.add(WARN, 'no weather: standard atmosphere')
         elif source == 'partial':
-            missing = ', '.join(k for k, ok in self._weather_ok.items() if not ok)
-            reasons.append((WARN, f'partial weather: standard value for {missing}'))
-        # rejected samples
+            missing = [k for k, ok in self._weather_ok.items() if not ok]
+            iv['weather_missing'] = ','.join(missing)
+            inputs.add(WARN, 'partial weather: standard values for the missing ones')
         names = ('velocity', 'dc_power', 'weather', 'battery')
         in_window = [rejected[k] - ref.rejected[k] for k in range(4)]
         for k, name in enumerate(names):
-            values[f'rejected_{name}_in_window'] = str(in_window[k])
-            values[f'rejected_{name}_since_start'] = str(rejected[k])
-        values['rejected_in_window'] = str(sum(in_window))
-        values['rejected_since_start'] = str(sum(rejected))
-        values['gaps_since_start'] = str(self._gaps_offset + est.counters.gaps)
+            iv[f'rejected_{name}_in_window'] = str(in_window[k])
+            iv[f'rejected_{name}_since_start'] = str(rejected[k])
+        iv['rejected_in_window'] = str(sum(in_window))
+        iv['rejected_since_start'] = str(sum(rejected))
+        iv['gaps_since_start'] = str(self._gaps_offset + est.counters.gaps)
+        iv['last_reject_reason'] = (est.counters.last_reject_reason
+                                    or ('battery state without a state of charge'
+                                        if self._battery_rejected else ''))
         if sum(in_window) > 0:
-            last = est.counters.last_reject_reason or 'battery state without a state of charge'
-            reasons.append((WARN, f'{sum(in_window)} rejected samples in the last '
-                                  f'{span:.0f} s (last: {last})'))
-        # resets
-        values['resets'] = str(self.resets)
-        values['last_reset_reason'] = self.last_reset_reason
+            inputs.add(WARN, 'rejected samples in window')
+
+        # ---- estimation
+        estimation = tasks['estimation']
+        ev = estimation.values
+        ev['resets'] = str(self.resets)
+        ev['last_reset_reason'] = self.last_reset_reason
+        ev['trips_started'] = str(self.trips_started)
         if self.resets - ref.resets > 0:
-            reasons.append((WARN, self.last_reset_reason))
-        # route and energy to go
-        values['route_position_m'] = _fmt(est.position_m)
-        values['distance_m'] = _fmt(est.distance_m)
-        if self.route is None:
-            reasons.append((WARN, 'no route: no energy_to_go'))
-            values['route_length_m'] = 'nan'
-        else:
-            length = self.route.length_m
-            values['route_length_m'] = _fmt(length)
-            if est.position_m > 1.02 * length + 50.0:
-                reasons.append((WARN, 'position beyond the route end (wrong route or the trip '
-                                      'was not reset)'))
-        # energies
+            estimation.add(WARN, 'trip state reset: time went backwards')
+        if self._last_t['velocity'] is None:
+            estimation.add(STALE, 'waiting for velocity')
+        ev['route_position_m'] = _fmt(est.position_m)
+        ev['distance_m'] = _fmt(est.distance_m)
         meas = est.measured.net_j
         pred = est.predicted.net_j
-        values['energy_used_kwh'] = _fmt(meas / J_PER_KWH)
-        values['energy_predicted_kwh'] = _fmt(pred / J_PER_KWH)
+        ev['energy_used_kwh'] = _fmt(meas / J_PER_KWH)
+        ev['energy_predicted_kwh'] = _fmt(pred / J_PER_KWH)
         have_meas = est.counters.power_accepted > 0 and abs(meas) > 1.0e3
-        values['energy_error_pct'] = _fmt(100.0 * (pred - meas) / meas if have_meas else None)
-        values['air_density_kg_m3'] = _fmt(est.rho_kg_m3)
-        # adaptation
+        ev['energy_error_pct'] = _fmt(100.0 * (pred - meas) / meas if have_meas else None)
+        ev['air_density_kg_m3'] = _fmt(est.rho_kg_m3)
+        ev['aux_power_w'] = _fmt(self.model.aux_power_w)
+
+        # ---- adaptation
+        adaptation = tasks['adaptation']
+        av = adaptation.values
         ad = self.adapter
-        values['adaptation_enabled'] = str(self.adaptation_enabled).lower()
-        values['mass_declared_kg'] = _fmt(self.model.mass_kg)
-        values['mass_estimate_kg'] = _fmt(ad.mass_kg)
-        values['mass_std_kg'] = _fmt(ad.mass_std_kg)
-        values['rolling_resistance_estimate'] = _fmt(ad.rolling_resistance)
-        values['rolling_resistance_std'] = _fmt(ad.rolling_resistance_std)
-        values['adaptation_samples_used'] = str(ad.samples_used)
-        values['adaptation_outliers'] = str(ad.outliers)
-        values['adaptation_residual_std_n'] = _fmt(ad.noise_std_n)
-        # energy to go and battery
+        av['adaptation_enabled'] = str(self.adaptation_enabled).lower()
+        av['mass_declared_kg'] = _fmt(self.model.mass_kg)
+        av['mass_estimate_kg'] = _fmt(ad.mass_kg)
+        av['mass_std_kg'] = _fmt(ad.mass_std_kg)
+        av['rolling_resistance_estimate'] = _fmt(ad.rolling_resistance)
+        av['rolling_resistance_std'] = _fmt(ad.rolling_resistance_std)
+        av['adaptation_samples_used'] = str(ad.samples_used)
+        av['adaptation_outliers'] = str(ad.outliers)
+        av['adaptation_residual_std_n'] = _fmt(ad.noise_std_n)
+        t_p = self._last_t['dc_power']
+        if not self.adaptation_enabled:
+            adaptation.ok_message = 'disabled: declared model'
+        elif t_p is None or now_s - t_p > self.stale_timeout_s:
+            adaptation.add(WARN, 'no dc_power: not adapting')
+        elif ad.samples_used < WARMUP_SAMPLES:
+            adaptation.ok_message = 'warming up'
+
+        # ---- energy to go
+        etg_task = tasks['energy to go']
+        gv = etg_task.values
+        if self.route is None:
+            etg_task.add(WARN, 'no route: no energy_to_go')
+            gv['route_length_m'] = 'nan'
+        else:
+            length = self.route.length_m
+            gv['route_length_m'] = _fmt(length)
+            if est.position_m > 1.02 * length + 50.0:
+                etg_task.add(WARN, 'position beyond the route end (wrong route or the trip '
+                                   'was not reset)')
+        gv['route_file'] = self.route_source
         etg = self.energy_to_go_j()
         band = self.energy_to_go_band_j()
-        values['energy_to_go_kwh'] = _fmt(None if etg is None else etg / J_PER_KWH)
-        values['energy_to_go_lower_kwh'] = _fmt(None if band is None else band[0] / J_PER_KWH)
-        values['energy_to_go_upper_kwh'] = _fmt(None if band is None else band[1] / J_PER_KWH)
-        values['energy_to_go_mass_kg'] = _fmt(self._mass_used_kg if self.predictor else None)
-        values['soc_now'] = _fmt(self.soc_now)
+        gv['energy_to_go_kwh'] = _fmt(None if etg is None else etg / J_PER_KWH)
+        gv['energy_to_go_lower_kwh'] = _fmt(None if band is None else band[0] / J_PER_KWH)
+        gv['energy_to_go_upper_kwh'] = _fmt(None if band is None else band[1] / J_PER_KWH)
+        gv['energy_to_go_mass_kg'] = _fmt(self._mass_used_kg if self.predictor else None)
+        gv['soc_now'] = _fmt(self.soc_now)
         soc_end = self.soc_at_route_end()
-        values['soc_at_route_end'] = _fmt(soc_end)
+        gv['soc_at_route_end'] = _fmt(soc_end)
         if soc_end is not None and soc_end < 0.0:
-            reasons.append((WARN, 'predicted state of charge at the route end is below 0: '
-                                  'the route cannot be completed'))
+            etg_task.add(ERROR, 'predicted state of charge at the route end is below 0: '
+                                'the route cannot be completed')
+
         # keep a snapshot for the windowed figures
         self._snapshots.append(_Snapshot(now_s, received, rejected, self.resets))
-        level = max((lvl for lvl, _ in reasons), default=OK)
-        message = '; '.join(text for _, text in reasons) or 'OK'
-        return StatusRecord(level=level, message=message, values=values)
+        return {name: task.record() for name, task in tasks.items()}
+
+
+class _Task:
+    """Collects one task's reasons and values; :meth:`record` makes the status record."""
+
+    def __init__(self) -> None:
+        self.reasons: list[tuple[int, str]] = []
+        self.values: dict[str, str] = {}
+        self.ok_message = 'OK'
+
+    def add(self, level: int, text: str) -> None:
+        self.reasons.append((level, text))
+
+    def record(self) -> StatusRecord:
+        level = max((lvl for lvl, _ in self.reasons), default=OK)
+        message = '; '.join(text for _, text in self.reasons) or self.ok_message
+        return StatusRecord(level=level, message=message, values=self.values)

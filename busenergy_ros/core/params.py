@@ -31,7 +31,9 @@ class ParamSpec:
     """One parameter: name (dotted), type, default, unit, range and meaning.
 
     ``ptype`` is one of ``'double'``, ``'int'``, ``'bool'``, ``'string'``. ``default`` is
-    ``None`` for a required parameter. ``read_only`` parameters cannot change while the node runs.
+    ``None`` for a required parameter. ``read_only`` parameters cannot change while the node runs
+    (the node refuses a change with the reason); the others are applied at run time. A string
+    parameter with ``choices`` takes one of them only.
     """
 
     name: str
@@ -42,6 +44,7 @@ class ParamSpec:
     max: float | None
     description: str
     read_only: bool = True
+    choices: tuple[str, ...] = ()
 
     @property
     def required(self) -> bool:
@@ -55,6 +58,20 @@ def _d(name: str, default: float | None, unit: str, lo: float, hi: float, text: 
 
 
 PARAMS: tuple[ParamSpec, ...] = (
+    # --- identity and inputs of the node ---
+    ParamSpec('vehicle_id', 'string', '', '', None, None,
+              'Vehicle identity: the hardware_id of every /diagnostics status; empty = the '
+              "node's fully qualified name (e.g. /bus_17/estimator).", read_only=False),
+    ParamSpec('inputs.velocity_type', 'string', 'twist_stamped', '', None, None,
+              'Message type of the velocity topic: twist_stamped (geometry_msgs/TwistStamped, '
+              'twist.linear.x) or odometry (nav_msgs/Odometry, twist.twist.linear.x in the '
+              'body frame, e.g. robot_localization); the sample time is header.stamp.',
+              choices=('twist_stamped', 'odometry')),
+    ParamSpec('inputs.dc_power_source', 'string', 'float64', '', None, None,
+              'Where the measured DC power comes from: float64 (powertrain/dc_power, '
+              'std_msgs/Float64, timed on receipt) or battery_state (the battery topic, '
+              '-voltage x current of sensor_msgs/BatteryState, timed by header.stamp).',
+              choices=('float64', 'battery_state')),
     # --- vehicle (CONTRACT section 3) ---
     _d('vehicle.mass_kg', None, 'kg', 1000.0, 60000.0,
        'Vehicle mass m as declared (curb + driver + nominal load); online adaptation refines it.'),
@@ -85,7 +102,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     _d('powertrain.regen_min_speed_mps', 1.5, 'm/s', 0.0, 15.0,
        'Below this speed nothing is regenerated (hard cut; friction brakes stop the bus).'),
     _d('powertrain.aux_power_w', 0.0, 'W', 0.0, 2.0e5,
-       'Constant auxiliary load on the same DC link, included in the measured dc_power.'),
+       'Constant auxiliary load on the same DC link, included in the measured dc_power.',
+       read_only=False),
     _d('powertrain.max_motor_torque_nm', 2500.0, 'N m', 1.0, 1.0e5,
        'Peak motor torque (torque-limit curve: min(T_max, P_max / omega)).'),
     _d('powertrain.max_motor_power_w', 250000.0, 'W', 1.0, 5.0e6,
@@ -97,7 +115,7 @@ PARAMS: tuple[ParamSpec, ...] = (
     # --- route ---
     ParamSpec('route_file', 'string', '', '', None, None,
               'Route CSV (s_m,elevation_m,speed_limit_mps,stop_dwell_s); empty: no route, no '
-              'energy_to_go. Relative to the parameters file.'),
+              'energy_to_go. Relative to the parameters file.', read_only=False),
     _d('route.grade_smoothing_m', 40.0, 'm', 0.0, 1000.0,
        'Width of the moving-average window applied to the route elevation before the grade '
        'is taken (suppresses height-map steps).'),
@@ -129,41 +147,50 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec('adaptation.enabled', 'bool', True, '', None, None,
               'Adapt mass and rolling resistance online (recursive least squares on the wheel '
               'force from the measured dc_power); the adapted model feeds energy_to_go only, '
-              'predicted_power stays the declared model.'),
+              'predicted_power stays the declared model.', read_only=False),
     _d('adaptation.forgetting_factor', 0.999, '-', 0.9, 1.0,
        'RLS exponential forgetting factor per used sample (memory about 1 / (1 - lambda) '
        'samples: 0.999 = 1000 driving samples, 100 s at 10 Hz); 1.0 = no forgetting.'),
     _d('adaptation.initial_mass_std_kg', 3000.0, 'kg', 1.0, 50000.0,
        'Prior standard deviation of the mass around vehicle.mass_kg when adaptation starts.'),
     _d('energy_to_go.accel_mps2', 1.0, 'm/s^2', 0.05, 5.0,
-       'Acceleration of the planned speed profile (away from stops and up to speed limits).'),
+       'Acceleration of the planned speed profile (away from stops and up to speed limits).',
+       read_only=False),
     _d('energy_to_go.decel_mps2', 1.1, 'm/s^2', 0.05, 5.0,
-       'Deceleration of the planned speed profile (into stops, the route end and lower limits).'),
+       'Deceleration of the planned speed profile (into stops, the route end and lower limits).',
+       read_only=False),
     _d('energy_to_go.step_m', 10.0, 'm', 0.5, 500.0,
-       'Distance step of the planned speed profile and of the energy-to-go table.'),
+       'Distance step of the planned speed profile and of the energy-to-go table.',
+       read_only=False),
     _d('energy_to_go.stop_dwell_scale', 1.0, '-', 0.0, 10.0,
-       'Multiplier on the route stop_dwell_s for the auxiliary energy spent standing at stops.'),
+       'Multiplier on the route stop_dwell_s for the auxiliary energy spent standing at stops.',
+       read_only=False),
     _d('energy_to_go.recompute_period_s', 10.0, 's', 0.1, 3600.0,
        'The energy-to-go table is recomputed with the adapted model and the current air '
-       'density this often (and at once when the mass estimate moves by more than 2 %).'),
+       'density this often (and at once when the mass estimate moves by more than 2 %).',
+       read_only=False),
     _d('energy_to_go.publish_rate_hz', 1.0, 'Hz', 1.0, 100.0,
-       'Rate of the energy_to_go and soc_at_route_end topics while a route is loaded.'),
+       'Rate of the energy_to_go and soc_at_route_end topics while a route is loaded.',
+       read_only=False),
     _d('energy_to_go.observed_ratio_prior_fraction', 0.1, '-', 0.0, 10.0,
        'Blend of the planned-profile energy to go with the consumption observed so far: the '
        'remaining prediction is scaled by 1 + (r - 1) f / (f + f0), r = measured net energy so '
        'far / planned energy for the distance covered, f = covered share of the route, f0 = '
        'this value (0 disables the correction). Absorbs what the planned profile cannot know '
-       '(traffic, driver style).'),
+       '(traffic, driver style).', read_only=False),
     _d('energy_to_go.model_error_pct', 5.0, '%', 0.0, 100.0,
        'Stated model error share: the energy_to_go band half-width is at least this '
-       'percentage of the prediction (the adaptation uncertainty widens it further).'),
+       'percentage of the prediction (the adaptation uncertainty widens it further).',
+       read_only=False),
     _d('diagnostics.stale_timeout_s', 2.0, 's', 0.05, 3600.0,
-       'An input not received for longer than this is reported stale (velocity: WARN).'),
+       'An input not received for longer than this is reported stale (velocity: WARN).',
+       read_only=False),
     _d('diagnostics.window_s', 10.0, 's', 0.5, 3600.0,
-       'Window of the "in window" diagnostics figures (input rates, rejected samples).'),
+       'Window of the "in window" diagnostics figures (input rates, rejected samples).',
+       read_only=False),
     _d('battery.usable_energy_kwh', 0.0, 'kWh', 0.0, 10000.0,
        'Usable traction battery energy for soc_at_route_end; 0 = derive it from the battery '
-       'topic as capacity [Ah] x voltage [V].'),
+       'topic as capacity [Ah] x voltage [V].', read_only=False),
     # --- learned effects (diagnose) ---
     _d('powertrain.drive_efficiency_scale', 1.0, '-', 0.5, 1.5,
        'Multiplier on the powertrain efficiency when driving: the powertrain DC power (loss '
@@ -208,6 +235,9 @@ def _check_type(spec: ParamSpec, value: Any) -> Any:
     elif kind == 'string':
         if not isinstance(value, str):
             raise ParamError(f'{spec.name}: expected a string, got {value!r}')
+        if spec.choices and value not in spec.choices:
+            raise ParamError(f'{spec.name}: {value!r} is not one of '
+                             f'{", ".join(spec.choices)}')
     if spec.min is not None and spec.max is not None and kind in ('double', 'int'):
         if not spec.min <= value <= spec.max:
             raise ParamError(f'{spec.name}: {value!r} is outside the allowed range '

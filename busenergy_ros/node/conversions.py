@@ -34,6 +34,29 @@ def twist_speed_mps(msg: Any) -> float:
     return float(msg.twist.linear.x)
 
 
+def odometry_speed_mps(msg: Any) -> float:
+    """``nav_msgs/Odometry`` -> longitudinal speed ``twist.twist.linear.x`` [m/s].
+
+    The twist of an Odometry message is in ``child_frame_id`` (the vehicle body frame, REP 105),
+    so ``linear.x`` is the speed along the bus, as robot_localization publishes it.
+    """
+    return float(msg.twist.twist.linear.x)
+
+
+def battery_dc_power_w(msg: Any) -> float | None:
+    """``sensor_msgs/BatteryState`` -> DC power drawn from the battery [W], None if unknown.
+
+    ``-voltage x current``: the message's current is negative while discharging, and the
+    contract's power is positive when drawn from the battery. NaN voltage or current (unknown)
+    gives None; a voltage <= 0 (the message default) counts as unknown too.
+    """
+    voltage = _known_positive(msg.voltage)
+    current = _known(msg.current)
+    if voltage is None or current is None:
+        return None
+    return -voltage * current
+
+
 def float64_value(msg: Any) -> float:
     """``std_msgs/Float64`` -> its ``data``."""
     return float(msg.data)

@@ -26,6 +26,7 @@ import math
 import os
 import sys
 import time
+from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -40,20 +41,24 @@ from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
 from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.parameter import Parameter
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                ParameterType)
+                                ParameterType, SetParametersResult)
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TwistStamped
+from nav_msgs.msg import Odometry
 from sensor_msgs.msg import BatteryState, FluidPressure, RelativeHumidity, Temperature
 from std_msgs.msg import Float64, Float64MultiArray
+from std_srvs.srv import Trigger
 
 from busenergy_ros.core.estimator import ArrivalClock
-from busenergy_ros.core.params import (NODE_NAME, PARAMS, ParamError,
+from busenergy_ros.core.params import (NODE_NAME, PARAMS, PARAMS_BY_NAME, ParamError,
                                        ParamsFile, ParamSpec, validate_params)
 from busenergy_ros.core.powertrain import LossMapError
 from busenergy_ros.core.route import RouteError
 from busenergy_ros.node import conversions as conv
 from busenergy_ros.node.diagnostics import make_array, status_to_msg
+from busenergy_ros.node.params_files import FileSections, refusal_reason
 from busenergy_ros.tools.common import strip_ros_args
 
 EXIT_OK = 0
@@ -73,7 +78,6 @@ SAMPLE_LOG_THROTTLE_S = 5.0
 ROS_PARAMETER_NAMES = frozenset({'use_sim_time', 'start_type_description_service'})
 ROS_PARAMETER_PREFIXES = ('qos_overrides.',)
 
-TASK = 'energy prediction'
 #: Parameters that name files (relative: against the parameters file that set them).
 FILE_PARAMETERS = ('route_file', 'powertrain.loss_map_file')
 
@@ -172,12 +176,21 @@ def file_param_folders(files: Sequence[Path], names: Sequence[str], node_name: s
 
 
 def descriptor_for(spec: ParamSpec) -> ParameterDescriptor:
-    """The ``ParameterDescriptor`` of one :data:`PARAMS` entry (unit, range, read-only)."""
+    """The ``ParameterDescriptor`` of one :data:`PARAMS` entry (unit, range, when it may change).
+
+    ``read_only`` stays false even for the start-up parameters: rclpy would refuse those with
+    a bare "Trying to set a read-only parameter"; the node's own callback refuses them with
+    the reason instead (``additional_constraints`` says which kind a parameter is).
+    """
     unit = f' [{spec.unit}]' if spec.unit and spec.unit != '-' else ''
     default = 'required' if spec.required else f'default {spec.default!r}'
+    when = ('may change at run time' if not spec.read_only
+            else 'fixed at start-up: a change is refused with the reason')
+    choices = f'; one of: {", ".join(spec.choices)}' if spec.choices else ''
     desc = ParameterDescriptor(name=spec.name, type=_PTYPES[spec.ptype],
                                description=f'{spec.description}{unit} ({default})',
-                               read_only=spec.read_only)
+                               additional_constraints=f'{when}{choices}',
+                               read_only=False)
     if spec.min is not None and spec.max is not None:
         if spec.ptype == 'double':
             desc.floating_point_range = [FloatingPointRange(
@@ -232,13 +245,16 @@ class EstimatorNode(Node):
         self.params = self._declare_and_read_parameters(
             params_files, command_line_params(global_args, cli_args))
         self.live = LiveEstimator(self.params)
+        self.vehicle_id = self.params['vehicle_id'] or self.get_fully_qualified_name()
+        self._velocity_type = self.params['inputs.velocity_type']
+        self._power_from_battery = self.params['inputs.dc_power_source'] == 'battery_state'
         # dc_power has no stamp: its sample times come from the receive times, de-jittered.
         self._power_clock = ArrivalClock(max_gap_s=self.params['estimator.max_gap_s'])
         self.callback_errors = 0
+        self._callback_error_ticks: deque[tuple[float, int]] = deque()
         self.clock_resets = 0
+        self._last_status: dict[str, tuple[int, str, float]] = {}
         self._last_log_wall_s: dict[str, float] = {}
-        self._last_warning = ''
-        self._last_warning_wall_s = -math.inf
         self._waiting_for_clock_logged = False
 
         self._pub_power = self.create_publisher(Float64, 'predicted_power', PREDICTED_QOS)
@@ -252,12 +268,17 @@ class EstimatorNode(Node):
         # Sensor-data QoS by default (takes reliable and best-effort publishers); the standard
         # ROS 2 QoS overrides may make an input reliable for lossless bag replay, e.g.
         # -p qos_overrides./velocity.subscription.reliability:=reliable
-        inputs = ((TwistStamped, 'velocity', self._on_velocity),
-                  (Float64, 'powertrain/dc_power', self._on_power),
-                  (Temperature, 'weather/temperature', self._on_temperature),
-                  (FluidPressure, 'weather/pressure', self._on_pressure),
-                  (RelativeHumidity, 'weather/humidity', self._on_humidity),
-                  (BatteryState, 'battery', self._on_battery))
+        velocity: tuple[Any, str, Any] = (
+            (Odometry, 'velocity', self._on_odometry) if self._velocity_type == 'odometry'
+            else (TwistStamped, 'velocity', self._on_velocity))
+        inputs: list[tuple[Any, str, Any]] = [
+            velocity,
+            (Temperature, 'weather/temperature', self._on_temperature),
+            (FluidPressure, 'weather/pressure', self._on_pressure),
+            (RelativeHumidity, 'weather/humidity', self._on_humidity),
+            (BatteryState, 'battery', self._on_battery)]
+        if not self._power_from_battery:
+            inputs.insert(1, (Float64, 'powertrain/dc_power', self._on_power))
         for msg_type, topic, callback in inputs:
             self.create_subscription(
                 msg_type, topic, callback, INPUT_QOS,
@@ -266,6 +287,8 @@ class EstimatorNode(Node):
         self._etg_timer = self.create_timer(
             1.0 / self.params['energy_to_go.publish_rate_hz'], self._on_energy_timer)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._on_diagnostics_timer)
+        self._reset_service = self.create_service(Trigger, '~/reset_trip', self._on_reset_trip)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self._jump_handle = self.get_clock().create_jump_callback(
             JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1),
                           on_clock_change=True),
@@ -288,7 +311,21 @@ class EstimatorNode(Node):
         """
         given = {name: param.value for name, param in self._parameter_overrides.items()
                  if not is_ros_parameter(name)}
-        validate_params(given)  # names the first unknown / missing / mistyped / out of range
+        sections = FileSections.read(params_files, self.get_fully_qualified_name())
+        self.params_file_sections = sections
+        unknown = [name for name in given if name not in PARAMS_BY_NAME]
+        # A shared fleet file (/**:) may hold keys of other nodes: warn, do not refuse. Under
+        # this node's own name (or on the command line) an unknown key is a typo: refused.
+        for name in sections.shared_only(n for n in unknown if n not in from_command_line):
+            del given[name]
+            self.get_logger().warn(f'{name}: unknown parameter in a shared section (/**) of the '
+                                   f'parameters file: ignored (another node may use it)')
+        try:
+            validate_params(given)  # names the first unknown / missing / mistyped / out of range
+        except ParamError as err:
+            if 'required parameter is missing' in str(err):
+                raise ParamError(f'{err}{sections.mismatch_hint()}') from err
+            raise
         for spec in PARAMS:
             value = given.get(spec.name, spec.default)
             try:
@@ -377,6 +414,18 @@ class EstimatorNode(Node):
         except Exception as err:  # noqa: BLE001 - a callback never raises
             self._callback_failed('velocity', err)
 
+    def _on_odometry(self, msg: Odometry) -> None:
+        try:
+            result = self.live.on_velocity(self._sample_time_s(msg.header.stamp),
+                                           conv.odometry_speed_mps(msg))
+            if result is None:
+                self._rejected('velocity')
+                return
+            self._power_msg.data = float(result.predicted_power_w)
+            self._pub_power.publish(self._power_msg)
+        except Exception as err:  # noqa: BLE001 - a callback never raises
+            self._callback_failed('velocity', err)
+
     def _on_power(self, msg: Float64) -> None:
         try:
             now_ns = self.get_clock().now().nanoseconds
@@ -414,6 +463,11 @@ class EstimatorNode(Node):
 
     def _on_battery(self, msg: BatteryState) -> None:
         try:
+            if self._power_from_battery:
+                power_w = conv.battery_dc_power_w(msg)
+                if not self.live.on_power(self._sample_time_s(msg.header.stamp),
+                                          math.nan if power_w is None else power_w):
+                    self._rejected('dc_power')
             if (not self.live.on_battery(self._sample_time_s(msg.header.stamp),
                                          *conv.battery_fields(msg))
                     and self._throttled('battery')):
@@ -421,6 +475,108 @@ class EstimatorNode(Node):
                                        'capacity, or out of range)')
         except Exception as err:  # noqa: BLE001
             self._callback_failed('battery', err)
+
+    # ---- run-time control -----------------------------------------------------------------
+    def _on_reset_trip(self, request: Any, response: Any) -> Any:
+        """``~/reset_trip``: a new trip (energies, position, trip-specific estimates)."""
+        try:
+            self.live.reset_trip()
+            self._power_clock.reset()
+            response.success = True
+            response.message = f'new trip started (trip {self.live.trips_started})'
+            self.get_logger().info(response.message)
+        except Exception as err:  # noqa: BLE001 - a callback never raises
+            self._callback_failed('reset_trip', err)
+            response.success = False
+            response.message = f'reset failed: {type(err).__name__}: {err}'
+        return response
+
+    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        """Apply run-time parameters; refuse start-up ones (and bad values) with the reason.
+
+        All or nothing: everything is checked (and a new route loaded) before anything is
+        applied, so a refused list leaves the node as it was.
+        """
+        try:
+            changes: dict[str, Any] = {}
+            for param in parameters:
+                name = param.name
+                if is_ros_parameter(name):
+                    continue
+                spec = PARAMS_BY_NAME.get(name)
+                if spec is None:
+                    return SetParametersResult(successful=False,
+                                               reason=f'{name}: unknown parameter')
+                if spec.read_only:
+                    return SetParametersResult(successful=False, reason=refusal_reason(name))
+                try:
+                    changes[name] = validate_params({**self.params.values,
+                                                     name: param.value})[name]
+                except ParamError as err:
+                    return SetParametersResult(successful=False, reason=str(err))
+            route_change: tuple[Any, str] | None = None
+            if 'route_file' in changes:
+                loaded = self._load_route(changes['route_file'])
+                if isinstance(loaded, str):
+                    return SetParametersResult(successful=False, reason=loaded)
+                route_change = loaded
+            self._apply(changes, route_change)
+            return SetParametersResult(successful=True)
+        except Exception as err:  # noqa: BLE001 - a callback never raises
+            self._callback_failed('set parameters', err)
+            return SetParametersResult(successful=False,
+                                       reason=f'internal error: {type(err).__name__}: {err}')
+
+    def _load_route(self, value: str) -> tuple[Any, str] | str:
+        """(route or None, resolved path) for a new ``route_file``, or the refusal reason."""
+        from busenergy_ros.core.route import Route
+
+        if not value:
+            return (None, '')
+        path = Path(os.path.expanduser(value))
+        if not path.is_absolute():
+            path = self.params.base_dir / path
+        try:
+            route = Route.from_csv(path, self.params['route.grade_smoothing_m'])
+        except (RouteError, OSError, ValueError) as err:
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            return f'route_file: {first}; the old route stays'
+        return (route, str(path))
+
+    def _apply(self, changes: dict[str, Any], route_change: tuple[Any, str] | None) -> None:
+        from busenergy_ros.core.energy_to_go import ProfileSettings
+
+        live = self.live
+        values = {**self.params.values, **changes}
+        if route_change is not None:
+            values['route_file'] = route_change[1]
+        self.params = ParamsFile(values=values, base_dir=self.params.base_dir,
+                                 path=self.params.path)
+        if 'vehicle_id' in changes:
+            self.vehicle_id = changes['vehicle_id'] or self.get_fully_qualified_name()
+        if 'powertrain.aux_power_w' in changes:
+            live.set_aux_power_w(changes['powertrain.aux_power_w'])
+        if 'adaptation.enabled' in changes:
+            live.set_adaptation_enabled(changes['adaptation.enabled'])
+        if route_change is not None:
+            live.set_route(route_change[0], route_change[1])
+        if any(name in changes for name in ('energy_to_go.accel_mps2', 'energy_to_go.decel_mps2',
+                                            'energy_to_go.step_m',
+                                            'energy_to_go.stop_dwell_scale')):
+            live.set_profile_settings(ProfileSettings.from_params(values))
+        live.recompute_period_s = values['energy_to_go.recompute_period_s']
+        live.model_error_pct = values['energy_to_go.model_error_pct']
+        live.observed_prior_fraction = values['energy_to_go.observed_ratio_prior_fraction']
+        live.stale_timeout_s = values['diagnostics.stale_timeout_s']
+        live.window_s = values['diagnostics.window_s']
+        usable = values['battery.usable_energy_kwh']
+        live.usable_energy_j = usable * 3.6e6 if usable > 0.0 else None
+        if 'energy_to_go.publish_rate_hz' in changes:
+            self.destroy_timer(self._etg_timer)
+            self._etg_timer = self.create_timer(1.0 / values['energy_to_go.publish_rate_hz'],
+                                                self._on_energy_timer)
+        for name, value in changes.items():
+            self.get_logger().info(f'parameter {name} set to {value!r} at run time')
 
     # ---- clock ----------------------------------------------------------------------------
     def _on_clock_jump(self, jump: TimeJump) -> None:
@@ -462,37 +618,63 @@ class EstimatorNode(Node):
     def _on_diagnostics_timer(self) -> None:
         try:
             now = self.get_clock().now()
-            record = self.live.status(conv.time_to_s(now.nanoseconds))
-            status = status_to_msg(record, TASK, node_name=self.get_name())
-            extra = {'callback_errors': str(self.callback_errors),
-                     'clock_resets': str(self.clock_resets)}
-            status.values.extend(_key_values(extra))
-            if self.callback_errors and status.level == b'\x00':
-                status.level = b'\x01'
-                status.message = f'{self.callback_errors} callback errors'
-            self._pub_diag.publish(make_array([status], now.to_msg()))
-            self._log_status(int.from_bytes(status.level, 'little'), status.message)
+            now_s = conv.time_to_s(now.nanoseconds)
+            records = self.live.task_statuses(now_s)
+            fqn = self.get_fully_qualified_name()
+            statuses = []
+            for task, record in records.items():
+                status = status_to_msg(record, task, hardware_id=self.vehicle_id,
+                                       node_name=fqn)
+                if task == 'estimation':
+                    self._add_node_health(status, now_s)
+                statuses.append(status)
+            self._pub_diag.publish(make_array(statuses, now.to_msg()))
+            for status in statuses:
+                self._log_status(status.name, int.from_bytes(status.level, 'little'),
+                                 status.message)
         except Exception as err:  # noqa: BLE001
             self._callback_failed('diagnostics timer', err)
 
-    def _log_status(self, level: int, message: str) -> None:
-        """WARN/ERROR when the status message changes, and again every WARN_REPEAT_S."""
-        if level == 0:
-            if self._last_warning:
-                self.get_logger().info('status: OK')
-            self._last_warning = ''
-            return
+    def _add_node_health(self, status: Any, now_s: float) -> None:
+        """Callback errors (ERROR while any happened in the window) and clock resets."""
+        ticks = self._callback_error_ticks
+        if ticks and now_s < ticks[-1][0]:
+            ticks.clear()  # the node clock went backwards
+        ticks.append((now_s, self.callback_errors))
+        while len(ticks) > 1 and ticks[1][0] <= now_s - self.live.window_s:
+            ticks.popleft()
+        in_window = self.callback_errors - ticks[0][1]
+        status.values.extend(_key_values({
+            'callback_errors': str(self.callback_errors),
+            'callback_errors_in_window': str(in_window),
+            'clock_resets': str(self.clock_resets)}))
+        if in_window > 0:
+            was_ok = status.level[0] == 0
+            status.level = bytes([max(status.level[0], 2)])
+            reason = 'callback failed (see the node log)'
+            status.message = reason if was_ok else f'{status.message}; {reason}'
+
+    def _log_status(self, name: str, level: int, message: str) -> None:
+        """Log a task's status when it changes, and a lasting non-OK one every WARN_REPEAT_S.
+
+        One call site per severity: rclpy pins the severity of each call site and raises
+        ValueError when one call site logs at two severities.
+        """
         wall = time.monotonic()
-        if message == self._last_warning and wall - self._last_warning_wall_s < WARN_REPEAT_S:
+        last = self._last_status.get(name)
+        if last is not None and last[:2] == (level, message) and (
+                level == 0 or wall - last[2] < WARN_REPEAT_S):
             return
-        self._last_warning = message
-        self._last_warning_wall_s = wall
-        # One call site per severity: rclpy pins the severity of each call site and raises
-        # ValueError when one call site logs at two severities.
-        if level >= 2:
-            self.get_logger().error(f'status: {message}')
-        else:
-            self.get_logger().warn(f'status: {message}')
+        if last is None and level == 0:
+            self._last_status[name] = (level, message, wall)
+            return
+        self._last_status[name] = (level, message, wall)
+        if level == 0:
+            self.get_logger().info(f'{name}: OK again ({message})')
+        elif level == 2:
+            self.get_logger().error(f'{name}: {message}')
+        else:  # WARN and STALE
+            self.get_logger().warn(f'{name}: {message}')
 
 
 def _key_values(values: dict[str, str]) -> list[Any]:
