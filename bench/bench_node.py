@@ -134,7 +134,7 @@ def bench_max_input_rate() -> float:
     latest: dict[str, int] = {'received': -1}
 
     def on_diag(msg: DiagnosticArray) -> None:
-        for kv in msg.status[0].values:
+        for kv in (kv for st in msg.status for kv in st.values):
             if kv.key == 'velocity_received':
                 latest['received'] = int(kv.value)
 

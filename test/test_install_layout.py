@@ -115,7 +115,7 @@ def test_installed_estimator_starts_and_publishes(installed: dict[str, Path]) ->
             assert proc.poll() is None, log_path.read_text(errors='replace')
             executor.spin_once(timeout_sec=0.05)
         assert diags and etg, log_path.read_text(errors='replace')
-        assert diags[0].status[0].name == 'estimator: energy prediction'
+        assert diags[0].status[0].name == '/estimator: inputs'
         assert etg[0].data > 0.0
     finally:
         executor.shutdown()

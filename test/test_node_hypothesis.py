@@ -133,7 +133,7 @@ def test_arbitrary_messages_never_break_the_node(node: EstimatorNode,
     assert all(all(math.isfinite(x) for x in m.data)
                for m in node._pub_band.msgs[band_mark:])  # type: ignore[attr-defined]
     diag = node._pub_diag.msgs[-1]  # type: ignore[attr-defined]
-    assert diag.status[0].level in (b'\x00', b'\x01', b'\x02')
+    assert all(st.level in (b'\x00', b'\x01', b'\x02', b'\x03') for st in diag.status)
     etg = node.live.energy_to_go_j()
     assert etg is not None and math.isfinite(etg)
     assert math.isfinite(node.live.estimator.position_m)

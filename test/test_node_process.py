@@ -119,7 +119,7 @@ def probe() -> Iterator[Probe]:
 
 
 def _values(array: Any) -> dict[str, str]:
-    return {kv.key: kv.value for kv in array.status[0].values}
+    return {kv.key: kv.value for status in array.status for kv in status.values}
 
 
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])

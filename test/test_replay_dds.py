@@ -128,7 +128,7 @@ def test_bag_over_dds_matches_in_process_replay(tmp_path: Path) -> None:
         diags: list[dict[str, str]] = []
         node.create_subscription(
             DiagnosticArray, '/diagnostics',
-            lambda m: diags.extend({kv.key: kv.value for kv in st.values} for st in m.status),
+            lambda m: diags.append({kv.key: kv.value for st in m.status for kv in st.values}),
             RELIABLE)
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline:  # discovery: every input matched, outputs too
