@@ -210,7 +210,7 @@ def test_centred_derivative_has_no_lag() -> None:
     v = 0.5 * 0.8 * t ** 2  # a = 0.8
     restarted = np.zeros(t.size, dtype=bool)
     restarted[0] = True
-    value, slope = D._centred_line(t, v, restarted, 11)
+    value, slope = D.centred_line(t, v, restarted, 11)
     inner = slice(10, -10)
     assert np.allclose(slope[inner], 0.8 * t[inner], atol=1e-6)
     assert np.allclose(value[inner], v[inner], atol=0.05)  # LS line through a parabola

@@ -142,12 +142,16 @@ class OnlineAdapter:
         return self.declared.with_changes(mass_kg=m, rolling_resistance_coefficient=fr)
 
     # ---- measurement -------------------------------------------------------------------
-    def measured_wheel_force_n(self, v_mps: float, measured_power_w: float) -> float | None:
-        """Wheel force [N] from a driving DC-power sample, None when the sample is unusable."""
+    def measured_wheel_force_n(self, v_mps: float, measured_power_w: float,
+                               aux_power_w: float | None = None) -> float | None:
+        """Wheel force [N] from a driving DC-power sample, None when the sample is unusable.
+
+        ``aux_power_w`` [W] replaces the declared aux load (e.g. one tracked online).
+        """
         model = self.declared
         if not (measured_power_w > MIN_DRIVE_POWER_W and v_mps > MIN_SPEED_MPS):
             return None
-        p_pt = measured_power_w - model.aux_power_w
+        p_pt = measured_power_w - (model.aux_power_w if aux_power_w is None else aux_power_w)
         if p_pt <= 0.0:
             return None
         omega = v_mps * self._ratio
@@ -181,9 +185,24 @@ class OnlineAdapter:
             return None
         return p_wheel / v_mps
 
+    def open_doors(self, std_kg: float) -> None:
+        """The load may have changed (a stop): add ``std_kg`` [kg] of mass uncertainty.
+
+        The added mass ``d`` also moves ``theta_1 = m f_r`` by ``d f_r``, so the covariance
+        grows by ``std_kg^2 [1, f_r; f_r, f_r^2]``.
+        """
+        var = std_kg * std_kg
+        fr = self.rolling_resistance
+        self._p00 += var
+        self._p01 += fr * var
+        self._p11 += fr * fr * var
+
     def update(self, v: float, a: float, grade: float, rho: float,
-               measured_power_w: float) -> bool:
+               measured_power_w: float, model: VehicleModel | None = None) -> bool:
         """Use one sample (speed [m/s], accel [m/s^2], grade, rho [kg/m^3], DC power [W]).
+
+        ``model``: the model predicting now (its aux load and headwind, e.g. tracked online,
+        replace the declared ones); None = the declared model.
 
         Returns:
             True if the sample updated the estimate; False on regen, standstill, low power,
@@ -193,15 +212,17 @@ class OnlineAdapter:
                 and math.isfinite(rho) and math.isfinite(measured_power_w)):
             self.samples_rejected += 1
             return False
-        force = self.measured_wheel_force_n(v, measured_power_w)
+        aux = None if model is None else model.aux_power_w
+        force = self.measured_wheel_force_n(v, measured_power_w, aux)
         if force is None:
             self.samples_rejected += 1
             return False
+        wind = self.declared.headwind_mps if model is None else model.headwind_mps
         model = self.declared
         g = model.gravity_mps2
         inv = 1.0 / math.sqrt(1.0 + grade * grade)
         sin_a, cos_a = grade * inv, inv
-        rel = v + model.headwind_mps
+        rel = v + wind
         y = force - self._aero_k * rho * rel * abs(rel)
         phi0 = model.rotating_mass_factor * a + g * sin_a
         phi1 = g * cos_a

@@ -25,11 +25,18 @@ import math
 import shutil
 import sys
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
-from busenergy_ros.tools.common import (ToolError, atomic_output_dir, atomic_write_text,
-                                        make_parser, run_tool, use_agg_backend)
+from busenergy_ros.tools.common import (
+    ToolError,
+    atomic_output_dir,
+    atomic_write_text,
+    make_parser,
+    run_tool,
+    use_agg_backend,
+)
 
 PROG = 'diagnose'
 
@@ -93,8 +100,12 @@ def _body(argv: list[str]) -> int:
     from busenergy_ros.core import diagnose as D
     from busenergy_ros.core.estimator import FilterSettings
     from busenergy_ros.core.model import VehicleModel
-    from busenergy_ros.core.params import (ParamsFile, load_params_file, params_to_yaml,
-                                           validate_params)
+    from busenergy_ros.core.params import (
+        ParamsFile,
+        load_params_file,
+        params_to_yaml,
+        validate_params,
+    )
     from busenergy_ros.core.route import Route
 
     params = load_params_file(args.params)
@@ -122,9 +133,9 @@ def _body(argv: list[str]) -> int:
     values = D.learned_values(params.values, diag)
     lm = params.resolve('powertrain.loss_map_file')
     values['powertrain.loss_map_file'] = str(lm.resolve()) if lm is not None else ''
-    grade_fit = next((f for f in diag.effects if f.name == 'road_grade'), None)
-    learned_route = diag.spec.route if grade_fit is not None else route
-    if grade_fit is not None:
+    route_changed = any(getattr(f.effect, 'changes_route', False) for f in diag.effects)
+    learned_route = diag.spec.route if route_changed else route
+    if route_changed:
         values['route_file'] = 'route.csv'
     else:
         values['route_file'] = str(Path(route_path).resolve()) if route_path else ''
@@ -149,9 +160,8 @@ def _body(argv: list[str]) -> int:
     for f in diag.effects:
         item: dict[str, Any] = {'name': f.name, 'kind': f.kind,
                                 'parameters': {k: float(v) for k, v in f.parameters.items()},
-                                'windows': f.windows, 'evidence': f.evidence}
-        if f.name == 'mass':
-            item['segment_delta_mass_kg'] = f.extra.get('segment_delta_mass_kg', [])
+                                'windows': f.windows, 'evidence': f.evidence,
+                                **f.report_extra}
         if f.kind == D.TRIP_KIND:
             item['carry_over'] = ('structure: value re-estimated causally on the evaluation '
                                   'trip' if trip2 is not None else 'structure')
@@ -191,7 +201,7 @@ def _body(argv: list[str]) -> int:
                         + ', '.join(diag.names) + '\nbased on ' + str(args.params))
             (learned_dir / 'params.yaml').write_text(params_to_yaml(values, comments=comments),
                                                      encoding='utf-8')
-            if grade_fit is not None:
+            if route_changed and learned_route is not None:
                 learned_route.to_csv(learned_dir / 'route.csv')
             # The file must load as it is.
             load_params_file(learned_dir / 'params.yaml')
@@ -264,10 +274,10 @@ def _summary(report: dict[str, Any], diag: Any, series: Any, before: Any, after:
     figs: list[tuple[str, str]] = []
     r0 = series.meas_w - D.predict(series, diag.base)
     r1 = series.meas_w - D.predict(series, diag.spec)
-    s_windows = [(w['s_start_m'], w['s_end_m']) for e in report['effects']
-                 for w in e['windows'] if e['name'] in ('road_grade',)]
-    t_windows = [(w['t_start_s'], w['t_end_s']) for e in report['effects']
-                 for w in e['windows'] if e['name'] in ('road_grade', 'mass')]
+    s_windows = [(w['s_start_m'], w['s_end_m']) for f in diag.effects
+                 for w in f.windows if f.effect.located_in_distance]
+    t_windows = [(w['t_start_s'], w['t_end_s']) for f in diag.effects
+                 for w in f.windows if len(f.windows) > 1 or f.effect.located_in_distance]
 
     # 1. Residual over time and over distance.
     fig, (ax_t, ax_s) = plt.subplots(2, 1, figsize=(10, 7))
@@ -329,27 +339,32 @@ def _summary(report: dict[str, Any], diag: Any, series: Any, before: Any, after:
     # 3. The learned parameter against the data.
     fig, ax = plt.subplots(figsize=(10, 4))
     names = [e['name'] for e in report['effects']]
-    if diag.profile is not None:
+    window_keys = ('t_start_s', 't_end_s', 's_start_m', 's_end_m')
+    varying = [(f, next(k for k in f.windows[0] if k not in window_keys)) for f in diag.effects
+               if len(f.windows) > 1 and not f.effect.located_in_distance
+               and any(k not in window_keys for k in f.windows[0])]
+    if diag.profile is not None and any(f.effect.located_in_distance for f in diag.effects):
         c, g, info = diag.profile
         have = info > 0
         ax.plot(c[have], 100 * g[have], color='0.5', lw=0.8,
                 label='grade correction the residual asks for (regularized profile)')
         for f in diag.effects:
-            if f.name == 'road_grade':
-                for a, b, gr in f.extra['stretches']:
-                    ax.plot([a, a, b, b], [0, 100 * gr, 100 * gr, 0], color='C1', lw=2,
-                            label='learned grade stretch')
+            for a, b, gr in f.extra.get('stretches', []):
+                ax.plot([a, a, b, b], [0, 100 * gr, 100 * gr, 0], color='C1', lw=2,
+                        label='learned grade stretch')
         ax.set_xlabel('distance along the route [m]')
         ax.set_ylabel('grade correction [%]')
         ax.set_title('Grade: learned stretches against the profile from the data')
         ax.legend(fontsize=8)
-    elif 'mass' in names:
-        f = next(x for x in diag.effects if x.name == 'mass')
-        d = f.extra.get('segment_delta_mass_kg', [])
-        ax.bar(range(len(d)), d, color='C0', label='fitted per stop-to-stop segment')
-        ax.axhline(f.parameters['delta_mass_kg'], color='C1', label='learned (trip mean)')
-        ax.set_xlabel('segment')
-        ax.set_ylabel('Δ mass [kg]')
+    elif varying:
+        # Values per window (per stop-to-stop segment, per aux piece) over time.
+        for k, (f, key) in enumerate(varying):
+            for w in f.windows:
+                ax.plot([w['t_start_s'], w['t_end_s']], [w[key], w[key]], color=f'C{k}',
+                        lw=2, label=f'{f.name}: {key}' if w is f.windows[0] else None)
+        ax.set_xlabel('time [s]')
+        ax.set_ylabel('value per window (SI)')
+        ax.set_title('Learned values per window')
         ax.legend(fontsize=8)
     else:
         bins = np.arange(0.0, float(np.nanmax(series.v_mps)) + 1.0, 1.0)
@@ -388,7 +403,8 @@ def _summary(report: dict[str, Any], diag: Any, series: Any, before: Any, after:
         lines.append('')
         lines.append('Re-estimated causally on the evaluation trip (final values): '
                      + ', '.join(f'`{k}` = {v:.4g}'
-                                 for k, v in report['reestimated_on_evaluation'].items()))
+                                 for k, v in report['reestimated_on_evaluation'].items()
+                                 if isinstance(v, float)))
     lines += ['', _table(report), '']
     for name, caption in figs:
         lines += [f'![{caption}]({name})', '']

@@ -1,0 +1,116 @@
+"""Grade located over distance: a regularized grade-correction profile and its stretches.
+
+Grade is the one effect tied to a *place* (distance-fixed, repeats on every trip of the route);
+every other effect is tied to time or to the vehicle. The profile regresses the residual on the
+model's sensitivity ``dP/dgrade`` per bin of distance; significant stretches then get their own
+constant grade (``effects.RoadGrade``).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+from busenergy_ros.core.diagnose.series import FloatArray, Series
+from busenergy_ros.core.diagnose.spec import Spec, predict
+from busenergy_ros.core.route import Route
+
+GRADE_BIN_M = 10.0
+GRADE_Z = 6.0
+GRADE_MIN = 0.012
+GRADE_MIN_LENGTH_M = 40.0
+
+
+def grade_profile(series: Series, spec: Spec, mask: npt.NDArray[np.bool_] | None = None,
+                  bin_m: float = GRADE_BIN_M, smooth: float = 0.3
+                  ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Regularized grade correction over distance that explains the residual.
+
+    Per bin of ``bin_m`` metres, the residual is regressed on the model's sensitivity
+    ``dP/dgrade`` (finite difference through the full model); the bins are tied together by a
+    first-difference penalty (weight ``smooth`` x median bin information) and a small ridge.
+
+    Returns:
+        ``(bin_centres_m, grade_correction, information)`` (information = sum of J^2 per bin).
+    """
+    eps = 0.005
+    p0 = predict(series, spec)
+    jac = (predict(series, spec, eps) - predict(series, spec, -eps)) / (2 * eps)
+    r = series.meas_w - p0
+    use = series.ok & series.moving & np.isfinite(jac)
+    if mask is not None:
+        use &= mask
+    length = float(np.nanmax(series.s_m)) + bin_m
+    nb = int(math.ceil(length / bin_m))
+    b = np.clip((series.s_m / bin_m).astype(np.intp), 0, nb - 1)
+    info: FloatArray = np.bincount(b[use], jac[use] ** 2, minlength=nb).astype(np.float64)
+    rhs = np.bincount(b[use], (jac * np.nan_to_num(r))[use], minlength=nb)
+    med = float(np.median(info[info > 0])) if np.any(info > 0) else 1.0
+    lam = smooth * med
+    ridge = 1e-3 * med
+    diag = info + ridge + lam * 2.0
+    diag[0] -= lam
+    diag[-1] -= lam
+    off = -lam * np.ones(nb - 1)
+    from scipy.linalg import solve_banded
+    ab = np.zeros((3, nb))
+    ab[0, 1:] = off
+    ab[1] = diag
+    ab[2, :-1] = off
+    g: FloatArray = solve_banded((1, 1), ab, rhs)
+    centres: FloatArray = (np.arange(nb, dtype=np.float64) + 0.5) * bin_m
+    return centres, g, info
+
+
+def grade_windows(centres: FloatArray, g: FloatArray, info: FloatArray
+                  ) -> tuple[list[tuple[float, float]], float, float]:
+    """Stretches where the grade correction is significant.
+
+    Significant: ``|g| > max(GRADE_Z sigma, GRADE_MIN / 2)`` with sigma the robust (MAD) spread
+    of the profile over the bins with data, the peak above ``GRADE_MIN``, one sign, at least
+    :data:`GRADE_MIN_LENGTH_M` long.
+
+    Returns:
+        ``(windows [(s_start, s_end)], sigma, threshold)``.
+    """
+    have = info > 0
+    if have.sum() < 10:
+        return [], 0.0, 0.0
+    gh = g[have]
+    sigma = 1.4826 * float(np.median(np.abs(gh - np.median(gh))))
+    thr = max(GRADE_Z * sigma, 0.5 * GRADE_MIN)
+    bin_m = float(centres[1] - centres[0])
+    out: list[tuple[float, float]] = []
+    for sign in (1.0, -1.0):
+        hot = (sign * g > thr) & have
+        edges = np.flatnonzero(np.diff(np.concatenate(([0], hot.astype(np.int8), [0]))))
+        for a, b in zip(edges[::2], edges[1::2], strict=False):
+            s0, s1 = centres[a] - 0.5 * bin_m, centres[b - 1] + 0.5 * bin_m
+            if s1 - s0 >= GRADE_MIN_LENGTH_M and float(np.max(sign * g[a:b])) >= GRADE_MIN:
+                out.append((float(s0), float(s1)))
+    out.sort()
+    return out, sigma, thr
+
+
+def route_with_grades(route: Route, windows: Sequence[tuple[float, float, float]]) -> Route:
+    """The route with undeclared grade stretches ``(s0, s1, grade)`` added to its elevation."""
+    extra = [x for s0, s1, _ in windows for x in (s0, s1)]
+    s = np.unique(np.concatenate((route.s_m, np.clip(extra, 0.0, route.length_m))))
+    known = np.isfinite(route.elevation_m)
+    if known.sum() >= 2:
+        elev = np.interp(s, route.s_m[known], route.elevation_m[known])
+    else:
+        elev = np.zeros_like(s)
+    for s0, s1, gr in windows:
+        elev = elev + gr * np.clip(s - s0, 0.0, s1 - s0)
+    limit = route.speed_limit_at(s)
+    limit[-1] = route.speed_limit_mps[-1] if np.isfinite(route.speed_limit_mps[-1]) else 0.0
+    dwell = np.zeros_like(s)
+    where = np.searchsorted(s, route.s_m)
+    dwell[where] = route.stop_dwell_s
+    return Route(s, elev, limit, dwell, grade_smoothing_m=route.grade_smoothing_m,
+                 source=route.source)
+
+

@@ -1,0 +1,77 @@
+"""Online trip-effect trackers and LiveEstimator.track_effects (causal, plain arithmetic)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from busenergy_ros.core.adaptation import OnlineAdapter
+from busenergy_ros.core.live import LiveEstimator
+from busenergy_ros.core.model import VehicleModel
+from busenergy_ros.core.params import ParamsFile, validate_params
+from busenergy_ros.core.trackers import MassTracker, ScalarTracker, TrackerSample
+
+BASE = {
+    'vehicle.mass_kg': 15000.0, 'vehicle.frontal_area_m2': 8.2,
+    'vehicle.drag_coefficient': 0.7, 'vehicle.rolling_resistance_coefficient': 0.0085,
+    'vehicle.wheel_radius_m': 0.48, 'vehicle.gear_ratio': 6.2,
+}
+
+
+def _params(tmp_path: Path) -> ParamsFile:
+    return ParamsFile(values=validate_params(dict(BASE)), base_dir=tmp_path)
+
+
+def _aux_tracker(model: VehicleModel) -> ScalarTracker:
+    return ScalarTracker('aux_power', 'aux_power_w', 0.0, 20000.0, 100.0, 1000.0,
+                         (0.0, 2e5), lambda v, a, p: v <= 0.0, forgetting=0.9999,
+                         detect_steps=True)
+
+
+def test_aux_tracker_follows_an_on_step_and_dates_it(tmp_path: Path) -> None:
+    model = VehicleModel.from_params(_params(tmp_path))
+    tr = _aux_tracker(model)
+    rng = np.random.default_rng(1)
+    for k in range(3000):   # 300 s at standstill, HVAC 2 kW then 7 kW from t = 150 s
+        t = 0.1 * k
+        p = (2000.0 if t < 150.0 else 7000.0) + 1000.0 * rng.standard_normal()
+        tr.update(model.with_changes(**tr.changes()), TrackerSample(t, 0.0, 0.0, 0.0, 1.2, p))
+        if abs(t - 149.9) < 1e-6:
+            assert tr.theta == pytest.approx(2000.0, abs=300.0)
+    assert tr.theta == pytest.approx(7000.0, abs=300.0)
+    steps = tr.change_times_s()
+    assert steps and 150.0 <= steps[0] <= 152.0   # detected within 2 s, never before
+
+
+def test_mass_tracker_reopens_only_after_a_stop(tmp_path: Path) -> None:
+    model = VehicleModel.from_params(_params(tmp_path))
+    tr = MassTracker(OnlineAdapter(model), door_std_kg=2000.0)
+    tr.update(model, TrackerSample(0.0, 5.0, 0.5, 0.0, 1.2, 80000.0))
+    for k in range(15):   # 1.5 s standstill: not a stop
+        tr.update(model, TrackerSample(1.0 + 0.1 * k, 0.0, 0.0, 0.0, 1.2, 0.0))
+    tr.update(model, TrackerSample(3.0, 5.0, 0.5, 0.0, 1.2, 80000.0))
+    assert tr.change_times_s() == []
+    std0 = tr.adapter.mass_std_kg
+    for k in range(40):   # 4 s standstill: doors may open
+        tr.update(model, TrackerSample(4.0 + 0.1 * k, 0.0, 0.0, 0.0, 1.2, 0.0))
+    tr.update(model, TrackerSample(9.0, 5.0, 0.5, 0.0, 1.2, 80000.0))
+    assert tr.change_times_s() == [9.0]
+    assert tr.adapter.mass_std_kg > std0
+
+
+def test_live_estimator_predicts_with_tracked_effects(tmp_path: Path) -> None:
+    live = LiveEstimator(_params(tmp_path), adaptation=False)
+    live.track_effects([_aux_tracker(live.model)])
+    res = None
+    for k in range(600):   # 60 s at standstill drawing 5 kW
+        t = 0.1 * k
+        live.on_power(t, 5000.0)
+        res = live.on_velocity(t, 0.0)
+    assert res is not None
+    assert res.predicted_power_w == pytest.approx(5000.0, abs=100.0)
+    assert live.tracked_changes()['aux_power_w'] == pytest.approx(5000.0, abs=100.0)
+    live.reset('new trip')
+    assert live.tracked_changes()['aux_power_w'] == 0.0
+    live.track_effects([])
+    assert live.estimator.model == live.model
