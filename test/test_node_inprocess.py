@@ -578,7 +578,9 @@ def _steady(h: Harness, vel: Any, power_box: list[Any], v_mps: float, n: int) ->
     """Publish n samples of constant speed (10 Hz stamps, going on from the last ones); the
     last predicted power."""
     last = h.node.live.estimator.t_last_s
-    t0 = h.node.now_s() if last is None else last + 0.1
+    # The first batch ends now: stamps never run ahead of the node clock by more than
+    # estimator.max_future_s (the batches are published at once, not at 10 Hz).
+    t0 = h.node.now_s() - 0.1 * n if last is None else last + 0.1
     start = len(power_box)
     for k in range(n):
         vel.publish(twist(t0 + 0.1 * k, v_mps))

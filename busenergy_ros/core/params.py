@@ -149,8 +149,9 @@ PARAMS: tuple[ParamSpec, ...] = (
        'smaller backward steps are rejected samples.'),
     _d('estimator.max_future_s', 5.0, 's', 0.0, 3600.0,
        'A velocity stamp more than this far ahead of the node clock (replay: the log time) is '
-       'rejected (a sensor clock gone wrong must not become the trip\'s time; the margin '
-       'covers a coarse /clock under sim time).'),
+       'rejected (a sensor clock gone wrong must not become the trip\'s time). Not applied '
+       'under sim time, where a player faster than real time runs ahead of /clock; there an '
+       'outlier stamp is still caught by the timeline check of reset_backwards_s.'),
     ParamSpec('adaptation.enabled', 'bool', True, '', None, None,
               'Adapt mass and rolling resistance online (recursive least squares on the wheel '
               'force from the measured dc_power); the adapted model feeds energy_to_go only, '

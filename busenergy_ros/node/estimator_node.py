@@ -406,7 +406,11 @@ class EstimatorNode(Node):
             now_s = self.now_s()
             t_s = (now_s if stamp.sec == 0 and stamp.nanosec == 0
                    else stamp.sec + stamp.nanosec * 1e-9)
-            result = self.live.on_velocity(t_s, msg.twist.linear.x, now_s=now_s)
+            # The future-stamp check needs a clock the stamps can be held against: not sim
+            # time, which a fast player's messages run ahead of (estimator.max_future_s).
+            sim = getattr(self.get_clock(), 'ros_time_is_active', False)
+            result = self.live.on_velocity(t_s, msg.twist.linear.x,
+                                           now_s=None if sim else now_s)
             if result is None:
                 self._rejected('velocity')
                 return
