@@ -153,3 +153,27 @@ def test_launch_file_builds_a_description_where_launch_ros_exists(
     description = module.generate_launch_description()
     nodes = [e for e in description.entities if isinstance(e, Node)]
     assert len(nodes) == 1
+
+
+def test_package_xml_declares_what_the_node_and_launch_files_use() -> None:
+    """package.xml is valid format 3 (catkin_pkg) and names every ROS package imported."""
+    from catkin_pkg.package import parse_package
+
+    package = parse_package(str(REPO / 'package.xml'))
+    package.validate()
+    exec_deps = {d.name for d in package.exec_depends}
+    assert {'rclpy', 'std_msgs', 'std_srvs', 'sensor_msgs', 'geometry_msgs', 'nav_msgs',
+            'diagnostic_msgs', 'launch', 'launch_ros', 'ament_index_python'} <= exec_deps
+    # not a rosdep key in the Jazzy rosdistro: installed with pip (documented in the README)
+    assert 'python3-rosbags' not in exec_deps
+
+
+def test_fleet_launch_file_is_valid_python_with_the_documented_arguments() -> None:
+    source = (REPO / 'launch' / 'fleet.launch.py').read_text()
+    tree = ast.parse(source)
+    assert 'generate_launch_description' in {n.name for n in tree.body
+                                             if isinstance(n, ast.FunctionDef)}
+    strings = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant)
+               and isinstance(n.value, str)}
+    assert {'params_file', 'buses', 'use_sim_time', 'estimator', 'busenergy_ros',
+            'fleet.yaml', 'bus_17,bus_18', 'vehicle_id'} <= strings

@@ -359,7 +359,8 @@ class EstimatorNode(Node):
                       f'constant efficiencies drive {values["powertrain.drive_efficiency"]:g} '
                       f'regen {values["powertrain.regen_efficiency"]:g}')
         self.get_logger().info(
-            f'configuration: params file {params_path or "(none)"}; mass '
+            f'configuration: vehicle_id {self.vehicle_id}; params file '
+            f'{params_path or "(none)"}; mass '
             f'{values["vehicle.mass_kg"]:g} kg, A_f {values["vehicle.frontal_area_m2"]:g} m^2, '
             f'C_d {values["vehicle.drag_coefficient"]:g}, f_r '
             f'{values["vehicle.rolling_resistance_coefficient"]:g}; {powertrain}; {route_text}; '
