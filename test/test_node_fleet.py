@@ -81,6 +81,10 @@ def test_two_namespaced_buses(tmp_path: Path) -> None:
         def drive(n: int) -> float:
             """n samples at a steady 10 m/s (10 Hz) on bus_18; its last predicted power."""
             start = len(power['bus_18'])
+            # A burst is published at once: it ends about now, so its stamps stay fresh and
+            # never run ahead of the node clock by more than estimator.max_future_s (every
+            # burst but the first follows a reset_trip, a new trip, so it may start earlier).
+            t[0] = time.time() - 0.1 * n
             for _ in range(n):
                 t[0] += 0.1
                 vel.publish(twist(t[0], 10.0))
