@@ -16,6 +16,7 @@ TOOLS = {
     'diagnose': 'busenergy_ros.tools.diagnose:main',
     'fit_coastdown': 'busenergy_ros.tools.fit_coastdown:main',
     'fit_loss_map': 'busenergy_ros.tools.fit_loss_map:main',
+    'learn_route': 'busenergy_ros.tools.learn_route:main',
 }
 
 setup(

@@ -1,29 +1,46 @@
-"""Benchmark: recompute of the energy-to-go table for a synthetic 30 km route with stops.
+"""Benchmark and study: energy to go, declared route vs the route learned by ``learn_route``.
 
-SYNTHETIC route (no real map data): 30 km, a stop every ~400 m (20-40 s dwell), speed limits
-of 8.3 / 13.9 / 16.7 m/s changing every 1.5 km, a gently rolling elevation profile. Model: the
-bundled parameters with the bundled loss map when present, else constant efficiencies.
+1. **Recompute cost** of the energy-to-go table for a SYNTHETIC 30 km route (no real map
+   data): a stop every ~400 m (20-40 s dwell), speed limits 8.3 / 13.9 / 16.7 m/s changing
+   every 1.5 km, a gently rolling elevation; the bundled loss map. Both the planned profile
+   (declared route) and a learned driving class on the same route (every declared stop plus a
+   signal every ~700 m with a stop probability, cruise below the limits), point + band tables,
+   as the node recomputes them.
+2. **The multi-trip study** on the SYNTHETIC route set (``busenergy_ros.synth.route_set``:
+   flat, hilly, congested x 8 trips; generated here from fixed seeds into a temporary folder,
+   not bundled): ``learn_route`` on the six learning trips of each route (timed, the whole
+   command in-process), then ``replay`` of the two held-out evaluation trips (one peak, one
+   off-peak) with the declared route and with the learned one. Prints a table per evaluation
+   trip and writes ``--figure`` (predicted vs actual remaining energy with the band).
 
 Prints, as its last lines, one JSON object per figure (CONTRACT section 6).
+
+Usage: ``python bench/bench_energy_to_go.py [--routes flat,hilly,congested] [--figure F.png]
+[--json OUT.json] [--no-study]``
 """
 from __future__ import annotations
 
+import argparse
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from busenergy_ros.core.energy_to_go import EnergyToGoPredictor, ProfileSettings  # noqa: E402
+from busenergy_ros.core.energy_to_go import (DrivingClass, EnergyToGoPredictor,  # noqa: E402
+                                             ProfileSettings)
 from busenergy_ros.core.model import VehicleModel  # noqa: E402
 from busenergy_ros.core.params import ParamError, load_params_file, validate_params  # noqa: E402
 from busenergy_ros.core.powertrain import LossMapError  # noqa: E402
 from busenergy_ros.core.route import Route  # noqa: E402
 
-CONFIG = Path(__file__).resolve().parent.parent / 'config' / 'estimator.yaml'
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / 'config' / 'estimator.yaml'
 
 
 def synthetic_route(length_m: float = 30_000.0, seed: int = 7) -> Route:
@@ -38,7 +55,24 @@ def synthetic_route(length_m: float = 30_000.0, seed: int = 7) -> Route:
     return Route(s, elevation, limits, dwell, source='synthetic-30km')
 
 
+def learned_class(route: Route, seed: int = 8) -> DrivingClass:
+    """A learned-looking driving class on ``route``: every stop, signals every ~700 m."""
+    rng = np.random.default_rng(seed)
+    n = len(route.s_m)
+    p = np.where(route.stop_dwell_s > 0, rng.uniform(0.8, 1.0, n), 0.0)
+    signals = np.arange(28, n - 1, 28)
+    p[signals] = np.maximum(p[signals], rng.uniform(0.2, 0.6, len(signals)))
+    dwell = np.where(p > 0, np.where(route.stop_dwell_s > 0, route.stop_dwell_s, 25.0), 0.0)
+    speed = route.speed_limit_mps * rng.uniform(0.8, 0.95, n)
+    speed[-1] = speed[-2]
+    std = 0.1 * speed
+    e_std = np.linspace(0.4, 0.0, n) * 3.6e6
+    return DrivingClass('all', route.s_m, speed, std, p, dwell, 0.2 * dwell, e_std, np.ones(n),
+                        15500.0, 0.009)
+
+
 def load_model() -> VehicleModel:
+    """The bundled vehicle with its loss map (constant efficiencies without the file)."""
     try:
         return VehicleModel.from_params(load_params_file(CONFIG))
     except (ParamError, LossMapError, OSError):
@@ -48,31 +82,188 @@ def load_model() -> VehicleModel:
             'vehicle.wheel_radius_m': 0.48, 'vehicle.gear_ratio': 6.2}))
 
 
-def main() -> int:
+def recompute_bench() -> list[dict[str, Any]]:
+    """Median recompute time (point + band tables) and lookup cost on the 30 km route."""
     route = synthetic_route()
     model = load_model()
-    pred = EnergyToGoPredictor(route, model, ProfileSettings())
     heavy = model.with_changes(mass_kg=model.mass_kg + 1000.0)
     light = model.with_changes(mass_kg=model.mass_kg - 1000.0)
-    times = []
-    for _ in range(50):
-        t0 = time.perf_counter()
-        pred.recompute(model, 1.2, band_models=(light, heavy))
-        times.append(time.perf_counter() - t0)
+    figures = []
+    for label, driving in (('energy_to_go_recompute_30km', None),
+                           ('energy_to_go_recompute_30km_learned', learned_class(route))):
+        pred = EnergyToGoPredictor(route, model, ProfileSettings(), driving)
+        times = []
+        for _ in range(50):
+            t0 = time.perf_counter()
+            pred.recompute(model, 1.2, band_models=(light, heavy))
+            times.append(time.perf_counter() - t0)
+        print(f'{label}: route {route.length_m / 1000:.0f} km (synthetic), '
+              f'{len(route.stops[0])} stops, loss map: '
+              f'{"yes" if model.loss_map is not None else "no"}; energy to go from the start '
+              f'{pred.total_j / 3.6e6:.1f} kWh, trip time {pred.trip_time_s:.0f} s')
+        figures.append({'name': label, 'value': round(float(np.median(times)) * 1e3, 3),
+                        'unit': 'ms'})
     lookups = 100_000
     positions = np.linspace(0.0, route.length_m, lookups).tolist()
     t0 = time.perf_counter()
     for x in positions:
         pred.energy_to_go_j(x)
-    lookup_us = (time.perf_counter() - t0) / lookups * 1e6
-    print(f'route {route.length_m / 1000:.0f} km (synthetic), {len(route.stops[0])} stops, '
-          f'{len(pred.profile_arrays()["s_m"])} grid points, loss map: '
-          f'{"yes" if model.loss_map is not None else "no"}; '
-          f'energy to go from the start {pred.total_j / 3.6e6:.1f} kWh')
-    print(json.dumps({'name': 'energy_to_go_recompute_30km',
-                      'value': round(float(np.median(times)) * 1e3, 3), 'unit': 'ms'}))
-    print(json.dumps({'name': 'energy_to_go_lookup', 'value': round(lookup_us, 3),
-                      'unit': 'us'}))
+    figures.append({'name': 'energy_to_go_lookup',
+                    'value': round((time.perf_counter() - t0) / lookups * 1e6, 3), 'unit': 'us'})
+    return figures
+
+
+# ---- the multi-trip study ---------------------------------------------------------------------
+def _write_params(folder: Path, route_csv: Path) -> Path:
+    """config/estimator.yaml with the route and the loss map as absolute paths."""
+    from busenergy_ros.core.params import params_to_yaml
+    params = load_params_file(CONFIG)
+    values = dict(params.values)
+    lm = params.resolve('powertrain.loss_map_file')
+    values['powertrain.loss_map_file'] = str(lm) if lm is not None else ''
+    values['route_file'] = str(route_csv)
+    path = folder / 'params.yaml'
+    path.write_text(params_to_yaml(values), encoding='utf-8')
+    return path
+
+
+def _replay(bag: Path, params_path: Path) -> tuple[dict[str, Any], Any]:
+    from busenergy_ros import bagio
+    from busenergy_ros.core.replay import run_replay, score
+    params = load_params_file(params_path)
+    trip = bagio.read_trip(bag)
+    result = run_replay(trip, params)
+    return score(result, str(bag)), result
+
+
+def study(routes: list[str], work: Path) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Learn on six trips per route, evaluate two; rows of the README table and series."""
+    from busenergy_ros.synth import route_set
+    from busenergy_ros.synth.route_gen import make_route
+    from busenergy_ros.tools import learn_route
+    rows: list[dict[str, Any]] = []
+    series: dict[str, Any] = {}
+    for name in routes:
+        folder = work / name
+        folder.mkdir(parents=True)
+        truth_route = make_route(name)
+        route_csv = route_set.write_route(name, folder)
+        params_path = _write_params(folder, route_csv)
+        bags = {}
+        for k in range(len(route_set.TRIP_TIMES)):
+            spec = route_set.trip_spec(name, k)
+            bags[k] = folder / spec.name
+            route_set.write_trip(spec, bags[k], truth_route)
+        t0 = time.perf_counter()
+        rc = learn_route.main([str(bags[k]) for k in route_set.LEARN]
+                              + ['--params', str(params_path), '--out', str(folder / 'learned'),
+                                 '--quiet'])
+        learn_s = time.perf_counter() - t0
+        if rc != 0:
+            raise RuntimeError(f'learn_route failed on {name}')
+        learned = json.loads((folder / 'learned' / 'learn_route.json').read_text())
+        for k in route_set.EVALUATE:
+            spec = route_set.trip_spec(name, k)
+            declared, _ = _replay(bags[k], params_path)
+            rep, result = _replay(bags[k], folder / 'learned' / 'params.yaml')
+            d, lrn = declared['energy_to_go'], rep['energy_to_go']
+            rows.append({'trip': spec.name, 'route': name, 'peak': spec.peak,
+                         'trip_kwh': rep['energy']['measured_net_kwh'],
+                         'declared_mae_pct': d['mae_pct_of_trip'],
+                         'declared_start_error_pct': d['start_error_pct'],
+                         'declared_band_coverage': d['band_coverage'],
+                         'declared_band_width_pct': d['band_mean_width_pct_of_trip'],
+                         'learned_mae_pct': lrn['mae_pct_of_trip'],
+                         'learned_start_error_pct': lrn['start_error_pct'],
+                         'learned_band_coverage': lrn['band_coverage'],
+                         'learned_band_width_pct': lrn['band_mean_width_pct_of_trip'],
+                         'class': lrn['class'], 'learn_route_s': learn_s,
+                         'classes_learned': learned['energy_to_go.classes']})
+            total = result.live.estimator.measured.net_j
+            series[spec.name] = {'t_s': result.etg_t_s,
+                                 'actual_j': total - result.etg_measured_net_so_far_j,
+                                 'predicted_j': result.etg_predicted_j,
+                                 'lower_j': result.etg_lower_j, 'upper_j': result.etg_upper_j}
+    return rows, series
+
+
+def plot(series: dict[str, Any], rows: list[dict[str, Any]], path: Path) -> None:
+    """Predicted vs actual remaining energy with the band, one panel per evaluation trip."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    n = len(series)
+    cols = 2
+    fig, axes = plt.subplots((n + 1) // cols, cols, figsize=(11, 2.6 * ((n + 1) // cols)),
+                             squeeze=False)
+    by_trip = {r['trip']: r for r in rows}
+    for ax, (trip, s) in zip(axes.flat, series.items(), strict=False):
+        kwh = 1 / 3.6e6
+        ax.fill_between(s['t_s'], s['lower_j'] * kwh, s['upper_j'] * kwh, color='tab:blue',
+                        alpha=0.25, lw=0, label='band (learned)')
+        ax.plot(s['t_s'], s['predicted_j'] * kwh, color='tab:blue', lw=1.2,
+                label='predicted (learned route)')
+        ax.plot(s['t_s'], s['actual_j'] * kwh, 'k-', lw=1.0, label='actual remaining')
+        r = by_trip[trip]
+        ax.set_title(f'{trip} (class {r["class"]}): MAE {r["learned_mae_pct"]:.1f} %, '
+                     f'coverage {r["learned_band_coverage"]:.2f}', fontsize=9)
+        ax.set_ylabel('energy to go [kWh]', fontsize=8)
+        ax.grid(alpha=0.3)
+    for ax in axes.flat[n:]:
+        ax.axis('off')
+    axes.flat[0].legend(fontsize=7, loc='upper right')
+    for ax in axes[-1]:
+        ax.set_xlabel('time since the trip start [s]', fontsize=8)
+    fig.suptitle('SYNTHETIC route set (generated, not measured): energy to go on held-out trips',
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark; print the figures."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--routes', default='flat,hilly,congested')
+    parser.add_argument('--figure', help='PNG of predicted vs actual remaining energy')
+    parser.add_argument('--json', help='write the study rows as JSON')
+    parser.add_argument('--no-study', action='store_true', help='only the recompute timing')
+    args = parser.parse_args(argv)
+    figures = recompute_bench()
+    if not args.no_study:
+        with tempfile.TemporaryDirectory(prefix='etg_study_') as tmp:
+            rows, series = study(args.routes.split(','), Path(tmp))
+        print(f'{"trip":<22}{"class":<9}{"kWh":>6}  {"MAE decl":>8}{"MAE lrn":>8}'
+              f'{"ratio":>6}  {"cov decl":>8}{"cov lrn":>8}{"width lrn":>10}')
+        for r in rows:
+            print(f'{r["trip"]:<22}{str(r["class"]):<9}{r["trip_kwh"]:6.2f}  '
+                  f'{r["declared_mae_pct"]:7.2f}%{r["learned_mae_pct"]:7.2f}%'
+                  f'{r["learned_mae_pct"] / r["declared_mae_pct"]:6.2f}  '
+                  f'{r["declared_band_coverage"]:8.2f}{r["learned_band_coverage"]:8.2f}'
+                  f'{r["learned_band_width_pct"]:9.1f}%')
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=1) + '\n')
+        if args.figure:
+            plot(series, rows, Path(args.figure))
+        learned = np.array([r['learned_mae_pct'] for r in rows])
+        ratio = learned / np.array([r['declared_mae_pct'] for r in rows])
+        cover = np.array([r['learned_band_coverage'] for r in rows])
+        figures += [
+            {'name': 'energy_to_go_learned_mae_max', 'value': round(float(learned.max()), 3),
+             'unit': '% of trip energy'},
+            {'name': 'energy_to_go_learned_vs_declared_mae_ratio_max',
+             'value': round(float(ratio.max()), 3), 'unit': '-'},
+            {'name': 'energy_to_go_band_coverage_min', 'value': round(float(cover.min()), 3),
+             'unit': '-'},
+            {'name': 'energy_to_go_band_coverage_trips_at_least_0.8',
+             'value': float(np.sum(cover >= 0.8)), 'unit': f'of {len(rows)} trips'},
+            {'name': 'energy_to_go_band_mean_width',
+             'value': round(float(np.mean([r['learned_band_width_pct'] for r in rows])), 2),
+             'unit': '% of trip energy'},
+            {'name': 'learn_route_6_trips_max',
+             'value': round(max(r['learn_route_s'] for r in rows), 2), 'unit': 's'}]
+    for fig in figures:
+        print(json.dumps(fig))
     return 0
 
 

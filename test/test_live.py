@@ -56,7 +56,8 @@ def test_all_inputs_and_route_is_ok(tmp_path: Path) -> None:
     assert all(any(unit in key for unit in ('_hz', '_s', '_m', '_kwh', '_pct', '_kg', '_n',
                                             '_m3', 'received', 'window', 'start', 'source',
                                             'resets', 'reason', 'enabled', 'estimate',
-                                            'std', 'used', 'outliers', 'soc'))
+                                            'std', 'used', 'outliers', 'soc', 'profile',
+                                            'class'))
                for key in st.values)
 
 

@@ -20,21 +20,44 @@ start terminal and at the end of the route is not part of the trip. The table ho
 grid point, the net energy from that point to the end of the route (a reverse cumulative sum)
 and is resampled onto a uniform grid of ``step_m`` so that :meth:`energy_to_go_j` is an O(1)
 interpolation in plain Python (no numpy per call).
+
+Learned driving profile (``learn_route``, :class:`DrivingClass`): instead of the speed limits, the
+profile follows the *learned cruise speed* (how fast the route is really driven where the bus
+does not stop), with the learned acceleration and deceleration, and the learned stop events
+(declared stops, signals, congestion queues) each with its probability ``p_k`` of a standstill
+and its mean dwell. The expected energy is a mixture of two profiles over the same grid: A
+without any stop event and B with a standstill at every event (both by the passes above). Every
+grid segment belongs to the zone of its nearest event ``k`` (zones meet half-way between
+events), where the expected segment energy (and time) is ``e_A + p_k (e_B - e_A)``; outside
+the ramps of an event A and B agree. Standing at event ``k`` adds ``p_k dwell_k P(0)``. The
+band (:func:`band_j`) combines, in quadrature, the learned trip-to-trip spread of the remaining
+energy (``energy_std_j``), the online adaptation's uncertainty and the stated model error.
 """
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
-from typing import Any, Mapping
+from statistics import NormalDist
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.params import ParamsFile
-from busenergy_ros.core.route import Route
+from busenergy_ros.core.route import Route, RouteError
 
 FloatArray = npt.NDArray[np.float64]
+
+#: Learned columns of a route CSV, per driving class ``<column>@<class>`` (see learn_route).
+LEARNED_COLUMNS = ('speed_mps', 'speed_std_mps', 'stop_probability', 'dwell_s', 'dwell_std_s',
+                   'energy_std_j', 'energy_scale', 'ref_mass_kg', 'ref_rolling_resistance')
+#: The class learned from every trip; used when no other class matches the time of day.
+ALL_CLASS = 'all'
+MIN_CRUISE_MPS = 0.5
+_CLASS_NAME = re.compile(r'^[A-Za-z][A-Za-z0-9_]*$')
 
 
 @dataclass(frozen=True)
@@ -137,11 +160,16 @@ class EnergyToGoPredictor:
         model: The vehicle model for the first table (recomputed at 1.2 kg/m^3 until
             :meth:`recompute` is called with the measured density).
         settings: Profile settings.
+        driving: A learned driving class of the route (learn_route); None: the planned
+            profile from the speed limits and the declared stops.
     """
 
-    def __init__(self, route: Route, model: VehicleModel, settings: ProfileSettings) -> None:
+    def __init__(self, route: Route, model: VehicleModel, settings: ProfileSettings,
+                 driving: DrivingClass | None = None) -> None:
         self.route = route
         self.settings = settings
+        self.learned = (None if driving is None
+                        else LearnedProfile(route, driving, settings, model))
         s, limit, dwell = _profile_grid(route, settings.step_m)
         self._s = s
         self._dwell = dwell
@@ -158,6 +186,10 @@ class EnergyToGoPredictor:
         self._lookup_s = np.minimum(np.arange(n) * settings.step_m, route.length_m)
         self._step = settings.step_m
         self._length = route.length_m
+        self._drive_std: list[float] = [0.0] * n
+        if self.learned is not None:
+            self._drive_std = np.interp(self._lookup_s, self.learned.s,
+                                        self.learned.drive_std_j).tolist()
         self.model = model
         self.rho_kg_m3 = 1.2
         self._power = np.zeros_like(ds)
@@ -172,12 +204,24 @@ class EnergyToGoPredictor:
         return float(self._table[0])
 
     @property
+    def class_name(self) -> str | None:
+        """The learned driving class in use, None for the planned profile."""
+        return None if self.learned is None else self.learned.name
+
+    @property
     def trip_time_s(self) -> float:
-        """Planned trip time including interior dwells [s]."""
+        """Planned (learned: expected) trip time including interior dwells [s]."""
+        if self.learned is not None:
+            return float(self.learned.expected_dt.sum() + self.learned.standing_s.sum())
         return float(self._dt.sum() + self._dwell_inner.sum())
 
     def table_j(self, model: VehicleModel, rho_kg_m3: float) -> FloatArray:
-        """Net energy [J] from each profile grid point to the end, for ``model`` (no state)."""
+        """Net energy [J] from each profile grid point to the end, for ``model`` (no state).
+
+        On the learned profile's grid when the predictor has one, else on the planned one.
+        """
+        if self.learned is not None:
+            return self.learned.table_j(model, rho_kg_m3)
         power = model.power_w(self._v_mean, self._a, self._grade, rho_kg_m3)
         seg = power * self._dt
         standing = model.power_w(0.0, 0.0, 0.0, rho_kg_m3)[()]
@@ -200,9 +244,11 @@ class EnergyToGoPredictor:
         """
         self.model = model
         self.rho_kg_m3 = rho_kg_m3
-        self._power = model.power_w(self._v_mean, self._a, self._grade, rho_kg_m3)
+        grid = self._s if self.learned is None else self.learned.s
+        if self.learned is None:
+            self._power = model.power_w(self._v_mean, self._a, self._grade, rho_kg_m3)
         self._table = self.table_j(model, rho_kg_m3)
-        self._lookup = np.interp(self._lookup_s, self._s, self._table).tolist()
+        self._lookup = np.interp(self._lookup_s, grid, self._table).tolist()
         if band_models is None:
             self._lookup_lo = self._lookup_hi = self._lookup
         else:
@@ -210,8 +256,8 @@ class EnergyToGoPredictor:
             t_b = self.table_j(band_models[1], rho_kg_m3)
             lo = np.minimum(np.minimum(t_a, t_b), self._table)
             hi = np.maximum(np.maximum(t_a, t_b), self._table)
-            self._lookup_lo = np.interp(self._lookup_s, self._s, lo).tolist()
-            self._lookup_hi = np.interp(self._lookup_s, self._s, hi).tolist()
+            self._lookup_lo = np.interp(self._lookup_s, grid, lo).tolist()
+            self._lookup_hi = np.interp(self._lookup_s, grid, hi).tolist()
 
     def _interp(self, table: list[float], position_m: float) -> float:
         if position_m >= self._length:
@@ -241,6 +287,10 @@ class EnergyToGoPredictor:
         return (self._interp(self._lookup_lo, position_m),
                 self._interp(self._lookup_hi, position_m))
 
+    def drive_std_j(self, position_m: float) -> float:
+        """Learned trip-to-trip spread of the energy to go at ``position_m`` [J] (0: none)."""
+        return self._interp(self._drive_std, position_m)
+
     def profile_arrays(self) -> dict[str, FloatArray]:
         """Profile and table arrays for plots and tests.
 
@@ -256,3 +306,278 @@ class EnergyToGoPredictor:
                 'segment_accel_mps2': self._a.copy(), 'segment_dt_s': self._dt.copy(),
                 'segment_grade': self._grade.copy(), 'segment_power_w': self._power.copy(),
                 'time_s': arrival}
+
+
+# ---- learned driving profile ------------------------------------------------------------------
+@dataclass(frozen=True)
+class DrivingClass:
+    """How a route is driven in one class of conditions, at the route's rows (learn_route).
+
+    Attributes:
+        name: Class name (``all``, ``peak``, ``offpeak``, ...).
+        s_m: Route row positions [m].
+        speed_mps: Learned cruise speed (where the bus does not stop) [m/s].
+        speed_std_mps: Its spread between trips [m/s] (NaN: unknown).
+        stop_probability: Share of the trips with a standstill at this row's event [0..1].
+        dwell_s: Mean standstill of the trips that stop there [s].
+        dwell_std_s: Its spread between trips [s] (NaN: unknown).
+        energy_std_j: Spread between trips of the energy from this row to the end, through the
+            learning model on each trip's own driving [J] (NaN: unknown, one trip).
+        energy_scale: Mean over the trips of their measured energy from this row to the end,
+            divided by the profile's energy to go through the reference model [-]: it
+            carries what the two-profile mixture does not (speed changes in traffic that are no
+            standstill) and what the model misses on this route; NaN: 1.
+        ref_mass_kg: The class's reference mass: the mean of what the online adapter
+            estimated on its trips [kg] (a constant column).
+        ref_rolling_resistance: The reference f_r likewise [-].
+    """
+
+    name: str
+    s_m: FloatArray
+    speed_mps: FloatArray
+    speed_std_mps: FloatArray
+    stop_probability: FloatArray
+    dwell_s: FloatArray
+    dwell_std_s: FloatArray
+    energy_std_j: FloatArray
+    energy_scale: FloatArray
+    ref_mass_kg: float
+    ref_rolling_resistance: float
+
+    def columns(self) -> dict[str, FloatArray]:
+        """The route-CSV columns ``<name>@<class>`` of this class."""
+        n = len(self.s_m)
+        return {f'{col}@{self.name}': np.broadcast_to(np.asarray(getattr(self, col),
+                                                                 dtype=np.float64), (n,)).copy()
+                for col in LEARNED_COLUMNS}
+
+    def reference_model(self, model: VehicleModel) -> VehicleModel:
+        """``model`` at the class's reference mass and f_r (what energy_scale refers to)."""
+        return model.with_changes(mass_kg=self.ref_mass_kg,
+                                  rolling_resistance_coefficient=self.ref_rolling_resistance)
+
+    @property
+    def spread_known(self) -> bool:
+        """True when the trip-to-trip energy spread was learned (two or more trips)."""
+        return bool(np.any(np.isfinite(self.energy_std_j)))
+
+
+def driving_classes(route: Route) -> dict[str, DrivingClass]:
+    """The learned driving classes in a route's optional columns (empty: a declared route).
+
+    Raises:
+        RouteError: A class lacks one of :data:`LEARNED_COLUMNS`, or a value is out of range.
+    """
+    names: list[str] = []
+    for column in route.extra:
+        base, sep, cls = column.partition('@')
+        if sep and base in LEARNED_COLUMNS and cls not in names:
+            names.append(cls)
+    where = f'route {route.source}: ' if route.source else 'route: '
+    out: dict[str, DrivingClass] = {}
+    for cls in names:
+        missing = [c for c in LEARNED_COLUMNS if f'{c}@{cls}' not in route.extra]
+        if missing:
+            raise RouteError(where + f'driving class {cls!r} lacks the column {missing[0]}@{cls}')
+        cols = {c: route.extra[f'{c}@{cls}'] for c in LEARNED_COLUMNS}
+        speed = cols['speed_mps']
+        if not np.all(np.isfinite(speed[:-1])) or np.any(speed[:-1] <= 0.0):
+            raise RouteError(where + f'speed_mps@{cls} must be > 0 on every row but the last')
+        p = np.nan_to_num(cols['stop_probability'], nan=0.0)
+        if np.any((p < 0.0) | (p > 1.0)):
+            raise RouteError(where + f'stop_probability@{cls} must lie in [0, 1]')
+        dwell = np.nan_to_num(cols['dwell_s'], nan=0.0)
+        if np.any(dwell < 0.0):
+            raise RouteError(where + f'dwell_s@{cls} must be >= 0')
+        scale = np.nan_to_num(cols['energy_scale'], nan=1.0)
+        if np.any((scale < 0.2) | (scale > 5.0)):
+            raise RouteError(where + f'energy_scale@{cls} must lie in [0.2, 5]')
+        ref_m = cols['ref_mass_kg'][np.isfinite(cols['ref_mass_kg'])]
+        ref_f = cols['ref_rolling_resistance'][np.isfinite(cols['ref_rolling_resistance'])]
+        if not (len(ref_m) and len(ref_f) and ref_m[0] > 0.0 and 0.0 < ref_f[0] < 0.2):
+            raise RouteError(where + f'ref_mass_kg@{cls} and ref_rolling_resistance@{cls} need '
+                             'a positive value (mass in kg, f_r below 0.2)')
+        out[cls] = DrivingClass(cls, route.s_m, speed, cols['speed_std_mps'], p, dwell,
+                                cols['dwell_std_s'], cols['energy_std_j'], scale,
+                                float(ref_m[0]), float(ref_f[0]))
+    return out
+
+
+def route_with_classes(route: Route, classes: list[DrivingClass]) -> Route:
+    """A copy of ``route`` with the classes' columns (they must share the route's rows)."""
+    extra = dict(route.extra)
+    for cls in classes:
+        if cls.s_m.shape != route.s_m.shape:
+            raise RouteError(f'driving class {cls.name!r} has other rows than the route')
+        extra.update(cls.columns())
+    return Route(route.s_m, route.elevation_m, route.speed_limit_mps, route.stop_dwell_s,
+                 grade_smoothing_m=route.grade_smoothing_m, source=route.source, extra=extra)
+
+
+def parse_class_schedule(text: str) -> list[tuple[str, list[tuple[float, float]]]]:
+    """Parse ``energy_to_go.classes``: ``name@HH:MM-HH:MM+HH:MM-HH:MM;name2@...`` (UTC).
+
+    A window ``a-b`` with ``b < a`` wraps past midnight. Empty text: no schedule.
+
+    Returns:
+        ``[(name, [(start_h, end_h), ...]), ...]`` in the order given.
+
+    Raises:
+        ValueError: naming the malformed part.
+    """
+    out: list[tuple[str, list[tuple[float, float]]]] = []
+    for part in (p.strip() for p in text.split(';')):
+        if not part:
+            continue
+        name, sep, spans = part.partition('@')
+        name = name.strip()
+        if not sep or not _CLASS_NAME.match(name):
+            raise ValueError(f'class {part!r}: expected name@HH:MM-HH:MM[+HH:MM-HH:MM...]')
+        windows = []
+        for span in spans.split('+'):
+            try:
+                a, b = (x.strip() for x in span.split('-'))
+                windows.append((_hours(a), _hours(b)))
+            except ValueError as err:
+                raise ValueError(f'class {name!r}: time window {span!r} is not '
+                                 'HH:MM-HH:MM') from err
+        out.append((name, windows))
+    return out
+
+
+def _hours(text: str) -> float:
+    hh, mm = text.split(':')
+    h, m = int(hh), int(mm)
+    if not (0 <= h <= 24 and 0 <= m < 60) or h * 60 + m > 24 * 60:
+        raise ValueError(text)
+    return h + m / 60.0
+
+
+def format_class_schedule(schedule: list[tuple[str, list[tuple[float, float]]]]) -> str:
+    """Inverse of :func:`parse_class_schedule` (minutes rounded)."""
+    def hhmm(h: float) -> str:
+        minutes = int(round(h * 60.0)) % (24 * 60) if h < 24.0 else 24 * 60
+        return f'{minutes // 60:02d}:{minutes % 60:02d}'
+    return ';'.join(f'{name}@' + '+'.join(f'{hhmm(a)}-{hhmm(b)}' for a, b in windows)
+                    for name, windows in schedule)
+
+
+def pick_class(schedule: list[tuple[str, list[tuple[float, float]]]], available: list[str],
+               hour_of_day: float) -> str:
+    """The class whose time window holds ``hour_of_day`` [h, UTC] (first match).
+
+    Falls back to :data:`ALL_CLASS` (or the first available class) when none matches.
+    """
+    h = hour_of_day % 24.0
+    for name, windows in schedule:
+        if name not in available:
+            continue
+        for a, b in windows:
+            inside = (a <= h < b) if a <= b else (h >= a or h < b)
+            if inside:
+                return name
+    return ALL_CLASS if ALL_CLASS in available else available[0]
+
+
+def band_j(energy_j: float, adapt_std_j: float, drive_std_j: float, model_error_share: float,
+           z: float) -> tuple[float, float]:
+    """The learned-profile band: ``E -+ z sqrt(s_adapt^2 + s_drive^2 + (c E)^2)`` [J].
+
+    Args:
+        energy_j: Expected energy to go [J].
+        adapt_std_j: One-sigma effect of the online mass and f_r uncertainty [J].
+        drive_std_j: Learned trip-to-trip spread of the remaining energy [J].
+        model_error_share: Stated model error share ``c`` [-].
+        z: Normal quantile of the nominal coverage (1.645 for 90 %).
+    """
+    half = z * math.sqrt(adapt_std_j * adapt_std_j + drive_std_j * drive_std_j
+                         + (model_error_share * energy_j) ** 2)
+    return energy_j - half, energy_j + half
+
+
+def coverage_z(nominal: float) -> float:
+    """Two-sided normal quantile for a nominal coverage (0.9 -> 1.645)."""
+    return NormalDist().inv_cdf(0.5 + 0.5 * nominal)
+
+
+class LearnedProfile:
+    """Geometry of a learned driving class on the predictor's grid (see module docstring).
+
+    Args:
+        route: The route (grid, grade).
+        driving: The learned class.
+        settings: Acceleration, deceleration and grid step of the profile.
+    """
+
+    def __init__(self, route: Route, driving: DrivingClass, settings: ProfileSettings,
+                 model: VehicleModel) -> None:
+        self.name = driving.name
+        self.reference = driving.reference_model(model)
+        length = route.length_m
+        uniform = np.arange(0.0, length, settings.step_m)
+        s = np.unique(np.concatenate((uniform, route.s_m)))
+        s = s[(s >= 0.0) & (s <= length)]
+        cruise = np.maximum(np.interp(s, driving.s_m, np.nan_to_num(driving.speed_mps,
+                                                                    nan=MIN_CRUISE_MPS)),
+                            MIN_CRUISE_MPS)
+        event = (driving.stop_probability > 0.0) & (driving.s_m > 0.0) & (driving.s_m < length)
+        ev_s = driving.s_m[event]
+        ev_p = driving.stop_probability[event]
+        ev_d = driving.dwell_s[event]
+        idx = np.searchsorted(s, ev_s)
+        lim_a = cruise.copy()
+        lim_a[0] = lim_a[-1] = 0.0
+        lim_b = lim_a.copy()
+        lim_b[idx] = 0.0
+        a, d = settings.accel_mps2, settings.decel_mps2
+        v_a = _passes(s, lim_a, a, d)
+        v_b = _passes(s, lim_b, a, d)
+        ds, vm_a, acc_a, dt_a = _segment_times(s, v_a, a, d)
+        _, vm_b, acc_b, dt_b = _segment_times(s, v_b, a, d)
+        mid = s[:-1] + 0.5 * ds
+        # Zone of each segment: its nearest event (zones meet half-way between events).
+        if len(ev_s):
+            k = np.clip(np.searchsorted(ev_s, mid), 1, max(len(ev_s) - 1, 1))
+            if len(ev_s) > 1:
+                k = np.where(np.abs(ev_s[k] - mid) < np.abs(mid - ev_s[k - 1]), k, k - 1)
+            else:
+                k = np.zeros_like(mid, dtype=np.intp)
+            weight = ev_p[k]
+        else:
+            weight = np.zeros_like(mid)
+        self.s = s
+        self.ds = ds
+        self.weight = weight
+        self.dt_a, self.dt_b = dt_a, dt_b
+        self.v_a, self.v_b = v_a, v_b
+        self.grade = route.grade_at(mid)
+        n = len(ds)
+        # One model call for both profiles: [A segments, B segments].
+        self.v_cat = np.concatenate((vm_a, vm_b))
+        self.a_cat = np.concatenate((acc_a, acc_b))
+        self.g_cat = np.concatenate((self.grade, self.grade))
+        self.dt_cat = np.concatenate((dt_a, dt_b))
+        self.n = n
+        # Expected standing time at each grid point (events only, not the terminals).
+        stand = np.zeros_like(s)
+        np.add.at(stand, idx, ev_p * ev_d)
+        stand[0] = stand[-1] = 0.0
+        self.standing_s = stand
+        self.expected_dt = dt_a + weight * (dt_b - dt_a)
+        self.drive_std_j = np.interp(s, driving.s_m, np.nan_to_num(driving.energy_std_j,
+                                                                   nan=0.0))
+        self.spread_known = driving.spread_known
+        self.scale = np.interp(s, driving.s_m, np.nan_to_num(driving.energy_scale, nan=1.0))
+
+    def table_j(self, model: VehicleModel, rho_kg_m3: float) -> FloatArray:
+        """Expected net energy [J] from each grid point to the end for ``model``."""
+        p = model.power_w(self.v_cat, self.a_cat, self.g_cat, rho_kg_m3)
+        e = p * self.dt_cat
+        e_a, e_b = e[:self.n], e[self.n:]
+        seg = e_a + self.weight * (e_b - e_a)
+        standing = float(model.power_w(0.0, 0.0, 0.0, rho_kg_m3)[()])
+        after = np.concatenate((np.cumsum(seg[::-1])[::-1], [0.0]))
+        dwell_e = self.standing_s * standing
+        dwell_after = np.concatenate((np.cumsum(dwell_e[::-1])[::-1][1:], [0.0]))
+        out: FloatArray = (after + dwell_after) * self.scale
+        return out

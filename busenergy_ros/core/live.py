@@ -10,7 +10,11 @@
   recomputed with the adapted model and the current air density every
   ``energy_to_go.recompute_period_s`` or when the mass estimate moved by more than 2 %; reading
   it at the current position is an O(1) plain-Python lookup;
-- the predicted state of charge at the route end from the ``battery`` topic;
+- on a learned route (``learn_route``), the driving class that matches the time of day of the
+  trip's first speed sample (``energy_to_go.classes``; :attr:`LiveEstimator.clock_offset_s`
+  turns sample times into epoch seconds), and the band of :func:`energy_to_go.band_j
+  <busenergy_ros.core.energy_to_go.band_j>`;
+- the predicted state of charge at the route end from the ``battery`` topic, with its band;
 - trip resets when the time goes backwards by more than ``estimator.reset_backwards_s`` (a bag
   restarted, a sim clock looped);
 - the status record behind ``/diagnostics`` (:meth:`LiveEstimator.status`).
@@ -30,10 +34,12 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from busenergy_ros.core.adaptation import WARMUP_SAMPLES, OnlineAdapter
-from busenergy_ros.core.energy_to_go import EnergyToGoPredictor, ProfileSettings
+from busenergy_ros.core.energy_to_go import (ALL_CLASS, DrivingClass, EnergyToGoPredictor,
+                                             ProfileSettings, band_j, coverage_z, driving_classes,
+                                             parse_class_schedule, pick_class)
 from busenergy_ros.core.estimator import SampleResult, StreamingEstimator
 from busenergy_ros.core.model import VehicleModel
-from busenergy_ros.core.params import ParamsFile
+from busenergy_ros.core.params import ParamError, ParamsFile
 from busenergy_ros.core.route import Route
 
 OK, WARN, ERROR = 0, 1, 2
@@ -110,6 +116,17 @@ class LiveEstimator:
         self.usable_energy_j: float | None = (v['battery.usable_energy_kwh'] * J_PER_KWH
                                               if v['battery.usable_energy_kwh'] > 0.0 else None)
         self.profile_settings = ProfileSettings.from_params(params)
+        try:
+            self.class_schedule = parse_class_schedule(v['energy_to_go.classes'])
+        except ValueError as err:
+            raise ParamError(f'energy_to_go.classes: {err}') from err
+        self.band_z = coverage_z(v['energy_to_go.band_coverage_nominal'])
+        #: Added to the sample times to get epoch seconds for the time of day (replay: the
+        #: bag's start; the node's stamps are epoch times already).
+        self.clock_offset_s = 0.0
+        self.driving: dict[str, DrivingClass] = ({} if self.route is None
+                                                 else driving_classes(self.route))
+        self._class_pending = True
         self.resets = 0
         self.last_reset_reason = ''
         # Input bookkeeping (lasting, never reset).
@@ -133,8 +150,35 @@ class LiveEstimator:
         self._mass_used_kg = self.model.mass_kg
         self.recomputes = 0
         if self.route is not None:
-            self.predictor = EnergyToGoPredictor(self.route, self.model, self.profile_settings)
+            # Before the first speed sample (no time of day yet): the class of every trip.
+            first = ((ALL_CLASS if ALL_CLASS in self.driving else next(iter(self.driving)))
+                     if self.driving else None)
+            self.predictor = EnergyToGoPredictor(self.route, self.model, self.profile_settings,
+                                                 self.driving.get(first) if first else None)
             self._recompute(None)
+
+    @property
+    def class_name(self) -> str | None:
+        """The learned driving class in use (None: the planned profile of a declared route)."""
+        return None if self.predictor is None else self.predictor.class_name
+
+    def select_class(self, t_s: float) -> bool:
+        """Use the driving class for the time of day of ``t_s + clock_offset_s``.
+
+        Called on the first accepted speed sample of a trip; rebuilds and recomputes the table
+        when the class changes. True if it changed.
+        """
+        self._class_pending = False
+        if not self.driving or self.route is None or not math.isfinite(t_s):
+            return False
+        hour = ((t_s + self.clock_offset_s) % 86400.0) / 3600.0
+        name = pick_class(self.class_schedule, list(self.driving), hour)
+        if self.predictor is not None and name == self.predictor.class_name:
+            return False
+        self.predictor = EnergyToGoPredictor(self.route, self.model, self.profile_settings,
+                                             self.driving[name])
+        self._recompute(self._t_recompute)
+        return True
 
     # ---- trip state --------------------------------------------------------------------
     def reset(self, reason: str) -> None:
@@ -149,6 +193,7 @@ class LiveEstimator:
         self._gaps_offset += c.gaps
         self.estimator.reset()
         self._power_buf.clear()
+        self._class_pending = True
         self.resets += 1
         self.last_reset_reason = reason
 
@@ -179,6 +224,8 @@ class LiveEstimator:
         res = est.on_velocity(t_s, v_mps)
         if res is None:
             return None
+        if self._class_pending:
+            self.select_class(t_s)
         if self.adaptation_enabled and est.window_full:
             # The estimator evaluates its line at the window centre t_model_s (mean speed and
             # slope belong to that instant): pair them with the power measured then.
@@ -307,9 +354,16 @@ class LiveEstimator:
     def energy_to_go_band_j(self) -> tuple[float, float] | None:
         """(lower, upper) energy to go [J]; None without a route.
 
-        The tables of the adapted model at -2 sigma and +2 sigma of mass and f_r (both together)
-        bound it, widened to at least ``energy_to_go.model_error_pct`` of the prediction on
-        either side.
+        Declared route (planned profile): the tables of the adapted model at -2 sigma and
+        +2 sigma of mass and f_r (both together) bound it, widened to at least
+        ``energy_to_go.model_error_pct`` of the prediction on either side.
+
+        Learned route: :func:`~busenergy_ros.core.energy_to_go.band_j` with the learned
+        trip-to-trip spread of the measured remaining energy at the position (it holds the
+        passenger-load spread), ``model_error_pct`` as the one-sigma model error and, once the
+        adapter has warmed up, its one-sigma effect (a quarter of the +-2 sigma tables' span),
+        at the nominal coverage ``energy_to_go.band_coverage_nominal``; all scaled by the
+        observed ratio like the prediction.
         """
         if self.predictor is None:
             return None
@@ -318,8 +372,25 @@ class LiveEstimator:
         ratio = self.observed_ratio(pos, e)
         lo, hi = self.predictor.energy_to_go_band_j(pos)
         e, lo, hi = e * ratio, lo * ratio, hi * ratio
+        if self.predictor.learned is not None:
+            warm = self.adaptation_enabled and self.adapter.samples_used >= WARMUP_SAMPLES
+            adapt_std = abs(hi - lo) / (2.0 * BAND_SIGMA) if warm else 0.0
+            drive_std = self.predictor.drive_std_j(pos) * ratio
+            return band_j(e, adapt_std, drive_std, self.model_error_pct / 100.0, self.band_z)
         floor = abs(e) * self.model_error_pct / 100.0
         return (min(lo, e - floor), max(hi, e + floor))
+
+    def soc_at_route_end_band(self) -> tuple[float, float] | None:
+        """(lower, upper) state of charge at the route end from the energy-to-go band.
+
+        ``SoC_now - upper / E_usable`` and ``SoC_now - lower / E_usable``; None whenever
+        :meth:`soc_at_route_end` is None.
+        """
+        band = self.energy_to_go_band_j()
+        usable = self.usable_energy()
+        if band is None or self.soc_now is None or usable is None:
+            return None
+        return self.soc_now - band[1] / usable, self.soc_now - band[0] / usable
 
     def usable_energy(self) -> float | None:
         """Usable battery energy [J]: the parameter, else capacity x voltage; None if unknown."""
@@ -343,7 +414,16 @@ class LiveEstimator:
 
     # ---- energy-to-go recompute --------------------------------------------------------
     def _model_for_prediction(self) -> VehicleModel:
-        if self.adaptation_enabled and self.adapter.samples_used >= WARMUP_SAMPLES:
+        warm = self.adaptation_enabled and self.adapter.samples_used >= WARMUP_SAMPLES
+        learned = None if self.predictor is None else self.predictor.learned
+        if learned is not None:
+            # Learned route: the class's reference model (what the adapter typically estimates
+            # on this route, the model energy_scale refers to) at this trip's mass estimate.
+            # The trip's own f_r estimate is not used here: on these routes it mostly mirrors
+            # the model's errors, which energy_scale already carries.
+            return (learned.reference.with_changes(mass_kg=self.adapter.mass_kg) if warm
+                    else learned.reference)
+        if warm:
             return self.adapter.adapted_model()
         return self.model
 
@@ -491,9 +571,16 @@ class LiveEstimator:
         values['energy_to_go_lower_kwh'] = _fmt(None if band is None else band[0] / J_PER_KWH)
         values['energy_to_go_upper_kwh'] = _fmt(None if band is None else band[1] / J_PER_KWH)
         values['energy_to_go_mass_kg'] = _fmt(self._mass_used_kg if self.predictor else None)
+        values['energy_to_go_profile'] = ('none' if self.predictor is None else
+                                          'planned' if self.predictor.learned is None
+                                          else 'learned')
+        values['energy_to_go_class'] = self.class_name or ''
         values['soc_now'] = _fmt(self.soc_now)
         soc_end = self.soc_at_route_end()
         values['soc_at_route_end'] = _fmt(soc_end)
+        soc_band = self.soc_at_route_end_band()
+        values['soc_at_route_end_lower'] = _fmt(None if soc_band is None else soc_band[0])
+        values['soc_at_route_end_upper'] = _fmt(None if soc_band is None else soc_band[1])
         if soc_end is not None and soc_end < 0.0:
             reasons.append((WARN, 'predicted state of charge at the route end is below 0: '
                                   'the route cannot be completed'))

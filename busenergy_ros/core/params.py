@@ -156,7 +156,17 @@ PARAMS: tuple[ParamSpec, ...] = (
        '(traffic, driver style).'),
     _d('energy_to_go.model_error_pct', 5.0, '%', 0.0, 100.0,
        'Stated model error share: the energy_to_go band half-width is at least this '
-       'percentage of the prediction (the adaptation uncertainty widens it further).'),
+       'percentage of the prediction (the adaptation uncertainty widens it further); on a '
+       'learned route the one-sigma model error share in the band.'),
+    ParamSpec('energy_to_go.classes', 'string', '', '', None, None,
+              'Driving classes of a learned route by the time of day (UTC) at the trip start: '
+              'name@HH:MM-HH:MM[+HH:MM-HH:MM...][;name2@...] (learn_route writes it, e.g. '
+              'peak@06:30-09:15+15:00-18:30;offpeak@09:15-15:00+18:30-06:30). The first class '
+              'whose window holds the start time is used; none (or empty): the class all.'),
+    _d('energy_to_go.band_coverage_nominal', 0.9, '-', 0.5, 0.999,
+       'Nominal coverage of the energy_to_go band on a learned route: the band is the expected '
+       'energy to go -+ z sigma, z the two-sided normal quantile of this share, sigma from the '
+       'learned trip-to-trip spread, the adaptation uncertainty and model_error_pct.'),
     _d('diagnostics.stale_timeout_s', 2.0, 's', 0.05, 3600.0,
        'An input not received for longer than this is reported stale (velocity: WARN).'),
     _d('diagnostics.window_s', 10.0, 's', 0.5, 3600.0,

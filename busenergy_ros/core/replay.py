@@ -18,7 +18,8 @@ Metrics:
   sample nearest in time (at most :data:`POWER_PAIRING_S` away); RMSE, MAE [kW] and R^2.
 - energy_to_go: at 1 Hz, predicted energy to the end of the route vs the measured net energy
   from then to the end of the trip; mean absolute error as a percentage of the trip's
-  measured net energy.
+  measured net energy; ``band_coverage`` = share of those points whose measured remaining
+  energy lies inside the published ``[lower, upper]`` band, and the band's mean width.
 """
 from __future__ import annotations
 
@@ -86,6 +87,8 @@ class ReplayResult:
     live: LiveEstimator
     has_power: bool
     notes: list[str] = field(default_factory=list)
+    etg_lower_j: FloatArray = field(default_factory=lambda: np.empty(0))
+    etg_upper_j: FloatArray = field(default_factory=lambda: np.empty(0))
 
     @property
     def duration_s(self) -> float:
@@ -127,6 +130,8 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
     """
     if live is None:
         live = LiveEstimator(params, route, adaptation=adaptation)
+    # Sample times are relative to the bag start: the time of day (driving class) needs it.
+    live.clock_offset_s = float(getattr(trip, 't0_ns', 0) or 0) * 1e-9
     est = live.estimator
     kinds, index, times = merged_order(trip)
     velocity = trip.velocity_mps.tolist()
@@ -137,7 +142,7 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
     # One list per recorded series; cleared when the trip resets (time went backwards), so the
     # series and the estimator's totals always cover the same pass.
     names = ('t', 'pred', 'pos', 'spd', 'acc', 'grd', 'rho', 'cum_pd', 'cum_pr', 'pw_t', 'pw_v',
-             'cum_md', 'cum_mr', 'etg_t', 'etg_pred', 'etg_meas')
+             'cum_md', 'cum_mr', 'etg_t', 'etg_pred', 'etg_meas', 'etg_lo', 'etg_hi')
     col: dict[str, list[float]] = {name: [] for name in names}
     next_etg = -math.inf
     resets_seen = live.resets
@@ -176,9 +181,12 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
                 live.maybe_recompute(t)
                 value = live.energy_to_go_j()
                 if value is not None:
+                    band = live.energy_to_go_band_j()
                     col['etg_t'].append(t)
                     col['etg_pred'].append(value)
                     col['etg_meas'].append(est.measured.net_j)
+                    col['etg_lo'].append(value if band is None else band[0])
+                    col['etg_hi'].append(value if band is None else band[1])
                 next_etg = t + ENERGY_TO_GO_PERIOD_S
         elif ok:
             col['pw_t'].append(t)
@@ -200,7 +208,7 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
     return ReplayResult(a['t'], a['pred'], measured, a['pos'], a['spd'], a['acc'], a['grd'],
                         a['rho'], a['cum_pd'], a['cum_pr'], a['pw_t'], a['cum_md'],
                         a['cum_mr'], a['etg_t'], a['etg_pred'], a['etg_meas'], live,
-                        has_power, notes)
+                        has_power, notes, etg_lower_j=a['etg_lo'], etg_upper_j=a['etg_hi'])
 
 
 def _pct(predicted: float, measured: float) -> float | None:
@@ -257,10 +265,35 @@ def energy_to_go_block(result: ReplayResult) -> dict[str, Any] | None:
         return None
     actual = total - result.etg_measured_net_so_far_j
     err = result.etg_predicted_j - actual
-    return {'mae_pct_of_trip': 100.0 * float(np.mean(np.abs(err))) / abs(total),
-            'start_error_pct': 100.0 * float(err[0]) / abs(total),
-            'max_abs_error_pct': 100.0 * float(np.max(np.abs(err))) / abs(total),
-            'samples': int(len(err))}
+    block: dict[str, Any] = {
+        'mae_pct_of_trip': 100.0 * float(np.mean(np.abs(err))) / abs(total),
+        'start_error_pct': 100.0 * float(err[0]) / abs(total),
+        'max_abs_error_pct': 100.0 * float(np.max(np.abs(err))) / abs(total),
+        'samples': int(len(err))}
+    block.update(band_block(actual, result.etg_lower_j, result.etg_upper_j, total))
+    live = result.live
+    block['profile'] = ('planned' if live.predictor is None or live.predictor.learned is None
+                        else 'learned')
+    block['class'] = live.class_name
+    return block
+
+
+def band_block(actual_j: FloatArray, lower_j: FloatArray, upper_j: FloatArray,
+               total_j: float) -> dict[str, Any]:
+    """``band_coverage`` (share of points inside ``[lower, upper]``) and the mean band width.
+
+    Args:
+        actual_j: Measured remaining energy at each 1 Hz point [J].
+        lower_j: Published lower bound at the same points [J].
+        upper_j: Published upper bound [J].
+        total_j: The trip's measured net energy [J] (the width is reported as a share of it).
+    """
+    if len(lower_j) != len(actual_j) or len(actual_j) == 0:
+        return {'band_coverage': None, 'band_mean_width_pct_of_trip': None}
+    inside = (actual_j >= lower_j) & (actual_j <= upper_j)
+    return {'band_coverage': float(np.mean(inside)),
+            'band_mean_width_pct_of_trip': 100.0 * float(np.mean(upper_j - lower_j))
+            / abs(total_j)}
 
 
 def operating_point_block(result: ReplayResult) -> dict[str, Any]:

@@ -2,6 +2,10 @@
 
 The route CSV (CONTRACT section 3) has header ``s_m,elevation_m,speed_limit_mps,stop_dwell_s``,
 rows ordered by ``s_m`` from the start terminal (``s_m = 0``) to the end of the route.
+Optional further columns may follow the four (``learn_route`` writes the learned driving
+profile there, see :mod:`busenergy_ros.core.energy_to_go`): each has a unique name, and each cell
+is a number or empty (NaN). They are kept in :attr:`Route.extra`; a reader that does not know
+them ignores them, so older route files and older readers stay valid.
 
 Grade: the known elevations are interpolated linearly onto a uniform grid of
 :data:`GRADE_GRID_STEP_M`, smoothed with a centred moving average of ``route.grade_smoothing_m``
@@ -56,6 +60,7 @@ class Route:
     stop_dwell_s: FloatArray
     grade_smoothing_m: float = 40.0
     source: str = ''
+    extra: dict[str, FloatArray] = field(default_factory=dict)
     grade_grid: FloatArray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -64,6 +69,11 @@ class Route:
         self.speed_limit_mps = np.asarray(self.speed_limit_mps, dtype=np.float64)
         self.stop_dwell_s = np.asarray(self.stop_dwell_s, dtype=np.float64)
         where = f'route {self.source}: ' if self.source else 'route: '
+        self.extra = {name: np.asarray(col, dtype=np.float64) for name, col in self.extra.items()}
+        for name, col in self.extra.items():
+            if col.shape != self.s_m.shape:
+                raise RouteError(where + f'optional column {name!r} has {col.size} values for '
+                                 f'{self.s_m.size} rows')
         if len(self.s_m) < 2:
             raise RouteError(where + 'needs at least two rows (start and end)')
         if self.s_m[0] != 0.0:
@@ -154,37 +164,54 @@ class Route:
             RouteError: naming the file and the bad line.
         """
         file_path = Path(path)
-        rows = read_csv_rows(file_path, ROUTE_HEADER, RouteError, 'route ')
-        cols: list[list[float]] = [[], [], [], []]
+        rows = read_csv_rows(file_path, None, RouteError, 'route ')
+        header = tuple(c.strip() for c in rows[0]) if rows else ()
+        names = header[len(ROUTE_HEADER):]
+        if header[:len(ROUTE_HEADER)] != ROUTE_HEADER:
+            raise RouteError(f'route {file_path}: header must be {",".join(ROUTE_HEADER)} '
+                             '(optional columns may follow)')
+        for k, name in enumerate(names):
+            if not name or name in header[:len(ROUTE_HEADER) + k]:
+                raise RouteError(f'route {file_path}: optional column {k + 5} needs a unique, '
+                                 f'non-empty name (got {name!r})')
+        width = len(header)
+        cols: list[list[float]] = [[] for _ in range(width)]
         for line_no, row in enumerate(rows[1:], start=2):
             if not row or all(not c.strip() for c in row):
                 continue
-            if len(row) != 4:
-                raise RouteError(f'route {file_path}: line {line_no}: expected 4 fields, '
+            if len(row) != width:
+                raise RouteError(f'route {file_path}: line {line_no}: expected {width} fields, '
                                  f'got {len(row)}')
             for k, cell in enumerate(row):
                 cell = cell.strip()
-                if k == 1 and cell == '':
+                if (k == 1 or k >= len(ROUTE_HEADER)) and cell == '':
                     cols[k].append(math.nan)
                     continue
                 try:
                     value = float(cell)
                 except ValueError as err:
                     raise RouteError(f'route {file_path}: line {line_no}: '
-                                     f'{ROUTE_HEADER[k]} {cell!r} is not a number') from err
+                                     f'{header[k]} {cell!r} is not a number') from err
                 if not math.isfinite(value):
                     raise RouteError(f'route {file_path}: line {line_no}: '
-                                     f'{ROUTE_HEADER[k]} must be finite')
+                                     f'{header[k]} must be finite')
                 cols[k].append(value)
+        extra = {name: np.array(cols[len(ROUTE_HEADER) + k]) for k, name in enumerate(names)}
         return cls(np.array(cols[0]), np.array(cols[1]), np.array(cols[2]), np.array(cols[3]),
-                   grade_smoothing_m=grade_smoothing_m, source=str(file_path))
+                   grade_smoothing_m=grade_smoothing_m, source=str(file_path), extra=extra)
 
     def to_csv(self, path: str | Path) -> None:
-        """Write the route in the CONTRACT format (NaN elevation as an empty cell)."""
+        """Write the route in the CONTRACT format (NaN elevation as an empty cell).
+
+        Optional columns (:attr:`extra`) follow the four, NaN as an empty cell.
+        """
+        names = list(self.extra)
         with Path(path).open('w', newline='', encoding='utf-8') as handle:
             writer = csv.writer(handle)
-            writer.writerow(ROUTE_HEADER)
-            for s, e, v, d in zip(self.s_m, self.elevation_m, self.speed_limit_mps,
-                                  self.stop_dwell_s):
+            writer.writerow(ROUTE_HEADER + tuple(names))
+            for k, (s, e, v, d) in enumerate(zip(self.s_m, self.elevation_m,
+                                                 self.speed_limit_mps, self.stop_dwell_s)):
+                more = [f'{x:.6g}' if math.isfinite(x) else ''
+                        for x in (float(self.extra[n][k]) for n in names)]
                 writer.writerow([f'{s:.3f}', '' if not math.isfinite(e) else f'{e:.3f}',
-                                 f'{v:.4f}', f'{d:.1f}'])
+                                 f'{v:.4f}', f'{d:.1f}'] + more)

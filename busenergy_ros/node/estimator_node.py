@@ -11,9 +11,9 @@ Topics (relative names, so ``__ns:=`` and ``-r`` remapping work):
 * in (``qos_profile_sensor_data`` with a deeper queue, so both reliable and best-effort
   publishers connect): ``velocity``, ``powertrain/dc_power``, ``weather/temperature``,
   ``weather/pressure``, ``weather/humidity``, ``battery`` (optional).
-* out: ``predicted_power`` (reliable, depth 10), ``energy_to_go``, ``energy_to_go_band``
-  and ``soc_at_route_end`` (reliable + transient-local, depth 1: a late subscriber gets the
-  latest value at once), ``/diagnostics`` (reliable, 1 Hz).
+* out: ``predicted_power`` (reliable, depth 10), ``energy_to_go``, ``energy_to_go_band``,
+  ``soc_at_route_end`` and ``soc_at_route_end_band`` (reliable + transient-local, depth 1: a
+  late subscriber gets the latest value at once), ``/diagnostics`` (reliable, 1 Hz).
 
 Time: a velocity, weather or battery sample's time is its ``header.stamp`` (the node clock's
 now when the stamp is zero); a ``dc_power`` sample's time is its receive time on the node clock
@@ -246,6 +246,8 @@ class EstimatorNode(Node):
         self._pub_band = self.create_publisher(Float64MultiArray, 'energy_to_go_band',
                                                LATCHED_QOS)
         self._pub_soc = self.create_publisher(Float64, 'soc_at_route_end', LATCHED_QOS)
+        self._pub_soc_band = self.create_publisher(Float64MultiArray, 'soc_at_route_end_band',
+                                                   LATCHED_QOS)
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAGNOSTICS_QOS)
         self._power_msg = Float64()
 
@@ -456,6 +458,10 @@ class EstimatorNode(Node):
             soc = self.live.soc_at_route_end()
             if _finite(soc):
                 self._pub_soc.publish(Float64(data=float(soc)))  # type: ignore[arg-type]
+            soc_band = self.live.soc_at_route_end_band()
+            if soc_band is not None and all(_finite(x) for x in soc_band):
+                self._pub_soc_band.publish(Float64MultiArray(
+                    data=[float(soc_band[0]), float(soc_band[1])]))
         except Exception as err:  # noqa: BLE001
             self._callback_failed('energy_to_go timer', err)
 

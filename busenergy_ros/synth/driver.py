@@ -21,7 +21,7 @@ from scipy.signal import lfilter
 
 from busenergy_ros.bagio import TripData
 from busenergy_ros.synth import plant as P
-from busenergy_ros.synth.route_gen import RouteTruth
+from busenergy_ros.synth.route_gen import RouteTruth, TrafficLight
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -126,10 +126,79 @@ def _limit_envelope(route: RouteTruth) -> list[float]:
     return env.tolist()
 
 
-def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int
+@dataclass(frozen=True)
+class TrafficConfig:
+    """Traffic and passenger demand of one trip (the multi-trip route set, ``route_set.py``).
+
+    Without a ``TrafficConfig`` (``traffic=None``) :func:`simulate` runs the bundled trips'
+    original rules, bit for bit. With one, the cruise factor, the congestion, the light phases
+    and the passenger demand follow these fields, and the dwell at a bus stop follows the
+    passengers who board and alight: ``dwell = dwell_base_s + dwell_per_passenger_s * (boarding
+    + alighting)`` (times a little noise), at least ``dwell_min_s``.
+
+    Attributes:
+        cruise_factor: Range of the driver's factor on the speed limit per limit segment [-].
+        random_zones_per_km: Random short congestion zones (150..300 m, crawl) per km [1/km].
+        heavy_zones: Fixed heavy-congestion stretches ``(s_start_m, s_end_m)`` (crawl at
+            ``crawl_mps`` with queue stops every 30..70 m).
+        crawl_mps: Crawl speed in congestion [m/s].
+        queue_wait_s: Range of the standstill in a congestion queue [s].
+        light_phase_s: Shift of every light's phase (time of day of the departure) [s].
+        initial_passengers: Range of passengers on board at the start terminal [-].
+        boarding_mean: Mean boarding passengers per stop at the start of the route [-]
+            (falls linearly to a quarter at the end).
+        alight_share: ``(a, b)``: share of the passengers alighting at a stop at route
+            fraction ``f`` is ``a + b f`` [-].
+        dwell_base_s: Door time of a stop [s].
+        dwell_per_passenger_s: Dwell per boarding or alighting passenger [s].
+        dwell_min_s: Shortest dwell at a bus stop [s].
+    """
+
+    cruise_factor: tuple[float, float] = (0.90, 0.99)
+    random_zones_per_km: float = 0.25
+    heavy_zones: tuple[tuple[float, float], ...] = ()
+    crawl_mps: float = 4.0
+    queue_wait_s: tuple[float, float] = (3.0, 10.0)
+    light_phase_s: float = 0.0
+    initial_passengers: tuple[int, int] = (10, 26)
+    boarding_mean: float = 5.0
+    alight_share: tuple[float, float] = (0.08, 0.35)
+    dwell_base_s: float = 8.0
+    dwell_per_passenger_s: float = 2.0
+    dwell_min_s: float = 10.0
+
+
+def _traffic_events(route: RouteTruth, env: list[float], traffic: TrafficConfig,
+                    rng: np.random.Generator, factor: FloatArray) -> list[_Event]:
+    """Congestion of a :class:`TrafficConfig` trip: crawl zones and their queue stops."""
+    events: list[_Event] = []
+    zones = [(float(a), float(b)) for a, b in traffic.heavy_zones]
+    n_random = int(rng.poisson(traffic.random_zones_per_km * route.length_m / 1000.0))
+    for _ in range(n_random):
+        z0 = rng.uniform(0.1, 0.9) * route.length_m
+        zones.append((z0, z0 + rng.uniform(150.0, 300.0)))
+    for z0, z1 in zones:
+        i0, i1 = int(z0), min(int(z1), factor.size)
+        factor[i0:i1] = np.minimum(factor[i0:i1],
+                                   traffic.crawl_mps / np.maximum(env[i0], traffic.crawl_mps))
+        pos = z0 + rng.uniform(20.0, 60.0)
+        while pos < z1:
+            events.append(_Event(float(pos), 'queue', float(rng.uniform(*traffic.queue_wait_s))))
+            pos += rng.uniform(30.0, 70.0)
+    return events
+
+
+def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int,
+             traffic: TrafficConfig | None = None
              ) -> tuple[dict[str, FloatArray], list[tuple[float, float, float, str]],
                         tuple[FloatArray, FloatArray, FloatArray, FloatArray]]:
     """Run the 100 Hz driver + plant simulation from the start to the end terminal.
+
+    Args:
+        route: The route's truth.
+        plant: The plant configuration.
+        seed: Trip seed.
+        traffic: Traffic and demand of the trip; None: the bundled trips' original rules.
 
     Returns:
         ``(fine, stops, weather)``: 100 Hz arrays, standstill events, true 1 Hz weather
@@ -144,11 +213,14 @@ def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int
     env = _limit_envelope(route)
     # Driver's cruise factor per metre (per limit segment) and congestion zones.
     factor = np.ones(n_grid)
+    cf = (0.90, 0.99) if traffic is None else traffic.cruise_factor
     for k, (s0, _) in enumerate(route.limit_changes):
         s1 = route.limit_changes[k + 1][0] if k + 1 < len(route.limit_changes) else n_grid
-        factor[int(s0):int(s1)] = rng.uniform(0.90, 0.99)
+        factor[int(s0):int(s1)] = rng.uniform(*cf)
     events: list[_Event] = []
-    n_zones = max(1, int(route.length_m / 4000))
+    if traffic is not None:
+        events = _traffic_events(route, env, traffic, rng, factor)
+    n_zones = max(1, int(route.length_m / 4000)) if traffic is None else 0
     for _ in range(n_zones):
         z0 = rng.uniform(0.15, 0.85) * route.length_m
         zlen = rng.uniform(150.0, 300.0)
@@ -160,13 +232,29 @@ def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int
             pos += rng.uniform(30.0, 70.0)
     cruise_l = (np.asarray(env) * factor).tolist()
     # Passengers and dwell at bus stops.
-    n_pass = int(rng.integers(10, 26)) if plant.passenger_profile else 0
+    if traffic is None:
+        n_pass = int(rng.integers(10, 26)) if plant.passenger_profile else 0
+    else:
+        lo_p, hi_p = traffic.initial_passengers
+        n_pass = int(rng.integers(lo_p, hi_p + 1)) if plant.passenger_profile else 0
     n0 = n_pass
     for s_stop, planned in route.stops:
-        dwell = float(np.clip(planned * (1.0 + 0.25 * rng.standard_normal()), 12.0, 55.0))
+        if traffic is None:
+            dwell = float(np.clip(planned * (1.0 + 0.25 * rng.standard_normal()), 12.0, 55.0))
         delta = 0
-        if plant.passenger_profile:
-            frac = s_stop / route.length_m
+        frac = s_stop / route.length_m
+        if traffic is not None:
+            a0, a1 = traffic.alight_share
+            alight = int(rng.binomial(n_pass, min(a0 + a1 * frac, 1.0)))
+            board = int(rng.poisson(traffic.boarding_mean * (1.0 - 0.75 * frac)))
+            moved = alight + board
+            dwell = float(max(traffic.dwell_min_s, (traffic.dwell_base_s
+                                                    + traffic.dwell_per_passenger_s * moved)
+                              * (1.0 + 0.1 * rng.standard_normal())))
+            if plant.passenger_profile:
+                new = int(np.clip(n_pass - alight + board, 0, 90))
+                delta, n_pass = new - n_pass, new
+        elif plant.passenger_profile:
             alight = int(rng.binomial(n_pass, 0.08 + 0.35 * frac))
             board = int(rng.poisson(5.0 * (1.0 - 0.75 * frac)))
             new = int(np.clip(n_pass - alight + board, 5, 45))
@@ -175,6 +263,9 @@ def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int
     events.append(_Event(route.length_m, 'end', 5.0))
     events.sort(key=lambda e: e.s_m)
     lights = route.lights
+    if traffic is not None and traffic.light_phase_s:
+        lights = [TrafficLight(li.s_m, li.cycle_s, li.red_s, li.offset_s + traffic.light_phase_s)
+                  for li in lights]
     duration_guess = route.length_m / 3.0 + 600.0
     w_t, w_temp, w_pres, w_rh = _weather(duration_guess + 1800.0, plant, rng)
     rho_l = P.air_density_kg_m3(w_temp, w_pres, w_rh).tolist()
@@ -371,7 +462,8 @@ def _sample_times(duration_s: float, period_s: float, jitter_s: float,
 
 
 def generate_trip(route: RouteTruth, plant: P.PlantConfig | None = None, seed: int = 0,
-                  t0_ns: int = T0_NS_REFERENCE) -> tuple[TripData, GroundTruth]:
+                  t0_ns: int = T0_NS_REFERENCE, traffic: TrafficConfig | None = None
+                  ) -> tuple[TripData, GroundTruth]:
     """Simulate a SYNTHETIC trip and its sensor recordings.
 
     Args:
@@ -379,12 +471,13 @@ def generate_trip(route: RouteTruth, plant: P.PlantConfig | None = None, seed: i
         plant: Plant configuration; default :class:`PlantConfig` (reference truth).
         seed: Trip seed (traffic, passengers, dwell, noise); same seed -> same arrays.
         t0_ns: Time origin of the recording [ns since the epoch].
+        traffic: Traffic and passenger demand (None: the bundled trips' original rules).
 
     Returns:
         ``(trip, truth)``: the sensor signals as a bag would hold them, and the truth.
     """
     plant = P.PlantConfig() if plant is None else plant
-    fine, stops, (w_t, w_temp, w_pres, w_rh) = simulate(route, plant, seed)
+    fine, stops, (w_t, w_temp, w_pres, w_rh) = simulate(route, plant, seed, traffic)
     rng = np.random.default_rng([seed, 1])
     t_fine = fine['t_s']
     duration = float(t_fine[-1])

@@ -141,7 +141,8 @@ def _undulation(s: FloatArray, rng: np.random.Generator, scale: float) -> FloatA
 def _build(name: str, length_m: float, n_stops: int, n_lights: int,
            limit_plan: list[tuple[float, float]],
            surfaces: list[tuple[float, float, str, float]],
-           hidden: tuple[tuple[float, float, float], ...], seed: int) -> RouteTruth:
+           hidden: tuple[tuple[float, float, float], ...], seed: int,
+           elevation_scale: float = 1.0) -> RouteTruth:
     rng = np.random.default_rng(seed)
     s = np.arange(0.0, length_m + 1.0)
     limit = np.empty_like(s)
@@ -173,7 +174,8 @@ def _build(name: str, length_m: float, n_stops: int, n_lights: int,
                                    round(rng.uniform(0.0, cycle), 1)))
     lights.sort(key=lambda li: li.s_m)
     return RouteTruth(name=name, length_m=length_m, s_m=s,
-                      declared_elevation_m=_undulation(s, rng, 1.0), speed_limit_mps=limit,
+                      declared_elevation_m=_undulation(s, rng, elevation_scale),
+                      speed_limit_mps=limit,
                       rolling_resistance=fr, surface=surface, stops=stops, lights=lights,
                       hidden_grades=hidden, limit_changes=list(limit_plan))
 
@@ -187,7 +189,11 @@ def make_route(kind: str = 'city') -> RouteTruth:
     """Build a route's truth from its fixed seed.
 
     Args:
-        kind: ``'city'`` (11.2 km, reference trips) or ``'short'`` (3 km, tests).
+        kind: ``'city'`` (11.2 km, reference trips), ``'short'`` (3 km, tests), or one of
+            the multi-trip route set (:mod:`.route_set`, every elevation declared, no hidden
+            grade): ``'flat'`` (8.4 km, 20 stops, 10 lights), ``'hilly'`` (7.6 km, 18 stops,
+            8 lights, hills of +-15 m with grades up to ~7 %), ``'congested'`` (6.8 km, 17
+            stops, 14 lights; its heavy congestion is a trip property, see ``route_set``).
 
     Raises:
         ValueError: Unknown kind.
@@ -205,4 +211,17 @@ def make_route(kind: str = 'city') -> RouteTruth:
         plan = [(0.0, v30), (250.0, v50), (1400.0, v70), (2300.0, v50), (2800.0, v30)]
         surfaces = [(700.0, 1000.0, 'cobbles', FR_COBBLES)]
         return _build('short', 3000.0, 6, 4, plan, surfaces, (SHORT_HIDDEN_RAMP,), 20241016)
-    raise ValueError(f'unknown route kind {kind!r} (expected city or short)')
+    if kind == 'flat':
+        plan = [(0.0, v30), (300.0, v50), (2000.0, v70), (3600.0, v50), (6200.0, v30),
+                (6800.0, v50), (8000.0, v30)]
+        return _build('flat', 8400.0, 20, 10, plan, [(4000.0, 4600.0, 'asphalt_worn', FR_WORN)],
+                      (), 20261101, elevation_scale=0.3)
+    if kind == 'hilly':
+        plan = [(0.0, v30), (300.0, v50), (3000.0, v30), (3500.0, v50), (7200.0, v30)]
+        return _build('hilly', 7600.0, 18, 8, plan, [(2900.0, 3400.0, 'cobbles', FR_COBBLES)],
+                      (), 20261102, elevation_scale=4.0)
+    if kind == 'congested':
+        plan = [(0.0, v30), (250.0, v50), (2600.0, v30), (3200.0, v50), (6400.0, v30)]
+        return _build('congested', 6800.0, 17, 14, plan, [], (), 20261103, elevation_scale=1.0)
+    raise ValueError(f'unknown route kind {kind!r} (expected city, short, flat, hilly or '
+                     'congested)')

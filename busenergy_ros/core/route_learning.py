@@ -1,0 +1,583 @@
+"""Learn how a route is really driven from recorded trips on it (the core of ``learn_route``).
+
+For every trip (speed samples, measured power, weather):
+
+1. **Match the route.** Position = the integrated speed; a trip whose distance is more than
+   :data:`LENGTH_TOLERANCE` off the route length, or that stands still at fewer than
+   :data:`MIN_DECLARED_STOP_SHARE` of the declared stops (within :data:`STOP_MATCH_M`), is
+   refused with the reason. Positions are then scaled onto the route length (odometry scale).
+2. **Stop events**: every standstill (speed below :data:`STANDSTILL_MPS` for at least
+   :data:`MIN_STANDSTILL_S`) away from the terminals, with its position and duration: declared
+   stops, signals, congestion queues alike.
+3. **Cruise speed per distance bin** (``energy_to_go.step_m``): the trip's speed at each bin,
+   leaving out the bins on the deceleration into and the acceleration out of its own stop
+   events (walking away from each standstill while the speed keeps rising): what the route is
+   driven at where the bus does not stop.
+4. **Acceleration and deceleration** between 1.5 and 8 m/s: the mean of the samples above
+   0.25 m/s^2 and below -0.25 m/s^2 (1 s smoothed derivative).
+5. **Energy through the model on the trip's own driving** (the vectorised estimator on the
+   trip's speed, its weather and the route grade), as energy from each bin to the end.
+
+Then, per driving class (:data:`~busenergy_ros.core.energy_to_go.ALL_CLASS` with every trip,
+and the time-of-day classes when they differ, below), across its trips: the mean cruise speed
+and its spread; the stop events clustered (events within :data:`CLUSTER_SPAN_M` of a cluster's
+first one, snapped to a declared stop within :data:`STOP_MATCH_M`), each with the share of
+trips that stopped there, the mean dwell and its spread; and the spread of the energy to go
+between the trips (``std * sqrt(1 + 1/K)``, the predictive spread for a new trip; unknown with
+one trip).
+
+**Classes.** The trips that start (first speed sample, UTC) inside the candidate peak hours
+(``learn_route --peak-hours``, default :data:`DEFAULT_PEAK_HOURS`) are compared with the others
+by their durations: when they differ systematically (Welch t >= :data:`SPLIT_MIN_T` for this
+split fixed in advance, the means more than :data:`SPLIT_MIN_SHARE` apart, at least two trips
+each) they are learned apart as ``peak`` (those windows) and ``offpeak`` (the rest of the day):
+``energy_to_go.classes``. Otherwise one class.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from busenergy_ros.core.energy_to_go import (ALL_CLASS, DrivingClass, EnergyToGoPredictor,
+                                             ProfileSettings, format_class_schedule,
+                                             route_with_classes)
+from busenergy_ros.core.adaptation import (MIN_DRIVE_POWER_W, MIN_SPEED_MPS, WARMUP_SAMPLES,
+                                           OnlineAdapter)
+from busenergy_ros.core.estimator import (FilterSettings, accept_speed_samples, predict_trip,
+                                          rho_at)
+from busenergy_ros.core.model import VehicleModel
+from busenergy_ros.core.route import Route
+
+FloatArray = npt.NDArray[np.float64]
+
+LENGTH_TOLERANCE = 0.05
+MIN_DECLARED_STOP_SHARE = 0.5
+STOP_MATCH_M = 40.0
+STANDSTILL_MPS = 0.3
+MIN_STANDSTILL_S = 1.0
+TERMINAL_M = 15.0
+CLUSTER_SPAN_M = 40.0
+RAMP_TOLERANCE_MPS = 0.25
+RAMP_MAX_M = 400.0
+SPLIT_MIN_T = 2.5
+SPLIT_MIN_SHARE = 0.08
+#: Candidate peak hours (UTC): 06:30-09:30 and 15:30-19:00.
+DEFAULT_PEAK_HOURS = [(6.5, 9.5), (15.5, 19.0)]
+SECONDS_PER_DAY = 86400.0
+
+
+class LearnError(ValueError):
+    """No usable trip, or the trips cannot be learned from; the message says why."""
+
+
+class TripInput(Protocol):
+    """What the learning needs of a trip (``bagio.TripData`` satisfies it)."""
+
+    velocity_t_s: FloatArray
+    velocity_mps: FloatArray
+    power_t_s: FloatArray
+    power_w: FloatArray
+    temperature_t_s: FloatArray
+    temperature_c: FloatArray
+    pressure_t_s: FloatArray
+    pressure_pa: FloatArray
+    humidity_t_s: FloatArray
+    humidity_rel: FloatArray
+    t0_ns: int
+
+
+@dataclass
+class TripFeatures:
+    """What one trip says about the route (see module docstring)."""
+
+    name: str
+    hour_of_day: float
+    duration_s: float
+    distance_m: float
+    speed_bins_mps: FloatArray
+    ramp_mask: npt.NDArray[np.bool_]
+    events: list[tuple[float, float]]
+    accel_mps2: float
+    decel_mps2: float
+    energy_to_go_j: FloatArray
+    model_net_j: float
+    measured_net_j: float | None
+    rho_kg_m3: float
+    measured_to_go_j: FloatArray | None
+    adapted_mass_kg: float = math.nan
+    adapted_rolling_resistance: float = math.nan
+
+
+@dataclass
+class LearnResult:
+    """The learned route, its classes and what to report."""
+
+    route: Route
+    classes: list[DrivingClass]
+    schedule: list[tuple[str, list[tuple[float, float]]]]
+    accel_mps2: float
+    decel_mps2: float
+    trips: list[TripFeatures]
+    refused: list[tuple[str, str]]
+    notes: list[str] = field(default_factory=list)
+    class_trips: dict[str, list[str]] = field(default_factory=dict)
+
+    @property
+    def schedule_text(self) -> str:
+        """``energy_to_go.classes`` for the learned parameters ('' with one class)."""
+        return format_class_schedule(self.schedule)
+
+
+def _runs(mask: npt.NDArray[np.bool_]) -> list[tuple[int, int]]:
+    """Index ranges ``[i0, i1)`` of the True runs of ``mask``."""
+    d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
+    starts = np.flatnonzero(d == 1)
+    ends = np.flatnonzero(d == -1)
+    return list(zip(starts.tolist(), ends.tolist(), strict=True))
+
+
+def _smooth(x: FloatArray, width: int) -> FloatArray:
+    if width <= 1 or len(x) < width:
+        return x.copy()
+    kernel = np.ones(width) / width
+    pad = width // 2
+    padded = np.concatenate((np.full(pad, x[0]), x, np.full(width - 1 - pad, x[-1])))
+    out: FloatArray = np.convolve(padded, kernel, mode='valid')
+    return out
+
+
+def _ramp_mask(grid: FloatArray, v_bin: FloatArray, event_s: list[float]) -> npt.NDArray[np.bool_]:
+    """Bins on the ramps into and out of each standstill (and the terminals)."""
+    mask = np.zeros(len(grid), dtype=bool)
+    n = len(grid)
+    anchors = [0] + [int(np.searchsorted(grid, s)) for s in event_s] + [n - 1]
+    vb = v_bin.tolist()
+    gl = grid.tolist()
+    for j in anchors:
+        j = min(max(j, 0), n - 1)
+        mask[j] = True
+        i = j - 1
+        while i >= 0 and gl[j] - gl[i] < RAMP_MAX_M and vb[i] >= vb[i + 1] - RAMP_TOLERANCE_MPS:
+            mask[i] = True
+            i -= 1
+        i = j + 1
+        while i < n and gl[i] - gl[j] < RAMP_MAX_M and vb[i] >= vb[i - 1] - RAMP_TOLERANCE_MPS:
+            mask[i] = True
+            i += 1
+    return mask
+
+
+def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
+                  settings: FilterSettings, grid: FloatArray,
+                  adapter: OnlineAdapter | None = None) -> TripFeatures:
+    """What one trip says about the route (module docstring, steps 1-5).
+
+    Raises:
+        LearnError: The trip does not match the route (the message says how).
+    """
+    t_all = np.asarray(trip.velocity_t_s, dtype=np.float64)
+    v_all = np.asarray(trip.velocity_mps, dtype=np.float64)
+    ok = accept_speed_samples(t_all, v_all, settings)
+    t, v = t_all[ok], np.maximum(v_all[ok], 0.0)
+    if len(t) < 10:
+        raise LearnError(f'{name}: fewer than 10 usable speed samples')
+    dt = np.diff(t)
+    step = np.where(dt <= settings.max_gap_s, 0.5 * (v[1:] + v[:-1]) * dt, 0.0)
+    s_raw = np.concatenate(([0.0], np.cumsum(step)))
+    length = route.length_m
+    dist = float(s_raw[-1])
+    if not abs(dist - length) <= LENGTH_TOLERANCE * length:
+        raise LearnError(f'{name}: distance {dist / 1e3:.2f} km does not match the route '
+                         f'length {length / 1e3:.2f} km (more than '
+                         f'{100 * LENGTH_TOLERANCE:.0f} % off)')
+    scale = length / dist
+    s = s_raw * scale
+    # standstills
+    events: list[tuple[float, float]] = []
+    period = float(np.median(dt)) if len(dt) else 0.1
+    for i0, i1 in _runs(v < STANDSTILL_MPS):
+        duration = float(t[i1 - 1] - t[i0]) + period
+        pos = float(s[i0])
+        if duration >= MIN_STANDSTILL_S and TERMINAL_M < pos < length - TERMINAL_M:
+            events.append((pos, duration))
+    stop_s, _ = route.stops
+    inner = stop_s[(stop_s > TERMINAL_M) & (stop_s < length - TERMINAL_M)]
+    if len(inner):
+        ev = np.array([e[0] for e in events]) if events else np.empty(0)
+        hit = sum(1 for x in inner if len(ev) and np.min(np.abs(ev - x)) <= STOP_MATCH_M)
+        if hit < MIN_DECLARED_STOP_SHARE * len(inner):
+            raise LearnError(f'{name}: stands still at only {hit} of the {len(inner)} declared '
+                             f'stops (within {STOP_MATCH_M:.0f} m): not this route?')
+    # cruise speed per bin (moving samples, positions strictly increasing)
+    moving = v >= STANDSTILL_MPS
+    s_mov, v_mov = s[moving], v[moving]
+    keep = np.concatenate(([True], np.diff(s_mov) > 0.0)) if len(s_mov) else moving[:0]
+    s_mov, v_mov = s_mov[keep], v_mov[keep]
+    if len(s_mov) < 2:
+        raise LearnError(f'{name}: the bus never moves')
+    v_bin = np.interp(grid, s_mov, v_mov)
+    mask = _ramp_mask(grid, v_bin, [e[0] for e in events])
+    # acceleration and deceleration away from and into standstills
+    win = max(int(round(1.0 / period)), 1)
+    a = _smooth(np.gradient(_smooth(v, win), t), win)
+    band = (v > 1.5) & (v < 8.0)
+    acc = a[band & (a > 0.25)]
+    dec = -a[band & (a < -0.25)]
+    # energy through the model on the trip's own driving
+    rho = rho_at(t_all, (trip.temperature_t_s, trip.temperature_c),
+                 (trip.pressure_t_s, trip.pressure_pa), (trip.humidity_t_s, trip.humidity_rel))
+    pred = predict_trip(model, t_all, v_all, rho, route, settings)
+    held = np.where(pred.restarted, 0.0, np.diff(pred.t_s, prepend=pred.t_s[0]))
+    cum = np.cumsum(pred.power_w * held)
+    along = np.maximum.accumulate(pred.position_m * scale)
+    total = float(cum[-1]) if len(cum) else 0.0
+    etg = total - np.interp(grid, along, cum)
+    measured = None
+    measured_to_go = None
+    if len(trip.power_t_s) > 1:
+        pt = np.asarray(trip.power_t_s, dtype=np.float64)
+        pw = np.asarray(trip.power_w, dtype=np.float64)
+        good = np.isfinite(pt) & np.isfinite(pw)
+        pt, pw = pt[good], pw[good]
+        order = np.argsort(pt, kind='stable')
+        pt, pw = pt[order], pw[order]
+        pdt = np.diff(pt)
+        e_cum = np.concatenate(([0.0], np.cumsum(pw[1:] * np.where(pdt <= settings.max_gap_s,
+                                                                     pdt, 0.0))))
+        measured = float(e_cum[-1])
+        # measured energy so far at each bin: at the time the trip first reaches it
+        t_at = np.interp(grid, np.maximum.accumulate(s), t)
+        measured_to_go = measured - np.interp(t_at, pt, e_cum)
+    hour = ((trip.t0_ns * 1e-9 + float(t[0])) % SECONDS_PER_DAY) / 3600.0
+    feats = TripFeatures(name, hour, float(t[-1] - t[0]), dist, v_bin, mask, events,
+                         float(np.mean(acc)) if len(acc) > 20 else math.nan,
+                         float(np.mean(dec)) if len(dec) > 20 else math.nan,
+                         etg, total, measured, float(np.mean(rho)), measured_to_go)
+    if adapter is not None and measured is not None:
+        feats.adapted_mass_kg, feats.adapted_rolling_resistance = _adapt(
+            adapter, pred.t_model_s, pred.speed_mps, pred.accel_mps2, pred.grade, pred.rho_kg_m3,
+            pt, pw)
+    return feats
+
+
+def _adapt(adapter: OnlineAdapter, t_s: FloatArray, v: FloatArray, a: FloatArray,
+           grade: FloatArray, rho: FloatArray, power_t_s: FloatArray,
+           power_w: FloatArray) -> tuple[float, float]:
+    """Trip means of the online adapter's mass and f_r estimates (after its warm-up).
+
+    The node's adapter, fed the vectorised estimator's samples with the measured power at
+    their times: what it will typically estimate on this route, biases included.
+    """
+    adapter.reset()
+    p = np.interp(t_s, power_t_s, power_w)
+    use = (p > MIN_DRIVE_POWER_W) & (v > MIN_SPEED_MPS)
+    masses, frs = [], []
+    for vi, ai, gi, ri, pi in zip(v[use].tolist(), a[use].tolist(), grade[use].tolist(),
+                                  rho[use].tolist(), p[use].tolist(), strict=True):
+        if adapter.update(vi, ai, gi, ri, pi) and adapter.samples_used >= WARMUP_SAMPLES:
+            masses.append(adapter.mass_kg)
+            frs.append(adapter.rolling_resistance)
+    if len(masses) < 10:
+        return math.nan, math.nan
+    return float(np.mean(masses)), float(np.mean(frs))
+
+
+def _cluster(events: list[tuple[int, float, float]], n_trips: int, declared: FloatArray
+             ) -> list[tuple[float, float, float, float]]:
+    """Cluster ``(trip, s, dwell)`` events: ``(s, probability, mean dwell, dwell std)``."""
+    out: list[tuple[float, float, float, float]] = []
+    events = sorted(events, key=lambda e: e[1])
+    k = 0
+    while k < len(events):
+        first = events[k][1]
+        group = []
+        while k < len(events) and events[k][1] - first <= CLUSTER_SPAN_M:
+            group.append(events[k])
+            k += 1
+        per_trip: dict[int, float] = {}
+        for trip, _, dwell in group:
+            per_trip[trip] = per_trip.get(trip, 0.0) + dwell
+        pos = float(np.mean([e[1] for e in group]))
+        if len(declared):
+            near = int(np.argmin(np.abs(declared - pos)))
+            if abs(declared[near] - pos) <= STOP_MATCH_M:
+                pos = float(declared[near])
+        dwells = np.array(list(per_trip.values()))
+        std = float(np.std(dwells, ddof=1)) if len(dwells) > 1 else math.nan
+        out.append((pos, min(len(per_trip) / n_trips, 1.0), float(dwells.mean()), std))
+    # Two clusters snapped onto one declared stop: merge them.
+    merged: dict[float, tuple[float, float, float]] = {}
+    for pos, p, dwell, std in out:
+        if pos in merged:
+            p0, d0, s0 = merged[pos]
+            p_new = min(p0 + p, 1.0)
+            merged[pos] = (p_new, (p0 * d0 + p * dwell) / (p0 + p), s0)
+        else:
+            merged[pos] = (p, dwell, std)
+    return [(pos, p, d, s) for pos, (p, d, s) in sorted(merged.items())]
+
+
+def _class_columns(name: str, feats: list[TripFeatures], grid: FloatArray, route: Route
+                   ) -> tuple[FloatArray, FloatArray, list[tuple[float, float, float, float]],
+                              FloatArray]:
+    """Cruise speed and spread on ``grid``, clustered events, energy spread on ``grid``."""
+    speed = np.stack([f.speed_bins_mps for f in feats])
+    valid = ~np.stack([f.ramp_mask for f in feats])
+    count = valid.sum(axis=0)
+    total = np.where(valid, speed, 0.0).sum(axis=0)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        mean = total / count
+        sq = np.where(valid, (speed - mean) ** 2, 0.0).sum(axis=0)
+        std = np.where(count > 1, np.sqrt(sq / np.maximum(count - 1, 1)), np.nan)
+    have = count > 0
+    mean = (np.interp(grid, grid[have], mean[have]) if have.sum() >= 2
+            else np.mean(speed, axis=0))
+    mean = _smooth(np.maximum(mean, 0.5), 3)
+    declared = route.stops[0]
+    events = [(k, s, d) for k, f in enumerate(feats) for s, d in f.events]
+    clusters = _cluster(events, len(feats), declared)
+    if len(feats) > 1:
+        measured = [f.measured_to_go_j for f in feats]
+        etg = np.stack([m for m in measured if m is not None]
+                       if all(m is not None for m in measured)
+                       else [f.energy_to_go_j for f in feats])
+        spread = np.std(etg, axis=0, ddof=1) * math.sqrt(1.0 + 1.0 / len(feats))
+    else:
+        spread = np.full(len(grid), np.nan)
+    return mean, std, clusters, spread
+
+
+def in_windows(hour: float, windows: list[tuple[float, float]]) -> bool:
+    """Whether ``hour`` [h] lies in one of the ``[start, end)`` windows (``end < start`` wraps)."""
+    h = hour % 24.0
+    return any((a <= h < b) if a <= b else (h >= a or h < b) for a, b in windows)
+
+
+def complement(windows: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """The hours of the day outside ``windows``, as windows."""
+    edges = sorted((a % 24.0, b % 24.0 if b < 24.0 else 24.0) for a, b in windows)
+    out: list[tuple[float, float]] = []
+    t = 0.0
+    for a, b in edges:
+        if b < a:  # wraps: covers [a, 24) and [0, b)
+            out = [(x, y) for x, y in out if x >= b]
+            t = max(t, b)
+            if a > t:
+                out.append((t, a))
+            t = 24.0
+            continue
+        if a > t:
+            out.append((t, a))
+        t = max(t, b)
+    if t < 24.0:
+        out.append((t, 24.0))
+    if len(out) > 1 and out[0][0] == 0.0 and out[-1][1] == 24.0:
+        out = [(out[-1][0], out[0][1])] + out[1:-1]
+    return [(a, b) for a, b in out if b != a]
+
+
+def split_by_time_of_day(feats: list[TripFeatures], peak: list[tuple[float, float]]
+                         ) -> tuple[list[int], list[int], float] | None:
+    """Peak / off-peak trips when they differ systematically (module docstring).
+
+    Returns:
+        ``(peak indices, off-peak indices, Welch t)`` or None (no split, or not significant).
+    """
+    if not peak:
+        return None
+    inside = [k for k, f in enumerate(feats) if in_windows(f.hour_of_day, peak)]
+    outside = [k for k in range(len(feats)) if k not in inside]
+    if len(inside) < 2 or len(outside) < 2:
+        return None
+    d = np.array([f.duration_s for f in feats])
+    a, b = d[inside], d[outside]
+    floor = (0.01 * d.mean()) ** 2
+    se = math.sqrt(max(float(np.var(a, ddof=1)), floor) / len(a)
+                   + max(float(np.var(b, ddof=1)), floor) / len(b))
+    t = abs(float(a.mean() - b.mean())) / se
+    share = abs(float(a.mean() - b.mean())) / float(min(a.mean(), b.mean()))
+    if t < SPLIT_MIN_T or share < SPLIT_MIN_SHARE:
+        return None
+    return inside, outside, t
+
+
+def learn(route: Route, trips: list[tuple[str, TripInput]], model: VehicleModel,
+          settings: FilterSettings, profile: ProfileSettings,
+          peak_hours: list[tuple[float, float]] | None = None,
+          adapter: OnlineAdapter | None = None) -> LearnResult:
+    """Learn the route's driving classes from trips (see module docstring).
+
+    Args:
+        route: The declared route.
+        trips: ``(name, trip)`` pairs.
+        model: The vehicle model (energy through the model on each trip's driving).
+        settings: Speed-sample acceptance and filter settings.
+        profile: Profile settings (grid step; fallback acceleration and deceleration).
+        peak_hours: Candidate peak windows of the time of day [h, UTC] (default
+            :data:`DEFAULT_PEAK_HOURS`; empty: no classes).
+        adapter: The node's online adapter (``adaptation.*``) to learn what it estimates on
+            these trips (the reference model of each class); None: the declared model.
+
+    Trips that do not match the route are left out and listed in ``refused`` with the reason.
+
+    Raises:
+        LearnError: No trip matches the route (the first reason is named).
+    """
+    length = route.length_m
+    step_m = profile.step_m
+    grid = np.unique(np.concatenate((np.arange(0.0, length, step_m), [length])))
+    feats: list[TripFeatures] = []
+    refused: list[tuple[str, str]] = []
+    for name, trip in trips:
+        try:
+            feats.append(trip_features(name, trip, route, model, settings, grid, adapter))
+        except LearnError as err:
+            refused.append((name, str(err)))
+    if not feats:
+        raise LearnError(refused[0][1] if refused else 'no trips given')
+    notes: list[str] = []
+    if len(feats) == 1:
+        notes.append('one trip: the spread between trips is unknown (the band uses the model '
+                     'error only)')
+    groups: dict[str, list[int]] = {ALL_CLASS: list(range(len(feats)))}
+    schedule: list[tuple[str, list[tuple[float, float]]]] = []
+    peak = DEFAULT_PEAK_HOURS if peak_hours is None else peak_hours
+    split = split_by_time_of_day(feats, peak)
+    if split is not None:
+        groups['peak'], groups['offpeak'] = split[0], split[1]
+        schedule = [('peak', list(peak)), ('offpeak', complement(peak))]
+        notes.append(f'trips differ systematically by the time of day: peak ({len(split[0])} '
+                     f'trips, mean {np.mean([feats[k].duration_s for k in split[0]]):.0f} s) '
+                     f'and offpeak ({len(split[1])} trips, mean '
+                     f'{np.mean([feats[k].duration_s for k in split[1]]):.0f} s), Welch t '
+                     f'{split[2]:.1f}: learned apart')
+    elif peak and len(feats) >= 4:
+        notes.append('peak and off-peak trips do not differ systematically (or fewer than two '
+                     'of either): one class')
+    per_class = {name: _class_columns(name, [feats[k] for k in idx], grid, route)
+                 for name, idx in groups.items()}
+    # Rows: the route's own rows, the grid, and every class's event positions.
+    event_s = [c[0] for _, _, clusters, _ in per_class.values() for c in clusters]
+    rows = np.unique(np.concatenate((route.s_m, grid, np.array(event_s, dtype=np.float64))))
+    rows = rows[(rows >= 0.0) & (rows <= length)]
+    base = _resample_route(route, rows)
+    acc = [f.accel_mps2 for f in feats if math.isfinite(f.accel_mps2)]
+    dec = [f.decel_mps2 for f in feats if math.isfinite(f.decel_mps2)]
+    accel = float(np.median(acc)) if acc else math.nan
+    decel = float(np.median(dec)) if dec else math.nan
+    learned_profile = ProfileSettings(
+        accel_mps2=accel if math.isfinite(accel) else profile.accel_mps2,
+        decel_mps2=decel if math.isfinite(decel) else profile.decel_mps2,
+        step_m=profile.step_m, stop_dwell_scale=profile.stop_dwell_scale)
+    classes = []
+    for name, (mean, std, clusters, spread) in per_class.items():
+        p = np.zeros(len(rows))
+        dwell = np.zeros(len(rows))
+        dwell_std = np.full(len(rows), np.nan)
+        for pos, prob, d, sd in clusters:
+            i = int(np.searchsorted(rows, pos))
+            p[i], dwell[i], dwell_std[i] = prob, d, sd
+        members = [feats[k] for k in groups[name]]
+        ref_m = [f.adapted_mass_kg for f in members if math.isfinite(f.adapted_mass_kg)]
+        ref_f = [f.adapted_rolling_resistance for f in members
+                 if math.isfinite(f.adapted_rolling_resistance)]
+        cls = DrivingClass(name, rows, np.interp(rows, grid, mean), np.interp(rows, grid, std),
+                           p, dwell, dwell_std, np.interp(rows, grid, spread),
+                           np.ones(len(rows)),
+                           float(np.mean(ref_m)) if ref_m else model.mass_kg,
+                           float(np.mean(ref_f)) if ref_f
+                           else model.rolling_resistance_coefficient)
+        classes.append(_with_energy_scale(cls, base, model, learned_profile, members, grid))
+    learned = route_with_classes(base, classes)
+    return LearnResult(learned, classes, schedule, accel, decel, feats, refused, notes,
+                       {name: [feats[k].name for k in idx] for name, idx in groups.items()})
+
+
+def _with_energy_scale(cls: DrivingClass, route: Route, model: VehicleModel,
+                       profile: ProfileSettings, members: list[TripFeatures],
+                       grid: FloatArray) -> DrivingClass:
+    """The class with ``energy_scale``: mean trip energy to go / the profile's (held at the end).
+
+    Where the profile's energy to go falls below 5 % of the route's the last ratio is held
+    (the ratio of two small numbers is noise).
+    """
+    rho = float(np.mean([f.rho_kg_m3 for f in members]))
+    typical = cls.reference_model(model)
+    pred = EnergyToGoPredictor(route, typical, profile, cls)
+    profile_j = pred.table_j(typical, rho)
+    assert pred.learned is not None
+    own = np.interp(cls.s_m, pred.learned.s, profile_j / pred.learned.scale)
+    measured = [f.measured_to_go_j for f in members]
+    ref = ([m for m in measured if m is not None] if all(m is not None for m in measured)
+           else [f.energy_to_go_j for f in members])
+    trips = np.interp(cls.s_m, grid, np.mean(np.stack(ref), axis=0))
+    reliable = own > 0.05 * max(float(own[0]), 1.0)
+    scale = np.where(reliable, trips / np.where(reliable, own, 1.0), np.nan)
+    last = np.maximum.accumulate(np.where(reliable, np.arange(len(scale)), 0))
+    scale = np.clip(scale[last] if reliable.any() else np.ones(len(scale)), 0.5, 2.0)
+    return DrivingClass(cls.name, cls.s_m, cls.speed_mps, cls.speed_std_mps,
+                        cls.stop_probability, cls.dwell_s, cls.dwell_std_s, cls.energy_std_j,
+                        _smooth(scale, 5), cls.ref_mass_kg, cls.ref_rolling_resistance)
+
+
+def _resample_route(route: Route, rows: FloatArray) -> Route:
+    """The declared route on new rows: same grade, limits and declared stops."""
+    known = np.isfinite(route.elevation_m)
+    elev = np.full(len(rows), np.nan)
+    if known.sum() >= 2:
+        elev = np.interp(rows, route.s_m[known], route.elevation_m[known])
+        seg = np.clip(np.searchsorted(route.s_m, rows, side='right') - 1, 0, len(route.s_m) - 2)
+        on_row = np.isin(rows, route.s_m)
+        ok = (known[seg] & known[seg + 1]) | (on_row & known[np.searchsorted(route.s_m, rows)
+                                                             .clip(0, len(route.s_m) - 1)])
+        elev = np.where(ok, elev, np.nan)
+    limit = route.speed_limit_at(rows)
+    limit[-1] = route.speed_limit_mps[-1]
+    dwell = np.zeros(len(rows))
+    stop_s, stop_d = route.stops
+    dwell[np.searchsorted(rows, stop_s)] = stop_d
+    return Route(rows, elev, limit, dwell, grade_smoothing_m=route.grade_smoothing_m,
+                 source=route.source)
+
+
+def summary(result: LearnResult) -> dict[str, Any]:
+    """JSON-ready summary of a learning run (``learn_route.json``)."""
+    def finite(x: float | None) -> float | None:
+        return None if x is None or not math.isfinite(x) else float(x)
+
+    classes = {}
+    for cls in result.classes:
+        events = cls.stop_probability > 0.0
+        trips = result.class_trips.get(cls.name, [])
+        durations = [f.duration_s for f in result.trips if f.name in trips]
+        classes[cls.name] = {
+            'trips': trips,
+            'mean_duration_s': finite(float(np.mean(durations))) if durations else None,
+            'stop_events': int(events.sum()),
+            'expected_stops': float(cls.stop_probability.sum()),
+            'expected_dwell_s': float(np.sum(cls.stop_probability * cls.dwell_s)),
+            'mean_cruise_speed_mps': float(np.mean(cls.speed_mps)),
+            'energy_to_go_std_at_start_kwh': finite(float(cls.energy_std_j[0]) / 3.6e6),
+            'spread_known': cls.spread_known,
+        }
+    return {
+        'route_length_m': result.route.length_m,
+        'trips': [{'bag': f.name, 'hour_of_day_utc': f.hour_of_day, 'duration_s': f.duration_s,
+                   'distance_m': f.distance_m, 'stop_events': len(f.events),
+                   'model_net_kwh': f.model_net_j / 3.6e6,
+                   'measured_net_kwh': None if f.measured_net_j is None
+                   else f.measured_net_j / 3.6e6,
+                   'class': next((c for c in ('peak', 'offpeak')
+                                  if f.name in result.class_trips.get(c, [])), ALL_CLASS)}
+                  for f in result.trips],
+        'refused': [{'bag': b, 'reason': r} for b, r in result.refused],
+        'classes': classes,
+        'energy_to_go.classes': result.schedule_text,
+        'accel_mps2': finite(result.accel_mps2),
+        'decel_mps2': finite(result.decel_mps2),
+        'notes': list(result.notes),
+    }

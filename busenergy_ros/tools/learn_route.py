@@ -1,0 +1,141 @@
+"""``learn_route BAG [BAG ...] --params P --out DIR``: learn how a route is really driven.
+
+From recorded trips on one route (CONTRACT section 4) it learns the cruise speed along the route
+per distance bin, where the bus really stands still (declared stops, signals, congestion) with
+the share of trips that stop there and for how long, and the spread of these between trips
+(:mod:`busenergy_ros.core.route_learning`). When the trips differ systematically by the time of
+day (peak / off-peak) the classes are learned apart.
+
+Writes, all or nothing (a temporary sibling directory renamed at the end):
+
+- ``DIR/route.csv``: the declared route (its four columns, resampled onto the learned rows)
+  plus the learned columns ``<column>@<class>`` (``speed_mps``, ``speed_std_mps``,
+  ``stop_probability``, ``dwell_s``, ``dwell_std_s``, ``energy_std_j``); any route reader that
+  ignores optional columns still reads it as the declared route;
+- ``DIR/params.yaml``: the complete parameters of ``--params`` with ``route_file: route.csv``,
+  the learned ``energy_to_go.accel_mps2`` / ``decel_mps2`` and ``energy_to_go.classes``,
+  ``energy_to_go.observed_ratio_prior_fraction: 0.0`` (the learned profile already holds what
+  that correction is for) and the loss map path made absolute, loadable as it is by
+  ``estimator`` and ``replay``;
+- ``DIR/learn_route.json``: trips used and refused (with the reason), classes, notes.
+
+A trip that does not match the route (distance, declared stops) is refused with the reason on
+stderr and in the JSON; if no trip is left, exit 2 and nothing is written.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from busenergy_ros.tools.common import (EXIT_OK, ToolError, atomic_output_dir, make_parser,
+                                        run_tool)
+
+PROG = 'learn_route'
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface."""
+    parser = make_parser(PROG, 'Learn how a route is really driven (speed along the route, '
+                               'stops, dwell, their spread; peak/off-peak classes) from '
+                               'recorded trips, for energy_to_go.')
+    parser.add_argument('bags', nargs='+', metavar='BAG', help='trip bags on the route')
+    parser.add_argument('--params', required=True, help='parameters YAML (estimator)')
+    parser.add_argument('--out', required=True, help='output directory')
+    parser.add_argument('--route', help='route CSV (default: route_file of --params)')
+    parser.add_argument('--peak-hours', default='06:30-09:30+15:30-19:00',
+                        help='candidate peak windows of the time of day, UTC, HH:MM-HH:MM joined '
+                             'by + (default %(default)s; "" for one class): trips starting '
+                             'there are learned apart when they differ systematically')
+    parser.add_argument('--quiet', action='store_true', help='no summary on stdout')
+    return parser
+
+
+def _body(argv: list[str]) -> int:
+    from busenergy_ros import bagio
+    from busenergy_ros.core.adaptation import OnlineAdapter
+    from busenergy_ros.core.energy_to_go import ProfileSettings, parse_class_schedule
+    from busenergy_ros.core.estimator import FilterSettings
+    from busenergy_ros.core.model import VehicleModel
+    from busenergy_ros.core.params import load_params_file, params_to_yaml
+    from busenergy_ros.core.route import Route
+    from busenergy_ros.core.route_learning import LearnError, learn, summary
+    args = build_parser().parse_args(argv)
+    params = load_params_file(args.params)
+    route_path = Path(args.route) if args.route else params.resolve('route_file')
+    if route_path is None:
+        raise ToolError(f'{PROG}: no route: give --route or set route_file in {args.params}')
+    route = Route.from_csv(route_path, params['route.grade_smoothing_m'])
+    if len(set(args.bags)) != len(args.bags):
+        raise ToolError(f'{PROG}: a bag is given twice')
+    trips = []
+    synthetic = False
+    for bag in args.bags:
+        trip = bagio.read_trip(bag, min_velocity_messages=2)
+        synthetic |= trip.synthetic
+        trips.append((str(bag), trip))
+    model = VehicleModel.from_params(params)
+    try:
+        peak = (parse_class_schedule(f'peak@{args.peak_hours}')[0][1]
+                if args.peak_hours.strip() else [])
+    except ValueError as err:
+        raise ToolError(f'{PROG}: --peak-hours: {err}') from err
+    try:
+        v = params.values
+        adapter = (OnlineAdapter(model, v['vehicle.max_payload_kg'],
+                                 v['adaptation.forgetting_factor'],
+                                 v['adaptation.initial_mass_std_kg'])
+                   if v['adaptation.enabled'] else None)
+        result = learn(route, trips, model, FilterSettings.from_params(params),
+                       ProfileSettings.from_params(params), peak, adapter)
+    except LearnError as err:
+        raise ToolError(f'{PROG}: {err}') from err
+    for _bag, reason in result.refused:
+        print(f'{PROG}: refused {reason}', file=sys.stderr)
+    values = dict(params.values)
+    lm = params.resolve('powertrain.loss_map_file')
+    values['powertrain.loss_map_file'] = str(lm.resolve()) if lm is not None else ''
+    values['route_file'] = 'route.csv'
+    for key, learned in (('energy_to_go.accel_mps2', result.accel_mps2),
+                         ('energy_to_go.decel_mps2', result.decel_mps2)):
+        if math.isfinite(learned):
+            values[key] = round(min(max(learned, 0.05), 5.0), 3)
+    values['energy_to_go.classes'] = result.schedule_text
+    # The observed-consumption ratio absorbs what a planned profile cannot know (traffic,
+    # driving style): the learned profile knows it, and the ratio's noise (the kinetic energy
+    # swinging between acceleration and regeneration) only adds error on a learned route.
+    values['energy_to_go.observed_ratio_prior_fraction'] = 0.0
+    report = summary(result)
+    report['params'] = str(args.params)
+    report['declared_route'] = str(route_path)
+    if synthetic:
+        report['data'] = ('SYNTHETIC data: these bags were generated by busenergy_ros.synth, '
+                          'not measured on a bus')
+    comments = (f'# Learned by learn_route from {len(result.trips)} trip(s) on '
+                f'{Path(route_path).name}; route_file holds the learned driving profile.\n')
+    with atomic_output_dir(args.out) as tmp:
+        result.route.to_csv(tmp / 'route.csv')
+        (tmp / 'params.yaml').write_text(params_to_yaml(values, comments=comments),
+                                         encoding='utf-8')
+        (tmp / 'learn_route.json').write_text(json.dumps(report, indent=2, allow_nan=False)
+                                              + '\n', encoding='utf-8')
+    if not args.quiet:
+        print(f'learned {len(result.trips)} trip(s), refused {len(result.refused)}; classes: '
+              + ', '.join(f'{c.name} ({len(result.class_trips[c.name])} trips, '
+                          f'{c.stop_probability.sum():.1f} expected stops)'
+                          for c in result.classes))
+        for note in result.notes:
+            print(f'note: {note}')
+        print(f'wrote {args.out}/route.csv, params.yaml, learn_route.json')
+    return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point (``ros2 run busenergy_ros learn_route`` / ``python -m busenergy_ros``)."""
+    return run_tool(PROG, _body, argv)
+
+
+if __name__ == '__main__':
+    sys.exit(main())
