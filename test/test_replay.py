@@ -293,3 +293,55 @@ def test_looped_trip_reports_the_last_pass_consistently() -> None:
     # still counted in the first: one 0.1 s interval of 600 differs.
     assert result.live.estimator.measured.net_j == pytest.approx(
         single.live.estimator.measured.net_j, rel=0.01)
+
+
+def test_output_bag_holds_inputs_outputs_and_the_node_qos(reference_report: dict) -> None:
+    """One bag: the inputs (as recorded), predictions, band, diagnostics; the node's offered
+    QoS in metadata.yaml and in the MCAP channels (read with the independent mcap reader)."""
+    import yaml
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    out = Path(reference_report['_dir']) / 'pred'
+    source: dict[str, int] = {}
+    with next(REFERENCE.glob('*.mcap')).open('rb') as handle:
+        for _s, channel, _m in make_reader(handle).iter_messages():
+            source[channel.topic] = source.get(channel.topic, 0) + 1
+    counts: dict[str, int] = {}
+    qos: dict[str, str] = {}
+    last: dict[str, object] = {}
+    log_times: list[int] = []
+    with next(out.glob('*.mcap')).open('rb') as handle:
+        reader = make_reader(handle, decoder_factories=[DecoderFactory()])
+        for _schema, channel, message, msg in reader.iter_decoded_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            qos[channel.topic] = channel.metadata.get('offered_qos_profiles', '')
+            last[channel.topic] = msg
+            log_times.append(message.log_time)
+    assert log_times == sorted(log_times)  # one merged stream in log-time order
+    for topic in ('/velocity', '/powertrain/dc_power', '/weather/temperature',
+                  '/weather/pressure', '/weather/humidity'):
+        assert counts[topic] == source[topic], topic  # every input message copied
+    ticks = counts['/energy_to_go']
+    assert counts['/energy_to_go_band'] == ticks and counts['/diagnostics'] == ticks
+    band = last['/energy_to_go_band'].data  # type: ignore[attr-defined]
+    assert len(band) == 2 and band[0] <= band[1]
+    statuses = last['/diagnostics'].status  # type: ignore[attr-defined]
+    assert [st.name for st in statuses] == ['/estimator: inputs', '/estimator: estimation',
+                                            '/estimator: adaptation', '/estimator: energy to go']
+    assert {st.hardware_id for st in statuses} == {'/estimator'}
+    # offered QoS: transient local (latched) for the energy-to-go topics, as the node offers
+    for topic in ('/energy_to_go', '/energy_to_go_band', '/soc_at_route_end',
+                  '/predicted_power', '/diagnostics'):
+        if topic in qos:
+            profile = yaml.safe_load(qos[topic])[0]
+            assert profile['reliability'] in (1, 'reliable'), topic
+            latched = topic not in ('/predicted_power', '/diagnostics')
+            assert profile['durability'] in ((1, 'transient_local') if latched
+                                             else (2, 'volatile')), topic
+            assert profile['depth'] == (1 if latched else 10), topic
+    meta = yaml.safe_load((out / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    topics = {t['topic_metadata']['name']: t['topic_metadata']
+              for t in meta['topics_with_message_count']}
+    etg_qos = topics['/energy_to_go']['offered_qos_profiles']
+    assert etg_qos[0]['durability'] == 'transient_local' and etg_qos[0]['depth'] == 1
+    assert meta['custom_data']['busenergy_ros.synthetic'] == 'true'  # SYNTHETIC kept

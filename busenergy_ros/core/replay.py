@@ -114,7 +114,8 @@ def merged_order(trip: TripSignals) -> tuple[npt.NDArray[np.int8], npt.NDArray[n
 def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None, *,
                adaptation: bool | None = None,
                progress: Callable[[float], None] | None = None,
-               live: LiveEstimator | None = None) -> ReplayResult:
+               live: LiveEstimator | None = None,
+               on_tick: Callable[[float], None] | None = None) -> ReplayResult:
     """Feed a trip through the node's estimator in time order (see module docstring).
 
     Args:
@@ -124,6 +125,9 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
         adaptation: Force online adaptation on/off (None: ``adaptation.enabled``).
         progress: Called with the fraction done, about 100 times.
         live: An already configured estimator to use (e.g. with learned effects).
+        on_tick: Called with the trip time [s] at each 1 Hz energy-to-go point, after the
+            table was brought up to date (``replay --output-bag`` records the node's 1 Hz
+            outputs there).
     """
     if live is None:
         live = LiveEstimator(params, route, adaptation=adaptation)
@@ -180,6 +184,8 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
                     col['etg_pred'].append(value)
                     col['etg_meas'].append(est.measured.net_j)
                 next_etg = t + ENERGY_TO_GO_PERIOD_S
+                if on_tick is not None:
+                    on_tick(t)
         elif ok:
             col['pw_t'].append(t)
             col['pw_v'].append(power[i])

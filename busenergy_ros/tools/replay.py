@@ -8,8 +8,10 @@ Outputs (each written atomically; on any error none is written):
 - ``--report OUT.json``: the CONTRACT section 5 report;
 - ``--plot OUT.png``: the paper-style figure (cumulative discharged and regenerated energy,
   measured vs model, with the power residual underneath);
-- ``--output-bag DIR``: ``/predicted_power`` (one per accepted speed sample) and
-  ``/energy_to_go`` (1 Hz) as ``std_msgs/msg/Float64`` in an MCAP rosbag2.
+- ``--output-bag DIR``: one MCAP rosbag2 with the trip's inputs (copied), ``/predicted_power``
+  (one per accepted speed sample) and, at 1 Hz, ``/energy_to_go``, ``/energy_to_go_band``,
+  ``/soc_at_route_end`` and ``/diagnostics``, each with the QoS the node offers recorded
+  (:mod:`busenergy_ros.tools.output_bag`).
 A summary table goes to stdout (``--quiet`` silences it); a progress bar to stderr on a TTY.
 """
 from __future__ import annotations
@@ -164,8 +166,19 @@ def _body(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     bar = ProgressBar('reading')
     params, route, trip = load_inputs(args.bag, args.params, args.route, progress=bar)
-    result = run_replay(trip, params, route, adaptation=False if args.no_adaptation else None,
-                        progress=ProgressBar('replay'))
+    ticks = None
+    if args.output_bag:
+        from busenergy_ros.core.live import LiveEstimator
+        from busenergy_ros.tools.output_bag import TickRecorder
+        live = LiveEstimator(params, route, adaptation=False if args.no_adaptation else None)
+        ticks = TickRecorder(live, (trip.battery_t_s.tolist(), trip.battery_soc.tolist()),
+                             params['vehicle_id'] or '/estimator')
+        result = run_replay(trip, params, route, progress=ProgressBar('replay'), live=live,
+                            on_tick=ticks)
+    else:
+        result = run_replay(trip, params, route,
+                            adaptation=False if args.no_adaptation else None,
+                            progress=ProgressBar('replay'))
     report = score(result, str(args.bag))
     if trip.synthetic:
         report['data'] = SYNTHETIC_NOTE
@@ -182,12 +195,15 @@ def _body(argv: list[str]) -> int:
                               encoding='utf-8')
         if args.plot:
             plot_replay(result, stack.enter_context(atomic_output_file(args.plot)), title)
-        if args.output_bag:  # last: it is renamed into place by the writer itself
-            bagio.write_float64_topics(
-                args.output_bag, trip.t0_ns,
-                {'/predicted_power': (result.t_s, result.predicted_w),
-                 '/energy_to_go': (result.etg_t_s, result.etg_predicted_j)},
-                overwrite=True, custom_data=trip.custom_data)
+        if ticks is not None:  # last: it is renamed into place by the writer itself
+            from busenergy_ros.tools.output_bag import write_output_bag
+            try:
+                write_output_bag(args.output_bag, args.bag, trip.t0_ns,
+                                 (result.t_s, result.predicted_w), ticks,
+                                 custom_data=trip.custom_data)
+            except (OSError, ValueError) as err:
+                raise bagio.BagError(f'{args.output_bag}: cannot write the output bag '
+                                     f'({err})') from err
     if not args.quiet:
         print(format_table(report, trip.synthetic))
     return EXIT_OK
