@@ -230,3 +230,30 @@ def test_process_help_and_stray_argument() -> None:
     out = subprocess.run([*cmd, 'oops'], cwd=REPO, env=node_env(), capture_output=True,
                          text=True, timeout=30)
     assert out.returncode == 2 and "'oops'" in out.stderr
+
+
+def test_start_path_and_first_prediction_do_not_import_scipy() -> None:
+    """scipy costs ~0.45 s of process start: the node's start and per-message path avoid it."""
+    code = (
+        'import sys\n'
+        'import rclpy\n'
+        'from rclpy.context import Context\n'
+        'from geometry_msgs.msg import TwistStamped\n'
+        'from busenergy_ros.node.estimator_node import EstimatorNode\n'
+        'ctx = Context()\n'
+        'rclpy.init(args=[], context=ctx)\n'
+        f'node = EstimatorNode(context=ctx, cli_args=["--ros-args", "--params-file", '
+        f'"{CONFIG}"], global_args=[])\n'
+        'msg = TwistStamped()\n'
+        'for k in range(30):\n'
+        '    msg.header.stamp.sec = 100 + k\n'
+        '    msg.twist.linear.x = 5.0\n'
+        '    node._on_velocity(msg)\n'
+        'node._on_energy_timer()\n'
+        'node._on_diagnostics_timer()\n'
+        'assert node.callback_errors == 0\n'
+        'print(sorted(m for m in sys.modules if m.split(".")[0] == "scipy"))\n')
+    out = subprocess.run([sys.executable, '-c', code], cwd=REPO, env=node_env(),
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == '[]'

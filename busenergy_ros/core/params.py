@@ -183,7 +183,7 @@ PARAMS: tuple[ParamSpec, ...] = (
        'percentage of the prediction (the adaptation uncertainty widens it further).',
        read_only=False),
     _d('diagnostics.stale_timeout_s', 2.0, 's', 0.05, 3600.0,
-       'An input not received for longer than this is reported stale (velocity: WARN).',
+       'An input silent for longer than this (or never received) is reported STALE.',
        read_only=False),
     _d('diagnostics.window_s', 10.0, 's', 0.5, 3600.0,
        'Window of the "in window" diagnostics figures (input rates, rejected samples).',

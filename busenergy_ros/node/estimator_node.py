@@ -257,11 +257,18 @@ class EstimatorNode(Node):
         self._last_log_wall_s: dict[str, float] = {}
         self._waiting_for_clock_logged = False
 
-        self._pub_power = self.create_publisher(Float64, 'predicted_power', PREDICTED_QOS)
-        self._pub_etg = self.create_publisher(Float64, 'energy_to_go', LATCHED_QOS)
+        # The standard QoS overrides apply to the outputs too, e.g. a deeper predicted_power
+        # queue for a lossless replay faster than real time:
+        # -p qos_overrides./predicted_power.publisher.depth:=1000
+        overridable = QoSOverridingOptions.with_default_policies()
+        self._pub_power = self.create_publisher(Float64, 'predicted_power', PREDICTED_QOS,
+                                                qos_overriding_options=overridable)
+        self._pub_etg = self.create_publisher(Float64, 'energy_to_go', LATCHED_QOS,
+                                              qos_overriding_options=overridable)
         self._pub_band = self.create_publisher(Float64MultiArray, 'energy_to_go_band',
-                                               LATCHED_QOS)
-        self._pub_soc = self.create_publisher(Float64, 'soc_at_route_end', LATCHED_QOS)
+                                               LATCHED_QOS, qos_overriding_options=overridable)
+        self._pub_soc = self.create_publisher(Float64, 'soc_at_route_end', LATCHED_QOS,
+                                              qos_overriding_options=overridable)
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAGNOSTICS_QOS)
         self._power_msg = Float64()
 
