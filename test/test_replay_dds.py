@@ -72,11 +72,12 @@ pytestmark = pytest.mark.slow
 RELIABLE_INPUTS = [arg for topic in ('velocity', 'powertrain/dc_power', 'weather/temperature',
                                      'weather/pressure', 'weather/humidity')
                    for arg in ('-p', f'qos_overrides./{topic}.subscription.reliability:='
-                                     'reliable',
-                               '-p', f'qos_overrides./{topic}.subscription.depth:=2000')]
-# ... and a deeper output queue: reliable keep-last 10 drops what a busy subscriber has not
-# acknowledged yet (2228 of 3001 predictions arrived once on a machine loaded 5x its cores).
-RELIABLE_INPUTS += ['-p', 'qos_overrides./predicted_power.publisher.depth:=2000']
+                                     'reliable')]
+# ... and deeper velocity and predicted_power queues: reliable keep-last drops what a busy
+# reader has not taken yet (2228 of 3001 predictions arrived once on a machine loaded 5x its
+# cores, with depths 200 and 10).
+RELIABLE_INPUTS += ['-p', 'qos_overrides./velocity.subscription.depth:=2000',
+                    '-p', 'qos_overrides./predicted_power.publisher.depth:=2000']
 
 
 def truncated_trip() -> bagio.TripData:
