@@ -71,6 +71,22 @@ def main() -> None:
                       'unit': 'trip s / wall s'}))
     print(json.dumps({'name': 'replay_model_time_per_hour', 'value': round(per_hour, 3),
                       'unit': 's per trip hour'}))
+    # Bag decoding (bagio: numpy bulk decoding of the MCAP chunks; rosbags message by message
+    # as the yardstick), both on the bundled reference trip, best of 3.
+    from busenergy_ros import bagio
+    bag = ROOT / 'bags' / 'reference_trip'
+    messages = bagio.read_trip(bag).velocity_t_s.size
+    decode = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        bagio.read_trip(bag)
+        decode.append(time.perf_counter() - t0)
+    import yaml
+    meta = yaml.safe_load((bag / 'metadata.yaml').read_text(encoding='utf-8'))
+    total = int(meta['rosbag2_bagfile_information']['message_count'])
+    print(f'# bag decoding: {total} messages ({messages} velocity) in {min(decode) * 1e3:.0f} ms')
+    print(json.dumps({'name': 'bag_decode_throughput', 'value': round(total / min(decode)),
+                      'unit': 'messages/s'}))
 
 
 if __name__ == '__main__':

@@ -46,7 +46,7 @@ from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
-from busenergy_ros import tempfiles
+from busenergy_ros import cdr, mcapbulk, tempfiles
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -79,9 +79,6 @@ INPUT_TOPICS: dict[str, str] = {
 VELOCITY_FRAME_ID = 'base_link'
 WEATHER_FRAME_ID = 'weather_station'
 
-_CDR_LE = b'\x00\x01\x00\x00'
-_U32 = struct.Struct('<I')
-_STAMP = struct.Struct('<iI')
 _F64 = struct.Struct('<d')
 
 _TYPESTORE: Typestore | None = None
@@ -172,70 +169,22 @@ class TripData:
 # Hand-written CDR (little-endian) for the known types
 # --------------------------------------------------------------------------------------------
 
-def _align8(offset: int) -> int:
-    """Align a buffer offset to 8 bytes relative to the CDR body (after the 4-byte header)."""
-    body = offset - 4
-    return 4 + ((body + 7) & ~7)
-
-
-def decode_header_and_first_f64(raw: bytes | memoryview) -> tuple[int, int, float]:
-    """Decode ``std_msgs/Header`` followed by a float64 from a little-endian CDR payload.
-
-    Covers ``TwistStamped`` (first float64 = ``twist.linear.x``), ``Temperature``,
-    ``FluidPressure`` and ``RelativeHumidity`` (first float64 = the measured value).
-
-    Args:
-        raw: The serialized message, including the 4-byte encapsulation header.
-
-    Returns:
-        ``(stamp_sec, stamp_nanosec, value)``.
-
-    Raises:
-        ValueError: Not little-endian CDR.
-        struct.error: Payload too short.
-    """
-    if raw[1] != 1:
-        raise ValueError('not little-endian CDR')
-    sec, nsec = _STAMP.unpack_from(raw, 4)
-    (strlen,) = _U32.unpack_from(raw, 12)
-    offset = _align8(16 + strlen)
-    (value,) = _F64.unpack_from(raw, offset)
-    return sec, nsec, value
-
-
-def decode_float64(raw: bytes | memoryview) -> float:
-    """Decode a little-endian CDR ``std_msgs/msg/Float64`` (the value sits at offset 4)."""
-    if raw[1] != 1:
-        raise ValueError('not little-endian CDR')
-    return float(_F64.unpack_from(raw, 4)[0])
-
-
-def encode_float64(value: float) -> bytes:
-    """Serialize ``std_msgs/msg/Float64`` as little-endian CDR."""
-    return _CDR_LE + _F64.pack(value)
-
-
-def _encode_header(stamp_ns: int, frame_id: str) -> bytes:
-    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-    name = frame_id.encode() + b'\x00'
-    return _CDR_LE + _STAMP.pack(sec, nsec) + _U32.pack(len(name)) + name
-
-
-def _pad8(buf: bytes) -> bytes:
-    return buf + b'\x00' * (_align8(len(buf)) - len(buf))
+# The CDR of the message types lives in busenergy_ros.cdr; these names stay for callers.
+decode_header_and_first_f64 = cdr.decode_header_and_first_f64
+decode_float64 = cdr.decode_float64
+encode_float64 = cdr.encode_float64
 
 
 def encode_twist_stamped(stamp_ns: int, speed_mps: float,
                          frame_id: str = VELOCITY_FRAME_ID) -> bytes:
     """Serialize ``geometry_msgs/msg/TwistStamped`` with ``linear.x`` = speed, rest 0."""
-    return _pad8(_encode_header(stamp_ns, frame_id)) + struct.pack('<6d', speed_mps, 0, 0, 0,
-                                                                   0, 0)
+    return cdr.encode_twist_stamped(stamp_ns, speed_mps, frame_id)
 
 
 def encode_scalar_with_variance(stamp_ns: int, value: float, frame_id: str = WEATHER_FRAME_ID,
                                 variance: float = 0.0) -> bytes:
     """Serialize a Temperature / FluidPressure / RelativeHumidity message (same layout)."""
-    return _pad8(_encode_header(stamp_ns, frame_id)) + struct.pack('<2d', value, variance)
+    return cdr.encode_scalar_with_variance(stamp_ns, value, frame_id, variance)
 
 
 # --------------------------------------------------------------------------------------------
@@ -276,6 +225,119 @@ def _stamp_or_log(sec: int, nsec: int, log_ns: int) -> int:
     return sec * 1_000_000_000 + nsec if (sec or nsec) else log_ns
 
 
+@dataclass
+class _Bulk:
+    """A plain MCAP rosbag2 directory read in bulk (see :mod:`busenergy_ros.mcapbulk`)."""
+
+    start_ns: int
+    message_count: int
+    types: dict[str, str]
+    channels: dict[str, mcapbulk.ChannelMessages]
+
+
+def _bulk_read(bag: Path, topics: set[str]) -> _Bulk | None:
+    """The metadata and every message of ``topics`` of a one-file, uncompressed-container MCAP
+    rosbag2 directory, read in bulk; None for anything else (rosbags reads it then)."""
+    if not bag.is_dir():
+        return None
+    try:
+        import yaml
+        info = yaml.safe_load((bag / 'metadata.yaml').read_text(encoding='utf-8'))[
+            'rosbag2_bagfile_information']
+        if (info.get('storage_identifier') != 'mcap' or info.get('compression_format')
+                or info.get('compression_mode')):
+            return None
+        files = info['relative_file_paths']
+        if not isinstance(files, list) or len(files) != 1:
+            return None
+        start_ns = int(info['starting_time']['nanoseconds_since_epoch'])
+        count = int(info['message_count'])
+        types: dict[str, str] = {}
+        counts: dict[str, int] = {}
+        for item in info['topics_with_message_count']:
+            meta = item['topic_metadata']
+            if meta.get('serialization_format', 'cdr') != 'cdr':
+                return None
+            types[str(meta['name'])] = str(meta['type'])
+            counts[str(meta['name'])] = int(item['message_count'])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, IndexError):
+        return None
+    except yaml.YAMLError:
+        return None
+    channels = mcapbulk.read_channels(bag / str(files[0]), topics)
+    if channels is None:
+        return None
+    for topic, chan in channels.items():  # the file and its metadata must agree
+        if chan.msgtype != types.get(topic) or len(chan.log_time_ns) != counts.get(topic):
+            return None
+    if sum(counts.values()) != count:
+        return None
+    return _Bulk(start_ns, count, types, channels)
+
+
+def _stamped_times(chan: mcapbulk.ChannelMessages) -> tuple[npt.NDArray[np.int64],
+                                                              FloatArray]:
+    """Sample times (header stamp; the log time where the stamp is 0) and first float64."""
+    sec, nsec, value = cdr.decode_header_and_first_f64_many(chan.buffer, chan.data_offset,
+                                                            chan.data_length)
+    stamp = sec * 1_000_000_000 + nsec
+    return np.where((sec != 0) | (nsec != 0), stamp, chan.log_time_ns), value
+
+
+def _trip_from_bulk(bag: Path, bulk: _Bulk, min_velocity_messages: int) -> TripData | None:
+    """The TripData of a bag read in bulk (the same checks as the rosbags path)."""
+    if bulk.message_count == 0:
+        raise BagError(f'{bag}: bag holds no messages')
+    for topic, msgtype in bulk.types.items():
+        expected = INPUT_TOPICS.get(topic)
+        if expected is not None and msgtype != expected:
+            raise BagError(f'{bag}: topic {topic} must be {expected}, found {msgtype}')
+    if VELOCITY_TOPIC not in bulk.types:
+        raise BagError(f'{bag}: no {VELOCITY_TOPIC} topic in the bag')
+    t0 = bulk.start_ns
+    empty_i = np.zeros(0, np.int64)
+    times: dict[str, npt.NDArray[np.int64]] = {}
+    values: dict[str, FloatArray] = {}
+    try:
+        for topic in INPUT_TOPICS:
+            chan = bulk.channels.get(topic)
+            if chan is None:
+                times[topic], values[topic] = empty_i, _empty()
+            elif topic == POWER_TOPIC:
+                times[topic] = chan.log_time_ns
+                values[topic] = cdr.decode_float64_many(chan.buffer, chan.data_offset,
+                                                        chan.data_length)
+            elif topic == BATTERY_TOPIC:
+                return None  # rare: the rosbags path decodes BatteryState
+            else:
+                times[topic], values[topic] = _stamped_times(chan)
+    except cdr.CdrError:
+        return None  # big-endian or odd payloads: the rosbags path decodes them
+    n_velocity = len(times[VELOCITY_TOPIC])
+    if n_velocity == 0:
+        raise BagError(f'{bag}: topic {VELOCITY_TOPIC} has no messages')
+    if n_velocity < min_velocity_messages:
+        raise BagError(f'{bag}: only {n_velocity} {VELOCITY_TOPIC} messages '
+                       f'(need at least {min_velocity_messages})')
+
+    def rel(ns: npt.NDArray[np.int64]) -> FloatArray:
+        out: FloatArray = (ns - t0).astype(np.float64) * 1e-9
+        return out
+
+    return TripData(
+        velocity_t_s=rel(times[VELOCITY_TOPIC]), velocity_mps=values[VELOCITY_TOPIC],
+        power_t_s=rel(times[POWER_TOPIC]), power_w=values[POWER_TOPIC],
+        temperature_t_s=rel(times[TEMPERATURE_TOPIC]),
+        temperature_c=values[TEMPERATURE_TOPIC],
+        pressure_t_s=rel(times[PRESSURE_TOPIC]), pressure_pa=values[PRESSURE_TOPIC],
+        humidity_t_s=rel(times[HUMIDITY_TOPIC]), humidity_rel=values[HUMIDITY_TOPIC],
+        t0_ns=t0, has_power=bool(len(times[POWER_TOPIC])), path=str(bag),
+        topics=dict(bulk.types),
+        battery_t_s=rel(times[BATTERY_TOPIC]), battery_soc=values[BATTERY_TOPIC],
+        velocity_log_t_s=rel(bulk.channels[VELOCITY_TOPIC].log_time_ns),
+        custom_data=_custom_data(bag))
+
+
 def read_trip(path: str | os.PathLike[str],
               progress: Callable[[float], None] | None = None,
               min_velocity_messages: int = 1) -> TripData:
@@ -295,6 +357,13 @@ def read_trip(path: str | os.PathLike[str],
     """
     bag = Path(path)
     _check_path(bag)
+    bulk = _bulk_read(bag, set(INPUT_TOPICS))
+    if bulk is not None:  # a plain MCAP bag: every topic decoded at once with numpy
+        trip = _trip_from_bulk(bag, bulk, min_velocity_messages)
+        if trip is not None:
+            if progress is not None:
+                progress(1.0)
+            return trip
     reader = _open_reader(bag)
     store = typestore()
     # Per topic: lists of (time_ns, value).
@@ -399,6 +468,11 @@ def read_float64_topics(path: str | os.PathLike[str], topics: tuple[str, ...],
     """
     bag = Path(path)
     _check_path(bag)
+    bulk = _bulk_read(bag, set(topics))
+    if bulk is not None:
+        found = _float64_from_bulk(bag, bulk, topics, required)
+        if found is not None:
+            return found
     reader = _open_reader(bag)
     store = typestore()
     times: dict[str, list[int]] = {t: [] for t in topics}
@@ -431,6 +505,32 @@ def read_float64_topics(path: str | os.PathLike[str], topics: tuple[str, ...],
             raise BagError(f'{bag}: no {topic} messages (std_msgs/msg/Float64)')
     return {t: ((np.asarray(times[t], dtype=np.int64) - t0_ns).astype(np.float64) * 1e-9,
                 np.asarray(values[t], dtype=np.float64)) for t in topics}
+
+
+def _float64_from_bulk(bag: Path, bulk: _Bulk, topics: tuple[str, ...],
+                       required: tuple[str, ...] | None
+                       ) -> dict[str, tuple[FloatArray, FloatArray]] | None:
+    """:func:`read_float64_topics` of a bag read in bulk (the same checks)."""
+    if bulk.message_count == 0:
+        raise BagError(f'{bag}: bag holds no messages')
+    for topic in topics:
+        if topic in bulk.types and bulk.types[topic] != FLOAT64:
+            raise BagError(f'{bag}: topic {topic} must be {FLOAT64}, found {bulk.types[topic]}')
+    out: dict[str, tuple[FloatArray, FloatArray]] = {}
+    try:
+        for topic in topics:
+            chan = bulk.channels.get(topic)
+            if chan is None:
+                out[topic] = (_empty(), _empty())
+                continue
+            value = cdr.decode_float64_many(chan.buffer, chan.data_offset, chan.data_length)
+            out[topic] = ((chan.log_time_ns - bulk.start_ns).astype(np.float64) * 1e-9, value)
+    except cdr.CdrError:
+        return None
+    for topic in (topics if required is None else required):
+        if not len(out[topic][0]):
+            raise BagError(f'{bag}: no {topic} messages (std_msgs/msg/Float64)')
+    return out
 
 
 def _decode_generic(store: Typestore, raw: bytes | memoryview,
@@ -553,7 +653,7 @@ def write_float64_topics(path: str | os.PathLike[str], t0_ns: int,
         v_arr = np.asarray(value, dtype=np.float64)
         if t_arr.shape != v_arr.shape or t_arr.ndim != 1:
             raise BagError(f'{topic}: times and values must be 1-D arrays of equal length')
-        payload = [_CDR_LE + _F64.pack(v) for v in v_arr.tolist()]
+        payload = cdr.encode_float64_many(v_arr)
         streams.append((topic, FLOAT64, _to_ns(t0_ns, t_arr), payload))
     _write_atomic(Path(path), streams, overwrite, custom_data)
 
@@ -593,7 +693,8 @@ def write_trip_bag(path: str | os.PathLike[str], trip: TripData, t0_ns: int | No
                     [encode_twist_stamped(t, v) for t, v in zip(t_ns.tolist(), vals)]))
     t_ns, vals = arrays(trip.power_t_s, trip.power_w, 'power')
     if vals:
-        streams.append((POWER_TOPIC, FLOAT64, t_ns, [_CDR_LE + _F64.pack(v) for v in vals]))
+        streams.append((POWER_TOPIC, FLOAT64, t_ns,
+                        cdr.encode_float64_many(np.asarray(vals, dtype=np.float64))))
     for topic, msgtype, t_s, value in (
             (TEMPERATURE_TOPIC, TEMPERATURE, trip.temperature_t_s, trip.temperature_c),
             (PRESSURE_TOPIC, FLUID_PRESSURE, trip.pressure_t_s, trip.pressure_pa),

@@ -188,3 +188,50 @@ def test_custom_data_marks_synthetic_bags_and_log_times(tmp_path: Path) -> None:
     np.testing.assert_allclose(syn.velocity_log_t_s, syn.velocity_t_s, atol=1e-9)
     root = Path(__file__).resolve().parents[1]
     assert bagio.read_trip(root / 'bags' / 'reference_trip').synthetic
+
+
+def test_bulk_decoding_equals_rosbags_message_by_message(tmp_path: Path) -> None:
+    """The numpy bulk reader (busenergy_ros.mcapbulk + cdr) gives exactly rosbags' trip."""
+    import numpy as np
+
+    from busenergy_ros import cdr, mcapbulk
+    root = Path(__file__).resolve().parents[1]
+    rng = np.random.default_rng(3)
+    n = 500
+    made = bagio.TripData(velocity_t_s=np.sort(rng.uniform(0, 60, n)),
+                          velocity_mps=rng.uniform(0, 20, n),
+                          power_t_s=np.sort(rng.uniform(0, 60, n)), power_w=rng.normal(0, 5e4, n),
+                          temperature_t_s=np.arange(5.0), temperature_c=rng.normal(10, 5, 5),
+                          pressure_t_s=np.arange(3.0), pressure_pa=rng.normal(1e5, 500, 3))
+    bagio.write_trip_bag(tmp_path / 'made', made, t0_ns=1_700_000_000_000_000_000)
+    for bag in (root / 'bags' / 'reference_trip', tmp_path / 'made'):
+        assert bagio._bulk_read(bag, set(bagio.INPUT_TOPICS)) is not None
+        bulk = bagio.read_trip(bag)
+        original = bagio._bulk_read
+        try:
+            bagio._bulk_read = lambda *_: None  # type: ignore[assignment]
+            slow = bagio.read_trip(bag)
+        finally:
+            bagio._bulk_read = original
+        for name in bulk.__dataclass_fields__:
+            a, b = getattr(bulk, name), getattr(slow, name)
+            if isinstance(a, np.ndarray):
+                assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), name
+            else:
+                assert a == b, name
+    # a damaged file is not read in bulk: rosbags reports it
+    damaged = tmp_path / 'damaged'
+    shutil.copytree(tmp_path / 'made', damaged)
+    mcap_file = next(damaged.glob('*.mcap'))
+    mcap_file.write_bytes(mcap_file.read_bytes()[:-100])
+    assert mcapbulk.read_channels(mcap_file, {bagio.VELOCITY_TOPIC}) is None
+    with pytest.raises(bagio.BagError):
+        bagio.read_trip(damaged)
+    # the vectorised CDR decoders agree with the per-message ones
+    raws = [bagio.encode_twist_stamped(10**9 * k + 7, 0.5 * k, 'f' * (k % 9)) for k in range(30)]
+    buf = np.frombuffer(b''.join(raws), dtype=np.uint8)
+    lengths = np.array([len(r) for r in raws], dtype=np.int64)
+    offsets = np.concatenate(([0], np.cumsum(lengths)[:-1])).astype(np.int64)
+    sec, nsec, value = cdr.decode_header_and_first_f64_many(buf, offsets, lengths)
+    assert [(int(a), int(b), float(c)) for a, b, c in zip(sec, nsec, value)] == [
+        cdr.decode_header_and_first_f64(r) for r in raws]
