@@ -496,15 +496,27 @@ def bench_two_nodes_1khz(seconds: float = 10.0) -> tuple[int, int]:
                 pub.publish(msg)
             if k % 50 == 0:
                 probe.executor.spin_once(timeout_sec=0.0)
-        achieved = n / (time.perf_counter() - start)
-        probe.wait(lambda: all(received[ns] >= n for ns in buses), 30.0,
-                   'every message through')
+        end_publish = time.perf_counter()
+        achieved = n / (end_publish - start)
+        # Drain: a node that fell behind (CPU) still gets every sample (reliable, keep all);
+        # wait until both have all of them or neither made progress for 15 s.
+        last_progress, last_total = time.monotonic(), -1
+        while any(received[ns] < n for ns in buses):
+            probe.executor.spin_once(timeout_sec=0.05)
+            total = sum(received.values())
+            if total != last_total:
+                last_progress, last_total = time.monotonic(), total
+            elif time.monotonic() - last_progress > 15.0:
+                break
+        drain_s = time.perf_counter() - end_publish
     except RuntimeError as err:
         print(f'two nodes at 1 kHz: {err}', file=sys.stderr)
+        drain_s = math.nan
     finally:
         lost = sum(max(0, n - received[ns]) + rejected[ns] for ns in buses)
         print(f'two nodes at 1 kHz ({achieved:.0f}/s achieved): node velocity_received '
-              f'{received}, rejected {rejected}, sent {n} each', file=sys.stderr)
+              f'{received}, rejected {rejected}, sent {n} each; the last one processed '
+              f'{drain_s:.1f} s after the end of publishing', file=sys.stderr)
         probe.close()
         _stop(*procs)
     return n, lost

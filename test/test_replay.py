@@ -345,3 +345,41 @@ def test_output_bag_holds_inputs_outputs_and_the_node_qos(reference_report: dict
     etg_qos = topics['/energy_to_go']['offered_qos_profiles']
     assert etg_qos[0]['durability'] == 'transient_local' and etg_qos[0]['depth'] == 1
     assert meta['custom_data']['busenergy_ros.synthetic'] == 'true'  # SYNTHETIC kept
+
+
+def test_output_bag_has_soc_topics_with_a_battery(tmp_path: Path) -> None:
+    """With a battery state of charge and a usable energy: /soc_at_route_end (and its band)."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from busenergy_ros.core.params import params_to_yaml
+    values = dict(load_params_file(PARAMS).values)
+    for name in ('route_file', 'powertrain.loss_map_file'):
+        values[name] = str(load_params_file(PARAMS).resolve(name))
+    values['battery.usable_energy_kwh'] = 250.0
+    values['vehicle_id'] = 'bus_7'
+    params = tmp_path / 'p.yaml'
+    params.write_text(params_to_yaml(values))
+    trip = _small_trip(600)
+    t = trip.velocity_t_s[::10]
+    trip = bagio.TripData(velocity_t_s=trip.velocity_t_s, velocity_mps=trip.velocity_mps,
+                          power_t_s=trip.power_t_s, power_w=trip.power_w, t0_ns=T0,
+                          battery_t_s=t, battery_soc=np.linspace(0.8, 0.79, len(t)))
+    bag = tmp_path / 'trip'
+    bagio.write_trip_bag(bag, trip)
+    out = tmp_path / 'out_bag'
+    assert replay.main([str(bag), '--params', str(params), '--report',
+                        str(tmp_path / 'r.json'), '--output-bag', str(out), '--quiet']) == 0
+    last: dict[str, object] = {}
+    counts: dict[str, int] = {}
+    with next(out.glob('*.mcap')).open('rb') as handle:
+        reader = make_reader(handle, decoder_factories=[DecoderFactory()])
+        for _schema, channel, _message, msg in reader.iter_decoded_messages():
+            last[channel.topic] = msg
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    assert counts['/battery'] == len(t)
+    soc = last['/soc_at_route_end'].data  # type: ignore[attr-defined]
+    lo, hi = last['/soc_at_route_end_band'].data  # type: ignore[attr-defined]
+    assert 0.0 < soc < 0.79 and lo <= soc <= hi
+    statuses = last['/diagnostics'].status  # type: ignore[attr-defined]
+    assert {st.hardware_id for st in statuses} == {'bus_7'}

@@ -8,6 +8,7 @@ The bag holds, under the node's topic names (CONTRACT section 2, absolute names)
   prediction's sample time);
 - at 1 Hz of trip time: ``/energy_to_go`` and ``/soc_at_route_end`` (``std_msgs/Float64``),
   ``/energy_to_go_band`` (``std_msgs/Float64MultiArray`` ``[lower, upper]``) and
+  ``/soc_at_route_end_band`` (with a battery state of charge) and
   ``/diagnostics`` (``diagnostic_msgs/DiagnosticArray``: the node's per-task statuses, named
   ``<node>: <task>``, ``hardware_id`` = ``vehicle_id``), computed by the same
   :class:`~busenergy_ros.core.live.LiveEstimator` the node runs.
@@ -15,7 +16,7 @@ The bag holds, under the node's topic names (CONTRACT section 2, absolute names)
 Every output connection records the QoS the node offers (``offered_qos_profiles`` in
 ``metadata.yaml`` and in the MCAP channel metadata): reliable, keep last 10 for
 ``/predicted_power`` and ``/diagnostics``; reliable, **transient local**, keep last 1 for
-``/energy_to_go``, ``/energy_to_go_band`` and ``/soc_at_route_end``. ``ros2 bag play``
+``/energy_to_go``, ``/energy_to_go_band``, ``/soc_at_route_end`` and its band. ``ros2 bag play``
 republishes each topic with its recorded QoS, so a late dashboard gets the latched energy to go
 as it would from the node. The bag is written to a temporary sibling and renamed into place
 (never half-written).
@@ -36,6 +37,7 @@ PREDICTED_TOPIC = '/predicted_power'
 ETG_TOPIC = '/energy_to_go'
 BAND_TOPIC = '/energy_to_go_band'
 SOC_TOPIC = '/soc_at_route_end'
+SOC_BAND_TOPIC = '/soc_at_route_end_band'
 DIAGNOSTICS_TOPIC = '/diagnostics'
 INPUT_TOPICS = ('/velocity', '/powertrain/dc_power', '/weather/temperature',
                 '/weather/pressure', '/weather/humidity', '/battery')
@@ -60,6 +62,7 @@ OUTPUT_TOPICS: dict[str, tuple[str, int, bool]] = {
     ETG_TOPIC: ('std_msgs/msg/Float64', 1, True),
     BAND_TOPIC: ('std_msgs/msg/Float64MultiArray', 1, True),
     SOC_TOPIC: ('std_msgs/msg/Float64', 1, True),
+    SOC_BAND_TOPIC: ('std_msgs/msg/Float64MultiArray', 1, True),
     DIAGNOSTICS_TOPIC: ('diagnostic_msgs/msg/DiagnosticArray', 10, False),
 }
 
@@ -81,6 +84,7 @@ class TickRecorder:
     etg: list[tuple[float, float]] = field(default_factory=list)
     band: list[tuple[float, float, float]] = field(default_factory=list)
     soc: list[tuple[float, float]] = field(default_factory=list)
+    soc_band: list[tuple[float, float, float]] = field(default_factory=list)
     statuses: list[tuple[float, dict[str, Any]]] = field(default_factory=list)
     _next_battery: int = 0
 
@@ -101,6 +105,9 @@ class TickRecorder:
         soc = live.soc_at_route_end()
         if soc is not None and math.isfinite(soc):
             self.soc.append((t_s, float(soc)))
+        soc_band = live.soc_at_route_end_band()
+        if soc_band is not None and all(math.isfinite(x) for x in soc_band):
+            self.soc_band.append((t_s, float(soc_band[0]), float(soc_band[1])))
         self.statuses.append((t_s, live.task_statuses(t_s)))
 
 
@@ -177,6 +184,8 @@ def write_output_bag(path: str | Path, source_bag: str | Path, t0_ns: int,
         streams.append((ns(t_s), 3, BAND_TOPIC, _band(store, lo, hi)))
     for t_s, soc in ticks.soc:
         streams.append((ns(t_s), 4, SOC_TOPIC, _float64(store, soc)))
+    for t_s, lo, hi in ticks.soc_band:
+        streams.append((ns(t_s), 4, SOC_BAND_TOPIC, _band(store, lo, hi)))
     for t_s, records in ticks.statuses:
         streams.append((ns(t_s), 5, DIAGNOSTICS_TOPIC,
                         _diagnostics(store, ns(t_s), records, ticks.hardware_id)))
