@@ -25,7 +25,9 @@ Figures (last lines: one JSON object each):
   velocity is published at 100 Hz (target: the last <= 400 ms; scipy is not on the path).
 * ``two_nodes_1khz_messages_lost`` [messages]: two estimator processes, 1 kHz velocity each for
   10 s, reliable keep-all QoS overrides on their velocity subscriptions: velocity messages a
-  node did not process or rejected (target: 0).
+  node did not process or rejected (target: 0); ``two_nodes_1khz_drain_after_end`` [s]: how
+  long after the end of publishing the nodes had processed the last message (a node that
+  cannot keep up with 1 kHz falls behind but, with reliable keep-all QoS, loses nothing).
 
 Usage: ``python bench/bench_node.py [--quick] [--dds-only]`` (``--quick``: 2 simulated hours of
 the memory figure; ``--dds-only``: only the process-to-process figures).
@@ -441,15 +443,17 @@ def bench_start_to_first_prediction() -> tuple[float, float, float]:
         _stop(proc)
 
 
-def bench_two_nodes_1khz(seconds: float = 10.0) -> tuple[int, int]:
+def bench_two_nodes_1khz(seconds: float = 10.0) -> tuple[int, int, float]:
     """Two estimator processes, 1 kHz velocity each, reliable QoS overrides on the inputs.
 
     The overrides make each node's velocity subscription reliable with ``keep_all`` history
     (``-p qos_overrides./NS/velocity.subscription.reliability:=reliable``, ``...history:=
     keep_all``); this process publishes reliable, keep_all too, so DDS may slow the publisher
-    down but never drops a sample. Returns ``(sent per node, lost)``: lost = velocity messages
-    a node did not process (``velocity_received`` of its ``/diagnostics``, read until 30 s
-    after the end) plus those it rejected (no ``predicted_power`` for them), over both nodes.
+    down but never drops a sample. Returns ``(sent per node, lost, drain [s])``: lost =
+    velocity messages a node did not process (``velocity_received`` of its ``/diagnostics``,
+    read until neither node made progress for 15 s) plus those it rejected (no
+    ``predicted_power`` for them), over both nodes; drain = how long after the end of
+    publishing the last one was processed (about 0 when the nodes keep up in real time).
     """
     from rclpy.qos import HistoryPolicy
     buses = ('/k1', '/k2')
@@ -474,6 +478,7 @@ def bench_two_nodes_1khz(seconds: float = 10.0) -> tuple[int, int]:
 
     n = int(seconds * 1000)
     achieved = math.nan
+    drain_s = math.nan
     try:
         probe.node.create_subscription(DiagnosticArray, '/diagnostics', on_diag,
                                        QoSProfile(depth=50,
@@ -511,7 +516,6 @@ def bench_two_nodes_1khz(seconds: float = 10.0) -> tuple[int, int]:
         drain_s = time.perf_counter() - end_publish
     except RuntimeError as err:
         print(f'two nodes at 1 kHz: {err}', file=sys.stderr)
-        drain_s = math.nan
     finally:
         lost = sum(max(0, n - received[ns]) + rejected[ns] for ns in buses)
         print(f'two nodes at 1 kHz ({achieved:.0f}/s achieved): node velocity_received '
@@ -519,7 +523,7 @@ def bench_two_nodes_1khz(seconds: float = 10.0) -> tuple[int, int]:
               f'{drain_s:.1f} s after the end of publishing', file=sys.stderr)
         probe.close()
         _stop(*procs)
-    return n, lost
+    return n, lost, drain_s
 
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
@@ -532,7 +536,7 @@ def main(argv: list[str] | None = None) -> int:
             {'name': 'node_callback_cost_p99', 'value': round(p99_us, 2), 'unit': 'us'}]
     node_rtt, echo_rtt = bench_round_trip()
     ready_ms, total_ms, first_ms = bench_start_to_first_prediction()
-    sent, lost = bench_two_nodes_1khz()
+    sent, lost, drain_s = bench_two_nodes_1khz()
     figures += [
         {'name': 'node_round_trip_median', 'value': round(node_rtt, 1), 'unit': 'us'},
         {'name': 'echo_round_trip_median', 'value': round(echo_rtt, 1), 'unit': 'us'},
@@ -545,7 +549,8 @@ def main(argv: list[str] | None = None) -> int:
          'unit': 'ms'},
         {'name': 'two_nodes_1khz_messages_lost', 'value': float(lost), 'unit': 'messages'},
         {'name': 'two_nodes_1khz_messages_sent_per_node', 'value': float(sent),
-         'unit': 'messages'}]
+         'unit': 'messages'},
+        {'name': 'two_nodes_1khz_drain_after_end', 'value': round(drain_s, 2), 'unit': 's'}]
     if '--dds-only' not in args:
         max_rate = bench_max_input_rate()
         growth_mb, _, _ = bench_memory_24h(hours)
