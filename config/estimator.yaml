@@ -46,8 +46,17 @@ estimator:
     route:
       grade_smoothing_m: 40.0
     estimator:
-      # Causal derivative filter: least-squares line through the last N speed samples.
+      # Window of the centred least-squares line diagnose fits effects through (offline).
       derivative_window_samples: 11
+      # Live speed/acceleration filter: Savitzky-Golay fit through the last N speed samples,
+      # evaluated at the window centre ((N - 1)/2 samples = 1.5 s back at 10 Hz); the slope
+      # polynomial's order (1 = least-squares line). Chosen by bench/bench_fidelity.py.
+      filter_window_samples: 31
+      filter_polynomial_order: 5
+      # Prior speed-noise std [m/s]; the node estimates it from the data as it drives.
+      speed_noise_mps: 0.03
+      # Remove the acceleration-noise bias from the discharged/regenerated energy split.
+      energy_variance_correction: true
       negative_speed_tolerance_mps: 0.2
       max_speed_mps: 40.0
       max_gap_s: 1.0

@@ -50,7 +50,11 @@ def synthetic_trip(n: int = 30000, seed: int = 4) -> tuple[np.ndarray, np.ndarra
     v[[50, 777, 4000]] = [np.nan, -3.0, 99.0]
     t[9000] = t[8990]  # stamp going backwards
     t[15000:] += 5.0  # a gap longer than max_gap_s
-    return t, v
+    # Dropped samples (single and in pairs) the filter must bridge identically.
+    keep = np.ones(n, dtype=bool)
+    keep[rng.choice(np.arange(100, n - 100), 600, replace=False)] = False
+    keep[[50, 777, 4000, 9000]] = True
+    return t[keep], v[keep]
 
 
 def test_streaming_equals_vectorised_over_a_trip() -> None:
@@ -79,6 +83,8 @@ def test_streaming_equals_vectorised_over_a_trip() -> None:
     vec = predict_trip(model, t, v, rho, route, settings)
     stream = np.array(out)
     assert len(stream) == len(vec.power_w) == len(t) - 4
+    # The variance correction was active (the noise estimate is the data's).
+    assert est.speed_noise_std_mps == pytest.approx(vec.speed_noise_mps[-1], rel=1e-12)
     np.testing.assert_allclose(stream[:, 0], vec.power_w, rtol=1e-9, atol=1e-6)
     np.testing.assert_allclose(stream[:, 1], vec.position_m, rtol=1e-12)
     np.testing.assert_allclose(stream[:, 2], vec.accel_mps2, rtol=1e-9, atol=1e-9)
@@ -94,15 +100,62 @@ def test_streaming_equals_vectorised_over_a_trip() -> None:
 
 def test_derivative_filter_is_exact_for_constant_acceleration() -> None:
     est = StreamingEstimator(model_with_map())
-    for k in range(40):
+    for k in range(60):
+        if k in (41, 47, 48):
+            continue  # dropped samples: the slope is normalised by the times' own slope
         t = 0.1 * k + 0.002 * (k % 3)
         res = est.on_velocity(t, 2.0 + 0.8 * t)
         assert res is not None
     assert res.accel_mps2 == pytest.approx(0.8, rel=1e-9)
-    # Speed is the window mean: exact at the window's centre time, 0.5 s before the sample.
-    assert res.t_model_s == pytest.approx(t - 0.5, abs=0.01)
+    # Speed is exact at the window's weighted centre time: (31 - 1)/2 = 15 samples back on a
+    # regular grid, here a little more (3 of the window's samples were dropped).
+    assert t - 1.85 < res.t_model_s < t - 1.5
     assert res.speed_mps == pytest.approx(2.0 + 0.8 * res.t_model_s, rel=1e-12)
     assert est.position_m == pytest.approx(2.0 * t + 0.4 * t * t, rel=1e-3)
+
+
+def test_speed_noise_is_estimated_from_the_data() -> None:
+    rng = np.random.default_rng(8)
+    t = np.arange(20000) * 0.1 + rng.uniform(-0.002, 0.002, 20000)
+    clean = np.clip(8.0 + 6.0 * np.sin(t / 15.0), 0.0, None)
+    for sigma in (0.0, 0.05, 0.15):
+        est = StreamingEstimator(model_with_map(),
+                                 settings=FilterSettings(speed_noise_mps=0.3))
+        for ti, vi in zip(t.tolist(), (clean + rng.normal(0.0, sigma, t.size)).tolist()):
+            est.on_velocity(ti, vi)
+        assert est.noise_samples > 15000
+        # The prior (0.3 m/s, weight 600 samples) is forgotten; the signal adds almost nothing.
+        assert est.speed_noise_std_mps == pytest.approx(math.hypot(sigma, 0.0), abs=0.07 * sigma
+                                                        + 0.06)
+
+
+def test_variance_correction_removes_the_noise_bias_of_the_energy_split() -> None:
+    # Drive/brake cycles through every kink of the model (regen cut and cap, standstill).
+    model = model_with_map(aux_power_w=0.0, max_regen_power_w=90e3)
+    t = np.arange(0.0, 4000.0, 0.1)
+    clean = np.clip(9.0 + 9.5 * np.sin(2 * np.pi * t / 60.0) + np.sin(t / 3.0), 0.0, None)
+    rng = np.random.default_rng(3)
+    noisy = np.maximum(clean + rng.normal(0.0, 0.1, t.size), 0.0)
+    ref = predict_trip(model, t, clean, 1.2, None, FilterSettings(speed_noise_mps=0.0))
+    raw = predict_trip(model, t, noisy, 1.2, None, FilterSettings(variance_correction=False))
+    fixed = predict_trip(model, t, noisy, 1.2, None, FilterSettings())
+
+    def pct(pred: float, want: float) -> float:
+        return 100.0 * (pred - want) / want
+
+    e_ref = ref.predicted
+    # Noise biases the split: more discharged energy, and less regenerated here because the
+    # regeneration cap clips the noise (measured: +0.41 / -0.40 %); the two-point correction
+    # through the model removes most of both (measured: +0.11 / +0.12 %).
+    raw_d = pct(raw.predicted.discharged_j, e_ref.discharged_j)
+    raw_r = pct(raw.predicted.regenerated_j, e_ref.regenerated_j)
+    fix_d = pct(fixed.predicted.discharged_j, e_ref.discharged_j)
+    fix_r = pct(fixed.predicted.regenerated_j, e_ref.regenerated_j)
+    assert raw_d > 0.3 and raw_r < -0.3
+    assert abs(fix_d) < 0.2 and abs(fix_r) < 0.2
+    assert fixed.speed_noise_mps[-1] == pytest.approx(0.1, rel=0.05)
+    # The published power is the model at (v_hat, a_hat): the correction does not touch it.
+    np.testing.assert_array_equal(raw.power_w, fixed.power_w)
 
 
 def test_rejections_are_counted_and_never_raise() -> None:

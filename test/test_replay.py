@@ -77,11 +77,11 @@ def test_bundled_trip_error_bands(reference_report: dict) -> None:
     assert reference_report['distance_m'] == pytest.approx(TRUTH['distance_m'], rel=5e-3)
     # Hand-set parameters, undeclared descent and passengers: the model over-predicts the
     # discharged energy by a few per cent and misses regenerated energy (measured here:
-    # +2.1 %, -4.7 %, net +7.3 %, RMSE 11.6 kW, R^2 0.975).
-    assert 0.0 < e['discharged_error_pct'] < 5.0
-    assert -8.0 < e['regenerated_error_pct'] < -2.0
-    assert 3.0 < e['net_error_pct'] < 12.0
-    assert p['rmse_kw'] < 15.0
+    # +2.6 %, -4.3 %, net +7.9 %, RMSE 11.6 kW, R^2 0.975; the README table).
+    assert 1.6 < e['discharged_error_pct'] < 3.6
+    assert -5.3 < e['regenerated_error_pct'] < -3.3
+    assert 6.4 < e['net_error_pct'] < 9.4
+    assert p['rmse_kw'] < 13.0
     assert p['r2'] > 0.95
 
 

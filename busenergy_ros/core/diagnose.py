@@ -1113,7 +1113,9 @@ def causal_live(params: Any, route: Route | None, trip_effects: Sequence[str],
                 raw_v = v_mps if v_mps > 0.0 else 0.0
                 for tr in self.trackers:
                     model = self._current()
-                    vv = 0.0 if raw_v <= 0.0 else res.speed_mps
+                    # Moving now but still standing at the filter's (delayed) window centre:
+                    # not a standstill sample (the aux tracker must not see the start-up power).
+                    vv = 0.0 if raw_v <= 0.0 else max(res.speed_mps, STANDSTILL_SPEED_MPS)
                     tr.update(model, vv, res.accel_mps2, res.grade, est.rho_kg_m3, p)
             if len(self.history) == 0 or t_s - self.history[-1][0] >= 10.0:
                 vals = {tr.field: tr.theta for tr in self.trackers}

@@ -4,35 +4,63 @@
 exactly as the node's callbacks deliver them, and keeps everything the node needs: the causal
 derivative filter, the position along the route, cumulative predicted and measured energies and
 rejection counters. :func:`predict_trip` evaluates a whole trip at once with numpy and gives the
-same predictions (test: equal to 1e-9 relative).
+same predictions and energies (test: equal to 1e-9 relative).
 
-Causal derivative filter: at each accepted speed sample k, fit a least-squares line through
-the last N accepted samples of the current segment (``estimator.derivative_window_samples``).
-The model is evaluated at the centre of that window, ``t_model = mean(t_window)``: speed = the
-window's mean speed, acceleration = the line's slope, position = the position at ``t_model``.
-Speed and acceleration are then exact for a constant acceleration, and they belong to the same
-instant: a causal filter cannot avoid a delay, but a *consistent* delay of (N - 1)/2 sample
-periods (0.5 s with N = 11 at 10 Hz) shifts the predicted power in time without biasing the
-energy. Pairing the end-of-window speed with the (necessarily delayed) slope instead was measured
-on the bundled synthetic trip to over-predict discharged energy by +7.2 % and under-predict
-regenerated energy by -11.5 % (centre: +2.1 % and -4.7 %; power RMSE 21 vs 12 kW): at a braking
-onset the stale acceleration is paired with the high current speed. Every prediction carries
-its ``t_model_s`` (plus ``estimator.power_lag_s`` when the measured power is known to lag the
-speed signal); comparisons with measured power are made at that time.
-A new segment (filter restart) begins after a gap longer than ``estimator.max_gap_s``; nothing
-is integrated across a gap.
+**Speed and acceleration filter** (a linear-phase FIR, justified by ``bench/bench_fidelity.py``,
+whose table is in the README). At each accepted speed sample, the last ``n = min(N, samples
+in the segment)`` accepted samples (``N`` = ``estimator.filter_window_samples``) are fitted
+by local polynomials in the sample index (Savitzky-Golay weights): the speed is the value of a
+quadratic at the window centre, the acceleration the slope of a polynomial of order ``p``
+(``estimator.filter_polynomial_order``) at the centre::
 
-Position along the route: trapezoidal integral of the accepted (clamped) speed samples.
+    v_hat = sum(h_k v_k)        t_model = sum(h_k t_k)        a_hat = sum(g_k v_k) / sum(g_k t_k)
 
-Energy accounting (paper section 5): each predicted or measured power sample holds over the
-interval since the previous sample of its stream; positive parts add to ``discharged``, negative
-parts to ``regenerated`` (kept as a positive magnitude); ``net = discharged - regenerated``.
+Dividing by ``sum(g_k t_k)`` (the slope of the sample times themselves, = the sample period on
+a regular grid) makes ``a_hat`` exact for a constant acceleration whatever the timing (jitter,
+dropped samples). Both kernels are symmetric about the centre, so speed and acceleration refer
+to the *same* instant ``t_model``, a constant ``(N - 1)/2`` sample periods before the newest
+sample: a consistent delay shifts the predicted power in time without biasing the energy,
+whereas pairing a delayed acceleration with the current speed adds ``m_eff * lag * sum(a^2 dt)``
+of phantom energy. The polynomial slope (``p`` = 5) follows jerk corners more sharply than the
+least-squares line (``p`` = 1) of the same length: at equal noise it smears less of the power
+across the driving/braking sign changes, which is what biased the discharged and regenerated
+energies low.
+
+**Noise level from the data.** Third differences of the raw speed while moving (above
+:data:`NOISE_MIN_SPEED_MPS`, on a regular grid) have variance ``20 sigma^2`` for white sensor
+noise (quantisation included) and almost no signal at 10 Hz; their running mean, started from the
+prior ``estimator.speed_noise_mps`` with the weight of :data:`NOISE_PRIOR_SAMPLES` samples, is the
+noise estimate ``sigma_v``. The acceleration noise follows as ``sigma_a = sigma_v * |g| / sum(g_k
+t_k)``.
+
+**Variance correction of the energy split** (``estimator.energy_variance_correction``). Noise in
+``a_hat`` adds energy in both directions at once: ``max(P, 0)`` and ``max(-P, 0)`` both grow
+with its variance, and the model's own kinks (regeneration cut and cap, standstill, the loss
+map's curvature) rectify it. Each moving sample's contributions to the discharged and regenerated
+energy are therefore taken as ``2 f(P) - (f(P+) + f(P-)) / 2`` with ``P+-`` = the model at
+``a_hat +- sigma_a``: the two-point estimate of the noise bias ``E[f(P(a + e))] - f(P(a))``,
+removed through the full model (exact for a locally quadratic ``f``). ``predicted_power`` itself
+stays the model at ``(v_hat, a_hat)``.
+
+Every prediction carries its ``t_model_s`` (plus ``estimator.power_lag_s`` when the measured
+power is known to lag the speed signal); comparisons with measured power are made at that time.
+The predicted energy is integrated over the prediction's own time: each prediction holds from
+the previous prediction's ``t_model`` to its own. A new segment (filter restart) begins after a
+gap longer than ``estimator.max_gap_s``; nothing is integrated across a gap.
+
+Position along the route: trapezoidal integral of the accepted (clamped) speed samples; the
+model's position is that at ``t_model``.
+
+Energy accounting (paper section 5): positive parts add to ``discharged``, negative parts to
+``regenerated`` (kept as a positive magnitude); ``net = discharged - regenerated``. Measured
+power samples hold over the interval since the previous sample of their stream.
 """
 from __future__ import annotations
 
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from operator import mul
 from typing import Any, Mapping
 
 import numpy as np
@@ -41,7 +69,7 @@ import numpy.typing as npt
 from busenergy_ros.core.atmosphere import (STANDARD_PRESSURE_PA, STANDARD_RELATIVE_HUMIDITY,
                                            STANDARD_TEMPERATURE_C, air_density_kg_m3,
                                            air_density_scalar)
-from busenergy_ros.core.model import VehicleModel
+from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.route import Route
 
@@ -55,9 +83,18 @@ HUMIDITY_RANGE = (0.0, 1.0)
 
 @dataclass(frozen=True)
 class FilterSettings:
-    """Sample acceptance and derivative-filter settings (``estimator.*`` parameters)."""
+    """Sample acceptance and filter settings (``estimator.*`` parameters).
+
+    ``filter_window_samples`` and ``polynomial_order`` set the live speed/acceleration filter;
+    ``window_samples`` (``estimator.derivative_window_samples``) is the window of the centred,
+    zero-lag least-squares line that ``diagnose`` fits its effects through.
+    """
 
     window_samples: int = 11
+    filter_window_samples: int = 31
+    polynomial_order: int = 5
+    speed_noise_mps: float = 0.03
+    variance_correction: bool = True
     max_gap_s: float = 1.0
     max_speed_mps: float = 40.0
     negative_speed_tolerance_mps: float = 0.2
@@ -69,11 +106,56 @@ class FilterSettings:
         """Read the ``estimator.*`` parameters."""
         v = params.values if isinstance(params, ParamsFile) else params
         return cls(window_samples=v['estimator.derivative_window_samples'],
+                   filter_window_samples=v.get('estimator.filter_window_samples', 31),
+                   polynomial_order=v.get('estimator.filter_polynomial_order', 5),
+                   speed_noise_mps=v.get('estimator.speed_noise_mps', 0.03),
+                   variance_correction=v.get('estimator.energy_variance_correction', True),
                    max_gap_s=v['estimator.max_gap_s'],
                    max_speed_mps=v['estimator.max_speed_mps'],
                    negative_speed_tolerance_mps=v['estimator.negative_speed_tolerance_mps'],
                    max_abs_power_w=v['estimator.max_abs_power_w'],
                    power_lag_s=v['estimator.power_lag_s'])
+
+
+#: Moving speed above which third differences feed the noise estimate [m/s].
+NOISE_MIN_SPEED_MPS = 0.5
+#: Weight of the prior ``estimator.speed_noise_mps``, in samples of the running estimate.
+NOISE_PRIOR_SAMPLES = 600.0
+#: Third differences count only on a regular grid: longest / shortest interval at most this.
+NOISE_MAX_DT_RATIO = 1.25
+#: Variance of the third difference of white noise, in units of its variance.
+THIRD_DIFF_VARIANCE = 20.0
+
+
+@dataclass(frozen=True)
+class FilterKernel:
+    """Savitzky-Golay weights for a window of ``n`` samples (oldest first), at its centre.
+
+    Attributes:
+        value: ``h``: speed at the centre = ``sum(h_k v_k)`` (local quadratic; sums to 1).
+        slope: ``g``: slope per sample step = ``sum(g_k v_k)`` (local polynomial of the
+            filter's order; sums to 0, ``sum(g_k k) = 1``).
+        slope_norm: ``|g|``, the white-noise gain of the slope per sample step.
+    """
+
+    value: tuple[float, ...]
+    slope: tuple[float, ...]
+    slope_norm: float
+
+
+def filter_kernels(window_samples: int, order: int) -> list[FilterKernel]:
+    """The kernels for windows of 1..N samples (index n - 1 holds the n-sample kernel)."""
+    out = []
+    for n in range(1, window_samples + 1):
+        if n == 1:
+            out.append(FilterKernel((1.0,), (0.0,), 0.0))
+            continue
+        k = np.arange(n, dtype=np.float64) - 0.5 * (n - 1)
+        value = np.linalg.pinv(np.vander(k, min(2, n - 1) + 1, increasing=True))[0]
+        slope = np.linalg.pinv(np.vander(k, max(1, min(order, n - 1)) + 1, increasing=True))[1]
+        out.append(FilterKernel(tuple(value.tolist()), tuple(slope.tolist()),
+                                float(np.sqrt(np.sum(slope * slope)))))
+    return out
 
 
 @dataclass
@@ -94,6 +176,21 @@ class EnergyTotals:
             self.discharged_j += power_w * dt_s
         else:
             self.regenerated_j -= power_w * dt_s
+
+    def add_corrected(self, power_w: float, probe_w: float, dt_s: float) -> None:
+        """Add ``power_w`` held for ``dt_s`` plus the noise-bias correction of a probe sample.
+
+        ``probe_w`` is the model at the acceleration plus (or minus: the sign alternates) its
+        noise std; on every second sample the correction ``2 (f(P) - f(P_probe))`` of each
+        direction ``f`` is added: on average over the alternating pairs it is twice
+        ``f(P) - (f(P+) + f(P-)) / 2``, the two-point noise bias, once per two samples.
+        """
+        pos = power_w if power_w > 0.0 else 0.0
+        neg = -power_w if power_w < 0.0 else 0.0
+        pos_p = probe_w if probe_w > 0.0 else 0.0
+        neg_p = -probe_w if probe_w < 0.0 else 0.0
+        self.discharged_j += (3.0 * pos - 2.0 * pos_p) * dt_s
+        self.regenerated_j += (3.0 * neg - 2.0 * neg_p) * dt_s
 
 
 @dataclass
@@ -170,8 +267,17 @@ class StreamingEstimator:
 
     # ---- state -------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget the trip: filter, position, energies, counters (weather is kept)."""
-        self._window: deque[tuple[float, float]] = deque(maxlen=self.settings.window_samples)
+        """Forget the trip: filter, noise estimate, position, energies, counters (weather kept)."""
+        n = self.settings.filter_window_samples
+        self._kernels = filter_kernels(n, self.settings.polynomial_order)
+        self._win_x: deque[float] = deque(maxlen=n)  # sample times minus the segment start
+        self._win_v: deque[float] = deque(maxlen=n)
+        self._t_segment = 0.0
+        self._t_model_last: float | None = None
+        self._seg_count = 0  # accepted samples in the segment before this one
+        self._hist: deque[tuple[float, float]] = deque(maxlen=4)  # for the noise estimate
+        self._noise_sum = 0.0
+        self._noise_count = 0
         self.t_last_s: float | None = None
         self.v_last_mps = 0.0
         self.position_m = 0.0
@@ -186,7 +292,20 @@ class StreamingEstimator:
     @property
     def window_full(self) -> bool:
         """True once the derivative filter holds N samples since its last restart."""
-        return len(self._window) == self.settings.window_samples
+        return len(self._win_v) == self.settings.filter_window_samples
+
+    @property
+    def speed_noise_std_mps(self) -> float:
+        """Speed noise std [m/s] estimated from the data so far (prior-weighted)."""
+        prior = self.settings.speed_noise_mps
+        var = ((NOISE_PRIOR_SAMPLES * prior * prior + self._noise_sum / THIRD_DIFF_VARIANCE)
+               / (NOISE_PRIOR_SAMPLES + self._noise_count))
+        return math.sqrt(var)
+
+    @property
+    def noise_samples(self) -> int:
+        """Third differences that entered the noise estimate."""
+        return self._noise_count
 
     # ---- weather -----------------------------------------------------------------------
     @property
@@ -273,52 +392,91 @@ class StreamingEstimator:
         if restarted:
             if self.t_last_s is not None:
                 self.counters.gaps += 1
-            self._window.clear()
+            self._win_x.clear()
+            self._win_v.clear()
+            self._hist.clear()
+            self._t_segment = t_s
+            self._t_model_last = None
+            self._seg_count = 0
         else:
             step = 0.5 * (self.v_last_mps + v) * dt
             self.position_m += step
             self.distance_m += step
-        self._window.append((t_s, v))
-        v_hat, a_hat, lag = _line_fit_centre(self._window, t_s)
-        s_model = self.position_m + lag * v_hat
+        self._win_x.append(t_s - self._t_segment)
+        self._win_v.append(v)
+        hist = self._hist
+        hist.append((t_s, v))
+        if len(hist) == 4:
+            self._noise_update(hist)
+        kernel = self._kernels[len(self._win_v) - 1]
+        xs, vs = self._win_x, self._win_v
+        v_hat = sum(map(mul, kernel.value, vs))
+        x_model = sum(map(mul, kernel.value, xs))
+        if len(vs) > 1:
+            step_s = sum(map(mul, kernel.slope, xs))
+            mean_step_s = (xs[-1] - xs[0]) / (len(xs) - 1)
+            if step_s < 0.5 * mean_step_s:  # pathological timing: use the mean period
+                step_s = mean_step_s
+            a_hat = sum(map(mul, kernel.slope, vs)) / step_s
+            sigma_a = self.speed_noise_std_mps * kernel.slope_norm / step_s
+        else:
+            a_hat = sigma_a = 0.0
+        if v_hat < 0.0:
+            v_hat = 0.0
+        t_model = self._t_segment + x_model
+        s_model = self.position_m + (t_model - t_s) * v_hat
         grade = self.route.grade_scalar(s_model) if self.route is not None else 0.0
-        power = self.model.power_scalar(v_hat, a_hat, grade, self.rho_kg_m3)
-        if not restarted:
-            self.predicted.add(power, dt)
+        rho = self.rho_kg_m3
+        count = self._seg_count
+        self._seg_count = count + 1
+        corrected = (count & 1 == 0 and sigma_a > 0.0 and v_hat >= STANDSTILL_SPEED_MPS
+                     and self.settings.variance_correction)
+        if corrected:
+            power, probe = self.model.power_probe_scalar(
+                v_hat, a_hat, sigma_a if count & 2 == 0 else -sigma_a, grade, rho)
+        else:
+            power = self.model.power_scalar(v_hat, a_hat, grade, rho)
+        t_prev = self._t_model_last
+        if t_prev is not None:
+            held = t_model - t_prev
+            if held < 0.0:
+                held = 0.0
+            if corrected:
+                self.predicted.add_corrected(power, probe, held)
+            else:
+                self.predicted.add(power, held)
+        self._t_model_last = t_model
         self.t_last_s = t_s
         self.v_last_mps = v
         self.last_predicted_power_w = power
         self.counters.velocity_accepted += 1
-        return SampleResult(t_s, t_s + lag + self.settings.power_lag_s, power, v_hat, a_hat,
+        return SampleResult(t_s, t_model + self.settings.power_lag_s, power, v_hat, a_hat,
                             s_model, grade, restarted)
 
-
-def _line_fit_centre(window: deque[tuple[float, float]],
-                     t_end: float) -> tuple[float, float, float]:
-    """Mean speed, least-squares slope and centre time (relative to ``t_end``, <= 0) of a window.
-
-    One pass over the window with times taken relative to ``t_end`` (so the sums stay small
-    and the single-pass variance formula loses no precision).
-    """
-    n = len(window)
-    if n == 1:
-        return window[0][1], 0.0, 0.0
-    sx = sy = sxx = sxy = 0.0
-    for t, v in window:
-        x = t - t_end
-        sx += x
-        sy += v
-        sxx += x * x
-        sxy += x * v
-    mean_x = sx / n
-    mean_y = sy / n
-    return mean_y, (sxy - sx * mean_y) / (sxx - sx * mean_x), mean_x
+    def _noise_update(self, hist: deque[tuple[float, float]]) -> None:
+        """Add the newest third difference to the noise estimate (moving, regular grid)."""
+        (t0, v0), (t1, v1), (t2, v2), (t3, v3) = hist
+        if (v0 <= NOISE_MIN_SPEED_MPS or v1 <= NOISE_MIN_SPEED_MPS
+                or v2 <= NOISE_MIN_SPEED_MPS or v3 <= NOISE_MIN_SPEED_MPS):
+            return
+        d1, d2, d3 = t1 - t0, t2 - t1, t3 - t2
+        lo = min(d1, d2, d3)
+        if max(d1, d2, d3) > NOISE_MAX_DT_RATIO * lo:
+            return
+        d = v3 - 3.0 * v2 + 3.0 * v1 - v0
+        self._noise_sum += d * d
+        self._noise_count += 1
 
 
 # ---- whole-trip (vectorised) evaluation ----------------------------------------------------
 @dataclass
 class TripPrediction:
-    """Per-sample results of :func:`predict_trip` (arrays over the accepted speed samples)."""
+    """Per-sample results of :func:`predict_trip` (arrays over the accepted speed samples).
+
+    ``t_model_s`` includes ``estimator.power_lag_s``; ``held_s`` is the model time each
+    prediction holds (0 at a segment start); ``discharged_j`` and ``regenerated_j`` are each
+    sample's (variance-corrected) contributions, whose sums are ``predicted``.
+    """
 
     accepted: npt.NDArray[np.bool_]  # over the input samples
     t_s: FloatArray
@@ -331,6 +489,10 @@ class TripPrediction:
     power_w: FloatArray
     restarted: npt.NDArray[np.bool_]
     predicted: EnergyTotals
+    held_s: FloatArray
+    speed_noise_mps: FloatArray
+    discharged_j: FloatArray
+    regenerated_j: FloatArray
 
 
 def accept_speed_samples(t_s: FloatArray, v_mps: FloatArray,
@@ -346,29 +508,89 @@ def accept_speed_samples(t_s: FloatArray, v_mps: FloatArray,
     return accepted
 
 
-def line_fit_centre_vectorized(t_s: FloatArray, v_mps: FloatArray,
-                               restarted: npt.NDArray[np.bool_],
-                               window: int) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Vectorised twin of the streaming derivative filter: mean speed, slope, centre offset."""
+@dataclass
+class FilterOutput:
+    """Vectorised filter results over the accepted samples (see :func:`filter_vectorized`)."""
+
+    speed_mps: FloatArray
+    accel_mps2: FloatArray
+    t_model_s: FloatArray  # without power_lag_s
+    accel_std_mps2: FloatArray
+    speed_noise_mps: FloatArray
+    position_in_segment: npt.NDArray[np.intp]
+
+
+def speed_noise_vectorized(t_s: FloatArray, v_mps: FloatArray, pos_in_segment: npt.NDArray[
+        np.intp], prior_mps: float) -> FloatArray:
+    """Vectorised twin of the streaming noise estimate (value after each sample) [m/s]."""
     n = len(t_s)
-    seg_start = np.maximum.accumulate(np.where(restarted, np.arange(n), 0))
-    offsets = np.arange(window - 1, -1, -1)  # oldest first, newest last
-    idx = np.arange(n)[:, None] - offsets[None, :]
-    member = idx >= seg_start[:, None]
-    idx_c = np.maximum(idx, 0)
-    x = np.where(member, t_s[idx_c] - t_s[:, None], 0.0)
-    y = np.where(member, v_mps[idx_c], 0.0)
-    count = member.sum(axis=1).astype(np.float64)
-    sx = x.sum(axis=1)
-    sy = y.sum(axis=1)
-    sxx = (x * x).sum(axis=1)
-    sxy = (x * y).sum(axis=1)
-    mean_x = sx / count
-    mean_y = sy / count
-    single = count < 2
-    denom = np.where(single, 1.0, sxx - sx * mean_x)
-    slope = np.where(single, 0.0, (sxy - sx * mean_y) / denom)
-    return mean_y, slope, np.where(single, 0.0, mean_x)
+    d2 = np.zeros(n)
+    if n >= 4:
+        v0, v1, v2, v3 = v_mps[:-3], v_mps[1:-2], v_mps[2:-1], v_mps[3:]
+        d1, dd2, d3 = t_s[1:-2] - t_s[:-3], t_s[2:-1] - t_s[1:-2], t_s[3:] - t_s[2:-1]
+        lo = np.minimum(np.minimum(d1, dd2), d3)
+        hi = np.maximum(np.maximum(d1, dd2), d3)
+        ok = ((pos_in_segment[3:] >= 3) & (v0 > NOISE_MIN_SPEED_MPS) & (v1 > NOISE_MIN_SPEED_MPS)
+              & (v2 > NOISE_MIN_SPEED_MPS) & (v3 > NOISE_MIN_SPEED_MPS)
+              & ~(hi > NOISE_MAX_DT_RATIO * lo))
+        d = v3 - 3.0 * v2 + 3.0 * v1 - v0
+        d2[3:] = np.where(ok, d * d, 0.0)
+        count: FloatArray = np.concatenate((np.zeros(3), np.cumsum(ok).astype(np.float64)))
+    else:
+        count = np.zeros(n)
+    total = np.cumsum(d2)
+    var = ((NOISE_PRIOR_SAMPLES * prior_mps * prior_mps + total / THIRD_DIFF_VARIANCE)
+           / (NOISE_PRIOR_SAMPLES + count))
+    out: FloatArray = np.sqrt(var)
+    return out
+
+
+def filter_vectorized(t_s: FloatArray, v_mps: FloatArray, restarted: npt.NDArray[np.bool_],
+                      settings: FilterSettings) -> FilterOutput:
+    """Vectorised twin of the streaming speed/acceleration filter (see module docstring)."""
+    n = len(t_s)
+    window = settings.filter_window_samples
+    kernels = filter_kernels(window, settings.polynomial_order)
+    idx = np.arange(n)
+    seg_start = np.maximum.accumulate(np.where(restarted, idx, 0))
+    pos = idx - seg_start
+    t_seg = t_s[seg_start]
+    x = t_s - t_seg
+    size = np.minimum(pos + 1, window)
+    v_hat = np.empty(n)
+    x_model = np.empty(n)
+    slope_v = np.zeros(n)
+    step = np.ones(n)
+    mean_step = np.ones(n)
+    norm = np.zeros(n)
+    for m in range(1, window + 1):
+        rows = np.flatnonzero(size == m)
+        if rows.size == 0:
+            continue
+        kern = kernels[m - 1]
+        h = np.asarray(kern.value)
+        g = np.asarray(kern.slope)
+        if m == window and rows.size > 0.5 * n and n >= window:
+            # Full windows: one sliding view, rows i - m + 1 .. i.
+            xw = np.lib.stride_tricks.sliding_window_view(x, m)[rows - m + 1]
+            vw = np.lib.stride_tricks.sliding_window_view(v_mps, m)[rows - m + 1]
+        else:
+            cols = rows[:, None] + np.arange(1 - m, 1)[None, :]
+            xw, vw = x[cols], v_mps[cols]
+        v_hat[rows] = vw @ h
+        x_model[rows] = xw @ h
+        if m > 1:
+            slope_v[rows] = vw @ g
+            step[rows] = xw @ g
+            mean_step[rows] = (xw[:, -1] - xw[:, 0]) / (m - 1)
+            norm[rows] = kern.slope_norm
+    step = np.where(step < 0.5 * mean_step, mean_step, step)
+    single = size == 1
+    accel = np.where(single, 0.0, slope_v / step)
+    noise = speed_noise_vectorized(t_s, v_mps, pos, settings.speed_noise_mps)
+    accel_std = np.where(single, 0.0, noise * norm / step)
+    return FilterOutput(np.maximum(v_hat, 0.0), accel, t_seg + x_model, accel_std, noise,
+                        pos)
 
 
 def nearest_samples(t_query: FloatArray, t_s: FloatArray, values: FloatArray,
@@ -434,15 +656,29 @@ def predict_trip(model: VehicleModel, t_s: npt.ArrayLike, v_mps: npt.ArrayLike,
     step = np.where(restarted, 0.0, 0.5 * (np.concatenate(([0.0], v[:-1])) + v)
                     * np.where(restarted, 0.0, dt))
     position = np.cumsum(step)
-    v_hat, a_hat, lag = line_fit_centre_vectorized(t, v, restarted, settings.window_samples)
-    position = position + lag * v_hat
+    filt = filter_vectorized(t, v, restarted, settings)
+    v_hat, a_hat, t_model = filt.speed_mps, filt.accel_mps2, filt.t_model_s
+    position = position + (t_model - t) * v_hat
     grade = route.grade_at(position) if route is not None else np.zeros_like(t)
     power = model.power_w(v_hat, a_hat, grade, rho)
-    held = np.where(restarted, 0.0, dt)
-    totals = EnergyTotals(float(np.sum(np.maximum(power, 0.0) * held)),
-                          float(np.sum(np.maximum(-power, 0.0) * held)))
-    return TripPrediction(accepted, t, t + lag + settings.power_lag_s, v_hat, a_hat, position,
-                          grade, rho, power, restarted, totals)
+    held = np.where(restarted, 0.0, np.maximum(np.diff(t_model, prepend=np.nan), 0.0))
+    pos_w = np.maximum(power, 0.0)
+    neg_w = np.maximum(-power, 0.0)
+    if settings.variance_correction:
+        corr = np.flatnonzero((filt.position_in_segment & 1 == 0) & (filt.accel_std_mps2 > 0.0)
+                              & (v_hat >= STANDSTILL_SPEED_MPS))
+        if corr.size:
+            std = filt.accel_std_mps2[corr]
+            probe_a = a_hat[corr] + np.where(filt.position_in_segment[corr] & 2 == 0, std, -std)
+            probe = model.power_w(v_hat[corr], probe_a, grade[corr], rho[corr])
+            pos_w[corr] = 3.0 * pos_w[corr] - 2.0 * np.maximum(probe, 0.0)
+            neg_w[corr] = 3.0 * neg_w[corr] - 2.0 * np.maximum(-probe, 0.0)
+    e_pos = pos_w * held
+    e_neg = neg_w * held
+    totals = EnergyTotals(float(np.sum(e_pos)), float(np.sum(e_neg)))
+    return TripPrediction(accepted, t, t_model + settings.power_lag_s, v_hat, a_hat, position,
+                          grade, rho, power, restarted, totals, held, filt.speed_noise_mps,
+                          e_pos, e_neg)
 
 
 class ArrivalClock:

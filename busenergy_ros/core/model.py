@@ -224,6 +224,32 @@ class VehicleModel:
                  + (0.5 * self.drag_coefficient * self.frontal_area_m2) * rho_kg_m3 * rel
                  * abs(rel)
                  + sin_a * (m * g))
+        return self.power_from_force_scalar(v, force)
+
+    def power_probe_scalar(self, speed_mps: float, accel_mps2: float, delta_mps2: float,
+                           grade: float, rho_kg_m3: float) -> tuple[float, float]:
+        """DC power [W] at ``accel`` and at ``accel + delta`` (one sample).
+
+        The resistive forces are computed once; each value equals :meth:`power_scalar` at that
+        acceleration to rounding.
+        """
+        v = speed_mps if speed_mps > 0.0 else 0.0
+        if v < STANDSTILL_SPEED_MPS:
+            return self.aux_power_w, self.aux_power_w
+        inv = 1.0 / math.sqrt(1.0 + grade * grade)
+        m, g = self.mass_kg, self.gravity_mps2
+        rel = v + self.headwind_mps
+        m_eff = self.rotating_mass_factor * m
+        resist = (inv * (self.rolling_resistance_coefficient * m * g)
+                  + (0.5 * self.drag_coefficient * self.frontal_area_m2) * rho_kg_m3 * rel
+                  * abs(rel)
+                  + grade * inv * (m * g))
+        dc = self.power_from_force_scalar
+        return (dc(v, accel_mps2 * m_eff + resist),
+                dc(v, (accel_mps2 + delta_mps2) * m_eff + resist))
+
+    def power_from_force_scalar(self, v: float, force: float) -> float:
+        """DC power [W] at the battery for a moving speed ``v`` [m/s] and wheel force [N]."""
         ratio = self.gear_ratio / self.wheel_radius_m
         omega = v * ratio
         torque = force / ratio

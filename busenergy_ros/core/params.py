@@ -103,10 +103,25 @@ PARAMS: tuple[ParamSpec, ...] = (
        'is taken (suppresses height-map steps).'),
     # --- estimator (streaming state) ---
     ParamSpec('estimator.derivative_window_samples', 'int', 11, 'samples', 2, 200,
-              'Causal derivative filter: speed and acceleration are the value and slope, at '
-              'the newest sample, of a least-squares line through the last N accepted speed '
-              'samples (11 = 1.0 s at 10 Hz). Unbiased for constant acceleration; lags about '
-              'half the window when the acceleration changes.'),
+              'Window of the centred (zero-lag, offline) least-squares line through which '
+              'diagnose fits its effects (11 = 1.0 s at 10 Hz); the live filter is '
+              'estimator.filter_window_samples.'),
+    ParamSpec('estimator.filter_window_samples', 'int', 31, 'samples', 2, 200,
+              'Speed/acceleration filter window N: speed and acceleration are the value of a '
+              'local quadratic and the slope of a local polynomial (Savitzky-Golay) through the '
+              'last N accepted speed samples, both at the window centre, (N - 1)/2 samples '
+              'before the newest (31: 1.5 s at 10 Hz); each prediction carries that time.'),
+    ParamSpec('estimator.filter_polynomial_order', 'int', 5, '-', 1, 9,
+              'Order of the local polynomial whose slope at the window centre is the '
+              'acceleration (1 = least-squares line); capped at the samples in the window - 1.'),
+    _d('estimator.speed_noise_mps', 0.03, 'm/s', 0.0, 2.0,
+       'Prior standard deviation of the speed sensor noise (quantisation included); the '
+       'estimate from the data (third differences while moving) takes over as samples '
+       'accumulate (prior weight 600 samples).'),
+    ParamSpec('estimator.energy_variance_correction', 'bool', True, '', None, None,
+              'Remove the bias that acceleration noise adds to the discharged and regenerated '
+              'energy (two-point correction through the model at a +- sigma_a); '
+              'predicted_power itself is not corrected.'),
     _d('estimator.negative_speed_tolerance_mps', 0.2, 'm/s', 0.0, 5.0,
        'Speeds in (-tolerance, 0) are sensor noise at standstill and read as 0; more negative '
        'speeds are rejected.'),

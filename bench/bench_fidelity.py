@@ -1,0 +1,238 @@
+"""Power fidelity benchmark: energy bias and power RMSE of the estimator from noisy speed.
+
+Run: ``python bench/bench_fidelity.py [--seeds N] [--quick]``. Everything here is SYNTHETIC:
+trips from the project's generator (``busenergy_ros.synth``) on the city route, with the
+*baseline* plant (no undeclared effect beyond the small declared-vs-true differences: C_d, f_r,
+loss map +3 %, regen fade, rotating mass), so the declared model is as right as it gets and
+what is left is the estimator.
+
+For every trip, three predictions are compared with the same measured ``dc_power`` energy:
+
+- **floor**: the declared model on the plant's *noise-free* speed and true acceleration at the
+  speed sample times (declared route grade at the true position, air density from the trip's
+  weather, each sample held until the next);
+- **streaming**: ``replay --no-adaptation`` (the node's own :class:`LiveEstimator`, sample by
+  sample) on the noisy, quantised speed;
+- **filter variants** (second table): :func:`predict_trip` (the vectorised twin, equal to the
+  streaming estimator to 1e-9) with other filter settings, for the lag/RMSE/bias trade-off.
+
+Bias = (estimator error - floor error) in percentage points of the measured energy, for the
+discharged, regenerated and net energy. Power RMSE is taken at the prediction's own time
+(``t_model``; measured power interpolated there). The *noise floor* is the RMSE of the measured
+power against the plant's true DC power at the measured times (sensor noise, sensor lag and the
+plant's fast torque ripple); the *floor RMSE* is that of the declared model on the noise-free
+speed against the measured power.
+
+The last lines are one JSON object per figure (CONTRACT section 6).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from busenergy_ros.core.estimator import FilterSettings, predict_trip, rho_at  # noqa: E402
+from busenergy_ros.core.params import ParamsFile, load_params_file  # noqa: E402
+from busenergy_ros.core.replay import run_replay, score  # noqa: E402
+from busenergy_ros.synth.driver import generate_trip  # noqa: E402
+from busenergy_ros.synth.plant import PlantConfig  # noqa: E402
+from busenergy_ros.synth.route_gen import make_route  # noqa: E402
+
+J_PER_KWH = 3.6e6
+#: (label, speed noise sigma [m/s], speed quantum [m/s], share of dropped samples)
+CASES = (
+    ('clean', 0.0, 0.0, 0.0),
+    ('bundled', 0.03, 0.01, 0.0),
+    ('0.05', 0.05, 0.01, 0.0),
+    ('0.10', 0.10, 0.01, 0.0),
+    ('0.15', 0.15, 0.01, 0.0),
+    ('bundled + 5 % dropped', 0.03, 0.01, 0.05),
+    ('bundled, 0.1 km/h quantum', 0.03, 0.1 / 3.6, 0.0),
+)
+#: Filter variants of the trade-off table: (label, window N, polynomial order, correction).
+VARIANTS = (
+    ('line N=11 (before)', 11, 1, False),
+    ('line N=11 + correction', 11, 1, True),
+    ('p=3 N=15 + correction', 15, 3, True),
+    ('p=5 N=19 + correction', 19, 5, True),
+    ('p=5 N=23 + correction', 23, 5, True),
+    ('p=5 N=27 + correction', 27, 5, True),
+    ('p=5 N=31, no correction', 31, 5, False),
+    ('p=5 N=31 + correction (default)', 31, 5, True),
+    ('p=5 N=41 + correction', 41, 5, True),
+)
+
+
+def drop_samples(trip: Any, share: float, seed: int) -> Any:
+    """A copy of the trip with ``share`` of the speed and power samples dropped at random."""
+    if share <= 0.0:
+        return trip
+    rng = np.random.default_rng([seed, 77])
+    keep_v = rng.random(len(trip.velocity_t_s)) >= share
+    keep_p = rng.random(len(trip.power_t_s)) >= share
+    keep_v[0] = keep_p[0] = True
+    return dataclasses.replace(trip, velocity_t_s=trip.velocity_t_s[keep_v],
+                               velocity_mps=trip.velocity_mps[keep_v],
+                               power_t_s=trip.power_t_s[keep_p], power_w=trip.power_w[keep_p])
+
+
+def trip_rho(trip: Any, t: np.ndarray) -> np.ndarray:
+    return rho_at(t, (trip.temperature_t_s, trip.temperature_c),
+                  (trip.pressure_t_s, trip.pressure_pa), (trip.humidity_t_s, trip.humidity_rel))
+
+
+def split_j(power_w: np.ndarray, held_s: np.ndarray) -> tuple[float, float]:
+    return (float(np.sum(np.maximum(power_w, 0.0) * held_s)),
+            float(np.sum(np.maximum(-power_w, 0.0) * held_s)))
+
+
+def measured_j(trip: Any, max_gap_s: float) -> tuple[float, float]:
+    """Measured energies with the estimator's hold rule (gaps > max_gap_s excluded)."""
+    dt = np.diff(trip.power_t_s, prepend=np.nan)
+    held = np.where(dt <= max_gap_s, dt, 0.0)
+    return split_j(trip.power_w, held)
+
+
+def floor_prediction(trip: Any, truth: Any, params: ParamsFile, live: Any) -> dict[str, float]:
+    """The declared model on the noise-free speed and true acceleration."""
+    model, route = live.model, live.route
+    t = truth.t_s
+    p = model.power_w(truth.speed_mps, truth.accel_mps2,
+                      route.grade_at(truth.s_m) if route is not None else 0.0, trip_rho(trip, t))
+    held = np.diff(t, prepend=t[0])
+    d, r = split_j(p, held)
+    meas = np.interp(t, trip.power_t_s, trip.power_w)
+    return {'d': d, 'r': r, 'rmse_kw': float(np.sqrt(np.mean((meas - p) ** 2))) / 1e3}
+
+
+def noise_floor_kw(trip: Any, truth: Any) -> float:
+    true_p = np.interp(trip.power_t_s, truth.fine['t_s'], truth.fine['dc_power_w'])
+    return float(np.sqrt(np.mean((trip.power_w - true_p) ** 2))) / 1e3
+
+
+def bias_pp(pred_d: float, pred_r: float, floor: dict[str, float],
+            meas: tuple[float, float]) -> tuple[float, float, float]:
+    md, mr = meas
+    return (100.0 * (pred_d - floor['d']) / md, 100.0 * (pred_r - floor['r']) / mr,
+            100.0 * ((pred_d - pred_r) - (floor['d'] - floor['r'])) / (md - mr))
+
+
+def variant_row(trip: Any, params: ParamsFile, live: Any, settings: FilterSettings,
+                floor: dict[str, float], meas: tuple[float, float]) -> dict[str, float]:
+    t = trip.velocity_t_s
+    pred = predict_trip(live.model, t, trip.velocity_mps, trip_rho(trip, t), live.route,
+                        settings)
+    d, r, n = bias_pp(pred.predicted.discharged_j, pred.predicted.regenerated_j, floor, meas)
+    meas_at = np.interp(pred.t_model_s, trip.power_t_s, trip.power_w)
+    rmse = float(np.sqrt(np.mean((meas_at - pred.power_w) ** 2))) / 1e3
+    lag = float(np.median(pred.t_s - pred.t_model_s))
+    return {'d': d, 'r': r, 'n': n, 'rmse_kw': rmse, 'lag_s': lag}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    parser.add_argument('--seeds', type=int, default=3, help='trips per case (default 3)')
+    parser.add_argument('--quick', action='store_true', help='2 seeds, fewer cases')
+    args = parser.parse_args(argv)
+    seeds = list(range(501, 501 + (2 if args.quick else args.seeds)))
+    cases = CASES[:3] + CASES[5:6] if args.quick else CASES
+    params = load_params_file(ROOT / 'config' / 'estimator.yaml')
+    base_settings = FilterSettings.from_params(params)
+    route_truth = make_route('city')
+    t_start = time.perf_counter()
+    rows: list[dict[str, Any]] = []
+    variants: dict[tuple[str, str], list[dict[str, float]]] = {}
+    for label, sigma, quantum, dropped in cases:
+        for seed in seeds:
+            plant = PlantConfig.baseline(speed_noise_mps=sigma, speed_quantum_mps=quantum)
+            trip, truth = generate_trip(route_truth, plant, seed=seed)
+            trip = drop_samples(trip, dropped, seed)
+            result = run_replay(trip, params, adaptation=False)
+            report = score(result, 'synthetic')
+            live = result.live
+            meas = measured_j(trip, base_settings.max_gap_s)
+            floor = floor_prediction(trip, truth, params, live)
+            est = live.estimator
+            d, r, n = bias_pp(est.predicted.discharged_j, est.predicted.regenerated_j, floor,
+                              meas)
+            rows.append({'case': label, 'seed': seed, 'd': d, 'r': r, 'n': n,
+                         'rmse_kw': report['power']['rmse_kw'], 'floor_rmse_kw': floor['rmse_kw'],
+                         'noise_floor_kw': noise_floor_kw(trip, truth),
+                         'noise_est_mps': est.speed_noise_std_mps,
+                         'noise_true_mps': float(np.sqrt(sigma ** 2 + quantum ** 2 / 12.0)),
+                         'floor_err_d_pct': 100.0 * (floor['d'] - meas[0]) / meas[0],
+                         'floor_err_r_pct': 100.0 * (floor['r'] - meas[1]) / meas[1]})
+            if label in ('bundled', '0.05'):
+                for vlabel, window, order, corr in VARIANTS:
+                    settings = dataclasses.replace(base_settings, filter_window_samples=window,
+                                                   polynomial_order=order,
+                                                   variance_correction=corr)
+                    variants.setdefault((vlabel, label), []).append(
+                        variant_row(trip, params, live, settings, floor, meas))
+            print(f'# {label:26s} seed {seed}: bias {d:+.2f} / {r:+.2f} / {n:+.2f} pp, '
+                  f'RMSE {report["power"]["rmse_kw"]:.2f} kW', file=sys.stderr, flush=True)
+
+    print('## Streaming estimator (replay --no-adaptation) vs the declared model on the '
+          'noise-free speed (SYNTHETIC baseline trips, city route)')
+    print(f'{len(seeds)} trips per case; bias = estimator error - floor error [pp], '
+          'mean (worst trip)')
+    print()
+    print('| speed noise case | discharged | regenerated | net | power RMSE [kW] | '
+          'floor RMSE [kW] | noise floor [kW] | noise est. / true [m/s] |')
+    print('|---|---|---|---|---|---|---|---|')
+    summary: dict[str, dict[str, float]] = {}
+    for label, *_ in cases:
+        sel = [x for x in rows if x['case'] == label]
+        cells = []
+        for key in ('d', 'r', 'n'):
+            vals = np.array([x[key] for x in sel])
+            worst = vals[np.argmax(np.abs(vals))]
+            cells.append(f'{vals.mean():+.2f} ({worst:+.2f})')
+        mean = {k: float(np.mean([x[k] for x in sel])) for k in sel[0] if k not in ('case',)}
+        worst_abs = max(abs(x[k]) for x in sel for k in ('d', 'r', 'n'))
+        summary[label] = {**mean, 'worst_abs_pp': worst_abs}
+        print(f"| {label} | {' | '.join(cells)} | {mean['rmse_kw']:.2f} | "
+              f"{mean['floor_rmse_kw']:.2f} | {mean['noise_floor_kw']:.2f} | "
+              f"{mean['noise_est_mps']:.3f} / {mean['noise_true_mps']:.3f} |")
+    print()
+    print('## Filter variants: lag vs power RMSE vs energy bias (predict_trip, same trips)')
+    print()
+    print('| filter | lag [s] | bundled noise: bias d / r / n [pp] | RMSE [kW] | '
+          'σ 0.05 m/s: bias d / r / n [pp] | RMSE [kW] |')
+    print('|---|---|---|---|---|---|')
+    for vlabel, *_ in VARIANTS:
+        cells = []
+        lag = 0.0
+        for case in ('bundled', '0.05'):
+            sel = variants.get((vlabel, case), [])
+            if not sel:
+                cells += ['—', '—']
+                continue
+            m = {k: float(np.mean([x[k] for x in sel])) for k in sel[0]}
+            lag = m['lag_s']
+            cells += [f"{m['d']:+.2f} / {m['r']:+.2f} / {m['n']:+.2f}", f"{m['rmse_kw']:.2f}"]
+        print(f'| {vlabel} | {lag:.2f} | ' + ' | '.join(cells) + ' |')
+    print(f'\n# {len(rows)} trips in {time.perf_counter() - t_start:.0f} s')
+    figures = [
+        ('fidelity_bias_worst_abs_bundled_noise', summary['bundled']['worst_abs_pp'], 'pp'),
+        ('fidelity_bias_worst_abs_noise_0.05', summary['0.05']['worst_abs_pp'], 'pp'),
+        ('fidelity_power_rmse_bundled_noise', summary['bundled']['rmse_kw'], 'kW'),
+        ('fidelity_floor_rmse_bundled_noise', summary['bundled']['floor_rmse_kw'], 'kW'),
+        ('fidelity_power_noise_floor', summary['bundled']['noise_floor_kw'], 'kW'),
+    ]
+    for name, value, unit in figures:
+        print(json.dumps({'name': name, 'value': float(f'{value:.4g}'), 'unit': unit}))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
