@@ -73,7 +73,6 @@ def main() -> None:
                       'unit': 's per trip hour'}))
     # Bag decoding (bagio: numpy bulk decoding of the MCAP chunks; rosbags message by message
     # as the yardstick), both on the bundled reference trip, best of 3.
-    from busenergy_ros import bagio
     bag = ROOT / 'bags' / 'reference_trip'
     messages = bagio.read_trip(bag).velocity_t_s.size
     decode = []
