@@ -2,14 +2,18 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from busenergy_ros.core.energy_to_go import EnergyToGoPredictor, ProfileSettings, speed_profile
+from busenergy_ros.core.energy_to_go import (DrivingClass, EnergyToGoPredictor, ProfileSettings,
+                                             band_j, coverage_z, driving_classes,
+                                             format_class_schedule, parse_class_schedule,
+                                             pick_class, route_with_classes, speed_profile)
 from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.params import validate_params
-from busenergy_ros.core.route import Route
+from busenergy_ros.core.route import Route, RouteError
 
 BASE = {
     'vehicle.mass_kg': 15000.0, 'vehicle.frontal_area_m2': 8.2,
@@ -159,3 +163,113 @@ def test_recompute_follows_the_model() -> None:
                                         m.with_changes(mass_kg=16000.0)))
     lo, hi = pred.energy_to_go_band_j(100.0)
     assert lo < pred.energy_to_go_j(100.0) < hi
+
+
+# ---- learned driving profile (learn_route) ---------------------------------------------------
+def _driving(r: Route, speed: float, events: dict[float, tuple[float, float]],
+             mass_kg: float = 15000.0, fr: float = 0.0085) -> DrivingClass:
+    """A learned class on the rows of ``r``: cruise ``speed``, events {s: (p, dwell)}."""
+    n = len(r.s_m)
+    p = np.zeros(n)
+    dwell = np.zeros(n)
+    for s, (prob, d) in events.items():
+        i = int(np.searchsorted(r.s_m, s))
+        p[i], dwell[i] = prob, d
+    return DrivingClass('all', r.s_m, np.full(n, speed), np.full(n, np.nan), p, dwell,
+                        np.full(n, np.nan), np.zeros(n), np.ones(n), mass_kg, fr)
+
+
+def test_learned_profile_without_events_is_the_plan_at_the_cruise_speed() -> None:
+    r = route([0.0, 500.0, 1500.0], [20.0, 20.0, 20.0], elevation=[0.0, 5.0, 0.0])
+    plan = EnergyToGoPredictor(route([0.0, 500.0, 1500.0], [11.0, 11.0, 11.0],
+                                     elevation=[0.0, 5.0, 0.0]), model(), ProfileSettings())
+    learned = EnergyToGoPredictor(r, model(), ProfileSettings(), _driving(r, 11.0, {}))
+    assert learned.class_name == 'all' and plan.class_name is None
+    assert learned.total_j == pytest.approx(plan.total_j, rel=1e-12)
+    assert learned.trip_time_s == pytest.approx(plan.trip_time_s, rel=1e-12)
+    for x in (0.0, 333.0, 900.0, 1499.0):
+        assert learned.energy_to_go_j(x) == pytest.approx(plan.energy_to_go_j(x), rel=1e-9)
+
+
+def test_stop_probability_mixes_the_profiles_with_and_without_the_stop() -> None:
+    s = [0.0, 700.0, 1400.0]
+    r = route(s, [20.0] * 3)
+    m = model(**{'powertrain.aux_power_w': 5000.0})
+    stop = EnergyToGoPredictor(route(s, [11.0] * 3, dwell=[0.0, 30.0, 0.0]), m,
+                               ProfileSettings())
+    never = EnergyToGoPredictor(r, m, ProfileSettings(), _driving(r, 11.0, {700.0: (0.0, 30.0)}))
+    always = EnergyToGoPredictor(r, m, ProfileSettings(), _driving(r, 11.0, {700.0: (1.0, 30.0)}))
+    half = EnergyToGoPredictor(r, m, ProfileSettings(), _driving(r, 11.0, {700.0: (0.5, 30.0)}))
+    # p = 1 is the planned profile with that stop and its dwell (aux while standing)
+    assert always.total_j == pytest.approx(stop.total_j, rel=1e-12)
+    assert always.trip_time_s == pytest.approx(stop.trip_time_s, rel=1e-12)
+    assert always.total_j > never.total_j + 30.0 * 5000.0
+    # p = 0.5: the mean of both, in energy and in time
+    assert half.total_j == pytest.approx(0.5 * (always.total_j + never.total_j), rel=1e-12)
+    assert half.trip_time_s == pytest.approx(0.5 * (always.trip_time_s + never.trip_time_s))
+    # beyond the stop event nothing of it is left
+    assert half.energy_to_go_j(1000.0) == pytest.approx(never.energy_to_go_j(1000.0), rel=1e-9)
+
+
+def test_energy_scale_and_reference_model() -> None:
+    r = route([0.0, 1000.0], [20.0, 20.0])
+    base = _driving(r, 12.0, {})
+    scaled = DrivingClass(**{**base.__dict__, 'energy_scale': np.full(2, 1.1)})
+    a = EnergyToGoPredictor(r, model(), ProfileSettings(), base)
+    b = EnergyToGoPredictor(r, model(), ProfileSettings(), scaled)
+    assert b.total_j == pytest.approx(1.1 * a.total_j, rel=1e-12)
+    heavy = _driving(r, 12.0, {}, mass_kg=16000.0, fr=0.009)
+    ref = heavy.reference_model(model())
+    assert (ref.mass_kg, ref.rolling_resistance_coefficient) == (16000.0, 0.009)
+
+
+def test_route_csv_round_trip_with_learned_columns(tmp_path: Path) -> None:
+    r = route([0.0, 400.0, 800.0], [12.0, 12.0, 12.0], dwell=[0.0, 20.0, 0.0])
+    learned = route_with_classes(r, [_driving(r, 9.0, {400.0: (0.9, 25.0)})])
+    path = tmp_path / 'learned.csv'
+    learned.to_csv(path)
+    back = Route.from_csv(path)
+    classes = driving_classes(back)
+    assert list(classes) == ['all']
+    assert classes['all'].stop_probability[1] == pytest.approx(0.9)
+    assert classes['all'].dwell_s[1] == pytest.approx(25.0)
+    assert np.isnan(classes['all'].speed_std_mps).all()
+    # the four contract columns read as before; an old file has no optional columns
+    assert np.array_equal(back.stop_dwell_s, r.stop_dwell_s)
+    old = tmp_path / 'old.csv'
+    r.to_csv(old)
+    assert Route.from_csv(old).extra == {} and driving_classes(Route.from_csv(old)) == {}
+    # bad optional columns are refused with the reason
+    text = path.read_text().splitlines()
+    bad = tmp_path / 'bad.csv'
+    bad.write_text('\n'.join([text[0] + ',speed_mps@all'] + [t + ',1' for t in text[1:]]))
+    with pytest.raises(RouteError, match='unique'):
+        Route.from_csv(bad)
+    bad.write_text('\n'.join([text[0].replace('stop_probability@all', 'x')] + text[1:]))
+    with pytest.raises(RouteError, match='lacks the column stop_probability@all'):
+        driving_classes(Route.from_csv(bad))
+    neg = text[0:2] + [text[2].replace(',0.9,', ',1.5,')] + text[3:]
+    bad.write_text('\n'.join(neg))
+    with pytest.raises(RouteError, match=r'stop_probability@all must lie in \[0, 1\]'):
+        driving_classes(Route.from_csv(bad))
+
+
+def test_class_schedule_and_band() -> None:
+    text = 'peak@06:30-09:30+15:30-19:00;offpeak@19:00-06:30+09:30-15:30'
+    schedule = parse_class_schedule(text)
+    assert format_class_schedule(schedule) == text
+    names = ['all', 'peak', 'offpeak']
+    assert pick_class(schedule, names, 7.0) == 'peak'
+    assert pick_class(schedule, names, 12.0) == 'offpeak'
+    assert pick_class(schedule, names, 23.5) == 'offpeak'  # wraps past midnight
+    assert pick_class(schedule, names, 2.0) == 'offpeak'
+    assert pick_class([], names, 7.0) == 'all'
+    assert pick_class(schedule, ['all'], 7.0) == 'all'
+    for bad in ('peak', 'peak@7-9', '1x@07:00-09:00', 'peak@07:00-25:00'):
+        with pytest.raises(ValueError):
+            parse_class_schedule(bad)
+    assert coverage_z(0.9) == pytest.approx(1.6449, abs=1e-4)
+    lo, hi = band_j(100.0, 3.0, 4.0, 0.0, 2.0)
+    assert (lo, hi) == pytest.approx((90.0, 110.0))
+    lo, hi = band_j(100.0, 0.0, 0.0, 0.05, 1.0)
+    assert (lo, hi) == pytest.approx((95.0, 105.0))

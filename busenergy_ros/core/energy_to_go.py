@@ -552,11 +552,14 @@ class LearnedProfile:
         self.v_a, self.v_b = v_a, v_b
         self.grade = route.grade_at(mid)
         n = len(ds)
-        # One model call for both profiles: [A segments, B segments].
-        self.v_cat = np.concatenate((vm_a, vm_b))
-        self.a_cat = np.concatenate((acc_a, acc_b))
-        self.g_cat = np.concatenate((self.grade, self.grade))
-        self.dt_cat = np.concatenate((dt_a, dt_b))
+        # One model call for both profiles: every A segment, then the B segments that differ
+        # from A (on the ramps into and out of the stop events; elsewhere B is A).
+        self.differs = np.flatnonzero((vm_a != vm_b) | (acc_a != acc_b))
+        diff = self.differs
+        self.v_cat = np.concatenate((vm_a, vm_b[diff]))
+        self.a_cat = np.concatenate((acc_a, acc_b[diff]))
+        self.g_cat = np.concatenate((self.grade, self.grade[diff]))
+        self.dt_cat = np.concatenate((dt_a, dt_b[diff]))
         self.n = n
         # Expected standing time at each grid point (events only, not the terminals).
         stand = np.zeros_like(s)
@@ -573,8 +576,9 @@ class LearnedProfile:
         """Expected net energy [J] from each grid point to the end for ``model``."""
         p = model.power_w(self.v_cat, self.a_cat, self.g_cat, rho_kg_m3)
         e = p * self.dt_cat
-        e_a, e_b = e[:self.n], e[self.n:]
-        seg = e_a + self.weight * (e_b - e_a)
+        seg = e[:self.n].copy()
+        diff = self.differs
+        seg[diff] += self.weight[diff] * (e[self.n:] - seg[diff])
         standing = float(model.power_w(0.0, 0.0, 0.0, rho_kg_m3)[()])
         after = np.concatenate((np.cumsum(seg[::-1])[::-1], [0.0]))
         dwell_e = self.standing_s * standing

@@ -550,9 +550,16 @@ class LiveEstimator:
     def _recompute(self, now_s: float | None) -> None:
         assert self.predictor is not None
         model = self._model_for_prediction()
-        self.predictor.recompute(model, self.estimator.rho_kg_m3,
-                                 band_models=(self.adapter.model_at_sigma(-BAND_SIGMA),
-                                              self.adapter.model_at_sigma(BAND_SIGMA)))
+        band: tuple[VehicleModel, VehicleModel] | None = (
+            self.adapter.model_at_sigma(-BAND_SIGMA), self.adapter.model_at_sigma(BAND_SIGMA))
+        if self.predictor.learned is not None:
+            # Learned route: the band takes the adaptation's mass uncertainty around the
+            # prediction's own model, and only once the adapter has warmed up.
+            warm = self.adaptation_enabled and self.adapter.samples_used >= WARMUP_SAMPLES
+            sd = BAND_SIGMA * self.adapter.mass_std_kg
+            band = ((model.with_changes(mass_kg=max(model.mass_kg - sd, 1.0)),
+                     model.with_changes(mass_kg=model.mass_kg + sd)) if warm else None)
+        self.predictor.recompute(model, self.estimator.rho_kg_m3, band_models=band)
         self._mass_used_kg = model.mass_kg
         self._t_recompute = now_s
         self.recomputes += 1

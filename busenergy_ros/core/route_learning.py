@@ -63,6 +63,8 @@ TERMINAL_M = 15.0
 CLUSTER_SPAN_M = 40.0
 RAMP_TOLERANCE_MPS = 0.25
 RAMP_MAX_M = 400.0
+#: learn_route feeds the adapter every second driving sample (forgetting factor squared).
+ADAPT_STRIDE = 2
 SPLIT_MIN_T = 2.5
 SPLIT_MIN_SHARE = 0.08
 #: Candidate peak hours (UTC): 06:30-09:30 and 15:30-19:00.
@@ -275,6 +277,11 @@ def _adapt(adapter: OnlineAdapter, t_s: FloatArray, v: FloatArray, a: FloatArray
     adapter.reset()
     p = np.interp(t_s, power_t_s, power_w)
     use = (p > MIN_DRIVE_POWER_W) & (v > MIN_SPEED_MPS)
+    # Every ADAPT_STRIDE-th sample (the adapter's forgetting per update is raised to match,
+    # see learn_route): the trip mean of the estimate barely changes, the cost halves.
+    picked = np.flatnonzero(use)[::ADAPT_STRIDE]
+    use[:] = False
+    use[picked] = True
     masses, frs = [], []
     for vi, ai, gi, ri, pi in zip(v[use].tolist(), a[use].tolist(), grade[use].tolist(),
                                   rho[use].tolist(), p[use].tolist(), strict=True):

@@ -61,7 +61,7 @@ def _body(argv: list[str]) -> int:
     from busenergy_ros.core.model import VehicleModel
     from busenergy_ros.core.params import load_params_file, params_to_yaml
     from busenergy_ros.core.route import Route
-    from busenergy_ros.core.route_learning import LearnError, learn, summary
+    from busenergy_ros.core.route_learning import ADAPT_STRIDE, LearnError, learn, summary
     args = build_parser().parse_args(argv)
     params = load_params_file(args.params)
     route_path = Path(args.route) if args.route else params.resolve('route_file')
@@ -85,7 +85,7 @@ def _body(argv: list[str]) -> int:
     try:
         v = params.values
         adapter = (OnlineAdapter(model, v['vehicle.max_payload_kg'],
-                                 v['adaptation.forgetting_factor'],
+                                 v['adaptation.forgetting_factor'] ** ADAPT_STRIDE,
                                  v['adaptation.initial_mass_std_kg'])
                    if v['adaptation.enabled'] else None)
         result = learn(route, trips, model, FilterSettings.from_params(params),
