@@ -16,6 +16,7 @@ TOOLS = {
     'diagnose': 'busenergy_ros.tools.diagnose:main',
     'fit_coastdown': 'busenergy_ros.tools.fit_coastdown:main',
     'fit_loss_map': 'busenergy_ros.tools.fit_loss_map:main',
+    'fleet': 'busenergy_ros.tools.fleet:main',
 }
 
 setup(
@@ -28,7 +29,8 @@ setup(
         ('share/' + PACKAGE + '/config', sorted(glob('config/*'))),
         ('share/' + PACKAGE + '/launch', sorted(glob('launch/*.py'))),
     ],
-    install_requires=['setuptools', 'numpy', 'scipy', 'pyyaml', 'rosbags'],
+    install_requires=['setuptools', 'numpy', 'scipy', 'pyyaml', 'rosbags', 'dask[distributed]',
+                      'pyarrow'],
     zip_safe=True,
     maintainer='busenergy_ros maintainers',
     maintainer_email='maintainers@busenergy-ros.example.org',

@@ -10,6 +10,7 @@ TOOLS = {
     'diagnose': 'busenergy_ros.tools.diagnose',
     'fit_coastdown': 'busenergy_ros.tools.fit_coastdown',
     'fit_loss_map': 'busenergy_ros.tools.fit_loss_map',
+    'fleet': 'busenergy_ros.tools.fleet',
 }
 
 USAGE = 'usage: python -m busenergy_ros {' + ','.join(TOOLS) + '} [args...]'

@@ -22,7 +22,7 @@ from typing import Any
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-TOOLS = ('estimator', 'replay', 'diagnose', 'fit_coastdown', 'fit_loss_map')
+TOOLS = ('estimator', 'replay', 'diagnose', 'fit_coastdown', 'fit_loss_map', 'fleet')
 IGNORE = shutil.ignore_patterns('.git', '.venv', 'venv', 'build', 'install', 'log', 'bags',
                                 'out', '.pytest_cache', '__pycache__', '.hypothesis', '*.egg-info')
 
