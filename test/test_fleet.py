@@ -37,6 +37,13 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope='module')
+def cluster() -> Any:
+    """One LocalCluster of 2 worker processes for the in-process runs (as ``fleet`` makes)."""
+    with fleet.dask_client(None, 2, 30.0) as client:
+        yield client
+
+
+@pytest.fixture(scope='module')
 def synth_fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
     folder = tmp_path_factory.mktemp('fleet') / 'synthetic_fleet'
     generate_fleet(folder, trips=10)
@@ -49,7 +56,7 @@ def _write_manifest(path: Path, header: str, rows: list[str]) -> Path:
 
 
 @pytest.fixture(scope='module')
-def small(synth_fleet: Path) -> dict[str, Any]:
+def small(synth_fleet: Path, cluster: Any) -> dict[str, Any]:
     """A manifest of four good trips (two buses) and five bad rows, beside the fleet's bags."""
     bad_bag = synth_fleet / 'corrupt_bag'
     bad_bag.mkdir(exist_ok=True)
@@ -69,7 +76,7 @@ def small(synth_fleet: Path) -> dict[str, Any]:
             'bus_aux_step/day006,params.yaml,bus_aux_step']
     manifest = _write_manifest(synth_fleet / 'small.csv', 'bag,params,vehicle_id', rows)
     out = synth_fleet / 'out_small_local'
-    run = run_fleet(manifest, out, workers=2)
+    run = run_fleet(manifest, out, client=cluster)
     return {'manifest': manifest, 'out': out, 'run': run, 'folder': synth_fleet}
 
 
@@ -146,18 +153,18 @@ def test_fleet_json_and_a_self_contained_page(small: dict[str, Any]) -> None:
     assert page.count('src="data:image/png;base64,') >= 3  # one figure per vehicle at least
     for needle in ('http://', 'https://', '<script', '<link'):
         assert needle not in page
-    assert 'energy per km over time' not in page or True  # titles are inside the PNGs
     for vid in ('bus_healthy', 'bus_aux_step', 'params.yaml'):
         assert f'id="v-{vid}"' in page
 
 
-def test_resume_skips_rows_whose_report_exists(small: dict[str, Any], tmp_path: Path) -> None:
+def test_resume_skips_rows_whose_report_exists(small: dict[str, Any], tmp_path: Path,
+                                               cluster: Any) -> None:
     out = tmp_path / 'out'
     shutil.copytree(small['out'], out)
     (out / 'reports' / '4.json').unlink()
     before = {p.name: p.stat().st_mtime_ns for p in (out / 'reports').iterdir()}
     (out / 'trips.csv').unlink()
-    run = run_fleet(small['manifest'], out, workers=2, resume=True, html=False)
+    run = run_fleet(small['manifest'], out, resume=True, html=False, client=cluster)
     resumed = [r['row']['row'] for r in run.results if r['resumed']]
     assert resumed == [1, 2, 9]
     after = {p.name: p.stat().st_mtime_ns for p in (out / 'reports').iterdir()}
@@ -180,7 +187,7 @@ def kill_worker_once(marker: str, task: RowTask) -> dict[str, Any]:
 
 
 def test_a_worker_that_dies_is_retried_and_its_row_kept(small: dict[str, Any],
-                                                        tmp_path: Path) -> None:
+                                                        tmp_path: Path, cluster: Any) -> None:
     import functools
 
     import cloudpickle
@@ -191,7 +198,7 @@ def test_a_worker_that_dies_is_retried_and_its_row_kept(small: dict[str, Any],
                                 f'{small["folder"]}/params.yaml,bus_healthy',
                                 f'{small["folder"]}/bus_aux_step/day001,'
                                 f'{small["folder"]}/params.yaml,bus_aux_step'])
-    run = run_fleet(manifest, tmp_path / 'out', workers=2, html=False,
+    run = run_fleet(manifest, tmp_path / 'out', html=False, client=cluster,
                     job=functools.partial(kill_worker_once, str(marker)))
     assert marker.exists()  # a worker really died on row 2
     assert [r['status'] for r in run.rows] == ['ok', 'ok']
@@ -339,9 +346,9 @@ def test_the_tool_is_registered_for_python_m_and_ros2_run() -> None:
 
 
 def test_fleet_health_flags_the_drifting_buses_and_not_the_healthy_one(
-        synth_fleet: Path) -> None:
+        synth_fleet: Path, cluster: Any) -> None:
     out = synth_fleet / 'out_health'
-    run = run_fleet(synth_fleet / 'MANIFEST.csv', out, workers=2, diagnose=True)
+    run = run_fleet(synth_fleet / 'MANIFEST.csv', out, diagnose=True, client=cluster)
     assert [r['status'] for r in run.rows] == ['ok'] * 30
     summary = json.loads((out / 'fleet.json').read_text())
     vehicles = summary['vehicles']

@@ -33,7 +33,8 @@ def _png(fig: Any) -> str:
 
 
 def _dates(values: Sequence[float]) -> list[datetime]:
-    return [datetime.fromtimestamp(v, tz=timezone.utc) for v in values]
+    utc = timezone.utc  # noqa: UP017 (datetime.UTC is Python 3.11+)
+    return [datetime.fromtimestamp(v, tz=utc) for v in values]
 
 
 def _fmt(x: Any, spec: str = '.2f') -> str:
@@ -67,7 +68,7 @@ def _energy_figure(plt: Any, rows: Sequence[Mapping[str, Any]], vid: str) -> str
              for r in rows if r.get('measured_net_kwh') is not None
              and r.get('predicted_net_kwh') is not None]
     if pairs:
-        mn, pn, md, pd = zip(*pairs)
+        mn, pn, md, pd = zip(*pairs, strict=True)
         ax_s.plot(md, pd, '^', color='tab:orange', ms=5, label='discharged')
         ax_s.plot(mn, pn, 'o', color='tab:blue', ms=5, label='net')
         lo = min(min(mn), min(pn), 0.0)
