@@ -357,15 +357,26 @@ def test_fleet_health_flags_the_drifting_buses_and_not_the_healthy_one(
     assert healthy['status'] == 'ok' and healthy['flags'] == []
     fr = vehicles['bus_fr_drift']['health']
     aux = vehicles['bus_aux_step']['health']
-    assert [f['parameter'] for f in fr['flags']] == [
-        'rolling_resistance.rolling_resistance_coefficient']
+    # f_r drift: its own parameter, and the road load (f_r and its look-alike headwind, which
+    # diagnose names on some of these trips, added up as wheel force) are both flagged.
+    assert {f['parameter'] for f in fr['flags']} >= {
+        'rolling_resistance.rolling_resistance_coefficient',
+        'road_load.extra_force_at_10_mps_n'}
+    assert {f['parameter'] for f in fr['flags']} <= {
+        'rolling_resistance.rolling_resistance_coefficient',
+        'road_load.extra_force_at_10_mps_n', 'headwind.headwind_mps'}
     assert [f['parameter'] for f in aux['flags']] == ['aux_power.aux_power_w']
     # The sizes: the aux step as generated (6 kW) within 10 %; f_r in the last third of the
     # trips (plant scale 1.4-1.6 on the calibrated 0.0079) within 20 % of the truth.
     assert aux['flags'][0]['drift'] == pytest.approx(AUX_STEP_W, rel=0.10)
     truth_late = 0.0079 * (1.0 + (FR_DRIFT_END_SCALE - 1.0) * 8 / 9)
-    assert fr['flags'][0]['late_median'] == pytest.approx(truth_late, rel=0.20)
-    assert fr['flags'][0]['drift'] > 0 and 'rising' in fr['flags'][0]['meaning']
+    flag = {f['parameter']: f for f in fr['flags']}
+    f_r = flag['rolling_resistance.rolling_resistance_coefficient']
+    assert f_r['late_median'] == pytest.approx(truth_late, rel=0.20)
+    assert f_r['drift'] > 0 and 'rising' in f_r['meaning']
+    road = flag['road_load.extra_force_at_10_mps_n']
+    truth_force = (truth_late - 0.0079) * 15000.0 * 9.81
+    assert road['late_median'] == pytest.approx(truth_force, rel=0.35)
     # Effects per row, diagnose reports per row, health on the page.
     table = _read_csv(out / 'trips.csv')
     assert all(r['effects'] for r in table)

@@ -93,3 +93,30 @@ def test_vehicle_health_lists_flags_and_needs_enough_trips() -> None:
     assert healthy['status'] == 'ok' and healthy['flags'] == []
     few = H.vehicle_health(list(_days(3)), trips[:3], declared)
     assert few['status'] == 'not assessed' and few['flags'] == []
+
+
+def test_a_drift_split_between_look_alikes_is_one_road_load_drift() -> None:
+    # f_r rising 0.0080 -> 0.0120 over 10 trips, but diagnose names headwind on odd trips:
+    # neither series is clean, their sum in wheel force at 10 m/s is.
+    params = {'vehicle.rolling_resistance_coefficient': 0.0080, 'vehicle.mass_kg': 15000.0,
+              'vehicle.drag_coefficient': 0.65, 'vehicle.frontal_area_m2': 8.2}
+    declared = H.declared_values(params)
+    trips = []
+    for k in range(10):
+        fr = 0.0080 + 0.0040 * k / 9
+        force = (fr - 0.0080) * 15000.0 * 9.81
+        if k % 2:  # the same force as a headwind w: 1/2 rho CdA ((10 + w)^2 - 100) = force
+            cda = 0.65 * 8.2
+            w = float(np.sqrt(100.0 + force / (0.5 * H.RHO_STD_KG_M3 * cda)) - 10.0)
+            effects = [{'name': 'headwind', 'parameters': {'headwind_mps': w}}]
+        else:
+            effects = [{'name': 'rolling_resistance',
+                        'parameters': {'rolling_resistance_coefficient': fr}}]
+        values = H.trip_values(effects, declared)
+        assert values['road_load.extra_force_at_10_mps_n'] == pytest.approx(force, abs=1e-6)
+        trips.append(values)
+    out = H.vehicle_health(list(_days(10)), trips, declared)
+    road = out['parameters']['road_load.extra_force_at_10_mps_n']
+    assert road['flagged'] and road['drift'] == pytest.approx(0.0040 * 15000 * 9.81 * 7 / 9,
+                                                              rel=0.15)
+    assert road['spread'] < 0.1 * road['drift']

@@ -19,6 +19,12 @@ the order of the trips' start times:
   the smallest change that matters physically for that parameter (:class:`HealthParameter`),
   so that a bus whose values never move (spread 0) is not flagged for a rounding-size drift.
 
+Rolling resistance and headwind are look-alikes on a slow city route: ``diagnose`` may name one
+on some trips and the other on the next, splitting one physical drift between two series. The
+derived parameter ``road_load.extra_force_at_10_mps_n`` adds them up physically — the extra
+wheel force the learned f_r and headwind ask for at 10 m/s, ``delta_f_r m g + 1/2 rho_std C_d
+A_f ((10 + w)|10 + w| - (10 + w0)|10 + w0|)`` — so such a drift stays one smooth series.
+
 A bus needs at least :data:`MIN_TRIPS` diagnosed trips to be assessed. Everything here is pure
 numpy (no ROS, no I/O).
 """
@@ -41,6 +47,12 @@ SPREAD_FACTOR = 3.0
 #: Most pairs used for the Theil-Sen trend (beyond it, an even subsample of the trips).
 _MAX_TREND_POINTS = 400
 _SECONDS_PER_DAY = 86400.0
+#: Speed and air density at which the derived extra road-load force is evaluated.
+ROAD_LOAD_SPEED_MPS = 10.0
+RHO_STD_KG_M3 = 1.225
+#: Declared vehicle values the derived road-load force needs (dotted name, default).
+_VEHICLE_KEYS = (('vehicle.mass_kg', 15000.0), ('vehicle.drag_coefficient', 0.7),
+                 ('vehicle.frontal_area_m2', 8.0), ('environment.gravity_mps2', 9.81))
 
 
 @dataclass(frozen=True)
@@ -114,12 +126,37 @@ HEALTH_PARAMETERS: tuple[HealthParameter, ...] = (
     HealthParameter('time_shift', 'lag_s', 'estimator.power_lag_s', 's', 0.2, 0.0,
                     'power signal lag grown: sensor or CAN timing changed',
                     'power signal lag shrunk: sensor or CAN timing changed'),
+    HealthParameter('road_load', 'extra_force_at_10_mps_n', None, 'N', 60.0, 0.0,
+                    'road load (rolling resistance and drag together) rising: tyres, brakes, '
+                    'bearings or bodywork', 'road load falling'),
 )
+ROAD_LOAD = HEALTH_PARAMETERS[-1]
 
 
 def declared_values(params: Mapping[str, Any]) -> dict[str, float]:
-    """Declared value of every tracked parameter (keys: :attr:`HealthParameter.name`)."""
-    return {hp.name: hp.declared_value(params) for hp in HEALTH_PARAMETERS}
+    """Declared value of every tracked parameter (keys: :attr:`HealthParameter.name`).
+
+    Also holds, under their dotted names, the vehicle values the derived road-load force needs.
+    """
+    out = {hp.name: hp.declared_value(params) for hp in HEALTH_PARAMETERS}
+    for key, default in _VEHICLE_KEYS:
+        value = params.get(key, default)
+        out[key] = float(value) if isinstance(value, (int, float)) else default
+    return out
+
+
+def extra_road_load_n(values: Mapping[str, float], declared: Mapping[str, float]) -> float:
+    """Extra wheel force at 10 m/s of the learned f_r and headwind over the declared ones [N]."""
+    fr = 'rolling_resistance.rolling_resistance_coefficient'
+    wind = 'headwind.headwind_mps'
+    mass = declared.get('vehicle.mass_kg', 15000.0)
+    g = declared.get('environment.gravity_mps2', 9.81)
+    cda = declared.get('vehicle.drag_coefficient', 0.7) * declared.get(
+        'vehicle.frontal_area_m2', 8.0)
+    v = ROAD_LOAD_SPEED_MPS
+    w, w0 = values.get(wind, 0.0), declared.get(wind, 0.0)
+    drag = 0.5 * RHO_STD_KG_M3 * cda * ((v + w) * abs(v + w) - (v + w0) * abs(v + w0))
+    return (values.get(fr, 0.0) - declared.get(fr, 0.0)) * mass * g + drag
 
 
 def trip_values(effects: Sequence[Mapping[str, Any]],
@@ -138,8 +175,10 @@ def trip_values(effects: Sequence[Mapping[str, Any]],
         for key, value in (effect.get('parameters') or {}).items():
             if isinstance(value, (int, float)) and math.isfinite(float(value)):
                 found[f"{effect.get('name')}.{key}"] = float(value)
-    return {hp.name: found.get(hp.name, float(declared.get(hp.name, 0.0)))
-            for hp in HEALTH_PARAMETERS}
+    out = {hp.name: found.get(hp.name, float(declared.get(hp.name, 0.0)))
+           for hp in HEALTH_PARAMETERS if hp is not ROAD_LOAD}
+    out[ROAD_LOAD.name] = extra_road_load_n(out, declared)
+    return out
 
 
 def trip_spread(values: FloatArray) -> float:
