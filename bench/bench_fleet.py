@@ -69,10 +69,15 @@ def _memory_run(folder: Path, rows: int) -> dict[str, Any]:
     samples: list[dict[str, float]] = []
     with fleet.dask_client(None, 2, 60.0) as client:
         next_mark = [0.1]
+        t0 = time.perf_counter()
 
         def progress(fraction: float) -> None:
             if fraction + 1e-12 >= next_mark[0]:
                 samples.append(client.run(_rss_mb))
+                print(f'# {100 * fraction:.0f} % of {rows} rows after '
+                      f'{time.perf_counter() - t0:.0f} s: worker RSS '
+                      + ', '.join(f'{v:.1f}' for v in samples[-1].values()) + ' MB',
+                      flush=True)
                 next_mark[0] += 0.1
         t0 = time.perf_counter()
         run = fleet.run_fleet(manifest, folder / 'out_memory', html=False, client=client,
@@ -102,7 +107,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f'# {args.rows_speed} rows of the bundled SYNTHETIC 36-min trips: 1 worker '
               f'{wall1:.1f} s ({per_trip:.3f} s/trip; job median {compute[len(compute) // 2]:.3f}'
               f' s; {duration / per_trip:.0f}x real time per worker), 2 workers {wall2:.1f} s '
-              f'-> speed-up {wall1 / wall2:.2f}')
+              f'-> speed-up {wall1 / wall2:.2f}', flush=True)
         mem = _memory_run(folder, args.rows_memory) if args.rows_memory > 0 else None
         if mem is not None:
             print(f"# memory: {mem['rows']} rows ({mem['ok']} ok) on 2 workers in "

@@ -246,11 +246,12 @@ def test_fleet_on_a_real_dask_scheduler_and_two_workers(small: dict[str, Any],
         return p
     try:
         scheduler = start('scheduler', ['scheduler', '--host', '127.0.0.1', '--port', str(port),
-                                        '--no-dashboard'])
+                                        '--no-dashboard', '--dashboard-address', '127.0.0.1:0'])
         _wait_port(port, scheduler, 60.0)
         for k in range(2):
             start(f'worker{k}', ['worker', address, '--nthreads', '1', '--nworkers', '1',
-                                 '--host', '127.0.0.1', '--no-dashboard', '--name', f'w{k}'])
+                                 '--host', '127.0.0.1', '--no-dashboard', '--name', f'w{k}',
+                                 '--death-timeout', '60'])
         out = tmp_path / 'out'
         cmd = [sys.executable, '-m', 'busenergy_ros', 'fleet', str(small['manifest']), '--out',
                str(out), '--scheduler', address, '--timeout', '60']

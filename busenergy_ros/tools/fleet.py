@@ -453,8 +453,10 @@ def dask_client(scheduler: str | None, workers: int | None,
             client.close()
         return
     n = workers if workers else (os.cpu_count() or 1)
+    # The scheduler always serves HTTP (health, metrics; the dashboard when bokeh is there):
+    # on a free port, so that several clusters (another run, a dashboard on 8787) coexist.
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=None, host='127.0.0.1',
+                           dashboard_address='127.0.0.1:0', host='127.0.0.1',
                            silence_logs=logging.ERROR)
     try:
         client = Client(cluster)
