@@ -17,6 +17,7 @@ TOOLS = {
     'fit_coastdown': 'busenergy_ros.tools.fit_coastdown:main',
     'fit_loss_map': 'busenergy_ros.tools.fit_loss_map:main',
     'fleet': 'busenergy_ros.tools.fleet:main',
+    'learn_route': 'busenergy_ros.tools.learn_route:main',
 }
 
 setup(

@@ -11,6 +11,7 @@ TOOLS = {
     'fit_coastdown': 'busenergy_ros.tools.fit_coastdown',
     'fit_loss_map': 'busenergy_ros.tools.fit_loss_map',
     'fleet': 'busenergy_ros.tools.fleet',
+    'learn_route': 'busenergy_ros.tools.learn_route',
 }
 
 USAGE = 'usage: python -m busenergy_ros {' + ','.join(TOOLS) + '} [args...]'
