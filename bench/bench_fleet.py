@@ -93,21 +93,23 @@ def _memory_run(folder: Path, rows: int) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--rows-speed', type=int, default=24)
-    parser.add_argument('--rows-memory', type=int, default=1000)
+    parser.add_argument('--rows-speed', type=int, default=24, help='0: skip the speed figures')
+    parser.add_argument('--rows-memory', type=int, default=1000, help='0: skip the memory run')
     args = parser.parse_args(argv)
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        wall1, run1 = _timed_run(folder, args.rows_speed, 1)
-        wall2, _ = _timed_run(folder, args.rows_speed, 2)
-        per_trip = wall1 / args.rows_speed
-        compute = sorted(r['compute_s'] for r in run1.results)
-        duration = max(r['duration_s'] for r in run1.rows)
-        print(f'# {args.rows_speed} rows of the bundled SYNTHETIC 36-min trips: 1 worker '
-              f'{wall1:.1f} s ({per_trip:.3f} s/trip; job median {compute[len(compute) // 2]:.3f}'
-              f' s; {duration / per_trip:.0f}x real time per worker), 2 workers {wall2:.1f} s '
-              f'-> speed-up {wall1 / wall2:.2f}', flush=True)
+        speed = None
+        if args.rows_speed > 0:
+            wall1, run1 = _timed_run(folder, args.rows_speed, 1)
+            wall2, _ = _timed_run(folder, args.rows_speed, 2)
+            speed = (wall1 / args.rows_speed, wall1 / wall2)
+            compute = sorted(r['compute_s'] for r in run1.results)
+            duration = max(r['duration_s'] for r in run1.rows)
+            print(f'# {args.rows_speed} rows of the bundled SYNTHETIC 36-min trips: 1 worker '
+                  f'{wall1:.1f} s ({speed[0]:.3f} s/trip; job median '
+                  f'{compute[len(compute) // 2]:.3f} s; {duration / speed[0]:.0f}x real time per '
+                  f'worker), 2 workers {wall2:.1f} s -> speed-up {speed[1]:.2f}', flush=True)
         mem = _memory_run(folder, args.rows_memory) if args.rows_memory > 0 else None
         if mem is not None:
             print(f"# memory: {mem['rows']} rows ({mem['ok']} ok) on 2 workers in "
@@ -115,10 +117,11 @@ def main(argv: list[str] | None = None) -> None:
     load1 = os.getloadavg()
     print(f'# load average (1/5/15 min) before {load0[0]:.1f}/{load0[1]:.1f}/{load0[2]:.1f}, '
           f'after {load1[0]:.1f}/{load1[1]:.1f}/{load1[2]:.1f} on {os.cpu_count()} cores')
-    print(json.dumps({'name': 'fleet_per_trip_cost', 'value': round(per_trip, 4),
-                      'unit': 's per 36-min trip per worker'}))
-    print(json.dumps({'name': 'fleet_speedup_1_to_2_workers', 'value': round(wall1 / wall2, 3),
-                      'unit': 'x'}))
+    if speed is not None:
+        print(json.dumps({'name': 'fleet_per_trip_cost', 'value': round(speed[0], 4),
+                          'unit': 's per 36-min trip per worker'}))
+        print(json.dumps({'name': 'fleet_speedup_1_to_2_workers', 'value': round(speed[1], 3),
+                          'unit': 'x'}))
     if mem is not None:
         print(json.dumps({'name': 'fleet_worker_rss_growth', 'value': round(mem['growth_mb'], 1),
                           'unit': f"MB over {mem['rows']} rows"}))
