@@ -347,7 +347,10 @@ class LiveEstimator:
             # than the power at t_model_s (0.0102 vs 0.0113 for a true 0.0103).
             p_new, t_p = est.last_measured_power_w, est.power_t_last_s
             if p_new is not None and t_p is not None and abs(t_s - t_p) <= POWER_MATCH_S:
-                v = res.speed_mps if res.speed_mps >= STANDSTILL_SPEED_MPS else 0.0
+                # Standstill at the filter's (delayed) window centre but moving now: not a
+                # standstill sample (the newest power is already the start-up's).
+                v = (res.speed_mps if res.speed_mps >= STANDSTILL_SPEED_MPS
+                     else (0.0 if v_mps <= 0.0 else STANDSTILL_SPEED_MPS))
                 sample = TrackerSample(res.t_model_s, v, res.accel_mps2, res.grade,
                                        est.rho_kg_m3, p_new)
                 for tracker in trackers:
