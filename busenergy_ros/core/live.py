@@ -36,7 +36,7 @@ from busenergy_ros.core.estimator import SampleResult, StreamingEstimator
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.route import Route
-from busenergy_ros.core.trackers import EffectTracker, TrackerSample
+from busenergy_ros.core.trackers import EffectTracker, MassTracker, TrackerSample
 
 OK, WARN, ERROR = 0, 1, 2
 LEVEL_NAMES = ('OK', 'WARN', 'ERROR')
@@ -103,6 +103,8 @@ class LiveEstimator:
         self.adapter = OnlineAdapter(self.model, v['vehicle.max_payload_kg'],
                                      v['adaptation.forgetting_factor'],
                                      v['adaptation.initial_mass_std_kg'])
+        # The node's adaptation is the mass tracker diagnose uses (re-opened at stops).
+        self.mass_tracker = MassTracker(self.adapter, v['adaptation.stop_mass_std_kg'])
         self.reset_backwards_s: float = v['estimator.reset_backwards_s']
         self.recompute_period_s: float = v['energy_to_go.recompute_period_s']
         self.model_error_pct: float = v['energy_to_go.model_error_pct']
@@ -226,8 +228,9 @@ class LiveEstimator:
             # slope belong to that instant): pair them with the power measured then.
             p_meas = self._power_at(res.t_model_s)
             if p_meas is not None:
-                self.adapter.update(res.speed_mps, res.accel_mps2, res.grade, est.rho_kg_m3,
-                                    p_meas)
+                v_now = res.speed_mps if res.speed_mps >= STANDSTILL_SPEED_MPS else 0.0
+                self.mass_tracker.update(self.model, TrackerSample(
+                    res.t_model_s, v_now, res.accel_mps2, res.grade, est.rho_kg_m3, p_meas))
         if trackers and est.window_full:
             # Trackers take the newest measured power (within POWER_MATCH_S of the sample):
             # measured on the synthetic trips, this tracks f_r and wind closer to the truth

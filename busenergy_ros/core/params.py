@@ -135,6 +135,10 @@ PARAMS: tuple[ParamSpec, ...] = (
        'samples: 0.999 = 1000 driving samples, 100 s at 10 Hz); 1.0 = no forgetting.'),
     _d('adaptation.initial_mass_std_kg', 3000.0, 'kg', 1.0, 50000.0,
        'Prior standard deviation of the mass around vehicle.mass_kg when adaptation starts.'),
+    _d('adaptation.stop_mass_std_kg', 0.0, 'kg', 0.0, 20000.0,
+       'Passengers board and alight only at stops: after every standstill of at least 2 s the '
+       'mass estimate may move by this much (standard deviation added to its covariance); 0 = '
+       'one mass for the whole trip (diagnose --evaluate sets it from the learned segments).'),
     _d('energy_to_go.accel_mps2', 1.0, 'm/s^2', 0.05, 5.0,
        'Acceleration of the planned speed profile (away from stops and up to speed limits).'),
     _d('energy_to_go.decel_mps2', 1.1, 'm/s^2', 0.05, 5.0,
@@ -157,6 +161,10 @@ PARAMS: tuple[ParamSpec, ...] = (
     _d('energy_to_go.model_error_pct', 5.0, '%', 0.0, 100.0,
        'Stated model error share: the energy_to_go band half-width is at least this '
        'percentage of the prediction (the adaptation uncertainty widens it further).'),
+    _d('diagnose.calibration_uncertainty', 0.015, '-', 0.0, 0.2,
+       'Relative uncertainty of the declared mass, C_d and f_r after calibration (diagnose): '
+       'within it they are fitted as nuisance before any effect is tested, and an effect must '
+       'move the trip energy by more than this uncertainty could; it is never named.'),
     _d('diagnostics.stale_timeout_s', 2.0, 's', 0.05, 3600.0,
        'An input not received for longer than this is reported stale (velocity: WARN).'),
     _d('diagnostics.window_s', 10.0, 's', 0.5, 3600.0,

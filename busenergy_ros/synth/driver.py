@@ -102,6 +102,7 @@ class _Event:
     kind: str            # 'bus' (dwell, passengers), 'queue' (wait), 'end'
     wait_s: float = 0.0
     delta_passengers: int = 0
+    delta_mass_kg: float = 0.0
 
 
 def _weather(duration_s: float, plant: P.PlantConfig, rng: np.random.Generator
@@ -162,7 +163,8 @@ def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int
     # Passengers and dwell at bus stops.
     n_pass = int(rng.integers(10, 26)) if plant.passenger_profile else 0
     n0 = n_pass
-    for s_stop, planned in route.stops:
+    loads = plant.segment_loads_kg
+    for k_stop, (s_stop, planned) in enumerate(route.stops):
         dwell = float(np.clip(planned * (1.0 + 0.25 * rng.standard_normal()), 12.0, 55.0))
         delta = 0
         if plant.passenger_profile:
@@ -171,7 +173,10 @@ def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int
             board = int(rng.poisson(5.0 * (1.0 - 0.75 * frac)))
             new = int(np.clip(n_pass - alight + board, 5, 45))
             delta, n_pass = new - n_pass, new
-        events.append(_Event(s_stop, 'bus', dwell, delta))
+        d_mass = 0.0
+        if k_stop + 1 < len(loads):
+            d_mass = loads[k_stop + 1] - loads[k_stop]
+        events.append(_Event(s_stop, 'bus', dwell, delta, d_mass))
     events.append(_Event(route.length_m, 'end', 5.0))
     events.sort(key=lambda e: e.s_m)
     lights = route.lights
@@ -181,12 +186,14 @@ def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int
     ou = 0.0  # slow speed variation (traffic), Ornstein-Uhlenbeck
     ou_noise = rng.standard_normal(int((duration_guess + 1800.0) / DT_S) + 10).tolist()
 
-    cd_a = 0.5 * plant.drag_coefficient * P.FRONTAL_AREA_M2
+    cd_a = 0.5 * plant.drag_coefficient * plant.frontal_area_m2
     rot = plant.rotating_mass_factor
     gr, rw = P.GEAR_RATIO, P.WHEEL_RADIUS_M
-    c_reg = P.LOSS_REGEN
-    base_load = 0.0 if plant.passenger_profile else P.DECLARED_LOAD_KG
-    mass = P.CURB_MASS_KG + P.DRIVER_MASS_KG + base_load + plant.extra_mass_kg
+    base_load = (0.0 if plant.passenger_profile
+                 else plant.declared_mass_kg - plant.curb_mass_kg - P.DRIVER_MASS_KG)
+    mass = plant.curb_mass_kg + P.DRIVER_MASS_KG + base_load + plant.extra_mass_kg
+    mass += loads[0] if loads else 0.0
+    mass_rate = 0.0
     mass += P.PASSENGER_MASS_KG * n0
     passengers = float(n0)
 
@@ -237,7 +244,7 @@ def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int
                 braking = False
             else:
                 passengers += pass_rate * DT_S
-                mass += pass_rate * DT_S * P.PASSENGER_MASS_KG
+                mass += pass_rate * DT_S * P.PASSENGER_MASS_KG + mass_rate * DT_S
         if standing_until is None:
             ou += -ou * DT_S / 20.0 + 0.05 * math.sqrt(DT_S) * ou_noise[step]
             v_cruise = cruise_l[i] * (1.0 + max(-0.1, min(0.05, ou)))
@@ -283,6 +290,7 @@ def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int
                 stand_start = t
                 standing_kind = kind
                 pass_rate = 0.0
+                mass_rate = 0.0
                 if kind == 'light':
                     standing_until = -1.0   # wait for green
                 elif ev_i < len(events):
@@ -290,6 +298,8 @@ def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int
                     standing_until = t + ev.wait_s
                     if ev.delta_passengers:
                         pass_rate = ev.delta_passengers / ev.wait_s
+                    if ev.delta_mass_kg:
+                        mass_rate = ev.delta_mass_kg / ev.wait_s
                 else:
                     standing_until = t + 5.0
                     standing_kind = 'end'
@@ -306,19 +316,16 @@ def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int
                      + mass * P.G_MPS2 * sin_a)
             f_req = m_eff * a_cmd + f_res
             t_req = f_req * rw / gr
-            t_lim = min(P.MAX_TORQUE_NM, P.MAX_POWER_W / max(w_m, 1e-6))
+            t_lim = plant.torque_limit_nm(w_m)
             if t_req >= 0.0:
                 torque = min(t_req, t_lim)
             else:
                 torque = max(t_req, -t_lim * P.regen_fade(v, plant))
-                loss = P.loss_scalar_w(w_m, torque)
-                if P.dc_power_w(torque * w_m, loss, plant) < -plant.max_regen_power_w:
-                    raw = (-plant.max_regen_power_w - plant.aux_power_w) \
-                        / plant.regen_efficiency_scale
-                    l0 = c_reg['c0_w'] + c_reg['friction'] * w_m + c_reg['iron'] * w_m ** 1.5
-                    b = w_m * (1.0 - c_reg['cross'])
-                    disc = b * b - 4.0 * c_reg['copper'] * (l0 - raw)
-                    torque = (-b + math.sqrt(max(disc, 0.0))) / (2.0 * c_reg['copper'])
+                loss = plant.loss_w(w_m, torque)
+                aux_now = plant.aux_at(t)
+                if P.dc_power_w(torque * w_m, loss, plant, aux_now) < -plant.max_regen_power_w:
+                    raw = (-plant.max_regen_power_w - aux_now) / plant.regen_efficiency_scale
+                    torque = plant.regen_torque_at_dc_nm(w_m, raw)
                     torque = min(0.0, max(torque, t_req))
             f_motor = torque * gr / rw
             f_fric = min(0.0, f_req - f_motor) if t_req < 0.0 else 0.0
@@ -333,9 +340,9 @@ def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int
             p_fric = f_fric * v
         else:
             torque, acc, v_new, p_fric = 0.0, 0.0, 0.0, 0.0
-        loss = P.loss_scalar_w(w_m, torque)
+        loss = plant.loss_w(w_m, torque)
         p_wheel = torque * w_m
-        p_dc = P.dc_power_w(p_wheel, loss, plant)
+        p_dc = P.dc_power_w(p_wheel, loss, plant, plant.aux_at(t))
         out['t_s'].append(t)
         out['s_m'].append(s)
         out['speed_mps'].append(v)

@@ -107,6 +107,21 @@ class PlantConfig:
         temperature_c: Mean ambient temperature [degC].
         pressure_pa: Mean ambient pressure [Pa].
         relative_humidity: Mean relative humidity [0..1].
+        aux_steps: Steps of the aux load ``(t_s, delta_w)``: from ``t_s`` on, ``delta_w`` is
+            added (negative: switched off) -- e.g. the HVAC switching on half-way [s, W].
+        segment_loads_kg: Extra load per stop-to-stop segment between *bus* stops (entry k
+            holds after the k-th bus stop, entry 0 from the start; the last entry holds to the
+            end); boarding and alighting happen during the dwell [kg].
+        curb_mass_kg: Curb mass of the bus [kg] (12 m: 13 600; 18 m articulated: 18 900).
+        declared_mass_kg: Mass the declared parameters give (the baseline load makes the plant
+            weigh this) [kg].
+        frontal_area_m2: Frontal area [m^2].
+        n_motors: Traction motors (each with the torque curve and loss model below, sharing
+            the torque equally) [-].
+        motor_max_torque_nm: Peak torque of one motor [N m].
+        motor_max_power_w: Peak power of one motor [W].
+        constant_efficiency: ``(drive, regen)``: a constant-efficiency powertrain instead of
+            the loss model (None: the loss model).
     """
 
     passenger_profile: bool = True
@@ -132,6 +147,48 @@ class PlantConfig:
     temperature_c: float = 12.0
     pressure_pa: float = 101200.0
     relative_humidity: float = 0.75
+    aux_steps: tuple[tuple[float, float], ...] = field(default_factory=tuple)
+    segment_loads_kg: tuple[float, ...] = field(default_factory=tuple)
+    curb_mass_kg: float = 13600.0
+    declared_mass_kg: float = 15000.0
+    frontal_area_m2: float = 8.2
+    n_motors: int = 1
+    motor_max_torque_nm: float = 2500.0
+    motor_max_power_w: float = 250e3
+    constant_efficiency: tuple[float, float] | None = None
+
+    def aux_at(self, t_s: float) -> float:
+        """Aux load at time ``t_s`` [W]."""
+        aux = self.aux_power_w
+        for t_on, delta in self.aux_steps:
+            if t_s >= t_on:
+                aux += delta
+        return aux
+
+    def torque_limit_nm(self, motor_speed_rad_s: float) -> float:
+        """Total torque limit of all motors at a motor speed [N m]."""
+        w = max(motor_speed_rad_s, 1e-6)
+        return self.n_motors * min(self.motor_max_torque_nm, self.motor_max_power_w / w)
+
+    def loss_w(self, w: float, t: float) -> float:
+        """Total powertrain loss at motor speed ``w`` and total torque ``t`` [W]."""
+        if self.constant_efficiency is not None:
+            p = w * t
+            eta_d, eta_r = self.constant_efficiency
+            return p * (1.0 / eta_d - 1.0) if t >= 0.0 else -p * (1.0 - eta_r)
+        n = self.n_motors
+        return n * loss_scalar_w(w, t / n) if n != 1 else loss_scalar_w(w, t)
+
+    def regen_torque_at_dc_nm(self, w: float, raw_w: float) -> float:
+        """Total regenerating torque whose powertrain DC power (no aux) is ``raw_w`` [N m]."""
+        if self.constant_efficiency is not None:
+            return raw_w / (self.constant_efficiency[1] * max(w, 1e-6))
+        c, n = LOSS_REGEN, self.n_motors
+        l0 = n * (c['c0_w'] + c['friction'] * w + c['iron'] * w ** 1.5)
+        b = w * (1.0 - c['cross'])
+        cu = c['copper'] / n
+        disc = b * b - 4.0 * cu * (l0 - raw_w)
+        return (-b + math.sqrt(max(disc, 0.0))) / (2.0 * cu)
 
     @classmethod
     def baseline(cls, **changes: object) -> PlantConfig:
@@ -211,12 +268,17 @@ def regen_fade(speed_mps: float, plant: PlantConfig) -> float:
     return (speed_mps - lo) / (hi - lo)
 
 
-def dc_power_w(wheel_power_w: float, loss_w: float, plant: PlantConfig) -> float:
-    """DC power for a motor-side wheel power and loss, with efficiency scales and aux [W]."""
+def dc_power_w(wheel_power_w: float, loss_w: float, plant: PlantConfig,
+               aux_w: float | None = None) -> float:
+    """DC power for a motor-side wheel power and loss, with efficiency scales and aux [W].
+
+    ``aux_w``: the aux load now (default ``plant.aux_power_w``).
+    """
+    aux = plant.aux_power_w if aux_w is None else aux_w
     raw = wheel_power_w + loss_w
     if raw >= 0.0:
-        return raw / plant.drive_efficiency_scale + plant.aux_power_w
-    return raw * plant.regen_efficiency_scale + plant.aux_power_w
+        return raw / plant.drive_efficiency_scale + aux
+    return raw * plant.regen_efficiency_scale + aux
 
 
 def peak_efficiencies() -> tuple[float, float]:

@@ -127,7 +127,8 @@ def _body(argv: list[str]) -> int:
     if trip2 is not None:  # the evaluation trip must be usable too (checked, not kept)
         checked_series(args.evaluate, trip2)
     base = D.Spec(model, route)
-    diag = D.diagnose(series, base)
+    diag = D.diagnose(series, base,
+                      calibration_uncertainty=params['diagnose.calibration_uncertainty'])
 
     # ---- learned parameters -------------------------------------------------------------
     values = D.learned_values(params.values, diag)
@@ -182,6 +183,7 @@ def _body(argv: list[str]) -> int:
         'carry_over': {f.name: f.kind for f in diag.effects},
         'reestimated_on_evaluation': reestimated,
         'noise_std_w': diag.noise_w,
+        'calibration': diag.calibration,
         'residual_autocorrelation_s': diag.tau_s,
         'residual_segments': [s for s in diag.residual_segments if s['significant']],
         'candidates': diag.candidates,

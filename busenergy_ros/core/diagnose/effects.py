@@ -52,6 +52,7 @@ MIN_LAG_S = 0.2
 MIN_SEGMENT_SAMPLES = 50
 MIN_SEGMENT_SPEED_MPS = 3.0
 MIN_DOOR_STD_KG = 300.0
+MAX_STRETCHES = 6
 
 
 @dataclass
@@ -556,23 +557,33 @@ class RoadGrade(Effect):
         wins, sigma, thr = grade_windows(centres, g, info)
         stretches: list[tuple[float, float, float]] = []
         route0 = spec.route
+        # The strongest stretches first; at most MAX_STRETCHES.
+        wins = sorted(wins, key=lambda w: -float(np.max(np.abs(
+            g[(centres >= w[0]) & (centres <= w[1])]), initial=0.0)))[:MAX_STRETCHES]
         for s0, s1 in wins:
             near = mask & (series.s_m > s0 - GRADE_FIT_MARGIN_M) & (
                 series.s_m < s1 + GRADE_FIT_MARGIN_M)
             local = series.subset(near)
             local_ok = local.ok
+            # Earlier stretches are in the route; this one is a grade offset on [a, b] (the
+            # route's grade smoothing is applied once, when the route is built).
+            local_spec = replace(spec, route=route_with_grades(route0, stretches)
+                                 if stretches else route0)
 
             def fit_grade(a: float, b: float, local: Series = local,
-                          local_ok: BoolArray = local_ok) -> tuple[float, float]:
+                          local_ok: BoolArray = local_ok,
+                          local_spec: Spec = local_spec) -> tuple[float, float]:
+                inside = ((local.s_m >= a) & (local.s_m <= b)).astype(np.float64)
+
                 def f(x: float) -> float:
-                    rt = route_with_grades(route0, [*stretches, (a, b, x)])
-                    return sse(local, replace(spec, route=rt), local_ok)
+                    r = local.meas_w - predict(local, local_spec, grade_delta=x * inside)
+                    return float(np.dot(r[local_ok], r[local_ok]))
                 x = search(f, -0.12, 0.12, grid=13)
                 return x, f(x)
             gr, best = fit_grade(s0, s1)
             for _ in range(8):  # move the ends while the fit improves
                 moves = []
-                for d in (-40.0, -20.0, -10.0, -5.0, 5.0, 10.0, 20.0, 40.0):
+                for d in (-40.0, -20.0, -10.0, 10.0, 20.0, 40.0):
                     for a, b in ((s0 + d, s1), (s0, s1 + d)):
                         if (b - a >= GRADE_MIN_LENGTH_M / 2 and a > s0 - GRADE_FIT_MARGIN_M + 20
                                 and b < s1 + GRADE_FIT_MARGIN_M - 20):
@@ -585,6 +596,7 @@ class RoadGrade(Effect):
                     break
                 best, gr, s0, s1 = val, x, a, b
             stretches.append((s0, s1, gr))
+        stretches.sort()
         route = route_with_grades(route0, stretches) if stretches else route0
         cur = replace(spec, route=route)
         params: dict[str, float] = {}

@@ -37,7 +37,7 @@ from busenergy_ros.core.diagnose.series import (
     noise_std_w,
     segment_residual,
 )
-from busenergy_ros.core.diagnose.spec import Spec, predict, sse
+from busenergy_ros.core.diagnose.spec import Spec, predict, search, sse
 
 MIN_CV_GAIN = 0.03          # share of the cross-validated SSE an effect must remove
 MIN_ENERGY_SHARE = 0.02     # share of measured discharged or regenerated energy it must move
@@ -46,6 +46,13 @@ CV_FOLDS = 5
 MAX_EFFECTS = 3
 SPEED_BAND_MPS = 7.0
 TOP_CANDIDATES = 4
+TOP_PAIRS = 3
+PAIR_POOL = 4
+PAIR_MIN_GAIN = 0.01
+CALIBRATION_UNCERTAINTY = 0.015
+CALIBRATION_SSE_FACTOR = 1.0
+CALIBRATION_FLOOR_FACTOR = 1.5
+CALIBRATED_FIELDS = ('mass_kg', 'drag_coefficient', 'rolling_resistance_coefficient')
 
 
 def time_folds(series: Series, k: int) -> list[BoolArray]:
@@ -92,7 +99,22 @@ def cross_validate(series: Series, effect: Effect, spec: Spec, base_mask: BoolAr
 
 @dataclass
 class Diagnosis:
-    """The outcome of :func:`diagnose`."""
+    """The outcome of :func:`diagnose`.
+
+    Attributes:
+        effects: The chosen fits (joint parameters).
+        spec: The declared model with the chosen effects (and the calibration nuisance).
+        base: The declared model.
+        noise_w: Power noise [W].
+        tau_s: Autocorrelation time of the declared model's residual [s].
+        candidates: Every tested candidate (singles and pairs) with its evidence.
+        residual_segments: Segments of the declared model's residual.
+        profile: The declared model's grade-correction profile (or None).
+        profile_windows: Its significant stretches.
+        calibration: The nuisance fit within the calibration uncertainty: relative change of
+            mass, C_d and f_r, the uncertainty, and the energy floor it sets [%].
+        start: The declared model with the calibration nuisance (where selection starts).
+    """
 
     effects: list[Fit]
     spec: Spec
@@ -103,6 +125,8 @@ class Diagnosis:
     residual_segments: list[dict[str, float]]
     profile: tuple[FloatArray, FloatArray, FloatArray] | None = None
     profile_windows: list[tuple[float, float]] = field(default_factory=list)
+    calibration: dict[str, float] = field(default_factory=dict)
+    start: Spec | None = None
 
     @property
     def names(self) -> list[str]:
@@ -110,21 +134,155 @@ class Diagnosis:
         return [f.name for f in self.effects] or ['none']
 
 
+def calibration_nuisance(series: Series, base: Spec, uncertainty: float,
+                         mask: BoolArray) -> tuple[Spec, dict[str, float]]:
+    """Fit mass, C_d and f_r within ``+-uncertainty`` of the declared values (not an effect).
+
+    A calibration is never exact; what is left of it must not be named as an effect, nor stop
+    a real effect from being seen. Returns the adjusted spec and the relative adjustments.
+    """
+    spec = base
+    out: dict[str, float] = {}
+    if uncertainty <= 0.0:
+        return spec, {f: 0.0 for f in CALIBRATED_FIELDS}
+    for _ in range(2):
+        for f in CALIBRATED_FIELDS:
+            b = float(getattr(base.model, f))
+
+            def cost(x: float, f: str = f, spec: Spec = spec) -> float:
+                return sse(series, spec.with_model(**{f: x}), mask)
+            x = search(cost, b * (1.0 - uncertainty), b * (1.0 + uncertainty), grid=7)
+            spec = spec.with_model(**{f: x})
+            out[f] = x / b - 1.0
+    return spec, out
+
+
+def calibration_floor_pct(series: Series, spec: Spec, uncertainty: float,
+                          measured: tuple[float, float], mask: BoolArray) -> float:
+    """Energy change [% of measured] that the calibration uncertainty alone can make.
+
+    Mass, C_d and f_r all moved by ``+uncertainty`` (and all by ``-uncertainty``): the larger
+    change of the discharged or regenerated energy.
+    """
+    p0 = predict(series, spec)
+    e0 = energies_j(p0 * mask, series.dt_s)
+    worst = 0.0
+    for sign in (1.0, -1.0):
+        moved = spec.with_model(**{f: float(getattr(spec.model, f)) * (1.0 + sign * uncertainty)
+                                   for f in CALIBRATED_FIELDS})
+        e1 = energies_j(predict(series, moved) * mask, series.dt_s)
+        worst = max(worst, abs(e1[0] - e0[0]) / max(measured[0], 1.0),
+                    abs(e1[1] - e0[1]) / max(measured[1], 1.0))
+    return 100.0 * worst
+
+
+def regimes(series: Series) -> dict[str, BoolArray]:
+    """Sample masks of the driving regimes that separate the effects (identifiability)."""
+    moving = series.moving & series.ok
+    return {'accel': moving & (series.a_mps2 > 0.3),
+            'cruise': moving & (np.abs(series.a_mps2) <= 0.3) & (series.v_mps > 3.0),
+            'braking': moving & (series.a_mps2 < -0.3),
+            'standstill': (series.raw_v_mps <= 0.0) & series.ok}
+
+
+class _Candidate:
+    """A single effect or a pair, fitted jointly, with its evidence."""
+
+    def __init__(self, members: tuple[Effect, ...], fits: list[Fit], spec: Spec) -> None:
+        self.members = members
+        self.fits = fits          # one per member, in member order
+        self.spec = spec          # the joint spec
+        self.evidence: dict[str, float] = {}
+        self.member_share: list[float] = []
+
+    @property
+    def name(self) -> str:
+        return ' + '.join(e.name for e in self.members)
+
+    @property
+    def n_params(self) -> int:
+        return sum(f.n_params for f in self.fits)
+
+
+def fit_members(series: Series, spec: Spec, start: Spec, members: tuple[Effect, ...],
+                mask: BoolArray) -> tuple[list[Fit], Spec]:
+    """Fit one effect, or a pair jointly (second on top of the first, then the first again).
+
+    Returns:
+        The fits in member order and the joint spec.
+    """
+    first = members[0].fit(series, spec, mask)
+    if len(members) == 1:
+        return [first], first.spec
+    second = members[1].fit(series, first.spec, mask)
+    again = members[0].fit(series, members[0].undo(second.spec, start), mask)
+    return [again, second], again.spec
+
+
+def member_relevant(effect: Effect, fit: Fit, share_pct: float, floor_pct: float) -> bool:
+    """Does ``effect`` matter when it moves the energy by ``share_pct`` (its own rule)."""
+    probe = Fit(effect, fit.spec, fit.parameters, evidence={'energy_change_pct': share_pct})
+    return effect.relevant(probe, floor_pct)
+
+
+def _cv_members(series: Series, members: tuple[Effect, ...], spec: Spec, start: Spec,
+                mask: BoolArray, folds: list[BoolArray]) -> tuple[float, float, int]:
+    sse0 = sse1 = 0.0
+    better = 0
+    p0 = predict(series, spec)
+    for fm in folds:
+        test = fm & mask
+        _, joint = fit_members(series, spec, start, members, ~fm & mask)
+        p1 = predict(series, joint)
+        a = float(np.sum((series.meas_w[test] - p0[test]) ** 2))
+        b = float(np.sum((series.meas_w[test] - p1[test]) ** 2))
+        sse0 += a
+        sse1 += b
+        better += int(b < a)
+    return sse0, sse1, better
+
+
 def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
              max_effects: int = MAX_EFFECTS,
-             progress: Callable[[str], None] | None = None) -> Diagnosis:
-    """Greedy forward selection of effects that explain the residual (module docstring)."""
+             progress: Callable[[str], None] | None = None,
+             calibration_uncertainty: float = CALIBRATION_UNCERTAINTY) -> Diagnosis:
+    """Forward selection over single effects and pairs (module docstring).
+
+    Args:
+        series: The trip.
+        base: The declared model.
+        effects: Candidate effects.
+        max_effects: At most this many effects.
+        progress: Called with a line per round.
+        calibration_uncertainty: Relative uncertainty of the declared mass, C_d and f_r.
+    """
     ok = series.ok
     dt_med = float(np.median(np.diff(series.t_s)))
     noise = noise_std_w(series)
-    meas_dis, meas_reg = energies_j(np.nan_to_num(series.meas_w) * ok, series.dt_s)
+    measured = energies_j(np.nan_to_num(series.meas_w) * ok, series.dt_s)
     r0 = series.meas_w - predict(series, base)
     tau = autocorrelation_time_s(r0, dt_med)
     series.tau_s = tau
     segs = segment_residual(series.t_s, r0, noise)
     folds = time_folds(series, CV_FOLDS)
     speed_bands = [ok & (series.v_mps < SPEED_BAND_MPS), ok & (series.v_mps >= SPEED_BAND_MPS)]
-    spec = base
+    regime_masks = regimes(series)
+    # Calibration error is not an effect: what mass, C_d and f_r within their uncertainty can
+    # explain (SSE drop, energy change) is a floor every candidate must clear. The selection
+    # itself starts from the declared model, so an effect's parameter is absolute.
+    start = base
+    sse_base = sse(series, base, ok)
+    nuisance_spec, nuisance = calibration_nuisance(series, base, calibration_uncertainty, ok)
+    nuisance_gain = (100.0 * (sse_base - sse(series, nuisance_spec, ok)) / sse_base
+                     if sse_base > 0 else 0.0)
+    floor_cal = calibration_floor_pct(series, start, calibration_uncertainty, measured, ok)
+    floor = max(100.0 * MIN_ENERGY_SHARE, CALIBRATION_FLOOR_FACTOR * floor_cal)
+    calibration = {**{f'{k}_relative_change': v for k, v in nuisance.items()},
+                   'uncertainty': calibration_uncertainty,
+                   'sse_drop_by_calibration_pct': nuisance_gain,
+                   'energy_floor_from_calibration_pct': floor_cal,
+                   'energy_floor_pct': floor}
+    spec = start
     chosen: list[Fit] = []
     candidates: list[dict[str, Any]] = []
     remaining = list(effects)
@@ -134,88 +292,161 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
         profile = grade_profile(series, base)
         pwins = grade_windows(*profile)[0]
     n = int(ok.sum())
+
+    def energy_share(p_a: FloatArray, p_b: FloatArray) -> float:
+        ea = energies_j(p_a * ok, series.dt_s)
+        eb = energies_j(p_b * ok, series.dt_s)
+        return 100.0 * max(abs(ea[0] - eb[0]) / max(measured[0], 1.0),
+                           abs(ea[1] - eb[1]) / max(measured[1], 1.0))
+
+    def evaluate(cand: _Candidate, sse_cur: float, p_cur: FloatArray) -> float:
+        p1 = predict(series, cand.spec)
+        sse1 = float(np.sum((series.meas_w[ok] - p1[ok]) ** 2))
+        gain = (sse_cur - sse1) / sse_cur if sse_cur > 0 else 0.0
+        # Effective sample size from the autocorrelation of what the candidate leaves: a
+        # residual that still holds an effect is correlated over long spans.
+        tau1 = autocorrelation_time_s(series.meas_w - p1, dt_med)
+        n_eff = max(n * dt_med / max(tau1, dt_med), 10.0)
+        dbic = n_eff * math.log(sse_cur / max(sse1, 1e-9)) - cand.n_params * math.log(n_eff)
+        ev = cand.evidence
+        ev.update({'sse_drop_pct': 100.0 * gain, 'bic_drop': dbic,
+                   'energy_change_pct': energy_share(p1, p_cur),
+                   'explained_variance': gain, 'effective_samples': n_eff})
+        r_cur, r1 = series.meas_w - p_cur, series.meas_w - p1
+        for key, m in regime_masks.items():
+            a = float(np.sum(r_cur[m] ** 2))
+            ev[f'sse_drop_{key}_pct'] = 100.0 * (a - float(np.sum(r1[m] ** 2))) / a if a else 0.0
+        if len(cand.members) > 1:   # each member must matter with the other in place
+            cand.member_share = [energy_share(p1, predict(series, e.undo(cand.spec, start)))
+                                 for e in cand.members]
+            ev['member_energy_change_pct'] = min(cand.member_share)
+        else:
+            cand.member_share = [ev['energy_change_pct']]
+        return gain
+
+    def passes(cand: _Candidate, sse_cur: float) -> tuple[bool, float]:
+        ev = cand.evidence
+        first = cand.members[0]
+        relevant = all(member_relevant(e, f, share, floor) for e, f, share in zip(
+            cand.members, cand.fits, cand.member_share, strict=True))
+        ok_ = (ev['bic_drop'] > 0.0 and relevant
+               and ev['sse_drop_pct'] >= CALIBRATION_SSE_FACTOR * nuisance_gain)
+        if not all(e.cross_validate for e in cand.members):
+            ok_ = ok_ and ev['sse_drop_pct'] >= 100.0 * MIN_CV_GAIN / 2
+            return ok_, ev['sse_drop_pct'] / 100.0
+        if ok_:
+            c0, c1, better = _cv_members(series, cand.members, spec, start, ok,
+                                         first.cv_folds(series, folds))
+            cv_gain = (c0 - c1) / c0 if c0 > 0 else 0.0
+            ev.update({'cv_sse_drop_pct': 100.0 * cv_gain, 'cv_folds_improved': float(better)})
+            ok_ = cv_gain >= MIN_CV_GAIN and better >= MIN_FOLDS_IMPROVED
+            if ok_ and all(e.speed_band_cv for e in cand.members):
+                s0_, s1_, _ = _cv_members(series, cand.members, spec, start, ok, speed_bands)
+                ev['speed_cv_sse_drop_pct'] = 100.0 * (s0_ - s1_) / s0_
+            else:
+                ev['speed_cv_sse_drop_pct'] = ev['cv_sse_drop_pct']
+        score = (ev.get('cv_sse_drop_pct', 0.0) + ev.get('speed_cv_sse_drop_pct', 0.0)) / 200.0
+        return ok_, score
+
     for round_no in range(max_effects):
         sse_cur = sse(series, spec, ok)
         p_cur = predict(series, spec)
-        e_cur = energies_j(p_cur * ok, series.dt_s)
-        n_eff = max(n * dt_med / max(tau, dt_med), 10.0)
-        scored = []
+        singles: list[tuple[float, _Candidate]] = []
         for eff in remaining:
-            fit = eff.fit(series, spec, ok)
-            if not fit.parameters:
+            cand = _Candidate((eff,), *fit_members(series, spec, start, (eff,), ok))
+            if not cand.fits[0].parameters:
                 continue
-            p1 = predict(series, fit.spec)
-            sse1 = float(np.sum((series.meas_w[ok] - p1[ok]) ** 2))
-            e1 = energies_j(p1 * ok, series.dt_s)
-            gain = (sse_cur - sse1) / sse_cur if sse_cur > 0 else 0.0
-            dbic = n_eff * math.log(sse_cur / max(sse1, 1e-9)) - fit.n_params * math.log(n_eff)
-            share = max(abs(e1[0] - e_cur[0]) / max(meas_dis, 1.0),
-                        abs(e1[1] - e_cur[1]) / max(meas_reg, 1.0))
-            fit.evidence.update({'sse_drop_pct': 100.0 * gain, 'bic_drop': dbic,
-                                 'energy_change_pct': 100.0 * share,
-                                 'explained_variance': gain, 'effective_samples': n_eff})
-            scored.append((gain, eff, fit))
-        scored.sort(key=lambda x: -x[0])
-        accepted: list[tuple[float, Effect, Fit]] = []
-        for gain, eff, fit in scored[:TOP_CANDIDATES]:
-            ev = fit.evidence
-            passes = ev['bic_drop'] > 0.0 and eff.relevant(fit, 100 * MIN_ENERGY_SHARE)
-            if eff.cross_validate:
-                if passes:
-                    c0, c1, better = cross_validate(series, eff, spec, ok,
-                                                    eff.cv_folds(series, folds))
-                    cv_gain = (c0 - c1) / c0 if c0 > 0 else 0.0
-                    ev.update({'cv_sse_drop_pct': 100.0 * cv_gain,
-                               'cv_folds_improved': float(better)})
-                    passes = cv_gain >= MIN_CV_GAIN and better >= MIN_FOLDS_IMPROVED
-                    if passes and eff.speed_band_cv:
-                        s0_, s1_, _ = cross_validate(series, eff, spec, ok, speed_bands)
-                        ev['speed_cv_sse_drop_pct'] = 100.0 * (s0_ - s1_) / s0_
-                    else:
-                        ev['speed_cv_sse_drop_pct'] = ev['cv_sse_drop_pct']
-                score = (ev.get('cv_sse_drop_pct', 0.0)
-                         + ev.get('speed_cv_sse_drop_pct', 0.0)) / 200.0
-            else:
-                passes = passes and gain >= MIN_CV_GAIN / 2
-                score = gain
-            candidates.append({'round': round_no, 'name': eff.name, 'accepted': False,
-                               'parameters': dict(fit.parameters),
-                               'evidence': dict(ev)})
-            if passes:
-                accepted.append((score, eff, fit))
+            singles.append((evaluate(cand, sse_cur, p_cur), cand))
+        singles.sort(key=lambda x: -x[0])
+        accepted: list[tuple[float, _Candidate]] = []
+        for _gain, cand in singles[:TOP_CANDIDATES]:
+            good, score = passes(cand, sse_cur)
+            candidates.append({'round': round_no, 'name': cand.name, 'accepted': False,
+                               'parameters': dict(cand.fits[0].parameters),
+                               'evidence': dict(cand.evidence)})
+            if good:
+                accepted.append((score, cand))
+        # Pairs of the best single candidates, fitted jointly: one effect can absorb another
+        # (an aux load absorbs a headwind), so a pair must beat the best single by a CV gain
+        # of its own.
+        best_single = max((sc for sc, _ in accepted), default=0.0)
+        if round_no + 1 < max_effects:
+            pool = [c.members[0] for g, c in singles[:PAIR_POOL] if g >= PAIR_MIN_GAIN]
+            pairs: list[tuple[float, _Candidate]] = []
+            for i, e1 in enumerate(pool):
+                for e2 in pool[i + 1:]:
+                    cand = _Candidate((e1, e2), *fit_members(series, spec, start, (e1, e2), ok))
+                    pairs.append((evaluate(cand, sse_cur, p_cur), cand))
+            pairs.sort(key=lambda x: -x[0])
+            for _gain, cand in pairs[:TOP_PAIRS]:
+                good, score = passes(cand, sse_cur)
+                good = good and score >= best_single + MIN_CV_GAIN / 2
+                candidates.append({'round': round_no, 'name': cand.name, 'accepted': False,
+                                   'parameters': {k: v for f in cand.fits
+                                                  for k, v in f.parameters.items()},
+                                   'evidence': dict(cand.evidence)})
+                if good:
+                    accepted.append((score, cand))
         if progress is not None:
-            progress(f'round {round_no}: ' + ', '.join(f'{e.name} {100 * g:.1f} %'
-                                                       for g, e, _ in scored))
+            progress(f'round {round_no}: ' + ', '.join(f'{c.name} {100 * g:.1f} %'
+                                                       for g, c in singles))
         if not accepted:
             break
         accepted.sort(key=lambda x: -x[0])
-        _, eff, fit = accepted[0]
+        _, best = accepted[0]
         for c in candidates:
-            if c['round'] == round_no and c['name'] == eff.name:
+            if c['round'] == round_no and c['name'] == best.name:
                 c['accepted'] = True
-        chosen.append(fit)
-        spec = fit.spec
-        remaining = [e for e in remaining if e is not eff]
+        for fit, share in zip(best.fits, best.member_share, strict=True):
+            fit.evidence = {**best.evidence, 'energy_change_pct': share}
+            if len(best.members) > 1:
+                fit.evidence['selected_as_pair'] = 1.0
+            chosen.append(fit)
+        spec = best.spec
+        remaining = [e for e in remaining if e not in best.members]
+        if len(chosen) >= max_effects:
+            break
     if chosen:
-        spec = refine(series, base, chosen, ok)
+        spec = refine(series, start, chosen, spec, ok)
+        chosen, spec = prune(series, start, chosen, spec, ok, floor, energy_share)
     for fit in chosen:
         fit.effect.finish(series, base, spec, fit, ok)
-    return Diagnosis(chosen, spec, base, noise, tau, candidates, segs, profile, pwins)
+    return Diagnosis(chosen, spec, base, noise, tau, candidates, segs, profile, pwins,
+                     calibration, start)
 
 
-def refine(series: Series, base: Spec, chosen: list[Fit], mask: BoolArray) -> Spec:
+def refine(series: Series, start: Spec, chosen: list[Fit], spec: Spec,
+           mask: BoolArray) -> Spec:
     """Re-fit every chosen effect with the others in place (one pass, in the found order)."""
-    spec = chosen[-1].spec
     if len(chosen) == 1:
         return spec
     for k, fit in enumerate(chosen):
         if not fit.effect.cross_validate:   # a located effect keeps its places
             continue
-        new = fit.effect.fit(series, fit.effect.undo(spec, base), mask)
+        new = fit.effect.fit(series, fit.effect.undo(spec, start), mask)
         new.evidence = fit.evidence
         chosen[k] = new
         spec = new.spec
     return spec
+
+
+def prune(series: Series, start: Spec, chosen: list[Fit], spec: Spec, mask: BoolArray,
+          floor_pct: float, energy_share: Callable[[FloatArray, FloatArray], float]
+          ) -> tuple[list[Fit], Spec]:
+    """Drop a chosen effect that no longer matters once the others are in place."""
+    if len(chosen) < 2:
+        return chosen, spec
+    keep = []
+    for fit in chosen:
+        p = predict(series, spec)
+        without = fit.effect.undo(spec, start)
+        share = energy_share(p, predict(series, without))
+        fit.evidence['joint_energy_change_pct'] = share
+        if member_relevant(fit.effect, fit, share, floor_pct):
+            keep.append(fit)
+        else:
+            spec = without
+    return keep, spec
 
 
 def learned_values(values: dict[str, Any], diag: Diagnosis) -> dict[str, Any]:

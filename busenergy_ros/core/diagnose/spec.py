@@ -79,11 +79,14 @@ class Spec:
         return next((p for p in self.varying if p.field == field), None)
 
 
-def predict(series: Series, spec: Spec, grade_delta: float = 0.0) -> FloatArray:
-    """Zero-lag DC-power prediction [W] of ``spec`` at the series samples."""
+def predict(series: Series, spec: Spec, grade_delta: float | FloatArray = 0.0) -> FloatArray:
+    """Zero-lag DC-power prediction [W] of ``spec`` at the series samples.
+
+    ``grade_delta`` (scalar or per sample) is added to the route's grade.
+    """
     grade = (spec.route.grade_at(series.s_m) if spec.route is not None
              else np.zeros_like(series.s_m))
-    if grade_delta:
+    if np.any(grade_delta):
         grade = grade + grade_delta
     if not spec.varying:
         p = spec.model.power_w(series.v_mps, series.a_mps2, grade, series.rho)
