@@ -141,6 +141,9 @@ class Effect:
     speed_band_cv = True
     #: Located over distance (its windows are places on the route).
     located_in_distance = False
+    #: Its residual looks like a calibration error of mass, C_d or f_r (so it must move the
+    #: energy by more than the calibration uncertainty can).
+    calibration_lookalike = False
 
     def fit(self, series: Series, spec: Spec, mask: BoolArray) -> Fit:
         """Fit on the samples in ``mask``; the returned spec includes the effect."""
@@ -153,9 +156,18 @@ class Effect:
             out = out.with_varying(base.varying_of(f), f)
         return out
 
-    def relevant(self, fit: Fit, min_energy_pct: float) -> bool:
-        """Does it matter: moves the trip's discharged or regenerated energy enough."""
-        return fit.evidence.get('energy_change_pct', 0.0) >= min_energy_pct
+    def relevant(self, fit: Fit, min_energy_pct: float,
+                 calibration_floor_pct: float = 0.0) -> bool:
+        """Does it matter: moves the trip's discharged or regenerated energy enough.
+
+        Args:
+            fit: The fit (``evidence['energy_change_pct']``).
+            min_energy_pct: The floor for every effect [% of the measured energy].
+            calibration_floor_pct: The floor for a look-alike of calibration error [%].
+        """
+        floor = max(min_energy_pct, calibration_floor_pct if self.calibration_lookalike
+                    else 0.0)
+        return fit.evidence.get('energy_change_pct', 0.0) >= floor
 
     def cv_folds(self, series: Series, time_folds: list[BoolArray]) -> list[BoolArray]:
         """The blocked CV folds for this effect (default: contiguous time folds)."""
@@ -194,7 +206,7 @@ class _ModelParamEffect(Effect):
 
                 def f(x: float, name: str = name, cur: Spec = cur) -> float:
                     return sse(series, cur.with_model(**{name: x}), mask)
-                x = search(f, lo, hi)
+                x = search(f, lo, hi, x0=float(getattr(cur.model, name)))
                 cur = cur.with_model(**{name: x})
         return Fit(self, cur, self.report(cur.model, spec.model), n_params=self.n_params)
 
@@ -312,6 +324,7 @@ class RollingResistance(_ModelParamEffect):
     """f_r off: residual ~ f_r m g V through the powertrain (cruise)."""
 
     name = 'rolling_resistance'
+    calibration_lookalike = True
     kind = TRIP_KIND
     fields = ('rolling_resistance_coefficient',)
     param_keys = {'rolling_resistance_coefficient': 'vehicle.rolling_resistance_coefficient'}
@@ -335,6 +348,7 @@ class Headwind(_ModelParamEffect):
     """Wind against the bus: residual ~ V ((V + w)^2 - V^2) (cruise, grows with speed)."""
 
     name = 'headwind'
+    calibration_lookalike = True
     kind = TRIP_KIND
     fields = ('headwind_mps',)
     param_keys = {'headwind_mps': 'environment.headwind_mps'}
@@ -372,6 +386,7 @@ class Efficiency(_ModelParamEffect):
     """Powertrain efficiency off: multiplicative on the driving and/or regenerating branch."""
 
     name = 'efficiency'
+    calibration_lookalike = True
     fields = ('drive_efficiency_scale', 'regen_efficiency_scale')
     param_keys = {'drive_efficiency_scale': 'powertrain.drive_efficiency_scale',
                   'regen_efficiency_scale': 'powertrain.regen_efficiency_scale'}
@@ -408,6 +423,7 @@ class Mass(Effect):
     """
 
     name = 'mass'
+    calibration_lookalike = True
     kind = TRIP_KIND
     fields = ('mass_kg',)
     param_keys = {'mass_kg': 'vehicle.mass_kg'}
@@ -516,7 +532,8 @@ class TimeShift(Effect):
     def undo(self, spec: Spec, base: Spec) -> Spec:
         return replace(spec, lag_s=base.lag_s)
 
-    def relevant(self, fit: Fit, min_energy_pct: float) -> bool:
+    def relevant(self, fit: Fit, min_energy_pct: float,
+                 calibration_floor_pct: float = 0.0) -> bool:
         return abs(fit.parameters['lag_s']) >= MIN_LAG_S   # at least 2 samples at 10 Hz
 
     def finish(self, series: Series, base: Spec, spec: Spec, fit: Fit,

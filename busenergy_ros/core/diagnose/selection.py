@@ -1,21 +1,26 @@
 """Selection: which effects the evidence supports, and their joint parameters.
 
-Greedy forward selection over :data:`~busenergy_ros.core.diagnose.effects.EFFECTS`. A candidate
-is accepted only if
+Forward selection over single effects and pairs of :data:`~busenergy_ros.core.diagnose.effects.
+EFFECTS`. A candidate is accepted only if
 
 (a) its blocked cross-validated SSE drops by at least :data:`MIN_CV_GAIN` and it improves at
     least :data:`MIN_FOLDS_IMPROVED` of :data:`CV_FOLDS` folds (contiguous time folds cut at
     stops; an effect that changes at stops is validated on blocks inside every segment);
-(b) its BIC, with the effective sample size from the residual's autocorrelation time, drops;
+(b) its BIC, with the effective sample size from the autocorrelation time of what it leaves,
+    drops;
 (c) it matters: it changes the trip's predicted discharged or regenerated energy by at least
-    :data:`MIN_ENERGY_SHARE` of the measured one (small, realistic model errors remain in every
-    model and must not be named).
+    :data:`MIN_ENERGY_SHARE` of the measured one -- and a look-alike of calibration error
+    (mass, f_r, wind, efficiency) by more than mass, C_d and f_r within their calibration
+    uncertainty can, and it explains more of the residual than they can (the nuisance fit).
 
 ``road_grade`` cannot be cross-validated over time on one pass of the route; it needs a robust
 z-score of its profile and an SSE drop of at least half :data:`MIN_CV_GAIN`. Among accepted
-candidates the rank is time-CV + speed-band CV (fit below 7 m/s, test above and vice versa: a
-physical effect extrapolates across speeds, a look-alike does not). Up to :data:`MAX_EFFECTS`
-effects; after the selection every chosen effect is re-fitted with the others in place.
+candidates the rank is the mean of the time-CV, the speed-band CV (fit below 7 m/s, test above
+and vice versa) and the regime CV (fit on all but one of acceleration, cruise, braking and
+standstill, test on that one): a physical effect extrapolates across speeds and regimes, a
+look-alike does not. Pairs of the best single candidates are fitted jointly; a pair must beat
+the best single. Up to :data:`MAX_EFFECTS` effects; after the selection every chosen effect is
+re-fitted with the others in place, and one that no longer matters is dropped.
 """
 from __future__ import annotations
 
@@ -219,10 +224,14 @@ def fit_members(series: Series, spec: Spec, start: Spec, members: tuple[Effect, 
     return [again, second], again.spec
 
 
-def member_relevant(effect: Effect, fit: Fit, share_pct: float, floor_pct: float) -> bool:
-    """Does ``effect`` matter when it moves the energy by ``share_pct`` (its own rule)."""
+def member_relevant(effect: Effect, fit: Fit, share_pct: float,
+                    floors: tuple[float, float]) -> bool:
+    """Does ``effect`` matter when it moves the energy by ``share_pct`` (its own rule).
+
+    ``floors``: the energy floor of every effect and that of a calibration look-alike [%].
+    """
     probe = Fit(effect, fit.spec, fit.parameters, evidence={'energy_change_pct': share_pct})
-    return effect.relevant(probe, floor_pct)
+    return effect.relevant(probe, *floors)
 
 
 def _cv_members(series: Series, members: tuple[Effect, ...], spec: Spec, start: Spec,
@@ -267,6 +276,7 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
     folds = time_folds(series, CV_FOLDS)
     speed_bands = [ok & (series.v_mps < SPEED_BAND_MPS), ok & (series.v_mps >= SPEED_BAND_MPS)]
     regime_masks = regimes(series)
+    regime_folds = [m for m in regime_masks.values() if m.sum() >= 50]
     # Calibration error is not an effect: what mass, C_d and f_r within their uncertainty can
     # explain (SSE drop, energy change) is a floor every candidate must clear. The selection
     # itself starts from the declared model, so an effect's parameter is absolute.
@@ -276,12 +286,13 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
     nuisance_gain = (100.0 * (sse_base - sse(series, nuisance_spec, ok)) / sse_base
                      if sse_base > 0 else 0.0)
     floor_cal = calibration_floor_pct(series, start, calibration_uncertainty, measured, ok)
-    floor = max(100.0 * MIN_ENERGY_SHARE, CALIBRATION_FLOOR_FACTOR * floor_cal)
+    floors = (100.0 * MIN_ENERGY_SHARE, CALIBRATION_FLOOR_FACTOR * floor_cal)
     calibration = {**{f'{k}_relative_change': v for k, v in nuisance.items()},
                    'uncertainty': calibration_uncertainty,
                    'sse_drop_by_calibration_pct': nuisance_gain,
                    'energy_floor_from_calibration_pct': floor_cal,
-                   'energy_floor_pct': floor}
+                   'energy_floor_pct': floors[0],
+                   'energy_floor_lookalike_pct': max(floors)}
     spec = start
     chosen: list[Fit] = []
     candidates: list[dict[str, Any]] = []
@@ -327,10 +338,12 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
     def passes(cand: _Candidate, sse_cur: float) -> tuple[bool, float]:
         ev = cand.evidence
         first = cand.members[0]
-        relevant = all(member_relevant(e, f, share, floor) for e, f, share in zip(
+        relevant = all(member_relevant(e, f, share, floors) for e, f, share in zip(
             cand.members, cand.fits, cand.member_share, strict=True))
+        lookalike = any(e.calibration_lookalike for e in cand.members)
         ok_ = (ev['bic_drop'] > 0.0 and relevant
-               and ev['sse_drop_pct'] >= CALIBRATION_SSE_FACTOR * nuisance_gain)
+               and (not lookalike
+                    or ev['sse_drop_pct'] >= CALIBRATION_SSE_FACTOR * nuisance_gain))
         if not all(e.cross_validate for e in cand.members):
             ok_ = ok_ and ev['sse_drop_pct'] >= 100.0 * MIN_CV_GAIN / 2
             return ok_, ev['sse_drop_pct'] / 100.0
@@ -345,7 +358,12 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
                 ev['speed_cv_sse_drop_pct'] = 100.0 * (s0_ - s1_) / s0_
             else:
                 ev['speed_cv_sse_drop_pct'] = ev['cv_sse_drop_pct']
-        score = (ev.get('cv_sse_drop_pct', 0.0) + ev.get('speed_cv_sse_drop_pct', 0.0)) / 200.0
+            if ok_:
+                # Identifiability: fit on all but one driving regime, test on that one.
+                g0, g1, _ = _cv_members(series, cand.members, spec, start, ok, regime_folds)
+                ev['regime_cv_sse_drop_pct'] = 100.0 * (g0 - g1) / g0 if g0 > 0 else 0.0
+        score = (ev.get('cv_sse_drop_pct', 0.0) + ev.get('speed_cv_sse_drop_pct', 0.0)
+                 + ev.get('regime_cv_sse_drop_pct', 0.0)) / 300.0
         return ok_, score
 
     for round_no in range(max_effects):
@@ -408,7 +426,7 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
             break
     if chosen:
         spec = refine(series, start, chosen, spec, ok)
-        chosen, spec = prune(series, start, chosen, spec, ok, floor, energy_share)
+        chosen, spec = prune(series, start, chosen, spec, ok, floors, energy_share)
     for fit in chosen:
         fit.effect.finish(series, base, spec, fit, ok)
     return Diagnosis(chosen, spec, base, noise, tau, candidates, segs, profile, pwins,
@@ -431,7 +449,7 @@ def refine(series: Series, start: Spec, chosen: list[Fit], spec: Spec,
 
 
 def prune(series: Series, start: Spec, chosen: list[Fit], spec: Spec, mask: BoolArray,
-          floor_pct: float, energy_share: Callable[[FloatArray, FloatArray], float]
+          floors: tuple[float, float], energy_share: Callable[[FloatArray, FloatArray], float]
           ) -> tuple[list[Fit], Spec]:
     """Drop a chosen effect that no longer matters once the others are in place."""
     if len(chosen) < 2:
@@ -442,7 +460,7 @@ def prune(series: Series, start: Spec, chosen: list[Fit], spec: Spec, mask: Bool
         without = fit.effect.undo(spec, start)
         share = energy_share(p, predict(series, without))
         fit.evidence['joint_energy_change_pct'] = share
-        if member_relevant(fit.effect, fit, share, floor_pct):
+        if member_relevant(fit.effect, fit, share, floors):
             keep.append(fit)
         else:
             spec = without

@@ -113,11 +113,18 @@ def sse(series: Series, spec: Spec, mask: BoolArray) -> float:
     return float(np.dot(r, r))
 
 
-def search(fun: Callable[[float], float], lo: float, hi: float, grid: int = 13) -> float:
-    """Minimize ``fun`` on [lo, hi]: coarse grid, then bounded Brent around the best point."""
+def search(fun: Callable[[float], float], lo: float, hi: float, grid: int = 13,
+           x0: float | None = None) -> float:
+    """Minimize ``fun`` on [lo, hi]: coarse grid, then bounded Brent around the best point.
+
+    ``x0``: returned when ``fun`` does not depend on x on the grid (the data hold no
+    information on the parameter, e.g. a regeneration parameter fitted without braking).
+    """
     from scipy.optimize import minimize_scalar
     xs = np.linspace(lo, hi, grid)
     fs = [fun(float(x)) for x in xs]
+    if x0 is not None and max(fs) - min(fs) <= 1e-9 * max(abs(min(fs)), 1.0):
+        return x0
     k = int(np.argmin(fs))
     a, b = xs[max(k - 1, 0)], xs[min(k + 1, grid - 1)]
     if b <= a:
