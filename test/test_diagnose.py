@@ -247,3 +247,53 @@ def test_efficiency_scales_streaming_equals_vectorised(setup: Setup) -> None:
     regen = (base < 3000.0 - 1.0) & (base > -140e3)
     assert np.allclose(pred.power_w[drive] - 3000.0, (base[drive] - 3000.0) / 0.9, rtol=1e-9)
     assert np.allclose(pred.power_w[regen] - 3000.0, (base[regen] - 3000.0) * 0.8, rtol=1e-9)
+
+
+@pytest.mark.slow
+def test_aux_step_is_windowed_and_tracked_causally(setup: Setup,
+                                                   control_eval: dict[str, float]) -> None:
+    # HVAC 7 kW switching on at t = 200 s (evaluation trip: at 120 s).
+    trip, truth = generate_trip(setup.route_truth, PlantConfig.baseline(
+        aux_steps=((200.0, 7000.0),)), seed=SEED_LEARN)
+    _, diag = _diagnose(setup, trip)
+    assert diag.names == ['aux_power']
+    fit = diag.effects[0]
+    assert fit.parameters['steps'] == 1.0
+    first, second = fit.windows
+    assert abs(first['t_end_s'] - 200.0) <= 20.0          # the step, dated between stops
+    # Per-window values: the plant's idle loss (~0.3 kW) before, + 7 kW after.
+    assert first['aux_power_w'] == pytest.approx(300.0, abs=400.0)
+    assert second['aux_power_w'] - first['aux_power_w'] == pytest.approx(7000.0, rel=0.1)
+    true_mean = float(np.mean(np.where(truth.t_s >= 200.0, 7000.0, 0.0))) + 300.0
+    assert fit.parameters['aux_power_w'] == pytest.approx(true_mean, rel=0.15)
+    trip2, _ = generate_trip(setup.route_truth, PlantConfig.baseline(
+        aux_steps=((120.0, 7000.0),)), seed=SEED_EVAL)
+    learned, learned_route = _learned(setup, diag)
+    before, after, reest = D.before_after(trip2, setup.params, setup.route, learned,
+                                          learned_route, diag, causal=True)
+    steps = reest['aux_power_change_times_s']
+    assert steps and steps[0] >= 120.0                     # causal: never before the step
+    eb, ea = _errors(before), _errors(after)
+    excess_b = eb['net'] - control_eval['net']
+    assert abs(ea['net'] - control_eval['net']) <= 0.3 * abs(excess_b), (eb, ea)
+
+
+@pytest.mark.slow
+def test_mass_per_stop_to_stop_segment(setup: Setup) -> None:
+    loads = (500.0, 2500.0, 4000.0, 3000.0, 1500.0, 2500.0, 1000.0)
+    trip, truth = generate_trip(setup.route_truth, PlantConfig.baseline(
+        segment_loads_kg=loads), seed=SEED_LEARN)
+    series, diag = _diagnose(setup, trip)
+    assert diag.names == ['mass']
+    fit = diag.effects[0]
+    assert fit.parameters['varies_per_segment'] == 1.0
+    moving = truth.speed_mps > 0.5
+    true_delta = float(np.mean(truth.mass_kg[moving])) - setup.model.mass_kg
+    assert fit.parameters['delta_mass_kg'] == pytest.approx(true_delta, rel=0.25)
+    # Each window is a stop-to-stop segment with its own value, following the true load.
+    got = [w['delta_mass_kg'] for w in fit.windows]
+    mid = [0.5 * (w['t_start_s'] + w['t_end_s']) for w in fit.windows]
+    want = np.interp(mid, truth.t_s, truth.mass_kg) - setup.model.mass_kg
+    assert len(got) >= 6
+    assert float(np.corrcoef(got, want)[0, 1]) >= 0.8
+    assert float(np.median(np.abs(np.array(got) - want))) <= 800.0

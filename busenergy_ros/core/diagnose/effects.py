@@ -119,12 +119,6 @@ def time_window(series: Series, t0: float, t1: float) -> dict[str, float]:
             's_end_m': float(s1)}
 
 
-def effective_samples(series: Series, mask: BoolArray) -> float:
-    """Samples in ``mask`` divided by the residual's autocorrelation time in samples."""
-    dt = float(np.median(np.diff(series.t_s)))
-    return max(float(mask.sum()) * dt / max(series.tau_s, dt), 10.0)
-
-
 class Effect:
     """A candidate effect (module docstring). Subclasses set the class attributes."""
 
@@ -462,8 +456,12 @@ class Mass(Effect):
         breaks = tuple(series.stop_times_s())
         piece = Piecewise('mass_kg', breaks, tuple(values))
         cand = const.with_varying(piece, 'mass_kg')
-        sse_seg = sse(series, cand, mask)
-        n_eff = effective_samples(series, mask)
+        r_seg = series.meas_w - predict(series, cand)
+        sse_seg = float(np.dot(r_seg[mask], r_seg[mask]))
+        # Effective samples from the autocorrelation of what the per-segment model leaves.
+        dt = float(np.median(np.diff(series.t_s)))
+        tau = autocorrelation_time_s(np.where(mask, r_seg, np.nan), dt)
+        n_eff = max(float(mask.sum()) * dt / max(tau, dt), 10.0)
         bic_const = n_eff * math.log(max(sse_const, 1e-9)) + math.log(n_eff)
         bic_seg = n_eff * math.log(max(sse_seg, 1e-9)) + (fitted + 1) * math.log(n_eff)
         if fitted >= 2 and bic_seg < bic_const:
