@@ -125,6 +125,37 @@ def table(rows: list[dict[str, Any]]) -> str:
     return '\n'.join(out)
 
 
+def confusion(rows: list[dict[str, Any]]) -> str:
+    """Confusion matrix (markdown): per true effect, how often each name was reported.
+
+    Rows: the effects the scenarios hold (``none`` for the controls); columns: the names
+    ``diagnose`` reported on those scenarios. A name that is one of the scenario's effects
+    counts on its own row; any other name counts on the row of each of its effects.
+    """
+    from busenergy_ros.core.diagnose import EFFECT_NAMES
+    names = [*EFFECT_NAMES, 'none']
+    counts: dict[str, dict[str, int]] = {t: dict.fromkeys(names, 0) for t in names}
+    totals = dict.fromkeys(names, 0)
+    for r in rows:
+        if 'error' in r:
+            continue
+        for true in r['expected']:
+            totals[true] += 1
+        for found in r['found']:
+            for true in ([found] if found in r['expected'] else r['expected']):
+                counts[true][found] += 1
+    short = {n: n.replace('rolling_resistance', 'rolling').replace('regen_limit', 'regen')
+             .replace('road_grade', 'grade').replace('efficiency', 'eff.')
+             .replace('time_shift', 'shift').replace('aux_power', 'aux') for n in names}
+    out = ['| true \\ named | ' + ' | '.join(short[n] for n in names) + ' | scenarios |',
+           '|---|' + '---:|' * (len(names) + 1)]
+    for t in names:
+        if totals[t]:
+            out.append(f'| {t} | ' + ' | '.join(str(counts[t][n]) if counts[t][n] else '·'
+                                                for n in names) + f' | {totals[t]} |')
+    return '\n'.join(out)
+
+
 def summary(rows: list[dict[str, Any]]) -> dict[str, float]:
     """The target figures over the suite."""
     ok = [r for r in rows if 'error' not in r]
@@ -185,6 +216,8 @@ def main() -> int:
         seconds = None if args.no_timing else time_reference(work)
     print('SYNTHETIC scenario suite (busenergy_ros.synth.scenarios; not measured data)')
     print(table(rows))
+    print()
+    print(confusion(rows))
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1) + '\n')
     figures = summary(rows)
