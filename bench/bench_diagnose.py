@@ -39,18 +39,18 @@ IOU_MIN = 0.5
 
 
 def iou(found: list[tuple[float, float]], true: list[tuple[float, float]]) -> float:
-    """Intersection over union of two sets of distance intervals [m]."""
-    def measure(iv: list[tuple[float, float]]) -> float:
-        iv = sorted(iv)
-        total, end = 0.0, -1e18
-        for a, b in iv:
-            a = max(a, end)
-            if b > a:
-                total += b - a
-                end = b
-        return total
-    inter = sum(max(0.0, min(b, d) - max(a, c)) for a, b in found for c, d in true)
-    union = measure(found + true)
+    """Intersection over union of two sets of distance intervals [m] (overlaps merged)."""
+    def merged(iv: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        out: list[tuple[float, float]] = []
+        for a, b in sorted(iv):
+            if out and a <= out[-1][1]:
+                out[-1] = (out[-1][0], max(out[-1][1], b))
+            elif b > a:
+                out.append((a, b))
+        return out
+    f, t = merged(found), merged(true)
+    inter = sum(max(0.0, min(b, d) - max(a, c)) for a, b in f for c, d in t)
+    union = sum(b - a for a, b in merged(f + t))
     return inter / union if union > 0 else 0.0
 
 
@@ -182,16 +182,20 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, float]:
     }
 
 
-def time_reference(work: Path) -> float:
-    """Seconds of ``diagnose`` on the 36-minute reference trip with ``--evaluate``."""
-    t0 = time.perf_counter()
+def time_reference(work: Path) -> tuple[float, float]:
+    """CPU and wall seconds of ``diagnose`` on the 36-minute trip with ``--evaluate``.
+
+    The CPU time (this process, one core) is the figure: on a shared machine the wall time
+    measures the other jobs too.
+    """
+    c0, t0 = time.process_time(), time.perf_counter()
     rc = diagnose_main([str(ROOT / 'bags' / 'reference_trip'), '--params',
                         str(ROOT / 'config' / 'estimator.yaml'), '--report',
                         str(work / 'reference.json'), '--evaluate',
                         str(ROOT / 'bags' / 'second_trip'), '--quiet'])
     if rc != 0:
         raise SystemExit('diagnose of the reference trip failed')
-    return time.perf_counter() - t0
+    return time.process_time() - c0, time.perf_counter() - t0
 
 
 def main() -> int:
@@ -225,8 +229,10 @@ def main() -> int:
         unit = 'scenarios' if name == 'diagnose_scenarios' else 'share'
         print(json.dumps({'name': name, 'value': round(value, 4), 'unit': unit}))
     if seconds is not None:
-        print(json.dumps({'name': 'diagnose_36min_trip_with_evaluate', 'value': round(seconds, 2),
-                          'unit': 's'}))
+        print(json.dumps({'name': 'diagnose_36min_trip_with_evaluate',
+                          'value': round(seconds[0], 2), 'unit': 's CPU'}))
+        print(json.dumps({'name': 'diagnose_36min_trip_with_evaluate_wall',
+                          'value': round(seconds[1], 2), 'unit': 's'}))
     return 0
 
 
