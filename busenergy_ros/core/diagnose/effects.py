@@ -52,6 +52,7 @@ MIN_LAG_S = 0.2
 MIN_SEGMENT_SAMPLES = 50
 MIN_SEGMENT_SPEED_MPS = 3.0
 MIN_DOOR_STD_KG = 300.0
+MAX_STRETCHES = 6
 
 
 @dataclass
@@ -118,12 +119,6 @@ def time_window(series: Series, t0: float, t1: float) -> dict[str, float]:
             's_end_m': float(s1)}
 
 
-def effective_samples(series: Series, mask: BoolArray) -> float:
-    """Samples in ``mask`` divided by the residual's autocorrelation time in samples."""
-    dt = float(np.median(np.diff(series.t_s)))
-    return max(float(mask.sum()) * dt / max(series.tau_s, dt), 10.0)
-
-
 class Effect:
     """A candidate effect (module docstring). Subclasses set the class attributes."""
 
@@ -140,6 +135,9 @@ class Effect:
     speed_band_cv = True
     #: Located over distance (its windows are places on the route).
     located_in_distance = False
+    #: Its residual looks like a calibration error of mass, C_d or f_r (so it must move the
+    #: energy by more than the calibration uncertainty can).
+    calibration_lookalike = False
 
     def fit(self, series: Series, spec: Spec, mask: BoolArray) -> Fit:
         """Fit on the samples in ``mask``; the returned spec includes the effect."""
@@ -152,9 +150,18 @@ class Effect:
             out = out.with_varying(base.varying_of(f), f)
         return out
 
-    def relevant(self, fit: Fit, min_energy_pct: float) -> bool:
-        """Does it matter: moves the trip's discharged or regenerated energy enough."""
-        return fit.evidence.get('energy_change_pct', 0.0) >= min_energy_pct
+    def relevant(self, fit: Fit, min_energy_pct: float,
+                 calibration_floor_pct: float = 0.0) -> bool:
+        """Does it matter: moves the trip's discharged or regenerated energy enough.
+
+        Args:
+            fit: The fit (``evidence['energy_change_pct']``).
+            min_energy_pct: The floor for every effect [% of the measured energy].
+            calibration_floor_pct: The floor for a look-alike of calibration error [%].
+        """
+        floor = max(min_energy_pct, calibration_floor_pct if self.calibration_lookalike
+                    else 0.0)
+        return fit.evidence.get('energy_change_pct', 0.0) >= floor
 
     def cv_folds(self, series: Series, time_folds: list[BoolArray]) -> list[BoolArray]:
         """The blocked CV folds for this effect (default: contiguous time folds)."""
@@ -193,7 +200,7 @@ class _ModelParamEffect(Effect):
 
                 def f(x: float, name: str = name, cur: Spec = cur) -> float:
                     return sse(series, cur.with_model(**{name: x}), mask)
-                x = search(f, lo, hi)
+                x = search(f, lo, hi, x0=float(getattr(cur.model, name)))
                 cur = cur.with_model(**{name: x})
         return Fit(self, cur, self.report(cur.model, spec.model), n_params=self.n_params)
 
@@ -311,6 +318,7 @@ class RollingResistance(_ModelParamEffect):
     """f_r off: residual ~ f_r m g V through the powertrain (cruise)."""
 
     name = 'rolling_resistance'
+    calibration_lookalike = True
     kind = TRIP_KIND
     fields = ('rolling_resistance_coefficient',)
     param_keys = {'rolling_resistance_coefficient': 'vehicle.rolling_resistance_coefficient'}
@@ -334,6 +342,7 @@ class Headwind(_ModelParamEffect):
     """Wind against the bus: residual ~ V ((V + w)^2 - V^2) (cruise, grows with speed)."""
 
     name = 'headwind'
+    calibration_lookalike = True
     kind = TRIP_KIND
     fields = ('headwind_mps',)
     param_keys = {'headwind_mps': 'environment.headwind_mps'}
@@ -371,6 +380,7 @@ class Efficiency(_ModelParamEffect):
     """Powertrain efficiency off: multiplicative on the driving and/or regenerating branch."""
 
     name = 'efficiency'
+    calibration_lookalike = True
     fields = ('drive_efficiency_scale', 'regen_efficiency_scale')
     param_keys = {'drive_efficiency_scale': 'powertrain.drive_efficiency_scale',
                   'regen_efficiency_scale': 'powertrain.regen_efficiency_scale'}
@@ -407,6 +417,7 @@ class Mass(Effect):
     """
 
     name = 'mass'
+    calibration_lookalike = True
     kind = TRIP_KIND
     fields = ('mass_kg',)
     param_keys = {'mass_kg': 'vehicle.mass_kg'}
@@ -445,8 +456,12 @@ class Mass(Effect):
         breaks = tuple(series.stop_times_s())
         piece = Piecewise('mass_kg', breaks, tuple(values))
         cand = const.with_varying(piece, 'mass_kg')
-        sse_seg = sse(series, cand, mask)
-        n_eff = effective_samples(series, mask)
+        r_seg = series.meas_w - predict(series, cand)
+        sse_seg = float(np.dot(r_seg[mask], r_seg[mask]))
+        # Effective samples from the autocorrelation of what the per-segment model leaves.
+        dt = float(np.median(np.diff(series.t_s)))
+        tau = autocorrelation_time_s(np.where(mask, r_seg, np.nan), dt)
+        n_eff = max(float(mask.sum()) * dt / max(tau, dt), 10.0)
         bic_const = n_eff * math.log(max(sse_const, 1e-9)) + math.log(n_eff)
         bic_seg = n_eff * math.log(max(sse_seg, 1e-9)) + (fitted + 1) * math.log(n_eff)
         if fitted >= 2 and bic_seg < bic_const:
@@ -515,7 +530,8 @@ class TimeShift(Effect):
     def undo(self, spec: Spec, base: Spec) -> Spec:
         return replace(spec, lag_s=base.lag_s)
 
-    def relevant(self, fit: Fit, min_energy_pct: float) -> bool:
+    def relevant(self, fit: Fit, min_energy_pct: float,
+                 calibration_floor_pct: float = 0.0) -> bool:
         return abs(fit.parameters['lag_s']) >= MIN_LAG_S   # at least 2 samples at 10 Hz
 
     def finish(self, series: Series, base: Spec, spec: Spec, fit: Fit,
@@ -556,23 +572,33 @@ class RoadGrade(Effect):
         wins, sigma, thr = grade_windows(centres, g, info)
         stretches: list[tuple[float, float, float]] = []
         route0 = spec.route
+        # The strongest stretches first; at most MAX_STRETCHES.
+        wins = sorted(wins, key=lambda w: -float(np.max(np.abs(
+            g[(centres >= w[0]) & (centres <= w[1])]), initial=0.0)))[:MAX_STRETCHES]
         for s0, s1 in wins:
             near = mask & (series.s_m > s0 - GRADE_FIT_MARGIN_M) & (
                 series.s_m < s1 + GRADE_FIT_MARGIN_M)
             local = series.subset(near)
             local_ok = local.ok
+            # Earlier stretches are in the route; this one is a grade offset on [a, b] (the
+            # route's grade smoothing is applied once, when the route is built).
+            local_spec = replace(spec, route=route_with_grades(route0, stretches)
+                                 if stretches else route0)
 
             def fit_grade(a: float, b: float, local: Series = local,
-                          local_ok: BoolArray = local_ok) -> tuple[float, float]:
+                          local_ok: BoolArray = local_ok,
+                          local_spec: Spec = local_spec) -> tuple[float, float]:
+                inside = ((local.s_m >= a) & (local.s_m <= b)).astype(np.float64)
+
                 def f(x: float) -> float:
-                    rt = route_with_grades(route0, [*stretches, (a, b, x)])
-                    return sse(local, replace(spec, route=rt), local_ok)
+                    r = local.meas_w - predict(local, local_spec, grade_delta=x * inside)
+                    return float(np.dot(r[local_ok], r[local_ok]))
                 x = search(f, -0.12, 0.12, grid=13)
                 return x, f(x)
             gr, best = fit_grade(s0, s1)
             for _ in range(8):  # move the ends while the fit improves
                 moves = []
-                for d in (-40.0, -20.0, -10.0, -5.0, 5.0, 10.0, 20.0, 40.0):
+                for d in (-40.0, -20.0, -10.0, 10.0, 20.0, 40.0):
                     for a, b in ((s0 + d, s1), (s0, s1 + d)):
                         if (b - a >= GRADE_MIN_LENGTH_M / 2 and a > s0 - GRADE_FIT_MARGIN_M + 20
                                 and b < s1 + GRADE_FIT_MARGIN_M - 20):
@@ -585,6 +611,7 @@ class RoadGrade(Effect):
                     break
                 best, gr, s0, s1 = val, x, a, b
             stretches.append((s0, s1, gr))
+        stretches.sort()
         route = route_with_grades(route0, stretches) if stretches else route0
         cur = replace(spec, route=route)
         params: dict[str, float] = {}
