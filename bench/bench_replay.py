@@ -2,10 +2,12 @@
 
 - ``replay_realtime_factor``: bundled (SYNTHETIC) reference trip duration divided by the wall
   time of the whole ``python -m busenergy_ros replay`` command (process start, imports, bag
-  reading, estimator, report), best of 3; target >= 1000.
-- ``replay_model_time_per_hour``: in-process time of the estimator loop (``run_replay``, no bag
-  reading) per hour of 10 Hz trip, measured on the two bundled trips joined into one of
-  70 minutes; target well under 1 s.
+  reading, the vectorised estimator, report), best of 3; target >= 4000.
+- ``replay_model_time_per_hour``: in-process time of the vectorised replay
+  (``replay_vectorized``, no bag reading: filter, model, energies, comparison basis, the
+  sequential adaptation and 1 Hz energy to go) per hour of 10 Hz trip, on the two bundled
+  trips joined into one of 70 minutes; ``replay_streaming_time_per_hour`` is the node's code
+  fed message by message (``run_replay``) on the same trip, for comparison.
 """
 from __future__ import annotations
 
@@ -23,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 
 from busenergy_ros import bagio  # noqa: E402
 from busenergy_ros.core.params import load_params_file  # noqa: E402
-from busenergy_ros.core.replay import run_replay  # noqa: E402
+from busenergy_ros.core.replay import replay_vectorized, run_replay  # noqa: E402
 
 
 def joined_trip() -> bagio.TripData:
@@ -56,21 +58,29 @@ def main() -> None:
     factor = duration / min(walls)
     trip = joined_trip()
     params = load_params_file(params_path)
-    loops = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        run_replay(trip, params)
-        loops.append(time.perf_counter() - t0)
     hours = trip.duration_s / 3600.0
-    per_hour = min(loops) / hours
+
+    def best(fn: object) -> float:
+        times = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            fn(trip, params)  # type: ignore[operator]
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    vec_per_hour = best(replay_vectorized) / hours
+    stream_per_hour = best(run_replay) / hours
     print(f'# replay of the bundled SYNTHETIC reference trip ({duration:.0f} s): whole command '
-          f'{min(walls):.2f} s -> real-time factor {factor:.0f} (target >= 1000)')
-    print(f'# estimator loop on a {trip.duration_s / 60:.0f} min joined trip: {min(loops):.2f} s '
-          f'-> {per_hour:.2f} s per hour of 10 Hz trip (target well under 1 s)')
+          f'{min(walls):.2f} s -> real-time factor {factor:.0f} (target >= 4000)')
+    print(f'# on a {trip.duration_s / 60:.0f} min joined trip: vectorised replay '
+          f'{vec_per_hour:.3f} s, streaming (message by message) {stream_per_hour:.3f} s per '
+          'hour of 10 Hz trip')
     print(json.dumps({'name': 'replay_realtime_factor', 'value': round(factor, 1),
                       'unit': 'trip s / wall s'}))
-    print(json.dumps({'name': 'replay_model_time_per_hour', 'value': round(per_hour, 3),
+    print(json.dumps({'name': 'replay_model_time_per_hour', 'value': round(vec_per_hour, 4),
                       'unit': 's per trip hour'}))
+    print(json.dumps({'name': 'replay_streaming_time_per_hour',
+                      'value': round(stream_per_hour, 4), 'unit': 's per trip hour'}))
 
 
 if __name__ == '__main__':

@@ -53,7 +53,17 @@ model's position is that at ``t_model``.
 
 Energy accounting (paper section 5): positive parts add to ``discharged``, negative parts to
 ``regenerated`` (kept as a positive magnitude); ``net = discharged - regenerated``. Measured
-power samples hold over the interval since the previous sample of their stream.
+power samples hold over the interval since the previous sample of their stream (bridged up to
+``estimator.max_gap_s``, a longer gap is not integrated).
+
+**One gap rule for both bases** (the comparison in ``compared_*``): every prediction interval
+``(t_model_prev, t_model]`` (shifted by ``estimator.power_lag_s``: the time of the power it
+predicts) is compared with the measured energy over exactly that interval, or, where the
+measured power does not cover it (a logger gap longer than ``max_gap_s``, before the first or
+after the last power sample), left out of *both*; ``compared_s`` is the time compared, and the
+rest of the trip's span is excluded time. A velocity gap is excluded for both alike, since no
+prediction interval spans it. ``predicted`` and ``measured`` keep the totals over all of each
+stream's own time.
 """
 from __future__ import annotations
 
@@ -125,6 +135,9 @@ NOISE_PRIOR_SAMPLES = 600.0
 NOISE_MAX_DT_RATIO = 1.25
 #: Variance of the third difference of white noise, in units of its variance.
 THIRD_DIFF_VARIANCE = 20.0
+#: Prediction intervals kept waiting for measured power (at 10 Hz: 7 min); older ones are left
+#: out of the comparison.
+MAX_PENDING_INTERVALS = 4096
 
 
 @dataclass(frozen=True)
@@ -279,11 +292,23 @@ class StreamingEstimator:
         self._noise_sum = 0.0
         self._noise_count = 0
         self.t_last_s: float | None = None
+        self.filter_lag_s = 0.0  # newest sample time - the time its prediction refers to
         self.v_last_mps = 0.0
         self.position_m = 0.0
         self.distance_m = 0.0
         self.predicted = EnergyTotals()
         self.measured = EnergyTotals()
+        self.compared_predicted = EnergyTotals()
+        self.compared_measured = EnergyTotals()
+        self.compared_s = 0.0
+        self.predicted_s = 0.0
+        # Prediction intervals awaiting the measured power that covers them:
+        # (t_start, t_end, discharged_j, regenerated_j), in measured-power time.
+        self._pending: deque[tuple[float, float, float, float]] = deque()
+        # Bridged measured hold intervals (t_start, t_end, power_w) and gaps (t_start, t_end).
+        self._holds: deque[tuple[float, float, float]] = deque()
+        self._power_gaps: deque[tuple[float, float]] = deque()
+        self.power_t_first_s: float | None = None
         self.power_t_last_s: float | None = None
         self.last_measured_power_w: float | None = None
         self.last_predicted_power_w: float | None = None
@@ -367,11 +392,20 @@ class StreamingEstimator:
             self.counters.power_rejected += 1
             self.counters.last_reject_reason = reason
             return False
-        if self.power_t_last_s is not None:
-            dt = t_s - self.power_t_last_s
+        t_prev = self.power_t_last_s
+        if t_prev is not None:
+            dt = t_s - t_prev
             if dt <= self.settings.max_gap_s:
                 self.measured.add(power_w, dt)
+                if dt > 0.0:
+                    self._holds.append((t_prev, t_s, power_w))
+            else:
+                self._power_gaps.append((t_prev, t_s))
+        else:
+            self.power_t_first_s = t_s
         self.power_t_last_s = t_s
+        if self._pending:
+            self._settle(t_s)
         self.last_measured_power_w = power_w
         self.counters.power_accepted += 1
         return True
@@ -441,17 +475,67 @@ class StreamingEstimator:
             held = t_model - t_prev
             if held < 0.0:
                 held = 0.0
+            pred = self.predicted
+            d0, r0 = pred.discharged_j, pred.regenerated_j
             if corrected:
-                self.predicted.add_corrected(power, probe, held)
+                pred.add_corrected(power, probe, held)
             else:
-                self.predicted.add(power, held)
+                pred.add(power, held)
+            if held > 0.0:
+                self.predicted_s += held
+                lag = self.settings.power_lag_s
+                self._queue_interval(t_prev + lag, t_model + lag, pred.discharged_j - d0,
+                                     pred.regenerated_j - r0)
         self._t_model_last = t_model
+        self.filter_lag_s = t_s - t_model
         self.t_last_s = t_s
         self.v_last_mps = v
         self.last_predicted_power_w = power
         self.counters.velocity_accepted += 1
         return SampleResult(t_s, t_model + self.settings.power_lag_s, power, v_hat, a_hat,
                             s_model, grade, restarted)
+
+    def _queue_interval(self, t0: float, t1: float, discharged_j: float,
+                        regenerated_j: float) -> None:
+        """Queue a prediction interval for the common basis; settle it if power covers it."""
+        pending = self._pending
+        pending.append((t0, t1, discharged_j, regenerated_j))
+        if len(pending) > MAX_PENDING_INTERVALS:  # no power for a long time: left out
+            pending.popleft()
+        if self.power_t_last_s is not None:
+            self._settle(self.power_t_last_s)
+
+    def _settle(self, t_power_s: float) -> None:
+        """Compare every pending interval that ends at or before the newest power sample.
+
+        An interval counts for both bases if the measured power covers it whole (after the
+        first power sample, no gap inside); its measured energy is the integral of the held
+        power samples over it. Otherwise it is left out of both.
+        """
+        pending, holds, gaps = self._pending, self._holds, self._power_gaps
+        t_first = self.power_t_first_s
+        while pending and pending[0][1] <= t_power_s:
+            t0, t1, e_pos, e_neg = pending.popleft()
+            while holds and holds[0][1] <= t0:
+                holds.popleft()
+            while gaps and gaps[0][1] <= t0:
+                gaps.popleft()
+            if t_first is None or t0 < t_first or (gaps and gaps[0][0] < t1):
+                continue
+            m_pos = m_neg = 0.0
+            for h0, h1, p in holds:
+                if h0 >= t1:
+                    break
+                overlap = (h1 if h1 < t1 else t1) - (h0 if h0 > t0 else t0)
+                if p >= 0.0:
+                    m_pos += p * overlap
+                else:
+                    m_neg -= p * overlap
+            self.compared_predicted.discharged_j += e_pos
+            self.compared_predicted.regenerated_j += e_neg
+            self.compared_measured.discharged_j += m_pos
+            self.compared_measured.regenerated_j += m_neg
+            self.compared_s += t1 - t0
 
     def _noise_update(self, hist: deque[tuple[float, float]]) -> None:
         """Add the newest third difference to the noise estimate (moving, regular grid)."""
@@ -493,6 +577,8 @@ class TripPrediction:
     speed_noise_mps: FloatArray
     discharged_j: FloatArray
     regenerated_j: FloatArray
+    distance_m: FloatArray  # trapezoidal integral of the accepted speed up to each sample
+    position_in_segment: npt.NDArray[np.intp]
 
 
 def accept_speed_samples(t_s: FloatArray, v_mps: FloatArray,
@@ -570,13 +656,18 @@ def filter_vectorized(t_s: FloatArray, v_mps: FloatArray, restarted: npt.NDArray
         kern = kernels[m - 1]
         h = np.asarray(kern.value)
         g = np.asarray(kern.slope)
-        if m == window and rows.size > 0.5 * n and n >= window:
-            # Full windows: one sliding view, rows i - m + 1 .. i.
-            xw = np.lib.stride_tricks.sliding_window_view(x, m)[rows - m + 1]
-            vw = np.lib.stride_tricks.sliding_window_view(v_mps, m)[rows - m + 1]
-        else:
-            cols = rows[:, None] + np.arange(1 - m, 1)[None, :]
-            xw, vw = x[cols], v_mps[cols]
+        if m == window and m > 1:
+            # Full windows (samples i - m + 1 .. i): convolutions, output index i - m + 1.
+            out = rows - m + 1
+            v_hat[rows] = np.convolve(v_mps, h[::-1], 'valid')[out]
+            x_model[rows] = np.convolve(x, h[::-1], 'valid')[out]
+            slope_v[rows] = np.convolve(v_mps, g[::-1], 'valid')[out]
+            step[rows] = np.convolve(x, g[::-1], 'valid')[out]
+            mean_step[rows] = (x[rows] - x[out]) / (m - 1)
+            norm[rows] = kern.slope_norm
+            continue
+        cols = rows[:, None] + np.arange(1 - m, 1)[None, :]
+        xw, vw = x[cols], v_mps[cols]
         v_hat[rows] = vw @ h
         x_model[rows] = xw @ h
         if m > 1:
@@ -655,10 +746,10 @@ def predict_trip(model: VehicleModel, t_s: npt.ArrayLike, v_mps: npt.ArrayLike,
     restarted = ~(dt <= settings.max_gap_s)
     step = np.where(restarted, 0.0, 0.5 * (np.concatenate(([0.0], v[:-1])) + v)
                     * np.where(restarted, 0.0, dt))
-    position = np.cumsum(step)
+    distance = np.cumsum(step)
     filt = filter_vectorized(t, v, restarted, settings)
     v_hat, a_hat, t_model = filt.speed_mps, filt.accel_mps2, filt.t_model_s
-    position = position + (t_model - t) * v_hat
+    position = distance + (t_model - t) * v_hat
     grade = route.grade_at(position) if route is not None else np.zeros_like(t)
     power = model.power_w(v_hat, a_hat, grade, rho)
     held = np.where(restarted, 0.0, np.maximum(np.diff(t_model, prepend=np.nan), 0.0))
@@ -678,7 +769,7 @@ def predict_trip(model: VehicleModel, t_s: npt.ArrayLike, v_mps: npt.ArrayLike,
     totals = EnergyTotals(float(np.sum(e_pos)), float(np.sum(e_neg)))
     return TripPrediction(accepted, t, t_model + settings.power_lag_s, v_hat, a_hat, position,
                           grade, rho, power, restarted, totals, held, filt.speed_noise_mps,
-                          e_pos, e_neg)
+                          e_pos, e_neg, distance, filt.position_in_segment)
 
 
 class ArrivalClock:

@@ -677,8 +677,13 @@ class LiveEstimator:
         pred = est.predicted.net_j
         ev['energy_used_kwh'] = _fmt(meas / J_PER_KWH)
         ev['energy_predicted_kwh'] = _fmt(pred / J_PER_KWH)
-        have_meas = est.counters.power_accepted > 0 and abs(meas) > 1.0e3
-        ev['energy_error_pct'] = _fmt(100.0 * (pred - meas) / meas if have_meas else None)
+        # The error on one basis: the prediction intervals the measured power covers.
+        c_meas, c_pred = est.compared_measured.net_j, est.compared_predicted.net_j
+        have_meas = est.counters.power_accepted > 0 and abs(c_meas) > 1.0e3
+        ev['energy_error_pct'] = _fmt(100.0 * (c_pred - c_meas) / c_meas if have_meas
+                                      else None)
+        ev['energy_compared_s'] = _fmt(est.compared_s)
+        ev['filter_lag_s'] = _fmt(est.filter_lag_s)
         ev['air_density_kg_m3'] = _fmt(est.rho_kg_m3)
         ev['aux_power_w'] = _fmt(self.model.aux_power_w)
 

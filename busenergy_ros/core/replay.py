@@ -12,10 +12,16 @@ time t sees every input logged up to t). The estimator itself gets each sample's
 (``header.stamp`` for speed, log time for ``Float64``), as the node does.
 
 Metrics:
-- energy: cumulative discharged and regenerated (positive magnitude) energy, measured and
-  predicted, ``error_pct = 100 (predicted - measured) / measured``; net likewise.
-- power: residual ``measured - predicted`` at each speed sample, against the measured power
-  sample nearest in time (at most :data:`POWER_PAIRING_S` away); RMSE, MAE [kW] and R^2.
+- energy: discharged and regenerated (positive magnitude) energy, measured and predicted, on
+  one basis: the prediction intervals the measured power covers (the estimator's gap rule:
+  a logger gap in either stream is left out of both, see ``core.estimator``);
+  ``error_pct = 100 (predicted - measured) / measured``; net likewise. ``compared_s`` is the
+  time compared, ``excluded_s`` the rest of the trip's span; ``all_time`` holds each stream's
+  totals over all of its own time.
+- power: residual ``measured - predicted`` at each prediction's own time ``t_model_s`` (the
+  filter's window centre, plus ``estimator.power_lag_s``), against the measured power sample
+  nearest to it (at most :data:`POWER_PAIRING_S` away); RMSE, MAE [kW] and R^2;
+  ``filter_lag_s`` is the median delay of the prediction behind its newest speed sample.
 - energy_to_go: at 1 Hz, predicted energy to the end of the route vs the measured net energy
   from then to the end of the trip; mean absolute error as a percentage of the trip's
   measured net energy; ``band_coverage`` = share of those points whose measured remaining
@@ -89,11 +95,13 @@ class ReplayResult:
     notes: list[str] = field(default_factory=list)
     etg_lower_j: FloatArray = field(default_factory=lambda: np.empty(0))
     etg_upper_j: FloatArray = field(default_factory=lambda: np.empty(0))
+    sample_t_s: FloatArray = field(default_factory=lambda: np.empty(0))  # speed sample times
 
     @property
     def duration_s(self) -> float:
         """Span of the accepted speed samples [s]."""
-        return float(self.t_s[-1] - self.t_s[0]) if len(self.t_s) > 1 else 0.0
+        t = self.sample_t_s if len(self.sample_t_s) == len(self.t_s) else self.t_s
+        return float(t[-1] - t[0]) if len(t) > 1 else 0.0
 
 
 def merged_order(trip: TripSignals) -> tuple[npt.NDArray[np.int8], npt.NDArray[np.intp],
@@ -145,8 +153,8 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
     handlers = [live.on_temperature, live.on_pressure, live.on_humidity]
     # One list per recorded series; cleared when the trip resets (time went backwards), so the
     # series and the estimator's totals always cover the same pass.
-    names = ('t', 'pred', 'pos', 'spd', 'acc', 'grd', 'rho', 'cum_pd', 'cum_pr', 'pw_t', 'pw_v',
-             'cum_md', 'cum_mr', 'etg_t', 'etg_pred', 'etg_meas', 'etg_lo', 'etg_hi')
+    names = ('ts', 't', 'pred', 'pos', 'spd', 'acc', 'grd', 'rho', 'cum_pd', 'cum_pr', 'pw_t',
+             'pw_v', 'cum_md', 'cum_mr', 'etg_t', 'etg_pred', 'etg_meas', 'etg_lo', 'etg_hi')
     col: dict[str, list[float]] = {name: [] for name in names}
     next_etg = -math.inf
     resets_seen = live.resets
@@ -172,6 +180,7 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
         if kind == _VELOCITY:
             if res is None:
                 continue
+            col['ts'].append(res.t_s)
             col['t'].append(res.t_model_s)
             col['pred'].append(res.predicted_power_w)
             col['pos'].append(res.position_m)
@@ -214,7 +223,8 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
     return ReplayResult(a['t'], a['pred'], measured, a['pos'], a['spd'], a['acc'], a['grd'],
                         a['rho'], a['cum_pd'], a['cum_pr'], a['pw_t'], a['cum_md'],
                         a['cum_mr'], a['etg_t'], a['etg_pred'], a['etg_meas'], live,
-                        has_power, notes, etg_lower_j=a['etg_lo'], etg_upper_j=a['etg_hi'])
+                        has_power, notes, etg_lower_j=a['etg_lo'], etg_upper_j=a['etg_hi'],
+                        sample_t_s=a['ts'])
 
 
 def _pct(predicted: float, measured: float) -> float | None:
@@ -222,28 +232,54 @@ def _pct(predicted: float, measured: float) -> float | None:
 
 
 def energy_block(result: ReplayResult) -> dict[str, Any]:
-    """CONTRACT ``energy`` block [kWh, %] (measured values None without a power topic)."""
+    """CONTRACT ``energy`` block [kWh, %] on the common basis (see module docstring).
+
+    Without a power topic the measured values and errors are None and the predicted values
+    cover all predicted time.
+    """
     est = result.live.estimator
-    pd, pr = est.predicted.discharged_j, est.predicted.regenerated_j
-    block: dict[str, Any] = {
-        'predicted_discharged_kwh': pd / J_PER_KWH,
-        'predicted_regenerated_kwh': pr / J_PER_KWH,
-        'predicted_net_kwh': (pd - pr) / J_PER_KWH,
+    all_pd, all_pr = est.predicted.discharged_j, est.predicted.regenerated_j
+    all_time: dict[str, Any] = {
+        'predicted_discharged_kwh': all_pd / J_PER_KWH,
+        'predicted_regenerated_kwh': all_pr / J_PER_KWH,
+        'predicted_s': est.predicted_s,
     }
     if result.has_power:
-        md, mr = est.measured.discharged_j, est.measured.regenerated_j
-        block.update({
+        pd = est.compared_predicted.discharged_j
+        pr = est.compared_predicted.regenerated_j
+        md, mr = est.compared_measured.discharged_j, est.compared_measured.regenerated_j
+        block: dict[str, Any] = {
+            'predicted_discharged_kwh': pd / J_PER_KWH,
+            'predicted_regenerated_kwh': pr / J_PER_KWH,
+            'predicted_net_kwh': (pd - pr) / J_PER_KWH,
             'measured_discharged_kwh': md / J_PER_KWH,
             'measured_regenerated_kwh': mr / J_PER_KWH,
             'measured_net_kwh': (md - mr) / J_PER_KWH,
             'discharged_error_pct': _pct(pd, md),
             'regenerated_error_pct': _pct(pr, mr),
             'net_error_pct': _pct(pd - pr, md - mr),
+            'basis': 'prediction intervals covered by measured power (gaps > '
+                     f'{est.settings.max_gap_s:g} s in either stream left out of both)',
+            'compared_s': est.compared_s,
+            'excluded_s': max(result.duration_s - est.compared_s, 0.0),
+        }
+        all_time.update({
+            'measured_discharged_kwh': est.measured.discharged_j / J_PER_KWH,
+            'measured_regenerated_kwh': est.measured.regenerated_j / J_PER_KWH,
         })
     else:
+        block = {
+            'predicted_discharged_kwh': all_pd / J_PER_KWH,
+            'predicted_regenerated_kwh': all_pr / J_PER_KWH,
+            'predicted_net_kwh': (all_pd - all_pr) / J_PER_KWH,
+            'basis': 'all predicted time (no measured power)',
+            'compared_s': 0.0,
+            'excluded_s': result.duration_s,
+        }
         block.update({k: None for k in ('measured_discharged_kwh', 'measured_regenerated_kwh',
                                         'measured_net_kwh', 'discharged_error_pct',
                                         'regenerated_error_pct', 'net_error_pct')})
+    block['all_time'] = all_time
     return block
 
 
@@ -259,7 +295,17 @@ def power_block(result: ReplayResult) -> dict[str, Any] | None:
             'mae_kw': float(np.mean(np.abs(resid))) / 1e3,
             'bias_kw': float(np.mean(resid)) / 1e3,
             'r2': 1.0 - float(np.sum(resid ** 2)) / ss_tot if ss_tot > 0 else None,
-            'paired_samples': int(ok.sum())}
+            'paired_samples': int(ok.sum()),
+            'filter_lag_s': filter_lag_s(result),
+            'power_lag_s': result.live.estimator.settings.power_lag_s}
+
+
+def filter_lag_s(result: ReplayResult) -> float:
+    """Median delay [s] of the predictions behind their newest speed sample (the filter's)."""
+    if len(result.sample_t_s) != len(result.t_s) or len(result.t_s) == 0:
+        return 0.0
+    lag = result.live.estimator.settings.power_lag_s
+    return float(np.median(result.sample_t_s - (result.t_s - lag)))
 
 
 def energy_to_go_block(result: ReplayResult) -> dict[str, Any] | None:
@@ -348,3 +394,250 @@ def score(result: ReplayResult, bag: str) -> dict[str, Any]:
         'operating_points': operating_point_block(result),
         'notes': list(result.notes),
     }
+
+
+# ---- the vectorised replay path ----------------------------------------------------------------
+def _stream_positions(kinds: npt.NDArray[np.int8], index: npt.NDArray[np.intp], kind: int
+                      ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+    """Indices (into the stream) and merged positions of one stream's samples, merged order."""
+    pos = np.flatnonzero(kinds == kind)
+    return index[pos], pos
+
+
+def _prior_max(t: FloatArray, ok: npt.NDArray[np.bool_]) -> FloatArray:
+    """Running maximum of ``t`` over the earlier samples where ``ok`` (-inf before any)."""
+    vals = np.where(ok, t, -np.inf)
+    return np.concatenate(([-np.inf], np.maximum.accumulate(vals)[:-1])) if len(t) else vals
+
+
+def _weather_held(kinds: npt.NDArray[np.int8], index: npt.NDArray[np.intp], kind: int,
+                  values: FloatArray, bounds: tuple[float, float], q_velocity: npt.NDArray[
+                      np.intp]) -> tuple[FloatArray, FloatArray, int]:
+    """Latest accepted weather value before each velocity merged position (NaN: none yet)."""
+    idx, pos = _stream_positions(kinds, index, kind)
+    v = values[idx]
+    with np.errstate(invalid='ignore'):
+        ok = np.isfinite(v) & (v >= bounds[0]) & (v <= bounds[1])
+    pos_ok, v_ok = pos[ok], v[ok]
+    j = np.searchsorted(pos_ok, q_velocity) - 1
+    held = np.where(j >= 0, v_ok[np.maximum(j, 0)] if len(v_ok) else np.nan, np.nan)
+    last = v_ok[-1] if len(v_ok) else np.nan
+    return held, np.asarray([last]), int((~ok).sum())
+
+
+def _power_at_vectorized(t_query: FloatArray, n_received: npt.NDArray[np.intp],
+                         tp: FloatArray, pw: FloatArray) -> FloatArray:
+    """Twin of ``LiveEstimator._power_at`` for many queries (NaN where it gives None).
+
+    ``n_received``: accepted power samples received before each query (the buffer holds the
+    last :data:`~busenergy_ros.core.live.POWER_BUFFER` of them).
+    """
+    from busenergy_ros.core.live import POWER_BUFFER, POWER_MATCH_S
+    out = np.full(len(t_query), np.nan)
+    if len(tp) == 0:
+        return out
+    lo = np.maximum(n_received - POWER_BUFFER, 0)
+    j = np.minimum(np.searchsorted(tp, t_query, side='right') - 1, n_received - 1)
+    has_before = (j >= lo) & (n_received > 0)
+    after = np.where(has_before, j + 1, lo)
+    has_after = after < n_received
+    jc = np.clip(j, 0, len(tp) - 1)
+    ac = np.clip(after, 0, len(tp) - 1)
+    t0, p0, t1, p1 = tp[jc], pw[jc], tp[ac], pw[ac]
+    both = has_before & has_after & (t1 - t0 <= 2.0 * POWER_MATCH_S)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        interp = p0 + (p1 - p0) * (t_query - t0) / (t1 - t0)
+    d0 = np.where(has_before, np.abs(t0 - t_query), np.inf)
+    d1 = np.where(has_after, np.abs(t1 - t_query), np.inf)
+    near_before = has_before & (d0 <= POWER_MATCH_S)
+    near_after = has_after & (d1 <= POWER_MATCH_S) & ~(near_before & ~(d1 < d0))
+    out = np.where(near_after, p1, np.where(near_before, p0, np.nan))
+    out = np.where(both, interp, out)
+    return out
+
+
+def replay_vectorized(trip: TripSignals, params: ParamsFile, route: Route | None = None, *,
+                      adaptation: bool | None = None) -> ReplayResult:
+    """The replay of :func:`run_replay`, computed with whole-trip numpy (same report to 1e-9).
+
+    The filter, model, energies and the common comparison basis are evaluated at once
+    (:func:`~busenergy_ros.core.estimator.predict_trip` and interval integrals of the measured
+    power); only the sequential parts run sample by sample in plain Python: the online
+    adaptation (RLS, on the samples it uses) and the 1 Hz energy-to-go points. A trip whose
+    time goes backwards (a trip reset), or whose measured power stops for so long that the
+    streaming estimator would drop waiting intervals, is replayed by :func:`run_replay`.
+    """
+    from busenergy_ros.core.atmosphere import (STANDARD_PRESSURE_PA, STANDARD_RELATIVE_HUMIDITY,
+                                               STANDARD_TEMPERATURE_C, air_density_kg_m3)
+    from busenergy_ros.core.estimator import (HUMIDITY_RANGE, MAX_PENDING_INTERVALS,
+                                              PRESSURE_RANGE_PA, TEMPERATURE_RANGE_C, Counters,
+                                              EnergyTotals, accept_speed_samples, predict_trip)
+    live = LiveEstimator(params, route, adaptation=adaptation)
+    live.clock_offset_s = float(getattr(trip, 't0_ns', 0) or 0) * 1e-9
+    est = live.estimator
+    settings = est.settings
+    kinds, index, _ = merged_order(trip)
+    v_idx, q_v = _stream_positions(kinds, index, _VELOCITY)
+    p_idx, q_p = _stream_positions(kinds, index, _POWER)
+    t_v = np.asarray(trip.velocity_t_s, dtype=np.float64)[v_idx]
+    v_v = np.asarray(trip.velocity_mps, dtype=np.float64)[v_idx]
+    t_p = np.asarray(trip.power_t_s, dtype=np.float64)[p_idx]
+    p_p = np.asarray(trip.power_w, dtype=np.float64)[p_idx]
+    # Acceptance (no reset before a sample: the same rules as the streaming estimator).
+    acc_v = accept_speed_samples(t_v, v_v, settings)
+    with np.errstate(invalid='ignore'):
+        valid_p = (np.isfinite(t_p) & np.isfinite(p_p)
+                   & (np.abs(p_p) <= settings.max_abs_power_w))
+    prior_p = _prior_max(t_p, valid_p)
+    acc_p = valid_p & ~(t_p < prior_p)
+    back = live.reset_backwards_s
+    with np.errstate(invalid='ignore'):
+        resets = (np.any(np.isfinite(t_v) & (t_v < _prior_max(t_v, acc_v) - back))
+                  or np.any(np.isfinite(t_p) & (t_p < prior_p - back)))
+    if resets:
+        return run_replay(trip, params, route, adaptation=adaptation)
+    # Weather, held in merged order.
+    temp, temp_last, rej_t = _weather_held(kinds, index, _TEMPERATURE,
+                                           np.asarray(trip.temperature_c, dtype=np.float64),
+                                           TEMPERATURE_RANGE_C, q_v)
+    pres, pres_last, rej_p = _weather_held(kinds, index, _PRESSURE,
+                                           np.asarray(trip.pressure_pa, dtype=np.float64),
+                                           PRESSURE_RANGE_PA, q_v)
+    hum, hum_last, rej_h = _weather_held(kinds, index, _HUMIDITY,
+                                         np.asarray(trip.humidity_rel, dtype=np.float64),
+                                         HUMIDITY_RANGE, q_v)
+    rho_in = air_density_kg_m3(np.where(np.isnan(temp), STANDARD_TEMPERATURE_C, temp),
+                               np.where(np.isnan(pres), STANDARD_PRESSURE_PA, pres),
+                               np.where(np.isnan(hum), STANDARD_RELATIVE_HUMIDITY, hum))
+    pred = predict_trip(est.model, t_v, v_v, rho_in, live.route, settings)
+    q_acc = q_v[acc_v]
+    n = len(pred.t_s)
+    # Measured power: all-time totals and the hold function's cumulative integral.
+    tpa, ppa, q_pa = t_p[acc_p], p_p[acc_p], q_p[acc_p]
+    dt_p = np.diff(tpa)
+    bridged = dt_p <= settings.max_gap_s
+    held_p = np.where(bridged, dt_p, 0.0)
+    e_mpos = np.maximum(ppa[1:], 0.0) * held_p
+    e_mneg = np.maximum(-ppa[1:], 0.0) * held_p
+    cum_mpos = np.concatenate(([0.0], np.cumsum(e_mpos)))
+    cum_mneg = np.concatenate(([0.0], np.cumsum(e_mneg)))
+    # The common basis: prediction intervals the measured power covers whole.
+    k1 = np.flatnonzero(pred.held_s > 0.0)
+    t0, t1 = pred.t_model_s[k1 - 1], pred.t_model_s[k1]
+    covered = np.zeros(len(k1), dtype=bool)
+    m_pos = m_neg = np.zeros(0)
+    if len(tpa):
+        n_q = np.searchsorted(q_pa, q_acc[k1])  # power received when the interval is queued
+        first_after = np.searchsorted(tpa, t1, side='left')  # first power with t >= t1
+        settle_q = np.maximum(q_acc[k1], np.where(first_after < len(tpa),
+                                                  q_pa[np.minimum(first_after,
+                                                                  len(tpa) - 1)], -1))
+        waiting = np.searchsorted(q_acc[k1], settle_q, side='left') - np.arange(len(k1))
+        if len(waiting) and (np.max(waiting) >= MAX_PENDING_INTERVALS - 1):
+            return run_replay(trip, params, route, adaptation=adaptation)
+        del n_q
+        gaps = np.flatnonzero(~bridged)
+        g0, g1 = tpa[gaps], tpa[gaps + 1]
+        gi = np.searchsorted(g1, t0, side='right')
+        hit = (gi < len(g0)) & (g0[np.minimum(gi, max(len(g0) - 1, 0))] < t1) if len(g0) \
+            else np.zeros(len(k1), dtype=bool)
+        covered = (t1 <= tpa[-1]) & (t0 >= tpa[0]) & ~hit
+        m_pos = np.interp(t1, tpa, cum_mpos) - np.interp(t0, tpa, cum_mpos)
+        m_neg = np.interp(t1, tpa, cum_mneg) - np.interp(t0, tpa, cum_mneg)
+    kc = k1[covered]
+    est.compared_predicted = EnergyTotals(float(np.sum(pred.discharged_j[kc])),
+                                          float(np.sum(pred.regenerated_j[kc])))
+    est.compared_measured = EnergyTotals(float(np.sum(m_pos[covered])) if len(kc) else 0.0,
+                                         float(np.sum(m_neg[covered])) if len(kc) else 0.0)
+    est.compared_s = float(np.sum(t1[covered] - t0[covered]))
+    est.predicted_s = float(np.sum(pred.held_s))
+    # Sequential parts: the adaptation (RLS) and the 1 Hz energy to go, sample by sample.
+    n_recv = np.searchsorted(q_pa, q_acc)
+    window_full = pred.position_in_segment >= settings.filter_window_samples - 1
+    adapt = np.zeros(n, dtype=bool)
+    p_meas = np.full(n, np.nan)
+    if live.adaptation_enabled and len(tpa):
+        rows = np.flatnonzero(window_full)
+        p_meas[rows] = _power_at_vectorized(pred.t_model_s[rows], n_recv[rows], tpa, ppa)
+        adapt = np.isfinite(p_meas)
+    meas_cum_net = cum_mpos - cum_mneg  # after accepted power sample j (index j)
+    etg_t: list[float] = []
+    etg_pred: list[float] = []
+    etg_meas: list[float] = []
+    etg_lo: list[float] = []
+    etg_hi: list[float] = []
+    t_acc = pred.t_s.tolist()
+    used: list[int] = np.flatnonzero(adapt).tolist()
+    update = live.adapter.update
+    cols = (pred.speed_mps.tolist(), pred.accel_mps2.tolist(), pred.grade.tolist(),
+            pred.rho_kg_m3.tolist(), p_meas.tolist())
+    n_recv_l = n_recv.tolist()
+    dist_l = pred.distance_m.tolist()
+    cum_pos_l, cum_neg_l = cum_mpos.tolist(), cum_mneg.tolist()
+    next_etg = -math.inf
+    r = 0
+    have_route = live.predictor is not None
+    counters = est.counters
+    for k in range(n):
+        if r < len(used) and used[r] == k:
+            update(cols[0][k], cols[1][k], cols[2][k], cols[3][k], cols[4][k])
+            r += 1
+        t = t_acc[k]
+        if have_route and t >= next_etg:
+            m = n_recv_l[k]
+            est.position_m = dist_l[k]
+            est.rho_kg_m3 = cols[3][k]
+            est.measured = EnergyTotals(cum_pos_l[m - 1] if m else 0.0,
+                                        cum_neg_l[m - 1] if m else 0.0)
+            counters.power_accepted = m
+            live.maybe_recompute(t)
+            value = live.energy_to_go_j()
+            if value is not None:
+                band = live.energy_to_go_band_j()
+                etg_t.append(t)
+                etg_pred.append(value)
+                etg_meas.append(est.measured.net_j)
+                etg_lo.append(value if band is None else band[0])
+                etg_hi.append(value if band is None else band[1])
+            next_etg = t + ENERGY_TO_GO_PERIOD_S
+    del meas_cum_net
+    # Final state of the estimator, as the streaming pass leaves it.
+    est.predicted = pred.predicted
+    est.measured = EnergyTotals(float(np.sum(e_mpos)), float(np.sum(e_mneg)))
+    est.position_m = est.distance_m = float(pred.distance_m[-1]) if n else 0.0
+    est.counters = Counters(velocity_accepted=n, velocity_rejected=int((~acc_v).sum()),
+                            power_accepted=int(acc_p.sum()),
+                            power_rejected=int((~acc_p).sum()),
+                            weather_rejected=rej_t + rej_p + rej_h,
+                            gaps=max(int(pred.restarted.sum()) - 1, 0))
+    for name, last in (('_temperature_c', temp_last), ('_pressure_pa', pres_last),
+                       ('_humidity', hum_last)):
+        setattr(est, name, None if np.isnan(last[0]) else float(last[0]))
+    if n:
+        est.rho_kg_m3 = float(pred.rho_kg_m3[-1])
+        est.t_last_s = float(pred.t_s[-1])
+        est.filter_lag_s = float(pred.t_s[-1] - (pred.t_model_s[-1] - settings.power_lag_s))
+    notes: list[str] = []
+    has_power = bool(acc_p.any())
+    if not has_power:
+        notes.append('no usable /powertrain/dc_power: power and energy comparisons skipped')
+    measured_w = nearest_samples(pred.t_model_s, tpa, ppa, POWER_PAIRING_S)
+    del q_acc
+    return ReplayResult(pred.t_model_s, pred.power_w, measured_w, pred.position_m,
+                        pred.speed_mps, pred.accel_mps2, pred.grade, pred.rho_kg_m3,
+                        np.cumsum(pred.discharged_j), np.cumsum(pred.regenerated_j), tpa,
+                        cum_mpos[:len(tpa)], cum_mneg[:len(tpa)], np.asarray(etg_t),
+                        np.asarray(etg_pred),
+                        np.asarray(etg_meas), live, has_power, notes,
+                        etg_lower_j=np.asarray(etg_lo), etg_upper_j=np.asarray(etg_hi),
+                        sample_t_s=pred.t_s)
+
+
+def replay_report(trip: TripSignals, params: ParamsFile, route: Route | None = None, *,
+                  adaptation: bool | None = None, bag: str = '') -> dict[str, Any]:
+    """The CONTRACT section 5 replay report of a decoded trip (the vectorised path).
+
+    The function for batch use (``fleet``): ``trip`` as :func:`busenergy_ros.bagio.read_trip`
+    returns it, ``params`` validated; equal to ``score(run_replay(...), bag)`` to 1e-9.
+    """
+    return score(replay_vectorized(trip, params, route, adaptation=adaptation), bag)

@@ -1,7 +1,9 @@
 """``replay BAG --params P --report OUT.json``: run a recorded trip through the node's estimator.
 
-Reads any rosbag2 (MCAP or SQLite3) with rosbags, feeds the inputs in log-time order through
-the same :class:`~busenergy_ros.core.live.LiveEstimator` the ROS node runs, and compares the
+Reads any rosbag2 (MCAP or SQLite3) with rosbags, runs the inputs in log-time order through
+the estimator the ROS node runs (its vectorised twin,
+:func:`~busenergy_ros.core.replay.replay_vectorized`, equal to feeding
+:class:`~busenergy_ros.core.live.LiveEstimator` message by message to 1e-9), and compares the
 prediction with the bag's measured DC power (CONTRACT sections 4 and 5).
 
 Outputs (each written atomically; on any error none is written):
@@ -162,7 +164,7 @@ def plot_replay(result: Any, path: Path, title: str) -> None:
 
 def _body(argv: list[str]) -> int:
     from busenergy_ros import bagio
-    from busenergy_ros.core.replay import run_replay, score
+    from busenergy_ros.core.replay import replay_vectorized, run_replay, score
     args = build_parser().parse_args(argv)
     bar = ProgressBar('reading')
     params, route, trip = load_inputs(args.bag, args.params, args.route, progress=bar)
@@ -176,9 +178,10 @@ def _body(argv: list[str]) -> int:
         result = run_replay(trip, params, route, progress=ProgressBar('replay'), live=live,
                             on_tick=ticks)
     else:
-        result = run_replay(trip, params, route,
-                            adaptation=False if args.no_adaptation else None,
-                            progress=ProgressBar('replay'))
+        # The vectorised path: the same report as feeding the node's estimator message by
+        # message (run_replay; test_replay_vectorized pins them equal to 1e-9).
+        result = replay_vectorized(trip, params, route,
+                                   adaptation=False if args.no_adaptation else None)
     report = score(result, str(args.bag))
     if trip.synthetic:
         report['data'] = SYNTHETIC_NOTE

@@ -1,0 +1,123 @@
+"""The vectorised replay path equals the streaming one (the node's code, sample by sample).
+
+Every number of the report to 1e-9 relative, on the bundled SYNTHETIC reference trip and on
+generated SYNTHETIC trips with gaps, dropped and rejected samples, bad weather and a reset.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from busenergy_ros import bagio
+from busenergy_ros.core.params import load_params_file
+from busenergy_ros.core.replay import replay_report, replay_vectorized, run_replay, score
+from busenergy_ros.synth.driver import generate_trip
+from busenergy_ros.synth.plant import PlantConfig
+from busenergy_ros.synth.route_gen import make_route
+
+ROOT = Path(__file__).resolve().parents[1]
+PARAMS = ROOT / 'config' / 'estimator.yaml'
+
+
+def _flat(d: dict[str, Any], pre: str = '') -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f'{pre}{k}.'))
+        else:
+            out[pre + k] = v
+    return out
+
+
+def assert_same_report(a: dict[str, Any], b: dict[str, Any]) -> None:
+    fa, fb = _flat(a), _flat(b)
+    assert fa.keys() == fb.keys()
+    for key, x in fa.items():
+        y = fb[key]
+        if isinstance(x, float) and isinstance(y, float):
+            assert (x == y or (math.isnan(x) and math.isnan(y))
+                    or abs(x - y) <= 1e-9 * max(abs(x), abs(y))), (key, x, y)
+        else:
+            assert x == y, (key, x, y)
+
+
+def _both(trip: Any, params: Any, **kw: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    return score(run_replay(trip, params, **kw), 'b'), replay_report(trip, params, bag='b', **kw)
+
+
+def test_bundled_trip_same_report_with_and_without_adaptation() -> None:
+    trip = bagio.read_trip(ROOT / 'bags' / 'reference_trip')
+    params = load_params_file(PARAMS)
+    for adaptation in (None, False):
+        stream, vec = _both(trip, params, adaptation=adaptation)
+        assert_same_report(stream, vec)
+        assert vec['energy_to_go'] is not None and vec['energy_to_go']['samples'] > 2000
+
+
+@pytest.fixture(scope='module')
+def generated() -> Any:
+    trip, _ = generate_trip(make_route('short'), PlantConfig.baseline(speed_noise_mps=0.05),
+                            seed=31)
+    return trip
+
+
+def test_generated_trip_with_gaps_drops_and_rejected_samples(generated: Any) -> None:
+    params = load_params_file(PARAMS, overrides={'route_file': ''})
+    rng = np.random.default_rng(4)
+    trip = generated
+    keep_v = rng.random(len(trip.velocity_t_s)) > 0.05  # 5 % dropped
+    keep_v[(trip.velocity_t_s > 100.0) & (trip.velocity_t_s < 112.0)] = False  # velocity gap
+    keep_p = rng.random(len(trip.power_t_s)) > 0.05
+    keep_p[(trip.power_t_s > 200.0) & (trip.power_t_s < 215.0)] = False  # power gap
+    v = trip.velocity_mps[keep_v].copy()
+    v[[10, 500, 1200]] = [np.nan, -4.0, 90.0]  # rejected speeds
+    p = trip.power_w[keep_p].copy()
+    p[[20, 700]] = [np.inf, 5e8]  # rejected powers
+    temp = trip.temperature_c.copy()
+    temp[[5, 50]] = [np.nan, 300.0]  # rejected weather
+    bad = dataclasses.replace(trip, velocity_t_s=trip.velocity_t_s[keep_v], velocity_mps=v,
+                              power_t_s=trip.power_t_s[keep_p], power_w=p, temperature_c=temp)
+    stream, vec = _both(bad, params)
+    assert stream['rejected'] == {'velocity': 3, 'dc_power': 2, 'weather': 2, 'gaps': 1}
+    assert stream['energy']['excluded_s'] > 25.0
+    assert_same_report(stream, vec)
+    # With a route (energy to go at 1 Hz and the adaptation feeding it).
+    route_params = load_params_file(PARAMS, overrides={'route_file': ''})
+    route_trip = dataclasses.replace(bad)
+    stream, vec = _both(route_trip, route_params, adaptation=True)
+    assert_same_report(stream, vec)
+
+
+def test_generated_trip_with_route_and_reset(generated: Any, tmp_path: Path) -> None:
+    make_route('short').write_csv(tmp_path / 'route.csv')
+    params = load_params_file(PARAMS, overrides={'route_file': str(tmp_path / 'route.csv')})
+    stream, vec = _both(generated, params)
+    assert vec['energy_to_go'] is not None
+    assert_same_report(stream, vec)
+    # Time going backwards (a restarted recording) resets the trip: the same report too (the
+    # vectorised path hands such a trip to the streaming one).
+    t, v = generated.velocity_t_s, generated.velocity_mps
+    n = len(t)
+    looped = dataclasses.replace(  # logged in order, stamps restarting after a third
+        generated, velocity_t_s=np.concatenate([t[:n // 3], t]),
+        velocity_mps=np.concatenate([v[:n // 3], v]),
+        velocity_log_t_s=np.concatenate([t[:n // 3], t + t[n // 3]]))
+    stream, vec = _both(looped, params)
+    assert 'time went backwards' in ' '.join(stream['notes'])
+    assert_same_report(stream, vec)
+
+
+def test_vectorised_series_match_the_streaming_ones() -> None:
+    trip = bagio.read_trip(ROOT / 'bags' / 'second_trip')
+    params = load_params_file(PARAMS)
+    a = run_replay(trip, params)
+    b = replay_vectorized(trip, params)
+    for name in ('t_s', 'predicted_w', 'position_m', 'cum_pred_discharged_j', 'power_t_s',
+                 'cum_meas_regenerated_j', 'etg_t_s', 'etg_predicted_j', 'etg_lower_j'):
+        np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=1e-9, atol=1e-6,
+                                   err_msg=name)
