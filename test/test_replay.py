@@ -132,8 +132,16 @@ def test_replay_is_deterministic(tmp_path: Path, reference_report: dict) -> None
     assert replay.main([str(REFERENCE), '--params', str(PARAMS), '--report',
                         str(tmp_path / 'again.json'), '--quiet']) == 0
     again = json.loads((tmp_path / 'again.json').read_text())
-    assert again['energy'] == reference_report['energy']
-    assert again['power'] == reference_report['power']
+    # Without --output-bag the vectorised path runs (the fixture's --output-bag records the
+    # node's 1 Hz outputs on the streaming path): the same figures to 1e-9.
+    for block in ('energy', 'power'):
+        for key, value in reference_report[block].items():
+            if isinstance(value, float):
+                assert again[block][key] == pytest.approx(value, rel=1e-9), key
+            elif isinstance(value, dict):
+                assert again[block][key] == pytest.approx(value, rel=1e-9), key
+            else:
+                assert again[block][key] == value, key
 
 
 def _small_trip(n: int = 300, with_power: bool = True) -> bagio.TripData:
