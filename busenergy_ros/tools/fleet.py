@@ -264,8 +264,9 @@ def load_params(path: str) -> Any:
 
 def replay_report(trip: Any, params: Any, bag: str) -> dict[str, Any]:
     """The ``replay`` report of a decoded trip (what ``replay BAG --params P`` writes)."""
-    from busenergy_ros.core.replay import run_replay, score
-    result = run_replay(trip, params, None)
+    from busenergy_ros.core.replay import replay_vectorized, score
+    # The vectorised path replay itself uses (equal to the streaming one to 1e-9).
+    result = replay_vectorized(trip, params, None)
     report = score(result, bag)
     if trip.synthetic:
         report['data'] = SYNTHETIC_NOTE
