@@ -168,6 +168,10 @@ PARAMS: tuple[ParamSpec, ...] = (
        'samples: 0.999 = 1000 driving samples, 100 s at 10 Hz); 1.0 = no forgetting.'),
     _d('adaptation.initial_mass_std_kg', 3000.0, 'kg', 1.0, 50000.0,
        'Prior standard deviation of the mass around vehicle.mass_kg when adaptation starts.'),
+    _d('adaptation.stop_mass_std_kg', 0.0, 'kg', 0.0, 20000.0,
+       'Passengers board and alight only at stops: after every standstill of at least 2 s the '
+       'mass estimate may move by this much (standard deviation added to its covariance); 0 = '
+       'one mass for the whole trip (diagnose --evaluate sets it from the learned segments).'),
     _d('energy_to_go.accel_mps2', 1.0, 'm/s^2', 0.05, 5.0,
        'Acceleration of the planned speed profile (away from stops and up to speed limits).',
        read_only=False),
@@ -206,6 +210,11 @@ PARAMS: tuple[ParamSpec, ...] = (
        'Nominal coverage of the energy_to_go band on a learned route: the band is the expected '
        'energy to go -+ z sigma, z the two-sided normal quantile of this share, sigma from the '
        'learned trip-to-trip spread, the adaptation uncertainty and model_error_pct.'),
+    _d('diagnose.calibration_uncertainty', 0.015, '-', 0.0, 0.2,
+       'Relative uncertainty of the declared mass, C_d and f_r after calibration (diagnose): '
+       'an effect must explain more of the residual, and move the trip energy by more (x 1.5), '
+       'than mass, C_d and f_r moved within this uncertainty could; calibration error is never '
+       'named.'),
     _d('diagnostics.stale_timeout_s', 2.0, 's', 0.05, 3600.0,
        'An input silent for longer than this (or never received) is reported STALE.',
        read_only=False),
