@@ -416,26 +416,25 @@ class EstimatorNode(Node):
             stamp = msg.header.stamp
             t_s = (self.now_s() if stamp.sec == 0 and stamp.nanosec == 0
                    else stamp.sec + stamp.nanosec * 1e-9)
-            result = self.live.on_velocity(t_s, msg.twist.linear.x)
-            if result is None:
-                self._rejected('velocity')
-                return
-            self._power_msg.data = float(result.predicted_power_w)
-            self._pub_power.publish(self._power_msg)
+            self._velocity_sample(t_s, msg.twist.linear.x)
         except Exception as err:  # noqa: BLE001 - a callback never raises
             self._callback_failed('velocity', err)
 
     def _on_odometry(self, msg: Odometry) -> None:
         try:
-            result = self.live.on_velocity(self._sample_time_s(msg.header.stamp),
-                                           conv.odometry_speed_mps(msg))
-            if result is None:
-                self._rejected('velocity')
-                return
-            self._power_msg.data = float(result.predicted_power_w)
-            self._pub_power.publish(self._power_msg)
+            self._velocity_sample(self._sample_time_s(msg.header.stamp),
+                                  conv.odometry_speed_mps(msg))
         except Exception as err:  # noqa: BLE001 - a callback never raises
             self._callback_failed('velocity', err)
+
+    def _velocity_sample(self, t_s: float, speed_mps: float) -> None:
+        """One speed sample, from either velocity input: predict and publish, or count it."""
+        result = self.live.on_velocity(t_s, speed_mps)
+        if result is None:
+            self._rejected('velocity')
+            return
+        self._power_msg.data = float(result.predicted_power_w)
+        self._pub_power.publish(self._power_msg)
 
     def _on_power(self, msg: Float64) -> None:
         try:
