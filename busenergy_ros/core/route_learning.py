@@ -50,6 +50,7 @@ from busenergy_ros.core.adaptation import (MIN_DRIVE_POWER_W, MIN_SPEED_MPS, WAR
 from busenergy_ros.core.estimator import (FilterSettings, accept_speed_samples, predict_trip,
                                           rho_at)
 from busenergy_ros.core.model import VehicleModel
+from busenergy_ros.core.replay import TripSignals
 from busenergy_ros.core.route import Route
 
 FloatArray = npt.NDArray[np.float64]
@@ -76,19 +77,10 @@ class LearnError(ValueError):
     """No usable trip, or the trips cannot be learned from; the message says why."""
 
 
-class TripInput(Protocol):
-    """What the learning needs of a trip (``bagio.TripData`` satisfies it)."""
+class TripInput(TripSignals, Protocol):
+    """What the learning needs of a trip: replay's signals and the bag's start time
+    (``bagio.TripData`` satisfies it)."""
 
-    velocity_t_s: FloatArray
-    velocity_mps: FloatArray
-    power_t_s: FloatArray
-    power_w: FloatArray
-    temperature_t_s: FloatArray
-    temperature_c: FloatArray
-    pressure_t_s: FloatArray
-    pressure_pa: FloatArray
-    humidity_t_s: FloatArray
-    humidity_rel: FloatArray
     t0_ns: int
 
 
