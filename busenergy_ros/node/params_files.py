@@ -16,10 +16,11 @@ Sections follow rcl's rules: a key is a node's fully qualified name; a key witho
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+
+from busenergy_ros.core.params import flatten_yaml_params
 
 OWN, SHARED, OTHER = 'own', 'shared', 'other'
 
@@ -42,17 +43,6 @@ def section_kind(key: str, fqn: str) -> str:
         return OTHER
     last = key.rstrip('/').split('/')[-1]
     return SHARED if '*' in last else OWN
-
-
-def _flatten(tree: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
-    flat: dict[str, Any] = {}
-    for key, value in tree.items():
-        name = f'{prefix}{key}'
-        if isinstance(value, Mapping):
-            flat.update(_flatten(value, name + '.'))
-        else:
-            flat[name] = value
-    return flat
 
 
 @dataclass
@@ -96,7 +86,7 @@ class FileSections:
                     out.not_matching.append((Path(path), str(key)))
                     continue
                 out.applying.append((Path(path), str(key)))
-                for name in _flatten(tree):
+                for name in flatten_yaml_params(tree):
                     out.names.setdefault(name, set()).add(kind)
         return out
 
