@@ -86,14 +86,20 @@ def time_folds(series: Series, k: int) -> list[BoolArray]:
 def cross_validate(series: Series, effect: Effect, spec: Spec, base_mask: BoolArray,
                    folds: list[BoolArray]) -> tuple[float, float, int]:
     """Cross-validated SSE of ``spec`` and of ``spec`` + effect; folds improved."""
+    return _blocked_cv(series, spec, base_mask, folds,
+                       lambda train: effect.fit(series, spec, train).spec)
+
+
+def _blocked_cv(series: Series, spec: Spec, mask: BoolArray, folds: list[BoolArray],
+                fit_on: Callable[[BoolArray], Spec]) -> tuple[float, float, int]:
+    """SSE on each held-out fold of ``spec`` and of ``fit_on(training mask)``, summed; and the
+    number of folds the fitted spec improved."""
     sse0 = sse1 = 0.0
     better = 0
     p0 = predict(series, spec)
     for fm in folds:
-        test = fm & base_mask
-        train = ~fm & base_mask
-        fit = effect.fit(series, spec, train)
-        p1 = predict(series, fit.spec)
+        test = fm & mask
+        p1 = predict(series, fit_on(~fm & mask))
         a = float(np.sum((series.meas_w[test] - p0[test]) ** 2))
         b = float(np.sum((series.meas_w[test] - p1[test]) ** 2))
         sse0 += a
@@ -236,19 +242,8 @@ def member_relevant(effect: Effect, fit: Fit, share_pct: float,
 
 def _cv_members(series: Series, members: tuple[Effect, ...], spec: Spec, start: Spec,
                 mask: BoolArray, folds: list[BoolArray]) -> tuple[float, float, int]:
-    sse0 = sse1 = 0.0
-    better = 0
-    p0 = predict(series, spec)
-    for fm in folds:
-        test = fm & mask
-        _, joint = fit_members(series, spec, start, members, ~fm & mask)
-        p1 = predict(series, joint)
-        a = float(np.sum((series.meas_w[test] - p0[test]) ** 2))
-        b = float(np.sum((series.meas_w[test] - p1[test]) ** 2))
-        sse0 += a
-        sse1 += b
-        better += int(b < a)
-    return sse0, sse1, better
+    return _blocked_cv(series, spec, mask, folds,
+                       lambda train: fit_members(series, spec, start, members, train)[1])
 
 
 def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
