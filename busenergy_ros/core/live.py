@@ -444,8 +444,6 @@ class LiveEstimator:
             return None
         if self._class_pending:
             self.select_class(t_s)
-        if self.sample_listener is not None:
-            self.sample_listener('velocity', t_s, v_mps, res)
         if self.adaptation_enabled and est.window_full:
             # The estimator evaluates its line at the window centre t_model_s (mean speed and
             # slope belong to that instant): pair them with the power measured then.
@@ -469,6 +467,8 @@ class LiveEstimator:
                 for tracker in trackers:
                     tracker.update(est.model, sample)
                     est.model = self._tracked_model()
+        if self.sample_listener is not None:  # after the adaptation, as the node publishes
+            self.sample_listener('velocity', t_s, v_mps, res)
         return res
 
     def _power_at(self, t_s: float) -> float | None:
