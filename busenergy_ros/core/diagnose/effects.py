@@ -53,6 +53,16 @@ MIN_SEGMENT_SAMPLES = 50
 MIN_SEGMENT_SPEED_MPS = 3.0
 MIN_DOOR_STD_KG = 300.0
 MAX_STRETCHES = 6
+#: Regenerative braking: deceleration beyond this [m/s^2] with the model regenerating. There a
+#: regeneration cap acts too, so a grade must also be seen outside it on its stretch.
+REGEN_BRAKING_MPS2 = 0.15
+#: Data a grade stretch needs outside regenerative braking to be observable [s].
+GRADE_MIN_DRIVE_S = 3.0
+#: The grade fitted outside regenerative braking must be at least this share of the stretch's
+#: grade (same sign): a grade changes the force on every sample of its stretch.
+GRADE_DRIVE_AGREEMENT = 0.5
+#: Data of its own regime an efficiency branch needs to be fitted [s].
+MIN_BRANCH_S = 20.0
 
 
 @dataclass
@@ -69,6 +79,8 @@ class Fit:
         evidence: Evidence figures (selection fills them).
         extra: Effect-specific data (e.g. grade stretches).
         report_extra: Extra keys of the report entry.
+        free: Model fields fitted as free scalars (a joint fit of several effects may polish
+            them together); empty for effects fitted otherwise (per segment, per place).
     """
 
     effect: Effect
@@ -79,6 +91,7 @@ class Fit:
     evidence: dict[str, float] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
     report_extra: dict[str, Any] = field(default_factory=dict)
+    free: tuple[str, ...] = ()
 
     @property
     def name(self) -> str:
@@ -143,6 +156,14 @@ class Effect:
         """Fit on the samples in ``mask``; the returned spec includes the effect."""
         raise NotImplementedError
 
+    def sole_signature(self, series: Series) -> BoolArray | None:
+        """Samples where no other effect of the library acts (None: no such samples).
+
+        A significant residual there can only be this effect, so the selection tries it before
+        any other effect can absorb part of it elsewhere.
+        """
+        return None
+
     def undo(self, spec: Spec, base: Spec) -> Spec:
         """``spec`` with this effect removed (back to ``base``)."""
         out = spec.with_model(**{f: getattr(base.model, f) for f in self.fields})
@@ -193,16 +214,28 @@ class _ModelParamEffect(Effect):
     bounds: tuple[Callable[[VehicleModel], tuple[float, float]], ...] = ()
 
     def fit(self, series: Series, spec: Spec, mask: BoolArray) -> Fit:
+        cur = self._search(series, spec, mask, self.fields)
+        return Fit(self, cur, self.report(cur.model, spec.model), n_params=self.n_params,
+                   free=self.fields)
+
+    def field_bounds(self, model: VehicleModel) -> dict[str, tuple[float, float]]:
+        """Search bounds of each field (SI)."""
+        return {f: b(model) for f, b in zip(self.fields, self.bounds, strict=False)}
+
+    def _search(self, series: Series, spec: Spec, mask: BoolArray,
+                names: tuple[str, ...]) -> Spec:
+        """``spec`` with the fields ``names`` fitted (coordinate-wise, two passes if several)."""
         cur = spec
-        for _ in range(2 if len(self.fields) > 1 else 1):
-            for name, bounds in zip(self.fields, self.bounds, strict=False):
-                lo, hi = bounds(spec.model)
+        bounds_of = dict(zip(self.fields, self.bounds, strict=False))
+        for _ in range(2 if len(names) > 1 else 1):
+            for name in names:
+                lo, hi = bounds_of[name](spec.model)
 
                 def f(x: float, name: str = name, cur: Spec = cur) -> float:
                     return sse(series, cur.with_model(**{name: x}), mask)
                 x = search(f, lo, hi, x0=float(getattr(cur.model, name)))
                 cur = cur.with_model(**{name: x})
-        return Fit(self, cur, self.report(cur.model, spec.model), n_params=self.n_params)
+        return cur
 
 
 class AuxPower(Effect):
@@ -220,6 +253,12 @@ class AuxPower(Effect):
     fields = ('aux_power_w',)
     param_keys = {'aux_power_w': 'powertrain.aux_power_w'}
     MAX_AUX_W = 2.0e5
+
+    def sole_signature(self, series: Series) -> BoolArray | None:
+        # At standstill the wheels deliver no power: mass, rolling resistance, wind, grade,
+        # the powertrain's efficiency and the regeneration limits change nothing there; the
+        # model predicts exactly the aux load.
+        return series.standstill_mask()
 
     def fit(self, series: Series, spec: Spec, mask: BoolArray) -> Fit:
         base = spec.model.aux_power_w
@@ -386,6 +425,46 @@ class Efficiency(_ModelParamEffect):
                   'regen_efficiency_scale': 'powertrain.regen_efficiency_scale'}
     bounds = (lambda m: (0.6, 1.4), lambda m: (0.3, 1.4))
     n_params = 2
+
+    def fit(self, series: Series, spec: Spec, mask: BoolArray) -> Fit:
+        """The driving branch, the regenerating branch, or both: the nested BIC decides.
+
+        The two branches act in different regimes (traction and regeneration), so a loss on
+        one of them must not be fitted with a free scale on the other: where the data hold
+        little regeneration (or it is left out, as in the regime CV) a free regen scale
+        follows the noise and extrapolates badly. The second scale is kept only when the BIC
+        with the effective sample size (autocorrelation of what the one-branch fit leaves)
+        prefers it.
+        """
+        # Each branch is observed in its own regime: the driving branch where the wheels
+        # drive, the regenerating branch in regenerative braking. Without enough of that
+        # regime in ``mask`` (e.g. braking left out) a branch keeps its declared scale.
+        p = predict(series, spec)
+        moving = mask & series.ok & series.moving
+        seen = [float(np.sum(series.dt_s[moving & (p > 0.0)])),
+                float(np.sum(series.dt_s[moving & (p < 0.0)
+                                         & (series.a_mps2 < -REGEN_BRAKING_MPS2)]))]
+        names = tuple(f for f, t in zip(self.fields, seen, strict=True)
+                      if t >= MIN_BRANCH_S)
+        if not names:
+            return Fit(self, spec, self.report(spec.model, spec.model), n_params=0)
+        singles = [self._search(series, spec, mask, (f,)) for f in names]
+        costs = [sse(series, c, mask) for c in singles]
+        k = int(np.argmin(costs))
+        if len(names) == 1:
+            return Fit(self, singles[0], self.report(singles[0].model, spec.model),
+                       n_params=1, free=names)
+        both = self._search(series, singles[k], mask, self.fields)
+        sse_both = sse(series, both, mask)
+        dt = float(np.median(np.diff(series.t_s)))
+        r1 = series.meas_w - predict(series, singles[k])
+        tau = autocorrelation_time_s(np.where(mask, r1, np.nan), dt)
+        n_eff = max(float(mask.sum()) * dt / max(tau, dt), 10.0)
+        if n_eff * math.log(max(costs[k], 1e-9) / max(sse_both, 1e-9)) > math.log(n_eff):
+            return Fit(self, both, self.report(both.model, spec.model), n_params=2,
+                       free=self.fields)
+        return Fit(self, singles[k], self.report(singles[k].model, spec.model), n_params=1,
+                   free=(names[k],))
 
     def report(self, model: VehicleModel, base: VehicleModel) -> dict[str, float]:
         out = {'drive_efficiency_scale': model.drive_efficiency_scale,
@@ -571,6 +650,7 @@ class RoadGrade(Effect):
         centres, g, info = grade_profile(series, spec, mask)
         wins, sigma, thr = grade_windows(centres, g, info)
         stretches: list[tuple[float, float, float]] = []
+        dropped: list[tuple[float, float, float]] = []
         route0 = spec.route
         # The strongest stretches first; at most MAX_STRETCHES.
         wins = sorted(wins, key=lambda w: -float(np.max(np.abs(
@@ -610,6 +690,9 @@ class RoadGrade(Effect):
                 if val >= best * (1.0 - 1e-4):
                     break
                 best, gr, s0, s1 = val, x, a, b
+            if not grade_seen_outside_braking(local, local_spec, s0, s1, gr):
+                dropped.append((s0, s1, gr))
+                continue
             stretches.append((s0, s1, gr))
         stretches.sort()
         route = route_with_grades(route0, stretches) if stretches else route0
@@ -621,6 +704,7 @@ class RoadGrade(Effect):
                       'elevation_change_m': float(sum((b - a) * x for a, b, x in stretches))}
         return Fit(self, cur, params, n_params=3 * max(len(stretches), 1),
                    evidence={'profile_sigma': sigma, 'profile_threshold': thr,
+                             'stretches_only_in_braking': float(len(dropped)),
                              'profile_peak_z': (float(np.max(np.abs(g[info > 0]))) / sigma
                                                 if sigma > 0 else 0.0)},
                    extra={'stretches': stretches, 'profile': (centres, g, info)})
@@ -629,6 +713,40 @@ class RoadGrade(Effect):
                mask: BoolArray) -> None:
         fit.windows = [{**w, 'grade': gr} for a, c, gr in fit.extra['stretches']
                        for w in windows_in_time(series, [(a, c)])]
+
+
+def grade_seen_outside_braking(local: Series, spec: Spec, s0: float, s1: float,
+                               grade: float) -> bool:
+    """Is a grade stretch also seen where no regeneration cap can act (traction, cruise)?
+
+    A grade changes the force on every sample of its stretch -- in acceleration, in cruise and
+    in braking alike, on every pass. A regeneration cap changes only samples where the model
+    regenerates more than the cap, i.e. in regenerative braking. A stretch whose grade is
+    carried by regenerative braking alone is therefore no evidence of a grade: its grade,
+    re-fitted on the stretch's other samples, must have the same sign and at least
+    :data:`GRADE_DRIVE_AGREEMENT` of the magnitude; with less than :data:`GRADE_MIN_DRIVE_S`
+    of such samples the grade is unobservable there.
+
+    Args:
+        local: The samples around the stretch.
+        spec: The model without this stretch.
+        s0: Start of the stretch [m].
+        s1: End of the stretch [m].
+        grade: Its grade fitted on all samples (rise over run).
+    """
+    p = predict(local, spec)
+    inside = (local.s_m >= s0) & (local.s_m <= s1)
+    regen_braking = (local.a_mps2 < -REGEN_BRAKING_MPS2) & (p < 0.0)
+    drive = inside & local.ok & local.moving & ~regen_braking
+    if float(np.sum(local.dt_s[drive])) < GRADE_MIN_DRIVE_S:
+        return False
+    delta = inside.astype(np.float64)
+
+    def f(x: float) -> float:
+        r = local.meas_w - predict(local, spec, grade_delta=x * delta)
+        return float(np.dot(r[drive], r[drive]))
+    x = search(f, -0.12, 0.12, grid=13)
+    return x * grade > 0.0 and abs(x) >= GRADE_DRIVE_AGREEMENT * abs(grade)
 
 
 EFFECTS: tuple[Effect, ...] = (RoadGrade(), Mass(), AuxPower(), RollingResistance(),

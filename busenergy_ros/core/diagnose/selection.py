@@ -21,12 +21,19 @@ standstill, test on that one): a physical effect extrapolates across speeds and 
 look-alike does not. Pairs of the best single candidates are fitted jointly; a pair must beat
 the best single. Up to :data:`MAX_EFFECTS` effects; after the selection every chosen effect is
 re-fitted with the others in place, and one that no longer matters is dropped.
+
+Identifiability (``doc/diagnose.md``): an effect that alone acts on some samples (aux at
+standstill, :meth:`Effect.sole_signature`) is tried first when its residual there is
+significant (:func:`signature_significant`); the free scalars of a pair are polished jointly
+(:func:`polish_jointly`); the other member of a pair with a located effect must pass the
+blocked CV on top of it; a located effect is re-fitted against the trip means of the
+piecewise effects (:func:`refine`).
 """
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -51,7 +58,6 @@ CV_FOLDS = 5
 MAX_EFFECTS = 3
 SPEED_BAND_MPS = 7.0
 TOP_CANDIDATES = 4
-TOP_PAIRS = 3
 PAIR_POOL = 4
 PAIR_MIN_GAIN = 0.01
 CALIBRATION_UNCERTAINTY = 0.015
@@ -219,6 +225,11 @@ def fit_members(series: Series, spec: Spec, start: Spec, members: tuple[Effect, 
                 mask: BoolArray) -> tuple[list[Fit], Spec]:
     """Fit one effect, or a pair jointly (second on top of the first, then the first again).
 
+    Two effects whose signatures overlap (rolling resistance, a force constant in speed, and
+    a headwind, ``(V + w)^2 - V^2``) have a long narrow SSE valley: fitting one after the
+    other stops far from its bottom and the pair looks no better than the first alone. Their
+    free scalar parameters are therefore polished together (:func:`polish_jointly`).
+
     Returns:
         The fits in member order and the joint spec.
     """
@@ -227,7 +238,85 @@ def fit_members(series: Series, spec: Spec, start: Spec, members: tuple[Effect, 
         return [first], first.spec
     second = members[1].fit(series, first.spec, mask)
     again = members[0].fit(series, members[0].undo(second.spec, start), mask)
-    return [again, second], again.spec
+    fits = [again, second]
+    joint = polish_jointly(series, again.spec, fits, mask)
+    if joint is not again.spec:
+        fits = [Fit(f.effect, joint, f.effect.report(joint.model, spec.model),
+                    n_params=f.n_params, windows=f.windows, evidence=f.evidence,
+                    extra=f.extra, report_extra=f.report_extra, free=f.free) for f in fits]
+    return fits, joint
+
+
+JOINT_MAX_EVALUATIONS = 120
+SIGNATURE_Z = 5.0
+
+
+def polish_jointly(series: Series, spec: Spec, fits: Sequence[Fit], mask: BoolArray) -> Spec:
+    """Minimize the SSE over the free scalar parameters of several fits together.
+
+    Nelder-Mead in coordinates scaled to each parameter's search bounds, started at the
+    one-after-the-other result; returns ``spec`` itself when fewer than two parameters are
+    free or nothing improves.
+    """
+    names: list[str] = []
+    bounds: list[tuple[float, float]] = []
+    for f in fits:
+        fb = getattr(f.effect, 'field_bounds', None)
+        if not f.free or fb is None:
+            return spec
+        b = fb(spec.model)
+        for name in f.free:
+            names.append(name)
+            bounds.append(b[name])
+    if len(names) < 2 or len(fits) < 2:
+        return spec
+    from scipy.optimize import minimize
+    lo = np.array([b[0] for b in bounds])
+    span = np.array([b[1] - b[0] for b in bounds])
+    x0 = np.array([float(getattr(spec.model, n)) for n in names])
+
+    def at(u: FloatArray) -> Spec:
+        x = lo + span * np.clip(u, 0.0, 1.0)
+        return spec.with_model(**{n: float(v) for n, v in zip(names, x, strict=True)})
+
+    def cost(u: FloatArray) -> float:
+        return sse(series, at(u), mask)
+    u0 = (x0 - lo) / span
+    f0 = cost(u0)
+    simplex = np.vstack([u0] + [u0 + 0.02 * np.eye(len(names))[i] for i in range(len(names))])
+    res = minimize(cost, u0, method='Nelder-Mead',
+                   options={'initial_simplex': simplex, 'maxfev': JOINT_MAX_EVALUATIONS,
+                            'xatol': 1e-4, 'fatol': 1e-7 * max(f0, 1.0)})
+    if not res.success and res.fun >= f0:
+        return spec
+    return at(res.x) if res.fun < f0 * (1.0 - 1e-6) else spec
+
+
+def signature_significant(series: Series, residual_w: FloatArray, where: BoolArray,
+                          z: float = SIGNATURE_Z) -> bool:
+    """Is the residual on the samples ``where`` (e.g. standstills) different from zero?
+
+    Chi-square over the contiguous runs of ``where`` (each stop apart, so a load switching
+    between stops counts too): the run means against their standard errors (the spread of
+    the residual around each run's mean, inflated by its autocorrelation time).
+    Significant when the statistic exceeds its expectation by ``z`` standard deviations.
+    """
+    idx = np.flatnonzero(where & np.isfinite(residual_w))
+    if idx.size < 20:
+        return False
+    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+    runs = [r for r in runs if r.size >= 5]
+    if not runs:
+        return False
+    means = np.array([float(np.mean(residual_w[r])) for r in runs])
+    centred = np.concatenate([residual_w[r] - m for r, m in zip(runs, means, strict=True)])
+    dt = float(np.median(np.diff(series.t_s)))
+    tau = autocorrelation_time_s(centred, dt)
+    scale = max(float(np.std(centred)), 1.0) * math.sqrt(max(tau, dt) / dt)
+    chi2 = float(sum((m / (scale / math.sqrt(r.size))) ** 2
+                     for r, m in zip(runs, means, strict=True)))
+    k = len(runs)
+    return chi2 > k + z * math.sqrt(2.0 * k)
 
 
 def member_relevant(effect: Effect, fit: Fit, share_pct: float,
@@ -341,6 +430,20 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
                     or ev['sse_drop_pct'] >= CALIBRATION_SSE_FACTOR * nuisance_gain))
         if not all(e.cross_validate for e in cand.members):
             ok_ = ok_ and ev['sse_drop_pct'] >= 100.0 * MIN_CV_GAIN / 2
+            others = tuple(e for e in cand.members if e.cross_validate)
+            if ok_ and others:
+                # A located member (a grade: one pass over each place) cannot be validated
+                # over time, and any extra parameter lowers the in-sample SSE; so the others
+                # must earn their place by the blocked CV on top of it, as in a later round.
+                located = cand.spec
+                for e in others:
+                    located = e.undo(located, start)
+                c0, c1, better = _cv_members(series, others, located, start, ok,
+                                             others[0].cv_folds(series, folds))
+                cv_gain = (c0 - c1) / c0 if c0 > 0 else 0.0
+                ev.update({'cv_sse_drop_pct': 100.0 * cv_gain,
+                           'cv_folds_improved': float(better)})
+                ok_ = cv_gain >= MIN_CV_GAIN and better >= MIN_FOLDS_IMPROVED
             return ok_, ev['sse_drop_pct'] / 100.0
         if ok_:
             c0, c1, better = _cv_members(series, cand.members, spec, start, ok,
@@ -364,6 +467,15 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
     for round_no in range(max_effects):
         sse_cur = sse(series, spec, ok)
         p_cur = predict(series, spec)
+        # An effect that alone acts on some samples (aux at standstill) and whose residual is
+        # significant there is tried first: otherwise mass or rolling resistance absorb its
+        # share while driving and it no longer passes the CV on what is left.
+        first_choice = []
+        for eff in remaining:
+            where = eff.sole_signature(series)
+            if where is not None and signature_significant(series, series.meas_w - p_cur,
+                                                           where & ok):
+                first_choice.append(eff)
         singles: list[tuple[float, _Candidate]] = []
         for eff in remaining:
             cand = _Candidate((eff,), *fit_members(series, spec, start, (eff,), ok))
@@ -372,7 +484,19 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
             singles.append((evaluate(cand, sse_cur, p_cur), cand))
         singles.sort(key=lambda x: -x[0])
         accepted: list[tuple[float, _Candidate]] = []
-        for _gain, cand in singles[:TOP_CANDIDATES]:
+        for _gain, cand in singles:
+            if cand.members[0] not in first_choice:
+                continue
+            cand.evidence['sole_signature_significant'] = 1.0
+            good, score = passes(cand, sse_cur)
+            candidates.append({'round': round_no, 'name': cand.name, 'accepted': False,
+                               'parameters': dict(cand.fits[0].parameters),
+                               'evidence': dict(cand.evidence)})
+            if good:
+                accepted.append((score, cand))
+        for _gain, cand in ([] if accepted else singles[:TOP_CANDIDATES]):
+            if cand.members[0] in first_choice:
+                continue
             good, score = passes(cand, sse_cur)
             candidates.append({'round': round_no, 'name': cand.name, 'accepted': False,
                                'parameters': dict(cand.fits[0].parameters),
@@ -383,7 +507,8 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
         # (an aux load absorbs a headwind), so a pair must beat the best single by a CV gain
         # of its own.
         best_single = max((sc for sc, _ in accepted), default=0.0)
-        if round_no + 1 < max_effects:
+        if round_no + 1 < max_effects and not any(c.members[0] in first_choice
+                                                  for _, c in accepted):
             pool = [c.members[0] for g, c in singles[:PAIR_POOL] if g >= PAIR_MIN_GAIN]
             pairs: list[tuple[float, _Candidate]] = []
             for i, e1 in enumerate(pool):
@@ -391,7 +516,7 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
                     cand = _Candidate((e1, e2), *fit_members(series, spec, start, (e1, e2), ok))
                     pairs.append((evaluate(cand, sse_cur, p_cur), cand))
             pairs.sort(key=lambda x: -x[0])
-            for _gain, cand in pairs[:TOP_PAIRS]:
+            for _gain, cand in pairs:
                 good, score = passes(cand, sse_cur)
                 good = good and score >= best_single + MIN_CV_GAIN / 2
                 candidates.append({'round': round_no, 'name': cand.name, 'accepted': False,
@@ -430,16 +555,33 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
 
 def refine(series: Series, start: Spec, chosen: list[Fit], spec: Spec,
            mask: BoolArray) -> Spec:
-    """Re-fit every chosen effect with the others in place (one pass, in the found order)."""
+    """Re-fit every chosen effect with the others in place, in the found order.
+
+    A located effect (a grade stretch) found after a trip effect was fitted on what that
+    effect left: a mass per stop-to-stop segment absorbs part of a grade inside its segment
+    (and all of it when the segment is the graded stretch). So the located effect is
+    re-fitted with the others in place but with every per-segment value back at its trip
+    mean (a grade is tied to a place, not to a segment), and then the others are re-fitted
+    with it in place.
+    """
     if len(chosen) == 1:
         return spec
-    for k, fit in enumerate(chosen):
-        if not fit.effect.cross_validate:   # a located effect keeps its places
-            continue
-        new = fit.effect.fit(series, fit.effect.undo(spec, start), mask)
+    free = [k for k, f in enumerate(chosen) if f.effect.cross_validate]
+    located = [k for k, f in enumerate(chosen) if not f.effect.cross_validate]
+    order = located + free if located and free else free
+    for k in order:
+        fit = chosen[k]
+        without = fit.effect.undo(spec, start)
+        if fit.effect.cross_validate:
+            new = fit.effect.fit(series, without, mask)
+            spec = new.spec
+        else:
+            pieces = without.varying
+            new = fit.effect.fit(series, replace(without, varying=()), mask)
+            spec = replace(new.spec, varying=pieces)
+            new.spec = spec
         new.evidence = fit.evidence
         chosen[k] = new
-        spec = new.spec
     return spec
 
 

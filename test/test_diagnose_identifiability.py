@@ -1,0 +1,163 @@
+"""diagnose identifiability: look-alike effects told apart by their physical signatures.
+
+SYNTHETIC trips from the package's plant (``busenergy_ros.synth``), built like the bench's
+scenarios (declared mass, C_d and f_r off by a seeded calibration error in +-1.5 %) but with
+other seeds and other magnitudes than ``synth/scenarios.py``, so that the rules are pinned on
+trips the bench does not contain:
+
+- a regeneration cap acts only in regenerative braking, a grade on every sample of its
+  stretch: a cap is not also named ``road_grade``;
+- a drive-efficiency loss scales the traction power in cruise and in acceleration alike (and
+  leaves regeneration alone): it is ``efficiency``, not ``mass`` + ``rolling_resistance``;
+- at standstill only the aux load acts: with a passenger load on top, ``aux_power`` is named;
+- rolling resistance (force constant in speed) and a headwind (growing with speed) are fitted
+  jointly (their SSE valley is long and narrow).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from busenergy_ros.core import diagnose as D
+from busenergy_ros.core.diagnose.effects import grade_seen_outside_braking
+from busenergy_ros.core.diagnose.selection import signature_significant
+from busenergy_ros.core.estimator import FilterSettings
+from busenergy_ros.core.model import VehicleModel
+from busenergy_ros.core.params import load_params_file
+from busenergy_ros.core.route import Route
+from busenergy_ros.synth.scenarios import Scenario, build
+
+ROOT = Path(__file__).resolve().parents[1]
+TOLERANCE = 0.25
+
+
+def _diagnose(tmp_path: Path, sc: Scenario) -> tuple[D.Series, D.Diagnosis, dict[str, Any]]:
+    from busenergy_ros.tools.diagnose import _load_trip
+    base = dict(load_params_file(ROOT / 'config' / 'estimator.yaml').values)
+    truth = build(sc, tmp_path / sc.name, base)
+    params = load_params_file(tmp_path / sc.name / 'params.yaml')
+    route_file = params.resolve('route_file')
+    assert route_file is not None
+    route = Route.from_csv(route_file, params['route.grade_smoothing_m'])
+    series = D.build_series(_load_trip(str(tmp_path / sc.name / 'A')),
+                            FilterSettings.from_params(params))
+    diag = D.diagnose(series, D.Spec(VehicleModel.from_params(params), route),
+                      calibration_uncertainty=params['diagnose.calibration_uncertainty'])
+    return series, diag, truth['trips']['A']['values']
+
+
+def _param(diag: D.Diagnosis, key: str) -> float:
+    for fit in diag.effects:
+        if key in fit.parameters:
+            return float(fit.parameters[key])
+    raise AssertionError(f'{key} not reported by {diag.names}')
+
+
+def _close(got: float, want: float) -> bool:
+    return abs(got - want) <= TOLERANCE * abs(want)
+
+
+@pytest.mark.slow
+def test_regen_cap_is_not_a_grade(tmp_path: Path) -> None:
+    sc = Scenario('t_regen_cap', 'regen cap 80 kW', ('regen_limit',),
+                  {'max_regen_power_w': 80e3}, {'max_regen_power_w': 80e3}, seed=41)
+    _, diag, truth = _diagnose(tmp_path, sc)
+    assert diag.names == ['regen_limit']
+    assert _close(_param(diag, 'max_regen_power_w'), truth['max_regen_power_w'])
+
+
+@pytest.mark.slow
+def test_drive_efficiency_loss_is_not_mass_and_rolling(tmp_path: Path) -> None:
+    sc = Scenario('t_efficiency', 'drive efficiency x 0.92', ('efficiency',),
+                  {'drive_efficiency_scale': 0.92}, {'drive_efficiency_scale': 0.92}, seed=42)
+    _, diag, _ = _diagnose(tmp_path, sc)
+    assert diag.names == ['efficiency']
+    fit = diag.effects[0]
+    assert _close(1.0 - fit.parameters['drive_efficiency_scale'], 0.08)
+    # Regeneration is untouched: its scale is not freed to follow the noise.
+    assert fit.parameters['regen_efficiency_scale'] == pytest.approx(1.0, abs=0.03)
+
+
+@pytest.mark.slow
+def test_aux_load_is_named_under_a_passenger_load(tmp_path: Path) -> None:
+    sc = Scenario('t_aux_mass', 'aux 4 kW + 2000 kg', ('aux_power', 'mass'),
+                  {'aux_power_w': 4000.0, 'extra_mass_kg': 2000.0},
+                  {'aux_power_w': 4000.0, 'extra_mass_kg': 2000.0}, seed=43)
+    _, diag, truth = _diagnose(tmp_path, sc)
+    assert sorted(diag.names) == ['aux_power', 'mass']
+    assert _close(_param(diag, 'aux_power_w'), truth['aux_power_w'])
+    assert _close(_param(diag, 'delta_mass_kg'), truth['delta_mass_kg'])
+
+
+@pytest.mark.slow
+def test_rolling_resistance_and_headwind_fitted_jointly(tmp_path: Path) -> None:
+    # A force constant in speed and one growing with speed: fitted one after the other the
+    # pair stops on the side of a long narrow SSE valley; the joint polish goes down it.
+    # (Named as a pair on this short low-speed route they are not: the valley is nearly flat,
+    # doc/diagnose.md "What goes wrong".)
+    from busenergy_ros.core.diagnose.effects import EFFECTS
+    from busenergy_ros.core.diagnose.selection import fit_members
+    from busenergy_ros.core.diagnose.spec import sse
+    sc = Scenario('t_rolling_wind', 'f_r x 1.3 + headwind 5 m/s',
+                  ('rolling_resistance', 'headwind'),
+                  {'rolling_resistance_scale': 1.3, 'headwind_mps': 5.0}, seed=44)
+    from busenergy_ros.tools.diagnose import _load_trip
+    base_values = dict(load_params_file(ROOT / 'config' / 'estimator.yaml').values)
+    build(sc, tmp_path / sc.name, base_values)
+    params = load_params_file(tmp_path / sc.name / 'params.yaml')
+    route_file = params.resolve('route_file')
+    assert route_file is not None
+    series = D.build_series(_load_trip(str(tmp_path / sc.name / 'A')),
+                            FilterSettings.from_params(params))
+    base = D.Spec(VehicleModel.from_params(params),
+                  Route.from_csv(route_file, params['route.grade_smoothing_m']))
+    by = {e.name: e for e in EFFECTS}
+    pair = (by['headwind'], by['rolling_resistance'])
+    ok = series.ok
+    first = pair[0].fit(series, base, ok)
+    second = pair[1].fit(series, first.spec, ok)
+    again = pair[0].fit(series, pair[0].undo(second.spec, base), ok)
+    fits, joint = fit_members(series, base, base, pair, ok)
+    assert sse(series, joint, ok) <= sse(series, again.spec, ok)
+    assert sse(series, joint, ok) <= sse(series, first.spec, ok)
+    # Each member reports its own parameter from the joint model.
+    assert fits[0].parameters['headwind_mps'] == pytest.approx(joint.model.headwind_mps)
+    assert fits[1].parameters['rolling_resistance_coefficient'] == pytest.approx(
+        joint.model.rolling_resistance_coefficient)
+
+
+def test_standstill_signature_is_significant_only_with_an_offset() -> None:
+    rng = np.random.default_rng(5)
+    n = 6000
+    t = np.arange(n) * 0.1
+    where = np.zeros(n, dtype=bool)
+    for k in range(10):                      # ten stops of 20 s
+        where[k * 600 + 100:k * 600 + 300] = True
+    series = D.Series(t, np.zeros(n), np.zeros(n), np.zeros(n), np.ones(n), np.zeros(n),
+                      np.full(n, 0.1), np.zeros(n), 11)
+    noise = rng.normal(0.0, 1000.0, n)
+    assert not signature_significant(series, noise, where)
+    # 1 kW at every stop (a small aux load), and 3 kW at half of them (HVAC on, then off).
+    assert signature_significant(series, noise + 1000.0, where)
+    half = np.where(t < 300.0, 3000.0, 0.0)
+    assert signature_significant(series, noise + half, where)
+
+
+@pytest.mark.slow
+def test_grade_stretch_carried_by_braking_alone_is_rejected(tmp_path: Path) -> None:
+    sc = Scenario('t_cap_only', 'regen cap 70 kW', ('regen_limit',),
+                  {'max_regen_power_w': 70e3}, seed=45)
+    series, diag, _ = _diagnose(tmp_path, sc)
+    base = diag.base
+    p = D.predict(series, base)
+    # The braking phase with the largest capped residual: its grade, fitted with braking in,
+    # is carried by braking alone.
+    braking = (series.a_mps2 < -0.3) & (p < -80e3) & series.ok
+    i = int(np.flatnonzero(braking)[0])
+    s0, s1 = float(series.s_m[i]) - 30.0, float(series.s_m[i]) + 30.0
+    near = (series.s_m > s0 - 300.0) & (series.s_m < s1 + 300.0)
+    local = series.subset(near)
+    assert not grade_seen_outside_braking(local, base, s0, s1, 0.05)
