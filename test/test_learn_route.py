@@ -55,11 +55,34 @@ def _learn(trips: dict[str, Any], out: Path, ks: tuple[int, ...], *extra: str) -
                             + ['--params', str(trips['params']), '--out', str(out), '--quiet'])
 
 
+#: The peak windows of the generator's schedule, given as the override (the 3 km trips are
+#: too few and too noisy for the classes to be found in their durations alone, below).
+PEAK_HOURS = '06:30-09:30+15:30-19:00'
+
+
 @pytest.fixture(scope='module')
 def learned(trips: dict[str, Any]) -> Path:
     out = trips['folder'] / 'learned'
-    assert _learn(trips, out, LEARN) == 0
+    assert _learn(trips, out, LEARN, '--peak-hours', PEAK_HOURS) == 0
     return out
+
+
+def test_classes_not_found_without_evidence_one_class_with_the_reason(
+        trips: dict[str, Any], tmp_path: Path) -> None:
+    # No peak hours given: the short route's durations (436..650 s off-peak, 762..1119 s peak)
+    # do not separate beyond what sorting six trips of one population does (t 3.0 < 5.6).
+    out = tmp_path / 'found'
+    assert _learn(trips, out, LEARN) == 0
+    report = json.loads((out / 'learn_route.json').read_text())
+    assert report['energy_to_go.classes'] == ''
+    assert any('do not differ systematically' in n for n in report['notes'])
+    # too few trips for two classes of three: said so
+    out5 = tmp_path / 'five'
+    assert _learn(trips, out5, LEARN[:5], '--peak-hours', PEAK_HOURS) == 0
+    report5 = json.loads((out5 / 'learn_route.json').read_text())
+    assert report5['energy_to_go.classes'] == ''
+    assert any('too few' in n or 'fewer than 3 trips in a class' in n
+               for n in report5['notes'])
 
 
 def test_writes_route_params_and_report(learned: Path, trips: dict[str, Any]) -> None:
@@ -110,6 +133,16 @@ def test_peak_and_offpeak_learned_apart(learned: Path) -> None:
                                                                   * off.dwell_s)
     report = json.loads((learned / 'learn_route.json').read_text())
     assert sorted(t['class'] for t in report['trips']) == ['offpeak'] * 3 + ['peak'] * 3
+    # calibrated leave-one-out on the learning trips, three per class: near the nominal 0.9
+    for name in ('peak', 'offpeak'):
+        loo = report['classes'][name]['leave_one_out']
+        assert len(loo) == 3
+        coverage = np.mean([t['band_coverage'] for t in loo.values()])
+        assert 0.75 <= coverage <= 1.0, (name, loo)
+        assert 0.1 <= report['classes'][name]['band_scale'] <= 10.0
+    # the load profile along the route is learned (passengers board early, alight later)
+    lo, hi = report['classes']['peak']['load_change_along_route_kg']
+    assert lo < -100.0 and hi > 100.0
 
 
 def _replay(bag: Path, params: Path) -> dict[str, Any]:
@@ -210,3 +243,50 @@ def test_class_picked_by_time_of_day(learned: Path) -> None:
     assert live.class_name == expected
     assert off == 'peak'
     assert math.isfinite(live.predictor.total_j if live.predictor else math.nan)
+
+
+def test_classes_found_in_durations_and_windows_from_start_times() -> None:
+    from types import SimpleNamespace
+    from typing import cast
+
+    from busenergy_ros.core.route_learning import (TripFeatures, discover_split,
+                                                   found_split_threshold, windows_from_trips)
+    hours = [7.25, 10.5, 8.08, 13.0, 17.0, 20.0]
+    durations = [2392.0, 1399.0, 2270.0, 1395.0, 2123.0, 1487.0]   # flat route, SYNTHETIC
+    feats = cast('list[TripFeatures]', [SimpleNamespace(duration_s=d, hour_of_day=h)
+                                        for d, h in zip(durations, hours, strict=True)])
+    split = discover_split(feats)
+    assert split is not None
+    slow, fast, t = split
+    assert slow == [0, 2, 4] and fast == [1, 3, 5] and t > found_split_threshold(6)
+    schedule = dict(windows_from_trips(hours, ['peak' if k in slow else 'offpeak'
+                                               for k in range(6)]))
+    # every hour of the day belongs to exactly one class; each trip to its own class
+    for h in np.arange(0.0, 24.0, 0.25):
+        owners = [n for n, w in schedule.items()
+                  if any((a <= h < b) if a <= b else (h >= a or h < b) for a, b in w)]
+        assert len(owners) == 1, h
+    for k, h in enumerate(hours):
+        assert any((a <= h < b) if a <= b else (h >= a or h < b)
+                   for a, b in schedule['peak' if k in slow else 'offpeak'])
+    # one population (the same spread, no split): nothing found in 95 % of the cases
+    rng = np.random.default_rng(5)
+    found = 0
+    for _ in range(200):
+        same = cast('list[TripFeatures]', [SimpleNamespace(duration_s=d, hour_of_day=0.0)
+                                           for d in 1800.0 + 150.0 * rng.standard_normal(6)])
+        found += discover_split(same) is not None
+    assert found <= 20   # nominal 5 % (10 of 200); binomial 99.9 % bound ~21
+
+
+def test_vectorised_replay_picks_the_class_as_the_streaming_one(learned: Path,
+                                                                 trips: dict[str, Any]) -> None:
+    from busenergy_ros import bagio
+    from busenergy_ros.core.replay import replay_report, run_replay, score
+    trip = bagio.read_trip(trips['bags'][EVAL_PEAK])
+    params = load_params_file(learned / 'params.yaml')
+    fast = replay_report(trip, params)['energy_to_go']
+    slow = score(run_replay(trip, params), '')['energy_to_go']
+    assert fast['class'] == slow['class'] == 'peak'
+    for key in ('mae_pct_of_trip', 'band_coverage', 'band_mean_width_pct_of_trip'):
+        assert fast[key] == pytest.approx(slow[key], rel=1e-6, abs=1e-9), key

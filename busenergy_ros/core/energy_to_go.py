@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from busenergy_ros.core.model import VehicleModel
+from busenergy_ros.core.model import VehicleModel, grade_sin_cos
 from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.route import Route, RouteError
 
@@ -54,9 +54,14 @@ FloatArray = npt.NDArray[np.float64]
 #: Learned columns of a route CSV, per driving class ``<column>@<class>`` (see learn_route).
 LEARNED_COLUMNS = ('speed_mps', 'speed_std_mps', 'stop_probability', 'dwell_s', 'dwell_std_s',
                    'energy_std_j', 'energy_scale', 'ref_mass_kg', 'ref_rolling_resistance')
+#: Optional learned columns and the value when a learned route file lacks one (older files):
+#: the load change along the route and the band's leave-one-out calibration factor.
+OPTIONAL_COLUMNS = {'mass_offset_kg': 0.0, 'band_scale': 1.0, 'rolling_resistance_weight': 0.0}
 #: The class learned from every trip; used when no other class matches the time of day.
 ALL_CLASS = 'all'
 MIN_CRUISE_MPS = 0.5
+#: The adaptation band of a learned profile: the tables at the mass estimate -+ this many sigma.
+BAND_SIGMA = 2.0
 _CLASS_NAME = re.compile(r'^[A-Za-z][A-Za-z0-9_]*$')
 
 
@@ -215,13 +220,15 @@ class EnergyToGoPredictor:
             return float(self.learned.expected_dt.sum() + self.learned.standing_s.sum())
         return float(self._dt.sum() + self._dwell_inner.sum())
 
-    def table_j(self, model: VehicleModel, rho_kg_m3: float) -> FloatArray:
+    def table_j(self, model: VehicleModel, rho_kg_m3: float,
+                anchor_kg: float = 0.0) -> FloatArray:
         """Net energy [J] from each profile grid point to the end, for ``model`` (no state).
 
-        On the learned profile's grid when the predictor has one, else on the planned one.
+        On the learned profile's grid when the predictor has one (``anchor_kg``: see
+        :meth:`LearnedProfile.table_j`), else on the planned one.
         """
         if self.learned is not None:
-            return self.learned.table_j(model, rho_kg_m3)
+            return self.learned.table_j(model, rho_kg_m3, anchor_kg)
         power = model.power_w(self._v_mean, self._a, self._grade, rho_kg_m3)
         seg = power * self._dt
         standing = model.power_w(0.0, 0.0, 0.0, rho_kg_m3)[()]
@@ -233,7 +240,8 @@ class EnergyToGoPredictor:
         return out
 
     def recompute(self, model: VehicleModel, rho_kg_m3: float,
-                  band_models: tuple[VehicleModel, VehicleModel] | None = None) -> None:
+                  band_models: tuple[VehicleModel, VehicleModel] | None = None, *,
+                  anchor_kg: float = 0.0, symmetric_band: bool = False) -> None:
         """Rebuild the table for ``model`` at air density ``rho_kg_m3`` [kg/m^3].
 
         Args:
@@ -241,23 +249,77 @@ class EnergyToGoPredictor:
             rho_kg_m3: Air density [kg/m^3].
             band_models: Optional (low, high) parameter variants whose tables bound
                 :meth:`energy_to_go_band_j`; without them the band is the point estimate.
+            anchor_kg: Learned profile: the load offset where the model's mass was estimated
+                (:meth:`LearnedProfile.table_j`).
+            symmetric_band: The band models lie symmetrically about ``model`` (e.g. mass
+                -+ 2 sigma): only the high one is evaluated, the low table is its mirror
+                about the point table (the energy is linear in the mass to well within the
+                band's own accuracy); one model evaluation less.
         """
         self.model = model
         self.rho_kg_m3 = rho_kg_m3
         grid = self._s if self.learned is None else self.learned.s
         if self.learned is None:
             self._power = model.power_w(self._v_mean, self._a, self._grade, rho_kg_m3)
-        self._table = self.table_j(model, rho_kg_m3)
+        self._table = self.table_j(model, rho_kg_m3, anchor_kg)
         self._lookup = np.interp(self._lookup_s, grid, self._table).tolist()
         if band_models is None:
             self._lookup_lo = self._lookup_hi = self._lookup
         else:
-            t_a = self.table_j(band_models[0], rho_kg_m3)
-            t_b = self.table_j(band_models[1], rho_kg_m3)
+            t_b = self.table_j(band_models[1], rho_kg_m3, anchor_kg)
+            t_a = (2.0 * self._table - t_b if symmetric_band
+                   else self.table_j(band_models[0], rho_kg_m3, anchor_kg))
             lo = np.minimum(np.minimum(t_a, t_b), self._table)
             hi = np.maximum(np.maximum(t_a, t_b), self._table)
             self._lookup_lo = np.interp(self._lookup_s, grid, lo).tolist()
             self._lookup_hi = np.interp(self._lookup_s, grid, hi).tolist()
+
+    def recompute_learned(self, reference: VehicleModel, rho_kg_m3: float,
+                          estimate: tuple[float, float, float] | None,
+                          position_m: float) -> VehicleModel:
+        """Recompute a learned-profile table for a trip (the node's and learn_route's path).
+
+        Args:
+            reference: The class's reference model (:attr:`LearnedProfile.reference`).
+            rho_kg_m3: Air density [kg/m^3].
+            estimate: The online ``(mass_kg, mass_std_kg, rolling_resistance)`` once the
+                adapter is warm, else None (the class reference, no adaptation band).
+            position_m: Where the estimate was made [m]: the trip's offset from the class's
+                load profile there is carried along the rest of the route.
+
+        Returns:
+            The model of the table (reference with the trip's mass and weighted f_r).
+        """
+        learned = self.learned
+        assert learned is not None
+        if estimate is None:
+            self.recompute(reference, rho_kg_m3)
+            return reference
+        mass, mass_std, fr_now = estimate
+        fr_ref = reference.rolling_resistance_coefficient
+        fr = fr_ref + learned.rolling_resistance_weight * (fr_now - fr_ref)
+        model = reference.with_changes(mass_kg=mass, rolling_resistance_coefficient=fr)
+        sd = min(BAND_SIGMA * mass_std, 0.5 * mass)
+        self.recompute(model, rho_kg_m3, (model.with_changes(mass_kg=mass - sd),
+                                          model.with_changes(mass_kg=mass + sd)),
+                       anchor_kg=learned.offset_at(position_m), symmetric_band=True)
+        return model
+
+    def learned_band_j(self, position_m: float, energy_j: float, warm: bool,
+                       model_error_share: float, z: float, ratio: float = 1.0
+                       ) -> tuple[float, float]:
+        """The learned-profile band at ``position_m`` around ``energy_j`` [J] (:func:`band_j`).
+
+        ``adapt_std`` is a quarter of the +-2 sigma mass tables' span once ``warm``; the learned
+        trip-to-trip spread and the band tables are scaled by ``ratio`` (the observed ratio
+        applied to the prediction); the half width is times the class's ``band_scale``.
+        """
+        learned = self.learned
+        assert learned is not None
+        lo, hi = self.energy_to_go_band_j(position_m)
+        adapt_std = abs(hi - lo) * ratio / (2.0 * BAND_SIGMA) if warm else 0.0
+        return band_j(energy_j, adapt_std, self.drive_std_j(position_m) * ratio,
+                      model_error_share, z * learned.band_scale)
 
     def _interp(self, table: list[float], position_m: float) -> float:
         if position_m >= self._length:
@@ -330,6 +392,16 @@ class DrivingClass:
         ref_mass_kg: The class's reference mass: the mean of what the online adapter
             estimated on its trips [kg] (a constant column).
         ref_rolling_resistance: The reference f_r likewise [-].
+        mass_offset_kg: How the load changes along the route: the class's mean online mass
+            estimate at each row minus ``ref_mass_kg`` [kg] (passengers boarding and
+            alighting); the prediction carries the trip's own offset from it forward.
+        band_scale: Leave-one-out calibration factor of the band's half width [-] (learn_route:
+            the nominal quantile of |error| / half width over the learning trips, each
+            predicted from a route learned without it).
+        rolling_resistance_weight: Weight of the trip's online f_r estimate against the
+            class reference [0..1]: the share of the between-trip spread of the trips' f_r
+            estimates that is not their estimation noise (0: the estimate carries no
+            information about the trip on this route).
     """
 
     name: str
@@ -343,13 +415,16 @@ class DrivingClass:
     energy_scale: FloatArray
     ref_mass_kg: float
     ref_rolling_resistance: float
+    mass_offset_kg: FloatArray | float = 0.0
+    band_scale: float = 1.0
+    rolling_resistance_weight: float = 0.0
 
     def columns(self) -> dict[str, FloatArray]:
         """The route-CSV columns ``<name>@<class>`` of this class."""
         n = len(self.s_m)
         return {f'{col}@{self.name}': np.broadcast_to(np.asarray(getattr(self, col),
                                                                  dtype=np.float64), (n,)).copy()
-                for col in LEARNED_COLUMNS}
+                for col in (*LEARNED_COLUMNS, *OPTIONAL_COLUMNS)}
 
     def reference_model(self, model: VehicleModel) -> VehicleModel:
         """``model`` at the class's reference mass and f_r (what energy_scale refers to)."""
@@ -397,9 +472,21 @@ def driving_classes(route: Route) -> dict[str, DrivingClass]:
         if not (len(ref_m) and len(ref_f) and ref_m[0] > 0.0 and 0.0 < ref_f[0] < 0.2):
             raise RouteError(where + f'ref_mass_kg@{cls} and ref_rolling_resistance@{cls} need '
                              'a positive value (mass in kg, f_r below 0.2)')
+        opt = {c: np.nan_to_num(route.extra.get(f'{c}@{cls}', np.full(len(route.s_m), d)),
+                                nan=d) for c, d in OPTIONAL_COLUMNS.items()}
+        if np.any(np.abs(opt['mass_offset_kg']) > 0.9 * ref_m[0]):
+            raise RouteError(where + f'mass_offset_kg@{cls} must stay within 90 % of '
+                             f'ref_mass_kg@{cls}')
+        band_scale = float(opt['band_scale'][0])
+        if not 0.1 <= band_scale <= 10.0:
+            raise RouteError(where + f'band_scale@{cls} must lie in [0.1, 10]')
+        weight = float(opt['rolling_resistance_weight'][0])
+        if not 0.0 <= weight <= 1.0:
+            raise RouteError(where + f'rolling_resistance_weight@{cls} must lie in [0, 1]')
         out[cls] = DrivingClass(cls, route.s_m, speed, cols['speed_std_mps'], p, dwell,
                                 cols['dwell_std_s'], cols['energy_std_j'], scale,
-                                float(ref_m[0]), float(ref_f[0]))
+                                float(ref_m[0]), float(ref_f[0]), opt['mass_offset_kg'],
+                                band_scale, weight)
     return out
 
 
@@ -560,6 +647,16 @@ class LearnedProfile:
         self.a_cat = np.concatenate((acc_a, acc_b[diff]))
         self.g_cat = np.concatenate((self.grade, self.grade[diff]))
         self.dt_cat = np.concatenate((dt_a, dt_b[diff]))
+        self.sin_cat, self.cos_cat = grade_sin_cos(self.g_cat)
+        # Load change along the route (learned): per grid point and per segment of v_cat.
+        offset = np.broadcast_to(np.asarray(driving.mass_offset_kg, dtype=np.float64),
+                                 driving.s_m.shape)
+        self.mass_offset_kg = np.interp(s, driving.s_m, offset)
+        seg_offset = np.interp(mid, driving.s_m, offset)
+        self.offset_cat = np.concatenate((seg_offset, seg_offset[diff]))
+        self.has_offset = bool(np.any(self.offset_cat != 0.0))
+        self.band_scale = driving.band_scale
+        self.rolling_resistance_weight = driving.rolling_resistance_weight
         self.n = n
         # Expected standing time at each grid point (events only, not the terminals).
         stand = np.zeros_like(s)
@@ -572,9 +669,29 @@ class LearnedProfile:
         self.spread_known = driving.spread_known
         self.scale = np.interp(s, driving.s_m, np.nan_to_num(driving.energy_scale, nan=1.0))
 
-    def table_j(self, model: VehicleModel, rho_kg_m3: float) -> FloatArray:
-        """Expected net energy [J] from each grid point to the end for ``model``."""
-        p = model.power_w(self.v_cat, self.a_cat, self.g_cat, rho_kg_m3)
+    def offset_at(self, position_m: float) -> float:
+        """The learned load offset at ``position_m`` [kg] (see :class:`DrivingClass`)."""
+        return float(np.interp(position_m, self.s, self.mass_offset_kg))
+
+    def table_j(self, model: VehicleModel, rho_kg_m3: float,
+                anchor_kg: float = 0.0) -> FloatArray:
+        """Expected net energy [J] from each grid point to the end for ``model``.
+
+        The mass on each segment is ``model.mass_kg + mass_offset(s) - anchor_kg``: with
+        ``anchor_kg`` = the offset where the mass was estimated, the trip's offset from the
+        class's load profile is carried along the rest of the route.
+        """
+        if self.has_offset:
+            # The tractive force is linear in the mass: add (dm) (k a + g (f_r cos + sin)).
+            force = model.tractive_force_n(self.v_cat, self.a_cat, self.g_cat, rho_kg_m3)
+            dm = self.offset_cat - anchor_kg
+            force += dm * (model.rotating_mass_factor * self.a_cat + model.gravity_mps2
+                           * (model.rolling_resistance_coefficient * self.cos_cat
+                              + self.sin_cat))
+            p = np.maximum(model.powertrain_dc_w(self.v_cat, force) + model.aux_power_w,
+                           -model.max_regen_power_w)
+        else:
+            p = model.power_w(self.v_cat, self.a_cat, self.g_cat, rho_kg_m3)
         e = p * self.dt_cat
         seg = e[:self.n].copy()
         diff = self.differs

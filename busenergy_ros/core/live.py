@@ -46,9 +46,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from busenergy_ros.core.adaptation import WARMUP_SAMPLES, OnlineAdapter
-from busenergy_ros.core.energy_to_go import (ALL_CLASS, DrivingClass, EnergyToGoPredictor,
-                                             ProfileSettings, band_j, coverage_z, driving_classes,
-                                             parse_class_schedule, pick_class)
+from busenergy_ros.core.energy_to_go import (ALL_CLASS, BAND_SIGMA, DrivingClass,
+                                             EnergyToGoPredictor, ProfileSettings, coverage_z,
+                                             driving_classes, parse_class_schedule, pick_class)
 from busenergy_ros.core.estimator import SampleResult, StreamingEstimator, reject_speed_reason
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.params import ParamError, ParamsFile
@@ -63,7 +63,6 @@ POWER_MATCH_S = 0.15
 OBSERVED_MIN_PLANNED_J = 0.2 * 3.6e6
 POWER_BUFFER = 64
 MASS_RECOMPUTE_SHARE = 0.02
-BAND_SIGMA = 2.0
 INPUTS = ('velocity', 'dc_power', 'temperature', 'pressure', 'humidity', 'battery')
 J_PER_KWH = 3.6e6
 #: Consecutive samples that must continue a jumped-to timeline before it is believed.
@@ -618,21 +617,22 @@ class LiveEstimator:
         trip-to-trip spread of the measured remaining energy at the position (it holds the
         passenger-load spread), ``model_error_pct`` as the one-sigma model error and, once the
         adapter has warmed up, its one-sigma effect (a quarter of the +-2 sigma tables' span),
-        at the nominal coverage ``energy_to_go.band_coverage_nominal``; all scaled by the
-        observed ratio like the prediction.
+        at the nominal coverage ``energy_to_go.band_coverage_nominal``, times the class's
+        leave-one-out calibration ``band_scale``; all scaled by the observed ratio like the
+        prediction.
         """
         if self.predictor is None:
             return None
         pos = self.estimator.position_m
         e = self.predictor.energy_to_go_j(pos)
         ratio = self.observed_ratio(pos, e)
-        lo, hi = self.predictor.energy_to_go_band_j(pos)
-        e, lo, hi = e * ratio, lo * ratio, hi * ratio
         if self.predictor.learned is not None:
             warm = self.adaptation_enabled and self.adapter.samples_used >= WARMUP_SAMPLES
-            adapt_std = abs(hi - lo) / (2.0 * BAND_SIGMA) if warm else 0.0
-            drive_std = self.predictor.drive_std_j(pos) * ratio
-            return band_j(e, adapt_std, drive_std, self.model_error_pct / 100.0, self.band_z)
+            return self.predictor.learned_band_j(pos, e * ratio, warm,
+                                                 self.model_error_pct / 100.0, self.band_z,
+                                                 ratio)
+        lo, hi = self.predictor.energy_to_go_band_j(pos)
+        e, lo, hi = e * ratio, lo * ratio, hi * ratio
         floor = abs(e) * self.model_error_pct / 100.0
         return (min(lo, e - floor), max(hi, e + floor))
 
@@ -671,31 +671,30 @@ class LiveEstimator:
     # ---- energy-to-go recompute --------------------------------------------------------
     def _model_for_prediction(self) -> VehicleModel:
         warm = self.adaptation_enabled and self.adapter.samples_used >= WARMUP_SAMPLES
-        learned = None if self.predictor is None else self.predictor.learned
-        if learned is not None:
-            # Learned route: the class's reference model (what the adapter typically estimates
-            # on this route, the model energy_scale refers to) at this trip's mass estimate.
-            # The trip's own f_r estimate is not used here: on these routes it mostly mirrors
-            # the model's errors, which energy_scale already carries.
-            return (learned.reference.with_changes(mass_kg=self.adapter.mass_kg) if warm
-                    else learned.reference)
         if warm:
             return self.adapter.adapted_model()
         return self.model
 
     def _recompute(self, now_s: float | None) -> None:
         assert self.predictor is not None
-        model = self._model_for_prediction()
-        band: tuple[VehicleModel, VehicleModel] | None = (
-            self.adapter.model_at_sigma(-BAND_SIGMA), self.adapter.model_at_sigma(BAND_SIGMA))
-        if self.predictor.learned is not None:
-            # Learned route: the band takes the adaptation's mass uncertainty around the
-            # prediction's own model, and only once the adapter has warmed up.
+        learned = self.predictor.learned
+        if learned is not None:
+            # Learned route: the class's reference model (what the adapter typically estimates
+            # on this route, the model energy_scale refers to) at this trip's mass estimate
+            # (its offset from the class's load profile here carried along the rest of the
+            # route) and its f_r estimate weighted against the reference by the learned
+            # weight; the band takes the mass uncertainty, once the adapter has warmed up.
             warm = self.adaptation_enabled and self.adapter.samples_used >= WARMUP_SAMPLES
-            sd = BAND_SIGMA * self.adapter.mass_std_kg
-            band = ((model.with_changes(mass_kg=max(model.mass_kg - sd, 1.0)),
-                     model.with_changes(mass_kg=model.mass_kg + sd)) if warm else None)
-        self.predictor.recompute(model, self.estimator.rho_kg_m3, band_models=band)
+            a = self.adapter
+            model = self.predictor.recompute_learned(
+                learned.reference, self.estimator.rho_kg_m3,
+                (a.mass_kg, a.mass_std_kg, a.rolling_resistance) if warm else None,
+                self.estimator.position_m)
+        else:
+            model = self._model_for_prediction()
+            a = self.adapter
+            self.predictor.recompute(model, self.estimator.rho_kg_m3, band_models=(
+                a.model_at_sigma(-BAND_SIGMA), a.model_at_sigma(BAND_SIGMA)))
         self._mass_used_kg = model.mass_kg
         self._t_recompute = now_s
         self.recomputes += 1

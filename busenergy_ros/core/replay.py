@@ -604,6 +604,8 @@ def replay_vectorized(trip: TripSignals, params: ParamsFile, route: Route | None
     cum_pos_l, cum_neg_l = cum_mpos.tolist(), cum_mneg.tolist()
     next_etg = -math.inf
     r = 0
+    if n:  # the streaming path picks the driving class on the first accepted speed sample
+        live.select_class(t_acc[0])
     have_route = live.predictor is not None
     counters = est.counters
     for k in range(n):

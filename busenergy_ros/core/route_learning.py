@@ -35,6 +35,8 @@ each) they are learned apart as ``peak`` (those windows) and ``offpeak`` (the re
 """
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -43,8 +45,8 @@ import numpy as np
 import numpy.typing as npt
 
 from busenergy_ros.core.energy_to_go import (ALL_CLASS, DrivingClass, EnergyToGoPredictor,
-                                             ProfileSettings, format_class_schedule,
-                                             route_with_classes)
+                                             ProfileSettings, coverage_z,
+                                             format_class_schedule, route_with_classes)
 from busenergy_ros.core.adaptation import (MIN_DRIVE_POWER_W, MIN_SPEED_MPS, WARMUP_SAMPLES,
                                            OnlineAdapter)
 from busenergy_ros.core.estimator import (FilterSettings, accept_speed_samples, predict_trip,
@@ -66,7 +68,16 @@ RAMP_TOLERANCE_MPS = 0.25
 RAMP_MAX_M = 400.0
 #: learn_route feeds the adapter every second driving sample (forgetting factor squared).
 ADAPT_STRIDE = 2
+#: The leave-one-out band calibration looks at each learning trip every this often [s] (the
+#: node recomputes its table every energy_to_go.recompute_period_s, 10 s by default).
+EVAL_PERIOD_S = 10.0
+#: Fewest trips a class is learned from (classes with fewer are refused, with a note).
+MIN_CLASS_TRIPS = 3
+#: Fewest learning trips for the leave-one-out calibration of the band.
+MIN_LOO_TRIPS = 3
 SPLIT_MIN_T = 2.5
+#: Significance level of a split found in the durations (see :func:`found_split_threshold`).
+SPLIT_LEVEL = 0.05
 SPLIT_MIN_SHARE = 0.08
 #: Candidate peak hours (UTC): 06:30-09:30 and 15:30-19:00.
 DEFAULT_PEAK_HOURS = [(6.5, 9.5), (15.5, 19.0)]
@@ -104,6 +115,13 @@ class TripFeatures:
     measured_to_go_j: FloatArray | None
     adapted_mass_kg: float = math.nan
     adapted_rolling_resistance: float = math.nan
+    #: The online mass estimate along the route (the grid; NaN: the adapter never warmed up).
+    mass_bins_kg: FloatArray | None = None
+    #: Mean variance of the online f_r estimate over the trip (its estimation noise) [-].
+    rolling_resistance_noise_var: float = math.nan
+    #: The node's view every EVAL_PERIOD_S: time [s], position [m], measured remaining energy
+    #: [J], air density [kg/m^3] and the online (mass, mass std, f_r) then (NaN: cold).
+    eval_points: FloatArray | None = None
 
 
 @dataclass
@@ -119,6 +137,7 @@ class LearnResult:
     refused: list[tuple[str, str]]
     notes: list[str] = field(default_factory=list)
     class_trips: dict[str, list[str]] = field(default_factory=dict)
+    loo: dict[str, LooResult] = field(default_factory=dict)
 
     @property
     def schedule_text(self) -> str:
@@ -252,19 +271,41 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
                          float(np.mean(dec)) if len(dec) > 20 else math.nan,
                          etg, total, measured, float(np.mean(rho)), measured_to_go)
     if adapter is not None and measured is not None:
-        feats.adapted_mass_kg, feats.adapted_rolling_resistance = _adapt(
-            adapter, pred.t_model_s, pred.speed_mps, pred.accel_mps2, pred.grade, pred.rho_kg_m3,
-            pt, pw)
+        track = _adapt(adapter, pred.t_model_s, pred.speed_mps, pred.accel_mps2, pred.grade,
+                       pred.rho_kg_m3, pt, pw)
+        if track is not None:
+            feats.adapted_mass_kg = float(np.mean(track[1]))
+            feats.adapted_rolling_resistance = float(np.mean(track[3]))
+            feats.rolling_resistance_noise_var = float(np.mean(track[4] ** 2))
+            s_track = np.interp(track[0], t, np.maximum.accumulate(s))
+            feats.mass_bins_kg = np.interp(grid, s_track, track[1])
+        if measured_to_go is not None:
+            # The node's view of this trip every EVAL_PERIOD_S (for the leave-one-out band).
+            te = np.arange(float(t[0]), float(t[-1]), EVAL_PERIOD_S)
+            se = np.interp(te, t, np.maximum.accumulate(s))
+            actual = measured - np.interp(te, pt, e_cum)
+            rho_e = np.interp(te, pred.t_model_s, pred.rho_kg_m3)
+            est = np.full((len(te), 3), np.nan)
+            if track is not None:
+                # What the adapter had estimated by then (cold before its warm-up).
+                k = np.searchsorted(track[0], te, side='right') - 1
+                ok = k >= 0
+                est[ok] = np.column_stack((track[1], track[2], track[3]))[k[ok]]
+            feats.eval_points = np.column_stack((te, se, actual, rho_e, est))
     return feats
 
 
 def _adapt(adapter: OnlineAdapter, t_s: FloatArray, v: FloatArray, a: FloatArray,
            grade: FloatArray, rho: FloatArray, power_t_s: FloatArray,
-           power_w: FloatArray) -> tuple[float, float]:
-    """Trip means of the online adapter's mass and f_r estimates (after its warm-up).
+           power_w: FloatArray) -> tuple[FloatArray, ...] | None:
+    """The online adapter's estimates over the trip (after its warm-up).
 
     The node's adapter, fed the vectorised estimator's samples with the measured power at
     their times: what it will typically estimate on this route, biases included.
+
+    Returns:
+        ``(t_s, mass_kg, mass_std_kg, rolling_resistance, rolling_resistance_std)`` at every
+        sample it used once warm, or None (fewer than 10 such samples).
     """
     adapter.reset()
     p = np.interp(t_s, power_t_s, power_w)
@@ -274,15 +315,17 @@ def _adapt(adapter: OnlineAdapter, t_s: FloatArray, v: FloatArray, a: FloatArray
     picked = np.flatnonzero(use)[::ADAPT_STRIDE]
     use[:] = False
     use[picked] = True
-    masses, frs = [], []
-    for vi, ai, gi, ri, pi in zip(v[use].tolist(), a[use].tolist(), grade[use].tolist(),
-                                  rho[use].tolist(), p[use].tolist(), strict=True):
+    rows: list[tuple[float, float, float, float, float]] = []
+    for ti, vi, ai, gi, ri, pi in zip(t_s[use].tolist(), v[use].tolist(), a[use].tolist(),
+                                      grade[use].tolist(), rho[use].tolist(), p[use].tolist(),
+                                      strict=True):
         if adapter.update(vi, ai, gi, ri, pi) and adapter.samples_used >= WARMUP_SAMPLES:
-            masses.append(adapter.mass_kg)
-            frs.append(adapter.rolling_resistance)
-    if len(masses) < 10:
-        return math.nan, math.nan
-    return float(np.mean(masses)), float(np.mean(frs))
+            rows.append((ti, adapter.mass_kg, adapter.mass_std_kg, adapter.rolling_resistance,
+                         adapter.rolling_resistance_std))
+    if len(rows) < 10:
+        return None
+    out = np.array(rows)
+    return tuple(out[:, j].copy() for j in range(5))
 
 
 def _cluster(events: list[tuple[int, float, float]], n_trips: int, declared: FloatArray
@@ -379,35 +422,216 @@ def complement(windows: list[tuple[float, float]]) -> list[tuple[float, float]]:
     return [(a, b) for a, b in out if b != a]
 
 
-def split_by_time_of_day(feats: list[TripFeatures], peak: list[tuple[float, float]]
+def _welch(d: FloatArray, a_idx: list[int], b_idx: list[int]) -> tuple[float, float]:
+    """Welch t of the durations of two groups and their relative difference."""
+    a, b = d[a_idx], d[b_idx]
+    floor = (0.01 * d.mean()) ** 2
+    se = math.sqrt(max(float(np.var(a, ddof=1)), floor) / len(a)
+                   + max(float(np.var(b, ddof=1)), floor) / len(b))
+    diff = abs(float(a.mean() - b.mean()))
+    return diff / se, diff / float(min(a.mean(), b.mean()))
+
+
+def split_by_time_of_day(feats: list[TripFeatures], peak: list[tuple[float, float]],
+                         min_trips: int = MIN_CLASS_TRIPS
                          ) -> tuple[list[int], list[int], float] | None:
-    """Peak / off-peak trips when they differ systematically (module docstring).
+    """Peak / off-peak trips of given peak windows when they differ systematically.
 
     Returns:
-        ``(peak indices, off-peak indices, Welch t)`` or None (no split, or not significant).
+        ``(peak indices, off-peak indices, Welch t)`` or None (no split, fewer than
+        ``min_trips`` either side, or not significant).
     """
     if not peak:
         return None
     inside = [k for k, f in enumerate(feats) if in_windows(f.hour_of_day, peak)]
     outside = [k for k in range(len(feats)) if k not in inside]
-    if len(inside) < 2 or len(outside) < 2:
+    if len(inside) < min_trips or len(outside) < min_trips:
         return None
     d = np.array([f.duration_s for f in feats])
-    a, b = d[inside], d[outside]
-    floor = (0.01 * d.mean()) ** 2
-    se = math.sqrt(max(float(np.var(a, ddof=1)), floor) / len(a)
-                   + max(float(np.var(b, ddof=1)), floor) / len(b))
-    t = abs(float(a.mean() - b.mean())) / se
-    share = abs(float(a.mean() - b.mean())) / float(min(a.mean(), b.mean()))
+    t, share = _welch(d, inside, outside)
     if t < SPLIT_MIN_T or share < SPLIT_MIN_SHARE:
         return None
     return inside, outside, t
 
 
+def discover_split(feats: list[TripFeatures], min_trips: int = MIN_CLASS_TRIPS
+                   ) -> tuple[list[int], list[int], float] | None:
+    """Two driving classes found in the trips' durations (no peak hours given).
+
+    The durations sorted, every cut with at least ``min_trips`` trips on either side is tried
+    and the one with the largest Welch t kept; it counts when t exceeds what the best cut of
+    as many trips from one normal population reaches with probability :data:`SPLIT_LEVEL`
+    (:func:`found_split_threshold`: sorting alone separates a sample, so this is far above
+    the fixed-split :data:`SPLIT_MIN_T`) and the means differ by more than
+    :data:`SPLIT_MIN_SHARE`.
+
+    Returns:
+        ``(slow indices, fast indices, Welch t)`` or None.
+    """
+    if len(feats) < 2 * min_trips:
+        return None
+    d = np.array([f.duration_s for f in feats])
+    order = np.argsort(d, kind='stable').tolist()
+    best: tuple[list[int], list[int], float] | None = None
+    threshold = found_split_threshold(len(d), min_trips)
+    for cut in range(min_trips, len(d) - min_trips + 1):
+        fast, slow = order[:cut], order[cut:]
+        t, share = _welch(d, slow, fast)
+        if share >= SPLIT_MIN_SHARE and t >= threshold and (best is None or t > best[2]):
+            best = (sorted(slow), sorted(fast), t)
+    return best
+
+
+@functools.lru_cache(maxsize=64)
+def found_split_threshold(n: int, min_trips: int = MIN_CLASS_TRIPS,
+                          level: float = SPLIT_LEVEL) -> float:
+    """The ``1 - level`` quantile of the best cut's Welch t for ``n`` normal samples.
+
+    Monte Carlo (4000 samples, fixed seed, vectorised): what :func:`discover_split` finds in
+    trips that do not differ systematically, in ``level`` of the cases.
+    """
+    rng = np.random.default_rng(20260302)
+    x = np.sort(rng.standard_normal((4000, n)), axis=1)
+    best = np.zeros(len(x))
+    for cut in range(min_trips, n - min_trips + 1):
+        a, b = x[:, :cut], x[:, cut:]
+        se = np.sqrt(a.var(axis=1, ddof=1) / cut + b.var(axis=1, ddof=1) / (n - cut))
+        best = np.maximum(best, (b.mean(axis=1) - a.mean(axis=1)) / se)
+    return float(np.quantile(best, 1.0 - level))
+
+
+def windows_from_trips(hours: list[float], labels: list[str]
+                       ) -> list[tuple[str, list[tuple[float, float]]]]:
+    """Time-of-day windows of each class: every hour of the day goes to the class of the
+    trip nearest in time of day (boundaries half-way between neighbouring trips of different
+    classes, around the clock).
+
+    Returns:
+        ``[(class, [(start_h, end_h), ...]), ...]`` (a window with end < start wraps).
+    """
+    order = sorted(range(len(hours)), key=lambda k: hours[k] % 24.0)
+    h = [hours[k] % 24.0 for k in order]
+    lab = [labels[k] for k in order]
+    n = len(h)
+    out: dict[str, list[tuple[float, float]]] = {name: [] for name in dict.fromkeys(labels)}
+    if len(out) == 1:
+        return [(lab[0], [(0.0, 24.0)])]
+    # Boundaries between consecutive trips (cyclically) of different classes.
+    bounds = []
+    for i in range(n):
+        j = (i + 1) % n
+        if lab[i] != lab[j]:
+            gap = (h[j] - h[i]) % 24.0
+            bounds.append(((h[i] + 0.5 * gap) % 24.0, lab[j]))
+    bounds.sort()
+    for b, (start, name) in enumerate(bounds):
+        end = bounds[(b + 1) % len(bounds)][0]
+        out[name].append((round(start, 4), round(end, 4)))
+    return list(out.items())
+
+
+def _class_arrays(members: list[TripFeatures], grid: FloatArray, route: Route,
+                  rows: FloatArray, name: str, model: VehicleModel,
+                  profile: ProfileSettings, base: Route) -> DrivingClass:
+    """One driving class learned from ``members`` on the learned rows."""
+    mean, std, clusters, spread = _class_columns(name, members, grid, route)
+    p = np.zeros(len(rows))
+    dwell = np.zeros(len(rows))
+    dwell_std = np.full(len(rows), np.nan)
+    for pos, prob, d, sd in clusters:
+        i = int(np.searchsorted(rows, pos))
+        p[i], dwell[i], dwell_std[i] = prob, d, sd
+    ref_m = [f.adapted_mass_kg for f in members if math.isfinite(f.adapted_mass_kg)]
+    ref_f = [f.adapted_rolling_resistance for f in members
+             if math.isfinite(f.adapted_rolling_resistance)]
+    ref_mass = float(np.mean(ref_m)) if ref_m else model.mass_kg
+    ref_fr = float(np.mean(ref_f)) if ref_f else model.rolling_resistance_coefficient
+    # Load profile: the mean online mass estimate along the route, relative to ref_mass.
+    tracks = [f.mass_bins_kg for f in members if f.mass_bins_kg is not None]
+    offset = (np.interp(rows, grid, _smooth(np.mean(np.stack(tracks), axis=0), 11)) - ref_mass
+              if tracks else np.zeros(len(rows)))
+    cls = DrivingClass(name, rows, np.interp(rows, grid, mean), np.interp(rows, grid, std),
+                       p, dwell, dwell_std, np.interp(rows, grid, spread), np.ones(len(rows)),
+                       ref_mass, ref_fr, offset, 1.0, rolling_resistance_weight(members))
+    return _with_energy_scale(cls, base, model, profile, members, grid)
+
+
+def rolling_resistance_weight(members: list[TripFeatures]) -> float:
+    """Weight of a trip's online f_r estimate against the class reference [0..1].
+
+    ``tau^2 / (tau^2 + sigma^2)`` with ``sigma^2`` the mean variance the adapter states for
+    its f_r estimate and ``tau^2`` the between-trip variance of the trips' mean estimates
+    beyond it (``max(0, var - sigma^2)``): 0 when the trips' f_r estimates differ no more than
+    their noise (the estimate then says nothing about this trip), near 1 when the rolling
+    resistance really changes from trip to trip (wet roads, tyres). Fewer than three trips: 0.
+    """
+    frs = [f.adapted_rolling_resistance for f in members
+           if math.isfinite(f.adapted_rolling_resistance)
+           and math.isfinite(f.rolling_resistance_noise_var)]
+    if len(frs) < 3:
+        return 0.0
+    noise = float(np.mean([f.rolling_resistance_noise_var for f in members
+                           if math.isfinite(f.rolling_resistance_noise_var)]))
+    tau2 = max(float(np.var(frs, ddof=1)) - noise, 0.0)
+    return tau2 / (tau2 + noise) if tau2 + noise > 0.0 else 0.0
+
+
+@dataclass
+class LooResult:
+    """Leave-one-out check of one class: each member trip predicted from the others."""
+
+    band_scale: float
+    trips: dict[str, dict[str, float]]
+
+
+def leave_one_out(name: str, members: list[TripFeatures], build: Any, base: Route,
+                  model: VehicleModel, profile: ProfileSettings, model_error_share: float,
+                  nominal: float) -> LooResult | None:
+    """Calibrate the band of class ``name`` leave-one-out (module docstring).
+
+    Each member trip is predicted, every :data:`EVAL_PERIOD_S` of its own run, by the
+    predictor of the class learned from the other members, with what the node would know
+    then (position, air density, the online mass estimate). ``band_scale`` is the
+    ``nominal`` quantile of ``|error| / half width`` over all those points, so that the band
+    covers the nominal share of them; also the per-trip MAE and the coverage with the scale.
+    None with fewer than :data:`MIN_LOO_TRIPS` members or no measured power.
+    """
+    if len(members) < MIN_LOO_TRIPS or any(f.eval_points is None for f in members):
+        return None
+    z = coverage_z(nominal)
+    per_trip: list[tuple[str, FloatArray, FloatArray, float]] = []
+    for k, trip in enumerate(members):
+        fold = build(name, [f for j, f in enumerate(members) if j != k])
+        pred = EnergyToGoPredictor(base, model, profile, fold)
+        assert pred.learned is not None and trip.eval_points is not None
+        reference = pred.learned.reference
+        errors, halves = [], []
+        for t_s, pos, actual, rho, mass, mass_std, fr in trip.eval_points.tolist():
+            del t_s
+            warm = math.isfinite(mass)
+            pred.recompute_learned(reference, rho, (mass, mass_std, fr) if warm else None, pos)
+            e = pred.energy_to_go_j(pos)
+            lo, hi = pred.learned_band_j(pos, e, warm, model_error_share, z)
+            errors.append(e - actual)
+            halves.append(max(0.5 * (hi - lo), 1e-9))
+        total = trip.measured_net_j if trip.measured_net_j else 1.0
+        per_trip.append((trip.name, np.array(errors), np.array(halves), abs(total)))
+    ratios = np.concatenate([np.abs(e) / h for _, e, h, _ in per_trip])
+    scale = float(np.clip(np.quantile(ratios, nominal), 0.1, 10.0))
+    trips = {}
+    for trip_name, err, half, total in per_trip:
+        trips[trip_name] = {
+            'mae_pct_of_trip': 100.0 * float(np.mean(np.abs(err))) / total,
+            'band_coverage': float(np.mean(np.abs(err) <= scale * half)),
+            'band_mean_width_pct_of_trip': 100.0 * float(np.mean(2.0 * scale * half)) / total}
+    return LooResult(scale, trips)
+
+
 def learn(route: Route, trips: list[tuple[str, TripInput]], model: VehicleModel,
           settings: FilterSettings, profile: ProfileSettings,
           peak_hours: list[tuple[float, float]] | None = None,
-          adapter: OnlineAdapter | None = None) -> LearnResult:
+          adapter: OnlineAdapter | None = None, model_error_share: float = 0.05,
+          nominal_coverage: float = 0.9) -> LearnResult:
     """Learn the route's driving classes from trips (see module docstring).
 
     Args:
@@ -416,10 +640,15 @@ def learn(route: Route, trips: list[tuple[str, TripInput]], model: VehicleModel,
         model: The vehicle model (energy through the model on each trip's driving).
         settings: Speed-sample acceptance and filter settings.
         profile: Profile settings (grid step; fallback acceleration and deceleration).
-        peak_hours: Candidate peak windows of the time of day [h, UTC] (default
-            :data:`DEFAULT_PEAK_HOURS`; empty: no classes).
+        peak_hours: Peak windows of the time of day [h, UTC] to split the trips by (an
+            override); None: the classes are found in the trips' durations
+            (:func:`discover_split`) and their time-of-day windows from the trips' start
+            times; empty: one class.
         adapter: The node's online adapter (``adaptation.*``) to learn what it estimates on
-            these trips (the reference model of each class); None: the declared model.
+            these trips (the reference model of each class, the load profile); None: the
+            declared model.
+        model_error_share: ``energy_to_go.model_error_pct`` / 100 (the band's model term).
+        nominal_coverage: ``energy_to_go.band_coverage_nominal`` (the leave-one-out target).
 
     Trips that do not match the route are left out and listed in ``refused`` with the reason.
 
@@ -444,23 +673,35 @@ def learn(route: Route, trips: list[tuple[str, TripInput]], model: VehicleModel,
                      'error only)')
     groups: dict[str, list[int]] = {ALL_CLASS: list(range(len(feats)))}
     schedule: list[tuple[str, list[tuple[float, float]]]] = []
-    peak = DEFAULT_PEAK_HOURS if peak_hours is None else peak_hours
-    split = split_by_time_of_day(feats, peak)
+    hours = [f.hour_of_day for f in feats]
+    if peak_hours is not None:
+        split = split_by_time_of_day(feats, peak_hours)
+        how = 'the given peak hours'
+    else:
+        split = discover_split(feats)
+        how = 'their durations (found, no peak hours given)'
     if split is not None:
         groups['peak'], groups['offpeak'] = split[0], split[1]
-        schedule = [('peak', list(peak)), ('offpeak', complement(peak))]
-        notes.append(f'trips differ systematically by the time of day: peak ({len(split[0])} '
-                     f'trips, mean {np.mean([feats[k].duration_s for k in split[0]]):.0f} s) '
-                     f'and offpeak ({len(split[1])} trips, mean '
+        if peak_hours is not None:
+            schedule = [('peak', list(peak_hours)), ('offpeak', complement(peak_hours))]
+        else:
+            labels = ['peak' if k in split[0] else 'offpeak' for k in range(len(feats))]
+            schedule = windows_from_trips(hours, labels)
+        notes.append(f'trips differ systematically ({how}): peak ({len(split[0])} trips, mean '
+                     f'{np.mean([feats[k].duration_s for k in split[0]]):.0f} s) and offpeak '
+                     f'({len(split[1])} trips, mean '
                      f'{np.mean([feats[k].duration_s for k in split[1]]):.0f} s), Welch t '
-                     f'{split[2]:.1f}: learned apart')
-    elif peak and len(feats) >= 4:
-        notes.append('peak and off-peak trips do not differ systematically (or fewer than two '
-                     'of either): one class')
-    per_class = {name: _class_columns(name, [feats[k] for k in idx], grid, route)
-                 for name, idx in groups.items()}
+                     f'{split[2]:.1f}: learned apart, by the time of day '
+                     f'{format_class_schedule(schedule)}')
+    elif len(feats) < 2 * MIN_CLASS_TRIPS:
+        notes.append(f'{len(feats)} trips: too few to learn driving classes apart (at least '
+                     f'{MIN_CLASS_TRIPS} trips per class): one class')
+    elif peak_hours is None or peak_hours:
+        notes.append(f'the trips do not differ systematically by {how} (or fewer than '
+                     f'{MIN_CLASS_TRIPS} trips in a class): one class')
     # Rows: the route's own rows, the grid, and every class's event positions.
-    event_s = [c[0] for _, _, clusters, _ in per_class.values() for c in clusters]
+    event_s = [c[0] for idx in groups.values()
+               for c in _class_columns('', [feats[k] for k in idx], grid, route)[2]]
     rows = np.unique(np.concatenate((route.s_m, grid, np.array(event_s, dtype=np.float64))))
     rows = rows[(rows >= 0.0) & (rows <= length)]
     base = _resample_route(route, rows)
@@ -472,28 +713,35 @@ def learn(route: Route, trips: list[tuple[str, TripInput]], model: VehicleModel,
         accel_mps2=accel if math.isfinite(accel) else profile.accel_mps2,
         decel_mps2=decel if math.isfinite(decel) else profile.decel_mps2,
         step_m=profile.step_m, stop_dwell_scale=profile.stop_dwell_scale)
+
+    def build(name: str, members: list[TripFeatures]) -> DrivingClass:
+        return _class_arrays(members, grid, route, rows, name, model, learned_profile, base)
+
     classes = []
-    for name, (mean, std, clusters, spread) in per_class.items():
-        p = np.zeros(len(rows))
-        dwell = np.zeros(len(rows))
-        dwell_std = np.full(len(rows), np.nan)
-        for pos, prob, d, sd in clusters:
-            i = int(np.searchsorted(rows, pos))
-            p[i], dwell[i], dwell_std[i] = prob, d, sd
-        members = [feats[k] for k in groups[name]]
-        ref_m = [f.adapted_mass_kg for f in members if math.isfinite(f.adapted_mass_kg)]
-        ref_f = [f.adapted_rolling_resistance for f in members
-                 if math.isfinite(f.adapted_rolling_resistance)]
-        cls = DrivingClass(name, rows, np.interp(rows, grid, mean), np.interp(rows, grid, std),
-                           p, dwell, dwell_std, np.interp(rows, grid, spread),
-                           np.ones(len(rows)),
-                           float(np.mean(ref_m)) if ref_m else model.mass_kg,
-                           float(np.mean(ref_f)) if ref_f
-                           else model.rolling_resistance_coefficient)
-        classes.append(_with_energy_scale(cls, base, model, learned_profile, members, grid))
+    loo: dict[str, LooResult] = {}
+    for name, idx in groups.items():
+        members = [feats[k] for k in idx]
+        cls = build(name, members)
+        check = (leave_one_out(name, members, build, base, model, learned_profile,
+                               model_error_share, nominal_coverage)
+                 if name != ALL_CLASS or len(groups) == 1 else None)
+        if check is not None:
+            loo[name] = check
+            cls = dataclasses.replace(cls, band_scale=check.band_scale)
+        classes.append(cls)
+    if len(groups) > 1:
+        # 'all' is only the fallback outside every class window: the widest class band.
+        widest = max((c.band_scale for c in classes if c.name != ALL_CLASS), default=1.0)
+        classes = [dataclasses.replace(c, band_scale=widest) if c.name == ALL_CLASS else c
+                   for c in classes]
+    if not loo and len(feats) > 1:
+        notes.append(f'fewer than {MIN_LOO_TRIPS} trips per class (or no measured power): '
+                     'the band is not calibrated leave-one-out (band_scale 1)')
     learned = route_with_classes(base, classes)
-    return LearnResult(learned, classes, schedule, accel, decel, feats, refused, notes,
-                       {name: [feats[k].name for k in idx] for name, idx in groups.items()})
+    result = LearnResult(learned, classes, schedule, accel, decel, feats, refused, notes,
+                         {name: [feats[k].name for k in idx] for name, idx in groups.items()})
+    result.loo = loo
+    return result
 
 
 def _with_energy_scale(cls: DrivingClass, route: Route, model: VehicleModel,
@@ -518,9 +766,7 @@ def _with_energy_scale(cls: DrivingClass, route: Route, model: VehicleModel,
     scale = np.where(reliable, trips / np.where(reliable, own, 1.0), np.nan)
     last = np.maximum.accumulate(np.where(reliable, np.arange(len(scale)), 0))
     scale = np.clip(scale[last] if reliable.any() else np.ones(len(scale)), 0.5, 2.0)
-    return DrivingClass(cls.name, cls.s_m, cls.speed_mps, cls.speed_std_mps,
-                        cls.stop_probability, cls.dwell_s, cls.dwell_std_s, cls.energy_std_j,
-                        _smooth(scale, 5), cls.ref_mass_kg, cls.ref_rolling_resistance)
+    return dataclasses.replace(cls, energy_scale=_smooth(scale, 5))
 
 
 def _resample_route(route: Route, rows: FloatArray) -> Route:
@@ -562,6 +808,14 @@ def summary(result: LearnResult) -> dict[str, Any]:
             'mean_cruise_speed_mps': float(np.mean(cls.speed_mps)),
             'energy_to_go_std_at_start_kwh': finite(float(cls.energy_std_j[0]) / 3.6e6),
             'spread_known': cls.spread_known,
+            'ref_mass_kg': cls.ref_mass_kg,
+            'load_change_along_route_kg': [float(np.min(cls.mass_offset_kg)),
+                                           float(np.max(cls.mass_offset_kg))],
+            'ref_rolling_resistance': cls.ref_rolling_resistance,
+            'rolling_resistance_weight': cls.rolling_resistance_weight,
+            'band_scale': cls.band_scale,
+            'leave_one_out': (None if cls.name not in result.loo
+                              else result.loo[cls.name].trips),
         }
     return {
         'route_length_m': result.route.length_m,
@@ -571,7 +825,9 @@ def summary(result: LearnResult) -> dict[str, Any]:
                    'measured_net_kwh': None if f.measured_net_j is None
                    else f.measured_net_j / 3.6e6,
                    'class': next((c for c in ('peak', 'offpeak')
-                                  if f.name in result.class_trips.get(c, [])), ALL_CLASS)}
+                                  if f.name in result.class_trips.get(c, [])), ALL_CLASS),
+                   'adapted_mass_kg': finite(f.adapted_mass_kg),
+                   'adapted_rolling_resistance': finite(f.adapted_rolling_resistance)}
                   for f in result.trips],
         'refused': [{'bag': b, 'reason': r} for b, r in result.refused],
         'classes': classes,

@@ -45,10 +45,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--params', required=True, help='parameters YAML (estimator)')
     parser.add_argument('--out', required=True, help='output directory')
     parser.add_argument('--route', help='route CSV (default: route_file of --params)')
-    parser.add_argument('--peak-hours', default='06:30-09:30+15:30-19:00',
-                        help='candidate peak windows of the time of day, UTC, HH:MM-HH:MM joined '
-                             'by + (default %(default)s; "" for one class): trips starting '
-                             'there are learned apart when they differ systematically')
+    parser.add_argument('--peak-hours', default=None,
+                        help='peak windows of the time of day, UTC, HH:MM-HH:MM joined by + '
+                             '(e.g. 06:30-09:30+15:30-19:00), an override: trips starting there '
+                             'are learned apart when they differ systematically; "" for one '
+                             'class; default: the classes are found in the trips\' durations '
+                             'and their windows from the trips\' start times')
     parser.add_argument('--quiet', action='store_true', help='no summary on stdout')
     return parser
 
@@ -78,7 +80,8 @@ def _body(argv: list[str]) -> int:
         trips.append((str(bag), trip))
     model = VehicleModel.from_params(params)
     try:
-        peak = (parse_class_schedule(f'peak@{args.peak_hours}')[0][1]
+        peak = (None if args.peak_hours is None
+                else parse_class_schedule(f'peak@{args.peak_hours}')[0][1]
                 if args.peak_hours.strip() else [])
     except ValueError as err:
         raise ToolError(f'{PROG}: --peak-hours: {err}') from err
@@ -89,7 +92,9 @@ def _body(argv: list[str]) -> int:
                                  v['adaptation.initial_mass_std_kg'])
                    if v['adaptation.enabled'] else None)
         result = learn(route, trips, model, FilterSettings.from_params(params),
-                       ProfileSettings.from_params(params), peak, adapter)
+                       ProfileSettings.from_params(params), peak, adapter,
+                       v['energy_to_go.model_error_pct'] / 100.0,
+                       v['energy_to_go.band_coverage_nominal'])
     except LearnError as err:
         raise ToolError(f'{PROG}: {err}') from err
     for _bag, reason in result.refused:
