@@ -29,6 +29,7 @@ half-written bag is ever left behind.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import struct
@@ -83,9 +84,16 @@ _F64 = struct.Struct('<d')
 
 _TYPESTORE: Typestore | None = None
 
-# Exceptions a broken, truncated or foreign bag may raise inside rosbags.
-_READ_ERRORS = (AnyReaderError, ReaderError, SerdeError, OSError, ValueError, KeyError,
-                IndexError, EOFError, struct.error, AssertionError, UnicodeDecodeError)
+# What a broken, truncated or foreign bag makes the readers raise: the reading libraries' own
+# errors, I/O errors, and our hand decoder's (cdr.CdrError; struct.error on a short payload).
+_BAD_DATA_ERRORS = (AnyReaderError, ReaderError, SerdeError, OSError, EOFError, struct.error,
+                    UnicodeDecodeError, cdr.CdrError)
+# Built-in errors that mean bad data only when a reading library raised them (rosbags' MCAP and
+# SQLite readers and deserializers index, unpack and assert on the file's bytes). Raised by our
+# own code they are program bugs and propagate as such (a traceback, exit 1), never as "corrupt".
+_LIBRARY_ERRORS = (ValueError, KeyError, IndexError, AssertionError, TypeError, AttributeError)
+_READING_LIBRARIES = frozenset({'rosbags', 'mcap', 'ruamel', 'yaml', 'sqlite3', 'zstandard',
+                                'lz4'})
 
 
 class BagError(Exception):
@@ -169,10 +177,8 @@ class TripData:
 # Hand-written CDR (little-endian) for the known types
 # --------------------------------------------------------------------------------------------
 
-# The CDR of the message types lives in busenergy_ros.cdr; these names stay for callers.
+# The CDR of the message types lives in busenergy_ros.cdr.
 decode_header_and_first_f64 = cdr.decode_header_and_first_f64
-decode_float64 = cdr.decode_float64
-encode_float64 = cdr.encode_float64
 
 
 def encode_twist_stamped(stamp_ns: int, speed_mps: float,
@@ -212,13 +218,39 @@ def _input_connections(reader: AnyReader, path: Path) -> list[Connection]:
     return conns
 
 
-def _open_reader(path: Path) -> AnyReader:
-    """Create (not yet open) an AnyReader; the caller opens it with ``with``."""
+def _raised_by_library(err: BaseException) -> bool:
+    """True if the innermost frame of ``err``'s traceback is in a reading library."""
+    tb = err.__traceback__
+    if tb is None:
+        return False
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    module = str(tb.tb_frame.f_globals.get('__name__', ''))
+    return module.partition('.')[0] in _READING_LIBRARIES
+
+
+@contextlib.contextmanager
+def _reading(bag: Path) -> Iterator[AnyReader]:
+    """Open ``bag`` with rosbags, and map what bad data makes the reading raise to BagError.
+
+    The one open/check/error-mapping path of the readers: errors of the data (see
+    :data:`_BAD_DATA_ERRORS`, :data:`_LIBRARY_ERRORS`) become one-line BagErrors that name the
+    bag; a BagError raised in the body passes unchanged; anything else (a bug) propagates.
+    """
     try:
-        reader = AnyReader([path], default_typestore=typestore())
-    except _READ_ERRORS as err:
-        raise BagError(f'{path}: unreadable bag ({type(err).__name__}: {err})') from err
-    return reader
+        reader = AnyReader([bag], default_typestore=typestore())
+        with reader:
+            yield reader
+    except BagError:
+        raise
+    except _BAD_DATA_ERRORS as err:
+        raise BagError(f'{bag}: unreadable, corrupt or truncated bag '
+                       f'({type(err).__name__}: {err})') from err
+    except _LIBRARY_ERRORS as err:
+        if not _raised_by_library(err):
+            raise
+        raise BagError(f'{bag}: unreadable, corrupt or truncated bag '
+                       f'({type(err).__name__}: {err})') from err
 
 
 def _stamp_or_log(sec: int, nsec: int, log_ns: int) -> int:
@@ -364,57 +396,50 @@ def read_trip(path: str | os.PathLike[str],
             if progress is not None:
                 progress(1.0)
             return trip
-    reader = _open_reader(bag)
     store = typestore()
     # Per topic: lists of (time_ns, value).
     times: dict[str, list[int]] = {t: [] for t in INPUT_TOPICS}
     values: dict[str, list[float]] = {t: [] for t in INPUT_TOPICS}
     velocity_log_ns: list[int] = []
-    try:
-        with reader:
-            total = reader.message_count
-            topics = {c.topic: c.msgtype for c in reader.connections}
-            if total == 0:
-                raise BagError(f'{bag}: bag holds no messages')
-            conns = _input_connections(reader, bag)
-            if VELOCITY_TOPIC not in {c.topic for c in conns}:
-                raise BagError(f'{bag}: no {VELOCITY_TOPIC} topic in the bag')
-            t0_ns = int(reader.start_time)
-            done = 0
-            step = max(1, total // 100)
-            for conn, log_ns, raw in reader.messages(connections=conns):
-                topic = conn.topic
-                if topic == POWER_TOPIC:
-                    if raw[1] == 1:
-                        value = _F64.unpack_from(raw, 4)[0]
-                    else:
-                        value = store.deserialize_cdr(raw, FLOAT64).data
-                    times[topic].append(log_ns)
-                    values[topic].append(value)
-                elif topic == BATTERY_TOPIC:
-                    msg = store.deserialize_cdr(raw, BATTERY_STATE)
-                    times[topic].append(_stamp_or_log(msg.header.stamp.sec,
-                                                      msg.header.stamp.nanosec, log_ns))
-                    values[topic].append(float(msg.percentage))
+    with _reading(bag) as reader:
+        total = reader.message_count
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        if total == 0:
+            raise BagError(f'{bag}: bag holds no messages')
+        conns = _input_connections(reader, bag)
+        if VELOCITY_TOPIC not in {c.topic for c in conns}:
+            raise BagError(f'{bag}: no {VELOCITY_TOPIC} topic in the bag')
+        t0_ns = int(reader.start_time)
+        done = 0
+        step = max(1, total // 100)
+        for conn, log_ns, raw in reader.messages(connections=conns):
+            topic = conn.topic
+            if topic == POWER_TOPIC:
+                if raw[1:2] == b'\x01':
+                    value = cdr.decode_float64(raw)
                 else:
-                    if raw[1] == 1:
-                        sec, nsec, value = decode_header_and_first_f64(raw)
-                    else:
-                        sec, nsec, value = _decode_generic(store, raw, conn.msgtype)
-                    if topic == VELOCITY_TOPIC:  # stamp 0 = unstamped: the log time
-                        times[topic].append(_stamp_or_log(sec, nsec, log_ns))
-                        velocity_log_ns.append(log_ns)
-                    else:
-                        times[topic].append(_stamp_or_log(sec, nsec, log_ns))
-                    values[topic].append(value)
-                done += 1
-                if progress is not None and done % step == 0:
-                    progress(done / total)
-    except BagError:
-        raise
-    except _READ_ERRORS as err:
-        raise BagError(f'{bag}: corrupt or truncated bag ({type(err).__name__}: {err})') \
-            from err
+                    value = store.deserialize_cdr(raw, FLOAT64).data
+                times[topic].append(log_ns)
+                values[topic].append(value)
+            elif topic == BATTERY_TOPIC:
+                msg = store.deserialize_cdr(raw, BATTERY_STATE)
+                times[topic].append(_stamp_or_log(msg.header.stamp.sec,
+                                                  msg.header.stamp.nanosec, log_ns))
+                values[topic].append(float(msg.percentage))
+            else:
+                if raw[1:2] == b'\x01':
+                    sec, nsec, value = decode_header_and_first_f64(raw)
+                else:
+                    sec, nsec, value = _decode_generic(store, raw, conn.msgtype)
+                if topic == VELOCITY_TOPIC:  # stamp 0 = unstamped: the log time
+                    times[topic].append(_stamp_or_log(sec, nsec, log_ns))
+                    velocity_log_ns.append(log_ns)
+                else:
+                    times[topic].append(_stamp_or_log(sec, nsec, log_ns))
+                values[topic].append(value)
+            done += 1
+            if progress is not None and done % step == 0:
+                progress(done / total)
     if not times[VELOCITY_TOPIC]:
         raise BagError(f'{bag}: topic {VELOCITY_TOPIC} has no messages')
     if len(times[VELOCITY_TOPIC]) < min_velocity_messages:
@@ -473,33 +498,26 @@ def read_float64_topics(path: str | os.PathLike[str], topics: tuple[str, ...],
         found = _float64_from_bulk(bag, bulk, topics, required)
         if found is not None:
             return found
-    reader = _open_reader(bag)
     store = typestore()
     times: dict[str, list[int]] = {t: [] for t in topics}
     values: dict[str, list[float]] = {t: [] for t in topics}
-    try:
-        with reader:
-            if reader.message_count == 0:
-                raise BagError(f'{bag}: bag holds no messages')
-            conns = []
-            for conn in reader.connections:
-                if conn.topic not in times:
-                    continue
-                if conn.msgtype != FLOAT64:
-                    raise BagError(f'{bag}: topic {conn.topic} must be {FLOAT64}, '
-                                   f'found {conn.msgtype}')
-                conns.append(conn)
-            t0_ns = int(reader.start_time)
-            for conn, log_ns, raw in reader.messages(connections=conns):
-                value = (_F64.unpack_from(raw, 4)[0] if raw[1] == 1
-                         else store.deserialize_cdr(raw, FLOAT64).data)
-                times[conn.topic].append(log_ns)
-                values[conn.topic].append(value)
-    except BagError:
-        raise
-    except _READ_ERRORS as err:
-        raise BagError(f'{bag}: corrupt or truncated bag ({type(err).__name__}: {err})') \
-            from err
+    with _reading(bag) as reader:
+        if reader.message_count == 0:
+            raise BagError(f'{bag}: bag holds no messages')
+        conns = []
+        for conn in reader.connections:
+            if conn.topic not in times:
+                continue
+            if conn.msgtype != FLOAT64:
+                raise BagError(f'{bag}: topic {conn.topic} must be {FLOAT64}, '
+                               f'found {conn.msgtype}')
+            conns.append(conn)
+        t0_ns = int(reader.start_time)
+        for conn, log_ns, raw in reader.messages(connections=conns):
+            value = (cdr.decode_float64(raw) if raw[1:2] == b'\x01'
+                     else store.deserialize_cdr(raw, FLOAT64).data)
+            times[conn.topic].append(log_ns)
+            values[conn.topic].append(value)
     for topic in (topics if required is None else required):
         if not times[topic]:
             raise BagError(f'{bag}: no {topic} messages (std_msgs/msg/Float64)')
@@ -548,46 +566,6 @@ def _decode_generic(store: Typestore, raw: bytes | memoryview,
         value = msg.relative_humidity
     return int(stamp.sec), int(stamp.nanosec), float(value)
 
-
-def read_messages_in_log_order(path: str | os.PathLike[str]
-                               ) -> Iterator[tuple[int, str, str, Any]]:
-    """Yield the input-topic messages of a bag in log-time order.
-
-    Args:
-        path: rosbag2 directory or file.
-
-    Yields:
-        ``(log_time_ns, topic, msg_type, msg)`` with ``msg`` decoded by rosbags
-        (``typestore.deserialize_cdr``).
-
-    Raises:
-        BagError: As :func:`read_trip` (the type and emptiness checks happen before the
-            first message is yielded).
-    """
-    bag = Path(path)
-    _check_path(bag)
-    reader = _open_reader(bag)
-    store = typestore()
-    try:
-        with reader:
-            if reader.message_count == 0:
-                raise BagError(f'{bag}: bag holds no messages')
-            conns = _input_connections(reader, bag)
-            if VELOCITY_TOPIC not in {c.topic for c in conns}:
-                raise BagError(f'{bag}: no {VELOCITY_TOPIC} topic in the bag')
-            for conn, log_ns, raw in reader.messages(connections=conns):
-                yield int(log_ns), conn.topic, conn.msgtype, store.deserialize_cdr(
-                    raw, conn.msgtype)
-    except BagError:
-        raise
-    except _READ_ERRORS as err:
-        raise BagError(f'{bag}: corrupt or truncated bag ({type(err).__name__}: {err})') \
-            from err
-
-
-# --------------------------------------------------------------------------------------------
-# Writing
-# --------------------------------------------------------------------------------------------
 
 def _to_ns(t0_ns: int, t_s: npt.ArrayLike) -> npt.NDArray[np.int64]:
     return int(t0_ns) + np.round(np.asarray(t_s, dtype=np.float64) * 1e9).astype(np.int64)

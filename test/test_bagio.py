@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 
-from busenergy_ros import bagio
+from busenergy_ros import bagio, cdr
 from busenergy_ros.bagio import BagError, TripData
 
 T0_NS = 1_728_977_400_000_000_000
@@ -50,8 +50,6 @@ def test_round_trip(tmp_path: Path) -> None:
 def test_log_order_and_progress(tmp_path: Path) -> None:
     bag = tmp_path / 'trip'
     bagio.write_trip_bag(bag, _trip())
-    stamps = [m[0] for m in bagio.read_messages_in_log_order(bag)]
-    assert stamps == sorted(stamps)
     seen: list[float] = []
     bagio.read_trip(bag, progress=seen.append)
     assert seen and seen[-1] == 1.0
@@ -74,12 +72,12 @@ def test_hand_decoder_matches_rosbags() -> None:
             raw = bagio.encode_scalar_with_variance(T0_NS + 5, 1.5, frame)
             msg = store.deserialize_cdr(raw, msgtype)
             assert bagio.decode_header_and_first_f64(raw)[2] == getattr(msg, attr) == 1.5
-    raw = bagio.encode_float64(-12345.678)
-    assert bagio.decode_float64(raw) == store.deserialize_cdr(raw, bagio.FLOAT64).data
+    raw = cdr.encode_float64(-12345.678)
+    assert cdr.decode_float64(raw) == store.deserialize_cdr(raw, bagio.FLOAT64).data
     msg = store.deserialize_cdr(raw, bagio.FLOAT64)
     big = bytes(store.serialize_cdr(msg, bagio.FLOAT64, little_endian=False))
     with pytest.raises(ValueError):
-        bagio.decode_float64(big)
+        cdr.decode_float64(big)
 
 
 def test_independent_mcap_reader(tmp_path: Path) -> None:
@@ -117,7 +115,7 @@ def _write_raw(path: Path, storage: StoragePlugin, topics: dict[str, str],
                 if msgtype == bagio.TWIST_STAMPED:
                     raw = bagio.encode_twist_stamped(T0_NS + k * 10**8, float(k))
                 elif msgtype == bagio.FLOAT64:
-                    raw = bagio.encode_float64(float(k))
+                    raw = cdr.encode_float64(float(k))
                 else:
                     raw = bagio.encode_scalar_with_variance(T0_NS + k * 10**8, float(k))
                 writer.write(conn, T0_NS + k * 10**8, raw)
@@ -154,8 +152,6 @@ def test_errors(tmp_path: Path) -> None:
     _write_raw(wrong, StoragePlugin.MCAP, {'/velocity': bagio.FLOAT64})
     with pytest.raises(BagError, match='TwistStamped'):
         bagio.read_trip(wrong)
-    with pytest.raises(BagError, match='TwistStamped'):
-        list(bagio.read_messages_in_log_order(wrong))
 
 
 def test_truncated_mcap(tmp_path: Path) -> None:
@@ -235,3 +231,27 @@ def test_bulk_decoding_equals_rosbags_message_by_message(tmp_path: Path) -> None
     sec, nsec, value = cdr.decode_header_and_first_f64_many(buf, offsets, lengths)
     assert [(int(a), int(b), float(c)) for a, b, c in zip(sec, nsec, value)] == [
         cdr.decode_header_and_first_f64(r) for r in raws]
+
+
+def test_a_program_bug_is_not_reported_as_a_corrupt_bag(tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Bad data is a BagError naming the bag; an error raised by our own code is a bug and
+    propagates unchanged (issue 9: no catch-all that reports KeyError as "corrupt bag")."""
+    bag = tmp_path / 'trip'
+    bagio.write_trip_bag(bag, _trip())
+    monkeypatch.setattr(bagio, '_bulk_read', lambda *_: None)  # the rosbags path
+
+    def broken(sec: int, nsec: int, log_ns: int) -> int:
+        raise KeyError('a bug in our code')
+
+    monkeypatch.setattr(bagio, '_stamp_or_log', broken)
+    with pytest.raises(KeyError, match='a bug'):
+        bagio.read_trip(bag)
+    monkeypatch.undo()
+    # A truncated file: the library's errors become one BagError that names the bag.
+    mcap = next(bag.glob('*.mcap'))
+    mcap.write_bytes(mcap.read_bytes()[:len(mcap.read_bytes()) // 2])
+    monkeypatch.setattr(bagio, '_bulk_read', lambda *_: None)
+    with pytest.raises(BagError, match='corrupt or truncated') as info:
+        bagio.read_trip(bag)
+    assert str(bag) in str(info.value) and '\n' not in str(info.value)

@@ -56,7 +56,6 @@ from busenergy_ros.core.route import Route
 from busenergy_ros.core.trackers import EffectTracker, MassTracker, TrackerSample
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
-LEVEL_NAMES = ('OK', 'WARN', 'ERROR', 'STALE')
 #: The diagnostics tasks, one ``/diagnostics`` status each (``<node FQN>: <task>``).
 TASKS = ('inputs', 'estimation', 'adaptation', 'energy to go')
 POWER_MATCH_S = 0.15

@@ -48,8 +48,6 @@ def _parser() -> Any:
                    help='apply what was learned to this trip and report before/after on it')
     p.add_argument('--summary', default=None, metavar='OUT.md',
                    help='human summary (markdown) with PNG figures beside it')
-    p.add_argument('--seed', type=int, default=0,
-                   help='seed (reserved: the method is deterministic)')
     p.add_argument('--quiet', action='store_true', help='no summary on stdout')
     return p
 
@@ -281,7 +279,6 @@ def _summary(report: dict[str, Any], diag: Any, series: Any, before: Any, after:
     # 1. Residual over time and over distance.
     fig, (ax_t, ax_s) = plt.subplots(2, 1, figsize=(10, 7))
     ok = series.ok
-    k = max(1, int(round(1.0 / max(float(np.median(np.diff(series.t_s))), 1e-3))))
     ax_t.plot(series.t_s[ok], r0[ok] / 1e3, color='0.6', lw=0.4, label='residual, declared')
     ax_t.plot(series.t_s[ok], r1[ok] / 1e3, color='C0', lw=0.4, label='residual, learned')
     for seg in report['residual_segments']:
@@ -303,7 +300,6 @@ def _summary(report: dict[str, Any], diag: Any, series: Any, before: Any, after:
     ax_s.set_xlabel('distance along the route [m]')
     ax_s.set_ylabel('cumulative residual energy [kWh]')
     ax_s.legend(fontsize=8)
-    del k
     fig.tight_layout()
     name = f'{stem}_residual.png'
     fig.savefig(out / name, dpi=110)
