@@ -67,8 +67,11 @@ def learned_class(route: Route, seed: int = 8) -> DrivingClass:
     speed[-1] = speed[-2]
     std = 0.1 * speed
     e_std = np.linspace(0.4, 0.0, n) * 3.6e6
+    # a load profile (boarding in the first third, alighting after) and its persistence
+    load = 1500.0 * np.sin(np.pi * route.s_m / route.length_m) - 500.0
+    keep = np.exp(-route.s_m / 3000.0)
     return DrivingClass('all', route.s_m, speed, std, p, dwell, 0.2 * dwell, e_std, np.ones(n),
-                        15500.0, 0.009)
+                        15500.0, 0.009, load, keep, 1.2, 0.3)
 
 
 def load_model() -> VehicleModel:
@@ -93,16 +96,31 @@ def recompute_bench() -> list[dict[str, Any]]:
                            ('energy_to_go_recompute_30km_learned', learned_class(route))):
         pred = EnergyToGoPredictor(route, model, ProfileSettings(), driving)
         times = []
-        for _ in range(50):
+        full = []
+        for i in range(90):
+            forced = pred.learned is not None and i >= 60
             t0 = time.perf_counter()
-            pred.recompute(model, 1.2, band_models=(light, heavy))
-            times.append(time.perf_counter() - t0)
+            if pred.learned is None:
+                pred.recompute(model, 1.2, band_models=(light, heavy))
+            else:
+                # The node's cadence (first 60): every 10 s, ~100 m further, the mass estimate
+                # drifting; the band's mass sensitivity is re-evaluated only when the position
+                # moved 300 m (or mass, rho moved), the point table every time. The last 30:
+                # the worst case, a full evaluation (point and band tables) each time.
+                if forced:
+                    pred._sensitivity = None
+                pred.recompute_learned(pred.learned.reference, 1.2,
+                                       (16000.0 + 5.0 * i, 400.0, 0.0088), 100.0 * i)
+            (full if forced else times).append(time.perf_counter() - t0)
         print(f'{label}: route {route.length_m / 1000:.0f} km (synthetic), '
               f'{len(route.stops[0])} stops, loss map: '
               f'{"yes" if model.loss_map is not None else "no"}; energy to go from the start '
               f'{pred.total_j / 3.6e6:.1f} kWh, trip time {pred.trip_time_s:.0f} s')
         figures.append({'name': label, 'value': round(float(np.median(times)) * 1e3, 3),
                         'unit': 'ms'})
+        if full:
+            figures.append({'name': label + '_full_band', 'unit': 'ms',
+                            'value': round(float(np.median(full)) * 1e3, 3)})
     lookups = 100_000
     positions = np.linspace(0.0, route.length_m, lookups).tolist()
     t0 = time.perf_counter()
@@ -129,14 +147,15 @@ def _write_params(folder: Path, route_csv: Path) -> Path:
 
 def _replay(bag: Path, params_path: Path) -> tuple[dict[str, Any], Any]:
     from busenergy_ros import bagio
-    from busenergy_ros.core.replay import run_replay, score
+    from busenergy_ros.core.replay import replay_vectorized, score
     params = load_params_file(params_path)
     trip = bagio.read_trip(bag)
-    result = run_replay(trip, params)
+    result = replay_vectorized(trip, params)   # the same report as the streaming replay
     return score(result, str(bag)), result
 
 
-def study(routes: list[str], work: Path) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+def study(routes: list[str], work: Path, set_seed: int = 0
+          ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Learn on six trips per route, evaluate two; rows of the README table and series."""
     from busenergy_ros.synth import route_set
     from busenergy_ros.synth.route_gen import make_route
@@ -151,7 +170,7 @@ def study(routes: list[str], work: Path) -> tuple[list[dict[str, Any]], dict[str
         params_path = _write_params(folder, route_csv)
         bags = {}
         for k in range(len(route_set.TRIP_TIMES)):
-            spec = route_set.trip_spec(name, k)
+            spec = route_set.trip_spec(name, k, set_seed)
             bags[k] = folder / spec.name
             route_set.write_trip(spec, bags[k], truth_route)
         t0 = time.perf_counter()
@@ -163,7 +182,7 @@ def study(routes: list[str], work: Path) -> tuple[list[dict[str, Any]], dict[str
             raise RuntimeError(f'learn_route failed on {name}')
         learned = json.loads((folder / 'learned' / 'learn_route.json').read_text())
         for k in route_set.EVALUATE:
-            spec = route_set.trip_spec(name, k)
+            spec = route_set.trip_spec(name, k, set_seed)
             declared, _ = _replay(bags[k], params_path)
             rep, result = _replay(bags[k], folder / 'learned' / 'params.yaml')
             d, lrn = declared['energy_to_go'], rep['energy_to_go']
@@ -178,6 +197,7 @@ def study(routes: list[str], work: Path) -> tuple[list[dict[str, Any]], dict[str
                          'learned_band_coverage': lrn['band_coverage'],
                          'learned_band_width_pct': lrn['band_mean_width_pct_of_trip'],
                          'class': lrn['class'], 'learn_route_s': learn_s,
+                         'mass_offset_gain': learned['mass_offset_gain'],
                          'classes_learned': learned['energy_to_go.classes']})
             total = result.live.estimator.measured.net_j
             series[spec.name] = {'t_s': result.etg_t_s,
@@ -228,11 +248,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--figure', help='PNG of predicted vs actual remaining energy')
     parser.add_argument('--json', help='write the study rows as JSON')
     parser.add_argument('--no-study', action='store_true', help='only the recompute timing')
+    parser.add_argument('--set-seed', type=int, default=0,
+                        help='draw of the SYNTHETIC route set (0: the development set; 1..: '
+                             'held-out sets of the same design)')
     args = parser.parse_args(argv)
     figures = recompute_bench()
     if not args.no_study:
         with tempfile.TemporaryDirectory(prefix='etg_study_') as tmp:
-            rows, series = study(args.routes.split(','), Path(tmp))
+            rows, series = study(args.routes.split(','), Path(tmp), args.set_seed)
         print(f'{"trip":<22}{"class":<9}{"kWh":>6}  {"MAE decl":>8}{"MAE lrn":>8}'
               f'{"ratio":>6}  {"cov decl":>8}{"cov lrn":>8}{"width lrn":>10}')
         for r in rows:

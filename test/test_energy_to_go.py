@@ -273,3 +273,45 @@ def test_class_schedule_and_band() -> None:
     assert (lo, hi) == pytest.approx((90.0, 110.0))
     lo, hi = band_j(100.0, 0.0, 0.0, 0.05, 1.0)
     assert (lo, hi) == pytest.approx((95.0, 105.0))
+
+
+def test_load_profile_and_the_trips_mass_offset() -> None:
+    import dataclasses
+    r = route([0.0, 800.0, 1600.0], [20.0] * 3, elevation=[0.0, 8.0, 0.0])
+    m = model()
+    base = _driving(r, 11.0, {800.0: (1.0, 20.0)})
+    plus = dataclasses.replace(base, mass_offset_kg=np.full(3, 1000.0))
+    heavier = _driving(r, 11.0, {800.0: (1.0, 20.0)}, mass_kg=16000.0)
+    # without an anchor the segments carry the load profile: a constant +1 t offset is the
+    # class 1 t heavier (the tractive force is linear in the mass; same powertrain)
+    a = EnergyToGoPredictor(r, m, ProfileSettings(), plus)
+    b = EnergyToGoPredictor(r, m, ProfileSettings(), heavier)
+    assert a.learned is not None and b.learned is not None
+    ref_a = a.learned.reference
+    assert a.table_j(ref_a, 1.2)[0] == pytest.approx(
+        b.table_j(b.learned.reference, 1.2)[0], rel=1e-9)
+    # a trip 500 kg above the profile at 100 m: persistence 1 carries all of it, 0 none
+    ramp = dataclasses.replace(base, mass_offset_kg=np.array([0.0, 1000.0, -500.0]))
+    for keep, expect_mass in ((1.0, 15500.0), (0.0, 15000.0)):
+        cls = dataclasses.replace(ramp, mass_persistence=np.full(3, keep))
+        pred = EnergyToGoPredictor(r, m, ProfileSettings(), cls)
+        assert pred.learned is not None
+        offset_here = pred.learned.offset_at(100.0)
+        trip = pred.learned.reference.with_changes(mass_kg=15000.0 + offset_here + 500.0)
+        got = pred.table_j(trip, 1.2, (100.0, 15000.0))
+        same_as = EnergyToGoPredictor(r, m, ProfileSettings(), dataclasses.replace(
+            ramp, ref_mass_kg=expect_mass))
+        assert same_as.learned is not None
+        want = same_as.table_j(same_as.learned.reference, 1.2)
+        i = int(np.searchsorted(pred.learned.s, 100.0))
+        assert got[i] == pytest.approx(want[i], rel=1e-9), keep
+    # the one-sided band evaluation mirrors the two-sided one to within a per mille
+    pred = EnergyToGoPredictor(r, m, ProfileSettings(), ramp)
+    assert pred.learned is not None
+    ref = pred.learned.reference
+    lo_m, hi_m = ref.with_changes(mass_kg=14000.0), ref.with_changes(mass_kg=16000.0)
+    pred.recompute(ref, 1.2, (lo_m, hi_m), anchor=(0.0, 15000.0))
+    two = pred.energy_to_go_band_j(50.0)
+    pred.recompute(ref, 1.2, (lo_m, hi_m), anchor=(0.0, 15000.0), symmetric_band=True)
+    one = pred.energy_to_go_band_j(50.0)
+    assert one == pytest.approx(two, rel=1e-3)

@@ -46,8 +46,15 @@ def trips(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         route_set.write_trip(spec, bags[k], truth)
     other = folder / 'flat_trip'
     route_set.write_trip(route_set.trip_spec('flat', 1), other)
+    # a held-out pair from another draw of the set (set seed 1: other traffic, passengers,
+    # weather and start times than the seed-0 trips learned from and developed on)
+    held_out = {}
+    for k in (EVAL_PEAK, EVAL_OFFPEAK):
+        spec = route_set.trip_spec('short', k, set_seed=1)
+        held_out[k] = folder / f'held_out_{spec.name}'
+        route_set.write_trip(spec, held_out[k], truth)
     return {'folder': folder, 'params': params, 'bags': bags, 'other': other,
-            'route_csv': route_csv}
+            'route_csv': route_csv, 'held_out': held_out}
 
 
 def _learn(trips: dict[str, Any], out: Path, ks: tuple[int, ...], *extra: str) -> int:
@@ -167,6 +174,20 @@ def test_held_out_trip_better_than_declared(learned: Path, trips: dict[str, Any]
     assert rep['mae_pct_of_trip'] < 8.0
     assert rep['band_coverage'] >= 0.6
     assert 0.0 < rep['band_mean_width_pct_of_trip'] < 40.0
+
+
+@pytest.mark.parametrize('k, cls', [(EVAL_PEAK, 'peak'), (EVAL_OFFPEAK, 'offpeak')])
+def test_held_out_set_seed_1(learned: Path, trips: dict[str, Any], k: int, cls: str) -> None:
+    # Trips of another draw of the generator than the learning (and development) trips.
+    bag = trips['held_out'][k]
+    declared = _replay(bag, trips['params'])['energy_to_go']
+    rep = _replay(bag, learned / 'params.yaml')['energy_to_go']
+    assert rep['class'] == cls
+    assert rep['mae_pct_of_trip'] < 0.8 * declared['mae_pct_of_trip']
+    assert rep['mae_pct_of_trip'] < 6.0
+    # the band calibrated leave-one-out on three trips per class, nominal 0.9
+    assert rep['band_coverage'] >= 0.7
+    assert rep['band_mean_width_pct_of_trip'] < 40.0
 
 
 def test_one_trip_works_with_a_note(trips: dict[str, Any], tmp_path: Path) -> None:

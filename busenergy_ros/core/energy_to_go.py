@@ -56,12 +56,19 @@ LEARNED_COLUMNS = ('speed_mps', 'speed_std_mps', 'stop_probability', 'dwell_s', 
                    'energy_std_j', 'energy_scale', 'ref_mass_kg', 'ref_rolling_resistance')
 #: Optional learned columns and the value when a learned route file lacks one (older files):
 #: the load change along the route and the band's leave-one-out calibration factor.
-OPTIONAL_COLUMNS = {'mass_offset_kg': 0.0, 'band_scale': 1.0, 'rolling_resistance_weight': 0.0}
+OPTIONAL_COLUMNS = {'mass_offset_kg': 0.0, 'mass_persistence': 1.0, 'band_scale': 1.0,
+                    'rolling_resistance_weight': 0.0}
 #: The class learned from every trip; used when no other class matches the time of day.
 ALL_CLASS = 'all'
 MIN_CRUISE_MPS = 0.5
 #: The adaptation band of a learned profile: the tables at the mass estimate -+ this many sigma.
 BAND_SIGMA = 2.0
+#: A learned profile's band sensitivity (energy to go per kg) is re-evaluated when the air
+#: density, the mass estimate or the position moved by more than these since (it changes
+#: little: the energy is near linear in the mass).
+SENSITIVITY_RHO_SHARE = 0.01
+SENSITIVITY_MASS_SHARE = 0.03
+SENSITIVITY_MOVE_M = 300.0
 _CLASS_NAME = re.compile(r'^[A-Za-z][A-Za-z0-9_]*$')
 
 
@@ -201,6 +208,9 @@ class EnergyToGoPredictor:
         self._table = np.zeros_like(s)
         self._lookup: list[float] = [0.0] * n
         self._lookup_lo = self._lookup_hi = self._lookup
+        #: Last full band evaluation of a learned profile: (rho, mass, position, f_r, d table /
+        #: d mass [J/kg] on the lookup grid), see :meth:`recompute_learned`.
+        self._sensitivity: tuple[float, float, float, float, FloatArray] | None = None
         self.recompute(model, 1.2)
 
     @property
@@ -221,14 +231,14 @@ class EnergyToGoPredictor:
         return float(self._dt.sum() + self._dwell_inner.sum())
 
     def table_j(self, model: VehicleModel, rho_kg_m3: float,
-                anchor_kg: float = 0.0) -> FloatArray:
+                anchor: tuple[float, float] | None = None) -> FloatArray:
         """Net energy [J] from each profile grid point to the end, for ``model`` (no state).
 
-        On the learned profile's grid when the predictor has one (``anchor_kg``: see
+        On the learned profile's grid when the predictor has one (``anchor``: see
         :meth:`LearnedProfile.table_j`), else on the planned one.
         """
         if self.learned is not None:
-            return self.learned.table_j(model, rho_kg_m3, anchor_kg)
+            return self.learned.table_j(model, rho_kg_m3, anchor)
         power = model.power_w(self._v_mean, self._a, self._grade, rho_kg_m3)
         seg = power * self._dt
         standing = model.power_w(0.0, 0.0, 0.0, rho_kg_m3)[()]
@@ -241,7 +251,8 @@ class EnergyToGoPredictor:
 
     def recompute(self, model: VehicleModel, rho_kg_m3: float,
                   band_models: tuple[VehicleModel, VehicleModel] | None = None, *,
-                  anchor_kg: float = 0.0, symmetric_band: bool = False) -> None:
+                  anchor: tuple[float, float] | None = None,
+                  symmetric_band: bool = False) -> None:
         """Rebuild the table for ``model`` at air density ``rho_kg_m3`` [kg/m^3].
 
         Args:
@@ -249,8 +260,8 @@ class EnergyToGoPredictor:
             rho_kg_m3: Air density [kg/m^3].
             band_models: Optional (low, high) parameter variants whose tables bound
                 :meth:`energy_to_go_band_j`; without them the band is the point estimate.
-            anchor_kg: Learned profile: the load offset where the model's mass was estimated
-                (:meth:`LearnedProfile.table_j`).
+            anchor: Learned profile: where the model's mass was estimated and the class's
+                reference mass (:meth:`LearnedProfile.table_j`).
             symmetric_band: The band models lie symmetrically about ``model`` (e.g. mass
                 -+ 2 sigma): only the high one is evaluated, the low table is its mirror
                 about the point table (the energy is linear in the mass to well within the
@@ -261,14 +272,14 @@ class EnergyToGoPredictor:
         grid = self._s if self.learned is None else self.learned.s
         if self.learned is None:
             self._power = model.power_w(self._v_mean, self._a, self._grade, rho_kg_m3)
-        self._table = self.table_j(model, rho_kg_m3, anchor_kg)
+        self._table = self.table_j(model, rho_kg_m3, anchor)
         self._lookup = np.interp(self._lookup_s, grid, self._table).tolist()
         if band_models is None:
             self._lookup_lo = self._lookup_hi = self._lookup
         else:
-            t_b = self.table_j(band_models[1], rho_kg_m3, anchor_kg)
+            t_b = self.table_j(band_models[1], rho_kg_m3, anchor)
             t_a = (2.0 * self._table - t_b if symmetric_band
-                   else self.table_j(band_models[0], rho_kg_m3, anchor_kg))
+                   else self.table_j(band_models[0], rho_kg_m3, anchor))
             lo = np.minimum(np.minimum(t_a, t_b), self._table)
             hi = np.maximum(np.maximum(t_a, t_b), self._table)
             self._lookup_lo = np.interp(self._lookup_s, grid, lo).tolist()
@@ -300,9 +311,24 @@ class EnergyToGoPredictor:
         fr = fr_ref + learned.rolling_resistance_weight * (fr_now - fr_ref)
         model = reference.with_changes(mass_kg=mass, rolling_resistance_coefficient=fr)
         sd = min(BAND_SIGMA * mass_std, 0.5 * mass)
+        anchor = (position_m, reference.mass_kg)
+        cached = self._sensitivity
+        if (cached is not None and abs(rho_kg_m3 - cached[0]) <= SENSITIVITY_RHO_SHARE * rho_kg_m3
+                and abs(mass - cached[1]) <= SENSITIVITY_MASS_SHARE * mass
+                and abs(position_m - cached[2]) <= SENSITIVITY_MOVE_M and fr == cached[3]):
+            # The band's mass sensitivity of the last full evaluation still holds: only the
+            # point table is evaluated (the node's usual recompute, every 10 s).
+            self.recompute(model, rho_kg_m3, anchor=anchor)
+            half = (sd * cached[4]).tolist()
+            self._lookup_lo = [e - h for e, h in zip(self._lookup, half, strict=True)]
+            self._lookup_hi = [e + h for e, h in zip(self._lookup, half, strict=True)]
+            return model
         self.recompute(model, rho_kg_m3, (model.with_changes(mass_kg=mass - sd),
                                           model.with_changes(mass_kg=mass + sd)),
-                       anchor_kg=learned.offset_at(position_m), symmetric_band=True)
+                       anchor=anchor, symmetric_band=True)
+        if sd > 0.0:
+            per_kg = (np.asarray(self._lookup_hi) - np.asarray(self._lookup)) / sd
+            self._sensitivity = (rho_kg_m3, mass, position_m, fr, per_kg)
         return model
 
     def learned_band_j(self, position_m: float, energy_j: float, warm: bool,
@@ -395,6 +421,10 @@ class DrivingClass:
         mass_offset_kg: How the load changes along the route: the class's mean online mass
             estimate at each row minus ``ref_mass_kg`` [kg] (passengers boarding and
             alighting); the prediction carries the trip's own offset from it forward.
+        mass_persistence: How much of the trip's offset from that load profile is still
+            there this far (the row's position read as a distance) ahead [0..1]: the
+            regression of the trips' later offsets on their present ones (learn_route); 1
+            everywhere (older files): the offset holds to the route end.
         band_scale: Leave-one-out calibration factor of the band's half width [-] (learn_route:
             the nominal quantile of |error| / half width over the learning trips, each
             predicted from a route learned without it).
@@ -416,6 +446,7 @@ class DrivingClass:
     ref_mass_kg: float
     ref_rolling_resistance: float
     mass_offset_kg: FloatArray | float = 0.0
+    mass_persistence: FloatArray | float = 1.0
     band_scale: float = 1.0
     rolling_resistance_weight: float = 0.0
 
@@ -477,6 +508,9 @@ def driving_classes(route: Route) -> dict[str, DrivingClass]:
         if np.any(np.abs(opt['mass_offset_kg']) > 0.9 * ref_m[0]):
             raise RouteError(where + f'mass_offset_kg@{cls} must stay within 90 % of '
                              f'ref_mass_kg@{cls}')
+        persistence = opt['mass_persistence']
+        if np.any((persistence < 0.0) | (persistence > 1.0)):
+            raise RouteError(where + f'mass_persistence@{cls} must lie in [0, 1]')
         band_scale = float(opt['band_scale'][0])
         if not 0.1 <= band_scale <= 10.0:
             raise RouteError(where + f'band_scale@{cls} must lie in [0.1, 10]')
@@ -486,7 +520,7 @@ def driving_classes(route: Route) -> dict[str, DrivingClass]:
         out[cls] = DrivingClass(cls, route.s_m, speed, cols['speed_std_mps'], p, dwell,
                                 cols['dwell_std_s'], cols['energy_std_j'], scale,
                                 float(ref_m[0]), float(ref_f[0]), opt['mass_offset_kg'],
-                                band_scale, weight)
+                                persistence, band_scale, weight)
     return out
 
 
@@ -654,6 +688,10 @@ class LearnedProfile:
         self.mass_offset_kg = np.interp(s, driving.s_m, offset)
         seg_offset = np.interp(mid, driving.s_m, offset)
         self.offset_cat = np.concatenate((seg_offset, seg_offset[diff]))
+        self.mid_cat = np.concatenate((mid, mid[diff]))
+        self.persistence_lag_m = driving.s_m
+        self.persistence = np.broadcast_to(np.asarray(driving.mass_persistence,
+                                                      dtype=np.float64), driving.s_m.shape)
         self.has_offset = bool(np.any(self.offset_cat != 0.0))
         self.band_scale = driving.band_scale
         self.rolling_resistance_weight = driving.rolling_resistance_weight
@@ -674,17 +712,25 @@ class LearnedProfile:
         return float(np.interp(position_m, self.s, self.mass_offset_kg))
 
     def table_j(self, model: VehicleModel, rho_kg_m3: float,
-                anchor_kg: float = 0.0) -> FloatArray:
+                anchor: tuple[float, float] | None = None) -> FloatArray:
         """Expected net energy [J] from each grid point to the end for ``model``.
 
-        The mass on each segment is ``model.mass_kg + mass_offset(s) - anchor_kg``: with
-        ``anchor_kg`` = the offset where the mass was estimated, the trip's offset from the
-        class's load profile is carried along the rest of the route.
+        Without ``anchor`` the mass on each segment is the class's load profile,
+        ``model.mass_kg + mass_offset(s)`` (``model`` at the reference mass). With
+        ``anchor = (position_m, reference_mass_kg)``, ``model.mass_kg`` is the trip's estimate
+        there: its offset from the profile, ``d = model.mass_kg - reference - offset(position)``,
+        persists ahead as ``d * persistence(s - position)`` on top of the profile.
         """
-        if self.has_offset:
+        if self.has_offset or anchor is not None:
             # The tractive force is linear in the mass: add (dm) (k a + g (f_r cos + sin)).
             force = model.tractive_force_n(self.v_cat, self.a_cat, self.g_cat, rho_kg_m3)
-            dm = self.offset_cat - anchor_kg
+            if anchor is None:
+                dm = self.offset_cat
+            else:
+                pos, reference = anchor
+                d = model.mass_kg - reference - self.offset_at(pos)
+                keep = np.interp(self.mid_cat - pos, self.persistence_lag_m, self.persistence)
+                dm = reference + self.offset_cat + d * keep - model.mass_kg
             force += dm * (model.rotating_mass_factor * self.a_cat + model.gravity_mps2
                            * (model.rolling_resistance_coefficient * self.cos_cat
                               + self.sin_cat))

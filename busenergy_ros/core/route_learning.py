@@ -138,6 +138,7 @@ class LearnResult:
     notes: list[str] = field(default_factory=list)
     class_trips: dict[str, list[str]] = field(default_factory=dict)
     loo: dict[str, LooResult] = field(default_factory=dict)
+    mass_gain: float = 1.0
 
     @property
     def schedule_text(self) -> str:
@@ -530,9 +531,41 @@ def windows_from_trips(hours: list[float], labels: list[str]
     return list(out.items())
 
 
+def mass_persistence(groups: list[list[TripFeatures]], grid: FloatArray) -> FloatArray:
+    """How much of a trip's offset from its class's load profile persists, by distance ahead.
+
+    The offsets ``d_k(s)`` of the online mass estimates from their class's mean profile,
+    pooled over the classes: ``psi(L) = sum d_k(s) d_k(s + L) / sum d_k(s)^2`` (the least
+    squares regression of the offset ``L`` ahead on the present one; the estimation noise in
+    the present offset shrinks it as it should), smoothed, clipped to [0, 1] and made
+    non-increasing. On ``grid`` read as distances ahead [m]; 1 at 0. Fewer than two trips
+    in every class: 1 everywhere (the offset is carried to the end, as without it).
+    """
+    n = len(grid)
+    num = np.zeros(n)
+    den = np.zeros(n)
+    for members in groups:
+        tracks = [f.mass_bins_kg for f in members if f.mass_bins_kg is not None]
+        if len(tracks) < 2:
+            continue
+        dev = np.stack(tracks)
+        dev = dev - dev.mean(axis=0)
+        for row in dev:
+            num += np.correlate(row, row, mode='full')[n - 1:]
+            den += np.cumsum(row ** 2)[::-1]   # at L: the sum over s <= n - 1 - L of d(s)^2
+    if not np.any(den > 0.0):
+        return np.ones(n)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        psi = np.where(den > 0.0, num / den, 0.0)
+    psi = np.minimum.accumulate(np.clip(_smooth(psi, 21), 0.0, 1.0))
+    psi[0] = 1.0
+    return psi
+
+
 def _class_arrays(members: list[TripFeatures], grid: FloatArray, route: Route,
                   rows: FloatArray, name: str, model: VehicleModel,
-                  profile: ProfileSettings, base: Route) -> DrivingClass:
+                  profile: ProfileSettings, base: Route,
+                  persistence: FloatArray) -> DrivingClass:
     """One driving class learned from ``members`` on the learned rows."""
     mean, std, clusters, spread = _class_columns(name, members, grid, route)
     p = np.zeros(len(rows))
@@ -552,7 +585,8 @@ def _class_arrays(members: list[TripFeatures], grid: FloatArray, route: Route,
               if tracks else np.zeros(len(rows)))
     cls = DrivingClass(name, rows, np.interp(rows, grid, mean), np.interp(rows, grid, std),
                        p, dwell, dwell_std, np.interp(rows, grid, spread), np.ones(len(rows)),
-                       ref_mass, ref_fr, offset, 1.0, rolling_resistance_weight(members))
+                       ref_mass, ref_fr, offset, np.interp(rows, grid, persistence), 1.0,
+                       rolling_resistance_weight(members))
     return _with_energy_scale(cls, base, model, profile, members, grid)
 
 
@@ -584,42 +618,88 @@ class LooResult:
     trips: dict[str, dict[str, float]]
 
 
+@dataclass
+class LooPoints:
+    """Leave-one-out predictions of one class's member trips (:func:`leave_one_out`).
+
+    Per trip ``(name, error without the trip's mass offset [J], error with it [J], band
+    half width [J], trip energy [J])``; ``size`` is the number of members.
+    """
+
+    size: int
+    trips: list[tuple[str, FloatArray, FloatArray, FloatArray, float]]
+
+
 def leave_one_out(name: str, members: list[TripFeatures], build: Any, base: Route,
                   model: VehicleModel, profile: ProfileSettings, model_error_share: float,
-                  nominal: float) -> LooResult | None:
-    """Calibrate the band of class ``name`` leave-one-out (module docstring).
+                  nominal: float) -> LooPoints | None:
+    """Predict each member trip of class ``name`` from the others (module docstring).
 
     Each member trip is predicted, every :data:`EVAL_PERIOD_S` of its own run, by the
     predictor of the class learned from the other members, with what the node would know
-    then (position, air density, the online mass estimate). ``band_scale`` is the
-    ``nominal`` quantile of ``|error| / half width`` over all those points, so that the band
-    covers the nominal share of them; also the per-trip MAE and the coverage with the scale.
-    None with fewer than :data:`MIN_LOO_TRIPS` members or no measured power.
+    then (position, air density, the online mass estimate), twice: with the trip's mass
+    offset from the load profile carried forward and without it (the class's load profile
+    alone). None with fewer than :data:`MIN_LOO_TRIPS` members or no measured power.
     """
     if len(members) < MIN_LOO_TRIPS or any(f.eval_points is None for f in members):
         return None
     z = coverage_z(nominal)
-    per_trip: list[tuple[str, FloatArray, FloatArray, float]] = []
+    out = []
     for k, trip in enumerate(members):
         fold = build(name, [f for j, f in enumerate(members) if j != k])
         pred = EnergyToGoPredictor(base, model, profile, fold)
+        plain = EnergyToGoPredictor(base, model, profile, fold)
         assert pred.learned is not None and trip.eval_points is not None
         reference = pred.learned.reference
-        errors, halves = [], []
-        for t_s, pos, actual, rho, mass, mass_std, fr in trip.eval_points.tolist():
-            del t_s
+        with_mass, without, halves = [], [], []
+        rho_plain = math.nan
+        for _t, pos, actual, rho, mass, mass_std, fr in trip.eval_points.tolist():
             warm = math.isfinite(mass)
             pred.recompute_learned(reference, rho, (mass, mass_std, fr) if warm else None, pos)
             e = pred.energy_to_go_j(pos)
             lo, hi = pred.learned_band_j(pos, e, warm, model_error_share, z)
-            errors.append(e - actual)
+            if not abs(rho - rho_plain) <= 1e-3 * rho:   # the profile alone: rho only
+                plain.recompute_learned(reference, rho, None, pos)
+                rho_plain = rho
+            with_mass.append(e - actual)
+            without.append(plain.energy_to_go_j(pos) - actual)
             halves.append(max(0.5 * (hi - lo), 1e-9))
-        total = trip.measured_net_j if trip.measured_net_j else 1.0
-        per_trip.append((trip.name, np.array(errors), np.array(halves), abs(total)))
-    ratios = np.concatenate([np.abs(e) / h for _, e, h, _ in per_trip])
-    scale = float(np.clip(np.quantile(ratios, nominal), 0.1, 10.0))
+        total = abs(trip.measured_net_j) if trip.measured_net_j else 1.0
+        out.append((trip.name, np.array(without), np.array(with_mass), np.array(halves),
+                    total))
+    return LooPoints(len(members), out)
+
+
+def mass_gain(points: list[LooPoints]) -> float:
+    """How much of the trip's mass offset to carry forward [0..1], from leave-one-out.
+
+    The prediction is close to linear in the carried offset, so the error at gain ``g`` is
+    ``e0 + g (e1 - e0)``; the least-squares ``g`` over every point of every class, clipped.
+    1 without leave-one-out points (the offset as estimated).
+    """
+    e0 = np.concatenate([t[1] / t[4] for p in points for t in p.trips]) if points else None
+    if e0 is None or len(e0) == 0:
+        return 1.0
+    e1 = np.concatenate([t[2] / t[4] for p in points for t in p.trips])
+    d = e1 - e0
+    den = float(d @ d)
+    return float(np.clip(-float(e0 @ d) / den, 0.0, 1.0)) if den > 0.0 else 1.0
+
+
+def calibrate_band(points: LooPoints, gain: float, nominal: float) -> LooResult:
+    """``band_scale``: the ``nominal`` quantile of ``|error| / half width`` over the points
+    (errors at the mass ``gain``), so that the band covers the nominal share of them, times
+    the fold-to-class factor; with the per-trip MAE, coverage and width it gives."""
+    errs = [(name, e0 + gain * (e1 - e0), half, total)
+            for name, e0, e1, half, total in points.trips]
+    ratios = np.concatenate([np.abs(e) / h for _, e, h, _ in errs])
+    # A fold learns from K - 1 trips, the class from K: its prediction error variance is
+    # ~(1 + 1/K) / (1 + 1/(K - 1)) of the folds' (the mean of K trips vs K - 1).
+    k = points.size
+    fold_to_class = math.sqrt((1.0 + 1.0 / k) / (1.0 + 1.0 / (k - 1)))
+    scale = float(np.clip(np.quantile(ratios, nominal) * fold_to_class, 0.1, 10.0))
     trips = {}
-    for trip_name, err, half, total in per_trip:
+    for trip_name, err, half, total in errs:
         trips[trip_name] = {
             'mae_pct_of_trip': 100.0 * float(np.mean(np.abs(err))) / total,
             'band_coverage': float(np.mean(np.abs(err) <= scale * half)),
@@ -714,21 +794,34 @@ def learn(route: Route, trips: list[tuple[str, TripInput]], model: VehicleModel,
         decel_mps2=decel if math.isfinite(decel) else profile.decel_mps2,
         step_m=profile.step_m, stop_dwell_scale=profile.stop_dwell_scale)
 
+    class_groups = [[feats[k] for k in idx] for name, idx in groups.items()
+                    if name != ALL_CLASS or len(groups) == 1]
+    persistence = mass_persistence(class_groups, grid)
+
     def build(name: str, members: list[TripFeatures]) -> DrivingClass:
-        return _class_arrays(members, grid, route, rows, name, model, learned_profile, base)
+        return _class_arrays(members, grid, route, rows, name, model, learned_profile, base,
+                             persistence)
 
     classes = []
-    loo: dict[str, LooResult] = {}
+    points: dict[str, LooPoints] = {}
     for name, idx in groups.items():
         members = [feats[k] for k in idx]
-        cls = build(name, members)
+        classes.append(build(name, members))
         check = (leave_one_out(name, members, build, base, model, learned_profile,
                                model_error_share, nominal_coverage)
                  if name != ALL_CLASS or len(groups) == 1 else None)
         if check is not None:
-            loo[name] = check
-            cls = dataclasses.replace(cls, band_scale=check.band_scale)
-        classes.append(cls)
+            points[name] = check
+    gain = mass_gain(list(points.values()))
+    loo = {name: calibrate_band(p, gain, nominal_coverage) for name, p in points.items()}
+    classes = [dataclasses.replace(c, mass_persistence=gain * np.asarray(c.mass_persistence),
+                                   band_scale=loo[c.name].band_scale if c.name in loo
+                                   else c.band_scale)
+               for c in classes]
+    if points:
+        notes.append(f'leave-one-out over the learning trips: the online mass offset is '
+                     f'carried forward with gain {gain:.2f}; band scale '
+                     + ', '.join(f'{n} {r.band_scale:.2f}' for n, r in loo.items()))
     if len(groups) > 1:
         # 'all' is only the fallback outside every class window: the widest class band.
         widest = max((c.band_scale for c in classes if c.name != ALL_CLASS), default=1.0)
@@ -741,6 +834,7 @@ def learn(route: Route, trips: list[tuple[str, TripInput]], model: VehicleModel,
     result = LearnResult(learned, classes, schedule, accel, decel, feats, refused, notes,
                          {name: [feats[k].name for k in idx] for name, idx in groups.items()})
     result.loo = loo
+    result.mass_gain = gain
     return result
 
 
@@ -834,5 +928,6 @@ def summary(result: LearnResult) -> dict[str, Any]:
         'energy_to_go.classes': result.schedule_text,
         'accel_mps2': finite(result.accel_mps2),
         'decel_mps2': finite(result.decel_mps2),
+        'mass_offset_gain': result.mass_gain,
         'notes': list(result.notes),
     }

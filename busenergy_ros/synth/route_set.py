@@ -19,6 +19,11 @@ passengers and so longer dwells (the dwell follows the boarding and alighting pa
 passengers, dwell, light phases (from the time of day) and weather (2..24 degC, 99..103 kPa,
 40..90 % humidity) change from trip to trip. :data:`LEARN` and :data:`EVALUATE` split each
 route's trips 6 / 2 (one peak and one off-peak trip held out).
+
+``set_seed`` (default 0, the set the project develops on) draws another set of the same design:
+other traffic, passengers, light phases and weather, and start times moved by up to +-40 min
+(``set_seed`` 1.. are the held-out sets the tests and ``bench_energy_to_go.py --set-seed``
+check the same targets on).
 """
 from __future__ import annotations
 
@@ -66,17 +71,21 @@ class TripSpec:
         return f'{self.route}_{self.index}_{"peak" if self.peak else "offpeak"}'
 
 
-def trip_spec(route: str, index: int) -> TripSpec:
-    """The ``index``-th trip (0..7) of ``route``; deterministic.
+def trip_spec(route: str, index: int, set_seed: int = 0) -> TripSpec:
+    """The ``index``-th trip (0..7) of ``route`` in set ``set_seed``; deterministic.
 
     Raises:
-        ValueError: Unknown route or index.
+        ValueError: Unknown route, index or a negative set seed.
     """
-    if route not in _ROUTE_SEED or not 0 <= index < len(TRIP_TIMES):
-        raise ValueError(f'no trip {index} on route {route!r} (routes {ROUTES}, index 0..7)')
+    if route not in _ROUTE_SEED or not 0 <= index < len(TRIP_TIMES) or set_seed < 0:
+        raise ValueError(f'no trip {index} on route {route!r} in set {set_seed} (routes '
+                         f'{ROUTES}, index 0..7, set seed >= 0)')
     hour, peak = TRIP_TIMES[index]
-    seed = 1000 * _ROUTE_SEED[route] + index
+    seed = 1000 * _ROUTE_SEED[route] + index + 100_000 * set_seed
     rng = np.random.default_rng([seed, 7])
+    if set_seed:
+        # Another day plan: the start time within 40 minutes of the set-0 one, same period.
+        hour = float(hour + rng.uniform(-40.0, 40.0) / 60.0)
     t0_ns = DAY0_NS + index * DAY_NS + int(round(hour * 3600.0)) * 1_000_000_000
     heavy = HEAVY_ZONES if (route == 'congested' and peak) else ()
     if route == 'short' and peak:
