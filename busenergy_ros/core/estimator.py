@@ -136,6 +136,7 @@ NOISE_PRIOR_SAMPLES = 600.0
 NOISE_MAX_DT_RATIO = 1.25
 #: Variance of the third difference of white noise, in units of its variance.
 THIRD_DIFF_VARIANCE = 20.0
+_INF = math.inf
 #: Prediction intervals kept waiting for measured power (at 10 Hz: 7 min); older ones are left
 #: out of the comparison.
 MAX_PENDING_INTERVALS = 4096
@@ -157,8 +158,23 @@ class FilterKernel:
     slope_norm: float
 
 
-def filter_kernels(window_samples: int, order: int) -> list[FilterKernel]:
-    """The kernels for windows of 1..N samples (index n - 1 holds the n-sample kernel)."""
+def filter_kernels(window_samples: int, order: int) -> tuple[FilterKernel, ...]:
+    """The kernels for windows of 1..N samples (index n - 1 holds the n-sample kernel).
+
+    Computed once per ``(window_samples, order)`` (31 pseudo-inverses cost more than a whole
+    36-minute trip's filtering) and shared: the kernels are immutable.
+    """
+    key = (window_samples, order)
+    cached = _KERNEL_CACHE.get(key)
+    if cached is None:
+        cached = _KERNEL_CACHE[key] = tuple(_compute_kernels(window_samples, order))
+    return cached
+
+
+_KERNEL_CACHE: dict[tuple[int, int], tuple[FilterKernel, ...]] = {}
+
+
+def _compute_kernels(window_samples: int, order: int) -> list[FilterKernel]:
     out = []
     for n in range(1, window_samples + 1):
         if n == 1:
@@ -238,7 +254,7 @@ def reject_speed_reason(t_s: float, v_mps: float, settings: FilterSettings) -> s
     return ''
 
 
-@dataclass
+@dataclass(slots=True)
 class SampleResult:
     """What one accepted speed sample produced (the model is evaluated at ``t_model_s``)."""
 
@@ -426,79 +442,115 @@ class StreamingEstimator:
         return True
 
     # ---- speed -------------------------------------------------------------------------
-    def on_velocity(self, t_s: float, v_mps: float) -> SampleResult | None:
-        """Process one speed sample; the prediction, or None if the sample was rejected."""
+    def _speed_reject(self, t_s: float, v_mps: float) -> None:
+        """Count a rejected speed sample with its reason (the fast check failed)."""
         reason = reject_speed_reason(t_s, v_mps, self.settings)
-        if not reason and self.t_last_s is not None and t_s <= self.t_last_s:
+        if not reason:
             reason = 'velocity stamp not increasing'
-        if reason:
-            self.counters.velocity_rejected += 1
-            self.counters.last_reject_reason = reason
+        self.counters.velocity_rejected += 1
+        self.counters.last_reject_reason = reason
+
+    def on_velocity(self, t_s: float, v_mps: float) -> SampleResult | None:
+        """Process one speed sample; the prediction, or None if the sample was rejected.
+
+        Plain float arithmetic throughout (no numpy per message): the node calls this for
+        every ``velocity`` message.
+        """
+        settings = self.settings
+        t_last = self.t_last_s
+        # Accepted iff the stamp is finite and after the last one and the speed is finite and
+        # plausible (NaN fails every comparison); the reason is worked out only on rejection.
+        if not (-settings.negative_speed_tolerance_mps < v_mps <= settings.max_speed_mps
+                and -_INF < t_s < _INF and (t_last is None or t_s > t_last)):
+            self._speed_reject(t_s, v_mps)
             return None
         v = v_mps if v_mps > 0.0 else 0.0
-        dt = 0.0 if self.t_last_s is None else t_s - self.t_last_s
-        restarted = self.t_last_s is None or dt > self.settings.max_gap_s
-        if restarted:
-            if self.t_last_s is not None:
+        xs, vs, hist = self._win_x, self._win_v, self._hist
+        if t_last is None or t_s - t_last > settings.max_gap_s:
+            restarted = True
+            if t_last is not None:
                 self.counters.gaps += 1
-            self._win_x.clear()
-            self._win_v.clear()
-            self._hist.clear()
+            xs.clear()
+            vs.clear()
+            hist.clear()
             self._t_segment = t_s
             self._t_model_last = None
             self._seg_count = 0
         else:
-            step = 0.5 * (self.v_last_mps + v) * dt
+            restarted = False
+            step = 0.5 * (self.v_last_mps + v) * (t_s - t_last)
             self.position_m += step
             self.distance_m += step
-        self._win_x.append(t_s - self._t_segment)
-        self._win_v.append(v)
-        hist = self._hist
+        t_seg = self._t_segment
+        xs.append(t_s - t_seg)
+        vs.append(v)
         hist.append((t_s, v))
-        if len(hist) == 4:
-            self._noise_update(hist)
-        kernel = self._kernels[len(self._win_v) - 1]
-        xs, vs = self._win_x, self._win_v
-        v_hat = sum(map(mul, kernel.value, vs))
-        x_model = sum(map(mul, kernel.value, xs))
-        if len(vs) > 1:
-            step_s = sum(map(mul, kernel.slope, xs))
-            mean_step_s = (xs[-1] - xs[0]) / (len(xs) - 1)
+        if len(hist) == 4:  # the newest third difference, moving and on a regular grid
+            (t0, v0), (t1, v1), (t2, v2), (t3, v3) = hist
+            if (v0 > NOISE_MIN_SPEED_MPS and v1 > NOISE_MIN_SPEED_MPS
+                    and v2 > NOISE_MIN_SPEED_MPS and v3 > NOISE_MIN_SPEED_MPS):
+                d1, d2, d3 = t1 - t0, t2 - t1, t3 - t2
+                if not max(d1, d2, d3) > NOISE_MAX_DT_RATIO * min(d1, d2, d3):
+                    d = v3 - 3.0 * v2 + 3.0 * v1 - v0
+                    self._noise_sum += d * d
+                    self._noise_count += 1
+        size = len(vs)
+        kernel = self._kernels[size - 1]
+        h = kernel.value
+        v_hat = sum(map(mul, h, vs))
+        x_model = sum(map(mul, h, xs))
+        if size > 1:
+            g = kernel.slope
+            step_s = sum(map(mul, g, xs))
+            mean_step_s = (xs[-1] - xs[0]) / (size - 1)
             if step_s < 0.5 * mean_step_s:  # pathological timing: use the mean period
                 step_s = mean_step_s
-            a_hat = sum(map(mul, kernel.slope, vs)) / step_s
-            sigma_a = self.speed_noise_std_mps * kernel.slope_norm / step_s
+            a_hat = sum(map(mul, g, vs)) / step_s
         else:
-            a_hat = sigma_a = 0.0
+            a_hat = 0.0
         if v_hat < 0.0:
             v_hat = 0.0
-        t_model = self._t_segment + x_model
+        t_model = t_seg + x_model
         s_model = self.position_m + (t_model - t_s) * v_hat
-        grade = self.route.grade_scalar(s_model) if self.route is not None else 0.0
+        route = self.route
+        grade = route.grade_scalar(s_model) if route is not None else 0.0
         rho = self.rho_kg_m3
         count = self._seg_count
         self._seg_count = count + 1
-        corrected = (count & 1 == 0 and sigma_a > 0.0 and v_hat >= STANDSTILL_SPEED_MPS
-                     and self.settings.variance_correction)
+        corrected = False
+        if (count & 1 == 0 and size > 1 and v_hat >= STANDSTILL_SPEED_MPS
+                and settings.variance_correction):
+            prior = settings.speed_noise_mps
+            sigma_a = (math.sqrt((NOISE_PRIOR_SAMPLES * prior * prior
+                                  + self._noise_sum / THIRD_DIFF_VARIANCE)
+                                 / (NOISE_PRIOR_SAMPLES + self._noise_count))
+                       * kernel.slope_norm / step_s)
+            corrected = sigma_a > 0.0
         if corrected:
             power, probe = self.model.power_probe_scalar(
                 v_hat, a_hat, sigma_a if count & 2 == 0 else -sigma_a, grade, rho)
         else:
             power = self.model.power_scalar(v_hat, a_hat, grade, rho)
         t_prev = self._t_model_last
+        lag = settings.power_lag_s
         if t_prev is not None:
             held = t_model - t_prev
             if held < 0.0:
                 held = 0.0
+            pos = power if power > 0.0 else 0.0
+            neg = -power if power < 0.0 else 0.0
+            if corrected:
+                # EnergyTotals.add_corrected, inline.
+                pos = 3.0 * pos - 2.0 * (probe if probe > 0.0 else 0.0)
+                neg = 3.0 * neg - 2.0 * (-probe if probe < 0.0 else 0.0)
+            e_pos = pos * held
+            e_neg = neg * held
             pred = self.predicted
             d0, r0 = pred.discharged_j, pred.regenerated_j
-            if corrected:
-                pred.add_corrected(power, probe, held)
-            else:
-                pred.add(power, held)
+            pred.discharged_j = d0 + e_pos
+            pred.regenerated_j = r0 + e_neg
             if held > 0.0:
                 self.predicted_s += held
-                lag = self.settings.power_lag_s
                 self._queue_interval(t_prev + lag, t_model + lag, pred.discharged_j - d0,
                                      pred.regenerated_j - r0)
         self._t_model_last = t_model
@@ -507,8 +559,7 @@ class StreamingEstimator:
         self.v_last_mps = v
         self.last_predicted_power_w = power
         self.counters.velocity_accepted += 1
-        return SampleResult(t_s, t_model + self.settings.power_lag_s, power, v_hat, a_hat,
-                            s_model, grade, restarted)
+        return SampleResult(t_s, t_model + lag, power, v_hat, a_hat, s_model, grade, restarted)
 
     def _queue_interval(self, t0: float, t1: float, discharged_j: float,
                         regenerated_j: float) -> None:
@@ -625,30 +676,44 @@ def speed_noise_vectorized(t_s: FloatArray, v_mps: FloatArray, pos_in_segment: n
         np.intp], prior_mps: float) -> FloatArray:
     """Vectorised twin of the streaming noise estimate (value after each sample) [m/s]."""
     n = len(t_s)
-    d2 = np.zeros(n)
+    count: FloatArray = np.zeros(n)
+    total: FloatArray = np.zeros(n)
     if n >= 4:
         v0, v1, v2, v3 = v_mps[:-3], v_mps[1:-2], v_mps[2:-1], v_mps[3:]
-        d1, dd2, d3 = t_s[1:-2] - t_s[:-3], t_s[2:-1] - t_s[1:-2], t_s[3:] - t_s[2:-1]
+        dt = np.diff(t_s)
+        d1, dd2, d3 = dt[:-2], dt[1:-1], dt[2:]
         lo = np.minimum(np.minimum(d1, dd2), d3)
         hi = np.maximum(np.maximum(d1, dd2), d3)
-        ok = ((pos_in_segment[3:] >= 3) & (v0 > NOISE_MIN_SPEED_MPS) & (v1 > NOISE_MIN_SPEED_MPS)
-              & (v2 > NOISE_MIN_SPEED_MPS) & (v3 > NOISE_MIN_SPEED_MPS)
-              & ~(hi > NOISE_MAX_DT_RATIO * lo))
-        d = v3 - 3.0 * v2 + 3.0 * v1 - v0
-        d2[3:] = np.where(ok, d * d, 0.0)
-        count: FloatArray = np.concatenate((np.zeros(3), np.cumsum(ok).astype(np.float64)))
-    else:
-        count = np.zeros(n)
-    total = np.cumsum(d2)
-    var = ((NOISE_PRIOR_SAMPLES * prior_mps * prior_mps + total / THIRD_DIFF_VARIANCE)
-           / (NOISE_PRIOR_SAMPLES + count))
-    out: FloatArray = np.sqrt(var)
+        moving = v_mps > NOISE_MIN_SPEED_MPS
+        ok = moving[:-3] & moving[1:-2]
+        ok &= moving[2:-1]
+        ok &= moving[3:]
+        ok &= pos_in_segment[3:] >= 3
+        lo *= NOISE_MAX_DT_RATIO
+        ok &= ~(hi > lo)
+        d = v3 - 3.0 * v2
+        d += 3.0 * v1
+        d -= v0
+        d *= d
+        d *= ok  # 0 where the third difference does not count
+        np.cumsum(d, out=total[3:])
+        np.cumsum(ok, out=count[3:])
+    total /= THIRD_DIFF_VARIANCE
+    total += NOISE_PRIOR_SAMPLES * prior_mps * prior_mps
+    count += NOISE_PRIOR_SAMPLES
+    total /= count
+    out: FloatArray = np.sqrt(total, out=total)
     return out
 
 
 def filter_vectorized(t_s: FloatArray, v_mps: FloatArray, restarted: npt.NDArray[np.bool_],
                       settings: FilterSettings) -> FilterOutput:
-    """Vectorised twin of the streaming speed/acceleration filter (see module docstring)."""
+    """Vectorised twin of the streaming speed/acceleration filter (see module docstring).
+
+    Full windows (the bulk of a trip) are four convolutions over the whole trip with the
+    ``N``-sample kernels; the few samples near a segment start, whose windows are shorter,
+    are then recomputed group by group with their own kernels.
+    """
     n = len(t_s)
     window = settings.filter_window_samples
     kernels = filter_kernels(window, settings.polynomial_order)
@@ -657,46 +722,59 @@ def filter_vectorized(t_s: FloatArray, v_mps: FloatArray, restarted: npt.NDArray
     pos = idx - seg_start
     t_seg = t_s[seg_start]
     x = t_s - t_seg
-    size = np.minimum(pos + 1, window)
     v_hat = np.empty(n)
     x_model = np.empty(n)
-    slope_v = np.zeros(n)
-    step = np.ones(n)
-    mean_step = np.ones(n)
-    norm = np.zeros(n)
-    for m in range(1, window + 1):
-        rows = np.flatnonzero(size == m)
-        if rows.size == 0:
-            continue
-        kern = kernels[m - 1]
-        h = np.asarray(kern.value)
-        g = np.asarray(kern.slope)
-        if m == window and m > 1:
-            # Full windows (samples i - m + 1 .. i): convolutions, output index i - m + 1.
-            out = rows - m + 1
-            v_hat[rows] = np.convolve(v_mps, h[::-1], 'valid')[out]
-            x_model[rows] = np.convolve(x, h[::-1], 'valid')[out]
-            slope_v[rows] = np.convolve(v_mps, g[::-1], 'valid')[out]
-            step[rows] = np.convolve(x, g[::-1], 'valid')[out]
-            mean_step[rows] = (x[rows] - x[out]) / (m - 1)
-            norm[rows] = kern.slope_norm
-            continue
-        cols = rows[:, None] + np.arange(1 - m, 1)[None, :]
-        xw, vw = x[cols], v_mps[cols]
-        v_hat[rows] = vw @ h
-        x_model[rows] = xw @ h
-        if m > 1:
+    slope_v = np.empty(n)
+    step = np.empty(n)
+    mean_step = np.empty(n)
+    norm = np.empty(n)
+    full = window - 1  # rows from here on may hold a full window
+    if window > 1 and n >= window:
+        kern = kernels[window - 1]
+        h = np.asarray(kern.value)[::-1]
+        g = np.asarray(kern.slope)[::-1]
+        # Samples i - N + 1 .. i: output index i - N + 1 of a 'valid' convolution.
+        v_hat[full:] = np.convolve(v_mps, h, 'valid')
+        x_model[full:] = np.convolve(x, h, 'valid')
+        slope_v[full:] = np.convolve(v_mps, g, 'valid')
+        step[full:] = np.convolve(x, g, 'valid')
+        np.subtract(x[full:], x[:n - full], out=mean_step[full:])
+        mean_step[full:] /= full
+        norm[full:] = kern.slope_norm
+    # Shorter windows (segment starts): pos < N - 1, grouped by their length.
+    part = np.flatnonzero(pos < full) if window > 1 else idx
+    if part.size:
+        size = np.minimum(pos[part] + 1, window)
+        for m in np.unique(size).tolist():
+            rows = part[size == m]
+            kern = kernels[m - 1]
+            if m == 1:
+                v_hat[rows] = v_mps[rows]
+                x_model[rows] = x[rows]
+                slope_v[rows] = 0.0
+                step[rows] = 1.0
+                mean_step[rows] = 1.0
+                norm[rows] = 0.0
+                continue
+            cols = rows[:, None] + np.arange(1 - m, 1)[None, :]
+            xw, vw = x[cols], v_mps[cols]
+            h = np.asarray(kern.value)
+            g = np.asarray(kern.slope)
+            v_hat[rows] = vw @ h
+            x_model[rows] = xw @ h
             slope_v[rows] = vw @ g
             step[rows] = xw @ g
             mean_step[rows] = (xw[:, -1] - xw[:, 0]) / (m - 1)
             norm[rows] = kern.slope_norm
-    step = np.where(step < 0.5 * mean_step, mean_step, step)
-    single = size == 1
-    accel = np.where(single, 0.0, slope_v / step)
+    # Pathological timing: the mean period instead of the fitted one.
+    np.copyto(step, mean_step, where=step < 0.5 * mean_step)
+    accel = np.divide(slope_v, step, out=slope_v)  # 0 / 1 = 0 for single samples
     noise = speed_noise_vectorized(t_s, v_mps, pos, settings.speed_noise_mps)
-    accel_std = np.where(single, 0.0, noise * norm / step)
-    return FilterOutput(np.maximum(v_hat, 0.0), accel, t_seg + x_model, accel_std, noise,
-                        pos)
+    accel_std = noise * norm
+    accel_std /= step  # 0 for single samples (norm 0, step 1)
+    np.maximum(v_hat, 0.0, out=v_hat)
+    x_model += t_seg
+    return FilterOutput(v_hat, accel, x_model, accel_std, noise, pos)
 
 
 def nearest_samples(t_query: FloatArray, t_s: FloatArray, values: FloatArray,
@@ -756,34 +834,64 @@ def predict_trip(model: VehicleModel, t_s: npt.ArrayLike, v_mps: npt.ArrayLike,
     t_all = np.asarray(t_s, dtype=np.float64)
     v_all = np.asarray(v_mps, dtype=np.float64)
     accepted = accept_speed_samples(t_all, v_all, settings)
-    t = t_all[accepted]
-    v = np.maximum(v_all[accepted], 0.0)
     rho_all = np.broadcast_to(np.asarray(rho_kg_m3, dtype=np.float64), t_all.shape)
-    rho = np.ascontiguousarray(rho_all[accepted])
+    if accepted.all():  # the usual case: no copies
+        t = t_all
+        v = np.maximum(v_all, 0.0)
+        rho = np.ascontiguousarray(rho_all)
+    else:
+        t = t_all[accepted]
+        v = np.maximum(v_all[accepted], 0.0)
+        rho = np.ascontiguousarray(rho_all[accepted])
+    n = len(t)
     dt = np.diff(t, prepend=np.nan)
     restarted = ~(dt <= settings.max_gap_s)
-    step = np.where(restarted, 0.0, 0.5 * (np.concatenate(([0.0], v[:-1])) + v)
-                    * np.where(restarted, 0.0, dt))
+    # Trapezoid per step, 0 at a segment start (the streaming twin adds nothing there).
+    step = np.empty(n)
+    if n:
+        step[0] = 0.0
+        np.add(v[:-1], v[1:], out=step[1:])
+        step[1:] *= 0.5
+        step[1:] *= dt[1:]
+        np.copyto(step, 0.0, where=restarted)
     distance = np.cumsum(step)
     filt = filter_vectorized(t, v, restarted, settings)
     v_hat, a_hat, t_model = filt.speed_mps, filt.accel_mps2, filt.t_model_s
-    position = distance + (t_model - t) * v_hat
+    position = t_model - t
+    position *= v_hat
+    position += distance
     grade = route.grade_at(position) if route is not None else np.zeros_like(t)
     power = model.power_w(v_hat, a_hat, grade, rho)
-    held = np.where(restarted, 0.0, np.maximum(np.diff(t_model, prepend=np.nan), 0.0))
+    held = np.diff(t_model, prepend=np.nan)
+    np.maximum(held, 0.0, out=held)
+    np.copyto(held, 0.0, where=restarted)
     pos_w = np.maximum(power, 0.0)
-    neg_w = np.maximum(-power, 0.0)
+    neg_w = np.negative(power)
+    np.maximum(neg_w, 0.0, out=neg_w)
     if settings.variance_correction:
-        corr = np.flatnonzero((filt.position_in_segment & 1 == 0) & (filt.accel_std_mps2 > 0.0)
+        pis = filt.position_in_segment
+        corr = np.flatnonzero((pis & 1 == 0) & (filt.accel_std_mps2 > 0.0)
                               & (v_hat >= STANDSTILL_SPEED_MPS))
         if corr.size:
-            std = filt.accel_std_mps2[corr]
-            probe_a = a_hat[corr] + np.where(filt.position_in_segment[corr] & 2 == 0, std, -std)
-            probe = model.power_w(v_hat[corr], probe_a, grade[corr], rho[corr])
-            pos_w[corr] = 3.0 * pos_w[corr] - 2.0 * np.maximum(probe, 0.0)
-            neg_w[corr] = 3.0 * neg_w[corr] - 2.0 * np.maximum(-probe, 0.0)
-    e_pos = pos_w * held
-    e_neg = neg_w * held
+            std = filt.accel_std_mps2.take(corr)
+            np.copyto(std, -std, where=pis.take(corr) & 2 != 0)
+            std += a_hat.take(corr)  # the probe's acceleration: a_hat +- sigma_a
+            probe = model.power_w(v_hat.take(corr), std, grade.take(corr), rho.take(corr))
+            probe_pos = np.maximum(probe, 0.0)
+            probe_pos *= 2.0
+            np.negative(probe, out=probe)
+            np.maximum(probe, 0.0, out=probe)
+            probe *= 2.0
+            pos_c = pos_w.take(corr)
+            pos_c *= 3.0
+            pos_c -= probe_pos
+            pos_w[corr] = pos_c
+            neg_c = neg_w.take(corr)
+            neg_c *= 3.0
+            neg_c -= probe
+            neg_w[corr] = neg_c
+    e_pos = np.multiply(pos_w, held, out=pos_w)
+    e_neg = np.multiply(neg_w, held, out=neg_w)
     totals = EnergyTotals(float(np.sum(e_pos)), float(np.sum(e_neg)))
     return TripPrediction(accepted, t, t_model + settings.power_lag_s, v_hat, a_hat, position,
                           grade, rho, power, restarted, totals, held, filt.speed_noise_mps,

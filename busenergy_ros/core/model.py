@@ -163,28 +163,44 @@ class VehicleModel:
         """Powertrain DC power [W] (without aux) from wheel speed and tractive force."""
         v = np.maximum(np.asarray(speed_mps, dtype=np.float64), 0.0)
         f = np.asarray(force_n, dtype=np.float64)
+        v, f = np.broadcast_arrays(v, f)
+        out: FloatArray = self._powertrain_dc_chunk(np.ascontiguousarray(v).reshape(-1),
+                                                    np.array(f, dtype=np.float64).reshape(-1))
+        return out.reshape(v.shape)
+
+    def _powertrain_dc_chunk(self, v: FloatArray, force: FloatArray) -> FloatArray:
+        """:meth:`powertrain_dc_w` on 1-D arrays (``v`` >= 0); ``force`` is overwritten.
+
+        The same arithmetic as :meth:`power_from_force_scalar`, element by element, with
+        in-place temporaries (the operations, not the arithmetic, are what cost here).
+        """
         ratio = self.gear_ratio / self.wheel_radius_m
         omega = v * ratio
-        torque = f / ratio
+        driving = force > 0.0
+        torque = np.divide(force, ratio, out=force)
         # Regenerating torque beyond the torque-limit curve goes to the friction brakes;
         # driving torque is never below -t_lim, so one maximum serves both branches.
-        t_motor = np.maximum(torque, -self.torque_limit_nm(omega))
-        p_mech = t_motor * omega
-        driving = f > 0.0
+        # At standstill P_max / omega is huge, so the peak torque applies.
+        t_lim = np.maximum(omega, 1e-300)
+        np.divide(self.max_motor_power_w, t_lim, out=t_lim)
+        np.minimum(t_lim, self.max_motor_torque_nm, out=t_lim)
+        np.negative(t_lim, out=t_lim)
+        t_motor = np.maximum(torque, t_lim, out=torque)
+        p_pt = np.multiply(t_motor, omega, out=t_lim)  # p_mech
         if self.loss_map is not None:
-            p_pt = p_mech + self.loss_map.loss(omega, t_motor)
-            regen = np.minimum(p_pt, 0.0)
+            p_pt += self.loss_map.loss(omega, t_motor)
+            regen = np.minimum(p_pt, 0.0, out=t_motor)
         else:
-            p_pt = p_mech / self.drive_efficiency
-            regen = p_mech * self.regen_efficiency
-        regen[v < self.regen_min_speed_mps] = 0.0
+            regen = np.multiply(p_pt, self.regen_efficiency, out=t_motor)
+            p_pt /= self.drive_efficiency
+        np.copyto(regen, 0.0, where=v < self.regen_min_speed_mps)
         if self.drive_efficiency_scale != 1.0:
-            p_pt = p_pt / self.drive_efficiency_scale
+            p_pt /= self.drive_efficiency_scale
         if self.regen_efficiency_scale != 1.0:
-            regen = regen * self.regen_efficiency_scale
-        out: FloatArray = np.where(driving, p_pt, regen)
-        out[v < STANDSTILL_SPEED_MPS] = 0.0
-        return out
+            regen *= self.regen_efficiency_scale
+        np.copyto(p_pt, regen, where=~driving)
+        np.copyto(p_pt, 0.0, where=v < STANDSTILL_SPEED_MPS)
+        return p_pt
 
     def power_w(self, speed_mps: npt.ArrayLike, accel_mps2: npt.ArrayLike,
                 grade: npt.ArrayLike, rho_kg_m3: npt.ArrayLike,
@@ -199,11 +215,32 @@ class VehicleModel:
         out = np.empty(v_all.shape, dtype=np.float64)
         flat_out = out.reshape(-1)
         flats = [x.reshape(-1) for x in (v_all, a_all, g_all, r_all)]
+        m, g_acc = self.mass_kg, self.gravity_mps2
+        k_inertia = self.rotating_mass_factor * m
+        k_roll = self.rolling_resistance_coefficient * m * g_acc
+        k_aero = 0.5 * self.drag_coefficient * self.frontal_area_m2
+        k_grade = m * g_acc
+        wind = self.headwind_mps
         for lo in range(0, flat_out.size, chunk):
             v, a, g, r = (x[lo:lo + chunk] for x in flats)
             v = np.maximum(v, 0.0)
-            force = self.tractive_force_n(v, a, g, r)
-            p_dc = self.powertrain_dc_w(v, force)
+            # F_wheel = inertia + rolling + aero + grade, in this order (tractive_force_n).
+            inv = np.multiply(g, g)
+            inv += 1.0
+            np.sqrt(inv, out=inv)
+            np.divide(1.0, inv, out=inv)  # cos(alpha)
+            force = np.multiply(a, k_inertia)
+            tmp = np.multiply(inv, k_roll)
+            force += tmp
+            rel = v + wind if wind != 0.0 else v
+            np.multiply(r, k_aero, out=tmp)
+            tmp *= rel
+            tmp *= np.abs(rel)
+            force += tmp
+            np.multiply(g, inv, out=tmp)  # sin(alpha)
+            tmp *= k_grade
+            force += tmp
+            p_dc = self._powertrain_dc_chunk(v, force)
             p_dc += self.aux_power_w
             np.maximum(p_dc, -self.max_regen_power_w, out=flat_out[lo:lo + chunk])
         return out

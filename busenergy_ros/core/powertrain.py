@@ -86,6 +86,15 @@ class LossMap:
         self._dw = _uniform_step(self.speeds_rad_s)
         self._dt = _uniform_step(self.torques_nm)
         self._flat = self.loss_w.ravel()
+        # For the vector path: each cell's lower corner and span per axis, and its four corner
+        # losses, indexed by cell ``i * (nt - 1) + j`` (the same values the scalar path reads).
+        self._w_lo = np.ascontiguousarray(self.speeds_rad_s[:-1])
+        self._w_span = np.diff(self.speeds_rad_s)
+        self._t_lo = np.ascontiguousarray(self.torques_nm[:-1])
+        self._t_span = np.diff(self.torques_nm)
+        grid = self.loss_w
+        self._corners = tuple(np.ascontiguousarray(c).ravel() for c in (
+            grid[:-1, :-1], grid[1:, :-1], grid[:-1, 1:], grid[1:, 1:]))
 
     # ---- scalar path -------------------------------------------------------------------
     @staticmethod
@@ -110,7 +119,11 @@ class LossMap:
         return value
 
     def loss_scalar(self, omega_rad_s: float, torque_nm: float) -> float:
-        """Loss [W] at one operating point (plain floats); see module docstring outside grid."""
+        """Loss [W] at one operating point (plain floats); see module docstring outside grid.
+
+        :meth:`_index` and :meth:`_bilinear_scalar` inline (this runs up to three times per
+        speed message), with the same arithmetic.
+        """
         w = omega_rad_s
         scale = 1.0
         if w > self._w_max:
@@ -127,49 +140,96 @@ class LossMap:
             r = t / self._t_min
             scale *= r * r
             t = self._t_min
-        return self._bilinear_scalar(w, t) * scale
+        axis_w, axis_t = self._w, self._t
+        step = self._dw
+        i = int((w - self._w0) / step) if step > 0.0 else bisect.bisect_right(axis_w, w) - 1
+        last = len(axis_w) - 2
+        i = 0 if i < 0 else (last if i > last else i)
+        step = self._dt
+        j = int((t - self._t_min) / step) if step > 0.0 else bisect.bisect_right(axis_t, t) - 1
+        last = len(axis_t) - 2
+        j = 0 if j < 0 else (last if j > last else j)
+        w_lo = axis_w[i]
+        t_lo = axis_t[j]
+        fx = (w - w_lo) / (axis_w[i + 1] - w_lo)
+        fy = (t - t_lo) / (axis_t[j + 1] - t_lo)
+        row0, row1 = self._l[i], self._l[i + 1]
+        value: float = ((row0[j] * (1.0 - fx) + row1[j] * fx) * (1.0 - fy)
+                        + (row0[j + 1] * (1.0 - fx) + row1[j + 1] * fx) * fy)
+        return value * scale
 
     # ---- vector path -------------------------------------------------------------------
-    def _indices(self, axis: FloatArray, step: float, x: FloatArray) -> npt.NDArray[np.intp]:
+    @staticmethod
+    def _cell(axis: FloatArray, step: float, x: FloatArray) -> npt.NDArray[np.intp]:
+        """Cell index of each (already clipped) ``x``: the scalar path's :meth:`_index`."""
         n = len(axis)
         idx: npt.NDArray[np.intp]
         if step > 0.0:
-            idx = ((x - axis[0]) / step).astype(np.intp)
+            q = x - axis[0]
+            q /= step
+            idx = q.astype(np.intp)
         else:
             idx = np.searchsorted(axis, x, side='right') - 1
-        np.clip(idx, 0, n - 2, out=idx)
+        np.maximum(idx, 0, out=idx)
+        np.minimum(idx, n - 2, out=idx)
         return idx
 
     def loss(self, omega_rad_s: npt.ArrayLike, torque_nm: npt.ArrayLike) -> FloatArray:
         """Loss [W] at arrays of operating points (vectorised twin of :meth:`loss_scalar`)."""
-        w = np.asarray(omega_rad_s, dtype=np.float64)
-        t = np.asarray(torque_nm, dtype=np.float64)
-        w_hi = w > self._w_max
-        t_hi = t > self._t_max
-        t_lo = t < self._t_min
-        extrapolate = bool(w_hi.any() or t_hi.any() or t_lo.any())
+        w_in = np.asarray(omega_rad_s, dtype=np.float64)
+        t_in = np.asarray(torque_nm, dtype=np.float64)
+        w_in, t_in = np.broadcast_arrays(w_in, t_in)
+        shape = w_in.shape
+        w_in, t_in = w_in.reshape(-1), t_in.reshape(-1)
+        if w_in.size == 0:
+            return np.zeros(shape)
+        # Outside the grid (rare): extrapolation scale; NaN inputs take this path too.
+        extrapolate = not (w_in.max() <= self._w_max and self._t_min <= t_in.min()
+                           and t_in.max() <= self._t_max)
         if extrapolate:
-            scale = np.where(w_hi, w / self._w_max, 1.0)
-            r_hi = t / self._t_max
-            r_lo = t / self._t_min
+            w_hi = w_in > self._w_max
+            t_hi = t_in > self._t_max
+            t_lo = t_in < self._t_min
+            scale = np.where(w_hi, w_in / self._w_max, 1.0)
+            r_hi = t_in / self._t_max
+            r_lo = t_in / self._t_min
             scale = np.where(t_hi, scale * (r_hi * r_hi),
                              np.where(t_lo, scale * (r_lo * r_lo), scale))
-        w = np.clip(w, self._w0, self._w_max)
-        t = np.clip(t, self._t_min, self._t_max)
-        i = self._indices(self.speeds_rad_s, self._dw, w)
-        j = self._indices(self.torques_nm, self._dt, t)
-        w_lo = self.speeds_rad_s[i]
-        t_lo_grid = self.torques_nm[j]
-        fx = (w - w_lo) / (self.speeds_rad_s[i + 1] - w_lo)
-        fy = (t - t_lo_grid) / (self.torques_nm[j + 1] - t_lo_grid)
-        nt = len(self.torques_nm)
-        k = i * nt + j
-        flat = self._flat
+        w = np.maximum(w_in, self._w0)
+        np.minimum(w, self._w_max, out=w)
+        t = np.maximum(t_in, self._t_min)
+        np.minimum(t, self._t_max, out=t)
+        i = self._cell(self.speeds_rad_s, self._dw, w)
+        j = self._cell(self.torques_nm, self._dt, t)
+        # fx = (w - w_lo) / (w_hi - w_lo), fy likewise (the scalar path's arithmetic).
+        fx = w
+        fx -= self._w_lo.take(i)
+        fx /= self._w_span.take(i)
+        fy = t
+        fy -= self._t_lo.take(j)
+        fy /= self._t_span.take(j)
+        k = i
+        k *= len(self.torques_nm) - 1
+        k += j
+        c00, c10, c01, c11 = self._corners
         gx = 1.0 - fx
-        out: FloatArray = ((flat[k] * gx + flat[k + nt] * fx) * (1.0 - fy)
-                           + (flat[k + 1] * gx + flat[k + nt + 1] * fx) * fy)
+        a = c00.take(k)
+        a *= gx
+        tmp = c10.take(k)
+        tmp *= fx
+        a += tmp
+        gy = 1.0 - fy
+        a *= gy
+        b = c01.take(k)
+        b *= gx
+        c11.take(k, out=tmp)
+        tmp *= fx
+        b += tmp
+        b *= fy
+        a += b
         if extrapolate:
-            out *= scale
+            a *= scale
+        out: FloatArray = a.reshape(shape)
         return out
 
     def outside(self, omega_rad_s: npt.ArrayLike,
