@@ -35,18 +35,17 @@ import struct
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
-from rosbags.highlevel import AnyReader, AnyReaderError
-from rosbags.interfaces import Connection
-from rosbags.rosbag2 import ReaderError, StoragePlugin, Writer, WriterError
-from rosbags.serde import SerdeError
-from rosbags.typesys import Stores, get_typestore
-from rosbags.typesys.store import Typestore
 
 from busenergy_ros import cdr, mcapbulk, tempfiles
+
+if TYPE_CHECKING:  # rosbags is imported where it is used: a plain MCAP bag never needs it
+    from rosbags.highlevel import AnyReader
+    from rosbags.interfaces import Connection
+    from rosbags.typesys.store import Typestore
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -83,9 +82,15 @@ _F64 = struct.Struct('<d')
 
 _TYPESTORE: Typestore | None = None
 
-# Exceptions a broken, truncated or foreign bag may raise inside rosbags.
-_READ_ERRORS = (AnyReaderError, ReaderError, SerdeError, OSError, ValueError, KeyError,
-                IndexError, EOFError, struct.error, AssertionError, UnicodeDecodeError)
+
+
+def _read_errors() -> tuple[type[BaseException], ...]:
+    """Exceptions a broken, truncated or foreign bag may raise inside rosbags."""
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag2 import ReaderError
+    from rosbags.serde import SerdeError
+    return (AnyReaderError, ReaderError, SerdeError, OSError, ValueError, KeyError,
+            IndexError, EOFError, struct.error, AssertionError, UnicodeDecodeError)
 
 
 class BagError(Exception):
@@ -96,6 +101,7 @@ def typestore() -> Typestore:
     """Return the shared ROS 2 Jazzy typestore (created once)."""
     global _TYPESTORE  # noqa: PLW0603
     if _TYPESTORE is None:
+        from rosbags.typesys import Stores, get_typestore
         _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
     return _TYPESTORE
 
@@ -214,9 +220,10 @@ def _input_connections(reader: AnyReader, path: Path) -> list[Connection]:
 
 def _open_reader(path: Path) -> AnyReader:
     """Create (not yet open) an AnyReader; the caller opens it with ``with``."""
+    from rosbags.highlevel import AnyReader
     try:
         reader = AnyReader([path], default_typestore=typestore())
-    except _READ_ERRORS as err:
+    except _read_errors() as err:
         raise BagError(f'{path}: unreadable bag ({type(err).__name__}: {err})') from err
     return reader
 
@@ -233,6 +240,7 @@ class _Bulk:
     message_count: int
     types: dict[str, str]
     channels: dict[str, mcapbulk.ChannelMessages]
+    custom_data: dict[str, str]
 
 
 def _bulk_read(bag: Path, topics: set[str]) -> _Bulk | None:
@@ -240,10 +248,10 @@ def _bulk_read(bag: Path, topics: set[str]) -> _Bulk | None:
     rosbag2 directory, read in bulk; None for anything else (rosbags reads it then)."""
     if not bag.is_dir():
         return None
+    import yaml
     try:
-        import yaml
-        info = yaml.safe_load((bag / 'metadata.yaml').read_text(encoding='utf-8'))[
-            'rosbag2_bagfile_information']
+        doc = _load_yaml((bag / 'metadata.yaml').read_text(encoding='utf-8'))
+        info = doc['rosbag2_bagfile_information']
         if (info.get('storage_identifier') != 'mcap' or info.get('compression_format')
                 or info.get('compression_mode')):
             return None
@@ -272,7 +280,7 @@ def _bulk_read(bag: Path, topics: set[str]) -> _Bulk | None:
             return None
     if sum(counts.values()) != count:
         return None
-    return _Bulk(start_ns, count, types, channels)
+    return _Bulk(start_ns, count, types, channels, _custom_data(bag, doc))
 
 
 def _stamped_times(chan: mcapbulk.ChannelMessages) -> tuple[npt.NDArray[np.int64],
@@ -335,7 +343,7 @@ def _trip_from_bulk(bag: Path, bulk: _Bulk, min_velocity_messages: int) -> TripD
         topics=dict(bulk.types),
         battery_t_s=rel(times[BATTERY_TOPIC]), battery_soc=values[BATTERY_TOPIC],
         velocity_log_t_s=rel(bulk.channels[VELOCITY_TOPIC].log_time_ns),
-        custom_data=_custom_data(bag))
+        custom_data=dict(bulk.custom_data))
 
 
 def read_trip(path: str | os.PathLike[str],
@@ -412,7 +420,7 @@ def read_trip(path: str | os.PathLike[str],
                     progress(done / total)
     except BagError:
         raise
-    except _READ_ERRORS as err:
+    except _read_errors() as err:
         raise BagError(f'{bag}: corrupt or truncated bag ({type(err).__name__}: {err})') \
             from err
     if not times[VELOCITY_TOPIC]:
@@ -442,12 +450,21 @@ def read_trip(path: str | os.PathLike[str],
         custom_data=_custom_data(bag))
 
 
-def _custom_data(bag: Path) -> dict[str, str]:
-    """The ``custom_data`` mapping of a rosbag2 directory's ``metadata.yaml`` ({} if none)."""
+def _load_yaml(text: str) -> Any:
+    """``yaml.safe_load`` with libyaml's parser when PyYAML has it (10x faster here)."""
+    import yaml
+    return yaml.load(text, Loader=getattr(yaml, 'CSafeLoader', yaml.SafeLoader))  # noqa: S506
+
+
+def _custom_data(bag: Path, doc: Any = None) -> dict[str, str]:
+    """The ``custom_data`` mapping of a rosbag2 directory's ``metadata.yaml`` ({} if none).
+
+    ``doc``: the already parsed ``metadata.yaml``, if the caller has it.
+    """
     meta = bag / 'metadata.yaml' if bag.is_dir() else bag.parent / 'metadata.yaml'
     try:
-        import yaml
-        doc = yaml.safe_load(meta.read_text(encoding='utf-8'))
+        if doc is None:
+            doc = _load_yaml(meta.read_text(encoding='utf-8'))
         data = doc['rosbag2_bagfile_information'].get('custom_data') or {}
     except (OSError, KeyError, TypeError, AttributeError, ValueError):
         return {}
@@ -497,7 +514,7 @@ def read_float64_topics(path: str | os.PathLike[str], topics: tuple[str, ...],
                 values[conn.topic].append(value)
     except BagError:
         raise
-    except _READ_ERRORS as err:
+    except _read_errors() as err:
         raise BagError(f'{bag}: corrupt or truncated bag ({type(err).__name__}: {err})') \
             from err
     for topic in (topics if required is None else required):
@@ -580,7 +597,7 @@ def read_messages_in_log_order(path: str | os.PathLike[str]
                     raw, conn.msgtype)
     except BagError:
         raise
-    except _READ_ERRORS as err:
+    except _read_errors() as err:
         raise BagError(f'{bag}: corrupt or truncated bag ({type(err).__name__}: {err})') \
             from err
 
@@ -612,6 +629,7 @@ def _write_atomic(path: Path, streams: list[tuple[str, str, npt.NDArray[np.int64
                             for i, s in enumerate(streams)]) if streams else all_t
     index = np.concatenate([np.arange(len(s[2])) for s in streams]) if streams else all_t
     order = np.lexsort((index, which, all_t))
+    from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
     try:
         with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
             for key, value in (custom_data or {}).items():

@@ -208,7 +208,13 @@ class VehicleModel:
         """Predicted DC power [W] at the battery (powertrain + aux, regen cap applied).
 
         Evaluated in chunks of ``chunk`` samples so the temporaries stay in the CPU cache.
+        All-scalar input at standstill (e.g. the standing power of the energy-to-go table)
+        takes the scalar path: it returns ``aux_power_w`` exactly as the array path does.
         """
+        if (isinstance(speed_mps, float) and speed_mps < STANDSTILL_SPEED_MPS
+                and isinstance(accel_mps2, float) and isinstance(grade, float)
+                and isinstance(rho_kg_m3, float) and self.aux_power_w > -self.max_regen_power_w):
+            return np.asarray(self.aux_power_w + 0.0)
         v_all, a_all, g_all, r_all = np.broadcast_arrays(
             np.asarray(speed_mps, dtype=np.float64), np.asarray(accel_mps2, dtype=np.float64),
             np.asarray(grade, dtype=np.float64), np.asarray(rho_kg_m3, dtype=np.float64))

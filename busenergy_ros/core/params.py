@@ -300,7 +300,12 @@ def rcl_scalar(text: str) -> bool | int | float | str:
     return text if number is None else number
 
 
-class _RclLoader(yaml.SafeLoader):  # type: ignore[misc]  # (no PyYAML stubs)
+# libyaml's parser when PyYAML has it (12 ms -> 0.7 ms for config/estimator.yaml); the
+# construction below is the same Python code either way.
+_SafeLoader = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+
+
+class _RclLoader(_SafeLoader):  # type: ignore[misc,valid-type]  # (no PyYAML stubs)
     """PyYAML safe loader whose plain scalars are typed as rcl types them (keys stay text)."""
 
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
@@ -318,7 +323,8 @@ _RclLoader.yaml_implicit_resolvers = {}
 
 def _construct_rcl_str(loader: yaml.SafeLoader, node: yaml.ScalarNode) -> Any:
     value = loader.construct_scalar(node)
-    if node.style is None and node.tag == 'tag:yaml.org,2002:str' and isinstance(value, str):
+    # A plain scalar has style None (Python parser) or '' (libyaml).
+    if not node.style and node.tag == 'tag:yaml.org,2002:str' and isinstance(value, str):
         return rcl_scalar(value) if value != '' else None
     return value
 

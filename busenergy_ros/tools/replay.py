@@ -175,7 +175,12 @@ def _body(argv: list[str]) -> int:
         plot_tmp = out.file(args.plot, 'png') if args.plot else None
         bag_tmp = out.bag(args.output_bag) if args.output_bag else None
         bar = ProgressBar('reading')
-        _, route, trip = load_inputs(args.bag, args.params, args.route, progress=bar)
+        # load_inputs without reading the parameters file a second time.
+        route = None
+        if args.route:
+            from busenergy_ros.core.route import Route
+            route = Route.from_csv(args.route, params['route.grade_smoothing_m'])
+        trip = bagio.read_trip(args.bag, progress=bar, min_velocity_messages=2)
         ticks = None
         if bag_tmp is not None:
             from busenergy_ros.core.live import LiveEstimator
