@@ -39,7 +39,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+import numpy.typing as npt
+
 from busenergy_ros.core.model import VehicleModel
+
+FloatArray = npt.NDArray[np.float64]
 
 MIN_DRIVE_POWER_W = 5000.0
 MIN_SPEED_MPS = 3.0
@@ -185,40 +190,58 @@ class OnlineAdapter:
             return None
         return p_wheel / v_mps
 
-    def open_doors(self, std_kg: float) -> None:
-        """The load may have changed (a stop): add ``std_kg`` [kg] of mass uncertainty.
-
-        The added mass ``d`` also moves ``theta_1 = m f_r`` by ``d f_r``, so the covariance
-        grows by ``std_kg^2 [1, f_r; f_r, f_r^2]``.
-        """
-        var = std_kg * std_kg
-        fr = self.rolling_resistance
-        self._p00 += var
-        self._p01 += fr * var
-        self._p11 += fr * fr * var
-
-    def update(self, v: float, a: float, grade: float, rho: float,
-               measured_power_w: float, model: VehicleModel | None = None) -> bool:
-        """Use one sample (speed [m/s], accel [m/s^2], grade, rho [kg/m^3], DC power [W]).
-
-        ``model``: the model predicting now (its aux load and headwind, e.g. tracked online,
-        replace the declared ones); None = the declared model.
-
-        Returns:
-            True if the sample updated the estimate; False on regen, standstill, low power,
-            torque outside the map, non-finite input or an outlier.
-        """
-        if not (math.isfinite(v) and math.isfinite(a) and math.isfinite(grade)
-                and math.isfinite(rho) and math.isfinite(measured_power_w)):
-            self.samples_rejected += 1
-            return False
-        aux = None if model is None else model.aux_power_w
-        force = self.measured_wheel_force_n(v, measured_power_w, aux)
-        if force is None:
-            self.samples_rejected += 1
-            return False
-        wind = self.declared.headwind_mps if model is None else model.headwind_mps
+    def measured_wheel_forces_n(self, v_mps: npt.ArrayLike,
+                                measured_power_w: npt.ArrayLike) -> FloatArray:
+        """Vectorised twin of :meth:`measured_wheel_force_n` (declared aux load): NaN where
+        that gives None. The same arithmetic element by element, so the same numbers."""
         model = self.declared
+        v = np.asarray(v_mps, dtype=np.float64)
+        p = np.asarray(measured_power_w, dtype=np.float64)
+        out = np.full(v.shape, np.nan)
+        with np.errstate(invalid='ignore', divide='ignore'):
+            p_pt = p - model.aux_power_w
+            ok = (p > MIN_DRIVE_POWER_W) & (v > MIN_SPEED_MPS) & (p_pt > 0.0)
+            rows = np.flatnonzero(ok)
+            vv, pp = v[rows], p_pt[rows]
+            omega = vv * self._ratio
+            t_lim = np.minimum(model.max_motor_power_w / omega, model.max_motor_torque_nm)
+            loss_map = model.loss_map
+            if loss_map is None:
+                p_wheel = pp * model.drive_efficiency
+                good = np.ones(len(rows), dtype=bool)
+            else:
+                good = ~((omega > self._map_w[1]) | (omega < self._map_w[0]))
+                p_wheel = pp * 0.9
+                active = good.copy()
+                for _ in range(NEWTON_ITERATIONS):
+                    k = np.flatnonzero(active)
+                    if k.size == 0:
+                        break
+                    w_k = omega[k]
+                    pw_k = p_wheel[k]
+                    torque = pw_k / w_k
+                    bad = (torque > self._map_t_max) | (torque <= 0.0)
+                    good[k[bad]] = False
+                    active[k[bad]] = False
+                    keep = ~bad
+                    k, w_k, pw_k, torque = k[keep], w_k[keep], pw_k[keep], torque[keep]
+                    loss = loss_map.loss(w_k, torque)
+                    slope = (loss_map.loss(w_k, torque + 1.0) - loss) / w_k
+                    step = (pw_k + loss - pp[k]) / (1.0 + slope)
+                    p_wheel[k] = pw_k - step
+                    active[k[(-1.0 < step) & (step < 1.0)]] = False
+                good &= p_wheel > 0.0
+            torque = p_wheel / omega
+            good &= ~((torque > t_lim * 1.02) | (torque > self._map_t_max))
+            out[rows[good]] = p_wheel[good] / vv[good]
+        return out
+
+    def update_with_force(self, v: float, a: float, grade: float, rho: float, force: float,
+                          headwind_mps: float | None = None) -> bool:
+        """The regression step of :meth:`update` for a measured wheel force [N] already
+        worked out (:meth:`measured_wheel_force_n`; ``headwind_mps`` None: declared)."""
+        model = self.declared
+        wind = model.headwind_mps if headwind_mps is None else headwind_mps
         g = model.gravity_mps2
         inv = 1.0 / math.sqrt(1.0 + grade * grade)
         sin_a, cos_a = grade * inv, inv
@@ -262,3 +285,38 @@ class OnlineAdapter:
         self._th1 = fr * th0
         self.samples_used += 1
         return True
+
+    def open_doors(self, std_kg: float) -> None:
+        """The load may have changed (a stop): add ``std_kg`` [kg] of mass uncertainty.
+
+        The added mass ``d`` also moves ``theta_1 = m f_r`` by ``d f_r``, so the covariance
+        grows by ``std_kg^2 [1, f_r; f_r, f_r^2]``.
+        """
+        var = std_kg * std_kg
+        fr = self.rolling_resistance
+        self._p00 += var
+        self._p01 += fr * var
+        self._p11 += fr * fr * var
+
+    def update(self, v: float, a: float, grade: float, rho: float,
+               measured_power_w: float, model: VehicleModel | None = None) -> bool:
+        """Use one sample (speed [m/s], accel [m/s^2], grade, rho [kg/m^3], DC power [W]).
+
+        ``model``: the model predicting now (its aux load and headwind, e.g. tracked online,
+        replace the declared ones); None = the declared model.
+
+        Returns:
+            True if the sample updated the estimate; False on regen, standstill, low power,
+            torque outside the map, non-finite input or an outlier.
+        """
+        if not (math.isfinite(v) and math.isfinite(a) and math.isfinite(grade)
+                and math.isfinite(rho) and math.isfinite(measured_power_w)):
+            self.samples_rejected += 1
+            return False
+        aux = None if model is None else model.aux_power_w
+        force = self.measured_wheel_force_n(v, measured_power_w, aux)
+        if force is None:
+            self.samples_rejected += 1
+            return False
+        return self.update_with_force(v, a, grade, rho, force,
+                                      None if model is None else model.headwind_mps)

@@ -68,10 +68,13 @@ stream's own time.
 from __future__ import annotations
 
 import copy
+import functools
 import math
+import os
 from collections import deque
 from dataclasses import dataclass, field
 from operator import mul
+from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
@@ -85,6 +88,22 @@ from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.route import Route
 
 FloatArray = npt.NDArray[np.float64]
+
+def read_route_cached(path: str | Path, grade_smoothing_m: float) -> Route:
+    """``Route.from_csv``, read once per process while the file is unchanged (a batch worker
+    builds an estimator per trip from the same parameters file; nothing changes a Route)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return Route.from_csv(path, grade_smoothing_m)  # raises the loader's one-line error
+    return _route_cached(os.fspath(path), float(grade_smoothing_m), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _route_cached(path: str, grade_smoothing_m: float, mtime_ns: int, size: int) -> Route:
+    del mtime_ns, size  # part of the cache key only: a changed file is read again
+    return Route.from_csv(path, grade_smoothing_m)
+
 
 # Plausibility bounds for weather samples (outside: rejected and counted).
 TEMPERATURE_RANGE_C = (-60.0, 70.0)
@@ -292,7 +311,7 @@ class StreamingEstimator:
         if route is None and load_route:
             path = params.resolve('route_file')
             if path is not None:
-                route = Route.from_csv(path, params['route.grade_smoothing_m'])
+                route = read_route_cached(path, params['route.grade_smoothing_m'])
         return cls(model=model, route=route, settings=FilterSettings.from_params(params))
 
     # ---- state -------------------------------------------------------------------------

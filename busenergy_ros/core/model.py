@@ -23,8 +23,11 @@ Term-by-term vectorised functions follow the FASTSim road-load split; :meth:`Veh
 """
 from __future__ import annotations
 
+import functools
 import math
+import os
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
@@ -36,6 +39,29 @@ from busenergy_ros.core.powertrain import LossMap
 FloatArray = npt.NDArray[np.float64]
 
 STANDSTILL_SPEED_MPS = 0.05
+
+
+def load_loss_map(path: str | Path) -> LossMap:
+    """``LossMap.from_csv(path)``, read once per process while the file is unchanged.
+
+    A batch worker builds a model per trip from the same parameters file: the map is parsed
+    once (keyed on the path, its modification time and size) and shared; its arrays are made
+    read-only, so a shared map cannot be changed behind another model's back.
+    """
+    try:
+        st = os.stat(path)
+    except OSError:
+        return LossMap.from_csv(path)  # raises the loader's own one-line error
+    return _loss_map_cached(os.fspath(path), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _loss_map_cached(path: str, mtime_ns: int, size: int) -> LossMap:
+    del mtime_ns, size  # part of the cache key only: a changed file is read again
+    loss_map = LossMap.from_csv(path)
+    for array in (loss_map.speeds_rad_s, loss_map.torques_nm, loss_map.loss_w):
+        array.flags.writeable = False
+    return loss_map
 
 
 def inertia_force_n(mass_kg: float, rotating_mass_factor: float,
@@ -101,7 +127,7 @@ class VehicleModel:
         if loss_map is None and isinstance(params, ParamsFile):
             path = params.resolve('powertrain.loss_map_file')
             if path is not None:
-                loss_map = LossMap.from_csv(path)
+                loss_map = load_loss_map(path)
         return cls(
             mass_kg=v['vehicle.mass_kg'],
             rotating_mass_factor=v['vehicle.rotating_mass_factor'],
@@ -215,12 +241,22 @@ class VehicleModel:
                 and isinstance(accel_mps2, float) and isinstance(grade, float)
                 and isinstance(rho_kg_m3, float) and self.aux_power_w > -self.max_regen_power_w):
             return np.asarray(self.aux_power_w + 0.0)
-        v_all, a_all, g_all, r_all = np.broadcast_arrays(
-            np.asarray(speed_mps, dtype=np.float64), np.asarray(accel_mps2, dtype=np.float64),
-            np.asarray(grade, dtype=np.float64), np.asarray(rho_kg_m3, dtype=np.float64))
-        out = np.empty(v_all.shape, dtype=np.float64)
+        inputs = [np.asarray(x, dtype=np.float64) for x in (speed_mps, accel_mps2, grade,
+                                                             rho_kg_m3)]
+        shape = max((x.shape for x in inputs), key=len)
+        flats: list[Any]
+        if all(x.ndim == 0 or x.shape == shape for x in inputs):
+            # Arrays of one shape and scalars (the usual calls): no broadcast copies; a
+            # scalar stays a float, which every operation below broadcasts.
+            flats = [x.reshape(-1) if x.ndim else float(x) for x in inputs]
+        else:
+            arrays = np.broadcast_arrays(*inputs)
+            shape = arrays[0].shape
+            flats = [x.reshape(-1) for x in arrays]
+        out = np.empty(shape, dtype=np.float64)
         flat_out = out.reshape(-1)
-        flats = [x.reshape(-1) for x in (v_all, a_all, g_all, r_all)]
+        if not isinstance(flats[0], np.ndarray):  # the speed sets the length of every chunk
+            flats[0] = np.full(flat_out.size, flats[0])
         m, g_acc = self.mass_kg, self.gravity_mps2
         k_inertia = self.rotating_mass_factor * m
         k_roll = self.rolling_resistance_coefficient * m * g_acc
@@ -228,14 +264,15 @@ class VehicleModel:
         k_grade = m * g_acc
         wind = self.headwind_mps
         for lo in range(0, flat_out.size, chunk):
-            v, a, g, r = (x[lo:lo + chunk] for x in flats)
+            v, a, g, r = (x[lo:lo + chunk] if isinstance(x, np.ndarray) else x for x in flats)
             v = np.maximum(v, 0.0)
             # F_wheel = inertia + rolling + aero + grade, in this order (tractive_force_n).
-            inv = np.multiply(g, g)
+            size = len(v)
+            inv = np.multiply(g, g, out=np.empty(size))  # (grade or accel may be scalars)
             inv += 1.0
             np.sqrt(inv, out=inv)
             np.divide(1.0, inv, out=inv)  # cos(alpha)
-            force = np.multiply(a, k_inertia)
+            force = np.multiply(a, k_inertia, out=np.empty(size))
             tmp = np.multiply(inv, k_roll)
             force += tmp
             rel = v + wind if wind != 0.0 else v

@@ -595,10 +595,22 @@ def replay_vectorized(trip: TripSignals, params: ParamsFile, route: Route | None
     etg_lo: list[float] = []
     etg_hi: list[float] = []
     t_acc = pred.t_s.tolist()
-    used: list[int] = np.flatnonzero(adapt).tolist()
-    update = live.adapter.update
+    used_rows = np.flatnonzero(adapt)
+    used: list[int] = used_rows.tolist()
+    adapter = live.adapter
+    update_with_force = adapter.update_with_force
     cols = (pred.speed_mps.tolist(), pred.accel_mps2.tolist(), pred.grade.tolist(),
             pred.rho_kg_m3.tolist(), p_meas.tolist())
+    # OnlineAdapter.update's input checks and measured wheel force for every used sample at
+    # once (NaN: the sample is rejected); the regression itself runs in order below.
+    with np.errstate(invalid='ignore'):
+        force_ok = (np.isfinite(pred.speed_mps[used_rows]) & np.isfinite(pred.accel_mps2[
+            used_rows]) & np.isfinite(pred.grade[used_rows])
+            & np.isfinite(pred.rho_kg_m3[used_rows]) & np.isfinite(p_meas[used_rows]))
+    forces = np.full(len(used_rows), np.nan)
+    forces[force_ok] = adapter.measured_wheel_forces_n(pred.speed_mps[used_rows[force_ok]],
+                                                      p_meas[used_rows[force_ok]])
+    force_l: list[float] = forces.tolist()
     n_recv_l = n_recv.tolist()
     dist_l = pred.distance_m.tolist()
     cum_pos_l, cum_neg_l = cum_mpos.tolist(), cum_mneg.tolist()
@@ -608,7 +620,11 @@ def replay_vectorized(trip: TripSignals, params: ParamsFile, route: Route | None
     counters = est.counters
     for k in range(n):
         if r < len(used) and used[r] == k:
-            update(cols[0][k], cols[1][k], cols[2][k], cols[3][k], cols[4][k])
+            force = force_l[r]
+            if force == force:  # not NaN
+                update_with_force(cols[0][k], cols[1][k], cols[2][k], cols[3][k], force)
+            else:
+                adapter.samples_rejected += 1
             r += 1
         t = t_acc[k]
         if have_route and t >= next_etg:
