@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,7 @@ N_NAIVE = 100_000
 REPEATS = 5
 
 
-def best_of(fn, repeats: int = REPEATS) -> float:
+def best_of(fn: Callable[[], object], repeats: int = REPEATS) -> float:
     """Best wall time of ``repeats`` calls [s] (the least disturbed by the machine)."""
     times = []
     for _ in range(repeats):
@@ -68,7 +69,7 @@ def main() -> None:
     def stream() -> None:
         est = StreamingEstimator.from_params(params, route=route)
         on_velocity = est.on_velocity
-        for ti, vi in zip(t, speed):
+        for ti, vi in zip(t, speed, strict=True):
             on_velocity(ti, vi)
 
     stream_us = best_of(stream, 3) / N_STREAM * 1e6

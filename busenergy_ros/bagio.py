@@ -421,9 +421,8 @@ def read_trip(path: str | os.PathLike[str],
         if VELOCITY_TOPIC not in {c.topic for c in conns}:
             raise BagError(f'{bag}: no {VELOCITY_TOPIC} topic in the bag')
         t0_ns = int(reader.start_time)
-        done = 0
         step = max(1, total // 100)
-        for conn, log_ns, raw in reader.messages(connections=conns):
+        for done, (conn, log_ns, raw) in enumerate(reader.messages(connections=conns), 1):
             topic = conn.topic
             if topic == POWER_TOPIC:
                 if raw[1:2] == b'\x01':
@@ -448,7 +447,6 @@ def read_trip(path: str | os.PathLike[str],
                 else:
                     times[topic].append(_stamp_or_log(sec, nsec, log_ns))
                 values[topic].append(value)
-            done += 1
             if progress is not None and done % step == 0:
                 progress(done / total)
     if not times[VELOCITY_TOPIC]:
@@ -689,7 +687,8 @@ def write_trip_bag(path: str | os.PathLike[str], trip: TripData, t0_ns: int | No
 
     t_ns, vals = arrays(trip.velocity_t_s, trip.velocity_mps, 'velocity')
     streams.append((VELOCITY_TOPIC, TWIST_STAMPED, t_ns,
-                    [encode_twist_stamped(t, v) for t, v in zip(t_ns.tolist(), vals)]))
+                    [encode_twist_stamped(t, v)
+                     for t, v in zip(t_ns.tolist(), vals, strict=True)]))
     t_ns, vals = arrays(trip.power_t_s, trip.power_w, 'power')
     if vals:
         streams.append((POWER_TOPIC, FLOAT64, t_ns,
@@ -700,8 +699,9 @@ def write_trip_bag(path: str | os.PathLike[str], trip: TripData, t0_ns: int | No
             (HUMIDITY_TOPIC, RELATIVE_HUMIDITY, trip.humidity_t_s, trip.humidity_rel)):
         t_ns, vals = arrays(t_s, value, topic)
         if vals:
-            streams.append((topic, msgtype, t_ns, [encode_scalar_with_variance(t, v)
-                                                   for t, v in zip(t_ns.tolist(), vals)]))
+            streams.append((topic, msgtype, t_ns,
+                            [encode_scalar_with_variance(t, v)
+                             for t, v in zip(t_ns.tolist(), vals, strict=True)]))
     t_ns, vals = arrays(trip.battery_t_s, trip.battery_soc, 'battery')
     if vals:
         store = typestore()
@@ -709,7 +709,7 @@ def write_trip_bag(path: str | os.PathLike[str], trip: TripData, t0_ns: int | No
         hdr = store.types['std_msgs/msg/Header']
         stamp = store.types['builtin_interfaces/msg/Time']
         payload = []
-        for t, v in zip(t_ns.tolist(), vals):
+        for t, v in zip(t_ns.tolist(), vals, strict=True):
             sec, nsec = divmod(t, 1_000_000_000)
             msg = cls(header=hdr(stamp=stamp(sec=sec, nanosec=nsec), frame_id='battery'),
                       voltage=float('nan'), temperature=float('nan'), current=float('nan'),

@@ -216,7 +216,7 @@ def _merge(parts: _Parts) -> ChannelMessages:
     buffer = (parts.chunks[0][0] if len(parts.chunks) == 1
               else np.concatenate([c[0] for c in parts.chunks]))
     log_ns = np.concatenate([c[1] for c in parts.chunks])
-    offsets = np.concatenate([c[2] + b for c, b in zip(parts.chunks, base)])
+    offsets = np.concatenate([c[2] + b for c, b in zip(parts.chunks, base, strict=True)])
     lengths = np.concatenate([c[3] for c in parts.chunks])
     order = np.lexsort((offsets, log_ns))  # log time, then file order (as rosbags)
     return ChannelMessages(parts.topic, parts.msgtype, parts.encoding, log_ns[order], buffer,

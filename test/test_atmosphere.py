@@ -40,7 +40,7 @@ def test_humidity_lowers_density_and_standard_atmosphere() -> None:
     humid = air_density_scalar(20.0, 101325.0, 0.5)
     assert humid / dry - 1 == pytest.approx(-0.0044, abs=3e-4)
     # ISA sea level (15 degC, 101325 Pa, dry) is 1.2250 kg/m^3 for the ideal gas; CIPM ~1.2255.
-    assert STANDARD_AIR_DENSITY_KG_M3 == pytest.approx(1.2255, rel=2e-4)
+    assert pytest.approx(1.2255, rel=2e-4) == STANDARD_AIR_DENSITY_KG_M3
 
 
 def test_vector_equals_scalar() -> None:
@@ -49,5 +49,6 @@ def test_vector_equals_scalar() -> None:
     p = rng.uniform(90e3, 105e3, 200)
     h = rng.uniform(0, 1, 200)
     vec = air_density_kg_m3(t, p, h)
-    scal = np.array([air_density_scalar(*x) for x in zip(t.tolist(), p.tolist(), h.tolist())])
+    scal = np.array([air_density_scalar(*x)
+                     for x in zip(t.tolist(), p.tolist(), h.tolist(), strict=True)])
     np.testing.assert_allclose(vec, scal, rtol=1e-14)

@@ -229,7 +229,7 @@ def test_bulk_decoding_equals_rosbags_message_by_message(tmp_path: Path) -> None
     lengths = np.array([len(r) for r in raws], dtype=np.int64)
     offsets = np.concatenate(([0], np.cumsum(lengths)[:-1])).astype(np.int64)
     sec, nsec, value = cdr.decode_header_and_first_f64_many(buf, offsets, lengths)
-    assert [(int(a), int(b), float(c)) for a, b, c in zip(sec, nsec, value)] == [
+    assert [(int(a), int(b), float(c)) for a, b, c in zip(sec, nsec, value, strict=True)] == [
         cdr.decode_header_and_first_f64(r) for r in raws]
 
 

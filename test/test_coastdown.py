@@ -84,7 +84,7 @@ def test_analytic_solution_matches_numerical_integration() -> None:
         ref = np.empty_like(ts)
         for i in range(ts.size):
             ref[i] = u
-            f = lambda x: -(a + b * x * x)  # noqa: E731
+            f = lambda x, a=a, b=b: -(a + b * x * x)  # noqa: E731
             k1 = f(u)
             k2 = f(u + 0.5 * h * k1)
             k3 = f(u + 0.5 * h * k2)
@@ -200,11 +200,11 @@ def _write_runs(folder: Path, runs: list[CoastdownRun], weather: bool = True) ->
         name = f'{run.name}.csv'
         if weather:
             lines = ['t_s,speed_mps,temperature_c,pressure_pa,relative_humidity']
-            lines += [f'{a:.2f},{b:.3f},12.0,101000.0,0.7' for a, b in zip(run.t_s,
-                                                                          run.speed_mps)]
+            lines += [f'{a:.2f},{b:.3f},12.0,101000.0,0.7'
+                      for a, b in zip(run.t_s, run.speed_mps, strict=True)]
         else:
-            lines = ['t_s,speed_mps'] + [f'{a:.2f},{b:.3f}' for a, b in zip(run.t_s,
-                                                                            run.speed_mps)]
+            lines = ['t_s,speed_mps'] + [f'{a:.2f},{b:.3f}'
+                                         for a, b in zip(run.t_s, run.speed_mps, strict=True)]
         (folder / name).write_text('\n'.join(lines) + '\n')
         rows.append(f'{name},{run.surface},{run.direction}')
     path = folder / 'RUNS.csv'

@@ -234,7 +234,8 @@ def test_efficiency_scales_streaming_equals_vectorised(setup: Setup) -> None:
                                      aux_power_w=3000.0)
     trip, _ = generate_trip(setup.route_truth, PlantConfig.baseline(), seed=2)
     est = StreamingEstimator(model=model, route=setup.route)
-    stream = [est.on_velocity(t, v) for t, v in zip(trip.velocity_t_s, trip.velocity_mps)]
+    stream = [est.on_velocity(t, v)
+              for t, v in zip(trip.velocity_t_s, trip.velocity_mps, strict=True)]
     pred = predict_trip(model, trip.velocity_t_s, trip.velocity_mps, 1.22, setup.route)
     # same air density in both: the estimator's standard atmosphere
     pred = predict_trip(model, trip.velocity_t_s, trip.velocity_mps, est.rho_kg_m3,

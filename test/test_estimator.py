@@ -70,7 +70,7 @@ def test_streaming_equals_vectorised_over_a_trip() -> None:
     est = StreamingEstimator(model, route, settings)
     out = []
     k = 0
-    for ti, vi in zip(t.tolist(), v.tolist()):
+    for ti, vi in zip(t.tolist(), v.tolist(), strict=True):
         while k < len(w_t) and w_t[k] <= ti:
             est.on_temperature(float(temp[k]))
             est.on_pressure(float(pres[k]))
@@ -121,7 +121,8 @@ def test_speed_noise_is_estimated_from_the_data() -> None:
     for sigma in (0.0, 0.05, 0.15):
         est = StreamingEstimator(model_with_map(),
                                  settings=FilterSettings(speed_noise_mps=0.3))
-        for ti, vi in zip(t.tolist(), (clean + rng.normal(0.0, sigma, t.size)).tolist()):
+        noisy = clean + rng.normal(0.0, sigma, t.size)
+        for ti, vi in zip(t.tolist(), noisy.tolist(), strict=True):
             est.on_velocity(ti, vi)
         assert est.noise_samples > 15000
         # The prior (0.3 m/s, weight 600 samples) is forgotten; the signal adds almost nothing.
@@ -220,7 +221,7 @@ def test_arrival_clock_removes_delivery_jitter_from_the_energy() -> None:
     raw = StreamingEstimator(model_with_map())
     smooth = StreamingEstimator(model_with_map())
     clock = ArrivalClock()
-    for t, r, p in zip(t_true.tolist(), receive.tolist(), power.tolist()):
+    for t, r, p in zip(t_true.tolist(), receive.tolist(), power.tolist(), strict=True):
         exact.on_power(t, p)
         raw.on_power(r, p)
         stamped = clock.stamp(r)

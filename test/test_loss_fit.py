@@ -103,7 +103,7 @@ def test_cv_drops_terms_the_truth_does_not_have() -> None:
     fit = fit_loss(w, t, p_dc, p_wheel, T_MAX, P_MAX)
     for model in (fit.drive, fit.regen):
         assert 'iron' in model.terms and model.iron_exponent == 2.0
-        coef = dict(zip(model.terms, model.coef))
+        coef = dict(zip(model.terms, model.coef, strict=True))
         assert coef['copper'] == pytest.approx(0.012, rel=0.01)
         assert coef['iron'] == pytest.approx(0.04, rel=0.02)
         assert coef.get('cross', 0.0) < 1e-3
@@ -184,7 +184,7 @@ def test_bad_points_are_refused(case: str, match: str) -> None:
 def _write(path: Path, pts: dict[str, np.ndarray], order: tuple[str, ...] = tool.POINTS_HEADER
            ) -> Path:
     lines = [','.join(order)]
-    for row in zip(*(pts[c] for c in order)):
+    for row in zip(*(pts[c] for c in order), strict=True):
         lines.append(','.join(f'{x:.3f}' for x in row))
     path.write_text('\n'.join(lines) + '\n')
     return path

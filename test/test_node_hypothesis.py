@@ -128,7 +128,7 @@ def test_arbitrary_messages_never_break_the_node(node: EstimatorNode,
     node._on_energy_timer()
     node._on_diagnostics_timer()
     assert node.callback_errors == 0
-    for spy, mark in zip(spies, marks):
+    for spy, mark in zip(spies, marks, strict=True):
         assert all(math.isfinite(m.data) for m in spy.msgs[mark:])  # type: ignore[attr-defined]
     assert all(all(math.isfinite(x) for x in m.data)
                for m in node._pub_band.msgs[band_mark:])  # type: ignore[attr-defined]

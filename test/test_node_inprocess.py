@@ -172,7 +172,7 @@ def test_predicted_power_matches_core_and_energy_to_go_is_latched(context: Conte
             expected.append(result.predicted_power_w)
         got = [m.data for m in power]
         assert len(got) == len(expected)
-        for g, e in zip(got, expected):
+        for g, e in zip(got, expected, strict=True):
             assert g == pytest.approx(e, rel=RTOL, abs=1e-6)
         assert max(abs(e) for e in expected) > 10_000.0  # the profile exercises the model
         assert node.live.estimator.position_m == pytest.approx(ref.estimator.position_m,

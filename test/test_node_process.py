@@ -202,7 +202,7 @@ def test_process_outputs_match_core_and_exit_cleanly(tmp_path: Path, probe: Prob
             expected.append(result.predicted_power_w)
         got = [m.data for m in power]
         assert len(got) == len(expected)  # one output per input, none lost
-        for g, e in zip(got, expected):
+        for g, e in zip(got, expected, strict=True):
             assert g == pytest.approx(e, rel=RTOL, abs=1e-6)
         assert max(expected) > 50_000.0
         assert math.isfinite(etg[-1].data) and etg[-1].data > 0.0

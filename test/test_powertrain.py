@@ -27,7 +27,7 @@ def test_bilinear_reproduces_bilinear_function_inside(uniform: bool) -> None:
     w = rng.uniform(0, 400, 500)
     t = rng.uniform(-2000, 2000, 500)
     np.testing.assert_allclose(lm.loss(w, t), truth(w, t), rtol=1e-12)
-    scal = [lm.loss_scalar(a, b) for a, b in zip(w.tolist(), t.tolist())]
+    scal = [lm.loss_scalar(a, b) for a, b in zip(w.tolist(), t.tolist(), strict=True)]
     np.testing.assert_allclose(scal, lm.loss(w, t), rtol=1e-13)
     assert not lm.outside(w, t).any()
 

@@ -136,9 +136,7 @@ def test_replay_is_deterministic(tmp_path: Path, reference_report: dict) -> None
     # node's 1 Hz outputs on the streaming path): the same figures to 1e-9.
     for block in ('energy', 'power'):
         for key, value in reference_report[block].items():
-            if isinstance(value, float):
-                assert again[block][key] == pytest.approx(value, rel=1e-9), key
-            elif isinstance(value, dict):
+            if isinstance(value, (float, dict)):
                 assert again[block][key] == pytest.approx(value, rel=1e-9), key
             else:
                 assert again[block][key] == value, key

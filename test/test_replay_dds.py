@@ -152,7 +152,7 @@ def test_bag_over_dds_matches_in_process_replay(tmp_path: Path) -> None:
         start = time.perf_counter()
         last_clock = -1.0
         for kind, i, t_sample, t_log in zip(kinds.tolist(), index.tolist(), times.tolist(),
-                                            order_t.tolist()):
+                                            order_t.tolist(), strict=True):
             due = start + t_log / SPEED_UP
             while time.perf_counter() < due:
                 executor.spin_once(timeout_sec=max(0.0, min(0.002, due - time.perf_counter())))

@@ -13,9 +13,11 @@ pytestmark = pytest.mark.slow
 
 
 def test_ruff_clean() -> None:
-    result = subprocess.run([sys.executable, '-m', 'ruff', 'check', '--no-cache', '--select',
-                             'E,F,W', '--line-length', '99', 'busenergy_ros', 'test', 'bench',
-                             'launch', 'setup.py'], cwd=ROOT, capture_output=True, text=True)
+    # The rule set (E, F, W, B, UP, SIM, ANN; 99 columns) is in ruff.toml.
+    result = subprocess.run([sys.executable, '-m', 'ruff', 'check', '--no-cache',
+                             '--config', str(ROOT / 'ruff.toml'), 'busenergy_ros', 'test',
+                             'bench', 'launch', 'setup.py'], cwd=ROOT, capture_output=True,
+                            text=True)
     assert result.returncode == 0, result.stdout + result.stderr
 
 

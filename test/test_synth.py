@@ -61,7 +61,7 @@ def test_limits_and_physics(short_trip: tuple[object, GroundTruth]) -> None:
     slow = f['speed_mps'] < 1.0
     assert np.all(f['wheel_power_w'][slow] >= -1e-6)   # regen faded out below 1 m/s
     assert f['accel_mps2'].max() < 1.05
-    assert 5 * 75 <= f['mass_kg'].min() - 13680 and f['mass_kg'].max() - 13680 <= 45 * 75
+    assert f['mass_kg'].min() - 13680 >= 5 * 75 and f['mass_kg'].max() - 13680 <= 45 * 75
     eta_drv, eta_brk = P.peak_efficiencies()
     assert 0.90 < eta_drv < 0.92 and 0.86 < eta_brk < 0.88
 

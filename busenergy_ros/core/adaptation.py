@@ -229,7 +229,7 @@ class OnlineAdapter:
                     slope = (loss_map.loss(w_k, torque + 1.0) - loss) / w_k
                     step = (pw_k + loss - pp[k]) / (1.0 + slope)
                     p_wheel[k] = pw_k - step
-                    active[k[(-1.0 < step) & (step < 1.0)]] = False
+                    active[k[(step > -1.0) & (step < 1.0)]] = False
                 good &= p_wheel > 0.0
             torque = p_wheel / omega
             good &= ~((torque > t_lim * 1.02) | (torque > self._map_t_max))

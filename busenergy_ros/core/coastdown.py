@@ -228,7 +228,7 @@ def _initial_guess(windows: list[tuple[FloatArray, FloatArray]], runs: list[Coas
     """Start values from a rough regression of the smoothed deceleration on V^2."""
     theta = np.zeros(lay.n_params)
     rows, rhs, surf_of_row = [], [], []
-    for (t, v), run in zip(windows, runs):
+    for (t, v), run in zip(windows, runs, strict=True):
         width = max(3, int(round(2.0 / max(float(np.median(np.diff(t))), 1e-3))))
         if v.size <= 2 * width:
             continue
@@ -255,7 +255,7 @@ def _initial_guess(windows: list[tuple[FloatArray, FloatArray]], runs: list[Coas
         fr0 = np.where((fr_try > 1e-4) & (fr_try < 0.05), fr_try, 0.008)
     theta[0] = cd0
     theta[1:1 + len(lay.surfaces)] = fr0
-    for i, (t, v) in enumerate(windows):
+    for i, (_, v) in enumerate(windows):
         theta[lay.v0_start + i] = float(np.median(v[:5]))
     return theta
 
@@ -294,7 +294,7 @@ def fit_coastdown(runs: list[CoastdownRun], mass_kg: float, rotating_mass_factor
     def model_speeds(theta: FloatArray) -> list[FloatArray]:
         cd = theta[0]
         out = []
-        for i, (run, (t, _)) in enumerate(zip(runs, windows)):
+        for i, (run, (t, _)) in enumerate(zip(runs, windows, strict=True)):
             fr = theta[1 + lay.surfaces.index(run.surface)]
             force, wind = _run_offsets(theta, lay, run.surface, run.direction)
             a = (fr * mg + force) / m_eff
@@ -356,15 +356,18 @@ def fit_coastdown(runs: list[CoastdownRun], mass_kg: float, rotating_mass_factor
     weights[1:1 + ns] = 1.0 / ns
     pooled = est(float(weights @ theta), float(weights @ cov @ weights))
     fitted = model_speeds(theta)
-    rmse = [float(np.sqrt(np.mean((f - v) ** 2))) for f, (_, v) in zip(fitted, windows)]
-    offsets = {s: {lab: dict(zip(('force_n', 'wind_mps'), _run_offsets(theta, lay, s, lab)))
+    rmse = [float(np.sqrt(np.mean((f - v) ** 2)))
+            for f, (_, v) in zip(fitted, windows, strict=True)]
+    offsets = {s: {lab: dict(zip(('force_n', 'wind_mps'), _run_offsets(theta, lay, s, lab),
+                                 strict=True))
                    for lab in lay.labels[s]} for s in lay.surfaces}
     return CoastdownResult(
         drag_coefficient=cd_est, rolling_resistance_pooled=pooled, surfaces=surf_est,
         surface_runs={s: sum(r.surface == s for r in runs) for s in lay.surfaces},
         paired={s: lay.n_offsets[s] > 0 for s in lay.surfaces}, offsets=offsets,
         run_rmse_mps=rmse,
-        run_fitted=[(t + r.t_s[0], v, f) for (t, v), f, r in zip(windows, fitted, runs)],
+        run_fitted=[(t + r.t_s[0], v, f)
+                    for (t, v), f, r in zip(windows, fitted, runs, strict=True)],
         dof=dof, residual_std_mps=math.sqrt(s2), lag1_autocorrelation=r1,
         ci_inflation=inflation, samples=n_total,
         extra={'optimizer_status': int(sol.status), 'optimizer_nfev': int(sol.nfev),

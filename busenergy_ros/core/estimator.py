@@ -75,7 +75,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from operator import mul
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
 import numpy as np
 import numpy.typing as npt

@@ -487,9 +487,9 @@ class LiveEstimator:
                 return p0 + (p1 - p0) * (t_s - t0) / (t1 - t0)
         best = None
         for sample in (before, after):
-            if sample is not None and abs(sample[0] - t_s) <= POWER_MATCH_S:
-                if best is None or abs(sample[0] - t_s) < abs(best[0] - t_s):
-                    best = sample
+            if (sample is not None and abs(sample[0] - t_s) <= POWER_MATCH_S
+                    and (best is None or abs(sample[0] - t_s) < abs(best[0] - t_s))):
+                best = sample
         return None if best is None else best[1]
 
     def on_power(self, t_s: float, p_w: float) -> bool:

@@ -26,7 +26,8 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 import numpy as np
 import numpy.typing as npt
@@ -108,7 +109,7 @@ class BranchModel:
     def describe(self) -> dict[str, Any]:
         """JSON form: term -> coefficient (SI, W per unit of the term)."""
         return {'terms': {f'{n} ({TERM_FORMULA[n]})': float(c)
-                          for n, c in zip(self.terms, self.coef)},
+                          for n, c in zip(self.terms, self.coef, strict=True)},
                 'iron_exponent': self.iron_exponent if 'iron' in self.terms else None}
 
 
@@ -181,7 +182,7 @@ class MeasuredRegion:
         verts = pts[hull.vertices]
         closed = np.vstack([verts, verts[:1]])
         dense = np.vstack([np.linspace(a, b, 25, endpoint=False)
-                           for a, b in zip(closed[:-1], closed[1:])] + [closed[:1]])
+                           for a, b in zip(closed[:-1], closed[1:], strict=True)] + [closed[:1]])
         w = dense[:, 0] * self.w_scale
         #: Closed outline (speed [rad/s], torque [N m]) of the region, for plots.
         self.outline = np.column_stack([w, dense[:, 1] * self._limit(w)])

@@ -17,7 +17,8 @@ import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
 import yaml
 
@@ -378,10 +379,10 @@ def _check_type(spec: ParamSpec, value: Any) -> Any:
         if spec.choices and value not in spec.choices:
             raise ParamError(f'{spec.name}: {value!r} is not one of '
                              f'{", ".join(spec.choices)}')
-    if spec.min is not None and spec.max is not None and kind in ('double', 'int'):
-        if not spec.min <= value <= spec.max:
-            raise ParamError(f'{spec.name}: {value!r} is outside the allowed range '
-                             f'[{spec.min:g}, {spec.max:g}] {spec.unit}'.rstrip())
+    if (spec.min is not None and spec.max is not None and kind in ('double', 'int')
+            and not spec.min <= value <= spec.max):
+        raise ParamError(f'{spec.name}: {value!r} is outside the allowed range '
+                         f'[{spec.min:g}, {spec.max:g}] {spec.unit}'.rstrip())
     return value
 
 

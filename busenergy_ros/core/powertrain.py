@@ -100,10 +100,7 @@ class LossMap:
     @staticmethod
     def _index(axis: list[float], step: float, x: float) -> int:
         n = len(axis)
-        if step > 0.0:
-            i = int((x - axis[0]) / step)
-        else:
-            i = bisect.bisect_right(axis, x) - 1
+        i = int((x - axis[0]) / step) if step > 0.0 else bisect.bisect_right(axis, x) - 1
         return 0 if i < 0 else (n - 2 if i > n - 2 else i)
 
     def _bilinear_scalar(self, w: float, t: float) -> float:
@@ -262,7 +259,7 @@ class LossMap:
                                    f'numbers, got {row!r}') from err
             if not (math.isfinite(w) and math.isfinite(t) and math.isfinite(loss)):
                 raise LossMapError(f'loss map {file_path}: line {line_no}: non-finite value')
-            for column, value in zip(LOSS_MAP_HEADER, (w, t, loss)):
+            for column, value in zip(LOSS_MAP_HEADER, (w, t, loss), strict=True):
                 check_bounds(value, column, f'loss map {file_path}: line {line_no}',
                              LossMapError)
             points[(w, t)] = loss

@@ -216,7 +216,8 @@ class Route:
             writer = csv.writer(handle)
             writer.writerow(ROUTE_HEADER + tuple(names))
             for k, (s, e, v, d) in enumerate(zip(self.s_m, self.elevation_m,
-                                                 self.speed_limit_mps, self.stop_dwell_s)):
+                                                 self.speed_limit_mps, self.stop_dwell_s,
+                                                 strict=True)):
                 more = [f'{x:.6g}' if math.isfinite(x) else ''
                         for x in (float(self.extra[n][k]) for n in names)]
                 writer.writerow([f'{s:.3f}', '' if not math.isfinite(e) else f'{e:.3f}',

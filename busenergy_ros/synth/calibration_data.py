@@ -87,7 +87,7 @@ def write_coastdown(out_dir: Path, seed: int = 4242) -> None:
                 rh = np.round(w['relative_humidity'] + 0.005 * rng.standard_normal(n), 4)
                 lines = ['t_s,speed_mps,temperature_c,pressure_pa,relative_humidity']
                 lines += [f'{a:.1f},{b:.2f},{c:.2f},{d:.1f},{e:.4f}'
-                          for a, b, c, d, e in zip(t, v, temp, pres, rh)]
+                          for a, b, c, d, e in zip(t, v, temp, pres, rh, strict=True)]
                 (out_dir / name).write_text('\n'.join(lines) + '\n')
                 rows.append(f'{name},{surface},{direction}')
                 runs_truth.append({'file': name, 'surface': surface, 'direction': direction,
@@ -96,7 +96,7 @@ def write_coastdown(out_dir: Path, seed: int = 4242) -> None:
                                    'duration_s': float(t[-1]), **w})
     (out_dir / 'RUNS.csv').write_text('\n'.join(rows) + '\n')
     truth = {
-        'note': 'SYNTHETIC coastdown runs from the busenergy_ros plant, seed %d' % seed,
+        'note': f'SYNTHETIC coastdown runs from the busenergy_ros plant, seed {seed:d}',
         'drag_coefficient': P.DRAG_COEFFICIENT,
         'frontal_area_m2': P.FRONTAL_AREA_M2,
         'mass_kg': COASTDOWN_MASS_KG,
@@ -136,7 +136,7 @@ def write_dyno(out_dir: Path, seed: int = 777) -> None:
     (out_dir / 'dyno_points.csv').write_text('\n'.join(lines) + '\n')
     eta_drv, eta_brk = P.peak_efficiencies()
     truth = {
-        'note': 'SYNTHETIC dynamometer points from the busenergy_ros plant, seed %d' % seed,
+        'note': f'SYNTHETIC dynamometer points from the busenergy_ros plant, seed {seed:d}',
         'loss_model': 'P_loss = c0_w + friction*w + iron*w^1.5 + copper*T^2 + cross*w*|T| '
                       '[W], w motor speed [rad/s], T motor torque [N m]',
         'drive': P.LOSS_DRIVE, 'regen': P.LOSS_REGEN,

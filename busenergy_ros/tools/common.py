@@ -102,7 +102,7 @@ def read_numeric_csv(path: Path, required: Sequence[str], optional: Sequence[str
         if not row or all(not c.strip() for c in row):
             continue
         values = []
-        for col, i in zip(cols, index):
+        for col, i in zip(cols, index, strict=True):
             text = row[i].strip() if i < len(row) else ''
             try:
                 value = float(text)

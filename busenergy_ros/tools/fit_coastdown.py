@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -138,7 +139,8 @@ def build_report(result: Any, runs: list[Any], fixed: dict[str, float],
         'runs': [{'file': r.name, 'surface': r.surface, 'direction': r.direction,
                   'rmse_speed_mps': rmse, 'air_density_kg_m3': r.rho_kg_m3,
                   'weather_source': r.weather_source, 'samples_fitted': int(fit[1].size)}
-                 for r, rmse, fit in zip(runs, result.run_rmse_mps, result.run_fitted)],
+                 for r, rmse, fit in zip(runs, result.run_rmse_mps, result.run_fitted,
+                                         strict=True)],
         'manufacturer_rolling_resistance_coefficient': manufacturer_fr,
         'fit': {'samples': result.samples, 'parameters': result.extra['parameters'],
                 'dof': result.dof, 'residual_std_mps': result.residual_std_mps,
@@ -186,7 +188,7 @@ def plot(path: Path, result: Any, runs: list[Any], manufacturer_fr: float | None
                                    gridspec_kw={'width_ratios': [1.6, 1.0]})
     colors = plt.rcParams['axes.prop_cycle'].by_key()['color']
     surfaces = list(result.surfaces)
-    for run, (t, v, f) in zip(runs, result.run_fitted):
+    for run, (t, v, f) in zip(runs, result.run_fitted, strict=True):
         c = colors[surfaces.index(run.surface) % len(colors)]
         ax1.plot(t - t[0], v, '.', ms=1.5, color=c, alpha=0.35)
         ax1.plot(t - t[0], f, '-', lw=1.0, color=c)

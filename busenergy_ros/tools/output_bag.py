@@ -176,7 +176,7 @@ def write_output_bag(path: str | Path, source_bag: str | Path, t0_ns: int,
 
     streams: list[tuple[int, int, str, bytes]] = []  # (log ns, order, topic, payload)
     t_pred, p_pred = predicted
-    for t_s, p_w in zip(list(t_pred), list(p_pred)):
+    for t_s, p_w in zip(list(t_pred), list(p_pred), strict=True):
         streams.append((ns(t_s), 1, PREDICTED_TOPIC, _float64(store, p_w)))
     for t_s, e in ticks.etg:
         streams.append((ns(t_s), 2, ETG_TOPIC, _float64(store, e)))
