@@ -36,7 +36,7 @@ import struct
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -418,11 +418,11 @@ def read_trip(path: str | os.PathLike[str],
                 if raw[1:2] == b'\x01':
                     value = cdr.decode_float64(raw)
                 else:
-                    value = store.deserialize_cdr(raw, FLOAT64).data
+                    value = cast(Any, store.deserialize_cdr(raw, FLOAT64)).data
                 times[topic].append(log_ns)
                 values[topic].append(value)
             elif topic == BATTERY_TOPIC:
-                msg = store.deserialize_cdr(raw, BATTERY_STATE)
+                msg: Any = store.deserialize_cdr(raw, BATTERY_STATE)
                 times[topic].append(_stamp_or_log(msg.header.stamp.sec,
                                                   msg.header.stamp.nanosec, log_ns))
                 values[topic].append(float(msg.percentage))
@@ -515,7 +515,7 @@ def read_float64_topics(path: str | os.PathLike[str], topics: tuple[str, ...],
         t0_ns = int(reader.start_time)
         for conn, log_ns, raw in reader.messages(connections=conns):
             value = (cdr.decode_float64(raw) if raw[1:2] == b'\x01'
-                     else store.deserialize_cdr(raw, FLOAT64).data)
+                     else cast(Any, store.deserialize_cdr(raw, FLOAT64)).data)
             times[conn.topic].append(log_ns)
             values[conn.topic].append(value)
     for topic in (topics if required is None else required):

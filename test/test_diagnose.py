@@ -108,9 +108,15 @@ def test_control_trip_gives_none(setup: Setup) -> None:
 
 
 def test_control_trip_with_passenger_load_varying_around_declared(setup: Setup) -> None:
-    # Passengers board/alight but the declared mass is near the mean: still nothing that moves
-    # the trip energy by 2 %.
-    trip, _ = generate_trip(setup.route_truth, PlantConfig.baseline(), seed=SEED_LEARN + 1)
+    # Passengers board/alight at every stop but the declared mass is near the trip's mean:
+    # still nothing that moves the trip energy by 2 %. (The plant's passenger profile: 75 kg
+    # per passenger; on this seed the mass spans about 14.4..15.4 t around 15.1 t.)
+    trip, truth = generate_trip(setup.route_truth,
+                                PlantConfig.baseline(passenger_profile=True), seed=SEED_LEARN + 1)
+    mass_kg = np.asarray(truth.mass_kg)
+    declared_kg = setup.model.mass_kg
+    assert abs(mass_kg.mean() - declared_kg) < 0.02 * declared_kg  # around the declared mass
+    assert mass_kg.std() > 150.0 and np.ptp(mass_kg) > 700.0  # and really varying
     _, diag = _diagnose(setup, trip)
     assert diag.names == ['none']
 

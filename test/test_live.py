@@ -1,6 +1,7 @@
 """LiveEstimator: status levels and messages, trip resets, SoC arithmetic, energy-to-go band."""
 from __future__ import annotations
 
+import copy
 import math
 from pathlib import Path
 
@@ -53,12 +54,19 @@ def test_all_inputs_and_route_is_ok(tmp_path: Path) -> None:
     assert float(st.values['route_position_m']) == pytest.approx(99.0, rel=1e-6)
     assert float(st.values['route_length_m']) == 2000.0
     assert float(st.values['energy_to_go_kwh']) > 0.0
-    assert all(any(unit in key for unit in ('_hz', '_s', '_m', '_kwh', '_pct', '_kg', '_n',
-                                            '_m3', 'received', 'window', 'start', 'source',
-                                            'resets', 'reason', 'enabled', 'estimate',
-                                            'std', 'used', 'outliers', 'soc', '_w', 'file',
-                                            'profile', 'class'))
-               for key in st.values)
+    # Every key carries its unit as a suffix, or is one of the named dimensionless keys (counts,
+    # texts, flags, ratios). Whole suffixes, not substrings: 'used' must not pass as '_s'.
+    unit_suffixes = ('_hz', '_s', '_m', '_kwh', '_pct', '_kg', '_n', '_kg_m3', '_w')
+    counts = ('_received', '_in_window', '_since_start')
+    dimensionless = {'resets', 'trips_started', 'adaptation_samples_used', 'adaptation_outliers',
+                     'last_reject_reason', 'last_reset_reason', 'weather_source', 'route_file',
+                     'energy_to_go_class', 'energy_to_go_profile', 'adaptation_enabled',
+                     'rolling_resistance_estimate', 'rolling_resistance_std', 'soc_now',
+                     'soc_at_route_end', 'soc_at_route_end_lower', 'soc_at_route_end_upper'}
+    unlabelled = [key for key in st.values
+                  if not (key.endswith(unit_suffixes) or key.endswith(counts)
+                          or key in dimensionless)]
+    assert unlabelled == []
 
 
 def test_missing_weather_is_a_lasting_warn(tmp_path: Path) -> None:
@@ -180,6 +188,31 @@ def test_energy_to_go_band_contains_the_point_estimate(tmp_path: Path) -> None:
     assert lo < e < hi
     # at least the stated model error share on each side
     assert e - lo >= 0.05 * e - 1e-6 and hi - e >= 0.05 * e - 1e-6
+
+
+def test_energy_to_go_band_is_the_table_at_two_sigma_of_mass_and_rolling_resistance(
+        tmp_path: Path) -> None:
+    """Declared route: the band is the energy to go of the adapted model at -2 and +2 sigma of
+    the mass and f_r estimates (both together), never narrower than the model error share.
+    With the adapter's prior mass sigma (3 t) it is clearly wider than that floor, so a band
+    that dropped the sigma tables would fail here."""
+    live = LiveEstimator(params(tmp_path), route=flat_route())
+    t = feed(live, 0.0, 30)
+    assert live.maybe_recompute(t + 3600.0)  # the tables of the present state
+    pos = live.estimator.position_m
+    e = live.energy_to_go_j()
+    band = live.energy_to_go_band_j()
+    assert e is not None and band is not None and live.predictor is not None
+    ratio = live.observed_ratio(pos, live.predictor.energy_to_go_j(pos))
+    at_sigma = []
+    for n_sigma in (-2.0, 2.0):
+        ref = copy.deepcopy(live.predictor)
+        ref.recompute(live.adapter.model_at_sigma(n_sigma), live.estimator.rho_kg_m3)
+        at_sigma.append(ref.energy_to_go_j(pos) * ratio)
+    floor = 0.05 * e
+    assert band[0] == pytest.approx(min(at_sigma[0], e - floor), rel=1e-9)
+    assert band[1] == pytest.approx(max(at_sigma[1], e + floor), rel=1e-9)
+    assert at_sigma[0] < e - 1.5 * floor and at_sigma[1] > e + 1.5 * floor
 
 
 def test_maybe_recompute_period_and_mass_change(tmp_path: Path) -> None:

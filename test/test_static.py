@@ -1,4 +1,5 @@
-"""Static checks: ruff (pyflakes + pycodestyle, 99 columns) everywhere, mypy --strict on core."""
+"""Static checks: ruff (pyflakes + pycodestyle, 99 columns) everywhere, mypy --strict on the
+whole package (its configuration, for the unannotated rclpy and dask, is in setup.cfg)."""
 from __future__ import annotations
 
 import subprocess
@@ -19,8 +20,8 @@ def test_ruff_clean() -> None:
     assert result.returncode == 0, result.stdout + result.stderr
 
 
-def test_mypy_strict_on_the_core() -> None:
+def test_mypy_strict_on_the_package() -> None:
     result = subprocess.run([sys.executable, '-m', 'mypy', '--strict', '--ignore-missing-imports',
                              '--no-incremental', '--cache-dir', '/dev/null',
-                             'busenergy_ros/core'], cwd=ROOT, capture_output=True, text=True)
+                             'busenergy_ros'], cwd=ROOT, capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr

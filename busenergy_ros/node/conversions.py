@@ -20,7 +20,7 @@ def stamp_to_s(stamp: Any) -> float:
 
 def stamp_is_zero(stamp: Any) -> bool:
     """True for an unset header stamp (``sec == nanosec == 0``)."""
-    return stamp.sec == 0 and stamp.nanosec == 0
+    return bool(stamp.sec == 0 and stamp.nanosec == 0)
 
 
 def time_to_s(nanoseconds: int) -> float:

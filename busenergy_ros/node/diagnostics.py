@@ -18,9 +18,14 @@ HARDWARE_ID = 'busenergy_ros'
 class StatusLike(Protocol):
     """What :meth:`LiveEstimator.status` returns (``core.live.StatusRecord``)."""
 
-    level: int
-    message: str
-    values: Mapping[str, str]
+    @property
+    def level(self) -> int: ...
+
+    @property
+    def message(self) -> str: ...
+
+    @property
+    def values(self) -> Mapping[str, str]: ...
 
 
 def _level_byte(level: int) -> bytes:
@@ -50,7 +55,7 @@ def merge_records(records: Iterable[StatusLike]) -> tuple[int, str, dict[str, st
 def status_to_msg(record: StatusLike | Iterable[StatusLike], task: str,
                   hardware_id: str = HARDWARE_ID, node_name: str = 'estimator') -> Any:
     """One ``DiagnosticStatus`` named ``'<node_name>: <task>'`` from one or several records."""
-    records = [record] if hasattr(record, 'level') else list(record)  # type: ignore[arg-type]
+    records: list[StatusLike] = list(record) if isinstance(record, Iterable) else [record]
     level, message, values = merge_records(records)
     if len(records) == 1 and level == 0 and records[0].message:
         message = records[0].message

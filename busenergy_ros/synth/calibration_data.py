@@ -63,8 +63,9 @@ def coastdown_run(f_r: float, grade: float, headwind_mps: float, rng: np.random.
         speeds.append(v)
     fine = np.asarray(speeds)
     v10 = fine[::10]
-    t10 = np.arange(v10.size) * 0.1
-    meas = np.round((v10 + 0.03 * rng.standard_normal(v10.size)) / 0.01) * 0.01
+    t10 = np.arange(v10.size, dtype=np.float64) * 0.1
+    meas = np.asarray(np.round((v10 + 0.03 * rng.standard_normal(v10.size)) / 0.01) * 0.01,
+                      dtype=np.float64)
     return t10, meas, {'temperature_c': temp, 'pressure_pa': pres, 'relative_humidity': rh,
                        'air_density_kg_m3': rho}
 

@@ -124,7 +124,7 @@ def _limit_envelope(route: RouteTruth) -> list[float]:
     env = lim.copy()
     for i in range(env.size - 2, -1, -1):
         env[i] = min(lim[i], math.sqrt(env[i + 1] ** 2 + 2.0 * ENVELOPE_DECEL_MPS2))
-    return env.tolist()
+    return [float(x) for x in env]
 
 
 @dataclass(frozen=True)
@@ -301,7 +301,7 @@ def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int,
     queue_len = 0.0
     braking = False
     # Standing state: (until_s, kind, event) while at standstill.
-    standing_until = 10.0   # boarding at the start terminal
+    standing_until: float | None = 10.0   # boarding at the start terminal
     standing_kind = 'terminal'
     stand_start = 0.0
     pass_rate = 0.0
@@ -463,7 +463,7 @@ def simulate(route: RouteTruth, plant: P.PlantConfig, seed: int,
 def _sample_times(duration_s: float, period_s: float, jitter_s: float,
                   rng: np.random.Generator) -> FloatArray:
     n = int(duration_s / period_s) + 1
-    t = np.arange(n) * period_s
+    t: FloatArray = np.arange(n, dtype=np.float64) * period_s
     t[1:] += rng.uniform(-jitter_s, jitter_s, n - 1)
     return t[t <= duration_s]
 
@@ -507,8 +507,9 @@ def generate_trip(route: RouteTruth, plant: P.PlantConfig | None = None, seed: i
     tw = _sample_times(duration, WEATHER_PERIOD_S, plant.stamp_jitter_s, rng)
     temp = np.round(np.interp(tw, w_t, w_temp) + 0.05 * rng.standard_normal(tw.size), 2)
     pres = np.round(np.interp(tw, w_t, w_pres) + 3.0 * rng.standard_normal(tw.size), 1)
-    rh = np.round(np.clip(np.interp(tw, w_t, w_rh) + 0.005 * rng.standard_normal(tw.size),
-                          0.0, 1.0), 4)
+    rh = np.asarray(np.round(np.clip(np.interp(tw, w_t, w_rh)
+                                     + 0.005 * rng.standard_normal(tw.size), 0.0, 1.0), 4),
+                    dtype=np.float64)
     trip = TripData(velocity_t_s=tv, velocity_mps=v_meas, power_t_s=tp, power_w=p_meas,
                     temperature_t_s=tw, temperature_c=temp, pressure_t_s=tw.copy(),
                     pressure_pa=pres, humidity_t_s=tw.copy(), humidity_rel=rh, t0_ns=t0_ns,

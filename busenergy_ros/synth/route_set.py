@@ -78,7 +78,8 @@ def trip_spec(route: str, index: int) -> TripSpec:
     seed = 1000 * _ROUTE_SEED[route] + index
     rng = np.random.default_rng([seed, 7])
     t0_ns = DAY0_NS + index * DAY_NS + int(round(hour * 3600.0)) * 1_000_000_000
-    heavy = HEAVY_ZONES if (route == 'congested' and peak) else ()
+    heavy: tuple[tuple[float, float], ...] = (HEAVY_ZONES if (route == 'congested' and peak)
+                                              else ())
     if route == 'short' and peak:
         heavy = ((900.0, 1200.0),)
     if peak:

@@ -218,9 +218,9 @@ def _body(argv: list[str]) -> int:
             try:
                 md = _summary(report, diag, series, before_res, after_res, stage, summary.stem)
                 md_tmp.write_text(md, encoding='utf-8')
-                for item in sorted(stage.iterdir()):
-                    if item.suffix == '.png':
-                        shutil.copy2(item, out.file(summary.parent / item.name, 'png'))
+                for figure in sorted(stage.iterdir()):
+                    if figure.suffix == '.png':
+                        shutil.copy2(figure, out.file(summary.parent / figure.name, 'png'))
             finally:
                 shutil.rmtree(stage, ignore_errors=True)
         out.write_text(args.report, text)

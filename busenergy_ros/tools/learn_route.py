@@ -61,7 +61,8 @@ def _body(argv: list[str]) -> int:
     from busenergy_ros.core.model import VehicleModel
     from busenergy_ros.core.params import load_params_file, params_to_yaml
     from busenergy_ros.core.route import Route
-    from busenergy_ros.core.route_learning import ADAPT_STRIDE, LearnError, learn, summary
+    from busenergy_ros.core.route_learning import (ADAPT_STRIDE, LearnError, TripInput, learn,
+                                                   summary)
     args = build_parser().parse_args(argv)
     params = load_params_file(args.params)
     route_path = Path(args.route) if args.route else params.resolve('route_file')
@@ -70,7 +71,7 @@ def _body(argv: list[str]) -> int:
     route = Route.from_csv(route_path, params['route.grade_smoothing_m'])
     if len(set(args.bags)) != len(args.bags):
         raise ToolError(f'{PROG}: a bag is given twice')
-    trips = []
+    trips: list[tuple[str, TripInput]] = []
     synthetic = False
     for bag in args.bags:
         trip = bagio.read_trip(bag, min_velocity_messages=2)
