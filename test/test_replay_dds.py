@@ -9,7 +9,7 @@ process. The test records ``predicted_power`` and ``energy_to_go`` and checks:
   inputs made reliable with ``qos_overrides`` parameters, as a lossless bag replay should);
 - the values equal the in-process ``replay`` of the same messages (``run_replay``): at
   least :data:`SAME_SHARE` of them to :data:`SAME_RTOL`, all to :data:`POWER_RTOL` relative
-  + :data:`POWER_ATOL_W` (DDS does not order messages across topics, so a weather sample may
+  + :data:`WEATHER_ATOL_W` (DDS does not order messages across topics, so a weather sample may
   land a message earlier or later than in the bag, and the air density differs for a sample
   or two; measured: median 2e-8, 99th percentile 5e-5, worst 1.5e-3 relative);
 - no sample rejected by the node (``/diagnostics``);
@@ -57,6 +57,10 @@ SPEED_UP = 12.0
 POWER_RTOL = 2e-3
 SAME_RTOL = 1e-4
 POWER_ATOL_W = 1.0
+# A weather sample that DDS delivers one message earlier or later changes the air density of a
+# sample by up to ~1e-3 (relative): that moves the aero power (a few kW at city speeds) by a few
+# watts even where the net power is near zero (measured: 1.5 W at -70 W net under load 15).
+WEATHER_ATOL_W = 10.0
 ETG_TOL_PCT = 5.0
 USED_TOL_PCT = 20.0
 SAME_SHARE = 0.99
@@ -207,7 +211,7 @@ def test_bag_over_dds_matches_in_process_replay(tmp_path: Path) -> None:
     got, want = np.asarray(predicted), expected.predicted_w
     same = np.abs(got - want) <= SAME_RTOL * np.abs(want) + POWER_ATOL_W
     assert same.mean() >= SAME_SHARE, same.mean()
-    np.testing.assert_allclose(got, want, rtol=POWER_RTOL, atol=POWER_ATOL_W)
+    np.testing.assert_allclose(got, want, rtol=POWER_RTOL, atol=WEATHER_ATOL_W)
     assert diags and diags[-1]['rejected_since_start'] == '0', diags[-1] if diags else None
     used_kwh = float(diags[-1]['energy_used_kwh'])
     replay_kwh = expected.live.estimator.measured.net_j / 3.6e6
