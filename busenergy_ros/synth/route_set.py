@@ -87,7 +87,8 @@ def trip_spec(route: str, index: int, set_seed: int = 0) -> TripSpec:
         # Another day plan: the start time within 40 minutes of the set-0 one, same period.
         hour = float(hour + rng.uniform(-40.0, 40.0) / 60.0)
     t0_ns = DAY0_NS + index * DAY_NS + int(round(hour * 3600.0)) * 1_000_000_000
-    heavy = HEAVY_ZONES if (route == 'congested' and peak) else ()
+    heavy: tuple[tuple[float, float], ...] = (HEAVY_ZONES if (route == 'congested' and peak)
+                                              else ())
     if route == 'short' and peak:
         heavy = ((900.0, 1200.0),)
     if peak:
