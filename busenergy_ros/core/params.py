@@ -471,10 +471,13 @@ def load_params_file(path: str | os.PathLike[str], node_name: str = NODE_NAME,
     except yaml.YAMLError as err:
         raise ParamError(f'parameters file {file_path}: not valid YAML ({err})'
                          .replace('\n', ' ')) from err
-    given = extract_node_params(doc, node_name)
-    if overrides:
-        given.update(overrides)
-    values = validate_params(given)
+    try:
+        given = extract_node_params(doc, node_name)
+        if overrides:
+            given.update(overrides)
+        values = validate_params(given)
+    except ParamError as err:  # name the file too: a run reads several
+        raise ParamError(f'{err} (parameters file {file_path})') from err
     return ParamsFile(values=values, base_dir=file_path.resolve().parent, path=file_path)
 
 

@@ -43,9 +43,9 @@ from itertools import islice
 from pathlib import Path
 from typing import Any
 
-from busenergy_ros.tools.common import (EXIT_OK, ToolError, atomic_output_file,
-                                        atomic_write_json, atomic_write_text, make_parser,
-                                        run_tool)
+from busenergy_ros import tempfiles
+from busenergy_ros.tools.common import (EXIT_OK, Outputs, ToolError, atomic_write_json,
+                                        make_parser, run_tool)
 
 PROG = 'fleet'
 MANIFEST_REQUIRED = ('bag', 'params')
@@ -562,7 +562,15 @@ def run_fleet(manifest: str | os.PathLike[str], out: str | os.PathLike[str], *,
     out_dir = Path(out)
     check_output(out_dir)
     tasks = make_tasks(rows, folder, out_dir, diagnose, resume)
-    with contextlib.ExitStack() as stack:
+    # The run's own files are declared (and checked: never over data fleet did not write)
+    # before any work, produced under hidden names and renamed together at the end.
+    outputs = Outputs(PROG, inputs=[manifest])
+    outputs.file(out_dir / 'trips.csv', 'csv', header=COLUMN_NAMES)
+    outputs.file(out_dir / 'trips.parquet', 'parquet')
+    outputs.file(out_dir / 'fleet.json', 'json')
+    if html:
+        outputs.file(out_dir / 'fleet.html', 'html')
+    with outputs, contextlib.ExitStack() as stack:
         if client is None:
             client = stack.enter_context(dask_client(scheduler, workers, timeout_s))
         nworkers = len(client.scheduler_info().get('workers', {}))
@@ -570,23 +578,23 @@ def run_fleet(manifest: str | os.PathLike[str], out: str | os.PathLike[str], *,
         (out_dir / 'reports').mkdir(parents=True, exist_ok=True)
         results = run_jobs(client, tasks, job, progress)
         t_done = time.perf_counter()
-    _remove_stale_temporaries(out_dir / 'reports')
-    table = [r['row'] for r in results]
-    summary = fleet_summary(str(manifest), table, results, diagnose)
-    write_table(out_dir, table)
-    atomic_write_json(out_dir / 'fleet.json', summary)
-    if html:
-        atomic_write_text(out_dir / 'fleet.html', fleet_page.build_page(summary, table))
+        _remove_stale_temporaries(out_dir / 'reports')
+        table = [r['row'] for r in results]
+        summary = fleet_summary(str(manifest), table, results, diagnose)
+        write_table(outputs, out_dir, table)
+        outputs.write_json(out_dir / 'fleet.json', summary)
+        if html:
+            outputs.write_text(out_dir / 'fleet.html', fleet_page.build_page(summary, table))
     return FleetRun(table, results, summary, t_ready - t_start, t_done - t_ready, nworkers)
 
 
 def _remove_stale_temporaries(reports: Path) -> None:
-    """Temporary siblings a killed worker left behind (``.<name>.<random>.tmp``)."""
-    with contextlib.suppress(OSError):
-        for item in reports.iterdir():
-            if item.name.startswith('.') and item.name.endswith('.tmp') and item.is_file():
-                with contextlib.suppress(OSError):
-                    item.unlink()
+    """Temporaries a killed run or worker left in ``reports`` (their process is gone).
+
+    A report that ``--resume`` keeps is not written again, so the per-name clean-up of
+    :func:`atomic_write_json` never sees its temporaries: remove them all here.
+    """
+    tempfiles.remove_stale(reports)
 
 
 # --------------------------------------------------------------------------------------------
@@ -614,8 +622,8 @@ def table_csv(table: Sequence[Mapping[str, Any]]) -> str:
     return buf.getvalue()
 
 
-def write_table(out: Path, table: Sequence[Mapping[str, Any]]) -> None:
-    """Write ``trips.csv`` and ``trips.parquet`` (pyarrow, typed, nullable), atomically."""
+def write_table(outputs: Outputs, out: Path, table: Sequence[Mapping[str, Any]]) -> None:
+    """Write ``trips.csv`` and ``trips.parquet`` (pyarrow, typed, nullable) into ``outputs``."""
     import pyarrow as pa
     import pyarrow.parquet as pq
     types = {'int': pa.int64(), 'float': pa.float64(), 'str': pa.string(), 'bool': pa.bool_()}
@@ -628,9 +636,9 @@ def write_table(out: Path, table: Sequence[Mapping[str, Any]]) -> None:
                     for v in values]
         return values
     arrays = [pa.array(column(name, kind), type=types[kind]) for name, kind in COLUMNS]
-    with atomic_output_file(out / 'trips.parquet') as tmp:
-        pq.write_table(pa.Table.from_arrays(arrays, schema=schema), tmp)
-    atomic_write_text(out / 'trips.csv', table_csv(table))
+    pq.write_table(pa.Table.from_arrays(arrays, schema=schema),
+                   outputs.temp(out / 'trips.parquet'))
+    outputs.write_text(out / 'trips.csv', table_csv(table))
 
 
 def _stats(values: Sequence[float]) -> dict[str, float] | None:
