@@ -163,13 +163,15 @@ def _read(buf: mmap.mmap, topics: set[str]) -> dict[str, ChannelMessages]:
             (n_bytes,) = _U32.unpack_from(buf, start + 2)
             if start + 6 + n_bytes > end or n_bytes % 16:
                 raise _Unsupported('bad message index')
+            # A copy, not a view of the map: a view alive in an exception's traceback keeps
+            # the mmap from closing (BufferError instead of the rosbags fallback).
             entries = np.frombuffer(buf, dtype='<u8', count=n_bytes // 8,
-                                    offset=start + 6).reshape(-1, 2)
+                                    offset=start + 6).astype(np.int64).reshape(-1, 2)
             parts = channels.get(cid)
             if parts is None:
                 raise _Unsupported('message index of an unknown channel')
             if parts.topic in topics and len(entries):
-                _add_indexed(parts, chunk, entries.astype(np.int64))
+                _add_indexed(parts, chunk, entries)
         elif op == OP_MESSAGE:
             raise _Unsupported('message outside a chunk')
     out: dict[str, ChannelMessages] = {}

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -344,28 +342,4 @@ def test_velocity_stamp_zero_is_the_log_time(tmp_path: Path) -> None:
     assert trip.velocity_t_s == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4])
 
 
-# ---- the kill test: SIGKILL at random moments leaves nothing half-written -------------------
-
-def test_sigkill_leaves_no_partial_output_and_the_next_run_cleans_up(tmp_path: Path) -> None:
-    bag = write_bag(tmp_path / 'bag', small_trip(3000))
-    params = params_file(tmp_path)
-    out = tmp_path / 'out'
-    out.mkdir()
-    args = [sys.executable, '-m', 'busenergy_ros', 'replay', str(bag), '--params', str(params),
-            '--report', str(out / 'r.json'), '--plot', str(out / 'r.png'), '--output-bag',
-            str(out / 'pred'), '--quiet']
-    rng = np.random.default_rng(9)
-    for delay in rng.uniform(0.3, 3.0, size=4):
-        proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL)
-        time.sleep(float(delay))
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-        visible = sorted(p.name for p in out.iterdir() if not p.name.startswith('.'))
-        # all outputs or (before the first rename finished) a prefix of the commit order
-        assert visible in ([], ['r.json'], ['r.json', 'r.png'], ['pred', 'r.json', 'r.png'])
-        if (out / 'r.json').exists():
-            json.loads((out / 'r.json').read_text())
-    assert subprocess.run(args, cwd=ROOT, timeout=120).returncode == 0
-    assert sorted(p.name for p in out.iterdir()) == ['pred', 'r.json', 'r.png']
-    shutil.rmtree(out)
+# The kill test (SIGKILL at random moments, every tool) is test/test_kill.py.

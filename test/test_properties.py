@@ -300,7 +300,7 @@ def write_bag(path: Path, spec: BagSpec) -> Path:
             weather[arg[0]] = arg[1]
         elif kind == 'battery':
             battery = arg
-        elif kind == 'extra_topic':
+        elif kind == 'extra_topic' and arg not in extra:
             extra.append(arg)
         else:
             corrupt.append((kind, arg))
@@ -363,6 +363,8 @@ def write_bag(path: Path, spec: BagSpec) -> Path:
             t_ns, data = streams[i][2][j]
             writer.write(conns[i], t_ns, data)
     for kind, arg in corrupt:
+        if not path.is_dir():
+            break
         data_files = sorted(f for f in path.iterdir() if f.name != 'metadata.yaml')
         if kind == 'truncate':
             for f in data_files:
@@ -864,6 +866,7 @@ def test_fit_coastdown_property(base_dir: Path, case: dict[str, Any]) -> None:
     if case['as_bag']:  # one run as a trip bag directory instead of a CSV
         write_bag(ins / 'run_bag', BagSpec(n=200, seed=1))
         runs_rows[1][0] = 'run_bag'
+        names.append('run_bag')
     (ins / 'the_RUNS.csv').write_bytes(mutate_csv(runs_rows, case['runs_mut']))
     if case['runs_mut']:
         names.append('the_RUNS.csv')

@@ -102,7 +102,7 @@ def read_numeric_csv(path: Path, required: Sequence[str], optional: Sequence[str
         if not row or all(not c.strip() for c in row):
             continue
         values = []
-        for col, i in zip(cols, index):
+        for col, i in zip(cols, index, strict=True):
             text = row[i].strip() if i < len(row) else ''
             try:
                 value = float(text)
@@ -199,6 +199,10 @@ def atomic_output_dir(path: str | os.PathLike[str]) -> Iterator[Path]:
 
 #: rosbag2 ``custom_data`` key that marks a bag written by one of the tools (value: the tool).
 WRITTEN_BY_KEY = 'busenergy_ros.written_by'
+
+#: Folders above an output's folder searched for stale temporaries of it (those a killed run
+#: made when the output's folder did not exist yet).
+STALE_SEARCH_LEVELS = 3
 
 #: Kinds of output :meth:`Outputs.file` knows, and how an existing file of that kind is
 #: recognised (only such a file may be replaced).
@@ -381,7 +385,12 @@ class Outputs:
             raise ToolError(f'{target}: {folder} is not a directory')
         if not os.access(folder, os.W_OK | os.X_OK):
             raise ToolError(f'{target}: cannot write in {folder} (permission denied)')
-        tempfiles.remove_stale(folder, real.name)
+        # A killed run made its temporary in the nearest folder that existed then, which may
+        # lie above today's (the run that followed made the folders): look there too.
+        for level, stale_dir in enumerate((real.parent, *real.parent.parents)):
+            if level > STALE_SEARCH_LEVELS:
+                break
+            tempfiles.remove_stale(stale_dir, real.name)
         temp = folder / tempfiles.temp_name(real.name)
         try:
             if is_dir:

@@ -6,7 +6,8 @@ the share of trips that stop there and for how long, and the spread of these bet
 (:mod:`busenergy_ros.core.route_learning`). When the trips differ systematically by the time of
 day (peak / off-peak) the classes are learned apart.
 
-Writes, all or nothing (a temporary sibling directory renamed at the end):
+Writes, all or nothing (:class:`~busenergy_ros.tools.common.Outputs`: checked before, hidden
+temporaries renamed together at the end; never over a file learn_route did not write):
 
 - ``DIR/route.csv``: the declared route (its four columns, resampled onto the learned rows)
   plus the learned columns ``<column>@<class>`` (``speed_mps``, ``speed_std_mps``,
@@ -25,13 +26,11 @@ stderr and in the JSON; if no trip is left, exit 2 and nothing is written.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
 
-from busenergy_ros.tools.common import (EXIT_OK, ToolError, atomic_output_dir, make_parser,
-                                        run_tool)
+from busenergy_ros.tools.common import EXIT_OK, Outputs, ToolError, make_parser, run_tool
 
 PROG = 'learn_route'
 
@@ -60,7 +59,7 @@ def _body(argv: list[str]) -> int:
     from busenergy_ros.core.estimator import FilterSettings
     from busenergy_ros.core.model import VehicleModel
     from busenergy_ros.core.params import load_params_file, params_to_yaml
-    from busenergy_ros.core.route import Route
+    from busenergy_ros.core.route import ROUTE_HEADER, Route
     from busenergy_ros.core.route_learning import ADAPT_STRIDE, LearnError, learn, summary
     args = build_parser().parse_args(argv)
     params = load_params_file(args.params)
@@ -115,12 +114,15 @@ def _body(argv: list[str]) -> int:
                           'not measured on a bus')
     comments = (f'# Learned by learn_route from {len(result.trips)} trip(s) on '
                 f'{Path(route_path).name}; route_file holds the learned driving profile.\n')
-    with atomic_output_dir(args.out) as tmp:
-        result.route.to_csv(tmp / 'route.csv')
-        (tmp / 'params.yaml').write_text(params_to_yaml(values, comments=comments),
-                                         encoding='utf-8')
-        (tmp / 'learn_route.json').write_text(json.dumps(report, indent=2, allow_nan=False)
-                                              + '\n', encoding='utf-8')
+    out = Path(args.out)
+    with Outputs(PROG, inputs=[*args.bags, args.params, route_path,
+                               params.resolve('powertrain.loss_map_file')]) as outputs:
+        route_tmp = outputs.file(out / 'route.csv', 'csv', signature=','.join(ROUTE_HEADER))
+        outputs.file(out / 'params.yaml', 'yaml')
+        outputs.file(out / 'learn_route.json', 'json')
+        result.route.to_csv(route_tmp)
+        outputs.write_text(out / 'params.yaml', params_to_yaml(values, comments=comments))
+        outputs.write_json(out / 'learn_route.json', report)
     if not args.quiet:
         print(f'learned {len(result.trips)} trip(s), refused {len(result.refused)}; classes: '
               + ', '.join(f'{c.name} ({len(result.class_trips[c.name])} trips, '
