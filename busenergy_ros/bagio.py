@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import sqlite3
 import struct
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -84,8 +85,47 @@ _F64 = struct.Struct('<d')
 _TYPESTORE: Typestore | None = None
 
 # Exceptions a broken, truncated or foreign bag may raise inside rosbags.
-_READ_ERRORS = (AnyReaderError, ReaderError, SerdeError, OSError, ValueError, KeyError,
-                IndexError, EOFError, struct.error, AssertionError, UnicodeDecodeError)
+class _PayloadError(ValueError):
+    """A message payload that does not decode as its type (a damaged bag, not a program bug)."""
+
+
+def _storage_errors() -> tuple[type[BaseException], ...]:
+    errors: list[type[BaseException]] = [sqlite3.Error]
+    try:  # rosbags reads SQLite3 bags with apsw when it is installed
+        import apsw  # type: ignore[import-not-found,unused-ignore]
+        errors.append(apsw.Error)
+    except ImportError:
+        pass
+    return tuple(errors)
+
+
+# What a broken, truncated or foreign bag raises: rosbags' own errors, the storage's (file,
+# SQLite), and a payload that does not decode (:func:`_deserialize`, the hand decoders'
+# CdrError, struct.error). Deliberately not KeyError, IndexError, AssertionError or a bare
+# ValueError: raised by this module's code they are bugs, and must show as a traceback.
+_READ_ERRORS: tuple[type[BaseException], ...] = (
+    AnyReaderError, ReaderError, SerdeError, OSError, EOFError, struct.error,
+    UnicodeDecodeError, cdr.CdrError, _PayloadError, *_storage_errors())
+
+
+def _deserialize(store: Typestore, raw: bytes | memoryview, msgtype: str) -> Any:
+    """``store.deserialize_cdr`` with a payload that does not decode as :class:`_PayloadError`.
+
+    rosbags' generated deserializers index and slice the raw bytes: on a damaged payload they
+    raise IndexError, ValueError or struct.error from inside the library.
+    """
+    try:
+        return store.deserialize_cdr(bytes(raw), msgtype)
+    except (SerdeError, struct.error, IndexError, ValueError, UnicodeDecodeError) as err:
+        raise _PayloadError(f'a {msgtype} message does not decode ({type(err).__name__}: '
+                            f'{err})') from err
+
+
+def _is_little_endian(raw: bytes | memoryview) -> bool:
+    """The CDR encapsulation of ``raw`` is little-endian (the hand decoders' case)."""
+    if len(raw) < 4:
+        raise _PayloadError(f'a message of {len(raw)} bytes (shorter than its CDR header)')
+    return bool(raw[1] == 1)
 
 
 class BagError(Exception):
@@ -385,19 +425,19 @@ def read_trip(path: str | os.PathLike[str],
             for conn, log_ns, raw in reader.messages(connections=conns):
                 topic = conn.topic
                 if topic == POWER_TOPIC:
-                    if raw[1] == 1:
+                    if _is_little_endian(raw):
                         value = _F64.unpack_from(raw, 4)[0]
                     else:
-                        value = store.deserialize_cdr(raw, FLOAT64).data
+                        value = _deserialize(store, raw, FLOAT64).data
                     times[topic].append(log_ns)
                     values[topic].append(value)
                 elif topic == BATTERY_TOPIC:
-                    msg = store.deserialize_cdr(raw, BATTERY_STATE)
+                    msg = _deserialize(store, raw, BATTERY_STATE)
                     times[topic].append(_stamp_or_log(msg.header.stamp.sec,
                                                       msg.header.stamp.nanosec, log_ns))
                     values[topic].append(float(msg.percentage))
                 else:
-                    if raw[1] == 1:
+                    if _is_little_endian(raw):
                         sec, nsec, value = decode_header_and_first_f64(raw)
                     else:
                         sec, nsec, value = _decode_generic(store, raw, conn.msgtype)
@@ -491,8 +531,8 @@ def read_float64_topics(path: str | os.PathLike[str], topics: tuple[str, ...],
                 conns.append(conn)
             t0_ns = int(reader.start_time)
             for conn, log_ns, raw in reader.messages(connections=conns):
-                value = (_F64.unpack_from(raw, 4)[0] if raw[1] == 1
-                         else store.deserialize_cdr(raw, FLOAT64).data)
+                value = (_F64.unpack_from(raw, 4)[0] if _is_little_endian(raw)
+                         else _deserialize(store, raw, FLOAT64).data)
                 times[conn.topic].append(log_ns)
                 values[conn.topic].append(value)
     except BagError:
@@ -536,7 +576,7 @@ def _float64_from_bulk(bag: Path, bulk: _Bulk, topics: tuple[str, ...],
 def _decode_generic(store: Typestore, raw: bytes | memoryview,
                     msgtype: str) -> tuple[int, int, float]:
     """Decode a stamped message with rosbags (big-endian fallback of the hand decoder)."""
-    msg: Any = store.deserialize_cdr(bytes(raw), msgtype)
+    msg: Any = _deserialize(store, raw, msgtype)
     stamp = msg.header.stamp
     if msgtype == TWIST_STAMPED:
         value = msg.twist.linear.x
@@ -576,8 +616,8 @@ def read_messages_in_log_order(path: str | os.PathLike[str]
             if VELOCITY_TOPIC not in {c.topic for c in conns}:
                 raise BagError(f'{bag}: no {VELOCITY_TOPIC} topic in the bag')
             for conn, log_ns, raw in reader.messages(connections=conns):
-                yield int(log_ns), conn.topic, conn.msgtype, store.deserialize_cdr(
-                    raw, conn.msgtype)
+                yield int(log_ns), conn.topic, conn.msgtype, _deserialize(
+                    store, raw, conn.msgtype)
     except BagError:
         raise
     except _READ_ERRORS as err:

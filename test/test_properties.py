@@ -1156,3 +1156,23 @@ def test_a_valid_run_through_a_process_matches_the_in_process_one(tmp_path: Path
     assert {k: v for k, v in a.items() if k != 'bag'} == \
         {k: v for k, v in b.items() if k != 'bag'}
     assert not hidden_temporaries(tmp_path)
+
+
+@pytest.mark.parametrize('error', [KeyError, AssertionError, IndexError, ValueError])
+def test_a_program_bug_is_a_crash_not_a_corrupt_bag(tmp_path: Path, error: type[Exception],
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """bagio used to map KeyError, AssertionError, IndexError, ValueError raised anywhere in
+    its reading loop to "corrupt or truncated bag" (exit 2): a bug of its own looked like the
+    user's bad bag. Only the storage's and the payload decoders' errors are bad input now."""
+    bag = write_bag(tmp_path / 'trip_bag', BagSpec(50, 0, storage='sqlite3'))
+
+    def bug(*_: Any) -> int:
+        raise error('a bug in bagio')
+    monkeypatch.setattr(bagio, '_stamp_or_log', bug)
+    with pytest.raises(error, match='a bug in bagio'):
+        bagio.read_trip(bag)
+    run = run_inprocess(replay.main, [str(bag), '--params', str(write_params(
+        tmp_path / 'the_params.yaml', ParamsSpec())), '--report', str(tmp_path / 'r.json')])
+    assert run.code == 1 and 'a bug in bagio' in run.crash and not run.stderr
+    assert not (tmp_path / 'r.json').exists()
+    assert not hidden_temporaries(tmp_path)
