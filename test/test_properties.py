@@ -390,6 +390,13 @@ def write_bag(path: Path, spec: BagSpec) -> Path:
     return path
 
 
+def chance(p: float) -> Any:
+    """True with probability ``p`` (in tenths; shrinks to False). ``st.floats(0, 1) < p`` is
+    not that: hypothesis draws the bounds and other edge values far more often."""
+    k = round(10 * p)
+    return st.sampled_from([False] * (10 - k) + [True] * k)
+
+
 INDICES = st.lists(st.integers(0, 10_000), min_size=1, max_size=8)
 BAG_MUTATION = st.one_of(
     st.tuples(st.just('speed_values'), st.tuples(INDICES, st.sampled_from(SPECIAL))),
@@ -430,7 +437,7 @@ def bag_specs(draw: Any, mutate: float = 0.7, short: bool = True) -> BagSpec:
              else st.integers(150, 400))
     seed = draw(st.integers(0, 3))
     mutations = (draw(st.lists(BAG_MUTATION, min_size=1, max_size=3))
-                 if draw(st.floats(0, 1)) < mutate else [])
+                 if draw(chance(mutate)) else [])
     storage = draw(st.sampled_from(['mcap'] * 5 + ['sqlite3']))
     return BagSpec(n, seed, mutations, storage)
 
@@ -540,7 +547,7 @@ def write_params(path: Path, spec: ParamsSpec, base: dict[str, Any] | None = Non
 @st.composite
 def params_specs(draw: Any, mutate: float = 0.4) -> ParamsSpec:
     mutations = (draw(st.lists(PARAM_MUTATION, min_size=1, max_size=2))
-                 if draw(st.floats(0, 1)) < mutate else [])
+                 if draw(chance(mutate)) else [])
     return ParamsSpec(mutations)
 
 
@@ -570,13 +577,14 @@ def mutate_csv(rows: list[list[str]], mutations: Sequence[tuple[str, Any]],
     tail = b''
     prefix = b''
     for kind, arg in mutations:
-        if kind == 'cell' and data:
+        full = [row for row in data if row]
+        if kind == 'cell' and full:
             r, c, text = arg
-            row = data[r % len(data)]
+            row = full[r % len(full)]
             row[c % len(row)] = text
-        elif kind == 'scale' and data:
+        elif kind == 'scale' and full:
             c, factor = arg
-            for row in data:
+            for row in full:
                 k = c % len(row)
                 with contextlib.suppress(ValueError):
                     row[k] = repr(float(row[k]) * factor) if row[k].strip() else row[k]
@@ -643,8 +651,8 @@ def mutate_csv(rows: list[list[str]], mutations: Sequence[tuple[str, Any]],
 
 def csv_mutations(p: float = 0.6) -> Any:
     """Zero (with probability 1 - p) to three CSV mutations."""
-    return st.floats(0, 1).flatmap(
-        lambda u: st.lists(CSV_MUTATION, min_size=1, max_size=3) if u < p else st.just([]))
+    return chance(p).flatmap(
+        lambda u: st.lists(CSV_MUTATION, min_size=1, max_size=3) if u else st.just([]))
 
 
 def read_rows(path: Path) -> list[list[str]]:
@@ -1023,10 +1031,11 @@ MANIFEST_MUTATION = st.one_of(
 def fleet_cases(draw: Any) -> dict[str, Any]:
     return {'bags': [draw(bag_specs(mutate=0.3)), draw(bag_specs(mutate=0.3))],
             'params': draw(params_specs(0.15)),
-            'manifest_mut': draw(st.floats(0, 1).flatmap(
-                lambda u: st.lists(MANIFEST_MUTATION, min_size=1, max_size=2) if u < 0.6
+            'manifest_mut': draw(chance(0.6).flatmap(
+                lambda u: st.lists(MANIFEST_MUTATION, min_size=1, max_size=2) if u
                 else st.just([]))),
-            'out': draw(st.sampled_from(['fresh', 'fresh', 'fresh', 'file', 'foreign'])),
+            'out': draw(st.sampled_from(['fresh', 'fresh', 'fresh', 'file', 'foreign',
+                                         'foreign_report'])),
             'diagnose': draw(st.integers(0, 5)) == 0}
 
 
@@ -1065,7 +1074,11 @@ def test_fleet_property(base_dir: Path, scheduler: str, case: dict[str, Any]) ->
     elif case['out'] == 'foreign':
         out.mkdir()
         (out / 'trips.csv').write_text('my own table, not the tool\'s\n')
-    names = ['the_manifest.csv'] + ([str(out)] if case['out'] != 'fresh' or not csv_mut else [])
+    elif case['out'] == 'foreign_report':  # a row's report path holds someone else's file
+        (out / 'reports').mkdir(parents=True)
+        (out / 'reports' / '1.json').write_text('my notes, not a report\n')
+    names = ['the_manifest.csv'] + ([str(out)] if case['out'] in ('file', 'foreign')
+                                    or not csv_mut else [])
     argv = [str(ins / 'the_manifest.csv'), '--out', str(out), '--scheduler', scheduler,
             '--quiet']
     if case['diagnose']:
@@ -1091,8 +1104,10 @@ def test_fleet_property(base_dir: Path, scheduler: str, case: dict[str, Any]) ->
         assert (out / 'fleet.html').read_text().lstrip().lower().startswith('<!doctype html')
     before = snapshot(root)
     run = run_inprocess(fleet.main, argv)
-    if case['out'] != 'fresh':  # a file, or a trips.csv fleet did not write: never replaced
+    if case['out'] in ('file', 'foreign'):  # a file, a trips.csv fleet did not write
         assert run.code == 2, run
+    if case['out'] == 'foreign_report' and run.code == 0:  # that row fails, the file stays
+        assert (out / 'reports' / '1.json').read_text() == 'my notes, not a report\n'
     check_property(run, root, before, names, validate)
     shutil.rmtree(root)
 

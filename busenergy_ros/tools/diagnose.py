@@ -201,6 +201,8 @@ def _body(argv: list[str]) -> int:
                 route_tmp = out.file(learned_dir / 'route.csv', 'csv', header=ROUTE_HEADER)
                 learned_route.to_csv(route_tmp)
                 # The file must load as it is (its route_file is the sibling route.csv).
+                # (a killed run's check folder is removed here: no later run declares it)
+                tempfiles.remove_stale(Path(params_tmp.parent), 'check')
                 check = Path(params_tmp.parent) / tempfiles.temp_name('check')
                 check.mkdir()
                 try:

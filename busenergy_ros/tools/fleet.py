@@ -44,8 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from busenergy_ros import tempfiles
-from busenergy_ros.tools.common import (EXIT_OK, Outputs, ToolError, atomic_write_json,
-                                        make_parser, run_tool)
+from busenergy_ros.tools.common import (EXIT_OK, Outputs, ToolError, make_parser, run_tool)
 
 PROG = 'fleet'
 MANIFEST_REQUIRED = ('bag', 'params')
@@ -393,7 +392,10 @@ def process_row(task: RowTask) -> dict[str, Any]:
                                'vehicle_id': _vehicle_id(task, params),
                                'start_time': _iso_utc(trip.t0_ns),
                                'start_unix_s': trip.t0_ns / 1e9}
-            atomic_write_json(report_path, report)
+            # Never over a file fleet did not write (the row's status says so instead).
+            with Outputs(PROG, inputs=[task.bag_path, task.params_path]) as written:
+                written.file(report_path, 'json')
+                written.write_json(report_path, report)
     except Exception as err:  # noqa: BLE001 - a bad row is its status, never a failed run
         return done(empty_row(task, one_line(err), _vehicle_id(task, params)))
     if not task.diagnose:
@@ -591,8 +593,8 @@ def run_fleet(manifest: str | os.PathLike[str], out: str | os.PathLike[str], *,
 def _remove_stale_temporaries(reports: Path) -> None:
     """Temporaries a killed run or worker left in ``reports`` (their process is gone).
 
-    A report that ``--resume`` keeps is not written again, so the per-name clean-up of
-    :func:`atomic_write_json` never sees its temporaries: remove them all here.
+    A report that ``--resume`` keeps is not written again, so the per-name clean-up
+    of :class:`Outputs` never sees its temporaries: remove them all here.
     """
     tempfiles.remove_stale(reports)
 
