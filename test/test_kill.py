@@ -127,7 +127,7 @@ def case_replay(ins: Path, out: Path) -> Case:
     return Case([sys.executable, '-m', 'busenergy_ros', 'replay', str(bag), '--params',
                  str(small_params(ins)), '--report', str(out / 'r.json'), '--plot',
                  str(out / 'r.png'), '--output-bag', str(out / 'pred'), '--quiet'],
-                {'r.json': valid_json, 'r.png': valid_png, 'pred': valid_bag}, kills=4)
+                {'r.json': valid_json, 'r.png': valid_png, 'pred': valid_bag})
 
 
 def case_diagnose(ins: Path, out: Path) -> Case:
