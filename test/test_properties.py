@@ -304,6 +304,8 @@ def write_bag(path: Path, spec: BagSpec) -> Path:
             extra.append(arg)
         else:
             corrupt.append((kind, arg))
+    # builtin_interfaces/Time holds an int32 of seconds: shifted stamps stay representable
+    stamp_ns = np.clip(stamp_ns, 0, (2**31 - 1) * 1_000_000_000)
     streams: list[tuple[str, str, list[tuple[int, bytes]]]] = []
     if 'velocity' in topics:
         mtype = topics['velocity']
