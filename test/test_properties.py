@@ -590,8 +590,8 @@ def mutate_csv(rows: list[list[str]], mutations: Sequence[tuple[str, Any]],
                 k = c % len(row)
                 with contextlib.suppress(ValueError):
                     row[k] = repr(float(row[k]) * factor) if row[k].strip() else row[k]
-        elif kind == 'header':
-            if arg == 'drop' and header:
+        elif kind == 'header' and header:
+            if arg == 'drop':
                 k = len(header) - 1
                 header.pop(k)
                 data = [r[:k] + r[k + 1:] for r in data]
