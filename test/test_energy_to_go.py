@@ -315,3 +315,26 @@ def test_load_profile_and_the_trips_mass_offset() -> None:
     pred.recompute(ref, 1.2, (lo_m, hi_m), anchor=(0.0, 15000.0), symmetric_band=True)
     one = pred.energy_to_go_band_j(50.0)
     assert one == pytest.approx(two, rel=1e-3)
+
+
+def test_observed_ratio_function() -> None:
+    from busenergy_ros.core.energy_to_go import OBSERVED_MIN_PLANNED_J, observed_ratio
+    planned = 2.0 * OBSERVED_MIN_PLANNED_J
+    assert observed_ratio(1.2 * planned, planned, 0.5, 0.0) == 1.0            # off
+    assert observed_ratio(1.2 * planned, 0.5 * OBSERVED_MIN_PLANNED_J, 0.5, 0.1) == 1.0
+    # 1 + (r - 1) f / (f + f0): r = 1.2, f = 0.5, f0 = 0.5 -> 1.1
+    assert observed_ratio(1.2 * planned, planned, 0.5, 0.5) == pytest.approx(1.1)
+    assert observed_ratio(9.0 * planned, planned, 1.0, 1e-9) == pytest.approx(2.0)  # clamped
+    assert observed_ratio(0.0, planned, 2.0, 1e-9) == pytest.approx(0.5)   # share clamped
+
+
+def test_leave_one_out_errors_with_gain_and_ratio() -> None:
+    from busenergy_ros.core.route_learning import LooTrip
+    n = 5
+    actual = np.linspace(8e6, 0.0, n)
+    trip = LooTrip('t', actual, actual + 1e5, actual - 1e5, np.full(n, 8.1e6),
+                   np.full(n, 7.9e6), np.full(n, 2e5), np.linspace(0.0, 1.0, n), 8e6)
+    err, half = trip.errors_j(0.5, 0.0)   # halfway between the two: no error, ratio 1
+    assert np.allclose(err, 0.0) and np.allclose(half, 2e5)
+    err0, _ = trip.errors_j(0.0, 0.0)
+    assert np.allclose(err0, 1e5)

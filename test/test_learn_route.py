@@ -100,7 +100,11 @@ def test_writes_route_params_and_report(learned: Path, trips: dict[str, Any]) ->
     # complete parameters file pointing at the learned route, loadable as it is
     params = load_params_file(learned / 'params.yaml')
     assert params.resolve('route_file') == learned / 'route.csv'
-    assert params['energy_to_go.observed_ratio_prior_fraction'] == 0.0
+    # the observed ratio's weight: chosen leave-one-out among the candidates (0 = off)
+    from busenergy_ros.core.route_learning import PRIOR_FRACTIONS
+    prior = params['energy_to_go.observed_ratio_prior_fraction']
+    assert prior in PRIOR_FRACTIONS
+    assert prior == report['energy_to_go.observed_ratio_prior_fraction']
     assert 0.5 < params['energy_to_go.accel_mps2'] < 1.2
     assert 0.6 < params['energy_to_go.decel_mps2'] < 1.5
     route = Route.from_csv(learned / 'route.csv')

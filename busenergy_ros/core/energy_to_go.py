@@ -600,6 +600,28 @@ def pick_class(schedule: list[tuple[str, list[tuple[float, float]]]], available:
     return ALL_CLASS if ALL_CLASS in available else available[0]
 
 
+#: The observed ratio is 1 until this much net energy was planned from the start [J].
+OBSERVED_MIN_PLANNED_J = 0.2 * 3.6e6
+
+
+def observed_ratio(measured_so_far_j: float, planned_so_far_j: float, covered_share: float,
+                   prior_fraction: float) -> float:
+    """Scale for the energy to go from the consumption observed so far [-].
+
+    ``r`` = measured net energy since the trip start / planned (predicted) net energy from the
+    route start to here, clamped to [0.5, 2], shrunk towards 1 by the covered share ``f``
+    of the route: ``1 + (r - 1) f / (f + f0)`` (``f0`` = ``prior_fraction``, the weight of
+    the plan, ``energy_to_go.observed_ratio_prior_fraction``). 1 with ``f0 <= 0`` or before
+    :data:`OBSERVED_MIN_PLANNED_J` was planned. Plain Python (per published value).
+    """
+    if prior_fraction <= 0.0 or planned_so_far_j < OBSERVED_MIN_PLANNED_J:
+        return 1.0
+    r = measured_so_far_j / planned_so_far_j
+    r = 0.5 if r < 0.5 else (2.0 if r > 2.0 else r)
+    f = 0.0 if covered_share < 0.0 else (1.0 if covered_share > 1.0 else covered_share)
+    return 1.0 + (r - 1.0) * f / (f + prior_fraction)
+
+
 def band_j(energy_j: float, adapt_std_j: float, drive_std_j: float, model_error_share: float,
            z: float) -> tuple[float, float]:
     """The learned-profile band: ``E -+ z sqrt(s_adapt^2 + s_drive^2 + (c E)^2)`` [J].

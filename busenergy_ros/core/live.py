@@ -48,7 +48,8 @@ from typing import Any
 from busenergy_ros.core.adaptation import WARMUP_SAMPLES, OnlineAdapter
 from busenergy_ros.core.energy_to_go import (ALL_CLASS, BAND_SIGMA, DrivingClass,
                                              EnergyToGoPredictor, ProfileSettings, coverage_z,
-                                             driving_classes, parse_class_schedule, pick_class)
+                                             driving_classes, observed_ratio,
+                                             parse_class_schedule, pick_class)
 from busenergy_ros.core.estimator import SampleResult, StreamingEstimator, reject_speed_reason
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.params import ParamError, ParamsFile
@@ -59,7 +60,6 @@ OK, WARN, ERROR, STALE = 0, 1, 2, 3
 #: The diagnostics tasks, one ``/diagnostics`` status each (``<node FQN>: <task>``).
 TASKS = ('inputs', 'estimation', 'adaptation', 'energy to go')
 POWER_MATCH_S = 0.15
-OBSERVED_MIN_PLANNED_J = 0.2 * 3.6e6
 POWER_BUFFER = 64
 MASS_RECOMPUTE_SHARE = 0.02
 INPUTS = ('velocity', 'dc_power', 'temperature', 'pressure', 'humidity', 'battery')
@@ -596,14 +596,9 @@ class LiveEstimator:
         if (self.predictor is None or self.observed_prior_fraction <= 0.0
                 or self.estimator.counters.power_accepted == 0 or self.route is None):
             return 1.0
-        planned_so_far = self.predictor.total_j - energy_to_go_j
-        if planned_so_far < OBSERVED_MIN_PLANNED_J:
-            return 1.0
-        r = self.estimator.measured.net_j / planned_so_far
-        r = 0.5 if r < 0.5 else (2.0 if r > 2.0 else r)
-        f = position_m / self.route.length_m
-        f = 0.0 if f < 0.0 else (1.0 if f > 1.0 else f)
-        return 1.0 + (r - 1.0) * f / (f + self.observed_prior_fraction)
+        return observed_ratio(self.estimator.measured.net_j,
+                              self.predictor.total_j - energy_to_go_j,
+                              position_m / self.route.length_m, self.observed_prior_fraction)
 
     def energy_to_go_band_j(self) -> tuple[float, float] | None:
         """(lower, upper) energy to go [J]; None without a route.

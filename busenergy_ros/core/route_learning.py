@@ -46,7 +46,8 @@ import numpy.typing as npt
 
 from busenergy_ros.core.energy_to_go import (ALL_CLASS, DrivingClass, EnergyToGoPredictor,
                                              ProfileSettings, coverage_z,
-                                             format_class_schedule, route_with_classes)
+                                             format_class_schedule, observed_ratio,
+                                             route_with_classes)
 from busenergy_ros.core.adaptation import (MIN_DRIVE_POWER_W, MIN_SPEED_MPS, WARMUP_SAMPLES,
                                            OnlineAdapter)
 from busenergy_ros.core.estimator import (FilterSettings, accept_speed_samples, predict_trip,
@@ -139,6 +140,8 @@ class LearnResult:
     class_trips: dict[str, list[str]] = field(default_factory=dict)
     loo: dict[str, LooResult] = field(default_factory=dict)
     mass_gain: float = 1.0
+    #: ``energy_to_go.observed_ratio_prior_fraction`` chosen leave-one-out (0: off).
+    observed_prior_fraction: float = 0.0
 
     @property
     def schedule_text(self) -> str:
@@ -619,15 +622,49 @@ class LooResult:
 
 
 @dataclass
-class LooPoints:
-    """Leave-one-out predictions of one class's member trips (:func:`leave_one_out`).
+class LooTrip:
+    """One trip's leave-one-out predictions at its evaluation points (:func:`leave_one_out`).
 
-    Per trip ``(name, error without the trip's mass offset [J], error with it [J], band
-    half width [J], trip energy [J])``; ``size`` is the number of members.
+    Attributes:
+        name: The trip.
+        actual_j: Measured remaining energy [J].
+        without_j: Prediction without the trip's mass offset carried forward [J].
+        with_j: With it [J].
+        total_without_j: The table's energy from the route start, without [J].
+        total_with_j: With [J].
+        half_j: Band half width (band_scale 1) [J].
+        share: Covered share of the route [-].
+        energy_j: The trip's measured net energy [J].
     """
 
+    name: str
+    actual_j: FloatArray
+    without_j: FloatArray
+    with_j: FloatArray
+    total_without_j: FloatArray
+    total_with_j: FloatArray
+    half_j: FloatArray
+    share: FloatArray
+    energy_j: float
+
+    def errors_j(self, gain: float, prior_fraction: float) -> tuple[FloatArray, FloatArray]:
+        """(error [J], half width [J]) at the mass ``gain`` with the observed ratio of
+        ``prior_fraction`` applied as the node applies it."""
+        e = self.without_j + gain * (self.with_j - self.without_j)
+        total = self.total_without_j + gain * (self.total_with_j - self.total_without_j)
+        measured = self.energy_j - self.actual_j
+        ratio = np.array([observed_ratio(m, t - x, f, prior_fraction) for m, t, x, f in
+                          zip(measured.tolist(), total.tolist(), e.tolist(),
+                              self.share.tolist(), strict=True)])
+        return e * ratio - self.actual_j, self.half_j * ratio
+
+
+@dataclass
+class LooPoints:
+    """Leave-one-out predictions of one class's member trips; ``size`` members."""
+
     size: int
-    trips: list[tuple[str, FloatArray, FloatArray, FloatArray, float]]
+    trips: list[LooTrip]
 
 
 def leave_one_out(name: str, members: list[TripFeatures], build: Any, base: Route,
@@ -651,7 +688,7 @@ def leave_one_out(name: str, members: list[TripFeatures], build: Any, base: Rout
         plain = EnergyToGoPredictor(base, model, profile, fold)
         assert pred.learned is not None and trip.eval_points is not None
         reference = pred.learned.reference
-        with_mass, without, halves = [], [], []
+        with_mass, without, halves, t_with, t_without = [], [], [], [], []
         rho_plain = math.nan
         for _t, pos, actual, rho, mass, mass_std, fr in trip.eval_points.tolist():
             warm = math.isfinite(mass)
@@ -661,12 +698,16 @@ def leave_one_out(name: str, members: list[TripFeatures], build: Any, base: Rout
             if not abs(rho - rho_plain) <= 1e-3 * rho:   # the profile alone: rho only
                 plain.recompute_learned(reference, rho, None, pos)
                 rho_plain = rho
-            with_mass.append(e - actual)
-            without.append(plain.energy_to_go_j(pos) - actual)
+            with_mass.append(e)
+            without.append(plain.energy_to_go_j(pos))
+            t_with.append(pred.total_j)
+            t_without.append(plain.total_j)
             halves.append(max(0.5 * (hi - lo), 1e-9))
-        total = abs(trip.measured_net_j) if trip.measured_net_j else 1.0
-        out.append((trip.name, np.array(without), np.array(with_mass), np.array(halves),
-                    total))
+        points = trip.eval_points
+        out.append(LooTrip(trip.name, points[:, 2].copy(), np.array(without),
+                           np.array(with_mass), np.array(t_without), np.array(t_with),
+                           np.array(halves), points[:, 1] / base.length_m,
+                           float(trip.measured_net_j or 0.0)))
     return LooPoints(len(members), out)
 
 
@@ -677,21 +718,47 @@ def mass_gain(points: list[LooPoints]) -> float:
     ``e0 + g (e1 - e0)``; the least-squares ``g`` over every point of every class, clipped.
     1 without leave-one-out points (the offset as estimated).
     """
-    e0 = np.concatenate([t[1] / t[4] for p in points for t in p.trips]) if points else None
-    if e0 is None or len(e0) == 0:
+    trips = [t for p in points for t in p.trips]
+    if not trips:
         return 1.0
-    e1 = np.concatenate([t[2] / t[4] for p in points for t in p.trips])
+    e0 = np.concatenate([(t.without_j - t.actual_j) / _norm(t) for t in trips])
+    e1 = np.concatenate([(t.with_j - t.actual_j) / _norm(t) for t in trips])
     d = e1 - e0
     den = float(d @ d)
     return float(np.clip(-float(e0 @ d) / den, 0.0, 1.0)) if den > 0.0 else 1.0
 
 
-def calibrate_band(points: LooPoints, gain: float, nominal: float) -> LooResult:
+def _norm(trip: LooTrip) -> float:
+    return abs(trip.energy_j) if trip.energy_j else 1.0
+
+
+#: Candidate weights of the plan in the observed ratio (0: off), chosen leave-one-out.
+PRIOR_FRACTIONS = (0.0, 2.0, 1.0, 0.5, 0.3, 0.2, 0.1)
+
+
+def prior_fraction(points: list[LooPoints], gain: float) -> tuple[float, dict[float, float]]:
+    """``energy_to_go.observed_ratio_prior_fraction`` for the learned route, leave-one-out.
+
+    The candidate of :data:`PRIOR_FRACTIONS` with the lowest mean leave-one-out MAE (% of the
+    trip energy) over the learning trips (ties to the larger weight of the learned profile);
+    with the MAE of each. 0 (off) without points.
+    """
+    trips = [t for p in points for t in p.trips]
+    if not trips:
+        return 0.0, {}
+    mae = {f0: float(np.mean([100.0 * float(np.mean(np.abs(t.errors_j(gain, f0)[0])))
+                              / _norm(t) for t in trips])) for f0 in PRIOR_FRACTIONS}
+    best = min(PRIOR_FRACTIONS, key=lambda f0: (round(mae[f0], 3), -(f0 or math.inf)))
+    return best, mae
+
+
+def calibrate_band(points: LooPoints, gain: float, nominal: float,
+                   prior: float = 0.0) -> LooResult:
     """``band_scale``: the ``nominal`` quantile of ``|error| / half width`` over the points
-    (errors at the mass ``gain``), so that the band covers the nominal share of them, times
-    the fold-to-class factor; with the per-trip MAE, coverage and width it gives."""
-    errs = [(name, e0 + gain * (e1 - e0), half, total)
-            for name, e0, e1, half, total in points.trips]
+    (errors at the mass ``gain`` and observed-ratio weight ``prior``), so that the band covers
+    the nominal share of them, times the fold-to-class factor; with the per-trip MAE,
+    coverage and width it gives."""
+    errs = [(t.name, *t.errors_j(gain, prior), _norm(t)) for t in points.trips]
     ratios = np.concatenate([np.abs(e) / h for _, e, h, _ in errs])
     # A fold learns from K - 1 trips, the class from K: its prediction error variance is
     # ~(1 + 1/K) / (1 + 1/(K - 1)) of the folds' (the mean of K trips vs K - 1).
@@ -813,14 +880,19 @@ def learn(route: Route, trips: list[tuple[str, TripInput]], model: VehicleModel,
         if check is not None:
             points[name] = check
     gain = mass_gain(list(points.values()))
-    loo = {name: calibrate_band(p, gain, nominal_coverage) for name, p in points.items()}
+    prior, prior_mae = prior_fraction(list(points.values()), gain)
+    loo = {name: calibrate_band(p, gain, nominal_coverage, prior)
+           for name, p in points.items()}
     classes = [dataclasses.replace(c, mass_persistence=gain * np.asarray(c.mass_persistence),
                                    band_scale=loo[c.name].band_scale if c.name in loo
                                    else c.band_scale)
                for c in classes]
     if points:
         notes.append(f'leave-one-out over the learning trips: the online mass offset is '
-                     f'carried forward with gain {gain:.2f}; band scale '
+                     f'carried forward with gain {gain:.2f}; observed-ratio prior fraction '
+                     f'{prior:g} (MAE ' + ', '.join(f'{f0:g}: {m:.2f} %'
+                                                    for f0, m in prior_mae.items())
+                     + '); band scale '
                      + ', '.join(f'{n} {r.band_scale:.2f}' for n, r in loo.items()))
     if len(groups) > 1:
         # 'all' is only the fallback outside every class window: the widest class band.
@@ -835,6 +907,7 @@ def learn(route: Route, trips: list[tuple[str, TripInput]], model: VehicleModel,
                          {name: [feats[k].name for k in idx] for name, idx in groups.items()})
     result.loo = loo
     result.mass_gain = gain
+    result.observed_prior_fraction = prior
     return result
 
 
@@ -929,5 +1002,6 @@ def summary(result: LearnResult) -> dict[str, Any]:
         'accel_mps2': finite(result.accel_mps2),
         'decel_mps2': finite(result.decel_mps2),
         'mass_offset_gain': result.mass_gain,
+        'energy_to_go.observed_ratio_prior_fraction': result.observed_prior_fraction,
         'notes': list(result.notes),
     }

@@ -14,8 +14,8 @@ Writes, all or nothing (a temporary sibling directory renamed at the end):
   ignores optional columns still reads it as the declared route;
 - ``DIR/params.yaml``: the complete parameters of ``--params`` with ``route_file: route.csv``,
   the learned ``energy_to_go.accel_mps2`` / ``decel_mps2`` and ``energy_to_go.classes``,
-  ``energy_to_go.observed_ratio_prior_fraction: 0.0`` (the learned profile already holds what
-  that correction is for) and the loss map path made absolute, loadable as it is by
+  ``energy_to_go.observed_ratio_prior_fraction`` chosen leave-one-out on the learning trips
+  (0 = off) and the loss map path made absolute, loadable as it is by
   ``estimator`` and ``replay``;
 - ``DIR/learn_route.json``: trips used and refused (with the reason), classes, notes.
 
@@ -108,10 +108,10 @@ def _body(argv: list[str]) -> int:
         if math.isfinite(learned):
             values[key] = round(min(max(learned, 0.05), 5.0), 3)
     values['energy_to_go.classes'] = result.schedule_text
-    # The observed-consumption ratio absorbs what a planned profile cannot know (traffic,
-    # driving style): the learned profile knows it, and the ratio's noise (the kinetic energy
-    # swinging between acceleration and regeneration) only adds error on a learned route.
-    values['energy_to_go.observed_ratio_prior_fraction'] = 0.0
+    # The observed-consumption ratio: its weight chosen leave-one-out on the learning trips
+    # (0 = off when the ratio's noise, the kinetic energy swinging between acceleration and
+    # regeneration, costs more than the trip-to-trip level it tracks).
+    values['energy_to_go.observed_ratio_prior_fraction'] = result.observed_prior_fraction
     report = summary(result)
     report['params'] = str(args.params)
     report['declared_route'] = str(route_path)
