@@ -32,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import sqlite3
 import struct
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -84,16 +85,25 @@ _F64 = struct.Struct('<d')
 _TYPESTORE: Typestore | None = None
 
 
-
 def _bad_data_errors() -> tuple[type[BaseException], ...]:
     """What a broken, truncated or foreign bag makes the readers raise: the reading libraries'
     own errors, I/O errors, and our hand decoder's (cdr.CdrError; struct.error on a short
-    payload). A function, so that rosbags is imported only by the paths that use it."""
+    payload). A function, so that rosbags is imported only by the paths that use it.
+
+    The SQLite3 storage's errors too: rosbags reads SQLite3 bags with apsw when it is installed
+    (``apsw.CorruptError: database disk image is malformed`` on a damaged .db3 was a traceback).
+    """
     from rosbags.highlevel import AnyReaderError
     from rosbags.rosbag2 import ReaderError
     from rosbags.serde import SerdeError
+    storage: tuple[type[BaseException], ...] = (sqlite3.Error,)
+    try:
+        import apsw  # type: ignore[import-not-found,unused-ignore]
+        storage += (apsw.Error,)
+    except ImportError:
+        pass
     return (AnyReaderError, ReaderError, SerdeError, OSError, EOFError, struct.error,
-            UnicodeDecodeError, cdr.CdrError)
+            UnicodeDecodeError, cdr.CdrError, *storage)
 
 
 # Built-in errors that mean bad data only when a reading library raised them (rosbags' MCAP and
