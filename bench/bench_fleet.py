@@ -105,11 +105,14 @@ def main(argv: list[str] | None = None) -> None:
             wall2, _ = _timed_run(folder, args.rows_speed, 2)
             speed = (wall1 / args.rows_speed, wall1 / wall2)
             compute = sorted(r['compute_s'] for r in run1.results)
+            cpu = sorted(r['compute_cpu_s'] for r in run1.results)
+            cpu_median = cpu[len(cpu) // 2]
             duration = max(r['duration_s'] for r in run1.rows)
             print(f'# {args.rows_speed} rows of the bundled SYNTHETIC 36-min trips: 1 worker '
                   f'{wall1:.1f} s ({speed[0]:.3f} s/trip; job median '
-                  f'{compute[len(compute) // 2]:.3f} s; {duration / speed[0]:.0f}x real time per '
-                  f'worker), 2 workers {wall2:.1f} s -> speed-up {speed[1]:.2f}', flush=True)
+                  f'{compute[len(compute) // 2]:.3f} s wall, {cpu_median:.3f} s CPU; '
+                  f'{duration / speed[0]:.0f}x real time per worker), 2 workers {wall2:.1f} s '
+                  f'-> speed-up {speed[1]:.2f}', flush=True)
         mem = _memory_run(folder, args.rows_memory) if args.rows_memory > 0 else None
         if mem is not None:
             print(f"# memory: {mem['rows']} rows ({mem['ok']} ok) on 2 workers in "
@@ -122,6 +125,8 @@ def main(argv: list[str] | None = None) -> None:
                           'unit': 's per 36-min trip per worker'}))
         print(json.dumps({'name': 'fleet_speedup_1_to_2_workers', 'value': round(speed[1], 3),
                           'unit': 'x'}))
+        print(json.dumps({'name': 'fleet_per_trip_cpu', 'value': round(cpu_median, 4),
+                          'unit': 'CPU s per 36-min trip (job median, 1 worker)'}))
     if mem is not None:
         print(json.dumps({'name': 'fleet_worker_rss_growth', 'value': round(mem['growth_mb'], 1),
                           'unit': f"MB over {mem['rows']} rows"}))

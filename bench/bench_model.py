@@ -37,13 +37,23 @@ N_NAIVE = 100_000
 REPEATS = 5
 
 
-def best_of(fn, repeats: int = REPEATS) -> float:
-    """Best wall time of ``repeats`` calls [s] (the least disturbed by the machine)."""
-    times = []
+CPU: dict[str, float] = {}  # best CPU time of the last best_of call per label [s]
+
+
+def best_of(fn, repeats: int = REPEATS, label: str = '') -> float:
+    """Best wall time of ``repeats`` calls [s] (the least disturbed by the machine).
+
+    The best CPU time (``time.process_time``) goes to ``CPU[label]``: on a shared machine it
+    shows the cost of the code itself, which wall time mixes with the other sessions' load.
+    """
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    if label:
+        CPU[label] = min(cpu)
     return min(times)
 
 
@@ -58,7 +68,7 @@ def main() -> None:
     g = route.grade_at(rng.uniform(0.0, route.length_m, N_VECTOR))
     rho = np.full(N_VECTOR, 1.22)
     model.power_w(v[:1000], a[:1000], g[:1000], rho[:1000])
-    vec_s = best_of(lambda: model.power_w(v, a, g, rho))
+    vec_s = best_of(lambda: model.power_w(v, a, g, rho), label='vector')
     vector_throughput = N_VECTOR / vec_s
 
     t = (np.arange(N_STREAM) * 0.1 + rng.uniform(-0.002, 0.002, N_STREAM)).tolist()
@@ -71,7 +81,7 @@ def main() -> None:
         for ti, vi in zip(t, speed):
             on_velocity(ti, vi)
 
-    stream_us = best_of(stream, 3) / N_STREAM * 1e6
+    stream_us = best_of(stream, 3, 'stream') / N_STREAM * 1e6
 
     v_n, a_n, g_n = v[:N_NAIVE], a[:N_NAIVE], g[:N_NAIVE]
 
@@ -93,19 +103,57 @@ def main() -> None:
     kern = filter_kernels(settings.filter_window_samples, settings.polynomial_order)[-1]
     h, g = np.asarray(kern.value)[::-1], np.asarray(kern.slope)[::-1]
 
+    lm = model.loss_map
+    m_kg, g_acc = model.mass_kg, model.gravity_mps2
+    ratio = model.gear_ratio / model.wheel_radius_m
+    grid = route.grade_grid
+    map_w, map_t, map_l = lm.speeds_rad_s, lm.torques_nm, lm.loss_w
+    dw, dtq = map_w[1] - map_w[0], map_t[1] - map_t[0]
+
+    def plain_power(v: np.ndarray, a: np.ndarray, grade: np.ndarray) -> np.ndarray:
+        # The declared physics written out plainly: road load, motor operating point, torque
+        # limit, bilinear loss map (regular grid), regeneration limits, aux, regen cap.
+        cos_a = 1.0 / np.sqrt(1.0 + grade * grade)
+        force = (model.rotating_mass_factor * m_kg * a
+                 + model.rolling_resistance_coefficient * m_kg * g_acc * cos_a
+                 + 0.5 * model.drag_coefficient * model.frontal_area_m2 * 1.22 * v * v
+                 + m_kg * g_acc * grade * cos_a)
+        omega = v * ratio
+        torque = np.maximum(force / ratio, -np.minimum(model.max_motor_torque_nm,
+                                                       model.max_motor_power_w
+                                                       / np.maximum(omega, 1e-9)))
+        w = np.clip(omega, map_w[0], map_w[-1])
+        t = np.clip(torque, map_t[0], map_t[-1])
+        i = np.minimum(((w - map_w[0]) / dw).astype(int), len(map_w) - 2)
+        j = np.minimum(((t - map_t[0]) / dtq).astype(int), len(map_t) - 2)
+        fx = (w - map_w[i]) / dw
+        fy = (t - map_t[j]) / dtq
+        loss = ((map_l[i, j] * (1 - fx) + map_l[i + 1, j] * fx) * (1 - fy)
+                + (map_l[i, j + 1] * (1 - fx) + map_l[i + 1, j + 1] * fx) * fy)
+        p_pt = torque * omega + loss
+        regen = np.where(v < model.regen_min_speed_mps, 0.0, np.minimum(p_pt, 0.0))
+        p = np.where(force > 0.0, p_pt, regen)
+        p = np.where(v < 0.05, 0.0, p) + model.aux_power_w
+        return np.maximum(p, -model.max_regen_power_w)
+
     def plain() -> float:
+        # A plain numpy script of the same estimator (one segment, full windows only): the
+        # filter by np.convolve, position, grade, the model and the variance-corrected energy.
         lag = (len(h) - 1) // 2
         vh = np.maximum(np.convolve(v_trip, h, 'valid'), 0.0)
         ah = np.convolve(v_trip, g, 'valid') / np.convolve(t_trip, g, 'valid')
         tm = np.convolve(t_trip, h, 'valid')
         dist = np.cumsum(np.concatenate(([0.0], 0.5 * (v_trip[1:] + v_trip[:-1])
                                          * np.diff(t_trip))))
-        pos = dist[lag:len(dist) - lag] + (tm - t_trip[2 * lag:]) * vh
-        grade = route.grade_at(pos)
-        p = model.power_w(vh, ah, grade, 1.22)
+        pos = dist[2 * lag:] + (tm - t_trip[2 * lag:]) * vh
+        x = pos / 5.0  # the route's grade on its 5 m grid; flat beyond the route
+        grade = np.where(x < len(grid) - 1, np.interp(x, np.arange(len(grid)), grid), 0.0)
+        p = plain_power(vh, ah, grade)
         sig = 0.03 * kern.slope_norm / 0.1
         every = slice(0, None, 2)
-        probe = model.power_w(vh[every], ah[every] + sig, grade[every], 1.22)
+        # The probe at a_hat + sigma_a and a_hat - sigma_a on alternate corrected samples.
+        sign = np.where((np.arange(0, len(vh), 2) + 2 * lag) & 2, -sig, sig)
+        probe = plain_power(vh[every], ah[every] + sign, grade[every])
         pos_w, neg_w = np.maximum(p, 0.0), np.maximum(-p, 0.0)
         pos_w[every] = 3.0 * pos_w[every] - 2.0 * np.maximum(probe, 0.0)
         neg_w[every] = 3.0 * neg_w[every] - 2.0 * np.maximum(-probe, 0.0)
@@ -116,28 +164,42 @@ def main() -> None:
         predict_trip(model, t_trip, v_trip, rho_trip, route, settings)
 
     whole()
-    trip_s = best_of(whole)
-    plain_s = best_of(plain)
+    load0 = __import__('os').getloadavg()
+    trip_s = best_of(whole, label='trip')
+    plain_s = best_of(plain, label='plain')
+    # The yardstick computes the same physics: its net energy is predict_trip's.
+    net_trip = predict_trip(model, t_trip, v_trip, rho_trip, route, settings).predicted.net_j
+    net_plain = plain()
+    assert abs(net_plain - net_trip) < 1e-3 * abs(net_trip), (net_plain, net_trip)
     trip_throughput = N_TRIP / trip_s
     plain_throughput = N_TRIP / plain_s
+    load1 = __import__('os').getloadavg()
     cores = f'{len(__import__("os").sched_getaffinity(0))} cores available, numpy single thread'
     print(f'# model core benchmark ({cores}; loss map {model.loss_map.loss_w.shape}, '
-          f'route {route.length_m / 1e3:.1f} km)')
+          f'route {route.length_m / 1e3:.1f} km); load average {load0[0]:.1f} before the trip '
+          f'figures, {load1[0]:.1f} after: wall figures are best of {REPEATS}, CPU figures '
+          '(process time) are less disturbed by other processes')
     print(f'vectorised   {vector_throughput / 1e6:8.1f} M samples/s  (target >= 10)')
     print(f'streaming    {stream_us:8.2f} us/sample      (target <= 5; filter + model + '
-          'energy accounting)')
+          f'energy accounting; CPU {CPU["stream"] / N_STREAM * 1e6:.2f})')
     print(f'naive loop   {naive_throughput / 1e6:8.3f} M samples/s  (x'
           f'{vector_throughput / naive_throughput:.0f} slower than vectorised)')
     print(f'predict_trip {trip_throughput / 1e6:8.1f} M samples/s  (3 h 10 Hz trip with the '
-          f'loss map; target >= 10)')
-    print(f'plain numpy  {plain_throughput / 1e6:8.1f} M samples/s  (same physics; '
-          f'predict_trip takes x{trip_s / plain_s:.2f} its time, target <= 3)')
+          f'loss map; target >= 10; CPU {N_TRIP / CPU["trip"] / 1e6:.1f})')
+    print(f'plain numpy  {plain_throughput / 1e6:8.1f} M samples/s  (the same physics written '
+          f'plainly; predict_trip takes x{trip_s / plain_s:.2f} its time, target <= 3; CPU '
+          f'{N_TRIP / CPU["plain"] / 1e6:.1f}, x{CPU["trip"] / CPU["plain"]:.2f})')
     for name, value, unit in (('model_vectorized_throughput', vector_throughput, 'samples/s'),
                               ('predict_trip_throughput', trip_throughput, 'samples/s'),
+                              ('predict_trip_cpu_throughput', N_TRIP / CPU['trip'],
+                               'samples/CPU s'),
                               ('plain_numpy_trip_throughput', plain_throughput, 'samples/s'),
                               ('predict_trip_time_ratio_to_plain_numpy', trip_s / plain_s, '-'),
                               ('model_streaming_cost', stream_us, 'us/sample'),
-                              ('model_naive_loop_throughput', naive_throughput, 'samples/s')):
+                              ('model_streaming_cpu_cost', CPU['stream'] / N_STREAM * 1e6,
+                               'CPU us/sample'),
+                              ('model_naive_loop_throughput', naive_throughput, 'samples/s'),
+                              ('load_average_1min', load1[0], '-')):
         print(json.dumps({'name': name, 'value': float(f'{value:.4g}'), 'unit': unit}))
 
 

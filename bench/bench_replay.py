@@ -11,12 +11,15 @@
 """
 from __future__ import annotations
 
+import contextlib
 import json
+import shutil
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -26,6 +29,16 @@ sys.path.insert(0, str(ROOT))
 from busenergy_ros import bagio  # noqa: E402
 from busenergy_ros.core.params import load_params_file  # noqa: E402
 from busenergy_ros.core.replay import replay_vectorized, run_replay  # noqa: E402
+
+
+@contextlib.contextmanager
+def tempfiles_dir() -> Any:
+    """A temporary directory, removed afterwards."""
+    path = tempfile.mkdtemp(prefix='bench_replay_')
+    try:
+        yield path
+    finally:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def joined_trip() -> bagio.TripData:
@@ -43,19 +56,47 @@ def joined_trip() -> bagio.TripData:
     return bagio.TripData(t0_ns=a.t0_ns, has_power=True, **fields)
 
 
+def _whole_command(report: Path, env: dict[str, str], cwd: Path = ROOT) -> tuple[float, float]:
+    """Wall and CPU time [s] of one ``python -m busenergy_ros replay`` process."""
+    import resource
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, '-m', 'busenergy_ros', 'replay',
+                    str(ROOT / 'bags' / 'reference_trip'), '--params',
+                    str(ROOT / 'config' / 'estimator.yaml'), '--report', str(report), '--quiet'],
+                   check=True, cwd=cwd, env=env)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu
+
+
 def main() -> None:
+    import os
     params_path = ROOT / 'config' / 'estimator.yaml'
     duration = bagio.read_trip(ROOT / 'bags' / 'reference_trip').duration_s
-    walls = []
-    with tempfile.TemporaryDirectory() as tmp:
+    load0 = os.getloadavg()
+    walls, cpus, walls_pyc, cpus_pyc = [], [], [], []
+    with tempfiles_dir() as tmp:
+        # As run from the source tree here (PYTHONDONTWRITEBYTECODE=1: every module of the
+        # package is compiled at each start) ...
+        env = dict(os.environ)
         for _ in range(3):
-            t0 = time.perf_counter()
-            subprocess.run([sys.executable, '-m', 'busenergy_ros', 'replay',
-                            str(ROOT / 'bags' / 'reference_trip'), '--params', str(params_path),
-                            '--report', str(Path(tmp) / 'r.json'), '--quiet'],
-                           check=True, cwd=ROOT)
-            walls.append(time.perf_counter() - t0)
+            wall, cpu = _whole_command(Path(tmp) / 'r.json', env)
+            walls.append(wall)
+            cpus.append(cpu)
+        # ... and as installed (pip and colcon byte-compile the package): a byte-compiled copy
+        # of the package in a temporary folder, so the tree is not touched.
+        site = Path(tmp) / 'site'
+        shutil.copytree(ROOT / 'busenergy_ros', site / 'busenergy_ros')
+        subprocess.run([sys.executable, '-m', 'compileall', '-q', str(site)], check=True)
+        env_pyc = dict(env, PYTHONPATH=str(site))
+        for _ in range(3):
+            wall, cpu = _whole_command(Path(tmp) / 'r.json', env_pyc, cwd=site)
+            walls_pyc.append(wall)
+            cpus_pyc.append(cpu)
     factor = duration / min(walls)
+    factor_pyc = duration / min(walls_pyc)
     trip = joined_trip()
     params = load_params_file(params_path)
     hours = trip.duration_s / 3600.0
@@ -70,13 +111,21 @@ def main() -> None:
 
     vec_per_hour = best(replay_vectorized) / hours
     stream_per_hour = best(run_replay) / hours
+    load1 = os.getloadavg()
     print(f'# replay of the bundled SYNTHETIC reference trip ({duration:.0f} s): whole command '
-          f'{min(walls):.2f} s -> real-time factor {factor:.0f} (target >= 4000)')
+          f'{min(walls):.2f} s (CPU {min(cpus):.2f} s) -> real-time factor {factor:.0f} from the '
+          f'source tree; byte-compiled as installed {min(walls_pyc):.2f} s (CPU '
+          f'{min(cpus_pyc):.2f} s) -> {factor_pyc:.0f} (target >= 4000); load average '
+          f'{load0[0]:.1f} before, {load1[0]:.1f} after, {os.cpu_count()} cores')
     print(f'# on a {trip.duration_s / 60:.0f} min joined trip: vectorised replay '
           f'{vec_per_hour:.3f} s, streaming (message by message) {stream_per_hour:.3f} s per '
           'hour of 10 Hz trip')
     print(json.dumps({'name': 'replay_realtime_factor', 'value': round(factor, 1),
                       'unit': 'trip s / wall s'}))
+    print(json.dumps({'name': 'replay_realtime_factor_bytecode', 'value': round(factor_pyc, 1),
+                      'unit': 'trip s / wall s'}))
+    print(json.dumps({'name': 'replay_command_cpu_bytecode', 'value': round(min(cpus_pyc), 3),
+                      'unit': 'CPU s'}))
     print(json.dumps({'name': 'replay_model_time_per_hour', 'value': round(vec_per_hour, 4),
                       'unit': 's per trip hour'}))
     print(json.dumps({'name': 'replay_streaming_time_per_hour',

@@ -229,7 +229,12 @@ class EnergyToGoPredictor:
         """
         if self.learned is not None:
             return self.learned.table_j(model, rho_kg_m3, anchor_kg)
-        power = model.power_w(self._v_mean, self._a, self._grade, rho_kg_m3)
+        return self._planned_table_j(
+            model.power_w(self._v_mean, self._a, self._grade, rho_kg_m3), model, rho_kg_m3)
+
+    def _planned_table_j(self, power: FloatArray, model: VehicleModel,
+                         rho_kg_m3: float) -> FloatArray:
+        """:meth:`table_j` on the planned profile from its segment powers ``power`` [W]."""
         seg = power * self._dt
         standing = model.power_w(0.0, 0.0, 0.0, rho_kg_m3)[()]
         # dwell at point k counts from every grid point before it (k > i).
@@ -261,7 +266,9 @@ class EnergyToGoPredictor:
         grid = self._s if self.learned is None else self.learned.s
         if self.learned is None:
             self._power = model.power_w(self._v_mean, self._a, self._grade, rho_kg_m3)
-        self._table = self.table_j(model, rho_kg_m3, anchor_kg)
+            self._table = self._planned_table_j(self._power, model, rho_kg_m3)  # (power once)
+        else:
+            self._table = self.table_j(model, rho_kg_m3, anchor_kg)
         self._lookup = np.interp(self._lookup_s, grid, self._table).tolist()
         if band_models is None:
             self._lookup_lo = self._lookup_hi = self._lookup

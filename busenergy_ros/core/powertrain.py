@@ -178,9 +178,11 @@ class LossMap:
         """Loss [W] at arrays of operating points (vectorised twin of :meth:`loss_scalar`)."""
         w_in = np.asarray(omega_rad_s, dtype=np.float64)
         t_in = np.asarray(torque_nm, dtype=np.float64)
-        w_in, t_in = np.broadcast_arrays(w_in, t_in)
+        if w_in.shape != t_in.shape:
+            w_in, t_in = np.broadcast_arrays(w_in, t_in)
         shape = w_in.shape
-        w_in, t_in = w_in.reshape(-1), t_in.reshape(-1)
+        if w_in.ndim != 1:
+            w_in, t_in = w_in.reshape(-1), t_in.reshape(-1)
         if w_in.size == 0:
             return np.zeros(shape)
         # Outside the grid (rare): extrapolation scale; NaN inputs take this path too.

@@ -29,6 +29,7 @@ Metrics:
 """
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -614,38 +615,47 @@ def replay_vectorized(trip: TripSignals, params: ParamsFile, route: Route | None
     n_recv_l = n_recv.tolist()
     dist_l = pred.distance_m.tolist()
     cum_pos_l, cum_neg_l = cum_mpos.tolist(), cum_mneg.tolist()
-    next_etg = -math.inf
-    r = 0
     if n:  # the streaming path picks the driving class on the first accepted speed sample
         live.select_class(t_acc[0])
     have_route = live.predictor is not None
     counters = est.counters
-    for k in range(n):
-        if r < len(used) and used[r] == k:
+    # The 1 Hz energy-to-go points: the first sample, then each first sample at least
+    # ENERGY_TO_GO_PERIOD_S after the previous point (accepted stamps increase strictly).
+    etg_at: list[int] = []
+    k = 0
+    while have_route and k < n:
+        etg_at.append(k)
+        k = bisect.bisect_left(t_acc, t_acc[k] + ENERGY_TO_GO_PERIOD_S, k + 1)
+    # In sample order: every adapter update at or before a point, then the point.
+    r = 0
+    n_used = len(used)
+    for k in etg_at + [n]:
+        while r < n_used and used[r] <= k:
+            j = used[r]
             force = force_l[r]
             if force == force:  # not NaN
-                update_with_force(cols[0][k], cols[1][k], cols[2][k], cols[3][k], force)
+                update_with_force(cols[0][j], cols[1][j], cols[2][j], cols[3][j], force)
             else:
                 adapter.samples_rejected += 1
             r += 1
+        if k == n:
+            break
         t = t_acc[k]
-        if have_route and t >= next_etg:
-            m = n_recv_l[k]
-            est.position_m = dist_l[k]
-            est.rho_kg_m3 = cols[3][k]
-            est.measured = EnergyTotals(cum_pos_l[m - 1] if m else 0.0,
-                                        cum_neg_l[m - 1] if m else 0.0)
-            counters.power_accepted = m
-            live.maybe_recompute(t)
-            value = live.energy_to_go_j()
-            if value is not None:
-                band = live.energy_to_go_band_j()
-                etg_t.append(t)
-                etg_pred.append(value)
-                etg_meas.append(est.measured.net_j)
-                etg_lo.append(value if band is None else band[0])
-                etg_hi.append(value if band is None else band[1])
-            next_etg = t + ENERGY_TO_GO_PERIOD_S
+        m = n_recv_l[k]
+        est.position_m = dist_l[k]
+        est.rho_kg_m3 = cols[3][k]
+        est.measured = EnergyTotals(cum_pos_l[m - 1] if m else 0.0,
+                                    cum_neg_l[m - 1] if m else 0.0)
+        counters.power_accepted = m
+        live.maybe_recompute(t)
+        value = live.energy_to_go_j()
+        if value is not None:
+            band = live.energy_to_go_band_j()
+            etg_t.append(t)
+            etg_pred.append(value)
+            etg_meas.append(est.measured.net_j)
+            etg_lo.append(value if band is None else band[0])
+            etg_hi.append(value if band is None else band[1])
     del meas_cum_net
     # Final state of the estimator, as the streaming pass leaves it.
     est.predicted = pred.predicted

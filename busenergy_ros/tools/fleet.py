@@ -358,15 +358,17 @@ def process_row(task: RowTask) -> dict[str, Any]:
     Returns:
         ``{"row": <table row>, "health": <fleet_health.trip_values> | None,
         "declared": <fleet_health.declared_values> | None, "resumed": bool,
-        "compute_s": float}``.
+        "compute_s": float, "compute_cpu_s": float}`` (wall and CPU time of the job [s]).
     """
     from busenergy_ros.core import fleet_health
     started = time.perf_counter()
+    started_cpu = time.process_time()
     out: dict[str, Any] = {'health': None, 'declared': None, 'resumed': False}
 
     def done(row: dict[str, Any]) -> dict[str, Any]:
         out['row'] = row
         out['compute_s'] = time.perf_counter() - started
+        out['compute_cpu_s'] = time.process_time() - started_cpu  # this worker's CPU time
         return out
 
     if task.error:
@@ -521,7 +523,8 @@ def run_jobs(client: Any, tasks: Sequence[RowTask], job: Callable[[RowTask], dic
             result = future.result()
         except Exception as err:  # noqa: BLE001 - KilledWorker, a job that raised, ...
             result = {'row': empty_row(tasks[index], f'worker: {one_line(err)}'),
-                      'health': None, 'declared': None, 'resumed': False, 'compute_s': 0.0}
+                      'health': None, 'declared': None, 'resumed': False, 'compute_s': 0.0,
+                      'compute_cpu_s': 0.0}
         future.release()
         results[index] = result
         if progress is not None:
