@@ -690,7 +690,7 @@ def leave_one_out(name: str, members: list[TripFeatures], build: Any, base: Rout
         reference = pred.learned.reference
         with_mass, without, halves, t_with, t_without = [], [], [], [], []
         rho_plain = math.nan
-        for _t, pos, actual, rho, mass, mass_std, fr in trip.eval_points.tolist():
+        for _t, pos, _actual, rho, mass, mass_std, fr in trip.eval_points.tolist():
             warm = math.isfinite(mass)
             pred.recompute_learned(reference, rho, (mass, mass_std, fr) if warm else None, pos)
             e = pred.energy_to_go_j(pos)
