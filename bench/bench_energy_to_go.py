@@ -32,6 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from busenergy_ros.core.constants import J_PER_KWH  # noqa: E402
 from busenergy_ros.core.energy_to_go import (DrivingClass, EnergyToGoPredictor,  # noqa: E402
                                              ProfileSettings)
 from busenergy_ros.core.model import VehicleModel  # noqa: E402
@@ -66,7 +67,7 @@ def learned_class(route: Route, seed: int = 8) -> DrivingClass:
     speed = route.speed_limit_mps * rng.uniform(0.8, 0.95, n)
     speed[-1] = speed[-2]
     std = 0.1 * speed
-    e_std = np.linspace(0.4, 0.0, n) * 3.6e6
+    e_std = np.linspace(0.4, 0.0, n) * J_PER_KWH
     return DrivingClass('all', route.s_m, speed, std, p, dwell, 0.2 * dwell, e_std, np.ones(n),
                         15500.0, 0.009)
 
@@ -100,7 +101,7 @@ def recompute_bench() -> list[dict[str, Any]]:
         print(f'{label}: route {route.length_m / 1000:.0f} km (synthetic), '
               f'{len(route.stops[0])} stops, loss map: '
               f'{"yes" if model.loss_map is not None else "no"}; energy to go from the start '
-              f'{pred.total_j / 3.6e6:.1f} kWh, trip time {pred.trip_time_s:.0f} s')
+              f'{pred.total_j / J_PER_KWH:.1f} kWh, trip time {pred.trip_time_s:.0f} s')
         figures.append({'name': label, 'value': round(float(np.median(times)) * 1e3, 3),
                         'unit': 'ms'})
     lookups = 100_000
@@ -198,7 +199,7 @@ def plot(series: dict[str, Any], rows: list[dict[str, Any]], path: Path) -> None
                              squeeze=False)
     by_trip = {r['trip']: r for r in rows}
     for ax, (trip, s) in zip(axes.flat, series.items(), strict=False):
-        kwh = 1 / 3.6e6
+        kwh = 1 / J_PER_KWH
         ax.fill_between(s['t_s'], s['lower_j'] * kwh, s['upper_j'] * kwh, color='tab:blue',
                         alpha=0.25, lw=0, label='band (learned)')
         ax.plot(s['t_s'], s['predicted_j'] * kwh, color='tab:blue', lw=1.2,

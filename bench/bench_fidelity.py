@@ -47,7 +47,6 @@ from busenergy_ros.synth.driver import generate_trip  # noqa: E402
 from busenergy_ros.synth.plant import PlantConfig  # noqa: E402
 from busenergy_ros.synth.route_gen import make_route  # noqa: E402
 
-J_PER_KWH = 3.6e6
 #: (label, speed noise sigma [m/s], speed quantum [m/s], share of dropped samples)
 CASES = (
     ('clean', 0.0, 0.0, 0.0),

@@ -40,6 +40,7 @@ from __future__ import annotations
 import math
 
 from busenergy_ros.core.model import VehicleModel
+from busenergy_ros.core.powertrain import torque_limit_scalar_nm
 
 MIN_DRIVE_POWER_W = 5000.0
 MIN_SPEED_MPS = 3.0
@@ -155,10 +156,7 @@ class OnlineAdapter:
         if p_pt <= 0.0:
             return None
         omega = v_mps * self._ratio
-        t_lim = model.max_motor_torque_nm
-        by_power = model.max_motor_power_w / omega
-        if by_power < t_lim:
-            t_lim = by_power
+        t_lim = torque_limit_scalar_nm(omega, model.max_motor_torque_nm, model.max_motor_power_w)
         loss_map = model.loss_map
         if loss_map is None:
             p_wheel = p_pt * model.drive_efficiency

@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from busenergy_ros.core.constants import ISA_AIR_DENSITY_KG_M3
 from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.route import Route, RouteError
@@ -157,15 +158,20 @@ class EnergyToGoPredictor:
 
     Args:
         route: The route.
-        model: The vehicle model for the first table (recomputed at 1.2 kg/m^3 until
-            :meth:`recompute` is called with the measured density).
+        model: The vehicle model for the first table.
         settings: Profile settings.
         driving: A learned driving class of the route (learn_route); None: the planned
             profile from the speed limits and the declared stops.
+        rho_kg_m3: Air density of the first table [kg/m^3]: the caller passes its
+            estimator's current density (from the weather, or the ISA atmosphere before any
+            weather); the default is the ISA sea-level density
+            (:data:`~busenergy_ros.core.constants.ISA_AIR_DENSITY_KG_M3`). :meth:`recompute`
+            replaces it with the measured density.
     """
 
     def __init__(self, route: Route, model: VehicleModel, settings: ProfileSettings,
-                 driving: DrivingClass | None = None) -> None:
+                 driving: DrivingClass | None = None,
+                 rho_kg_m3: float = ISA_AIR_DENSITY_KG_M3) -> None:
         self.route = route
         self.settings = settings
         self.learned = (None if driving is None
@@ -191,12 +197,12 @@ class EnergyToGoPredictor:
             self._drive_std = np.interp(self._lookup_s, self.learned.s,
                                         self.learned.drive_std_j).tolist()
         self.model = model
-        self.rho_kg_m3 = 1.2
+        self.rho_kg_m3 = rho_kg_m3
         self._power = np.zeros_like(ds)
         self._table = np.zeros_like(s)
         self._lookup: list[float] = [0.0] * n
         self._lookup_lo = self._lookup_hi = self._lookup
-        self.recompute(model, 1.2)
+        self.recompute(model, rho_kg_m3)
 
     @property
     def total_j(self) -> float:

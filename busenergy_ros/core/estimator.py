@@ -80,16 +80,13 @@ import numpy.typing as npt
 from busenergy_ros.core.atmosphere import (STANDARD_PRESSURE_PA, STANDARD_RELATIVE_HUMIDITY,
                                            STANDARD_TEMPERATURE_C, air_density_kg_m3,
                                            air_density_scalar)
+from busenergy_ros.core.constants import HUMIDITY_RANGE, PRESSURE_RANGE_PA, TEMPERATURE_RANGE_C
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.route import Route
 
 FloatArray = npt.NDArray[np.float64]
 
-# Plausibility bounds for weather samples (outside: rejected and counted).
-TEMPERATURE_RANGE_C = (-60.0, 70.0)
-PRESSURE_RANGE_PA = (50_000.0, 115_000.0)
-HUMIDITY_RANGE = (0.0, 1.0)
 
 
 @dataclass(frozen=True)

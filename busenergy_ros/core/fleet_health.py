@@ -38,6 +38,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from busenergy_ros.core.constants import ISA_AIR_DENSITY_KG_M3
+
 FloatArray = npt.NDArray[np.float64]
 
 #: Fewest diagnosed trips of one bus for a verdict.
@@ -49,7 +51,7 @@ _MAX_TREND_POINTS = 400
 _SECONDS_PER_DAY = 86400.0
 #: Speed and air density at which the derived extra road-load force is evaluated.
 ROAD_LOAD_SPEED_MPS = 10.0
-RHO_STD_KG_M3 = 1.225
+RHO_STD_KG_M3 = ISA_AIR_DENSITY_KG_M3
 #: Declared vehicle values the derived road-load force needs (dotted name, default).
 _VEHICLE_KEYS = (('vehicle.mass_kg', 15000.0), ('vehicle.drag_coefficient', 0.7),
                  ('vehicle.frontal_area_m2', 8.0), ('environment.gravity_mps2', 9.81))

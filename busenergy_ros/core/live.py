@@ -5,7 +5,7 @@
 
 - online adaptation of mass and rolling resistance from the measured ``dc_power``
   (:class:`~busenergy_ros.core.adaptation.OnlineAdapter`), fed on every accepted velocity sample
-  that has a measured power sample within :data:`POWER_MATCH_S`;
+  that has a measured power sample within :data:`POWER_PAIRING_S`;
 - energy to go along the route (:class:`~busenergy_ros.core.energy_to_go.EnergyToGoPredictor`),
   recomputed with the adapted model and the current air density every
   ``energy_to_go.recompute_period_s`` or when the mass estimate moved by more than 2 %; reading
@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from busenergy_ros.core.adaptation import WARMUP_SAMPLES, OnlineAdapter
+from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.energy_to_go import (ALL_CLASS, DrivingClass, EnergyToGoPredictor,
                                              ProfileSettings, band_j, coverage_z, driving_classes,
                                              parse_class_schedule, pick_class)
@@ -59,13 +60,11 @@ OK, WARN, ERROR, STALE = 0, 1, 2, 3
 LEVEL_NAMES = ('OK', 'WARN', 'ERROR', 'STALE')
 #: The diagnostics tasks, one ``/diagnostics`` status each (``<node FQN>: <task>``).
 TASKS = ('inputs', 'estimation', 'adaptation', 'energy to go')
-POWER_MATCH_S = 0.15
-OBSERVED_MIN_PLANNED_J = 0.2 * 3.6e6
+OBSERVED_MIN_PLANNED_J = 0.2 * J_PER_KWH
 POWER_BUFFER = 64
 MASS_RECOMPUTE_SHARE = 0.02
 BAND_SIGMA = 2.0
 INPUTS = ('velocity', 'dc_power', 'temperature', 'pressure', 'humidity', 'battery')
-J_PER_KWH = 3.6e6
 #: Consecutive samples that must continue a jumped-to timeline before it is believed.
 TIMELINE_CONFIRM_SAMPLES = 3
 
@@ -201,7 +200,8 @@ class LiveEstimator:
         first = ((ALL_CLASS if ALL_CLASS in self.driving else next(iter(self.driving)))
                  if self.driving else None)
         return EnergyToGoPredictor(route, self.model, self.profile_settings,
-                                   self.driving[first] if first else None)
+                                   self.driving[first] if first else None,
+                                   rho_kg_m3=self.estimator.rho_kg_m3)
 
     @property
     def class_name(self) -> str | None:
@@ -222,7 +222,8 @@ class LiveEstimator:
         if self.predictor is not None and name == self.predictor.class_name:
             return False
         self.predictor = EnergyToGoPredictor(self.route, self.model, self.profile_settings,
-                                             self.driving[name])
+                                             self.driving[name],
+                                             rho_kg_m3=self.estimator.rho_kg_m3)
         self._recompute(self._t_recompute)
         return True
 
@@ -389,7 +390,7 @@ class LiveEstimator:
 
         Once the derivative filter's window is full, also feeds the adapter: the estimator's
         speed, acceleration and grade (all at its window centre ``t_model_s``) with the measured
-        power interpolated at ``t_model_s`` (a power sample within :data:`POWER_MATCH_S` of it
+        power interpolated at ``t_model_s`` (a power sample within :data:`POWER_PAIRING_S` of it
         is needed).
         """
         est = self.estimator
@@ -453,11 +454,11 @@ class LiveEstimator:
                 self.mass_tracker.update(self.model, TrackerSample(
                     res.t_model_s, v_now, res.accel_mps2, res.grade, est.rho_kg_m3, p_meas))
         if trackers and est.window_full:
-            # Trackers take the newest measured power (within POWER_MATCH_S of the sample):
+            # Trackers take the newest measured power (within POWER_PAIRING_S of the sample):
             # measured on the synthetic trips, this tracks f_r and wind closer to the truth
             # than the power at t_model_s (0.0102 vs 0.0113 for a true 0.0103).
             p_new, t_p = est.last_measured_power_w, est.power_t_last_s
-            if p_new is not None and t_p is not None and abs(t_s - t_p) <= POWER_MATCH_S:
+            if p_new is not None and t_p is not None and abs(t_s - t_p) <= POWER_PAIRING_S:
                 # Standstill at the filter's (delayed) window centre but moving now: not a
                 # standstill sample (the newest power is already the start-up's).
                 v = (res.speed_mps if res.speed_mps >= STANDSTILL_SPEED_MPS
@@ -474,7 +475,7 @@ class LiveEstimator:
     def _power_at(self, t_s: float) -> float | None:
         """Measured power at ``t_s``, linear between the buffered samples around it.
 
-        None unless a buffered sample lies within :data:`POWER_MATCH_S` of ``t_s``.
+        None unless a buffered sample lies within :data:`POWER_PAIRING_S` of ``t_s``.
         """
         buf = self._power_buf
         k = len(buf) - 1
@@ -485,11 +486,11 @@ class LiveEstimator:
         if before is not None and after is not None:
             t0, p0 = before
             t1, p1 = after
-            if t1 - t0 <= 2.0 * POWER_MATCH_S:
+            if t1 - t0 <= 2.0 * POWER_PAIRING_S:
                 return p0 + (p1 - p0) * (t_s - t0) / (t1 - t0)
         best = None
         for sample in (before, after):
-            if sample is not None and abs(sample[0] - t_s) <= POWER_MATCH_S:
+            if sample is not None and abs(sample[0] - t_s) <= POWER_PAIRING_S:
                 if best is None or abs(sample[0] - t_s) < abs(best[0] - t_s):
                     best = sample
         return None if best is None else best[1]

@@ -31,7 +31,9 @@ from typing import Any, Callable
 import numpy as np
 import numpy.typing as npt
 
+from busenergy_ros.core.constants import POWER_PAIRING_S
 from busenergy_ros.core.powertrain import LossMap
+from busenergy_ros.core.powertrain import torque_limit_nm as torque_limit_nm
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -55,15 +57,6 @@ TORQUE_LIMIT_TOL = 1.05
 
 class LossFitError(ValueError):
     """Dynamometer points that cannot be fitted (too few, NaN, inconsistent or swapped)."""
-
-
-def torque_limit_nm(omega_rad_s: npt.ArrayLike, max_torque_nm: float,
-                    max_power_w: float) -> FloatArray:
-    """Torque-limit curve ``min(T_max, P_max / w)`` [N m]."""
-    w = np.asarray(omega_rad_s, dtype=np.float64)
-    with np.errstate(divide='ignore'):
-        by_power = np.where(w > 0, max_power_w / np.maximum(w, 1e-300), np.inf)
-    return np.minimum(max_torque_nm, by_power)
 
 
 def design_matrix(omega_rad_s: npt.ArrayLike, torque_nm: npt.ArrayLike,
@@ -407,7 +400,7 @@ def steady_state_points(series: dict[str, tuple[FloatArray, FloatArray]],
                         min_steady_s: float = 2.0, settle_s: float = 0.5,
                         speed_tol_rad_s: float = 1.0, speed_tol_rel: float = 0.01,
                         torque_tol_nm: float = 10.0, torque_tol_rel: float = 0.02,
-                        pairing_s: float = 0.15) -> dict[str, FloatArray]:
+                        pairing_s: float = POWER_PAIRING_S) -> dict[str, FloatArray]:
     """Average the steady-state holds of a dyno run into points (``fit_loss`` input).
 
     All four signals (keys of :data:`DYNO_TOPICS`: ``(t_s, values)``) are put on the speed

@@ -31,7 +31,7 @@ import numpy as np
 import numpy.typing as npt
 
 from busenergy_ros.core.params import ParamsFile
-from busenergy_ros.core.powertrain import LossMap
+from busenergy_ros.core.powertrain import LossMap, torque_limit_nm, torque_limit_scalar_nm
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -130,12 +130,8 @@ class VehicleModel:
 
     # ---- torque limit ------------------------------------------------------------------
     def torque_limit_nm(self, omega_rad_s: npt.ArrayLike) -> FloatArray:
-        """Torque-limit curve min(T_max, P_max / omega) [N m]."""
-        w = np.asarray(omega_rad_s, dtype=np.float64)
-        # At standstill P_max / omega is huge, so the peak torque applies.
-        limit: FloatArray = np.minimum(self.max_motor_torque_nm,
-                                       self.max_motor_power_w / np.maximum(w, 1e-300))
-        return limit
+        """Torque-limit curve min(T_max, P_max / omega) [N m] (:func:`torque_limit_nm`)."""
+        return torque_limit_nm(omega_rad_s, self.max_motor_torque_nm, self.max_motor_power_w)
 
     def motor_operating_point(self, speed_mps: npt.ArrayLike,
                               force_n: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -253,11 +249,7 @@ class VehicleModel:
         ratio = self.gear_ratio / self.wheel_radius_m
         omega = v * ratio
         torque = force / ratio
-        t_lim = self.max_motor_torque_nm
-        if omega > 0.0:
-            by_power = self.max_motor_power_w / omega
-            if by_power < t_lim:
-                t_lim = by_power
+        t_lim = torque_limit_scalar_nm(omega, self.max_motor_torque_nm, self.max_motor_power_w)
         if force > 0.0:
             if self.loss_map is not None:
                 p_pt = torque * omega + self.loss_map.loss_scalar(omega, torque)

@@ -37,6 +37,36 @@ FloatArray = npt.NDArray[np.float64]
 LOSS_MAP_HEADER = ('motor_speed_rad_s', 'motor_torque_nm', 'loss_w')
 
 
+def torque_limit_nm(omega_rad_s: npt.ArrayLike, max_torque_nm: float,
+                    max_power_w: float) -> FloatArray:
+    """Torque-limit curve ``min(T_max, P_max / w)`` at the motor shaft [N m] (vectorised).
+
+    Constant peak torque up to the base speed, constant peak power above it (the usual
+    traction-motor envelope); at standstill and for ``w <= 0`` the peak torque applies.
+    :func:`torque_limit_scalar_nm` is its per-sample twin.
+
+    Args:
+        omega_rad_s: Motor speed [rad/s].
+        max_torque_nm: Peak motor torque ``T_max`` [N m].
+        max_power_w: Peak motor power ``P_max`` [W].
+    """
+    w = np.asarray(omega_rad_s, dtype=np.float64)
+    with np.errstate(divide='ignore'):
+        by_power = np.where(w > 0.0, max_power_w / np.maximum(w, 1e-300), np.inf)
+    limit: FloatArray = np.minimum(max_torque_nm, by_power)
+    return limit
+
+
+def torque_limit_scalar_nm(omega_rad_s: float, max_torque_nm: float,
+                           max_power_w: float) -> float:
+    """:func:`torque_limit_nm` for one sample (plain floats, for per-message code) [N m]."""
+    if omega_rad_s > 0.0:
+        by_power = max_power_w / omega_rad_s
+        if by_power < max_torque_nm:
+            return by_power
+    return max_torque_nm
+
+
 class LossMapError(ValueError):
     """The loss-map file is missing, malformed, not a rectangular grid, or has bad values."""
 

@@ -37,6 +37,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.estimator import SampleResult, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.params import ParamsFile
@@ -44,9 +45,7 @@ from busenergy_ros.core.route import Route
 
 FloatArray = npt.NDArray[np.float64]
 
-POWER_PAIRING_S = 0.15
 ENERGY_TO_GO_PERIOD_S = 1.0
-J_PER_KWH = 3.6e6
 
 _TEMPERATURE, _PRESSURE, _HUMIDITY, _POWER, _VELOCITY = range(5)
 
@@ -440,7 +439,7 @@ def _power_at_vectorized(t_query: FloatArray, n_received: npt.NDArray[np.intp],
     ``n_received``: accepted power samples received before each query (the buffer holds the
     last :data:`~busenergy_ros.core.live.POWER_BUFFER` of them).
     """
-    from busenergy_ros.core.live import POWER_BUFFER, POWER_MATCH_S
+    from busenergy_ros.core.live import POWER_BUFFER
     out = np.full(len(t_query), np.nan)
     if len(tp) == 0:
         return out
@@ -452,13 +451,13 @@ def _power_at_vectorized(t_query: FloatArray, n_received: npt.NDArray[np.intp],
     jc = np.clip(j, 0, len(tp) - 1)
     ac = np.clip(after, 0, len(tp) - 1)
     t0, p0, t1, p1 = tp[jc], pw[jc], tp[ac], pw[ac]
-    both = has_before & has_after & (t1 - t0 <= 2.0 * POWER_MATCH_S)
+    both = has_before & has_after & (t1 - t0 <= 2.0 * POWER_PAIRING_S)
     with np.errstate(invalid='ignore', divide='ignore'):
         interp = p0 + (p1 - p0) * (t_query - t0) / (t1 - t0)
     d0 = np.where(has_before, np.abs(t0 - t_query), np.inf)
     d1 = np.where(has_after, np.abs(t1 - t_query), np.inf)
-    near_before = has_before & (d0 <= POWER_MATCH_S)
-    near_after = has_after & (d1 <= POWER_MATCH_S) & ~(near_before & ~(d1 < d0))
+    near_before = has_before & (d0 <= POWER_PAIRING_S)
+    near_after = has_after & (d1 <= POWER_PAIRING_S) & ~(near_before & ~(d1 < d0))
     out = np.where(near_after, p1, np.where(near_before, p0, np.nan))
     out = np.where(both, interp, out)
     return out
@@ -496,9 +495,10 @@ def replay_vectorized(trip: TripSignals, params: ParamsFile, route: Route | None
     """
     from busenergy_ros.core.atmosphere import (STANDARD_PRESSURE_PA, STANDARD_RELATIVE_HUMIDITY,
                                                STANDARD_TEMPERATURE_C, air_density_kg_m3)
-    from busenergy_ros.core.estimator import (HUMIDITY_RANGE, MAX_PENDING_INTERVALS,
-                                              PRESSURE_RANGE_PA, TEMPERATURE_RANGE_C, Counters,
-                                              EnergyTotals, accept_speed_samples, predict_trip)
+    from busenergy_ros.core.constants import (HUMIDITY_RANGE, PRESSURE_RANGE_PA,
+                                              TEMPERATURE_RANGE_C)
+    from busenergy_ros.core.estimator import (MAX_PENDING_INTERVALS, Counters, EnergyTotals,
+                                              accept_speed_samples, predict_trip)
     live = LiveEstimator(params, route, adaptation=adaptation)
     live.clock_offset_s = float(getattr(trip, 't0_ns', 0) or 0) * 1e-9
     est = live.estimator

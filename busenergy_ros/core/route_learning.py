@@ -42,6 +42,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from busenergy_ros.core.constants import J_PER_KWH
 from busenergy_ros.core.energy_to_go import (ALL_CLASS, DrivingClass, EnergyToGoPredictor,
                                              ProfileSettings, format_class_schedule,
                                              route_with_classes)
@@ -506,7 +507,7 @@ def _with_energy_scale(cls: DrivingClass, route: Route, model: VehicleModel,
     """
     rho = float(np.mean([f.rho_kg_m3 for f in members]))
     typical = cls.reference_model(model)
-    pred = EnergyToGoPredictor(route, typical, profile, cls)
+    pred = EnergyToGoPredictor(route, typical, profile, cls, rho_kg_m3=rho)
     profile_j = pred.table_j(typical, rho)
     assert pred.learned is not None
     own = np.interp(cls.s_m, pred.learned.s, profile_j / pred.learned.scale)
@@ -560,16 +561,16 @@ def summary(result: LearnResult) -> dict[str, Any]:
             'expected_stops': float(cls.stop_probability.sum()),
             'expected_dwell_s': float(np.sum(cls.stop_probability * cls.dwell_s)),
             'mean_cruise_speed_mps': float(np.mean(cls.speed_mps)),
-            'energy_to_go_std_at_start_kwh': finite(float(cls.energy_std_j[0]) / 3.6e6),
+            'energy_to_go_std_at_start_kwh': finite(float(cls.energy_std_j[0]) / J_PER_KWH),
             'spread_known': cls.spread_known,
         }
     return {
         'route_length_m': result.route.length_m,
         'trips': [{'bag': f.name, 'hour_of_day_utc': f.hour_of_day, 'duration_s': f.duration_s,
                    'distance_m': f.distance_m, 'stop_events': len(f.events),
-                   'model_net_kwh': f.model_net_j / 3.6e6,
+                   'model_net_kwh': f.model_net_j / J_PER_KWH,
                    'measured_net_kwh': None if f.measured_net_j is None
-                   else f.measured_net_j / 3.6e6,
+                   else f.measured_net_j / J_PER_KWH,
                    'class': next((c for c in ('peak', 'offpeak')
                                   if f.name in result.class_trips.get(c, [])), ALL_CLASS)}
                   for f in result.trips],

@@ -51,6 +51,7 @@ from sensor_msgs.msg import BatteryState, FluidPressure, RelativeHumidity, Tempe
 from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import Trigger
 
+from busenergy_ros.core.constants import J_PER_KWH
 from busenergy_ros.core.estimator import ArrivalClock
 from busenergy_ros.core.params import (NODE_NAME, PARAMS, PARAMS_BY_NAME, ParamError,
                                        ParamsFile, ParamSpec, validate_params)
@@ -580,7 +581,7 @@ class EstimatorNode(Node):
         live.stale_timeout_s = values['diagnostics.stale_timeout_s']
         live.window_s = values['diagnostics.window_s']
         usable = values['battery.usable_energy_kwh']
-        live.usable_energy_j = usable * 3.6e6 if usable > 0.0 else None
+        live.usable_energy_j = usable * J_PER_KWH if usable > 0.0 else None
         if 'energy_to_go.publish_rate_hz' in changes:
             self.destroy_timer(self._etg_timer)
             self._etg_timer = self.create_timer(1.0 / values['energy_to_go.publish_rate_hz'],

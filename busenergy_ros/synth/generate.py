@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from busenergy_ros.core.constants import J_PER_KWH
 from busenergy_ros.bagio import SYNTHETIC_KEY, write_float64_topics, write_trip_bag
 from busenergy_ros.synth import calibration_data
 from busenergy_ros.synth.driver import GroundTruth, T0_NS_REFERENCE, generate_trip, truth_table
@@ -52,13 +53,13 @@ def trip_summary(name: str, route: RouteTruth, truth: GroundTruth, power_w: np.n
         'seed': truth.seed,
         'duration_s': float(fine['t_s'][-1]),
         'distance_m': float(fine['s_m'][-1]),
-        'measured_discharged_kwh': float(np.sum(np.clip(power_w, 0, None) * dt) / 3.6e6),
-        'measured_regenerated_kwh': float(np.sum(np.clip(-power_w, 0, None) * dt) / 3.6e6),
+        'measured_discharged_kwh': float(np.sum(np.clip(power_w, 0, None) * dt) / J_PER_KWH),
+        'measured_regenerated_kwh': float(np.sum(np.clip(-power_w, 0, None) * dt) / J_PER_KWH),
         'true_dc_discharged_kwh': float(np.sum(np.clip(fine['dc_power_w'], 0, None)) * 0.01
-                                        / 3.6e6),
+                                        / J_PER_KWH),
         'true_dc_regenerated_kwh': float(np.sum(np.clip(-fine['dc_power_w'], 0, None)) * 0.01
-                                         / 3.6e6),
-        'friction_brake_kwh': float(-np.sum(fine['friction_brake_power_w']) * 0.01 / 3.6e6),
+                                         / J_PER_KWH),
+        'friction_brake_kwh': float(-np.sum(fine['friction_brake_power_w']) * 0.01 / J_PER_KWH),
         'mass_kg': {'mean': float(np.mean(fine['mass_kg'])), 'min': float(np.min(
             fine['mass_kg'])), 'max': float(np.max(fine['mass_kg']))},
         'hidden_grades': [{'s_start_m': a, 's_end_m': b, 'grade': g} for a, b, g in hidden],

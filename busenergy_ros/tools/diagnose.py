@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from busenergy_ros import tempfiles
+from busenergy_ros.core.constants import J_PER_KWH
 from busenergy_ros.tools.common import Outputs, ToolError, make_parser, run_tool, use_agg_backend
 
 PROG = 'diagnose'
@@ -294,8 +295,8 @@ def _summary(report: dict[str, Any], diag: Any, series: Any, before: Any, after:
     ax_t.legend(loc='upper right', fontsize=8)
     ax_t.set_title('Residual (red: significant segments of the 1-s mean; shaded: windows)')
     dt = series.dt_s
-    e0 = np.cumsum(np.nan_to_num(r0) * dt) / 3.6e6
-    e1 = np.cumsum(np.nan_to_num(r1) * dt) / 3.6e6
+    e0 = np.cumsum(np.nan_to_num(r0) * dt) / J_PER_KWH
+    e1 = np.cumsum(np.nan_to_num(r1) * dt) / J_PER_KWH
     ax_s.plot(series.s_m, e0, color='0.4', label='declared')
     ax_s.plot(series.s_m, e1, color='C0', label='learned')
     for a, b in s_windows:
@@ -312,7 +313,7 @@ def _summary(report: dict[str, Any], diag: Any, series: Any, before: Any, after:
 
     # 2. Cumulative energies before/after on the evaluation trip.
     fig, ax = plt.subplots(figsize=(10, 4.5))
-    kwh = 1 / 3.6e6
+    kwh = 1 / J_PER_KWH
     ax.plot(before.power_t_s, before.cum_meas_discharged_j * kwh, 'k-', lw=1.5,
             label='discharged, measured')
     ax.plot(before.power_t_s, before.cum_meas_regenerated_j * kwh, 'k--', lw=1.5,

@@ -150,7 +150,8 @@ def build_report(fit: Any, grid: Any, rated_power_w: float, trip: dict[str, Any]
 def plot(path: Path, fit: Any, speed_max: float, t_max: float, p_max: float,
          trip_pts: dict[str, np.ndarray] | None, dyno: dict[str, np.ndarray]) -> None:
     """Normalized efficiency map (paper Fig. 4): eta / max eta over speed x T / T_max."""
-    from busenergy_ros.core.loss_fit import efficiency, torque_limit_nm
+    from busenergy_ros.core.loss_fit import efficiency
+    from busenergy_ros.core.powertrain import torque_limit_nm
 
     plt = use_agg_backend()
     w = np.linspace(speed_max / 200.0, speed_max, 200)

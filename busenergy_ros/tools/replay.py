@@ -23,6 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from busenergy_ros.core.constants import J_PER_KWH
 from busenergy_ros.tools.common import (EXIT_OK, WRITTEN_BY_KEY, Outputs, ToolError,
                                         make_parser, run_tool, use_agg_backend)
 
@@ -121,7 +122,7 @@ def plot_replay(result: Any, path: Path, title: str) -> None:
     plt = use_agg_backend()
     fig, (ax_e, ax_r, ax_v) = plt.subplots(3, 1, figsize=(10, 8.5), sharex=True,
                                           gridspec_kw={'height_ratios': [3, 2, 1.2]})
-    kwh = 1 / 3.6e6
+    kwh = 1 / J_PER_KWH
     if len(result.power_t_s):
         ax_e.plot(result.power_t_s, result.cum_meas_discharged_j * kwh, 'k-', lw=1.6,
                   label='discharged, measured')

@@ -19,13 +19,13 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from busenergy_ros.core.constants import POWER_PAIRING_S as POWER_PAIRING_S
 from busenergy_ros.core.estimator import FilterSettings, accept_speed_samples, rho_at
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
-POWER_PAIRING_S = 0.15
 MIN_STOP_S = 2.0
 
 
