@@ -44,12 +44,8 @@ def make_parser(prog: str, description: str) -> argparse.ArgumentParser:
     return _Parser(prog=prog, description=description)
 
 
-def run_tool(prog: str, body: Callable[[list[str]], int], argv: Sequence[str] | None) -> int:
-    """Run ``body(args)``; turn known input errors into one stderr line and exit code 2.
-
-    Known input errors: :class:`ToolError`, the core's ``ParamError``/``RouteError``/
-    ``LossMapError`` (all ``ValueError``), ``bagio.BagError`` and ``OSError`` on files.
-    """
+def known_input_errors() -> tuple[type[BaseException], ...]:
+    """The exception types that are bad input, not program bugs (see :func:`run_tool`)."""
     from busenergy_ros.core.params import ParamError
     from busenergy_ros.core.powertrain import LossMapError
     from busenergy_ros.core.route import RouteError
@@ -57,21 +53,46 @@ def run_tool(prog: str, body: Callable[[list[str]], int], argv: Sequence[str] | 
     with contextlib.suppress(ImportError):
         from busenergy_ros.bagio import BagError
         known = known + (BagError,)
+    return known
+
+
+def error_line(prog: str, err: BaseException) -> str:
+    """The one line a tool prints for a known input error or an ``OSError``."""
+    if isinstance(err, OSError) and not isinstance(err, known_input_errors()):
+        return f'{prog}: {err.filename or ""}: {err.strerror or err}'.replace(': :', ':')
+    message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    return message if message.startswith(prog) else f'{prog}: {message}'
+
+
+def run_tool(prog: str, body: Callable[[list[str]], int], argv: Sequence[str] | None) -> int:
+    """Run ``body(args)``; turn known input errors into one stderr line and exit code 2.
+
+    Known input errors: :class:`ToolError`, the core's ``ParamError``/``RouteError``/
+    ``LossMapError`` (all ``ValueError``), ``bagio.BagError`` and ``OSError`` on files.
+    """
+    known = known_input_errors()
     args = strip_ros_args(sys.argv[1:] if argv is None else argv)
     try:
         return body(args)
     except SystemExit as exc:  # --help
         return int(exc.code or 0)
-    except known as err:
-        message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        if not message.startswith(prog):
-            message = f'{prog}: {message}'
-        print(message, file=sys.stderr)
+    except (*known, OSError) as err:
+        print(error_line(prog, err), file=sys.stderr)
         return EXIT_BAD_INPUT
-    except OSError as err:
-        print(f'{prog}: {err.filename or ""}: {err.strerror or err}'.replace(': :', ':'),
-              file=sys.stderr)
-        return EXIT_BAD_INPUT
+
+
+def load_diagnose_trip(path: str) -> Any:
+    """A trip bag that ``diagnose`` can use (``bagio.TripData``): with measured dc_power.
+
+    Raises:
+        ToolError: the bag has no ``/powertrain/dc_power`` messages.
+        BagError: the bag cannot be read.
+    """
+    from busenergy_ros import bagio
+    trip = bagio.read_trip(path, min_velocity_messages=2)
+    if not trip.has_power or len(trip.power_t_s) == 0:
+        raise ToolError(f'{path}: no /powertrain/dc_power messages: nothing to diagnose')
+    return trip
 
 
 def read_numeric_csv(path: Path, required: Sequence[str], optional: Sequence[str] = (),

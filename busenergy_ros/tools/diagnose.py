@@ -21,7 +21,6 @@ into place at the end: on any error nothing is written.
 from __future__ import annotations
 
 import json
-import math
 import shutil
 import sys
 import tempfile
@@ -31,7 +30,8 @@ from typing import Any
 
 from busenergy_ros import tempfiles
 from busenergy_ros.core.constants import J_PER_KWH
-from busenergy_ros.tools.common import Outputs, ToolError, make_parser, run_tool, use_agg_backend
+from busenergy_ros.tools.common import (Outputs, ToolError, load_diagnose_trip, make_parser,
+                                        run_tool, use_agg_backend)
 
 PROG = 'diagnose'
 
@@ -55,137 +55,28 @@ def _parser() -> Any:
     return p
 
 
-def _load_trip(path: str) -> Any:
-    from busenergy_ros import bagio
-    trip = bagio.read_trip(path, min_velocity_messages=2)
-    if not trip.has_power or len(trip.power_t_s) == 0:
-        raise ToolError(f'{path}: no /powertrain/dc_power messages: nothing to diagnose')
-    return trip
-
-
-def _blocks(result: Any, bag: str) -> dict[str, Any]:
-    from busenergy_ros.core.replay import score
-    rep = score(result, bag)
-    return {'bag': bag, 'energy': rep['energy'], 'power': rep['power'],
-            'energy_to_go': rep['energy_to_go'], 'rejected_samples': rep['rejected_samples']}
-
-
-def _finite(x: Any) -> Any:
-    """JSON-safe copy: non-finite floats become None."""
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if hasattr(x, 'item'):
-        return _finite(x.item())
-    return x
-
-
-def _drop_pct(before: float | None, after: float | None) -> float | None:
-    if before is None or after is None or before == 0.0:
-        return None
-    return 100.0 * (abs(before) - abs(after)) / abs(before)
-
-
 def _body(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
 
     from busenergy_ros.core import diagnose as D
-    from busenergy_ros.core.estimator import FilterSettings
-    from busenergy_ros.core.model import VehicleModel
-    from busenergy_ros.core.params import (
-        ParamsFile,
-        load_params_file,
-        params_to_yaml,
-        validate_params,
-    )
+    from busenergy_ros.core.diagnose_report import diagnose_trip
+    from busenergy_ros.core.params import load_params_file, params_to_yaml
     from busenergy_ros.core.route import Route
 
     params = load_params_file(args.params)
     route_path = Path(args.route) if args.route else params.resolve('route_file')
     route = (Route.from_csv(route_path, params['route.grade_smoothing_m'])
              if route_path is not None else None)
-    trip = _load_trip(args.bag)
-    trip2 = _load_trip(args.evaluate) if args.evaluate else None
-    settings = FilterSettings.from_params(params)
-    model = VehicleModel.from_params(params)
-
-    def checked_series(bag: str, data: Any) -> Any:
-        try:
-            return D.build_series(data, settings)
-        except D.DiagnoseError as err:
-            raise ToolError(f'{bag}: {err}') from err
-
-    series = checked_series(args.bag, trip)
-    if trip2 is not None:  # the evaluation trip must be usable too (checked, not kept)
-        checked_series(args.evaluate, trip2)
-    base = D.Spec(model, route)
-    diag = D.diagnose(series, base,
-                      calibration_uncertainty=params['diagnose.calibration_uncertainty'])
-
-    # ---- learned parameters -------------------------------------------------------------
-    values = D.learned_values(params.values, diag)
-    lm = params.resolve('powertrain.loss_map_file')
-    values['powertrain.loss_map_file'] = str(lm.resolve()) if lm is not None else ''
-    route_changed = any(getattr(f.effect, 'changes_route', False) for f in diag.effects)
-    learned_route = diag.spec.route if route_changed else route
-    if route_changed:
-        values['route_file'] = 'route.csv'
-    else:
-        values['route_file'] = str(Path(route_path).resolve()) if route_path else ''
-    values = validate_params(values)
-    learned_pf = ParamsFile(values=values, base_dir=Path.cwd())
-
-    # ---- before / after -----------------------------------------------------------------
-    eval_trip = trip2 if trip2 is not None else trip
-    eval_bag = args.evaluate or args.bag
-    before_res, after_res, reestimated = D.before_after(
-        eval_trip, params, route, learned_pf, learned_route, diag, causal=trip2 is not None)
-    before = _blocks(before_res, eval_bag)
-    after = _blocks(after_res, eval_bag)
-    eb, ea = before['energy'], after['energy']
-    improvement = {k: _drop_pct(eb.get(k), ea.get(k))
-                   for k in ('discharged_error_pct', 'regenerated_error_pct', 'net_error_pct')}
-    if before['power'] and after['power']:
-        improvement['rmse_kw'] = _drop_pct(before['power']['rmse_kw'],
-                                           after['power']['rmse_kw'])
-
-    effects = []
-    for f in diag.effects:
-        item: dict[str, Any] = {'name': f.name, 'kind': f.kind,
-                                'parameters': {k: float(v) for k, v in f.parameters.items()},
-                                'windows': f.windows, 'evidence': f.evidence,
-                                **f.report_extra}
-        if f.kind == D.TRIP_KIND:
-            item['carry_over'] = ('structure: value re-estimated causally on the evaluation '
-                                  'trip' if trip2 is not None else 'structure')
-        else:
-            item['carry_over'] = 'value'
-        effects.append(item)
-    if not effects:
-        effects = [{'name': 'none', 'kind': 'none', 'parameters': {}, 'windows': [],
-                    'evidence': {'candidates_tested': float(len(D.EFFECTS))}}]
-    report = {
-        'bag': args.bag,
-        'diagnosed_on': args.bag,
-        'evaluated_on': eval_bag,
-        'before': before,
-        'after': after,
-        'improvement_pct': improvement,
-        'effects': effects,
-        'carry_over': {f.name: f.kind for f in diag.effects},
-        'reestimated_on_evaluation': reestimated,
-        'noise_std_w': diag.noise_w,
-        'calibration': diag.calibration,
-        'residual_autocorrelation_s': diag.tau_s,
-        'residual_segments': [s for s in diag.residual_segments if s['significant']],
-        'candidates': diag.candidates,
-        'learned_parameters': {k: values[k] for k in values
-                               if values[k] != params.values.get(k)},
-    }
-    report = _finite(report)
+    trip = load_diagnose_trip(args.bag)
+    trip2 = load_diagnose_trip(args.evaluate) if args.evaluate else None
+    try:
+        outcome = diagnose_trip(trip, params, route, route_path, bag=args.bag, trip2=trip2,
+                                evaluate=args.evaluate)
+    except D.DiagnoseError as err:
+        raise ToolError(str(err)) from err
+    report, values, diag = outcome.report, outcome.values, outcome.diagnosis
+    series, before_res, after_res = outcome.series, outcome.before, outcome.after
+    route_changed, learned_route = outcome.route_changed, outcome.learned_route
     text = json.dumps(report, indent=2, allow_nan=False) + '\n'
 
     # ---- every output under a hidden name, all renamed into place together --------------

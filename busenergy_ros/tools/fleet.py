@@ -43,9 +43,11 @@ from itertools import islice
 from pathlib import Path
 from typing import Any
 
+from busenergy_ros.progress import ProgressBar
 from busenergy_ros.tools.common import (EXIT_OK, ToolError, atomic_output_file,
-                                        atomic_write_json, atomic_write_text, make_parser,
-                                        run_tool)
+                                        atomic_write_json, atomic_write_text, error_line,
+                                        json_text, known_input_errors, load_diagnose_trip,
+                                        make_parser, run_tool)
 
 PROG = 'fleet'
 MANIFEST_REQUIRED = ('bag', 'params')
@@ -273,16 +275,23 @@ def replay_report(trip: Any, params: Any, bag: str) -> dict[str, Any]:
 
 
 def run_diagnose(bag_path: str, params_path: str, report_path: str) -> str:
-    """``diagnose BAG --params P --report OUT`` in this process; '' or its one-line error."""
-    from busenergy_ros.tools import diagnose as tool
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-        code = tool.main([bag_path, '--params', params_path, '--report', report_path,
-                          '--quiet'])
-    if code == 0:
-        return ''
-    lines = [x for x in err.getvalue().strip().splitlines() if x.strip()]
-    return lines[-1] if lines else f'diagnose: exit code {code}'
+    """What ``diagnose BAG --params P --report OUT`` does, in this process (the same
+    :func:`~busenergy_ros.core.diagnose_report.diagnose_trip`); '' or its one-line error."""
+    from busenergy_ros.core import diagnose as D
+    from busenergy_ros.core.diagnose_report import diagnose_trip
+    from busenergy_ros.core.params import load_params_file
+    from busenergy_ros.core.route import Route
+    try:
+        params = load_params_file(params_path)
+        route_path = params.resolve('route_file')
+        route = (Route.from_csv(route_path, params['route.grade_smoothing_m'])
+                 if route_path is not None else None)
+        trip = load_diagnose_trip(bag_path)
+        outcome = diagnose_trip(trip, params, route, route_path, bag=bag_path)
+        atomic_write_text(report_path, json_text(outcome.report, Path(report_path)))
+    except (*known_input_errors(), D.DiagnoseError, OSError) as err:
+        return error_line('diagnose', err)
+    return ''
 
 
 def _iso_utc(t_ns: int) -> str:
@@ -787,7 +796,6 @@ def format_summary(run: FleetRun, out: str) -> str:
 
 
 def _body(argv: list[str]) -> int:
-    from busenergy_ros.tools.replay import ProgressBar
     args = build_parser().parse_args(argv)
     if args.workers is not None and args.workers < 1:
         raise ToolError(f'{PROG}: --workers must be at least 1 (got {args.workers})')
