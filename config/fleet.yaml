@@ -49,7 +49,8 @@
     route:
       grade_smoothing_m: 40.0
     estimator:
-      # Causal derivative filter: least-squares line through the last N speed samples.
+      # Window of the centred least-squares line diagnose fits effects through (offline);
+      # the live filter (filter_window_samples) is evaluated at its window centre.
       derivative_window_samples: 11
       negative_speed_tolerance_mps: 0.2
       max_speed_mps: 40.0

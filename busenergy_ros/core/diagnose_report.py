@@ -7,6 +7,7 @@ writes the outputs. The method itself is :mod:`busenergy_ros.core.diagnose`.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,9 +16,10 @@ from typing import Any
 from busenergy_ros.core import diagnose as D
 from busenergy_ros.core.estimator import FilterSettings
 from busenergy_ros.core.model import VehicleModel
-from busenergy_ros.core.params import ParamsFile, validate_params
+from busenergy_ros.core.params import validate_params
 from busenergy_ros.core.replay import ReplayResult, TripSignals, score
 from busenergy_ros.core.route import Route
+from busenergy_ros.core.settings import Settings
 
 
 @dataclass(frozen=True)
@@ -71,17 +73,15 @@ def _drop_pct(before: float | None, after: float | None) -> float | None:
     return 100.0 * (abs(before) - abs(after)) / abs(before)
 
 
-def diagnose_trip(trip: TripSignals, params: ParamsFile, route: Route | None,
-                  route_path: Path | None, *, bag: str, trip2: TripSignals | None = None,
+def diagnose_trip(trip: TripSignals, settings: Settings, *, bag: str,
+                  trip2: TripSignals | None = None,
                   evaluate: str | None = None) -> DiagnoseOutcome:
     """Diagnose ``trip`` and report the error before and after (on ``trip2`` when given).
 
     Args:
         trip: The decoded trip to diagnose (with measured dc_power).
-        params: The declared parameters.
-        route: The declared route (None: none).
-        route_path: Where the declared route came from (written into the learned parameters
-            as an absolute path); None without a route.
+        settings: The declared settings, with the declared route loaded (none: no route);
+            where it came from is written into the learned parameters as an absolute path.
         bag: Name of ``trip`` in the report.
         trip2: Another trip over the same route to evaluate the learned effects on.
         evaluate: Name of ``trip2`` in the report.
@@ -90,12 +90,14 @@ def diagnose_trip(trip: TripSignals, params: ParamsFile, route: Route | None,
         DiagnoseError: a trip cannot be diagnosed (the message begins with its name).
         ParamError: the learned parameters leave the allowed ranges.
     """
-    settings = FilterSettings.from_params(params)
-    model = VehicleModel.from_params(params)
+    filter_settings = FilterSettings.from_settings(settings.estimator)
+    model = VehicleModel.from_settings(settings)
+    route, route_path = settings.route.route, settings.route.route_path
+    declared = settings.values
 
     def checked_series(name: str, data: TripSignals) -> Any:
         try:
-            return D.build_series(data, settings)
+            return D.build_series(data, filter_settings)
         except D.DiagnoseError as err:
             raise D.DiagnoseError(f'{name}: {err}') from err
 
@@ -104,11 +106,11 @@ def diagnose_trip(trip: TripSignals, params: ParamsFile, route: Route | None,
         checked_series(evaluate or 'evaluation trip', trip2)
     base = D.Spec(model, route)
     diag = D.diagnose(series, base,
-                      calibration_uncertainty=params['diagnose.calibration_uncertainty'])
+                      calibration_uncertainty=settings.diagnose.calibration_uncertainty)
 
     # ---- learned parameters -------------------------------------------------------------
-    values = D.learned_values(params.values, diag)
-    lm = params.resolve('powertrain.loss_map_file')
+    values = D.learned_values(declared, diag)
+    lm = settings.powertrain.loss_map_path
     values['powertrain.loss_map_file'] = str(lm.resolve()) if lm is not None else ''
     route_changed = any(getattr(f.effect, 'changes_route', False) for f in diag.effects)
     learned_route = diag.spec.route if route_changed else route
@@ -117,13 +119,14 @@ def diagnose_trip(trip: TripSignals, params: ParamsFile, route: Route | None,
     else:
         values['route_file'] = str(Path(route_path).resolve()) if route_path else ''
     values = validate_params(values)
-    learned_pf = ParamsFile(values=values, base_dir=Path.cwd())
+    # The learned settings keep the loaded loss map (the same file, now named absolute).
+    learned = dataclasses.replace(settings.with_values(values), base_dir=Path.cwd(), path=None)
 
     # ---- before / after -----------------------------------------------------------------
     eval_trip = trip2 if trip2 is not None else trip
     eval_bag = evaluate or bag
     before_res, after_res, reestimated = D.before_after(
-        eval_trip, params, route, learned_pf, learned_route, diag, causal=trip2 is not None)
+        eval_trip, settings, route, learned, learned_route, diag, causal=trip2 is not None)
     before = _blocks(before_res, eval_bag)
     after = _blocks(after_res, eval_bag)
     eb, ea = before['energy'], after['energy']
@@ -164,7 +167,7 @@ def diagnose_trip(trip: TripSignals, params: ParamsFile, route: Route | None,
         'residual_segments': [s for s in diag.residual_segments if s['significant']],
         'candidates': diag.candidates,
         'learned_parameters': {k: values[k] for k in values
-                               if values[k] != params.values.get(k)},
+                               if values[k] != declared.get(k)},
     }
     return DiagnoseOutcome(finite(report), values, diag, series, before_res, after_res,
                            learned_route, route_changed)

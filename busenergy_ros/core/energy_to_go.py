@@ -40,7 +40,7 @@ import re
 from dataclasses import dataclass
 from statistics import NormalDist
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -49,6 +49,9 @@ from busenergy_ros.core.constants import ISA_AIR_DENSITY_KG_M3
 from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.route import Route, RouteError
+
+if TYPE_CHECKING:
+    from busenergy_ros.core.settings import EnergyToGoSettings
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -76,6 +79,12 @@ class ProfileSettings:
     decel_mps2: float = 1.1
     step_m: float = 10.0
     stop_dwell_scale: float = 1.0
+
+    @classmethod
+    def from_settings(cls, etg: EnergyToGoSettings) -> ProfileSettings:
+        """The profile's part of the typed ``energy_to_go`` section."""
+        return cls(accel_mps2=etg.accel_mps2, decel_mps2=etg.decel_mps2, step_m=etg.step_m,
+                   stop_dwell_scale=etg.stop_dwell_scale)
 
     @classmethod
     def from_params(cls, params: ParamsFile | Mapping[str, Any]) -> ProfileSettings:

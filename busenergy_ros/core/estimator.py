@@ -72,7 +72,7 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 from operator import mul
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 import numpy.typing as npt
@@ -84,6 +84,9 @@ from busenergy_ros.core.constants import HUMIDITY_RANGE, PRESSURE_RANGE_PA, TEMP
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.route import Route
+
+if TYPE_CHECKING:
+    from busenergy_ros.core.settings import EstimatorSettings, Settings
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -110,8 +113,22 @@ class FilterSettings:
     power_lag_s: float = 0.0
 
     @classmethod
+    def from_settings(cls, est: EstimatorSettings) -> FilterSettings:
+        """The filter's part of the typed ``estimator`` section."""
+        return cls(window_samples=est.derivative_window_samples,
+                   filter_window_samples=est.filter_window_samples,
+                   polynomial_order=est.filter_polynomial_order,
+                   speed_noise_mps=est.speed_noise_mps,
+                   variance_correction=est.energy_variance_correction,
+                   max_gap_s=est.max_gap_s,
+                   max_speed_mps=est.max_speed_mps,
+                   negative_speed_tolerance_mps=est.negative_speed_tolerance_mps,
+                   max_abs_power_w=est.max_abs_power_w,
+                   power_lag_s=est.power_lag_s)
+
+    @classmethod
     def from_params(cls, params: ParamsFile | Mapping[str, Any]) -> FilterSettings:
-        """Read the ``estimator.*`` parameters."""
+        """Read the ``estimator.*`` parameters (older callers; new code: :meth:`from_settings`)."""
         v = params.values if isinstance(params, ParamsFile) else params
         return cls(window_samples=v['estimator.derivative_window_samples'],
                    filter_window_samples=v.get('estimator.filter_window_samples', 31),
@@ -266,15 +283,22 @@ class StreamingEstimator:
         self.reset()
 
     @classmethod
+    def from_settings(cls, settings: Settings) -> StreamingEstimator:
+        """Build model, route and filter settings from typed settings (no I/O)."""
+        return cls(model=VehicleModel.from_settings(settings), route=settings.route.route,
+                   settings=FilterSettings.from_settings(settings.estimator))
+
+    @classmethod
     def from_params(cls, params: ParamsFile, route: Route | None = None,
                     load_route: bool = True) -> StreamingEstimator:
-        """Build model, route (from ``route_file`` unless given) and settings from parameters."""
-        model = VehicleModel.from_params(params)
-        if route is None and load_route:
-            path = params.resolve('route_file')
-            if path is not None:
-                route = Route.from_csv(path, params['route.grade_smoothing_m'])
-        return cls(model=model, route=route, settings=FilterSettings.from_params(params))
+        """Older callers: resolve ``params`` (:func:`~busenergy_ros.core.settings.load_settings`
+        reads the loss map and, unless ``route`` is given or ``load_route`` is False, the
+        route) and build with :meth:`from_settings`."""
+        from busenergy_ros.core.settings import load_settings
+        settings = load_settings(params, load_route=load_route and route is None)
+        if route is not None:
+            settings = settings.with_route(route)
+        return cls.from_settings(settings)
 
     # ---- state -------------------------------------------------------------------------
     _SHARED = ('model', 'route', 'settings')

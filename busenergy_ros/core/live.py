@@ -54,6 +54,7 @@ from busenergy_ros.core.estimator import SampleResult, StreamingEstimator, rejec
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.params import ParamError, ParamsFile
 from busenergy_ros.core.route import Route
+from busenergy_ros.core.settings import Settings, load_settings
 from busenergy_ros.core.trackers import EffectTracker, MassTracker, TrackerSample
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
@@ -103,31 +104,37 @@ class LiveEstimator:
     """Streaming estimator + adaptation + energy to go + status (see module docstring).
 
     Args:
-        params: Validated parameters.
-        route: The route, or None to load ``route_file`` (when ``load_route``).
+        settings: The typed settings (:mod:`busenergy_ros.core.settings`), with the route
+            loaded (``settings.route.route``). A :class:`ParamsFile` is still accepted and
+            resolved with :func:`~busenergy_ros.core.settings.load_settings` (older callers).
+        route: Another route to use instead of the settings' one (named ``(given)``).
         adaptation: Override ``adaptation.enabled``.
-        load_route: Load ``route_file`` when ``route`` is None.
+        load_route: With a :class:`ParamsFile` only: load ``route_file`` when ``route`` is
+            None.
 
     Raises:
-        ParamError, LossMapError, RouteError: from loading the model and the route.
+        ParamError: ``energy_to_go.classes`` cannot be parsed. With a :class:`ParamsFile`
+            also LossMapError, RouteError: from loading the model and the route.
     """
 
-    def __init__(self, params: ParamsFile, route: Route | None = None, *,
+    def __init__(self, settings: Settings | ParamsFile, route: Route | None = None, *,
                  adaptation: bool | None = None, load_route: bool = True) -> None:
-        v = params.values
-        self.params = params
-        self.estimator = StreamingEstimator.from_params(params, route, load_route)
+        if isinstance(settings, ParamsFile):
+            settings = load_settings(settings, load_route=load_route and route is None)
+        if route is not None:
+            settings = settings.with_route(route)
+        self.settings = settings
+        self.estimator = StreamingEstimator.from_settings(settings)
         self.route: Route | None = self.estimator.route
         self.model: VehicleModel = self.estimator.model
-        self.adaptation_enabled = bool(v['adaptation.enabled'] if adaptation is None
-                                       else adaptation)
-        self.adapter = OnlineAdapter(self.model, v['vehicle.max_payload_kg'],
-                                     v['adaptation.forgetting_factor'],
-                                     v['adaptation.initial_mass_std_kg'])
+        ad, est, etg = settings.adaptation, settings.estimator, settings.energy_to_go
+        self.adaptation_enabled = bool(ad.enabled if adaptation is None else adaptation)
+        self.adapter = OnlineAdapter(self.model, settings.vehicle.max_payload_kg,
+                                     ad.forgetting_factor, ad.initial_mass_std_kg)
         # The node's adaptation is the mass tracker diagnose uses (re-opened at stops).
-        self.mass_tracker = MassTracker(self.adapter, v['adaptation.stop_mass_std_kg'])
-        self.reset_backwards_s: float = v['estimator.reset_backwards_s']
-        self.max_future_s: float = v['estimator.max_future_s']
+        self.mass_tracker = MassTracker(self.adapter, ad.stop_mass_std_kg)
+        self.reset_backwards_s: float = est.reset_backwards_s
+        self.max_future_s: float = est.max_future_s
         # Samples held after a jump of their time, until the new timeline is confirmed.
         self._held_velocity: list[tuple[float, float]] = []
         self._held_power: list[tuple[float, float]] = []
@@ -141,19 +148,20 @@ class LiveEstimator:
         #: with it).
         self.sample_listener: Callable[[str, float, float, SampleResult | None], None] | None \
             = None
-        self.recompute_period_s: float = v['energy_to_go.recompute_period_s']
-        self.model_error_pct: float = v['energy_to_go.model_error_pct']
-        self.observed_prior_fraction: float = v['energy_to_go.observed_ratio_prior_fraction']
-        self.stale_timeout_s: float = v['diagnostics.stale_timeout_s']
-        self.window_s: float = v['diagnostics.window_s']
-        self.usable_energy_j: float | None = (v['battery.usable_energy_kwh'] * J_PER_KWH
-                                              if v['battery.usable_energy_kwh'] > 0.0 else None)
-        self.profile_settings = ProfileSettings.from_params(params)
+        self.recompute_period_s: float = etg.recompute_period_s
+        self.model_error_pct: float = etg.model_error_pct
+        self.observed_prior_fraction: float = etg.observed_ratio_prior_fraction
+        self.stale_timeout_s: float = settings.diagnostics.stale_timeout_s
+        self.window_s: float = settings.diagnostics.window_s
+        usable_kwh = settings.battery.usable_energy_kwh
+        self.usable_energy_j: float | None = (usable_kwh * J_PER_KWH if usable_kwh > 0.0
+                                              else None)
+        self.profile_settings = ProfileSettings.from_settings(etg)
         try:
-            self.class_schedule = parse_class_schedule(v['energy_to_go.classes'])
+            self.class_schedule = parse_class_schedule(etg.classes)
         except ValueError as err:
             raise ParamError(f'energy_to_go.classes: {err}') from err
-        self.band_z = coverage_z(v['energy_to_go.band_coverage_nominal'])
+        self.band_z = coverage_z(etg.band_coverage_nominal)
         #: Added to the sample times to get epoch seconds for the time of day (replay: the
         #: bag's start; the node's stamps are epoch times already).
         self.clock_offset_s = 0.0
@@ -164,7 +172,7 @@ class LiveEstimator:
         self.last_reset_reason = ''
         #: Where the route came from (diagnostics value ``route_file``): the file, '(given)'.
         self.route_source = ('' if self.route is None else '(given)' if route is not None
-                             else str(params.resolve('route_file')))
+                             else str(settings.route.route_path))
         # Input bookkeeping (lasting, never reset).
         self._received = dict.fromkeys(INPUTS, 0)
         self._last_t: dict[str, float | None] = dict.fromkeys(INPUTS, None)

@@ -25,13 +25,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 import numpy.typing as npt
 
 from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.powertrain import LossMap, torque_limit_nm, torque_limit_scalar_nm
+
+if TYPE_CHECKING:
+    from busenergy_ros.core.settings import Settings
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -94,14 +97,44 @@ class VehicleModel:
     regen_efficiency_scale: float = 1.0
 
     @classmethod
+    def from_settings(cls, settings: Settings) -> VehicleModel:
+        """Build from typed settings: vehicle, powertrain (with its loaded loss map), environment.
+        """
+        v, p, e = settings.vehicle, settings.powertrain, settings.environment
+        return cls(
+            mass_kg=v.mass_kg,
+            rotating_mass_factor=v.rotating_mass_factor,
+            frontal_area_m2=v.frontal_area_m2,
+            drag_coefficient=v.drag_coefficient,
+            rolling_resistance_coefficient=v.rolling_resistance_coefficient,
+            wheel_radius_m=v.wheel_radius_m,
+            gear_ratio=v.gear_ratio,
+            drive_efficiency=p.drive_efficiency,
+            regen_efficiency=p.regen_efficiency,
+            max_regen_power_w=p.max_regen_power_w,
+            regen_min_speed_mps=p.regen_min_speed_mps,
+            aux_power_w=p.aux_power_w,
+            max_motor_torque_nm=p.max_motor_torque_nm,
+            max_motor_power_w=p.max_motor_power_w,
+            headwind_mps=e.headwind_mps,
+            gravity_mps2=e.gravity_mps2,
+            loss_map=p.loss_map,
+            drive_efficiency_scale=p.drive_efficiency_scale,
+            regen_efficiency_scale=p.regen_efficiency_scale,
+        )
+
+    @classmethod
     def from_params(cls, params: ParamsFile | Mapping[str, Any],
                     loss_map: LossMap | None = None) -> VehicleModel:
-        """Build from validated parameters; loads ``powertrain.loss_map_file`` if set."""
-        v = params.values if isinstance(params, ParamsFile) else params
+        """Build from dotted parameters (older callers; new code: :meth:`from_settings`).
+
+        A :class:`ParamsFile` without ``loss_map`` is resolved through
+        :func:`~busenergy_ros.core.settings.load_settings` (which reads its loss map).
+        """
         if loss_map is None and isinstance(params, ParamsFile):
-            path = params.resolve('powertrain.loss_map_file')
-            if path is not None:
-                loss_map = LossMap.from_csv(path)
+            from busenergy_ros.core.settings import load_settings
+            return cls.from_settings(load_settings(params, load_route=False))
+        v = params.values if isinstance(params, ParamsFile) else params
         return cls(
             mass_kg=v['vehicle.mass_kg'],
             rotating_mass_factor=v['vehicle.rotating_mass_factor'],

@@ -41,6 +41,7 @@ from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.estimator import SampleResult, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.params import ParamsFile
+from busenergy_ros.core.settings import Settings, as_settings
 from busenergy_ros.core.route import Route
 
 FloatArray = npt.NDArray[np.float64]
@@ -121,7 +122,8 @@ def merged_order(trip: TripSignals) -> tuple[npt.NDArray[np.int8], npt.NDArray[n
     return kinds[order], index[order], sample_times[order]
 
 
-def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None, *,
+def run_replay(trip: TripSignals, params: Settings | ParamsFile,
+               route: Route | None = None, *,
                adaptation: bool | None = None,
                progress: Callable[[float], None] | None = None,
                live: LiveEstimator | None = None,
@@ -130,7 +132,8 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
 
     Args:
         trip: The trip's input signals.
-        params: Validated parameters (the node's).
+        params: The typed settings (the node's; a :class:`ParamsFile` is resolved with
+            :func:`~busenergy_ros.core.settings.load_settings`).
         route: Route to use instead of the parameters' ``route_file``.
         adaptation: Force online adaptation on/off (None: ``adaptation.enabled``).
         progress: Called with the fraction done, about 100 times.
@@ -482,7 +485,8 @@ def _timeline_rules_apply(trip: TripSignals, v_idx: npt.NDArray[np.intp], t_v: F
     return bool(np.any(valid & ~acc_v))
 
 
-def replay_vectorized(trip: TripSignals, params: ParamsFile, route: Route | None = None, *,
+def replay_vectorized(trip: TripSignals, params: Settings | ParamsFile,
+                      route: Route | None = None, *,
                       adaptation: bool | None = None) -> ReplayResult:
     """The replay of :func:`run_replay`, computed with whole-trip numpy (same report to 1e-9).
 
@@ -499,6 +503,7 @@ def replay_vectorized(trip: TripSignals, params: ParamsFile, route: Route | None
                                               TEMPERATURE_RANGE_C)
     from busenergy_ros.core.estimator import (MAX_PENDING_INTERVALS, Counters, EnergyTotals,
                                               accept_speed_samples, predict_trip)
+    params = as_settings(params, load_route=route is None)
     live = LiveEstimator(params, route, adaptation=adaptation)
     live.clock_offset_s = float(getattr(trip, 't0_ns', 0) or 0) * 1e-9
     est = live.estimator
@@ -661,7 +666,8 @@ def replay_vectorized(trip: TripSignals, params: ParamsFile, route: Route | None
                         sample_t_s=pred.t_s)
 
 
-def replay_report(trip: TripSignals, params: ParamsFile, route: Route | None = None, *,
+def replay_report(trip: TripSignals, params: Settings | ParamsFile,
+                  route: Route | None = None, *,
                   adaptation: bool | None = None, bag: str = '') -> dict[str, Any]:
     """The CONTRACT section 5 replay report of a decoded trip (the vectorised path).
 

@@ -240,17 +240,22 @@ class EstimatorNode(Node):
     # ---- construction ---------------------------------------------------------------------
     def _setup(self, cli_args: Sequence[str] | None, global_args: Sequence[str]) -> None:
         from busenergy_ros.core.live import LiveEstimator
+        from busenergy_ros.core.settings import settings_from_values
 
         params_files = find_params_files(global_args, cli_args)
         params_path = params_files[-1] if params_files else None
-        self.params = self._declare_and_read_parameters(
+        declared = self._declare_and_read_parameters(
             params_files, command_line_params(global_args, cli_args))
-        self.live = LiveEstimator(self.params)
-        self.vehicle_id = self.params['vehicle_id'] or self.get_fully_qualified_name()
-        self._velocity_type = self.params['inputs.velocity_type']
-        self._power_from_battery = self.params['inputs.dc_power_source'] == 'battery_state'
+        # The one place the node resolves its configuration: typed settings with the loss
+        # map and the route loaded; a run-time change makes a new one (_apply).
+        self.settings = settings_from_values(declared.values, declared.base_dir, declared.path)
+        self.live = LiveEstimator(self.settings)
+        node = self.settings.node
+        self.vehicle_id = node.vehicle_id or self.get_fully_qualified_name()
+        self._velocity_type = node.velocity_type
+        self._power_from_battery = node.dc_power_source == 'battery_state'
         # dc_power has no stamp: its sample times come from the receive times, de-jittered.
-        self._power_clock = ArrivalClock(max_gap_s=self.params['estimator.max_gap_s'])
+        self._power_clock = ArrivalClock(max_gap_s=self.settings.estimator.max_gap_s)
         self.callback_errors = 0
         self._callback_error_ticks: deque[tuple[float, int]] = deque()
         self.clock_resets = 0
@@ -296,7 +301,7 @@ class EstimatorNode(Node):
                 qos_overriding_options=QoSOverridingOptions.with_default_policies())
 
         self._etg_timer = self.create_timer(
-            1.0 / self.params['energy_to_go.publish_rate_hz'], self._on_energy_timer)
+            1.0 / self.settings.energy_to_go.publish_rate_hz, self._on_energy_timer)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._on_diagnostics_timer)
         self._reset_service = self.create_service(Trigger, '~/reset_trip', self._on_reset_trip)
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -358,23 +363,29 @@ class EstimatorNode(Node):
         return ParamsFile(values=values, base_dir=base_dir,
                           path=params_files[-1] if params_files else None)
 
+    @property
+    def params(self) -> ParamsFile:
+        """The parameters as dotted names (a view of :attr:`settings`)."""
+        return self.settings.params_file()
+
     def _log_configuration(self, params_path: Path | None) -> None:
-        values = self.params.values
+        s = self.settings
         est = self.live.estimator
         route = getattr(est, 'route', None)
-        loss_map = self.params.resolve('powertrain.loss_map_file')
+        loss_map = s.powertrain.loss_map_path
         sim = self.get_parameter('use_sim_time').value
-        route_text = (f'route {self.params.resolve("route_file")} ({route.length_m:.0f} m, '
+        route_text = (f'route {s.route.route_path} ({route.length_m:.0f} m, '
                       f'{len(route.stops[0])} stops)' if route is not None else 'no route')
         powertrain = (f'loss map {loss_map}' if loss_map is not None else
-                      f'constant efficiencies drive {values["powertrain.drive_efficiency"]:g} '
-                      f'regen {values["powertrain.regen_efficiency"]:g}')
+                      f'constant efficiencies drive {s.powertrain.drive_efficiency:g} '
+                      f'regen {s.powertrain.regen_efficiency:g}')
+        v = s.vehicle
         self.get_logger().info(
             f'configuration: vehicle_id {self.vehicle_id}; params file '
             f'{params_path or "(none)"}; mass '
-            f'{values["vehicle.mass_kg"]:g} kg, A_f {values["vehicle.frontal_area_m2"]:g} m^2, '
-            f'C_d {values["vehicle.drag_coefficient"]:g}, f_r '
-            f'{values["vehicle.rolling_resistance_coefficient"]:g}; {powertrain}; {route_text}; '
+            f'{v.mass_kg:g} kg, A_f {v.frontal_area_m2:g} m^2, '
+            f'C_d {v.drag_coefficient:g}, f_r '
+            f'{v.rolling_resistance_coefficient:g}; {powertrain}; {route_text}; '
             f'use_sim_time {sim}; inputs {self.resolve_topic_name("velocity")}, '
             f'{self.resolve_topic_name("powertrain/dc_power")}')
         if route is None:
@@ -521,7 +532,7 @@ class EstimatorNode(Node):
                 if spec.read_only:
                     return SetParametersResult(successful=False, reason=refusal_reason(name))
                 try:
-                    changes[name] = validate_params({**self.params.values,
+                    changes[name] = validate_params({**self.settings.values,
                                                      name: param.value})[name]
                 except ParamError as err:
                     return SetParametersResult(successful=False, reason=str(err))
@@ -546,9 +557,9 @@ class EstimatorNode(Node):
             return (None, '')
         path = Path(os.path.expanduser(value))
         if not path.is_absolute():
-            path = self.params.base_dir / path
+            path = self.settings.base_dir / path
         try:
-            route = Route.from_csv(path, self.params['route.grade_smoothing_m'])
+            route = Route.from_csv(path, self.settings.route.grade_smoothing_m)
         except (RouteError, OSError, ValueError) as err:
             first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             return f'route_file: {first}; the old route stays'
@@ -558,11 +569,13 @@ class EstimatorNode(Node):
         from busenergy_ros.core.energy_to_go import ProfileSettings
 
         live = self.live
-        values = {**self.params.values, **changes}
+        # A new Settings (dataclasses.replace); the loaded loss map stays, a new route is set.
+        settings = self.settings.with_values(changes)
         if route_change is not None:
-            values['route_file'] = route_change[1]
-        self.params = ParamsFile(values=values, base_dir=self.params.base_dir,
-                                 path=self.params.path)
+            route, path = route_change
+            settings = settings.with_route(route, Path(path) if path else None)
+        self.settings = settings
+        etg = settings.energy_to_go
         if 'vehicle_id' in changes:
             self.vehicle_id = changes['vehicle_id'] or self.get_fully_qualified_name()
         if 'powertrain.aux_power_w' in changes:
@@ -574,17 +587,18 @@ class EstimatorNode(Node):
         if any(name in changes for name in ('energy_to_go.accel_mps2', 'energy_to_go.decel_mps2',
                                             'energy_to_go.step_m',
                                             'energy_to_go.stop_dwell_scale')):
-            live.set_profile_settings(ProfileSettings.from_params(values))
-        live.recompute_period_s = values['energy_to_go.recompute_period_s']
-        live.model_error_pct = values['energy_to_go.model_error_pct']
-        live.observed_prior_fraction = values['energy_to_go.observed_ratio_prior_fraction']
-        live.stale_timeout_s = values['diagnostics.stale_timeout_s']
-        live.window_s = values['diagnostics.window_s']
-        usable = values['battery.usable_energy_kwh']
+            live.set_profile_settings(ProfileSettings.from_settings(etg))
+        live.recompute_period_s = etg.recompute_period_s
+        live.model_error_pct = etg.model_error_pct
+        live.observed_prior_fraction = etg.observed_ratio_prior_fraction
+        live.stale_timeout_s = settings.diagnostics.stale_timeout_s
+        live.window_s = settings.diagnostics.window_s
+        usable = settings.battery.usable_energy_kwh
         live.usable_energy_j = usable * J_PER_KWH if usable > 0.0 else None
+        live.settings = settings
         if 'energy_to_go.publish_rate_hz' in changes:
             self.destroy_timer(self._etg_timer)
-            self._etg_timer = self.create_timer(1.0 / values['energy_to_go.publish_rate_hz'],
+            self._etg_timer = self.create_timer(1.0 / etg.publish_rate_hz,
                                                 self._on_energy_timer)
         for name, value in changes.items():
             self.get_logger().info(f'parameter {name} set to {value!r} at run time')

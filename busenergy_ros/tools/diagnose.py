@@ -61,16 +61,14 @@ def _body(argv: list[str]) -> int:
     from busenergy_ros.core import diagnose as D
     from busenergy_ros.core.diagnose_report import diagnose_trip
     from busenergy_ros.core.params import load_params_file, params_to_yaml
-    from busenergy_ros.core.route import Route
+    from busenergy_ros.core.settings import load_settings
 
     params = load_params_file(args.params)
-    route_path = Path(args.route) if args.route else params.resolve('route_file')
-    route = (Route.from_csv(route_path, params['route.grade_smoothing_m'])
-             if route_path is not None else None)
+    settings = load_settings(params, route_override=args.route)
     trip = load_diagnose_trip(args.bag)
     trip2 = load_diagnose_trip(args.evaluate) if args.evaluate else None
     try:
-        outcome = diagnose_trip(trip, params, route, route_path, bag=args.bag, trip2=trip2,
+        outcome = diagnose_trip(trip, settings, bag=args.bag, trip2=trip2,
                                 evaluate=args.evaluate)
     except D.DiagnoseError as err:
         raise ToolError(str(err)) from err

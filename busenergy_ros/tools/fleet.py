@@ -248,13 +248,14 @@ def one_line(err: BaseException) -> str:
 
 @lru_cache(maxsize=16)
 def _params_cached(path: str, mtime_ns: int, size: int) -> Any:
-    from busenergy_ros.core.params import load_params_file
+    from busenergy_ros.core.settings import load_settings
     del mtime_ns, size  # part of the cache key only: a changed file is read again
-    return load_params_file(path)
+    return load_settings(path)
 
 
 def load_params(path: str) -> Any:
-    """The validated parameters file (cached per worker while the file is unchanged)."""
+    """The typed settings of a parameters file, with its loss map and route (cached per
+    worker while the parameters file is unchanged)."""
     from busenergy_ros.core.params import load_params_file
     try:
         st = os.stat(path)
@@ -279,15 +280,11 @@ def run_diagnose(bag_path: str, params_path: str, report_path: str) -> str:
     :func:`~busenergy_ros.core.diagnose_report.diagnose_trip`); '' or its one-line error."""
     from busenergy_ros.core import diagnose as D
     from busenergy_ros.core.diagnose_report import diagnose_trip
-    from busenergy_ros.core.params import load_params_file
-    from busenergy_ros.core.route import Route
+    from busenergy_ros.core.settings import load_settings
     try:
-        params = load_params_file(params_path)
-        route_path = params.resolve('route_file')
-        route = (Route.from_csv(route_path, params['route.grade_smoothing_m'])
-                 if route_path is not None else None)
+        settings = load_settings(params_path)
         trip = load_diagnose_trip(bag_path)
-        outcome = diagnose_trip(trip, params, route, route_path, bag=bag_path)
+        outcome = diagnose_trip(trip, settings, bag=bag_path)
         atomic_write_text(report_path, json_text(outcome.report, Path(report_path)))
     except (*known_input_errors(), D.DiagnoseError, OSError) as err:
         return error_line('diagnose', err)

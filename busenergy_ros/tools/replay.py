@@ -50,17 +50,18 @@ def build_parser() -> Any:
     return parser
 
 
-def load_inputs(bag: str, params_path: str, route_path: str | None,
-                progress: Callable[[float], None] | None = None) -> tuple[Any, Any, Any]:
-    """Read the parameters, the route and the trip; raise a one-line error on bad input."""
+def load_inputs(bag: str, params: Any, route_path: str | None,
+                progress: Callable[[float], None] | None = None) -> tuple[Any, Any]:
+    """The typed settings (parameters, loss map, route) and the trip; one-line errors.
+
+    ``params`` is the parameters file (path or loaded :class:`ParamsFile`); ``route_path``
+    (``--route``) replaces its ``route_file``.
+    """
     from busenergy_ros import bagio
-    from busenergy_ros.core.params import load_params_file
-    from busenergy_ros.core.route import Route
-    params = load_params_file(params_path)
-    # --route replaces the parameters' route_file; without it the estimator loads route_file.
-    route = Route.from_csv(route_path, params['route.grade_smoothing_m']) if route_path else None
+    from busenergy_ros.core.settings import load_settings
+    settings = load_settings(params, route_override=route_path)
     trip = bagio.read_trip(bag, progress=progress, min_velocity_messages=2)
-    return params, route, trip
+    return settings, trip
 
 
 def format_table(report: dict[str, Any], synthetic: bool) -> str:
@@ -155,21 +156,20 @@ def _body(argv: list[str]) -> int:
         plot_tmp = out.file(args.plot, 'png') if args.plot else None
         bag_tmp = out.bag(args.output_bag) if args.output_bag else None
         bar = ProgressBar('reading')
-        _, route, trip = load_inputs(args.bag, args.params, args.route, progress=bar)
+        settings, trip = load_inputs(args.bag, params, args.route, progress=bar)
         ticks = None
         if bag_tmp is not None:
             from busenergy_ros.core.live import LiveEstimator
             from busenergy_ros.output_bag import TickRecorder
-            live = LiveEstimator(params, route,
-                                 adaptation=False if args.no_adaptation else None)
+            live = LiveEstimator(settings, adaptation=False if args.no_adaptation else None)
             ticks = TickRecorder(live, (trip.battery_t_s.tolist(), trip.battery_soc.tolist()),
-                                 params['vehicle_id'] or '/estimator')
-            result = run_replay(trip, params, route, progress=ProgressBar('replay'),
+                                 settings.node.vehicle_id or '/estimator')
+            result = run_replay(trip, settings, progress=ProgressBar('replay'),
                                 live=live, on_tick=ticks)
         else:
             # The vectorised path: the same report as feeding the node's estimator message by
             # message (run_replay; test_replay_vectorized pins them equal to 1e-9).
-            result = replay_vectorized(trip, params, route,
+            result = replay_vectorized(trip, settings,
                                        adaptation=False if args.no_adaptation else None)
         if len(result.t_s) < 2:  # the same rule as diagnose: a trip needs usable speed
             counters = result.live.estimator.counters

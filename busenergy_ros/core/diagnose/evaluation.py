@@ -17,9 +17,11 @@ from busenergy_ros.core.diagnose.effects import TRIP_KIND
 from busenergy_ros.core.diagnose.selection import Diagnosis
 from busenergy_ros.core.params import ParamsFile, validate_params
 from busenergy_ros.core.route import Route
+from busenergy_ros.core.settings import Settings
 
 
-def before_after(trip: Any, params: ParamsFile, route: Route | None, learned: ParamsFile,
+def before_after(trip: Any, params: Settings | ParamsFile, route: Route | None,
+                 learned: Settings | ParamsFile,
                  learned_route: Route | None, diag: Diagnosis, causal: bool
                  ) -> tuple[Any, Any, dict[str, Any]]:
     """Replay ``trip`` with the declared and with the learned parameters (the node's code).
@@ -53,7 +55,8 @@ def before_after(trip: Any, params: ParamsFile, route: Route | None, learned: Pa
     values = dict(learned.values)
     for fit in trip_fits:
         values.update(fit.effect.learned(diag.base))
-    start = ParamsFile(values=validate_params(values), base_dir=learned.base_dir)
+    start = (learned.with_values(values) if isinstance(learned, Settings)
+             else ParamsFile(values=validate_params(values), base_dir=learned.base_dir))
     live = LiveEstimator(start, learned_route, adaptation=True)
     trackers = [fit.effect.tracker(live.model, values, noise, fit) for fit in trip_fits]
     live.track_effects([t for t in trackers if t is not None])
