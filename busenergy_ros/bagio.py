@@ -29,24 +29,24 @@ half-written bag is ever left behind.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import struct
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
-from rosbags.highlevel import AnyReader, AnyReaderError
-from rosbags.interfaces import Connection
-from rosbags.rosbag2 import ReaderError, StoragePlugin, Writer, WriterError
-from rosbags.serde import SerdeError
-from rosbags.typesys import Stores, get_typestore
-from rosbags.typesys.store import Typestore
 
 from busenergy_ros import cdr, mcapbulk, tempfiles
+
+if TYPE_CHECKING:  # rosbags is imported where it is used: a plain MCAP bag never needs it
+    from rosbags.highlevel import AnyReader
+    from rosbags.interfaces import Connection
+    from rosbags.typesys.store import Typestore
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -83,9 +83,25 @@ _F64 = struct.Struct('<d')
 
 _TYPESTORE: Typestore | None = None
 
-# Exceptions a broken, truncated or foreign bag may raise inside rosbags.
-_READ_ERRORS = (AnyReaderError, ReaderError, SerdeError, OSError, ValueError, KeyError,
-                IndexError, EOFError, struct.error, AssertionError, UnicodeDecodeError)
+
+
+def _bad_data_errors() -> tuple[type[BaseException], ...]:
+    """What a broken, truncated or foreign bag makes the readers raise: the reading libraries'
+    own errors, I/O errors, and our hand decoder's (cdr.CdrError; struct.error on a short
+    payload). A function, so that rosbags is imported only by the paths that use it."""
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag2 import ReaderError
+    from rosbags.serde import SerdeError
+    return (AnyReaderError, ReaderError, SerdeError, OSError, EOFError, struct.error,
+            UnicodeDecodeError, cdr.CdrError)
+
+
+# Built-in errors that mean bad data only when a reading library raised them (rosbags' MCAP and
+# SQLite readers and deserializers index, unpack and assert on the file's bytes). Raised by our
+# own code they are program bugs and propagate as such (a traceback, exit 1), never as "corrupt".
+_LIBRARY_ERRORS = (ValueError, KeyError, IndexError, AssertionError, TypeError, AttributeError)
+_READING_LIBRARIES = frozenset({'rosbags', 'mcap', 'ruamel', 'yaml', 'sqlite3', 'zstandard',
+                                'lz4'})
 
 
 class BagError(Exception):
@@ -96,6 +112,7 @@ def typestore() -> Typestore:
     """Return the shared ROS 2 Jazzy typestore (created once)."""
     global _TYPESTORE  # noqa: PLW0603
     if _TYPESTORE is None:
+        from rosbags.typesys import Stores, get_typestore
         _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
     return _TYPESTORE
 
@@ -169,10 +186,8 @@ class TripData:
 # Hand-written CDR (little-endian) for the known types
 # --------------------------------------------------------------------------------------------
 
-# The CDR of the message types lives in busenergy_ros.cdr; these names stay for callers.
+# The CDR of the message types lives in busenergy_ros.cdr.
 decode_header_and_first_f64 = cdr.decode_header_and_first_f64
-decode_float64 = cdr.decode_float64
-encode_float64 = cdr.encode_float64
 
 
 def encode_twist_stamped(stamp_ns: int, speed_mps: float,
@@ -212,13 +227,40 @@ def _input_connections(reader: AnyReader, path: Path) -> list[Connection]:
     return conns
 
 
-def _open_reader(path: Path) -> AnyReader:
-    """Create (not yet open) an AnyReader; the caller opens it with ``with``."""
+def _raised_by_library(err: BaseException) -> bool:
+    """True if the innermost frame of ``err``'s traceback is in a reading library."""
+    tb = err.__traceback__
+    if tb is None:
+        return False
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    module = str(tb.tb_frame.f_globals.get('__name__', ''))
+    return module.partition('.')[0] in _READING_LIBRARIES
+
+
+@contextlib.contextmanager
+def _reading(bag: Path) -> Iterator[AnyReader]:
+    """Open ``bag`` with rosbags, and map what bad data makes the reading raise to BagError.
+
+    The one open/check/error-mapping path of the readers: errors of the data (see
+    :func:`_bad_data_errors`, :data:`_LIBRARY_ERRORS`) become one-line BagErrors that name the
+    bag; a BagError raised in the body passes unchanged; anything else (a bug) propagates.
+    """
+    from rosbags.highlevel import AnyReader
     try:
-        reader = AnyReader([path], default_typestore=typestore())
-    except _READ_ERRORS as err:
-        raise BagError(f'{path}: unreadable bag ({type(err).__name__}: {err})') from err
-    return reader
+        reader = AnyReader([bag], default_typestore=typestore())
+        with reader:
+            yield reader
+    except BagError:
+        raise
+    except _bad_data_errors() as err:
+        raise BagError(f'{bag}: unreadable, corrupt or truncated bag '
+                       f'({type(err).__name__}: {err})') from err
+    except _LIBRARY_ERRORS as err:
+        if not _raised_by_library(err):
+            raise
+        raise BagError(f'{bag}: unreadable, corrupt or truncated bag '
+                       f'({type(err).__name__}: {err})') from err
 
 
 def _stamp_or_log(sec: int, nsec: int, log_ns: int) -> int:
@@ -233,6 +275,7 @@ class _Bulk:
     message_count: int
     types: dict[str, str]
     channels: dict[str, mcapbulk.ChannelMessages]
+    custom_data: dict[str, str]
 
 
 def _bulk_read(bag: Path, topics: set[str]) -> _Bulk | None:
@@ -240,10 +283,10 @@ def _bulk_read(bag: Path, topics: set[str]) -> _Bulk | None:
     rosbag2 directory, read in bulk; None for anything else (rosbags reads it then)."""
     if not bag.is_dir():
         return None
+    import yaml
     try:
-        import yaml
-        info = yaml.safe_load((bag / 'metadata.yaml').read_text(encoding='utf-8'))[
-            'rosbag2_bagfile_information']
+        doc = _load_yaml((bag / 'metadata.yaml').read_text(encoding='utf-8'))
+        info = doc['rosbag2_bagfile_information']
         if (info.get('storage_identifier') != 'mcap' or info.get('compression_format')
                 or info.get('compression_mode')):
             return None
@@ -272,7 +315,7 @@ def _bulk_read(bag: Path, topics: set[str]) -> _Bulk | None:
             return None
     if sum(counts.values()) != count:
         return None
-    return _Bulk(start_ns, count, types, channels)
+    return _Bulk(start_ns, count, types, channels, _custom_data(bag, doc))
 
 
 def _stamped_times(chan: mcapbulk.ChannelMessages) -> tuple[npt.NDArray[np.int64],
@@ -335,7 +378,7 @@ def _trip_from_bulk(bag: Path, bulk: _Bulk, min_velocity_messages: int) -> TripD
         topics=dict(bulk.types),
         battery_t_s=rel(times[BATTERY_TOPIC]), battery_soc=values[BATTERY_TOPIC],
         velocity_log_t_s=rel(bulk.channels[VELOCITY_TOPIC].log_time_ns),
-        custom_data=_custom_data(bag))
+        custom_data=dict(bulk.custom_data))
 
 
 def read_trip(path: str | os.PathLike[str],
@@ -364,57 +407,50 @@ def read_trip(path: str | os.PathLike[str],
             if progress is not None:
                 progress(1.0)
             return trip
-    reader = _open_reader(bag)
     store = typestore()
     # Per topic: lists of (time_ns, value).
     times: dict[str, list[int]] = {t: [] for t in INPUT_TOPICS}
     values: dict[str, list[float]] = {t: [] for t in INPUT_TOPICS}
     velocity_log_ns: list[int] = []
-    try:
-        with reader:
-            total = reader.message_count
-            topics = {c.topic: c.msgtype for c in reader.connections}
-            if total == 0:
-                raise BagError(f'{bag}: bag holds no messages')
-            conns = _input_connections(reader, bag)
-            if VELOCITY_TOPIC not in {c.topic for c in conns}:
-                raise BagError(f'{bag}: no {VELOCITY_TOPIC} topic in the bag')
-            t0_ns = int(reader.start_time)
-            done = 0
-            step = max(1, total // 100)
-            for conn, log_ns, raw in reader.messages(connections=conns):
-                topic = conn.topic
-                if topic == POWER_TOPIC:
-                    if raw[1] == 1:
-                        value = _F64.unpack_from(raw, 4)[0]
-                    else:
-                        value = store.deserialize_cdr(raw, FLOAT64).data
-                    times[topic].append(log_ns)
-                    values[topic].append(value)
-                elif topic == BATTERY_TOPIC:
-                    msg = store.deserialize_cdr(raw, BATTERY_STATE)
-                    times[topic].append(_stamp_or_log(msg.header.stamp.sec,
-                                                      msg.header.stamp.nanosec, log_ns))
-                    values[topic].append(float(msg.percentage))
+    with _reading(bag) as reader:
+        total = reader.message_count
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        if total == 0:
+            raise BagError(f'{bag}: bag holds no messages')
+        conns = _input_connections(reader, bag)
+        if VELOCITY_TOPIC not in {c.topic for c in conns}:
+            raise BagError(f'{bag}: no {VELOCITY_TOPIC} topic in the bag')
+        t0_ns = int(reader.start_time)
+        done = 0
+        step = max(1, total // 100)
+        for conn, log_ns, raw in reader.messages(connections=conns):
+            topic = conn.topic
+            if topic == POWER_TOPIC:
+                if raw[1:2] == b'\x01':
+                    value = cdr.decode_float64(raw)
                 else:
-                    if raw[1] == 1:
-                        sec, nsec, value = decode_header_and_first_f64(raw)
-                    else:
-                        sec, nsec, value = _decode_generic(store, raw, conn.msgtype)
-                    if topic == VELOCITY_TOPIC:  # stamp 0 = unstamped: the log time
-                        times[topic].append(_stamp_or_log(sec, nsec, log_ns))
-                        velocity_log_ns.append(log_ns)
-                    else:
-                        times[topic].append(_stamp_or_log(sec, nsec, log_ns))
-                    values[topic].append(value)
-                done += 1
-                if progress is not None and done % step == 0:
-                    progress(done / total)
-    except BagError:
-        raise
-    except _READ_ERRORS as err:
-        raise BagError(f'{bag}: corrupt or truncated bag ({type(err).__name__}: {err})') \
-            from err
+                    value = store.deserialize_cdr(raw, FLOAT64).data
+                times[topic].append(log_ns)
+                values[topic].append(value)
+            elif topic == BATTERY_TOPIC:
+                msg = store.deserialize_cdr(raw, BATTERY_STATE)
+                times[topic].append(_stamp_or_log(msg.header.stamp.sec,
+                                                  msg.header.stamp.nanosec, log_ns))
+                values[topic].append(float(msg.percentage))
+            else:
+                if raw[1:2] == b'\x01':
+                    sec, nsec, value = decode_header_and_first_f64(raw)
+                else:
+                    sec, nsec, value = _decode_generic(store, raw, conn.msgtype)
+                if topic == VELOCITY_TOPIC:  # stamp 0 = unstamped: the log time
+                    times[topic].append(_stamp_or_log(sec, nsec, log_ns))
+                    velocity_log_ns.append(log_ns)
+                else:
+                    times[topic].append(_stamp_or_log(sec, nsec, log_ns))
+                values[topic].append(value)
+            done += 1
+            if progress is not None and done % step == 0:
+                progress(done / total)
     if not times[VELOCITY_TOPIC]:
         raise BagError(f'{bag}: topic {VELOCITY_TOPIC} has no messages')
     if len(times[VELOCITY_TOPIC]) < min_velocity_messages:
@@ -442,12 +478,21 @@ def read_trip(path: str | os.PathLike[str],
         custom_data=_custom_data(bag))
 
 
-def _custom_data(bag: Path) -> dict[str, str]:
-    """The ``custom_data`` mapping of a rosbag2 directory's ``metadata.yaml`` ({} if none)."""
+def _load_yaml(text: str) -> Any:
+    """``yaml.safe_load`` with libyaml's parser when PyYAML has it (10x faster here)."""
+    import yaml
+    return yaml.load(text, Loader=getattr(yaml, 'CSafeLoader', yaml.SafeLoader))  # noqa: S506
+
+
+def _custom_data(bag: Path, doc: Any = None) -> dict[str, str]:
+    """The ``custom_data`` mapping of a rosbag2 directory's ``metadata.yaml`` ({} if none).
+
+    ``doc``: the already parsed ``metadata.yaml``, if the caller has it.
+    """
     meta = bag / 'metadata.yaml' if bag.is_dir() else bag.parent / 'metadata.yaml'
     try:
-        import yaml
-        doc = yaml.safe_load(meta.read_text(encoding='utf-8'))
+        if doc is None:
+            doc = _load_yaml(meta.read_text(encoding='utf-8'))
         data = doc['rosbag2_bagfile_information'].get('custom_data') or {}
     except (OSError, KeyError, TypeError, AttributeError, ValueError):
         return {}
@@ -473,33 +518,26 @@ def read_float64_topics(path: str | os.PathLike[str], topics: tuple[str, ...],
         found = _float64_from_bulk(bag, bulk, topics, required)
         if found is not None:
             return found
-    reader = _open_reader(bag)
     store = typestore()
     times: dict[str, list[int]] = {t: [] for t in topics}
     values: dict[str, list[float]] = {t: [] for t in topics}
-    try:
-        with reader:
-            if reader.message_count == 0:
-                raise BagError(f'{bag}: bag holds no messages')
-            conns = []
-            for conn in reader.connections:
-                if conn.topic not in times:
-                    continue
-                if conn.msgtype != FLOAT64:
-                    raise BagError(f'{bag}: topic {conn.topic} must be {FLOAT64}, '
-                                   f'found {conn.msgtype}')
-                conns.append(conn)
-            t0_ns = int(reader.start_time)
-            for conn, log_ns, raw in reader.messages(connections=conns):
-                value = (_F64.unpack_from(raw, 4)[0] if raw[1] == 1
-                         else store.deserialize_cdr(raw, FLOAT64).data)
-                times[conn.topic].append(log_ns)
-                values[conn.topic].append(value)
-    except BagError:
-        raise
-    except _READ_ERRORS as err:
-        raise BagError(f'{bag}: corrupt or truncated bag ({type(err).__name__}: {err})') \
-            from err
+    with _reading(bag) as reader:
+        if reader.message_count == 0:
+            raise BagError(f'{bag}: bag holds no messages')
+        conns = []
+        for conn in reader.connections:
+            if conn.topic not in times:
+                continue
+            if conn.msgtype != FLOAT64:
+                raise BagError(f'{bag}: topic {conn.topic} must be {FLOAT64}, '
+                               f'found {conn.msgtype}')
+            conns.append(conn)
+        t0_ns = int(reader.start_time)
+        for conn, log_ns, raw in reader.messages(connections=conns):
+            value = (cdr.decode_float64(raw) if raw[1:2] == b'\x01'
+                     else store.deserialize_cdr(raw, FLOAT64).data)
+            times[conn.topic].append(log_ns)
+            values[conn.topic].append(value)
     for topic in (topics if required is None else required):
         if not times[topic]:
             raise BagError(f'{bag}: no {topic} messages (std_msgs/msg/Float64)')
@@ -549,46 +587,6 @@ def _decode_generic(store: Typestore, raw: bytes | memoryview,
     return int(stamp.sec), int(stamp.nanosec), float(value)
 
 
-def read_messages_in_log_order(path: str | os.PathLike[str]
-                               ) -> Iterator[tuple[int, str, str, Any]]:
-    """Yield the input-topic messages of a bag in log-time order.
-
-    Args:
-        path: rosbag2 directory or file.
-
-    Yields:
-        ``(log_time_ns, topic, msg_type, msg)`` with ``msg`` decoded by rosbags
-        (``typestore.deserialize_cdr``).
-
-    Raises:
-        BagError: As :func:`read_trip` (the type and emptiness checks happen before the
-            first message is yielded).
-    """
-    bag = Path(path)
-    _check_path(bag)
-    reader = _open_reader(bag)
-    store = typestore()
-    try:
-        with reader:
-            if reader.message_count == 0:
-                raise BagError(f'{bag}: bag holds no messages')
-            conns = _input_connections(reader, bag)
-            if VELOCITY_TOPIC not in {c.topic for c in conns}:
-                raise BagError(f'{bag}: no {VELOCITY_TOPIC} topic in the bag')
-            for conn, log_ns, raw in reader.messages(connections=conns):
-                yield int(log_ns), conn.topic, conn.msgtype, store.deserialize_cdr(
-                    raw, conn.msgtype)
-    except BagError:
-        raise
-    except _READ_ERRORS as err:
-        raise BagError(f'{bag}: corrupt or truncated bag ({type(err).__name__}: {err})') \
-            from err
-
-
-# --------------------------------------------------------------------------------------------
-# Writing
-# --------------------------------------------------------------------------------------------
-
 def _to_ns(t0_ns: int, t_s: npt.ArrayLike) -> npt.NDArray[np.int64]:
     return int(t0_ns) + np.round(np.asarray(t_s, dtype=np.float64) * 1e9).astype(np.int64)
 
@@ -612,6 +610,7 @@ def _write_atomic(path: Path, streams: list[tuple[str, str, npt.NDArray[np.int64
                             for i, s in enumerate(streams)]) if streams else all_t
     index = np.concatenate([np.arange(len(s[2])) for s in streams]) if streams else all_t
     order = np.lexsort((index, which, all_t))
+    from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
     try:
         with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
             for key, value in (custom_data or {}).items():

@@ -23,8 +23,11 @@ Term-by-term vectorised functions follow the FASTSim road-load split; :meth:`Veh
 """
 from __future__ import annotations
 
+import functools
 import math
+import os
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
@@ -39,6 +42,29 @@ if TYPE_CHECKING:
 FloatArray = npt.NDArray[np.float64]
 
 STANDSTILL_SPEED_MPS = 0.05
+
+
+def load_loss_map(path: str | Path) -> LossMap:
+    """``LossMap.from_csv(path)``, read once per process while the file is unchanged.
+
+    A batch worker builds a model per trip from the same parameters file: the map is parsed
+    once (keyed on the path, its modification time and size) and shared; its arrays are made
+    read-only, so a shared map cannot be changed behind another model's back.
+    """
+    try:
+        st = os.stat(path)
+    except OSError:
+        return LossMap.from_csv(path)  # raises the loader's own one-line error
+    return _loss_map_cached(os.fspath(path), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _loss_map_cached(path: str, mtime_ns: int, size: int) -> LossMap:
+    del mtime_ns, size  # part of the cache key only: a changed file is read again
+    loss_map = LossMap.from_csv(path)
+    for array in (loss_map.speeds_rad_s, loss_map.torques_nm, loss_map.loss_w):
+        array.flags.writeable = False
+    return loss_map
 
 
 def inertia_force_n(mass_kg: float, rotating_mass_factor: float,
@@ -192,28 +218,44 @@ class VehicleModel:
         """Powertrain DC power [W] (without aux) from wheel speed and tractive force."""
         v = np.maximum(np.asarray(speed_mps, dtype=np.float64), 0.0)
         f = np.asarray(force_n, dtype=np.float64)
+        v, f = np.broadcast_arrays(v, f)
+        out: FloatArray = self._powertrain_dc_chunk(np.ascontiguousarray(v).reshape(-1),
+                                                    np.array(f, dtype=np.float64).reshape(-1))
+        return out.reshape(v.shape)
+
+    def _powertrain_dc_chunk(self, v: FloatArray, force: FloatArray) -> FloatArray:
+        """:meth:`powertrain_dc_w` on 1-D arrays (``v`` >= 0); ``force`` is overwritten.
+
+        The same arithmetic as :meth:`power_from_force_scalar`, element by element, with
+        in-place temporaries (the operations, not the arithmetic, are what cost here).
+        """
         ratio = self.gear_ratio / self.wheel_radius_m
         omega = v * ratio
-        torque = f / ratio
+        driving = force > 0.0
+        torque = np.divide(force, ratio, out=force)
         # Regenerating torque beyond the torque-limit curve goes to the friction brakes;
         # driving torque is never below -t_lim, so one maximum serves both branches.
-        t_motor = np.maximum(torque, -self.torque_limit_nm(omega))
-        p_mech = t_motor * omega
-        driving = f > 0.0
+        # At standstill P_max / omega is huge, so the peak torque applies.
+        t_lim = np.maximum(omega, 1e-300)
+        np.divide(self.max_motor_power_w, t_lim, out=t_lim)
+        np.minimum(t_lim, self.max_motor_torque_nm, out=t_lim)
+        np.negative(t_lim, out=t_lim)
+        t_motor = np.maximum(torque, t_lim, out=torque)
+        p_pt = np.multiply(t_motor, omega, out=t_lim)  # p_mech
         if self.loss_map is not None:
-            p_pt = p_mech + self.loss_map.loss(omega, t_motor)
-            regen = np.minimum(p_pt, 0.0)
+            p_pt += self.loss_map.loss(omega, t_motor)
+            regen = np.minimum(p_pt, 0.0, out=t_motor)
         else:
-            p_pt = p_mech / self.drive_efficiency
-            regen = p_mech * self.regen_efficiency
-        regen[v < self.regen_min_speed_mps] = 0.0
+            regen = np.multiply(p_pt, self.regen_efficiency, out=t_motor)
+            p_pt /= self.drive_efficiency
+        np.copyto(regen, 0.0, where=v < self.regen_min_speed_mps)
         if self.drive_efficiency_scale != 1.0:
-            p_pt = p_pt / self.drive_efficiency_scale
+            p_pt /= self.drive_efficiency_scale
         if self.regen_efficiency_scale != 1.0:
-            regen = regen * self.regen_efficiency_scale
-        out: FloatArray = np.where(driving, p_pt, regen)
-        out[v < STANDSTILL_SPEED_MPS] = 0.0
-        return out
+            regen *= self.regen_efficiency_scale
+        np.copyto(p_pt, regen, where=~driving)
+        np.copyto(p_pt, 0.0, where=v < STANDSTILL_SPEED_MPS)
+        return p_pt
 
     def power_w(self, speed_mps: npt.ArrayLike, accel_mps2: npt.ArrayLike,
                 grade: npt.ArrayLike, rho_kg_m3: npt.ArrayLike,
@@ -221,18 +263,56 @@ class VehicleModel:
         """Predicted DC power [W] at the battery (powertrain + aux, regen cap applied).
 
         Evaluated in chunks of ``chunk`` samples so the temporaries stay in the CPU cache.
+        All-scalar input at standstill (e.g. the standing power of the energy-to-go table)
+        takes the scalar path: it returns ``aux_power_w`` exactly as the array path does.
         """
-        v_all, a_all, g_all, r_all = np.broadcast_arrays(
-            np.asarray(speed_mps, dtype=np.float64), np.asarray(accel_mps2, dtype=np.float64),
-            np.asarray(grade, dtype=np.float64), np.asarray(rho_kg_m3, dtype=np.float64))
-        out = np.empty(v_all.shape, dtype=np.float64)
+        if (isinstance(speed_mps, float) and speed_mps < STANDSTILL_SPEED_MPS
+                and isinstance(accel_mps2, float) and isinstance(grade, float)
+                and isinstance(rho_kg_m3, float) and self.aux_power_w > -self.max_regen_power_w):
+            return np.asarray(self.aux_power_w + 0.0)
+        inputs = [np.asarray(x, dtype=np.float64) for x in (speed_mps, accel_mps2, grade,
+                                                             rho_kg_m3)]
+        shape = max((x.shape for x in inputs), key=len)
+        flats: list[Any]
+        if all(x.ndim == 0 or x.shape == shape for x in inputs):
+            # Arrays of one shape and scalars (the usual calls): no broadcast copies; a
+            # scalar stays a float, which every operation below broadcasts.
+            flats = [x.reshape(-1) if x.ndim else float(x) for x in inputs]
+        else:
+            arrays = np.broadcast_arrays(*inputs)
+            shape = arrays[0].shape
+            flats = [x.reshape(-1) for x in arrays]
+        out = np.empty(shape, dtype=np.float64)
         flat_out = out.reshape(-1)
-        flats = [x.reshape(-1) for x in (v_all, a_all, g_all, r_all)]
+        if not isinstance(flats[0], np.ndarray):  # the speed sets the length of every chunk
+            flats[0] = np.full(flat_out.size, flats[0])
+        m, g_acc = self.mass_kg, self.gravity_mps2
+        k_inertia = self.rotating_mass_factor * m
+        k_roll = self.rolling_resistance_coefficient * m * g_acc
+        k_aero = 0.5 * self.drag_coefficient * self.frontal_area_m2
+        k_grade = m * g_acc
+        wind = self.headwind_mps
         for lo in range(0, flat_out.size, chunk):
-            v, a, g, r = (x[lo:lo + chunk] for x in flats)
+            v, a, g, r = (x[lo:lo + chunk] if isinstance(x, np.ndarray) else x for x in flats)
             v = np.maximum(v, 0.0)
-            force = self.tractive_force_n(v, a, g, r)
-            p_dc = self.powertrain_dc_w(v, force)
+            # F_wheel = inertia + rolling + aero + grade, in this order (tractive_force_n).
+            size = len(v)
+            inv = np.multiply(g, g, out=np.empty(size))  # (grade or accel may be scalars)
+            inv += 1.0
+            np.sqrt(inv, out=inv)
+            np.divide(1.0, inv, out=inv)  # cos(alpha)
+            force = np.multiply(a, k_inertia, out=np.empty(size))
+            tmp = np.multiply(inv, k_roll)
+            force += tmp
+            rel = v + wind if wind != 0.0 else v
+            np.multiply(r, k_aero, out=tmp)
+            tmp *= rel
+            tmp *= np.abs(rel)
+            force += tmp
+            np.multiply(g, inv, out=tmp)  # sin(alpha)
+            tmp *= k_grade
+            force += tmp
+            p_dc = self._powertrain_dc_chunk(v, force)
             p_dc += self.aux_power_w
             np.maximum(p_dc, -self.max_regen_power_w, out=flat_out[lo:lo + chunk])
         return out

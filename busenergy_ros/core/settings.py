@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from busenergy_ros.core.estimator import read_route_cached
+from busenergy_ros.core.model import load_loss_map
 from busenergy_ros.core.params import (PARAMS, PARAMS_BY_NAME, ParamsFile, load_params_file,
                                        validate_params)
 from busenergy_ros.core.powertrain import LossMap
@@ -292,13 +294,15 @@ def settings_from_values(values: Mapping[str, Any], base_dir: Path | None = None
     for name, (sec, attr) in FIELD_OF.items():
         kwargs[sec][attr] = checked[name]
     lm_path = resolve_path(checked['powertrain.loss_map_file'], base)
-    kwargs['powertrain']['loss_map'] = LossMap.from_csv(lm_path) if lm_path else None
+    # Read once per process while a file is unchanged (a batch worker loads the same
+    # parameters file per trip): the cached readers of model and estimator.
+    kwargs['powertrain']['loss_map'] = load_loss_map(lm_path) if lm_path else None
     kwargs['powertrain']['loss_map_path'] = lm_path
     route_path = (Path(route_override) if route_override is not None
                   else resolve_path(checked['route_file'], base))
     route = None
     if route_path is not None and load_route:
-        route = Route.from_csv(route_path, checked['route.grade_smoothing_m'])
+        route = read_route_cached(route_path, checked['route.grade_smoothing_m'])
     kwargs['route']['route'] = route
     kwargs['route']['route_path'] = route_path if route is not None else None
     sections = {sec: SECTIONS[sec](**kw) for sec, kw in kwargs.items()}
