@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from busenergy_ros.core.estimator import read_route_cached
-from busenergy_ros.core.model import load_loss_map
+from busenergy_ros.core.model import load_loss_map as read_loss_map_cached
 from busenergy_ros.core.params import (PARAMS, PARAMS_BY_NAME, ParamsFile, load_params_file,
                                        validate_params)
 from busenergy_ros.core.powertrain import LossMap
@@ -274,7 +274,7 @@ def resolve_path(value: str, base_dir: Path) -> Path | None:
 def settings_from_values(values: Mapping[str, Any], base_dir: Path | None = None,
                          path: Path | None = None, *,
                          route_override: str | os.PathLike[str] | None = None,
-                         load_route: bool = True) -> Settings:
+                         load_route: bool = True, load_loss_map: bool = True) -> Settings:
     """Check parameters (dotted names) against the table, read their loss map and route.
 
     Args:
@@ -283,6 +283,8 @@ def settings_from_values(values: Mapping[str, Any], base_dir: Path | None = None
         path: The parameters file the values came from, if any.
         route_override: A route file that replaces ``route_file`` (a tool's ``--route``).
         load_route: False: do not read the route (``route.route`` stays None).
+        load_loss_map: False: do not read the loss map (``powertrain.loss_map`` stays None:
+            for what needs no powertrain, e.g. a coastdown fit).
 
     Raises:
         ParamError: a parameter is bad (named). LossMapError, RouteError: a file is bad.
@@ -296,7 +298,8 @@ def settings_from_values(values: Mapping[str, Any], base_dir: Path | None = None
     lm_path = resolve_path(checked['powertrain.loss_map_file'], base)
     # Read once per process while a file is unchanged (a batch worker loads the same
     # parameters file per trip): the cached readers of model and estimator.
-    kwargs['powertrain']['loss_map'] = load_loss_map(lm_path) if lm_path else None
+    kwargs['powertrain']['loss_map'] = (read_loss_map_cached(lm_path)
+                                        if lm_path and load_loss_map else None)
     kwargs['powertrain']['loss_map_path'] = lm_path
     route_path = (Path(route_override) if route_override is not None
                   else resolve_path(checked['route_file'], base))
@@ -311,20 +314,22 @@ def settings_from_values(values: Mapping[str, Any], base_dir: Path | None = None
 
 def load_settings(source: str | os.PathLike[str] | ParamsFile,
                   route_override: str | os.PathLike[str] | None = None, *,
-                  load_route: bool = True) -> Settings:
+                  load_route: bool = True, load_loss_map: bool = True) -> Settings:
     """The one loader of the tools: the parameters file, its loss map and its route.
 
     Args:
         source: The parameters YAML (or one already loaded and validated).
         route_override: A route CSV that replaces ``route_file`` (``--route``).
         load_route: False: do not read the route.
+        load_loss_map: False: do not read the loss map.
 
     Raises:
         ParamError, LossMapError, RouteError, OSError: naming the bad file or parameter.
     """
     pf = source if isinstance(source, ParamsFile) else load_params_file(source)
     return settings_from_values(pf.values, pf.base_dir, pf.path,
-                                route_override=route_override, load_route=load_route)
+                                route_override=route_override, load_route=load_route,
+                                load_loss_map=load_loss_map)
 
 
 def as_settings(params: Settings | ParamsFile, *, load_route: bool = True) -> Settings:

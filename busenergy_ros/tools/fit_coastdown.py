@@ -225,20 +225,22 @@ def plot(path: Path, result: Any, runs: list[Any], manufacturer_fr: float | None
 
 def _body(argv: list[str]) -> int:
     from busenergy_ros.core.coastdown import CoastdownError, fit_coastdown
-    from busenergy_ros.core.params import load_params_file
+    from busenergy_ros.core.settings import load_settings
 
     args = _parser().parse_args(argv)
-    params = load_params_file(args.params)
+    # The vehicle only: the coastdown needs neither the loss map nor the route.
+    settings = load_settings(args.params, load_route=False, load_loss_map=False)
+    vehicle = settings.vehicle
     if args.manufacturer_fr is not None and not 0.0 < args.manufacturer_fr < 0.1:
         raise ToolError(f'--manufacturer-fr: {args.manufacturer_fr!r} is not a plausible f_r '
                         '(0 < f_r < 0.1)')
     if args.mass_kg is not None and not 500.0 <= args.mass_kg <= 100000.0:
         raise ToolError(f'--mass-kg: {args.mass_kg!r} is not a plausible vehicle mass')
     runs = load_runs(Path(args.runs))
-    fixed = {'mass_kg': args.mass_kg if args.mass_kg is not None else params['vehicle.mass_kg'],
-             'rotating_mass_factor': params['vehicle.rotating_mass_factor'],
-             'frontal_area_m2': params['vehicle.frontal_area_m2'],
-             'gravity_mps2': params['environment.gravity_mps2']}
+    fixed = {'mass_kg': args.mass_kg if args.mass_kg is not None else vehicle.mass_kg,
+             'rotating_mass_factor': vehicle.rotating_mass_factor,
+             'frontal_area_m2': vehicle.frontal_area_m2,
+             'gravity_mps2': settings.environment.gravity_mps2}
     out = Path(args.out)
     inputs = [args.runs, args.params, args.merge_into,
               *(Path(args.runs).parent / run.name for run in runs)]

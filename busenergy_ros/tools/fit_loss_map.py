@@ -77,7 +77,7 @@ def read_dyno_bag(path: Path, min_steady_s: float) -> dict[str, np.ndarray]:
         raise ToolError(f'{path}: {err}') from err
 
 
-def trip_operating_points(bag: Path, params: Any) -> dict[str, np.ndarray]:
+def trip_operating_points(bag: Path, settings: Any) -> dict[str, np.ndarray]:
     """Motor speed, torque and wheel power of a trip, as the core model sees them.
 
     The trip's speed goes through the estimator's own filter (:func:`predict_trip`), the
@@ -88,16 +88,14 @@ def trip_operating_points(bag: Path, params: Any) -> dict[str, np.ndarray]:
     from busenergy_ros.bagio import read_trip
     from busenergy_ros.core.estimator import FilterSettings, predict_trip, rho_at
     from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
-    from busenergy_ros.core.route import Route
 
     trip = read_trip(bag)
-    model = VehicleModel.from_params(params.values)  # operating points need no loss map
-    route_path = params.resolve('route_file')
-    route = Route.from_csv(route_path, params['route.grade_smoothing_m']) if route_path else None
+    model = VehicleModel.from_settings(settings)  # operating points need no loss map
+    route = settings.route.route
     rho = rho_at(trip.velocity_t_s, (trip.temperature_t_s, trip.temperature_c),
                  (trip.pressure_t_s, trip.pressure_pa), (trip.humidity_t_s, trip.humidity_rel))
     pred = predict_trip(model, trip.velocity_t_s, trip.velocity_mps, rho, route,
-                        FilterSettings.from_params(params))
+                        FilterSettings.from_settings(settings.estimator))
     v = np.maximum(pred.speed_mps, 0.0)
     force = model.tractive_force_n(v, pred.accel_mps2, pred.grade, pred.rho_kg_m3)
     omega, torque = model.motor_operating_point(v, force)
@@ -198,10 +196,12 @@ def plot(path: Path, fit: Any, speed_max: float, t_max: float, p_max: float,
 def _body(argv: list[str]) -> int:
     from busenergy_ros.core.loss_fit import (LossFitError, build_grid, fit_loss,
                                              peak_efficiency)
-    from busenergy_ros.core.params import load_params_file
+    from busenergy_ros.core.settings import load_settings
 
     args = _parser().parse_args(argv)
-    params = load_params_file(args.params)
+    # The torque-limit curve and the vehicle; the route only for --bag, the loss map never
+    # (this tool makes one).
+    settings = load_settings(args.params, load_route=args.bag is not None, load_loss_map=False)
     if args.folds < 2:
         raise ToolError(f'--folds: need at least 2, got {args.folds}')
     source = Path(args.points)
@@ -209,10 +209,10 @@ def _body(argv: list[str]) -> int:
         pts = read_dyno_bag(source, args.min_steady_s)
     else:
         pts = read_points(source)
-    t_max = params['powertrain.max_motor_torque_nm']
-    p_max = params['powertrain.max_motor_power_w']
-    top_speed = (params['estimator.max_speed_mps'] * params['vehicle.gear_ratio']
-                 / params['vehicle.wheel_radius_m'])
+    t_max = settings.powertrain.max_motor_torque_nm
+    p_max = settings.powertrain.max_motor_power_w
+    top_speed = (settings.estimator.max_speed_mps * settings.vehicle.gear_ratio
+                 / settings.vehicle.wheel_radius_m)
     try:
         fit = fit_loss(pts['motor_speed_rad_s'], pts['motor_torque_nm'], pts['p_dc_w'],
                        pts['p_wheel_w'], t_max, p_max, args.folds, top_speed)
@@ -233,7 +233,7 @@ def _body(argv: list[str]) -> int:
     trip = None
     trip_pts = None
     if args.bag:
-        trip_pts = trip_operating_points(Path(args.bag), params)
+        trip_pts = trip_operating_points(Path(args.bag), settings)
         n = int(trip_pts['omega_rad_s'].size)
         outside = ~fit.measured(trip_pts['omega_rad_s'], trip_pts['torque_nm'])
         energy = np.abs(trip_pts['p_wheel_w']) * trip_pts['dt_s']

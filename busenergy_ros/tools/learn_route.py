@@ -62,14 +62,15 @@ def _body(argv: list[str]) -> int:
     from busenergy_ros.core.estimator import FilterSettings
     from busenergy_ros.core.model import VehicleModel
     from busenergy_ros.core.params import load_params_file, params_to_yaml
-    from busenergy_ros.core.route import Route
     from busenergy_ros.core.route_learning import ADAPT_STRIDE, LearnError, learn, summary
+    from busenergy_ros.core.settings import load_settings
     args = build_parser().parse_args(argv)
     params = load_params_file(args.params)
-    route_path = Path(args.route) if args.route else params.resolve('route_file')
-    if route_path is None:
+    if not (args.route or params['route_file']):
         raise ToolError(f'{PROG}: no route: give --route or set route_file in {args.params}')
-    route = Route.from_csv(route_path, params['route.grade_smoothing_m'])
+    settings = load_settings(params, route_override=args.route)
+    route, route_path = settings.route.route, settings.route.route_path
+    assert route is not None and route_path is not None  # a route file was named
     if len(set(args.bags)) != len(args.bags):
         raise ToolError(f'{PROG}: a bag is given twice')
     trips = []
@@ -78,7 +79,7 @@ def _body(argv: list[str]) -> int:
         trip = bagio.read_trip(bag, min_velocity_messages=2)
         synthetic |= trip.synthetic
         trips.append((str(bag), trip))
-    model = VehicleModel.from_params(params)
+    model = VehicleModel.from_settings(settings)
     try:
         peak = (None if args.peak_hours is None
                 else parse_class_schedule(f'peak@{args.peak_hours}')[0][1]
@@ -86,21 +87,19 @@ def _body(argv: list[str]) -> int:
     except ValueError as err:
         raise ToolError(f'{PROG}: --peak-hours: {err}') from err
     try:
-        v = params.values
-        adapter = (OnlineAdapter(model, v['vehicle.max_payload_kg'],
-                                 v['adaptation.forgetting_factor'] ** ADAPT_STRIDE,
-                                 v['adaptation.initial_mass_std_kg'])
-                   if v['adaptation.enabled'] else None)
-        result = learn(route, trips, model, FilterSettings.from_params(params),
-                       ProfileSettings.from_params(params), peak, adapter,
-                       v['energy_to_go.model_error_pct'] / 100.0,
-                       v['energy_to_go.band_coverage_nominal'])
+        ad, etg = settings.adaptation, settings.energy_to_go
+        adapter = (OnlineAdapter(model, settings.vehicle.max_payload_kg,
+                                 ad.forgetting_factor ** ADAPT_STRIDE, ad.initial_mass_std_kg)
+                   if ad.enabled else None)
+        result = learn(route, trips, model, FilterSettings.from_settings(settings.estimator),
+                       ProfileSettings.from_settings(etg), peak, adapter,
+                       etg.model_error_pct / 100.0, etg.band_coverage_nominal)
     except LearnError as err:
         raise ToolError(f'{PROG}: {err}') from err
     for _bag, reason in result.refused:
         print(f'{PROG}: refused {reason}', file=sys.stderr)
-    values = dict(params.values)
-    lm = params.resolve('powertrain.loss_map_file')
+    values = settings.values
+    lm = settings.powertrain.loss_map_path
     values['powertrain.loss_map_file'] = str(lm.resolve()) if lm is not None else ''
     values['route_file'] = 'route.csv'
     for key, learned in (('energy_to_go.accel_mps2', result.accel_mps2),
