@@ -62,7 +62,8 @@ def _body(argv: list[str]) -> int:
     from busenergy_ros.core.estimator import FilterSettings
     from busenergy_ros.core.model import VehicleModel
     from busenergy_ros.core.params import load_params_file, params_to_yaml
-    from busenergy_ros.core.route_learning import ADAPT_STRIDE, LearnError, learn, summary
+    from busenergy_ros.core.route_learning import (ADAPT_STRIDE, LearnError, TripInput, learn,
+                                                   summary)
     from busenergy_ros.core.settings import load_settings
     args = build_parser().parse_args(argv)
     params = load_params_file(args.params)
@@ -73,7 +74,7 @@ def _body(argv: list[str]) -> int:
     assert route is not None and route_path is not None  # a route file was named
     if len(set(args.bags)) != len(args.bags):
         raise ToolError(f'{PROG}: a bag is given twice')
-    trips = []
+    trips: list[tuple[str, TripInput]] = []
     synthetic = False
     for bag in args.bags:
         trip = bagio.read_trip(bag, min_velocity_messages=2)
