@@ -43,6 +43,7 @@ import numpy as np
 import numpy.typing as npt
 
 from busenergy_ros.core.model import VehicleModel
+from busenergy_ros.core.powertrain import torque_limit_scalar_nm
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -160,10 +161,7 @@ class OnlineAdapter:
         if p_pt <= 0.0:
             return None
         omega = v_mps * self._ratio
-        t_lim = model.max_motor_torque_nm
-        by_power = model.max_motor_power_w / omega
-        if by_power < t_lim:
-            t_lim = by_power
+        t_lim = torque_limit_scalar_nm(omega, model.max_motor_torque_nm, model.max_motor_power_w)
         loss_map = model.loss_map
         if loss_map is None:
             p_wheel = p_pt * model.drive_efficiency

@@ -40,14 +40,18 @@ import re
 from dataclasses import dataclass
 from statistics import NormalDist
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
+from busenergy_ros.core.constants import ISA_AIR_DENSITY_KG_M3
 from busenergy_ros.core.model import VehicleModel, grade_sin_cos
 from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.route import Route, RouteError
+
+if TYPE_CHECKING:
+    from busenergy_ros.core.settings import EnergyToGoSettings
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -87,6 +91,12 @@ class ProfileSettings:
     decel_mps2: float = 1.1
     step_m: float = 10.0
     stop_dwell_scale: float = 1.0
+
+    @classmethod
+    def from_settings(cls, etg: EnergyToGoSettings) -> ProfileSettings:
+        """The profile's part of the typed ``energy_to_go`` section."""
+        return cls(accel_mps2=etg.accel_mps2, decel_mps2=etg.decel_mps2, step_m=etg.step_m,
+                   stop_dwell_scale=etg.stop_dwell_scale)
 
     @classmethod
     def from_params(cls, params: ParamsFile | Mapping[str, Any]) -> ProfileSettings:
@@ -169,15 +179,20 @@ class EnergyToGoPredictor:
 
     Args:
         route: The route.
-        model: The vehicle model for the first table (recomputed at 1.2 kg/m^3 until
-            :meth:`recompute` is called with the measured density).
+        model: The vehicle model for the first table.
         settings: Profile settings.
         driving: A learned driving class of the route (learn_route); None: the planned
             profile from the speed limits and the declared stops.
+        rho_kg_m3: Air density of the first table [kg/m^3]: the caller passes its
+            estimator's current density (from the weather, or the ISA atmosphere before any
+            weather); the default is the ISA sea-level density
+            (:data:`~busenergy_ros.core.constants.ISA_AIR_DENSITY_KG_M3`). :meth:`recompute`
+            replaces it with the measured density.
     """
 
     def __init__(self, route: Route, model: VehicleModel, settings: ProfileSettings,
-                 driving: DrivingClass | None = None) -> None:
+                 driving: DrivingClass | None = None,
+                 rho_kg_m3: float = ISA_AIR_DENSITY_KG_M3) -> None:
         self.route = route
         self.settings = settings
         self.learned = (None if driving is None
@@ -203,7 +218,7 @@ class EnergyToGoPredictor:
             self._drive_std = np.interp(self._lookup_s, self.learned.s,
                                         self.learned.drive_std_j).tolist()
         self.model = model
-        self.rho_kg_m3 = 1.2
+        self.rho_kg_m3 = rho_kg_m3
         self._power = np.zeros_like(ds)
         self._table = np.zeros_like(s)
         self._lookup: list[float] = [0.0] * n
@@ -211,7 +226,7 @@ class EnergyToGoPredictor:
         #: Last full band evaluation of a learned profile: (rho, mass, position, f_r, d table /
         #: d mass [J/kg] on the lookup grid), see :meth:`recompute_learned`.
         self._sensitivity: tuple[float, float, float, float, FloatArray] | None = None
-        self.recompute(model, 1.2)
+        self.recompute(model, rho_kg_m3)
 
     @property
     def total_j(self) -> float:

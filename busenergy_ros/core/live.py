@@ -5,7 +5,7 @@
 
 - online adaptation of mass and rolling resistance from the measured ``dc_power``
   (:class:`~busenergy_ros.core.adaptation.OnlineAdapter`), fed on every accepted velocity sample
-  that has a measured power sample within :data:`POWER_MATCH_S`;
+  that has a measured power sample within :data:`POWER_PAIRING_S`;
 - energy to go along the route (:class:`~busenergy_ros.core.energy_to_go.EnergyToGoPredictor`),
   recomputed with the adapted model and the current air density every
   ``energy_to_go.recompute_period_s`` or when the mass estimate moved by more than 2 %; reading
@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from busenergy_ros.core.adaptation import WARMUP_SAMPLES, OnlineAdapter
+from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.energy_to_go import (ALL_CLASS, BAND_SIGMA, DrivingClass,
                                              EnergyToGoPredictor, ProfileSettings, coverage_z,
                                              driving_classes, observed_ratio,
@@ -54,16 +55,15 @@ from busenergy_ros.core.estimator import SampleResult, StreamingEstimator, rejec
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.params import ParamError, ParamsFile
 from busenergy_ros.core.route import Route
+from busenergy_ros.core.settings import Settings, load_settings
 from busenergy_ros.core.trackers import EffectTracker, MassTracker, TrackerSample
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
 #: The diagnostics tasks, one ``/diagnostics`` status each (``<node FQN>: <task>``).
 TASKS = ('inputs', 'estimation', 'adaptation', 'energy to go')
-POWER_MATCH_S = 0.15
 POWER_BUFFER = 64
 MASS_RECOMPUTE_SHARE = 0.02
 INPUTS = ('velocity', 'dc_power', 'temperature', 'pressure', 'humidity', 'battery')
-J_PER_KWH = 3.6e6
 #: Consecutive samples that must continue a jumped-to timeline before it is believed.
 TIMELINE_CONFIRM_SAMPLES = 3
 
@@ -102,31 +102,37 @@ class LiveEstimator:
     """Streaming estimator + adaptation + energy to go + status (see module docstring).
 
     Args:
-        params: Validated parameters.
-        route: The route, or None to load ``route_file`` (when ``load_route``).
+        settings: The typed settings (:mod:`busenergy_ros.core.settings`), with the route
+            loaded (``settings.route.route``). A :class:`ParamsFile` is still accepted and
+            resolved with :func:`~busenergy_ros.core.settings.load_settings` (older callers).
+        route: Another route to use instead of the settings' one (named ``(given)``).
         adaptation: Override ``adaptation.enabled``.
-        load_route: Load ``route_file`` when ``route`` is None.
+        load_route: With a :class:`ParamsFile` only: load ``route_file`` when ``route`` is
+            None.
 
     Raises:
-        ParamError, LossMapError, RouteError: from loading the model and the route.
+        ParamError: ``energy_to_go.classes`` cannot be parsed. With a :class:`ParamsFile`
+            also LossMapError, RouteError: from loading the model and the route.
     """
 
-    def __init__(self, params: ParamsFile, route: Route | None = None, *,
+    def __init__(self, settings: Settings | ParamsFile, route: Route | None = None, *,
                  adaptation: bool | None = None, load_route: bool = True) -> None:
-        v = params.values
-        self.params = params
-        self.estimator = StreamingEstimator.from_params(params, route, load_route)
+        if isinstance(settings, ParamsFile):
+            settings = load_settings(settings, load_route=load_route and route is None)
+        if route is not None:
+            settings = settings.with_route(route)
+        self.settings = settings
+        self.estimator = StreamingEstimator.from_settings(settings)
         self.route: Route | None = self.estimator.route
         self.model: VehicleModel = self.estimator.model
-        self.adaptation_enabled = bool(v['adaptation.enabled'] if adaptation is None
-                                       else adaptation)
-        self.adapter = OnlineAdapter(self.model, v['vehicle.max_payload_kg'],
-                                     v['adaptation.forgetting_factor'],
-                                     v['adaptation.initial_mass_std_kg'])
+        ad, est, etg = settings.adaptation, settings.estimator, settings.energy_to_go
+        self.adaptation_enabled = bool(ad.enabled if adaptation is None else adaptation)
+        self.adapter = OnlineAdapter(self.model, settings.vehicle.max_payload_kg,
+                                     ad.forgetting_factor, ad.initial_mass_std_kg)
         # The node's adaptation is the mass tracker diagnose uses (re-opened at stops).
-        self.mass_tracker = MassTracker(self.adapter, v['adaptation.stop_mass_std_kg'])
-        self.reset_backwards_s: float = v['estimator.reset_backwards_s']
-        self.max_future_s: float = v['estimator.max_future_s']
+        self.mass_tracker = MassTracker(self.adapter, ad.stop_mass_std_kg)
+        self.reset_backwards_s: float = est.reset_backwards_s
+        self.max_future_s: float = est.max_future_s
         # Samples held after a jump of their time, until the new timeline is confirmed.
         self._held_velocity: list[tuple[float, float]] = []
         self._held_power: list[tuple[float, float]] = []
@@ -140,19 +146,20 @@ class LiveEstimator:
         #: with it).
         self.sample_listener: Callable[[str, float, float, SampleResult | None], None] | None \
             = None
-        self.recompute_period_s: float = v['energy_to_go.recompute_period_s']
-        self.model_error_pct: float = v['energy_to_go.model_error_pct']
-        self.observed_prior_fraction: float = v['energy_to_go.observed_ratio_prior_fraction']
-        self.stale_timeout_s: float = v['diagnostics.stale_timeout_s']
-        self.window_s: float = v['diagnostics.window_s']
-        self.usable_energy_j: float | None = (v['battery.usable_energy_kwh'] * J_PER_KWH
-                                              if v['battery.usable_energy_kwh'] > 0.0 else None)
-        self.profile_settings = ProfileSettings.from_params(params)
+        self.recompute_period_s: float = etg.recompute_period_s
+        self.model_error_pct: float = etg.model_error_pct
+        self.observed_prior_fraction: float = etg.observed_ratio_prior_fraction
+        self.stale_timeout_s: float = settings.diagnostics.stale_timeout_s
+        self.window_s: float = settings.diagnostics.window_s
+        usable_kwh = settings.battery.usable_energy_kwh
+        self.usable_energy_j: float | None = (usable_kwh * J_PER_KWH if usable_kwh > 0.0
+                                              else None)
+        self.profile_settings = ProfileSettings.from_settings(etg)
         try:
-            self.class_schedule = parse_class_schedule(v['energy_to_go.classes'])
+            self.class_schedule = parse_class_schedule(etg.classes)
         except ValueError as err:
             raise ParamError(f'energy_to_go.classes: {err}') from err
-        self.band_z = coverage_z(v['energy_to_go.band_coverage_nominal'])
+        self.band_z = coverage_z(etg.band_coverage_nominal)
         #: Added to the sample times to get epoch seconds for the time of day (replay: the
         #: bag's start; the node's stamps are epoch times already).
         self.clock_offset_s = 0.0
@@ -163,7 +170,7 @@ class LiveEstimator:
         self.last_reset_reason = ''
         #: Where the route came from (diagnostics value ``route_file``): the file, '(given)'.
         self.route_source = ('' if self.route is None else '(given)' if route is not None
-                             else str(params.resolve('route_file')))
+                             else str(settings.route.route_path))
         # Input bookkeeping (lasting, never reset).
         self._received = dict.fromkeys(INPUTS, 0)
         self._last_t: dict[str, float | None] = dict.fromkeys(INPUTS, None)
@@ -199,7 +206,8 @@ class LiveEstimator:
         first = ((ALL_CLASS if ALL_CLASS in self.driving else next(iter(self.driving)))
                  if self.driving else None)
         return EnergyToGoPredictor(route, self.model, self.profile_settings,
-                                   self.driving[first] if first else None)
+                                   self.driving[first] if first else None,
+                                   rho_kg_m3=self.estimator.rho_kg_m3)
 
     @property
     def class_name(self) -> str | None:
@@ -220,7 +228,8 @@ class LiveEstimator:
         if self.predictor is not None and name == self.predictor.class_name:
             return False
         self.predictor = EnergyToGoPredictor(self.route, self.model, self.profile_settings,
-                                             self.driving[name])
+                                             self.driving[name],
+                                             rho_kg_m3=self.estimator.rho_kg_m3)
         self._recompute(self._t_recompute)
         return True
 
@@ -387,7 +396,7 @@ class LiveEstimator:
 
         Once the derivative filter's window is full, also feeds the adapter: the estimator's
         speed, acceleration and grade (all at its window centre ``t_model_s``) with the measured
-        power interpolated at ``t_model_s`` (a power sample within :data:`POWER_MATCH_S` of it
+        power interpolated at ``t_model_s`` (a power sample within :data:`POWER_PAIRING_S` of it
         is needed).
         """
         est = self.estimator
@@ -451,11 +460,11 @@ class LiveEstimator:
                 self.mass_tracker.update(self.model, TrackerSample(
                     res.t_model_s, v_now, res.accel_mps2, res.grade, est.rho_kg_m3, p_meas))
         if trackers and est.window_full:
-            # Trackers take the newest measured power (within POWER_MATCH_S of the sample):
+            # Trackers take the newest measured power (within POWER_PAIRING_S of the sample):
             # measured on the synthetic trips, this tracks f_r and wind closer to the truth
             # than the power at t_model_s (0.0102 vs 0.0113 for a true 0.0103).
             p_new, t_p = est.last_measured_power_w, est.power_t_last_s
-            if p_new is not None and t_p is not None and abs(t_s - t_p) <= POWER_MATCH_S:
+            if p_new is not None and t_p is not None and abs(t_s - t_p) <= POWER_PAIRING_S:
                 # Standstill at the filter's (delayed) window centre but moving now: not a
                 # standstill sample (the newest power is already the start-up's).
                 v = (res.speed_mps if res.speed_mps >= STANDSTILL_SPEED_MPS
@@ -472,7 +481,7 @@ class LiveEstimator:
     def _power_at(self, t_s: float) -> float | None:
         """Measured power at ``t_s``, linear between the buffered samples around it.
 
-        None unless a buffered sample lies within :data:`POWER_MATCH_S` of ``t_s``.
+        None unless a buffered sample lies within :data:`POWER_PAIRING_S` of ``t_s``.
         """
         buf = self._power_buf
         k = len(buf) - 1
@@ -483,11 +492,11 @@ class LiveEstimator:
         if before is not None and after is not None:
             t0, p0 = before
             t1, p1 = after
-            if t1 - t0 <= 2.0 * POWER_MATCH_S:
+            if t1 - t0 <= 2.0 * POWER_PAIRING_S:
                 return p0 + (p1 - p0) * (t_s - t0) / (t1 - t0)
         best = None
         for sample in (before, after):
-            if (sample is not None and abs(sample[0] - t_s) <= POWER_MATCH_S
+            if (sample is not None and abs(sample[0] - t_s) <= POWER_PAIRING_S
                     and (best is None or abs(sample[0] - t_s) < abs(best[0] - t_s))):
                 best = sample
         return None if best is None else best[1]

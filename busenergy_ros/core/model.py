@@ -28,14 +28,17 @@ import math
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
 from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
 from busenergy_ros.core.params import ParamsFile
-from busenergy_ros.core.powertrain import LossMap
+from busenergy_ros.core.powertrain import LossMap, torque_limit_nm, torque_limit_scalar_nm
+
+if TYPE_CHECKING:
+    from busenergy_ros.core.settings import Settings
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -121,14 +124,44 @@ class VehicleModel:
     regen_efficiency_scale: float = 1.0
 
     @classmethod
+    def from_settings(cls, settings: Settings) -> VehicleModel:
+        """Build from typed settings: vehicle, powertrain (with its loaded loss map), environment.
+        """
+        v, p, e = settings.vehicle, settings.powertrain, settings.environment
+        return cls(
+            mass_kg=v.mass_kg,
+            rotating_mass_factor=v.rotating_mass_factor,
+            frontal_area_m2=v.frontal_area_m2,
+            drag_coefficient=v.drag_coefficient,
+            rolling_resistance_coefficient=v.rolling_resistance_coefficient,
+            wheel_radius_m=v.wheel_radius_m,
+            gear_ratio=v.gear_ratio,
+            drive_efficiency=p.drive_efficiency,
+            regen_efficiency=p.regen_efficiency,
+            max_regen_power_w=p.max_regen_power_w,
+            regen_min_speed_mps=p.regen_min_speed_mps,
+            aux_power_w=p.aux_power_w,
+            max_motor_torque_nm=p.max_motor_torque_nm,
+            max_motor_power_w=p.max_motor_power_w,
+            headwind_mps=e.headwind_mps,
+            gravity_mps2=e.gravity_mps2,
+            loss_map=p.loss_map,
+            drive_efficiency_scale=p.drive_efficiency_scale,
+            regen_efficiency_scale=p.regen_efficiency_scale,
+        )
+
+    @classmethod
     def from_params(cls, params: ParamsFile | Mapping[str, Any],
                     loss_map: LossMap | None = None) -> VehicleModel:
-        """Build from validated parameters; loads ``powertrain.loss_map_file`` if set."""
-        v = params.values if isinstance(params, ParamsFile) else params
+        """Build from dotted parameters (older callers; new code: :meth:`from_settings`).
+
+        A :class:`ParamsFile` without ``loss_map`` is resolved through
+        :func:`~busenergy_ros.core.settings.load_settings` (which reads its loss map).
+        """
         if loss_map is None and isinstance(params, ParamsFile):
-            path = params.resolve('powertrain.loss_map_file')
-            if path is not None:
-                loss_map = load_loss_map(path)
+            from busenergy_ros.core.settings import load_settings
+            return cls.from_settings(load_settings(params, load_route=False))
+        v = params.values if isinstance(params, ParamsFile) else params
         return cls(
             mass_kg=v['vehicle.mass_kg'],
             rotating_mass_factor=v['vehicle.rotating_mass_factor'],
@@ -157,12 +190,8 @@ class VehicleModel:
 
     # ---- torque limit ------------------------------------------------------------------
     def torque_limit_nm(self, omega_rad_s: npt.ArrayLike) -> FloatArray:
-        """Torque-limit curve min(T_max, P_max / omega) [N m]."""
-        w = np.asarray(omega_rad_s, dtype=np.float64)
-        # At standstill P_max / omega is huge, so the peak torque applies.
-        limit: FloatArray = np.minimum(self.max_motor_torque_nm,
-                                       self.max_motor_power_w / np.maximum(w, 1e-300))
-        return limit
+        """Torque-limit curve min(T_max, P_max / omega) [N m] (:func:`torque_limit_nm`)."""
+        return torque_limit_nm(omega_rad_s, self.max_motor_torque_nm, self.max_motor_power_w)
 
     def motor_operating_point(self, speed_mps: npt.ArrayLike,
                               force_n: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -334,11 +363,7 @@ class VehicleModel:
         ratio = self.gear_ratio / self.wheel_radius_m
         omega = v * ratio
         torque = force / ratio
-        t_lim = self.max_motor_torque_nm
-        if omega > 0.0:
-            by_power = self.max_motor_power_w / omega
-            if by_power < t_lim:
-                t_lim = by_power
+        t_lim = torque_limit_scalar_nm(omega, self.max_motor_torque_nm, self.max_motor_power_w)
         if force > 0.0:
             if self.loss_map is not None:
                 p_pt = torque * omega + self.loss_map.loss_scalar(omega, torque)

@@ -38,16 +38,16 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.estimator import SampleResult, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.params import ParamsFile
+from busenergy_ros.core.settings import Settings, as_settings
 from busenergy_ros.core.route import Route
 
 FloatArray = npt.NDArray[np.float64]
 
-POWER_PAIRING_S = 0.15
 ENERGY_TO_GO_PERIOD_S = 1.0
-J_PER_KWH = 3.6e6
 
 _TEMPERATURE, _PRESSURE, _HUMIDITY, _POWER, _VELOCITY = range(5)
 
@@ -123,7 +123,8 @@ def merged_order(trip: TripSignals) -> tuple[npt.NDArray[np.int8], npt.NDArray[n
     return kinds[order], index[order], sample_times[order]
 
 
-def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None, *,
+def run_replay(trip: TripSignals, params: Settings | ParamsFile,
+               route: Route | None = None, *,
                adaptation: bool | None = None,
                progress: Callable[[float], None] | None = None,
                live: LiveEstimator | None = None,
@@ -132,7 +133,8 @@ def run_replay(trip: TripSignals, params: ParamsFile, route: Route | None = None
 
     Args:
         trip: The trip's input signals.
-        params: Validated parameters (the node's).
+        params: The typed settings (the node's; a :class:`ParamsFile` is resolved with
+            :func:`~busenergy_ros.core.settings.load_settings`).
         route: Route to use instead of the parameters' ``route_file``.
         adaptation: Force online adaptation on/off (None: ``adaptation.enabled``).
         progress: Called with the fraction done, about 100 times.
@@ -441,7 +443,7 @@ def _power_at_vectorized(t_query: FloatArray, n_received: npt.NDArray[np.intp],
     ``n_received``: accepted power samples received before each query (the buffer holds the
     last :data:`~busenergy_ros.core.live.POWER_BUFFER` of them).
     """
-    from busenergy_ros.core.live import POWER_BUFFER, POWER_MATCH_S
+    from busenergy_ros.core.live import POWER_BUFFER
     out = np.full(len(t_query), np.nan)
     if len(tp) == 0:
         return out
@@ -453,13 +455,13 @@ def _power_at_vectorized(t_query: FloatArray, n_received: npt.NDArray[np.intp],
     jc = np.clip(j, 0, len(tp) - 1)
     ac = np.clip(after, 0, len(tp) - 1)
     t0, p0, t1, p1 = tp[jc], pw[jc], tp[ac], pw[ac]
-    both = has_before & has_after & (t1 - t0 <= 2.0 * POWER_MATCH_S)
+    both = has_before & has_after & (t1 - t0 <= 2.0 * POWER_PAIRING_S)
     with np.errstate(invalid='ignore', divide='ignore'):
         interp = p0 + (p1 - p0) * (t_query - t0) / (t1 - t0)
     d0 = np.where(has_before, np.abs(t0 - t_query), np.inf)
     d1 = np.where(has_after, np.abs(t1 - t_query), np.inf)
-    near_before = has_before & (d0 <= POWER_MATCH_S)
-    near_after = has_after & (d1 <= POWER_MATCH_S) & ~(near_before & ~(d1 < d0))
+    near_before = has_before & (d0 <= POWER_PAIRING_S)
+    near_after = has_after & (d1 <= POWER_PAIRING_S) & ~(near_before & ~(d1 < d0))
     out = np.where(near_after, p1, np.where(near_before, p0, np.nan))
     out = np.where(both, interp, out)
     return out
@@ -484,7 +486,8 @@ def _timeline_rules_apply(trip: TripSignals, v_idx: npt.NDArray[np.intp], t_v: F
     return bool(np.any(valid & ~acc_v))
 
 
-def replay_vectorized(trip: TripSignals, params: ParamsFile, route: Route | None = None, *,
+def replay_vectorized(trip: TripSignals, params: Settings | ParamsFile,
+                      route: Route | None = None, *,
                       adaptation: bool | None = None) -> ReplayResult:
     """The replay of :func:`run_replay`, computed with whole-trip numpy (same report to 1e-9).
 
@@ -497,9 +500,11 @@ def replay_vectorized(trip: TripSignals, params: ParamsFile, route: Route | None
     """
     from busenergy_ros.core.atmosphere import (STANDARD_PRESSURE_PA, STANDARD_RELATIVE_HUMIDITY,
                                                STANDARD_TEMPERATURE_C, air_density_kg_m3)
-    from busenergy_ros.core.estimator import (HUMIDITY_RANGE, MAX_PENDING_INTERVALS,
-                                              PRESSURE_RANGE_PA, TEMPERATURE_RANGE_C, Counters,
-                                              EnergyTotals, accept_speed_samples, predict_trip)
+    from busenergy_ros.core.constants import (HUMIDITY_RANGE, PRESSURE_RANGE_PA,
+                                              TEMPERATURE_RANGE_C)
+    from busenergy_ros.core.estimator import (MAX_PENDING_INTERVALS, Counters, EnergyTotals,
+                                              accept_speed_samples, predict_trip)
+    params = as_settings(params, load_route=route is None)
     live = LiveEstimator(params, route, adaptation=adaptation)
     live.clock_offset_s = float(getattr(trip, 't0_ns', 0) or 0) * 1e-9
     est = live.estimator
@@ -689,7 +694,8 @@ def replay_vectorized(trip: TripSignals, params: ParamsFile, route: Route | None
                         sample_t_s=pred.t_s)
 
 
-def replay_report(trip: TripSignals, params: ParamsFile, route: Route | None = None, *,
+def replay_report(trip: TripSignals, params: Settings | ParamsFile,
+                  route: Route | None = None, *,
                   adaptation: bool | None = None, bag: str = '') -> dict[str, Any]:
     """The CONTRACT section 5 replay report of a decoded trip (the vectorised path).
 
