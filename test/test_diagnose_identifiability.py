@@ -35,7 +35,7 @@ TOLERANCE = 0.25
 
 
 def _diagnose(tmp_path: Path, sc: Scenario) -> tuple[D.Series, D.Diagnosis, dict[str, Any]]:
-    from busenergy_ros.tools.diagnose import _load_trip
+    from busenergy_ros.tools.common import load_diagnose_trip as _load_trip
     base = dict(load_params_file(ROOT / 'config' / 'estimator.yaml').values)
     truth = build(sc, tmp_path / sc.name, base)
     params = load_params_file(tmp_path / sc.name / 'params.yaml')
@@ -104,7 +104,7 @@ def test_rolling_resistance_and_headwind_fitted_jointly(tmp_path: Path) -> None:
     sc = Scenario('t_rolling_wind', 'f_r x 1.3 + headwind 5 m/s',
                   ('rolling_resistance', 'headwind'),
                   {'rolling_resistance_scale': 1.3, 'headwind_mps': 5.0}, seed=44)
-    from busenergy_ros.tools.diagnose import _load_trip
+    from busenergy_ros.tools.common import load_diagnose_trip as _load_trip
     base_values = dict(load_params_file(ROOT / 'config' / 'estimator.yaml').values)
     build(sc, tmp_path / sc.name, base_values)
     params = load_params_file(tmp_path / sc.name / 'params.yaml')
