@@ -466,18 +466,7 @@ def load_params_file(path: str | os.PathLike[str], node_name: str = NODE_NAME,
         ParamError: the file is missing or unreadable, or a parameter is bad (named).
     """
     file_path = Path(path)
-    try:
-        text = file_path.read_text(encoding='utf-8')
-    except OSError as err:
-        raise ParamError(f'parameters file {file_path}: cannot read ({err.strerror})') from err
-    except UnicodeDecodeError as err:
-        raise ParamError(f'parameters file {file_path}: not a UTF-8 text file (byte '
-                         f'{err.start})') from err
-    try:
-        doc = load_ros_yaml(text)
-    except yaml.YAMLError as err:
-        raise ParamError(f'parameters file {file_path}: not valid YAML ({err})'
-                         .replace('\n', ' ')) from err
+    doc = _read_yaml_document(file_path)
     try:
         given = extract_node_params(doc, node_name)
         if overrides:
@@ -486,6 +475,26 @@ def load_params_file(path: str | os.PathLike[str], node_name: str = NODE_NAME,
     except ParamError as err:  # name the file too: a run reads several
         raise ParamError(f'{err} (parameters file {file_path})') from err
     return ParamsFile(values=values, base_dir=file_path.resolve().parent, path=file_path)
+
+
+def _read_yaml_document(file_path: Path) -> Any:
+    """The parsed YAML of a parameters file (floats as rcl reads them).
+
+    Raises:
+        ParamError: the file is missing or unreadable, not UTF-8, or not YAML (named).
+    """
+    try:
+        text = file_path.read_text(encoding='utf-8')
+    except OSError as err:
+        raise ParamError(f'parameters file {file_path}: cannot read ({err.strerror})') from err
+    except UnicodeDecodeError as err:
+        raise ParamError(f'parameters file {file_path}: not a UTF-8 text file (byte '
+                         f'{err.start})') from err
+    try:
+        return load_ros_yaml(text)
+    except yaml.YAMLError as err:
+        raise ParamError(f'parameters file {file_path}: not valid YAML ({err})'
+                         .replace('\n', ' ')) from err
 
 
 def check_params_yaml(path: str | os.PathLike[str]) -> None:
@@ -499,18 +508,7 @@ def check_params_yaml(path: str | os.PathLike[str]) -> None:
             node sections, or has a parameter without a value.
     """
     file_path = Path(path)
-    try:
-        text = file_path.read_text(encoding='utf-8')
-    except OSError as err:
-        raise ParamError(f'parameters file {file_path}: cannot read ({err.strerror})') from err
-    except UnicodeDecodeError as err:
-        raise ParamError(f'parameters file {file_path}: not a UTF-8 text file (byte '
-                         f'{err.start})') from err
-    try:
-        doc = load_ros_yaml(text)
-    except yaml.YAMLError as err:
-        raise ParamError(f'parameters file {file_path}: not valid YAML ({err})'
-                         .replace('\n', ' ')) from err
+    doc = _read_yaml_document(file_path)
     if not isinstance(doc, Mapping) or not all(isinstance(v, Mapping) for v in doc.values()):
         raise ParamError(f'parameters file {file_path}: expected node sections '
                          '("estimator: ros__parameters: ...")')
