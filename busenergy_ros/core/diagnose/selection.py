@@ -484,25 +484,24 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
             singles.append((evaluate(cand, sse_cur, p_cur), cand))
         singles.sort(key=lambda x: -x[0])
         accepted: list[tuple[float, _Candidate]] = []
+
+        def try_single(cand: _Candidate, sse: float = sse_cur, rnd: int = round_no,
+                       out: list[tuple[float, _Candidate]] = accepted) -> None:
+            """Test one single candidate of this round; record it; keep it if it passes."""
+            good, score = passes(cand, sse)
+            candidates.append({'round': rnd, 'name': cand.name, 'accepted': False,
+                               'parameters': dict(cand.fits[0].parameters),
+                               'evidence': dict(cand.evidence)})
+            if good:
+                out.append((score, cand))
+
         for _gain, cand in singles:
-            if cand.members[0] not in first_choice:
-                continue
-            cand.evidence['sole_signature_significant'] = 1.0
-            good, score = passes(cand, sse_cur)
-            candidates.append({'round': round_no, 'name': cand.name, 'accepted': False,
-                               'parameters': dict(cand.fits[0].parameters),
-                               'evidence': dict(cand.evidence)})
-            if good:
-                accepted.append((score, cand))
-        for _gain, cand in ([] if accepted else singles[:TOP_CANDIDATES]):
             if cand.members[0] in first_choice:
-                continue
-            good, score = passes(cand, sse_cur)
-            candidates.append({'round': round_no, 'name': cand.name, 'accepted': False,
-                               'parameters': dict(cand.fits[0].parameters),
-                               'evidence': dict(cand.evidence)})
-            if good:
-                accepted.append((score, cand))
+                cand.evidence['sole_signature_significant'] = 1.0
+                try_single(cand)
+        for _gain, cand in ([] if accepted else singles[:TOP_CANDIDATES]):
+            if cand.members[0] not in first_choice:
+                try_single(cand)
         # Pairs of the best single candidates, fitted jointly: one effect can absorb another
         # (an aux load absorbs a headwind), so a pair must beat the best single by a CV gain
         # of its own.
