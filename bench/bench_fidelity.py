@@ -16,6 +16,12 @@ For every trip, three predictions are compared with the same measured ``dc_power
 - **filter variants** (second table): :func:`predict_trip` (the vectorised twin, equal to the
   streaming estimator to 1e-9) with other filter settings, for the lag/RMSE/bias trade-off.
 
+A third table splits the bias of the default filter on the cases without dropped samples
+(:func:`bias_sources`): the declared model at the true speed, acceleration and position at the
+prediction's own time (``t_model``, each prediction held as the estimator holds it) against the
+same with one input at a time taken from the filter, and the whole filter's difference per band
+of the true speed.
+
 Bias = (estimator error - floor error) in percentage points of the measured energy, for the
 discharged, regenerated and net energy. Power RMSE is taken at the prediction's own time
 (``t_model``; measured power interpolated there). The *noise floor* is the RMSE of the measured
@@ -41,8 +47,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from busenergy_ros.core.estimator import FilterSettings, predict_trip, rho_at  # noqa: E402
-from busenergy_ros.core.params import ParamsFile, load_params_file  # noqa: E402
 from busenergy_ros.core.replay import run_replay, score  # noqa: E402
+from busenergy_ros.core.settings import Settings, load_settings  # noqa: E402
 from busenergy_ros.synth.driver import generate_trip  # noqa: E402
 from busenergy_ros.synth.plant import PlantConfig  # noqa: E402
 from busenergy_ros.synth.route_gen import make_route  # noqa: E402
@@ -55,6 +61,7 @@ CASES = (
     ('0.10', 0.10, 0.01, 0.0),
     ('0.15', 0.15, 0.01, 0.0),
     ('bundled + 5 % dropped', 0.03, 0.01, 0.05),
+    ('clean + 5 % dropped', 0.0, 0.0, 0.05),
     ('bundled, 0.1 km/h quantum', 0.03, 0.1 / 3.6, 0.0),
 )
 #: Filter variants of the trade-off table: (label, window N, polynomial order, correction).
@@ -101,7 +108,7 @@ def measured_j(trip: Any, max_gap_s: float) -> tuple[float, float]:
     return split_j(trip.power_w, held)
 
 
-def floor_prediction(trip: Any, truth: Any, params: ParamsFile, live: Any) -> dict[str, float]:
+def floor_prediction(trip: Any, truth: Any, params: Settings, live: Any) -> dict[str, float]:
     """The declared model on the noise-free speed and true acceleration."""
     model, route = live.model, live.route
     t = truth.t_s
@@ -125,7 +132,7 @@ def bias_pp(pred_d: float, pred_r: float, floor: dict[str, float],
             100.0 * ((pred_d - pred_r) - (floor['d'] - floor['r'])) / (md - mr))
 
 
-def variant_row(trip: Any, params: ParamsFile, live: Any, settings: FilterSettings,
+def variant_row(trip: Any, params: Settings, live: Any, settings: FilterSettings,
                 floor: dict[str, float], meas: tuple[float, float]) -> dict[str, float]:
     t = trip.velocity_t_s
     pred = predict_trip(live.model, t, trip.velocity_mps, trip_rho(trip, t), live.route,
@@ -137,6 +144,57 @@ def variant_row(trip: Any, params: ParamsFile, live: Any, settings: FilterSettin
     return {'d': d, 'r': r, 'n': n, 'rmse_kw': rmse, 'lag_s': lag}
 
 
+#: Bands of the true speed for the bias split [m/s].
+SPEED_BANDS_MPS = ((0.0, 3.0), (3.0, 6.0), (6.0, 10.0), (10.0, 40.0))
+
+
+def bias_sources(trip: Any, truth: Any, live: Any, settings: FilterSettings,
+                 meas: tuple[float, float]) -> dict[str, tuple[float, float]]:
+    """Where the default filter's bias comes from (discharged, regenerated) [pp].
+
+    The reference is the declared model on the true speed, acceleration and position at each
+    prediction's own time ``t_model`` with the estimator's holds (equal to the floor to a few
+    0.001 pp); each entry replaces one input by the filter's, or splits the whole filter's
+    difference (variance correction off) by the true speed at ``t_model``.
+    """
+    model, route = live.model, live.route
+    t = trip.velocity_t_s
+    rho = trip_rho(trip, t)
+    plain = dataclasses.replace(settings, variance_correction=False)
+    pred = predict_trip(model, t, trip.velocity_mps, rho, route, plain)
+    corrected = predict_trip(model, t, trip.velocity_mps, rho, route, settings)
+    tm = pred.t_model_s - settings.power_lag_s
+    v_true = np.interp(tm, truth.t_s, truth.speed_mps)
+    a_true = np.interp(tm, truth.t_s, truth.accel_mps2)
+    grade = (route.grade_at(np.interp(tm, truth.t_s, truth.s_m)) if route is not None
+             else np.zeros_like(tm))
+    rho_m = np.interp(tm, t, pred.rho_kg_m3)
+    ref = model.power_w(v_true, a_true, grade, rho_m)
+    held = pred.held_s
+    ref_d, ref_r = split_j(ref, held)
+    md, mr = meas
+
+    def pp(power_w: np.ndarray, sel: np.ndarray | None = None) -> tuple[float, float]:
+        w = held if sel is None else held * sel
+        d, r = split_j(power_w, w)
+        rd, rr = (ref_d, ref_r) if sel is None else split_j(ref, w)
+        return 100.0 * (d - rd) / md, 100.0 * (r - rr) / mr
+
+    out = {'filtered speed only': pp(model.power_w(pred.speed_mps, a_true, grade, rho_m)),
+           'filtered acceleration only': pp(model.power_w(v_true, pred.accel_mps2, grade,
+                                                          rho_m)),
+           'estimated position (grade) only': pp(model.power_w(v_true, a_true, pred.grade,
+                                                               rho_m)),
+           'whole filter, no correction': pp(pred.power_w)}
+    for lo, hi in SPEED_BANDS_MPS:
+        sel = ((v_true >= lo) & (v_true < hi)).astype(np.float64)
+        out[f'  of which true speed {lo:g}-{hi:g} m/s'] = pp(pred.power_w, sel)
+    out['variance correction (its change)'] = (
+        100.0 * (corrected.predicted.discharged_j - pred.predicted.discharged_j) / md,
+        100.0 * (corrected.predicted.regenerated_j - pred.predicted.regenerated_j) / mr)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--seeds', type=int, default=3, help='trips per case (default 3)')
@@ -144,12 +202,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     seeds = list(range(501, 501 + (2 if args.quick else args.seeds)))
     cases = CASES[:3] + CASES[5:6] if args.quick else CASES
-    params = load_params_file(ROOT / 'config' / 'estimator.yaml')
-    base_settings = FilterSettings.from_params(params)
+    params = load_settings(ROOT / 'config' / 'estimator.yaml')
+    base_settings = FilterSettings.from_settings(params.estimator)
     route_truth = make_route('city')
     t_start = time.perf_counter()
     rows: list[dict[str, Any]] = []
     variants: dict[tuple[str, str], list[dict[str, float]]] = {}
+    sources: dict[str, list[dict[str, tuple[float, float]]]] = {}
     for label, sigma, quantum, dropped in cases:
         for seed in seeds:
             plant = PlantConfig.baseline(speed_noise_mps=sigma, speed_quantum_mps=quantum)
@@ -170,6 +229,9 @@ def main(argv: list[str] | None = None) -> int:
                          'noise_true_mps': float(np.sqrt(sigma ** 2 + quantum ** 2 / 12.0)),
                          'floor_err_d_pct': 100.0 * (floor['d'] - meas[0]) / meas[0],
                          'floor_err_r_pct': 100.0 * (floor['r'] - meas[1]) / meas[1]})
+            if dropped == 0.0 and quantum <= 0.01:
+                sources.setdefault(label, []).append(
+                    bias_sources(trip, truth, live, base_settings, meas))
             if label in ('bundled', '0.05'):
                 for vlabel, window, order, corr in VARIANTS:
                     settings = dataclasses.replace(base_settings, filter_window_samples=window,
@@ -220,6 +282,20 @@ def main(argv: list[str] | None = None) -> int:
             lag = m['lag_s']
             cells += [f"{m['d']:+.2f} / {m['r']:+.2f} / {m['n']:+.2f}", f"{m['rmse_kw']:.2f}"]
         print(f'| {vlabel} | {lag:.2f} | ' + ' | '.join(cells) + ' |')
+    print()
+    print('## Where the bias comes from (default filter; declared model at the true inputs at '
+          't_model = reference) [pp], discharged / regenerated, mean of the trips')
+    print()
+    labels = [lab for lab, *_ in cases if lab in sources]
+    print('| source | ' + ' | '.join(labels) + ' |')
+    print('|---|' + '---|' * len(labels))
+    for key in sources[labels[0]][0]:
+        cells = []
+        for lab in labels:
+            d = float(np.mean([x[key][0] for x in sources[lab]]))
+            r = float(np.mean([x[key][1] for x in sources[lab]]))
+            cells.append(f'{d:+.2f} / {r:+.2f}')
+        print(f'| {key} | ' + ' | '.join(cells) + ' |')
     print(f'\n# {len(rows)} trips in {time.perf_counter() - t_start:.0f} s')
     figures = [
         ('fidelity_bias_worst_abs_bundled_noise', summary['bundled']['worst_abs_pp'], 'pp'),

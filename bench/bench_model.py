@@ -28,8 +28,7 @@ sys.path.insert(0, str(ROOT))
 from busenergy_ros.core.estimator import (FilterSettings, StreamingEstimator,  # noqa: E402
                                           filter_kernels, predict_trip)
 from busenergy_ros.core.model import VehicleModel  # noqa: E402
-from busenergy_ros.core.params import load_params_file  # noqa: E402
-from busenergy_ros.core.route import Route  # noqa: E402
+from busenergy_ros.core.settings import load_settings  # noqa: E402
 
 N_VECTOR = 2_000_000
 N_TRIP = 108_000  # 3 h at 10 Hz
@@ -59,10 +58,11 @@ def best_of(fn: Callable[[], object], repeats: int = REPEATS, label: str = '') -
 
 
 def main() -> None:
-    params = load_params_file(ROOT / 'config' / 'estimator.yaml')
-    model = VehicleModel.from_params(params)
+    params = load_settings(ROOT / 'config' / 'estimator.yaml')
+    model = VehicleModel.from_settings(params)
     assert model.loss_map is not None, 'benchmark needs the bundled loss map'
-    route = Route.from_csv(params.resolve('route_file'))
+    route = params.route.route
+    assert route is not None, 'benchmark needs the bundled route'
     rng = np.random.default_rng(0)
     v = rng.uniform(0.0, 20.0, N_VECTOR)
     a = rng.normal(0.0, 0.8, N_VECTOR)
@@ -77,7 +77,7 @@ def main() -> None:
                     + rng.normal(0, 0.03, N_STREAM), 0, None).tolist()
 
     def stream() -> None:
-        est = StreamingEstimator.from_params(params, route=route)
+        est = StreamingEstimator.from_settings(params)
         on_velocity = est.on_velocity
         for ti, vi in zip(t, speed, strict=True):
             on_velocity(ti, vi)
@@ -100,7 +100,7 @@ def main() -> None:
     v_trip = np.round((v_trip + rng.normal(0, 0.03, N_TRIP)) / 0.01) * 0.01
     v_trip = np.maximum(v_trip, 0.0)
     rho_trip = np.full(N_TRIP, 1.22)
-    settings = FilterSettings.from_params(params)
+    settings = FilterSettings.from_settings(params.estimator)
     kern = filter_kernels(settings.filter_window_samples, settings.polynomial_order)[-1]
     h, g = np.asarray(kern.value)[::-1], np.asarray(kern.slope)[::-1]
 
