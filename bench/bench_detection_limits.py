@@ -61,9 +61,8 @@ def run_one(job: tuple[str, float, int]) -> dict[str, Any]:
     from busenergy_ros.core import diagnose as D
     from busenergy_ros.core.estimator import FilterSettings
     from busenergy_ros.core.model import VehicleModel
-    from busenergy_ros.core.params import ParamsFile, load_params_file, validate_params
-    from busenergy_ros.core.powertrain import LossMap
-    from busenergy_ros.core.route import Route
+    from busenergy_ros.core.params import load_params_file
+    from busenergy_ros.core.settings import settings_from_values
     from busenergy_ros.synth.driver import generate_trip
     from busenergy_ros.synth.plant import PlantConfig
     from busenergy_ros.synth.route_gen import make_route
@@ -76,14 +75,14 @@ def run_one(job: tuple[str, float, int]) -> dict[str, Any]:
         rt.write_csv(Path(tmp) / 'route.csv')
         write_loss_map(Path(tmp) / 'loss_map.csv', 1, 2500.0)
         values['powertrain.loss_map_file'] = 'loss_map.csv'
-        pf = ParamsFile(values=validate_params(values), base_dir=Path(tmp))
-        route = Route.from_csv(Path(tmp) / 'route.csv', pf['route.grade_smoothing_m'])
-        model = VehicleModel.from_params(pf, LossMap.from_csv(Path(tmp) / 'loss_map.csv'))
+        values['route_file'] = 'route.csv'
+        settings = settings_from_values(values, Path(tmp))
+        model = VehicleModel.from_settings(settings)
         trip, _ = generate_trip(rt, PlantConfig.baseline(**knobs(effect, magnitude)),
                                 seed=sc.seed)
-        series = D.build_series(trip, FilterSettings.from_params(pf))
-        diag = D.diagnose(series, D.Spec(model, route),
-                          calibration_uncertainty=pf['diagnose.calibration_uncertainty'])
+        series = D.build_series(trip, FilterSettings.from_settings(settings.estimator))
+        diag = D.diagnose(series, D.Spec(model, settings.route.route),
+                          calibration_uncertainty=settings.diagnose.calibration_uncertainty)
     return {'effect': effect, 'magnitude': magnitude, 'seed': seed, 'names': diag.names}
 
 

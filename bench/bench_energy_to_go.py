@@ -36,9 +36,10 @@ from busenergy_ros.core.constants import J_PER_KWH  # noqa: E402
 from busenergy_ros.core.energy_to_go import (DrivingClass, EnergyToGoPredictor,  # noqa: E402
                                              ProfileSettings)
 from busenergy_ros.core.model import VehicleModel  # noqa: E402
-from busenergy_ros.core.params import ParamError, load_params_file, validate_params  # noqa: E402
+from busenergy_ros.core.params import ParamError, load_params_file  # noqa: E402
 from busenergy_ros.core.powertrain import LossMapError  # noqa: E402
 from busenergy_ros.core.route import Route  # noqa: E402
+from busenergy_ros.core.settings import load_settings, settings_from_values  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / 'config' / 'estimator.yaml'
@@ -78,9 +79,9 @@ def learned_class(route: Route, seed: int = 8) -> DrivingClass:
 def load_model() -> VehicleModel:
     """The bundled vehicle with its loss map (constant efficiencies without the file)."""
     try:
-        return VehicleModel.from_params(load_params_file(CONFIG))
+        return VehicleModel.from_settings(load_settings(CONFIG, load_route=False))
     except (ParamError, LossMapError, OSError):
-        return VehicleModel.from_params(validate_params({
+        return VehicleModel.from_settings(settings_from_values({
             'vehicle.mass_kg': 15000.0, 'vehicle.frontal_area_m2': 8.2,
             'vehicle.drag_coefficient': 0.7, 'vehicle.rolling_resistance_coefficient': 0.0085,
             'vehicle.wheel_radius_m': 0.48, 'vehicle.gear_ratio': 6.2}))
@@ -149,7 +150,7 @@ def _write_params(folder: Path, route_csv: Path) -> Path:
 def _replay(bag: Path, params_path: Path) -> tuple[dict[str, Any], Any]:
     from busenergy_ros import bagio
     from busenergy_ros.core.replay import replay_vectorized, score
-    params = load_params_file(params_path)
+    params = load_settings(params_path)
     trip = bagio.read_trip(bag)
     result = replay_vectorized(trip, params)   # the same report as the streaming replay
     return score(result, str(bag)), result

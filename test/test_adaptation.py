@@ -9,7 +9,7 @@ import pytest
 
 from busenergy_ros.core.adaptation import OnlineAdapter
 from busenergy_ros.core.model import VehicleModel
-from busenergy_ros.core.params import validate_params
+from busenergy_ros.core.settings import settings_from_values
 from busenergy_ros.core.powertrain import LossMap
 
 BASE = {
@@ -28,8 +28,8 @@ def loss_map() -> LossMap:
 
 
 def declared(with_map: bool) -> VehicleModel:
-    return VehicleModel.from_params(validate_params(BASE),
-                                    loss_map=loss_map() if with_map else None)
+    settings = settings_from_values(BASE, load_loss_map=False)
+    return VehicleModel.from_settings(settings.with_loss_map(loss_map() if with_map else None))
 
 
 def drive_cycle(n: int, seed: int) -> list[tuple[float, float, float]]:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from busenergy_ros.core.params import load_params_file
+from busenergy_ros.core.settings import load_settings
 from busenergy_ros.core.replay import energy_to_go_block, run_replay
 from busenergy_ros.synth.driver import generate_trip
 from busenergy_ros.synth.plant import PlantConfig
@@ -30,7 +30,7 @@ pytestmark = pytest.mark.slow
 def test_adaptation_follows_a_load_far_from_the_declared_mass(extra_kg: float) -> None:
     trip, truth = generate_trip(make_route('city'), PlantConfig(extra_mass_kg=extra_kg),
                                 seed=303)
-    params = load_params_file(PARAMS)
+    params = load_settings(PARAMS)
     on = run_replay(trip, params, adaptation=True)
     off = run_replay(trip, params, adaptation=False)
     true_end_kg = float(truth.mass_kg[-1])

@@ -24,11 +24,11 @@ import pytest
 from busenergy_ros.core import diagnose as D
 from busenergy_ros.core.estimator import FilterSettings, StreamingEstimator, predict_trip
 from busenergy_ros.core.model import VehicleModel
-from busenergy_ros.core.params import (ParamsFile, load_params_file, params_to_yaml,
-                                       validate_params)
+from busenergy_ros.core.params import load_params_file, params_to_yaml
 from busenergy_ros.core.powertrain import LossMap
 from busenergy_ros.core.replay import energy_block, power_block
 from busenergy_ros.core.route import Route
+from busenergy_ros.core.settings import Settings, load_settings
 from busenergy_ros.synth.driver import generate_trip
 from busenergy_ros.synth.plant import PlantConfig
 from busenergy_ros.synth.route_gen import SHORT_HIDDEN_RAMP, make_route
@@ -43,7 +43,7 @@ CALIBRATED = {'vehicle.drag_coefficient': 0.65, 'vehicle.rolling_resistance_coef
 
 @dataclass
 class Setup:
-    params: ParamsFile
+    params: Settings
     route: Route
     model: VehicleModel
     route_truth: Any
@@ -61,22 +61,22 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> Setup:
     values['powertrain.loss_map_file'] = 'loss_map.csv'
     values['route_file'] = 'route.csv'
     (d / 'params.yaml').write_text(params_to_yaml(values))
-    params = load_params_file(d / 'params.yaml')
-    route = Route.from_csv(d / 'route.csv', params['route.grade_smoothing_m'])
-    return Setup(params, route, VehicleModel.from_params(params), rt)
+    params = load_settings(d / 'params.yaml')
+    assert params.route.route is not None
+    return Setup(params, params.route.route, VehicleModel.from_settings(params), rt)
 
 
 def _diagnose(setup: Setup, trip: Any) -> tuple[D.Series, D.Diagnosis]:
-    series = D.build_series(trip, FilterSettings.from_params(setup.params))
+    series = D.build_series(trip, FilterSettings.from_settings(setup.params.estimator))
     return series, D.diagnose(series, D.Spec(setup.model, setup.route))
 
 
-def _learned(setup: Setup, diag: D.Diagnosis) -> tuple[ParamsFile, Route]:
+def _learned(setup: Setup, diag: D.Diagnosis) -> tuple[Settings, Route]:
     values = D.learned_values(setup.params.values, diag)
-    values['powertrain.loss_map_file'] = str(setup.params.resolve('powertrain.loss_map_file'))
+    values['powertrain.loss_map_file'] = str(setup.params.powertrain.loss_map_path)
     values['route_file'] = ''
-    pf = ParamsFile(values=validate_params(values), base_dir=setup.params.base_dir)
-    return pf, diag.spec.route or setup.route
+    learned = setup.params.with_values(values).with_route(None)
+    return learned, diag.spec.route or setup.route
 
 
 def _errors(res: Any) -> dict[str, float]:

@@ -27,7 +27,7 @@ from busenergy_ros.core.diagnose.selection import signature_significant
 from busenergy_ros.core.estimator import FilterSettings
 from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.params import load_params_file
-from busenergy_ros.core.route import Route
+from busenergy_ros.core.settings import load_settings
 from busenergy_ros.synth.scenarios import Scenario, build
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,14 +38,13 @@ def _diagnose(tmp_path: Path, sc: Scenario) -> tuple[D.Series, D.Diagnosis, dict
     from busenergy_ros.tools.common import load_diagnose_trip as _load_trip
     base = dict(load_params_file(ROOT / 'config' / 'estimator.yaml').values)
     truth = build(sc, tmp_path / sc.name, base)
-    params = load_params_file(tmp_path / sc.name / 'params.yaml')
-    route_file = params.resolve('route_file')
-    assert route_file is not None
-    route = Route.from_csv(route_file, params['route.grade_smoothing_m'])
+    settings = load_settings(tmp_path / sc.name / 'params.yaml')
+    route = settings.route.route
+    assert route is not None
     series = D.build_series(_load_trip(str(tmp_path / sc.name / 'A')),
-                            FilterSettings.from_params(params))
-    diag = D.diagnose(series, D.Spec(VehicleModel.from_params(params), route),
-                      calibration_uncertainty=params['diagnose.calibration_uncertainty'])
+                            FilterSettings.from_settings(settings.estimator))
+    diag = D.diagnose(series, D.Spec(VehicleModel.from_settings(settings), route),
+                      calibration_uncertainty=settings.diagnose.calibration_uncertainty)
     return series, diag, truth['trips']['A']['values']
 
 
@@ -107,13 +106,11 @@ def test_rolling_resistance_and_headwind_fitted_jointly(tmp_path: Path) -> None:
     from busenergy_ros.tools.common import load_diagnose_trip as _load_trip
     base_values = dict(load_params_file(ROOT / 'config' / 'estimator.yaml').values)
     build(sc, tmp_path / sc.name, base_values)
-    params = load_params_file(tmp_path / sc.name / 'params.yaml')
-    route_file = params.resolve('route_file')
-    assert route_file is not None
+    settings = load_settings(tmp_path / sc.name / 'params.yaml')
+    assert settings.route.route is not None
     series = D.build_series(_load_trip(str(tmp_path / sc.name / 'A')),
-                            FilterSettings.from_params(params))
-    base = D.Spec(VehicleModel.from_params(params),
-                  Route.from_csv(route_file, params['route.grade_smoothing_m']))
+                            FilterSettings.from_settings(settings.estimator))
+    base = D.Spec(VehicleModel.from_settings(settings), settings.route.route)
     by = {e.name: e for e in EFFECTS}
     pair = (by['headwind'], by['rolling_resistance'])
     ok = series.ok

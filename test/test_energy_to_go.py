@@ -12,7 +12,7 @@ from busenergy_ros.core.energy_to_go import (DrivingClass, EnergyToGoPredictor, 
                                              format_class_schedule, parse_class_schedule,
                                              pick_class, route_with_classes, speed_profile)
 from busenergy_ros.core.model import VehicleModel
-from busenergy_ros.core.params import validate_params
+from busenergy_ros.core.settings import settings_from_values
 from busenergy_ros.core.route import Route, RouteError
 
 BASE = {
@@ -25,7 +25,7 @@ BASE = {
 
 def model(**over: float) -> VehicleModel:
     """Constant-efficiency model from the parameter table (no files)."""
-    return VehicleModel.from_params(validate_params({**BASE, **over}))
+    return VehicleModel.from_settings(settings_from_values({**BASE, **over}))
 
 
 def route(s: list[float], limit: list[float], dwell: list[float] | None = None,

@@ -200,10 +200,10 @@ def test_energy_accounting_keeps_discharge_and_regen_apart() -> None:
 
 
 def test_standstill_predicts_aux_power_from_the_bundled_params() -> None:
-    from busenergy_ros.core.params import load_params_file
-    params = load_params_file(ROOT / 'config' / 'estimator.yaml',
-                              overrides={'powertrain.aux_power_w': 4000.0})
-    est = StreamingEstimator.from_params(params, load_route=False)
+    from busenergy_ros.core.settings import load_settings
+    settings = load_settings(ROOT / 'config' / 'estimator.yaml',
+                             overrides={'powertrain.aux_power_w': 4000.0}, load_route=False)
+    est = StreamingEstimator.from_settings(settings)
     for k in range(20):
         res = est.on_velocity(0.1 * k, 0.0)
     assert res is not None and res.predicted_power_w == 4000.0

@@ -8,10 +8,21 @@ import numpy as np
 import pytest
 
 from busenergy_ros.core import fleet_health as H
+from busenergy_ros.core.settings import Settings, settings_from_values
 
 DAY_S = 86400.0
 FR = next(hp for hp in H.HEALTH_PARAMETERS if hp.key == 'rolling_resistance_coefficient')
 AUX = next(hp for hp in H.HEALTH_PARAMETERS if hp.key == 'aux_power_w')
+
+
+#: The required vehicle parameters (any plausible values: the tests set what they use).
+VEHICLE = {'vehicle.mass_kg': 15000.0, 'vehicle.frontal_area_m2': 8.0,
+           'vehicle.drag_coefficient': 0.7, 'vehicle.rolling_resistance_coefficient': 0.008,
+           'vehicle.wheel_radius_m': 0.48, 'vehicle.gear_ratio': 10.0}
+
+
+def _settings(**values: float) -> Settings:
+    return settings_from_values({**VEHICLE, **values}, load_route=False, load_loss_map=False)
 
 
 def _days(n: int) -> np.ndarray:
@@ -68,8 +79,8 @@ def test_order_is_by_time_not_by_input_order() -> None:
 
 
 def test_trip_values_take_the_learned_value_else_the_declared() -> None:
-    declared = H.declared_values({'vehicle.rolling_resistance_coefficient': 0.0079,
-                                  'powertrain.aux_power_w': 500.0})
+    declared = H.declared_values(_settings(**{'vehicle.rolling_resistance_coefficient': 0.0079,
+                                              'powertrain.aux_power_w': 500.0}))
     none = H.trip_values([{'name': 'none', 'parameters': {}}], declared)
     assert none['rolling_resistance.rolling_resistance_coefficient'] == 0.0079
     assert none['aux_power.aux_power_w'] == 500.0
@@ -82,7 +93,7 @@ def test_trip_values_take_the_learned_value_else_the_declared() -> None:
 
 
 def test_vehicle_health_lists_flags_and_needs_enough_trips() -> None:
-    declared = H.declared_values({'vehicle.rolling_resistance_coefficient': 0.0079})
+    declared = H.declared_values(_settings(**{'vehicle.rolling_resistance_coefficient': 0.0079}))
     base = H.trip_values([], declared)
     trips = [dict(base, **{'aux_power.aux_power_w': 6000.0 if k >= 5 else 0.0})
              for k in range(10)]
@@ -100,7 +111,7 @@ def test_a_drift_split_between_look_alikes_is_one_road_load_drift() -> None:
     # neither series is clean, their sum in wheel force at 10 m/s is.
     params = {'vehicle.rolling_resistance_coefficient': 0.0080, 'vehicle.mass_kg': 15000.0,
               'vehicle.drag_coefficient': 0.65, 'vehicle.frontal_area_m2': 8.2}
-    declared = H.declared_values(params)
+    declared = H.declared_values(_settings(**params))
     trips = []
     for k in range(10):
         fr = 0.0080 + 0.0040 * k / 9

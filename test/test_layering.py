@@ -104,3 +104,28 @@ def test_tool_helpers_import_no_tool(path: Path) -> None:
     """A helper module in tools/ (common, fleet_page) is shared, so it imports no tool."""
     bad = sorted(m for m in imported_modules(path) if m in TOOL_MODULES)
     assert not bad, f'{module_name(path)} imports the tool(s) {bad}'
+
+
+#: The core modules that may see a parameters file: its reader and the typed-settings loader.
+PARAMS_FILE_MODULES = frozenset({'busenergy_ros.core.params', 'busenergy_ros.core.settings'})
+
+
+@pytest.mark.parametrize('path', modules_under('core'), ids=lambda p: module_name(p))
+def test_configuration_is_resolved_once_at_the_edge(path: Path) -> None:
+    """Issue 9: the core takes typed settings; no constructor unpacks a parameters file.
+
+    Outside :mod:`~busenergy_ros.core.params` and :mod:`~busenergy_ros.core.settings`, no core
+    module imports the parameters-file reader or its raw form (``ParamsFile``,
+    ``load_params_file``), and no class offers a ``from_params`` constructor.
+    """
+    name = module_name(path)
+    if name in PARAMS_FILE_MODULES:
+        return
+    raw = {'busenergy_ros.core.params.ParamsFile', 'busenergy_ros.core.params.load_params_file'}
+    bad = sorted(imported_modules(path) & raw)
+    assert not bad, f'{name} imports {bad}'
+    tree = ast.parse(path.read_text(encoding='utf-8'))
+    ctors = sorted(f'{cls.name}.{fn.name}' for cls in ast.walk(tree)
+                   if isinstance(cls, ast.ClassDef) for fn in cls.body
+                   if isinstance(fn, ast.FunctionDef) and fn.name == 'from_params')
+    assert not ctors, f'{name} defines {ctors}'

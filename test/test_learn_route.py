@@ -17,6 +17,7 @@ import pytest
 from busenergy_ros.core.energy_to_go import driving_classes, parse_class_schedule
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.params import load_params_file, params_to_yaml
+from busenergy_ros.core.settings import load_settings
 from busenergy_ros.core.route import Route
 from busenergy_ros.synth import route_set
 from busenergy_ros.synth.route_gen import make_route
@@ -159,7 +160,7 @@ def test_peak_and_offpeak_learned_apart(learned: Path) -> None:
 def _replay(bag: Path, params: Path) -> dict[str, Any]:
     from busenergy_ros import bagio
     from busenergy_ros.core.replay import run_replay, score
-    result = run_replay(bagio.read_trip(bag), load_params_file(params))
+    result = run_replay(bagio.read_trip(bag), load_settings(params))
     out: dict[str, Any] = score(result, str(bag))
     return out
 
@@ -203,7 +204,7 @@ def test_one_trip_works_with_a_note(trips: dict[str, Any], tmp_path: Path) -> No
     every = driving_classes(Route.from_csv(out / 'route.csv'))['all']
     assert not every.spread_known
     assert report['classes']['all']['energy_to_go_std_at_start_kwh'] is None
-    live = LiveEstimator(load_params_file(out / 'params.yaml'))
+    live = LiveEstimator(load_settings(out / 'params.yaml'))
     assert live.class_name == 'all'
     band = live.energy_to_go_band_j()
     e = live.energy_to_go_j()
@@ -250,7 +251,7 @@ def test_bad_inputs_exit_2_and_write_nothing(trips: dict[str, Any], tmp_path: Pa
 def test_class_picked_by_time_of_day(learned: Path) -> None:
     params = load_params_file(learned / 'params.yaml')
     schedule = parse_class_schedule(params['energy_to_go.classes'])
-    live = LiveEstimator(params)
+    live = LiveEstimator(load_settings(params))
     assert live.class_name == 'all'  # before the first speed sample
     peak_hour = next(a for name, w in schedule if name == 'peak' for a, _ in w)
     live.clock_offset_s = 86400.0 * 20000 + (peak_hour + 0.1) * 3600.0
@@ -310,8 +311,9 @@ def test_vectorised_replay_picks_the_class_as_the_streaming_one(learned: Path,
     from busenergy_ros.core.replay import replay_report, run_replay, score
     trip = bagio.read_trip(trips['bags'][EVAL_PEAK])
     params = load_params_file(learned / 'params.yaml')
-    fast = replay_report(trip, params)['energy_to_go']
-    slow = score(run_replay(trip, params), '')['energy_to_go']
+    settings = load_settings(params)
+    fast = replay_report(trip, settings)['energy_to_go']
+    slow = score(run_replay(trip, settings), '')['energy_to_go']
     assert fast['class'] == slow['class'] == 'peak'
     for key in ('mae_pct_of_trip', 'band_coverage', 'band_mean_width_pct_of_trip'):
         assert fast[key] == pytest.approx(slow[key], rel=1e-6, abs=1e-9), key

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from busenergy_ros.core.live import ERROR, OK, STALE, TASKS, WARN, LiveEstimator
-from busenergy_ros.core.params import ParamsFile, validate_params
+from busenergy_ros.core.settings import Settings, settings_from_values
 from busenergy_ros.core.route import Route
 
 BASE = {
@@ -19,8 +19,8 @@ BASE = {
 }
 
 
-def params(tmp_path: Path, **over: object) -> ParamsFile:
-    return ParamsFile(values=validate_params({**BASE, **over}), base_dir=tmp_path)
+def params(tmp_path: Path, **over: object) -> Settings:
+    return settings_from_values({**BASE, **over}, tmp_path)
 
 
 def flat_route(length: float = 2000.0) -> Route:

@@ -31,6 +31,7 @@ from std_msgs.msg import Float64, Float64MultiArray
 
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.params import PARAMS, ParamError, load_params_file
+from busenergy_ros.core.settings import load_settings
 from busenergy_ros.node import conversions as conv
 from busenergy_ros.node.diagnostics import merge_records, status_to_msg
 from busenergy_ros.node.estimator_node import EstimatorNode, find_params_file
@@ -161,7 +162,7 @@ def test_predicted_power_matches_core_and_energy_to_go_is_latched(context: Conte
             h.executor.spin_once(timeout_sec=0.0)
         h.spin_until(lambda: len(power) >= len(samples), what='predicted_power')
 
-        ref = LiveEstimator(load_params_file(CONFIG))
+        ref = LiveEstimator(load_settings(CONFIG))
         ref.on_temperature(T0_S, 5.0)
         ref.on_pressure(T0_S, 98_000.0)
         ref.on_humidity(T0_S, 0.8)

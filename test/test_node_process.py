@@ -31,7 +31,7 @@ from sensor_msgs.msg import FluidPressure, RelativeHumidity, Temperature
 from std_msgs.msg import Float64
 
 from busenergy_ros.core.live import LiveEstimator
-from busenergy_ros.core.params import load_params_file
+from busenergy_ros.core.settings import load_settings
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / 'config' / 'estimator.yaml'
@@ -189,7 +189,7 @@ def test_process_outputs_match_core_and_exit_cleanly(tmp_path: Path, probe: Prob
         probe.spin_until(lambda: len(power) >= len(samples), 20.0, 'predicted_power', proc)
         probe.spin_until(lambda: len(etg) > 0, 10.0, 'energy_to_go', proc)
 
-        ref = LiveEstimator(load_params_file(CONFIG))
+        ref = LiveEstimator(load_settings(CONFIG))
         ref.on_temperature(T0_S, -5.0)
         ref.on_pressure(T0_S, 101_000.0)
         ref.on_humidity(T0_S, 0.3)

@@ -11,6 +11,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 
 from busenergy_ros import bagio
 from busenergy_ros.core.params import load_params_file
+from busenergy_ros.core.settings import load_settings
 from busenergy_ros.core.replay import run_replay
 from busenergy_ros.tools import replay
 
@@ -61,7 +62,7 @@ def test_operating_points_flag_extrapolation_with_a_small_map(tmp_path: Path) ->
     keep = np.abs(full.torques_nm) <= 1000.0  # a dyno that measured up to 1000 N m only
     small = tmp_path / 'small.csv'
     LossMap(full.speeds_rad_s, full.torques_nm[keep], full.loss_w[:, keep]).to_csv(small)
-    narrow = load_params_file(PARAMS, overrides={'powertrain.loss_map_file': str(small)})
+    narrow = load_settings(PARAMS, overrides={'powertrain.loss_map_file': str(small)})
     trip = bagio.read_trip(REFERENCE)
     share = operating_point_block(run_replay(trip, narrow))['loss_map_extrapolated_share']
     assert 0.05 < share < 0.6
@@ -86,7 +87,7 @@ def test_bundled_trip_error_bands(reference_report: dict) -> None:
 
 
 def test_undeclared_downhill_shows_as_a_localized_regen_error() -> None:
-    params = load_params_file(PARAMS)
+    params = load_settings(PARAMS)
     result = run_replay(bagio.read_trip(REFERENCE), params)
     ok = np.isfinite(result.measured_w)
     dt = np.diff(result.t_s, prepend=result.t_s[0])
@@ -274,7 +275,7 @@ def test_output_never_half_written(tmp_path: Path) -> None:
 
 
 def test_looped_trip_reports_the_last_pass_consistently() -> None:
-    params = load_params_file(PARAMS)
+    params = load_settings(PARAMS)
     one = _small_trip(n=600)
     # A bag recorded from a player that looped: the speed stamps start again at 0, the log
     # times (and so the Float64 sample times) go on, 60 s later.

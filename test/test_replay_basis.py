@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from busenergy_ros.core.params import load_params_file
+from busenergy_ros.core.settings import load_settings
 from busenergy_ros.core.replay import run_replay, score
 from busenergy_ros.synth.driver import generate_trip
 from busenergy_ros.synth.plant import PlantConfig
@@ -20,8 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope='module')
 def trip_and_params() -> tuple[Any, Any]:
     trip, _ = generate_trip(make_route('short'), PlantConfig.baseline(), seed=21)
-    params = load_params_file(ROOT / 'config' / 'estimator.yaml',
-                              overrides={'route_file': ''})
+    params = load_settings(ROOT / 'config' / 'estimator.yaml', overrides={'route_file': ''})
     return trip, params
 
 

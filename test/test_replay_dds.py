@@ -46,7 +46,7 @@ from sensor_msgs.msg import FluidPressure, RelativeHumidity, Temperature
 from std_msgs.msg import Float64
 
 from busenergy_ros import bagio
-from busenergy_ros.core.params import load_params_file
+from busenergy_ros.core.settings import load_settings
 from busenergy_ros.core.replay import merged_order, run_replay
 
 REPO = Path(__file__).resolve().parents[1]
@@ -105,7 +105,7 @@ def stamp(t0_ns: int, t_s: float) -> Time:
 
 def test_bag_over_dds_matches_in_process_replay(tmp_path: Path) -> None:
     trip = truncated_trip()
-    expected = run_replay(trip, load_params_file(CONFIG))
+    expected = run_replay(trip, load_settings(CONFIG))
     env = dict(os.environ)
     env['PYTHONPATH'] = os.pathsep.join(p for p in (str(REPO), env.get('PYTHONPATH', '')) if p)
     log_path = tmp_path / 'node.log'

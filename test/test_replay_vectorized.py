@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from busenergy_ros import bagio
-from busenergy_ros.core.params import load_params_file
+from busenergy_ros.core.settings import load_settings
 from busenergy_ros.core.replay import replay_report, replay_vectorized, run_replay, score
 from busenergy_ros.synth.driver import generate_trip
 from busenergy_ros.synth.plant import PlantConfig
@@ -52,7 +52,7 @@ def _both(trip: Any, params: Any, **kw: Any) -> tuple[dict[str, Any], dict[str, 
 
 def test_bundled_trip_same_report_with_and_without_adaptation() -> None:
     trip = bagio.read_trip(ROOT / 'bags' / 'reference_trip')
-    params = load_params_file(PARAMS)
+    params = load_settings(PARAMS)
     for adaptation in (None, False):
         stream, vec = _both(trip, params, adaptation=adaptation)
         assert_same_report(stream, vec)
@@ -67,7 +67,7 @@ def generated() -> Any:
 
 
 def test_generated_trip_with_gaps_drops_and_rejected_samples(generated: Any) -> None:
-    params = load_params_file(PARAMS, overrides={'route_file': ''})
+    params = load_settings(PARAMS, overrides={'route_file': ''})
     rng = np.random.default_rng(4)
     trip = generated
     keep_v = rng.random(len(trip.velocity_t_s)) > 0.05  # 5 % dropped
@@ -87,7 +87,7 @@ def test_generated_trip_with_gaps_drops_and_rejected_samples(generated: Any) -> 
     assert stream['energy']['excluded_s'] > 25.0
     assert_same_report(stream, vec)
     # With a route (energy to go at 1 Hz and the adaptation feeding it).
-    route_params = load_params_file(PARAMS, overrides={'route_file': ''})
+    route_params = load_settings(PARAMS, overrides={'route_file': ''})
     route_trip = dataclasses.replace(bad)
     stream, vec = _both(route_trip, route_params, adaptation=True)
     assert_same_report(stream, vec)
@@ -95,7 +95,7 @@ def test_generated_trip_with_gaps_drops_and_rejected_samples(generated: Any) -> 
 
 def test_generated_trip_with_route_and_reset(generated: Any, tmp_path: Path) -> None:
     make_route('short').write_csv(tmp_path / 'route.csv')
-    params = load_params_file(PARAMS, overrides={'route_file': str(tmp_path / 'route.csv')})
+    params = load_settings(PARAMS, overrides={'route_file': str(tmp_path / 'route.csv')})
     stream, vec = _both(generated, params)
     assert vec['energy_to_go'] is not None
     assert_same_report(stream, vec)
@@ -114,7 +114,7 @@ def test_generated_trip_with_route_and_reset(generated: Any, tmp_path: Path) -> 
 
 def test_vectorised_series_match_the_streaming_ones() -> None:
     trip = bagio.read_trip(ROOT / 'bags' / 'second_trip')
-    params = load_params_file(PARAMS)
+    params = load_settings(PARAMS)
     a = run_replay(trip, params)
     b = replay_vectorized(trip, params)
     for name in ('t_s', 'predicted_w', 'position_m', 'cum_pred_discharged_j', 'power_t_s',

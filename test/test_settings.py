@@ -58,12 +58,20 @@ def test_load_settings_reads_the_files_once_and_keeps_the_values() -> None:
     assert (s.powertrain.loss_map is not None) == bool(pf['powertrain.loss_map_file'])
     assert s.route.route_path == pf.resolve('route_file')
     assert s.route.route is not None and s.route.route.length_m > 0.0
-    # The typed constructors give what the dotted ones gave.
-    typed, dotted = VehicleModel.from_settings(s), VehicleModel.from_params(pf)
-    assert typed.loss_map is s.powertrain.loss_map and dotted.loss_map is not None
-    assert (typed.loss_map.loss_w == dotted.loss_map.loss_w).all()
-    assert dataclasses.replace(typed, loss_map=None) == dataclasses.replace(dotted, loss_map=None)
-    assert FilterSettings.from_settings(s.estimator) == FilterSettings.from_params(pf)
+    # The typed constructors take every value from the file, and the loaded map as it is.
+    model = VehicleModel.from_settings(s)
+    assert model.loss_map is s.powertrain.loss_map
+    for attr, name in (('mass_kg', 'vehicle.mass_kg'), ('gear_ratio', 'vehicle.gear_ratio'),
+                       ('drag_coefficient', 'vehicle.drag_coefficient'),
+                       ('max_regen_power_w', 'powertrain.max_regen_power_w'),
+                       ('aux_power_w', 'powertrain.aux_power_w'),
+                       ('headwind_mps', 'environment.headwind_mps'),
+                       ('regen_efficiency_scale', 'powertrain.regen_efficiency_scale')):
+        assert getattr(model, attr) == pf[name], name
+    fs = FilterSettings.from_settings(s.estimator)
+    assert (fs.window_samples, fs.filter_window_samples, fs.polynomial_order, fs.max_gap_s) == (
+        pf['estimator.derivative_window_samples'], pf['estimator.filter_window_samples'],
+        pf['estimator.filter_polynomial_order'], pf['estimator.max_gap_s'])
     est = StreamingEstimator.from_settings(s)
     assert est.route is s.route.route  # no second read
 

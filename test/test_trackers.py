@@ -9,7 +9,7 @@ import pytest
 from busenergy_ros.core.adaptation import OnlineAdapter
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.model import VehicleModel
-from busenergy_ros.core.params import ParamsFile, validate_params
+from busenergy_ros.core.settings import Settings, settings_from_values
 from busenergy_ros.core.trackers import MassTracker, ScalarTracker, TrackerSample
 
 BASE = {
@@ -19,8 +19,8 @@ BASE = {
 }
 
 
-def _params(tmp_path: Path) -> ParamsFile:
-    return ParamsFile(values=validate_params(dict(BASE)), base_dir=tmp_path)
+def _params(tmp_path: Path) -> Settings:
+    return settings_from_values(BASE, tmp_path)
 
 
 def _aux_tracker(model: VehicleModel) -> ScalarTracker:
@@ -30,7 +30,7 @@ def _aux_tracker(model: VehicleModel) -> ScalarTracker:
 
 
 def test_aux_tracker_follows_an_on_step_and_dates_it(tmp_path: Path) -> None:
-    model = VehicleModel.from_params(_params(tmp_path))
+    model = VehicleModel.from_settings(_params(tmp_path))
     tr = _aux_tracker(model)
     rng = np.random.default_rng(1)
     for k in range(3000):   # 300 s at standstill, HVAC 2 kW then 7 kW from t = 150 s
@@ -45,7 +45,7 @@ def test_aux_tracker_follows_an_on_step_and_dates_it(tmp_path: Path) -> None:
 
 
 def test_mass_tracker_reopens_only_after_a_stop(tmp_path: Path) -> None:
-    model = VehicleModel.from_params(_params(tmp_path))
+    model = VehicleModel.from_settings(_params(tmp_path))
     tr = MassTracker(OnlineAdapter(model), door_std_kg=2000.0)
     tr.update(model, TrackerSample(0.0, 5.0, 0.5, 0.0, 1.2, 80000.0))
     for k in range(15):   # 1.5 s standstill: not a stop

@@ -39,15 +39,13 @@ import math
 import re
 from dataclasses import dataclass
 from statistics import NormalDist
-from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
 from busenergy_ros.core.constants import ISA_AIR_DENSITY_KG_M3
 from busenergy_ros.core.model import VehicleModel, grade_sin_cos
-from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.route import Route, RouteError
 
 if TYPE_CHECKING:
@@ -97,16 +95,6 @@ class ProfileSettings:
         """The profile's part of the typed ``energy_to_go`` section."""
         return cls(accel_mps2=etg.accel_mps2, decel_mps2=etg.decel_mps2, step_m=etg.step_m,
                    stop_dwell_scale=etg.stop_dwell_scale)
-
-    @classmethod
-    def from_params(cls, params: ParamsFile | Mapping[str, Any]) -> ProfileSettings:
-        """Read the ``energy_to_go.*`` parameters."""
-        v = params.values if isinstance(params, ParamsFile) else params
-        return cls(accel_mps2=v['energy_to_go.accel_mps2'],
-                   decel_mps2=v['energy_to_go.decel_mps2'],
-                   step_m=v['energy_to_go.step_m'],
-                   stop_dwell_scale=v['energy_to_go.stop_dwell_scale'])
-
 
 def _profile_grid(route: Route, step_m: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Grid positions, speed constraint [m/s] and dwell [s] at each grid point.

@@ -75,7 +75,6 @@ from collections import deque
 from dataclasses import dataclass, field
 from operator import mul
 from pathlib import Path
-from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -86,7 +85,6 @@ from busenergy_ros.core.atmosphere import (STANDARD_PRESSURE_PA, STANDARD_RELATI
                                            air_density_scalar)
 from busenergy_ros.core.constants import HUMIDITY_RANGE, PRESSURE_RANGE_PA, TEMPERATURE_RANGE_C
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
-from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.route import Route
 
 if TYPE_CHECKING:
@@ -145,21 +143,6 @@ class FilterSettings:
                    negative_speed_tolerance_mps=est.negative_speed_tolerance_mps,
                    max_abs_power_w=est.max_abs_power_w,
                    power_lag_s=est.power_lag_s)
-
-    @classmethod
-    def from_params(cls, params: ParamsFile | Mapping[str, Any]) -> FilterSettings:
-        """Read the ``estimator.*`` parameters (older callers; new code: :meth:`from_settings`)."""
-        v = params.values if isinstance(params, ParamsFile) else params
-        return cls(window_samples=v['estimator.derivative_window_samples'],
-                   filter_window_samples=v.get('estimator.filter_window_samples', 31),
-                   polynomial_order=v.get('estimator.filter_polynomial_order', 5),
-                   speed_noise_mps=v.get('estimator.speed_noise_mps', 0.03),
-                   variance_correction=v.get('estimator.energy_variance_correction', True),
-                   max_gap_s=v['estimator.max_gap_s'],
-                   max_speed_mps=v['estimator.max_speed_mps'],
-                   negative_speed_tolerance_mps=v['estimator.negative_speed_tolerance_mps'],
-                   max_abs_power_w=v['estimator.max_abs_power_w'],
-                   power_lag_s=v['estimator.power_lag_s'])
 
 
 #: Moving speed above which third differences feed the noise estimate [m/s].
@@ -323,18 +306,6 @@ class StreamingEstimator:
         """Build model, route and filter settings from typed settings (no I/O)."""
         return cls(model=VehicleModel.from_settings(settings), route=settings.route.route,
                    settings=FilterSettings.from_settings(settings.estimator))
-
-    @classmethod
-    def from_params(cls, params: ParamsFile, route: Route | None = None,
-                    load_route: bool = True) -> StreamingEstimator:
-        """Older callers: resolve ``params`` (:func:`~busenergy_ros.core.settings.load_settings`
-        reads the loss map and, unless ``route`` is given or ``load_route`` is False, the
-        route) and build with :meth:`from_settings`."""
-        from busenergy_ros.core.settings import load_settings
-        settings = load_settings(params, load_route=load_route and route is None)
-        if route is not None:
-            settings = settings.with_route(route)
-        return cls.from_settings(settings)
 
     # ---- state -------------------------------------------------------------------------
     _SHARED = ('model', 'route', 'settings')

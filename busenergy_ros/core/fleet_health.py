@@ -39,6 +39,7 @@ import numpy as np
 import numpy.typing as npt
 
 from busenergy_ros.core.constants import ISA_AIR_DENSITY_KG_M3
+from busenergy_ros.core.settings import FIELD_OF, Settings
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -53,10 +54,6 @@ _SECONDS_PER_DAY = 86400.0
 ROAD_LOAD_SPEED_MPS = 10.0
 RHO_STD_KG_M3 = ISA_AIR_DENSITY_KG_M3
 #: Declared vehicle values the derived road-load force needs (dotted name, default).
-_VEHICLE_KEYS = (('vehicle.mass_kg', 15000.0), ('vehicle.drag_coefficient', 0.7),
-                 ('vehicle.frontal_area_m2', 8.0), ('environment.gravity_mps2', 9.81))
-
-
 @dataclass(frozen=True)
 class HealthParameter:
     """One learned parameter that fleet health tracks.
@@ -86,12 +83,12 @@ class HealthParameter:
         """``<effect>.<key>``, the parameter's name in reports."""
         return f'{self.effect}.{self.key}'
 
-    def declared_value(self, params: Mapping[str, Any]) -> float:
-        """The declared value from a parameters mapping (0 when not declared)."""
+    def declared_value(self, settings: Settings) -> float:
+        """The declared value in the typed settings (0 when not declared)."""
         if self.declared is None:
             return 0.0
-        value = params.get(self.declared, 0.0)
-        return float(value) if isinstance(value, (int, float)) else 0.0
+        section, attr = FIELD_OF[self.declared]
+        return float(getattr(getattr(settings, section), attr))
 
     def threshold(self, declared: float, spread: float) -> float:
         """Smallest |drift| that is flagged, given the declared value and the spread."""
@@ -135,15 +132,17 @@ HEALTH_PARAMETERS: tuple[HealthParameter, ...] = (
 ROAD_LOAD = HEALTH_PARAMETERS[-1]
 
 
-def declared_values(params: Mapping[str, Any]) -> dict[str, float]:
+def declared_values(settings: Settings) -> dict[str, float]:
     """Declared value of every tracked parameter (keys: :attr:`HealthParameter.name`).
 
-    Also holds, under their dotted names, the vehicle values the derived road-load force needs.
+    Also holds, under their dotted names, the vehicle values the derived road-load force needs
+    (the record travels with a fleet row and into ``fleet.json``).
     """
-    out = {hp.name: hp.declared_value(params) for hp in HEALTH_PARAMETERS}
-    for key, default in _VEHICLE_KEYS:
-        value = params.get(key, default)
-        out[key] = float(value) if isinstance(value, (int, float)) else default
+    out = {hp.name: hp.declared_value(settings) for hp in HEALTH_PARAMETERS}
+    v = settings.vehicle
+    out.update({'vehicle.mass_kg': v.mass_kg, 'vehicle.drag_coefficient': v.drag_coefficient,
+                'vehicle.frontal_area_m2': v.frontal_area_m2,
+                'environment.gravity_mps2': settings.environment.gravity_mps2})
     return out
 
 
@@ -151,10 +150,9 @@ def extra_road_load_n(values: Mapping[str, float], declared: Mapping[str, float]
     """Extra wheel force at 10 m/s of the learned f_r and headwind over the declared ones [N]."""
     fr = 'rolling_resistance.rolling_resistance_coefficient'
     wind = 'headwind.headwind_mps'
-    mass = declared.get('vehicle.mass_kg', 15000.0)
-    g = declared.get('environment.gravity_mps2', 9.81)
-    cda = declared.get('vehicle.drag_coefficient', 0.7) * declared.get(
-        'vehicle.frontal_area_m2', 8.0)
+    mass = declared['vehicle.mass_kg']
+    g = declared['environment.gravity_mps2']
+    cda = declared['vehicle.drag_coefficient'] * declared['vehicle.frontal_area_m2']
     v = ROAD_LOAD_SPEED_MPS
     w, w0 = values.get(wind, 0.0), declared.get(wind, 0.0)
     drag = 0.5 * RHO_STD_KG_M3 * cda * ((v + w) * abs(v + w) - (v + w0) * abs(v + w0))

@@ -53,9 +53,9 @@ from busenergy_ros.core.energy_to_go import (ALL_CLASS, BAND_SIGMA, DrivingClass
                                              parse_class_schedule, pick_class)
 from busenergy_ros.core.estimator import SampleResult, StreamingEstimator, reject_speed_reason
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
-from busenergy_ros.core.params import ParamError, ParamsFile
+from busenergy_ros.core.params import ParamError
 from busenergy_ros.core.route import Route
-from busenergy_ros.core.settings import Settings, load_settings
+from busenergy_ros.core.settings import Settings
 from busenergy_ros.core.trackers import EffectTracker, MassTracker, TrackerSample
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
@@ -102,23 +102,17 @@ class LiveEstimator:
     """Streaming estimator + adaptation + energy to go + status (see module docstring).
 
     Args:
-        settings: The typed settings (:mod:`busenergy_ros.core.settings`), with the route
-            loaded (``settings.route.route``). A :class:`ParamsFile` is still accepted and
-            resolved with :func:`~busenergy_ros.core.settings.load_settings` (older callers).
+        settings: The typed settings (:mod:`busenergy_ros.core.settings`), with the loss map
+            and the route loaded (``settings.route.route``): no file is read here.
         route: Another route to use instead of the settings' one (named ``(given)``).
         adaptation: Override ``adaptation.enabled``.
-        load_route: With a :class:`ParamsFile` only: load ``route_file`` when ``route`` is
-            None.
 
     Raises:
-        ParamError: ``energy_to_go.classes`` cannot be parsed. With a :class:`ParamsFile`
-            also LossMapError, RouteError: from loading the model and the route.
+        ParamError: ``energy_to_go.classes`` cannot be parsed.
     """
 
-    def __init__(self, settings: Settings | ParamsFile, route: Route | None = None, *,
-                 adaptation: bool | None = None, load_route: bool = True) -> None:
-        if isinstance(settings, ParamsFile):
-            settings = load_settings(settings, load_route=load_route and route is None)
+    def __init__(self, settings: Settings, route: Route | None = None, *,
+                 adaptation: bool | None = None) -> None:
         if route is not None:
             settings = settings.with_route(route)
         self.settings = settings

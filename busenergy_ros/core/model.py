@@ -28,13 +28,11 @@ import math
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
-from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
-from busenergy_ros.core.params import ParamsFile
 from busenergy_ros.core.powertrain import LossMap, torque_limit_nm, torque_limit_scalar_nm
 
 if TYPE_CHECKING:
@@ -148,40 +146,6 @@ class VehicleModel:
             loss_map=p.loss_map,
             drive_efficiency_scale=p.drive_efficiency_scale,
             regen_efficiency_scale=p.regen_efficiency_scale,
-        )
-
-    @classmethod
-    def from_params(cls, params: ParamsFile | Mapping[str, Any],
-                    loss_map: LossMap | None = None) -> VehicleModel:
-        """Build from dotted parameters (older callers; new code: :meth:`from_settings`).
-
-        A :class:`ParamsFile` without ``loss_map`` is resolved through
-        :func:`~busenergy_ros.core.settings.load_settings` (which reads its loss map).
-        """
-        if loss_map is None and isinstance(params, ParamsFile):
-            from busenergy_ros.core.settings import load_settings
-            return cls.from_settings(load_settings(params, load_route=False))
-        v = params.values if isinstance(params, ParamsFile) else params
-        return cls(
-            mass_kg=v['vehicle.mass_kg'],
-            rotating_mass_factor=v['vehicle.rotating_mass_factor'],
-            frontal_area_m2=v['vehicle.frontal_area_m2'],
-            drag_coefficient=v['vehicle.drag_coefficient'],
-            rolling_resistance_coefficient=v['vehicle.rolling_resistance_coefficient'],
-            wheel_radius_m=v['vehicle.wheel_radius_m'],
-            gear_ratio=v['vehicle.gear_ratio'],
-            drive_efficiency=v['powertrain.drive_efficiency'],
-            regen_efficiency=v['powertrain.regen_efficiency'],
-            max_regen_power_w=v['powertrain.max_regen_power_w'],
-            regen_min_speed_mps=v['powertrain.regen_min_speed_mps'],
-            aux_power_w=v['powertrain.aux_power_w'],
-            max_motor_torque_nm=v['powertrain.max_motor_torque_nm'],
-            max_motor_power_w=v['powertrain.max_motor_power_w'],
-            headwind_mps=v['environment.headwind_mps'],
-            gravity_mps2=v['environment.gravity_mps2'],
-            loss_map=loss_map,
-            drive_efficiency_scale=v.get('powertrain.drive_efficiency_scale', 1.0),
-            regen_efficiency_scale=v.get('powertrain.regen_efficiency_scale', 1.0),
         )
 
     def with_changes(self, **changes: Any) -> VehicleModel:

@@ -41,8 +41,7 @@ import numpy.typing as npt
 from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.estimator import SampleResult, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
-from busenergy_ros.core.params import ParamsFile
-from busenergy_ros.core.settings import Settings, as_settings
+from busenergy_ros.core.settings import Settings
 from busenergy_ros.core.route import Route
 
 FloatArray = npt.NDArray[np.float64]
@@ -123,7 +122,7 @@ def merged_order(trip: TripSignals) -> tuple[npt.NDArray[np.int8], npt.NDArray[n
     return kinds[order], index[order], sample_times[order]
 
 
-def run_replay(trip: TripSignals, params: Settings | ParamsFile,
+def run_replay(trip: TripSignals, settings: Settings,
                route: Route | None = None, *,
                adaptation: bool | None = None,
                progress: Callable[[float], None] | None = None,
@@ -133,9 +132,10 @@ def run_replay(trip: TripSignals, params: Settings | ParamsFile,
 
     Args:
         trip: The trip's input signals.
-        params: The typed settings (the node's; a :class:`ParamsFile` is resolved with
-            :func:`~busenergy_ros.core.settings.load_settings`).
-        route: Route to use instead of the parameters' ``route_file``.
+        settings: The typed settings, loss map and route loaded
+            (:func:`~busenergy_ros.core.settings.load_settings`, the node's
+            :func:`~busenergy_ros.core.settings.settings_from_values`).
+        route: Route to use instead of the settings' one.
         adaptation: Force online adaptation on/off (None: ``adaptation.enabled``).
         progress: Called with the fraction done, about 100 times.
         live: An already configured estimator to use (e.g. with learned effects).
@@ -144,7 +144,7 @@ def run_replay(trip: TripSignals, params: Settings | ParamsFile,
             outputs there).
     """
     if live is None:
-        live = LiveEstimator(params, route, adaptation=adaptation)
+        live = LiveEstimator(settings, route, adaptation=adaptation)
     # Sample times are relative to the bag start: the time of day (driving class) needs it.
     live.clock_offset_s = float(getattr(trip, 't0_ns', 0) or 0) * 1e-9
     est = live.estimator
@@ -486,7 +486,7 @@ def _timeline_rules_apply(trip: TripSignals, v_idx: npt.NDArray[np.intp], t_v: F
     return bool(np.any(valid & ~acc_v))
 
 
-def replay_vectorized(trip: TripSignals, params: Settings | ParamsFile,
+def replay_vectorized(trip: TripSignals, settings: Settings,
                       route: Route | None = None, *,
                       adaptation: bool | None = None) -> ReplayResult:
     """The replay of :func:`run_replay`, computed with whole-trip numpy (same report to 1e-9).
@@ -504,11 +504,10 @@ def replay_vectorized(trip: TripSignals, params: Settings | ParamsFile,
                                               TEMPERATURE_RANGE_C)
     from busenergy_ros.core.estimator import (MAX_PENDING_INTERVALS, Counters, EnergyTotals,
                                               accept_speed_samples, predict_trip)
-    params = as_settings(params, load_route=route is None)
-    live = LiveEstimator(params, route, adaptation=adaptation)
+    live = LiveEstimator(settings, route, adaptation=adaptation)
     live.clock_offset_s = float(getattr(trip, 't0_ns', 0) or 0) * 1e-9
     est = live.estimator
-    settings = est.settings
+    filt = est.settings
     kinds, index, _ = merged_order(trip)
     v_idx, q_v = _stream_positions(kinds, index, _VELOCITY)
     p_idx, q_p = _stream_positions(kinds, index, _POWER)
@@ -517,10 +516,10 @@ def replay_vectorized(trip: TripSignals, params: Settings | ParamsFile,
     t_p = np.asarray(trip.power_t_s, dtype=np.float64)[p_idx]
     p_p = np.asarray(trip.power_w, dtype=np.float64)[p_idx]
     # Acceptance (no reset before a sample: the same rules as the streaming estimator).
-    acc_v = accept_speed_samples(t_v, v_v, settings)
+    acc_v = accept_speed_samples(t_v, v_v, filt)
     with np.errstate(invalid='ignore'):
         valid_p = (np.isfinite(t_p) & np.isfinite(p_p)
-                   & (np.abs(p_p) <= settings.max_abs_power_w))
+                   & (np.abs(p_p) <= filt.max_abs_power_w))
     prior_p = _prior_max(t_p, valid_p)
     acc_p = valid_p & ~(t_p < prior_p)
     back = live.reset_backwards_s
@@ -528,8 +527,8 @@ def replay_vectorized(trip: TripSignals, params: Settings | ParamsFile,
         resets = (np.any(np.isfinite(t_v) & (t_v < _prior_max(t_v, acc_v) - back))
                   or np.any(np.isfinite(t_p) & (t_p < prior_p - back)))
     if resets or _timeline_rules_apply(trip, v_idx, t_v, v_v, acc_v, live.max_future_s,
-                                       settings):
-        return run_replay(trip, params, route, adaptation=adaptation)
+                                       filt):
+        return run_replay(trip, settings, route, adaptation=adaptation)
     # Weather, held in merged order.
     temp, temp_last, rej_t = _weather_held(kinds, index, _TEMPERATURE,
                                            np.asarray(trip.temperature_c, dtype=np.float64),
@@ -543,13 +542,13 @@ def replay_vectorized(trip: TripSignals, params: Settings | ParamsFile,
     rho_in = air_density_kg_m3(np.where(np.isnan(temp), STANDARD_TEMPERATURE_C, temp),
                                np.where(np.isnan(pres), STANDARD_PRESSURE_PA, pres),
                                np.where(np.isnan(hum), STANDARD_RELATIVE_HUMIDITY, hum))
-    pred = predict_trip(est.model, t_v, v_v, rho_in, live.route, settings)
+    pred = predict_trip(est.model, t_v, v_v, rho_in, live.route, filt)
     q_acc = q_v[acc_v]
     n = len(pred.t_s)
     # Measured power: all-time totals and the hold function's cumulative integral.
     tpa, ppa, q_pa = t_p[acc_p], p_p[acc_p], q_p[acc_p]
     dt_p = np.diff(tpa)
-    bridged = dt_p <= settings.max_gap_s
+    bridged = dt_p <= filt.max_gap_s
     held_p = np.where(bridged, dt_p, 0.0)
     e_mpos = np.maximum(ppa[1:], 0.0) * held_p
     e_mneg = np.maximum(-ppa[1:], 0.0) * held_p
@@ -568,7 +567,7 @@ def replay_vectorized(trip: TripSignals, params: Settings | ParamsFile,
                                                                   len(tpa) - 1)], -1))
         waiting = np.searchsorted(q_acc[k1], settle_q, side='left') - np.arange(len(k1))
         if len(waiting) and (np.max(waiting) >= MAX_PENDING_INTERVALS - 1):
-            return run_replay(trip, params, route, adaptation=adaptation)
+            return run_replay(trip, settings, route, adaptation=adaptation)
         del n_q
         gaps = np.flatnonzero(~bridged)
         g0, g1 = tpa[gaps], tpa[gaps + 1]
@@ -587,7 +586,7 @@ def replay_vectorized(trip: TripSignals, params: Settings | ParamsFile,
     est.predicted_s = float(np.sum(pred.held_s))
     # Sequential parts: the adaptation (RLS) and the 1 Hz energy to go, sample by sample.
     n_recv = np.searchsorted(q_pa, q_acc)
-    window_full = pred.position_in_segment >= settings.filter_window_samples - 1
+    window_full = pred.position_in_segment >= filt.filter_window_samples - 1
     adapt = np.zeros(n, dtype=bool)
     p_meas = np.full(n, np.nan)
     if live.adaptation_enabled and len(tpa):
@@ -677,7 +676,7 @@ def replay_vectorized(trip: TripSignals, params: Settings | ParamsFile,
     if n:
         est.rho_kg_m3 = float(pred.rho_kg_m3[-1])
         est.t_last_s = float(pred.t_s[-1])
-        est.filter_lag_s = float(pred.t_s[-1] - (pred.t_model_s[-1] - settings.power_lag_s))
+        est.filter_lag_s = float(pred.t_s[-1] - (pred.t_model_s[-1] - filt.power_lag_s))
     notes: list[str] = []
     has_power = bool(acc_p.any())
     if not has_power:
@@ -694,12 +693,12 @@ def replay_vectorized(trip: TripSignals, params: Settings | ParamsFile,
                         sample_t_s=pred.t_s)
 
 
-def replay_report(trip: TripSignals, params: Settings | ParamsFile,
+def replay_report(trip: TripSignals, settings: Settings,
                   route: Route | None = None, *,
                   adaptation: bool | None = None, bag: str = '') -> dict[str, Any]:
     """The CONTRACT section 5 replay report of a decoded trip (the vectorised path).
 
     The function for batch use (``fleet``): ``trip`` as :func:`busenergy_ros.bagio.read_trip`
-    returns it, ``params`` validated; equal to ``score(run_replay(...), bag)`` to 1e-9.
+    returns it, ``settings`` loaded; equal to ``score(run_replay(...), bag)`` to 1e-9.
     """
-    return score(replay_vectorized(trip, params, route, adaptation=adaptation), bag)
+    return score(replay_vectorized(trip, settings, route, adaptation=adaptation), bag)

@@ -314,34 +314,34 @@ def settings_from_values(values: Mapping[str, Any], base_dir: Path | None = None
 
 def load_settings(source: str | os.PathLike[str] | ParamsFile,
                   route_override: str | os.PathLike[str] | None = None, *,
+                  overrides: Mapping[str, Any] | None = None,
                   load_route: bool = True, load_loss_map: bool = True) -> Settings:
     """The one loader of the tools: the parameters file, its loss map and its route.
 
     Args:
-        source: The parameters YAML (or one already loaded and validated).
+        source: The parameters YAML (CONTRACT section 3), or one the tool already read with
+            :func:`~busenergy_ros.core.params.load_params_file` (to name its files as inputs).
         route_override: A route CSV that replaces ``route_file`` (``--route``).
+        overrides: Dotted-name values that replace the file's (checked like the file's).
         load_route: False: do not read the route.
         load_loss_map: False: do not read the loss map.
 
     Raises:
         ParamError, LossMapError, RouteError, OSError: naming the bad file or parameter.
     """
-    pf = source if isinstance(source, ParamsFile) else load_params_file(source)
-    return settings_from_values(pf.values, pf.base_dir, pf.path,
+    if isinstance(source, ParamsFile):
+        pf = source
+        values = {**pf.values, **overrides} if overrides else pf.values
+    else:
+        pf = load_params_file(source, overrides=overrides)
+        values = pf.values
+    return settings_from_values(values, pf.base_dir, pf.path,
                                 route_override=route_override, load_route=load_route,
                                 load_loss_map=load_loss_map)
-
-
-def as_settings(params: Settings | ParamsFile, *, load_route: bool = True) -> Settings:
-    """``params`` as :class:`Settings`: a :class:`ParamsFile` (older callers; the tools and the
-    node pass :class:`Settings`) is resolved with :func:`load_settings`."""
-    if isinstance(params, Settings):
-        return params
-    return load_settings(params, load_route=load_route)
 
 
 __all__ = ['FIELD_OF', 'PARAMS', 'SECTIONS', 'AdaptationSettings', 'BatterySettings',
            'DiagnoseSettings', 'DiagnosticsSettings', 'EnergyToGoSettings', 'EnvironmentSettings',
            'EstimatorSettings', 'NodeSettings', 'PowertrainSettings', 'RouteSettings', 'Settings',
-           'VehicleSettings', 'as_settings', 'load_settings', 'resolve_path',
+           'VehicleSettings', 'load_settings', 'resolve_path',
            'settings_from_values']

@@ -418,7 +418,7 @@ def process_row(task: RowTask) -> dict[str, Any]:
             status = f'diagnose: {one_line(err)}'
         diag = _load_json(diag_path) if status == 'ok' else None
     if diag is not None:
-        declared = fleet_health.declared_values(params.values)
+        declared = fleet_health.declared_values(params)
         out['declared'] = declared
         out['health'] = fleet_health.trip_values(diag.get('effects') or [], declared)
     return done(row_from_reports(task, report, diag, status))

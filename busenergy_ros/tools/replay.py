@@ -54,7 +54,7 @@ def load_inputs(bag: str, params: Any, route_path: str | None,
                 progress: Callable[[float], None] | None = None) -> tuple[Any, Any]:
     """The typed settings (parameters, loss map, route) and the trip; one-line errors.
 
-    ``params`` is the parameters file (path or loaded :class:`ParamsFile`); ``route_path``
+    ``params`` is the parameters file (a path, or as read by ``load_params_file``); ``route_path``
     (``--route``) replaces its ``route_file``.
     """
     from busenergy_ros import bagio

@@ -43,6 +43,8 @@ from busenergy_ros.core.diagnose.series import (
 )
 from busenergy_ros.core.diagnose.spec import Piecewise, Spec, predict, search, sse
 from busenergy_ros.core.model import VehicleModel
+from busenergy_ros.core.powertrain import torque_limit_scalar_nm
+from busenergy_ros.core.settings import Settings
 from busenergy_ros.core.trackers import EffectTracker, MassTracker, ScalarTracker
 
 TRIP_KIND = 'trip'
@@ -202,9 +204,12 @@ class Effect:
         """Parameters-file values (dotted names) with the effect of ``spec``."""
         return {self.param_keys[f]: float(getattr(spec.model, f)) for f in self.fields}
 
-    def tracker(self, start: VehicleModel, values: Mapping[str, Any], noise_w: float,
+    def tracker(self, start: VehicleModel, settings: Settings, noise_w: float,
                 fit: Fit) -> EffectTracker | None:
-        """Online tracker of a trip effect, starting at ``start``'s value; None: route effect."""
+        """Online tracker of a trip effect, starting at ``start``'s value; None: route effect.
+
+        ``settings`` are the evaluation run's (adaptation settings, payload limit).
+        """
         return None
 
 
@@ -331,7 +336,7 @@ class AuxPower(Effect):
     def cv_folds(self, series: Series, time_folds: list[BoolArray]) -> list[BoolArray]:
         return within_stop_folds(series, len(time_folds))
 
-    def tracker(self, start: VehicleModel, values: Mapping[str, Any], noise_w: float,
+    def tracker(self, start: VehicleModel, settings: Settings, noise_w: float,
                 fit: Fit) -> EffectTracker | None:
         return ScalarTracker(self.name, 'aux_power_w', start.aux_power_w, 20000.0, 100.0,
                              max(noise_w, 500.0), (0.0, self.MAX_AUX_W),
@@ -369,7 +374,7 @@ class RollingResistance(_ModelParamEffect):
                 'scale': model.rolling_resistance_coefficient
                 / base.rolling_resistance_coefficient}
 
-    def tracker(self, start: VehicleModel, values: Mapping[str, Any], noise_w: float,
+    def tracker(self, start: VehicleModel, settings: Settings, noise_w: float,
                 fit: Fit) -> EffectTracker | None:
         fr = start.rolling_resistance_coefficient
         return ScalarTracker(self.name, 'rolling_resistance_coefficient', fr, 0.5 * fr,
@@ -387,7 +392,7 @@ class Headwind(_ModelParamEffect):
     param_keys = {'headwind_mps': 'environment.headwind_mps'}
     bounds = (lambda m: (-15.0, 15.0),)
 
-    def tracker(self, start: VehicleModel, values: Mapping[str, Any], noise_w: float,
+    def tracker(self, start: VehicleModel, settings: Settings, noise_w: float,
                 fit: Fit) -> EffectTracker | None:
         return ScalarTracker(self.name, 'headwind_mps', start.headwind_mps, 5.0, 0.2,
                              max(noise_w, 3000.0), (-30.0, 30.0),
@@ -476,7 +481,8 @@ class Efficiency(_ModelParamEffect):
 def effective_efficiencies(model: VehicleModel) -> dict[str, float]:
     """Effective drive and regeneration efficiency of the model at 10 m/s, 30 % torque."""
     omega = 10.0 * model.gear_ratio / model.wheel_radius_m
-    torque = 0.3 * min(model.max_motor_torque_nm, model.max_motor_power_w / omega)
+    torque = 0.3 * torque_limit_scalar_nm(omega, model.max_motor_torque_nm,
+                                          model.max_motor_power_w)
     force = torque * model.gear_ratio / model.wheel_radius_m
     m = model.with_changes(aux_power_w=0.0, max_regen_power_w=1e12)
     p_drv = float(m.powertrain_dc_w(np.array([10.0]), np.array([force]))[0])
@@ -578,14 +584,14 @@ class Mass(Effect):
                        if float(np.max(series.v_mps[i0:i1])) >= 1.0]
         fit.report_extra['segment_delta_mass_kg'] = deltas
 
-    def tracker(self, start: VehicleModel, values: Mapping[str, Any], noise_w: float,
+    def tracker(self, start: VehicleModel, settings: Settings, noise_w: float,
                 fit: Fit) -> EffectTracker | None:
         from busenergy_ros.core.adaptation import OnlineAdapter
         deltas = fit.report_extra.get('segment_delta_mass_kg', [])
         spread = float(np.std(deltas)) if len(deltas) >= 2 else 0.0
-        adapter = OnlineAdapter(start, values['vehicle.max_payload_kg'],
-                                values['adaptation.forgetting_factor'],
-                                values['adaptation.initial_mass_std_kg'])
+        ad = settings.adaptation
+        adapter = OnlineAdapter(start, settings.vehicle.max_payload_kg, ad.forgetting_factor,
+                                ad.initial_mass_std_kg)
         return MassTracker(adapter, door_std_kg=max(spread, MIN_DOOR_STD_KG))
 
 

@@ -15,13 +15,12 @@ import numpy as np
 
 from busenergy_ros.core.diagnose.effects import TRIP_KIND
 from busenergy_ros.core.diagnose.selection import Diagnosis
-from busenergy_ros.core.params import ParamsFile, validate_params
 from busenergy_ros.core.route import Route
 from busenergy_ros.core.settings import Settings
 
 
-def before_after(trip: Any, params: Settings | ParamsFile, route: Route | None,
-                 learned: Settings | ParamsFile,
+def before_after(trip: Any, params: Settings, route: Route | None,
+                 learned: Settings,
                  learned_route: Route | None, diag: Diagnosis, causal: bool
                  ) -> tuple[Any, Any, dict[str, Any]]:
     """Replay ``trip`` with the declared and with the learned parameters (the node's code).
@@ -55,10 +54,9 @@ def before_after(trip: Any, params: Settings | ParamsFile, route: Route | None,
     values = dict(learned.values)
     for fit in trip_fits:
         values.update(fit.effect.learned(diag.base))
-    start = (learned.with_values(values) if isinstance(learned, Settings)
-             else ParamsFile(values=validate_params(values), base_dir=learned.base_dir))
+    start = learned.with_values(values)
     live = LiveEstimator(start, learned_route, adaptation=True)
-    trackers = [fit.effect.tracker(live.model, values, noise, fit) for fit in trip_fits]
+    trackers = [fit.effect.tracker(live.model, start, noise, fit) for fit in trip_fits]
     live.track_effects([t for t in trackers if t is not None])
     after = run_replay(trip, start, learned_route, live=live)
     for tracker in live.trackers:
