@@ -629,10 +629,10 @@ def _write_atomic(path: Path, streams: list[tuple[str, str, npt.NDArray[np.int64
                 i = int(which[k])
                 j = int(index[k])
                 writer.write(conns[i], int(all_t[k]), streams[i][3][j])
-        if path.exists():
-            old = tmpdir / 'old'
-            path.rename(old)
-        tmp.rename(path)
+        # Replacing an existing bag takes two renames: journaled (see tempfiles), so that a
+        # kill between them is rolled forward by the next writer instead of losing both.
+        tempfiles.commit_renames([tempfiles.Rename(
+            tmp, path, tmpdir, path.parent / tempfiles.temp_name(path.name))])
     except (WriterError, OSError, ValueError) as err:
         raise BagError(f'{path}: cannot write bag ({err})') from err
     finally:

@@ -9,7 +9,14 @@ writing, renaming), several times in a row into the same output folder. After ev
 - nothing else appeared: only the tool's outputs, and hidden temporaries that follow the
   :mod:`busenergy_ros.tempfiles` naming (``.<name>.busenergy-<pid>-<hex>.tmp*``) of the dead
   process, which the next run removes;
-- the inputs are unchanged.
+- the inputs are unchanged;
+- the outputs of one run appear together: each output of the set a run commits together
+  (every output; for ``fleet`` its table, summary and page, the per-trip reports being
+  written one by one) is compared with what was there before the kill (by inode: a run
+  writes every output into a fresh temporary). Either every one is unchanged or every one
+  is new, or a commit journal of the dead process is present (killed between two renames);
+  then :func:`busenergy_ros.tempfiles.remove_stale` on the journal's folder (what the next
+  run does first) must leave every one new.
 
 Then a run to the end must succeed, write every output, and leave no temporary at all under
 the example's folder. ``fleet`` is killed with its whole process group (its Dask workers with
@@ -119,6 +126,10 @@ class Case:
     group: bool = False        # kill the process group (fleet's workers)
     resume: list[str] | None = None   # argv of the run after the kills (default: argv)
     table: str = ''            # a CSV output that must equal a clean run's
+    together: tuple[str, ...] = ()   # outputs committed as one set (default: all)
+
+    def committed_together(self) -> tuple[str, ...]:
+        return self.together or tuple(self.outputs)
 
 
 def case_replay(ins: Path, out: Path) -> Case:
@@ -190,7 +201,8 @@ def case_fleet(ins: Path, out: Path) -> Case:
         'trips.csv': valid_csv('row,bag,vehicle_id,status'), 'trips.parquet': valid_parquet,
         'fleet.json': valid_json, 'fleet.html': lambda p: None}
     outputs.update({f'reports/{n}.json': valid_json for n in range(1, 7)})
-    return Case(argv, outputs, group=True, resume=[*argv, '--resume'], table='trips.csv')
+    return Case(argv, outputs, group=True, resume=[*argv, '--resume'], table='trips.csv',
+                together=('trips.csv', 'trips.parquet', 'fleet.json', 'fleet.html'))
 
 
 CASES = {'replay': case_replay, 'diagnose': case_diagnose, 'fit_coastdown': case_fit_coastdown,
@@ -231,6 +243,42 @@ def check_after_kill(root: Path, out: Path, case: Case) -> None:
             raise AssertionError(f'stray output after SIGKILL: {rel}')
 
 
+def identities(out: Path, names: tuple[str, ...]) -> dict[str, tuple[int, int] | None]:
+    """Output -> (device, inode), None if missing."""
+    def ident(path: Path) -> tuple[int, int] | None:
+        try:
+            st = path.lstat()
+        except FileNotFoundError:
+            return None
+        return st.st_dev, st.st_ino
+    return {name: ident(out / name) for name in names}
+
+
+def dead_journals(root: Path) -> list[Path]:
+    return [p for p in root.rglob('.*') if dead_temporary(p.name)
+            and (tempfiles.owner_pid(p.name) or ('', 0))[0] == tempfiles.JOURNAL]
+
+
+def check_set_together(root: Path, out: Path, case: Case,
+                       before: dict[str, tuple[int, int] | None]) -> bool:
+    """All of the set unchanged or all new (after rolling a dead journal forward).
+
+    Returns:
+        True if a journal of the killed run had to be rolled forward.
+    """
+    names = case.committed_together()
+    journals = dead_journals(root)
+    for journal in journals:
+        tempfiles.remove_stale(journal.parent)
+    after = identities(out, names)
+    changed = {name: after[name] != before[name] for name in names}
+    if journals:
+        assert all(changed.values()), f'roll-forward left a torn set: {changed}'
+    else:
+        assert len(set(changed.values())) == 1, f'outputs of different runs: {changed}'
+    return bool(journals)
+
+
 @pytest.mark.parametrize('tool', sorted(CASES))
 def test_sigkill_at_random_moments_leaves_nothing_half_written(tmp_path: Path,
                                                                 tool: str) -> None:
@@ -240,7 +288,11 @@ def test_sigkill_at_random_moments_leaves_nothing_half_written(tmp_path: Path,
     inputs = digest(ins)
     rng = np.random.default_rng(sorted(CASES).index(tool) + 9)
 
+    rolled_forward = 0
+
     def kill_after(delay_s: float) -> None:
+        nonlocal rolled_forward
+        before = identities(out, case.committed_together())
         proc = subprocess.Popen(case.argv, cwd=ROOT, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL, start_new_session=case.group)
         time.sleep(delay_s)
@@ -257,6 +309,7 @@ def test_sigkill_at_random_moments_leaves_nothing_half_written(tmp_path: Path,
                 except ProcessLookupError:
                     break
                 time.sleep(0.05)
+        rolled_forward += check_set_together(tmp_path, out, case, before)
         check_after_kill(tmp_path, out, case)
         assert digest(ins) == inputs, 'an input changed'
 
@@ -268,7 +321,10 @@ def test_sigkill_at_random_moments_leaves_nothing_half_written(tmp_path: Path,
     reference = (out / case.table).read_text() if case.table else ''
     for delay_s in rng.uniform(0.05, 1.1, size=case.kills - 1) * duration_s:
         kill_after(float(delay_s))
+    before = identities(out, case.committed_together())
     run_to_end(case.resume or case.argv, case.group)
+    after = identities(out, case.committed_together())
+    assert all(after[n] != before[n] for n in after), 'a complete run left an old output'
     for rel, check in case.outputs.items():
         check(out / rel)
     left = [str(p.relative_to(tmp_path)) for p in tmp_path.rglob('*') if '.tmp' in p.name]
@@ -276,3 +332,4 @@ def test_sigkill_at_random_moments_leaves_nothing_half_written(tmp_path: Path,
     assert digest(ins) == inputs
     if case.table:
         assert (out / case.table).read_text() == reference
+    print(f'{tool}: {rolled_forward} of {case.kills} kills landed between two renames')

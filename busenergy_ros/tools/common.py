@@ -202,13 +202,8 @@ def atomic_output_dir(path: str | os.PathLike[str]) -> Iterator[Path]:
         elif target.exists():
             raise ToolError(f'{target}: exists and is not a directory')
         yield tmp
-        backup = None
-        if target.exists():
-            backup = target.parent / tempfiles.temp_name(target.name)
-            os.replace(target, backup)
-        os.replace(tmp, target)
-        if backup is not None:
-            shutil.rmtree(backup, ignore_errors=True)
+        tempfiles.commit_renames([tempfiles.Rename(
+            tmp, target, backup=target.parent / tempfiles.temp_name(target.name))])
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -328,6 +323,14 @@ class Outputs:
     - every output is produced under a hidden temporary name next to it (in its nearest
       existing folder), and only when the whole run succeeded are they all renamed into
       place (missing folders are made then). On an error none appears, and no folder is made;
+    - all outputs of a run appear together, or none do, even when the run is killed while
+      renaming: before the first rename a commit journal listing every (temporary, target)
+      pair and the run's process id is written (atomically, fsynced) into every folder
+      concerned (:func:`busenergy_ros.tempfiles.commit_renames`). A later run of any tool
+      that writes into one of those folders first rolls forward a journal whose process is
+      gone (every temporary was complete before the first rename), then cleans up. The roll
+      forward replaces only what the killed run was replacing: a target that someone changed
+      since is kept, and a bag's old directory is removed only once the new one is in place;
     - error messages name the user's path, never a temporary one;
     - temporaries left by killed runs (their process is gone) are removed when a later run
       writes the same output.
@@ -477,20 +480,17 @@ class Outputs:
                 src = out.temp / 'bag' if out.is_dir else out.temp
                 if not src.exists():
                     raise ToolError(f'{out.target}: was not produced')
-            for out in self._outputs:
-                out.real.parent.mkdir(parents=True, exist_ok=True)
-                if out.is_dir:
-                    backup = None
-                    if out.real.exists():
-                        backup = out.real.parent / tempfiles.temp_name(out.real.name)
-                        os.replace(out.real, backup)
-                    os.replace(out.temp / 'bag', out.real)
-                    if backup is not None:
-                        shutil.rmtree(backup, ignore_errors=True)
-                else:
-                    os.replace(out.temp, out.real)
+            renames = [tempfiles.Rename(out.temp / 'bag', out.real, out.temp,
+                                        out.real.parent / tempfiles.temp_name(out.real.name))
+                       if out.is_dir else tempfiles.Rename(out.temp, out.real)
+                       for out in self._outputs]
+            tempfiles.commit_renames(renames)
         except OSError as err:
-            raise ToolError(f'{out.target}: cannot write ({err.strerror})') from err
+            where = next((o.target for o in self._outputs
+                          if err.filename is not None and os.fspath(err.filename) in (
+                              str(o.real), str(o.temp), str(o.temp / 'bag'))),
+                         self._outputs[-1].target if self._outputs else '')
+            raise ToolError(f'{where}: cannot write ({err.strerror})') from err
         finally:
             self._remove_temps()
 
