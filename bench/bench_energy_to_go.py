@@ -38,8 +38,8 @@ from busenergy_ros.core.energy_to_go import (DrivingClass, EnergyToGoPredictor, 
 from busenergy_ros.core.model import VehicleModel  # noqa: E402
 from busenergy_ros.core.params import ParamError, load_params_file  # noqa: E402
 from busenergy_ros.core.powertrain import LossMapError  # noqa: E402
-from busenergy_ros.core.settings import load_settings, settings_from_values  # noqa: E402
 from busenergy_ros.core.route import Route  # noqa: E402
+from busenergy_ros.core.settings import load_settings, settings_from_values  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / 'config' / 'estimator.yaml'
@@ -84,7 +84,7 @@ def load_model() -> VehicleModel:
         return VehicleModel.from_settings(settings_from_values({
             'vehicle.mass_kg': 15000.0, 'vehicle.frontal_area_m2': 8.2,
             'vehicle.drag_coefficient': 0.7, 'vehicle.rolling_resistance_coefficient': 0.0085,
-            'vehicle.wheel_radius_m': 0.48, 'vehicle.gear_ratio': 6.2}, load_route=False))
+            'vehicle.wheel_radius_m': 0.48, 'vehicle.gear_ratio': 6.2}))
 
 
 def recompute_bench() -> list[dict[str, Any]]:
