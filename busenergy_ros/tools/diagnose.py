@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import shutil
 import sys
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -104,17 +103,15 @@ def _body(argv: list[str]) -> int:
             else:
                 load_params_file(params_tmp)
         if args.summary:
+            # The figures are outputs like the others (declared, drawn into their hidden
+            # temporaries next to the summary, renamed with the rest): nothing is staged
+            # elsewhere, so a killed run leaves only temporaries the next run removes.
             summary = Path(args.summary)
             md_tmp = out.file(summary, 'text', signature='# diagnose')
-            stage = Path(tempfile.mkdtemp(prefix=tempfiles.temp_name('diagnose-summary')))
-            try:
-                md = _summary(report, diag, series, before_res, after_res, stage, summary.stem)
-                md_tmp.write_text(md, encoding='utf-8')
-                for figure in sorted(stage.iterdir()):
-                    if figure.suffix == '.png':
-                        shutil.copy2(figure, out.file(summary.parent / figure.name, 'png'))
-            finally:
-                shutil.rmtree(stage, ignore_errors=True)
+            figures = {kind: out.file(summary.parent / f'{summary.stem}_{kind}.png', 'png')
+                       for kind in SUMMARY_FIGURES}
+            md = _summary(report, diag, series, before_res, after_res, figures, summary.stem)
+            md_tmp.write_text(md, encoding='utf-8')
         out.write_text(args.report, text)
     if not args.quiet:
         print(_stdout_summary(report))
@@ -153,9 +150,16 @@ def _table(report: dict[str, Any]) -> str:
     return '\n'.join(rows)
 
 
+#: The figures of ``--summary``: ``<summary stem>_<kind>.png`` next to the summary.
+SUMMARY_FIGURES = ('residual', 'energy', 'parameter')
+
+
 def _summary(report: dict[str, Any], diag: Any, series: Any, before: Any, after: Any,
-             out: Path, stem: str) -> str:
-    """Write the figures into ``out`` and return the markdown text."""
+             figures: dict[str, Path], stem: str) -> str:
+    """Draw the figures into ``figures`` (kind -> path) and return the markdown text.
+
+    The markdown links the figures by their final names ``<stem>_<kind>.png``.
+    """
     import numpy as np
 
     from busenergy_ros.core import diagnose as D
@@ -194,7 +198,7 @@ def _summary(report: dict[str, Any], diag: Any, series: Any, before: Any, after:
     ax_s.legend(fontsize=8)
     fig.tight_layout()
     name = f'{stem}_residual.png'
-    fig.savefig(out / name, dpi=110)
+    fig.savefig(figures['residual'], dpi=110, format='png')
     plt.close(fig)
     figs.append((name, 'Residual over time and as energy over distance (diagnosed trip)'))
 
@@ -219,7 +223,7 @@ def _summary(report: dict[str, Any], diag: Any, series: Any, before: Any, after:
     ax.legend(fontsize=8, ncol=3)
     fig.tight_layout()
     name = f'{stem}_energy.png'
-    fig.savefig(out / name, dpi=110)
+    fig.savefig(figures['energy'], dpi=110, format='png')
     plt.close(fig)
     figs.append((name, 'Cumulative discharged and regenerated energy, before and after'))
 
@@ -267,7 +271,7 @@ def _summary(report: dict[str, Any], diag: Any, series: Any, before: Any, after:
         ax.legend(fontsize=8)
     fig.tight_layout()
     name = f'{stem}_parameter.png'
-    fig.savefig(out / name, dpi=110)
+    fig.savefig(figures['parameter'], dpi=110, format='png')
     plt.close(fig)
     figs.append((name, 'The learned effect against the data'))
 
