@@ -417,9 +417,12 @@ class LiveEstimator:
                 self._jump = (None if continued >= TIMELINE_CONFIRM_SAMPLES - 1
                               else (state, t_before, t_jump, continued))
             elif t_s > t_before:  # back to the old timeline: the jump was one outlier
-                rejected = est.counters.velocity_rejected
+                c = est.counters  # rejections since the jump stay counted (all inputs)
+                rejected = (c.velocity_rejected, c.power_rejected, c.weather_rejected)
                 est.restore(state)
-                est.counters.velocity_rejected = rejected + 1
+                est.counters.velocity_rejected = rejected[0] + 1
+                est.counters.power_rejected = rejected[1]
+                est.counters.weather_rejected = rejected[2]
                 est.counters.last_reject_reason = 'velocity stamp off the timeline (outlier)'
                 self._jump = None
         t_last = est.t_last_s
@@ -508,13 +511,17 @@ class LiveEstimator:
         consistent new timeline (module docstring).
         """
         est = self.estimator
-        if not math.isfinite(t_s):
+        if not (math.isfinite(t_s) and math.isfinite(p_w)
+                and abs(p_w) <= est.settings.max_abs_power_w):
+            # Unusable on its own: rejected (and counted) now, never held as evidence of a
+            # new timeline (three such samples stamped back would reset the trip).
             self._seen('dc_power', t_s)
             return est.on_power(t_s, p_w)
         t_last = est.power_t_last_s
         samples, dropped, back = self._timeline(self._held_power, t_s, p_w, t_last, None)
         if dropped:
             est.counters.power_rejected += dropped
+            est.counters.last_reject_reason = 'dc_power stamp off the timeline (outlier)'
         if not samples:
             self._received['dc_power'] += 1
             return False

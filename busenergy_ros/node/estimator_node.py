@@ -35,7 +35,8 @@ import rclpy
 from rclpy.clock import ClockChange, JumpThreshold, TimeJump
 from rclpy.duration import Duration
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
-                              ParameterException, ParameterUninitializedException)
+                              ParameterException, ParameterNotDeclaredException,
+                              ParameterUninitializedException)
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
@@ -363,6 +364,31 @@ class EstimatorNode(Node):
         base_dir = params_files[-1].resolve().parent if params_files else cwd
         return ParamsFile(values=values, base_dir=base_dir,
                           path=params_files[-1] if params_files else None)
+
+    # ---- rclpy's parameter refusals, with the parameter's name -----------------------------
+    def _check_undeclared_parameters(self, parameter_list: list[Parameter]) -> None:
+        """Refuse unknown names by name (``~/set_parameters`` returns this as the reason).
+
+        rclpy (Jazzy) raises with an empty list: its generator of undeclared names is used up
+        by ``any()`` before the list is made ("undeclared parameter(s): []").
+        """
+        unknown = [p.name for p in parameter_list
+                   if isinstance(p, Parameter) and p.name not in self._parameters]
+        if unknown and not self._allow_undeclared_parameters:
+            raise ParameterNotDeclaredException(unknown)
+        super()._check_undeclared_parameters(parameter_list)
+
+    def _apply_descriptor(self, parameter: Parameter, descriptor: ParameterDescriptor | None
+                          = None, check_read_only: bool = True) -> SetParametersResult:
+        """rclpy's descriptor check (type, range), its refusal prefixed with the name.
+
+        rclpy's "Wrong parameter type, expected 'Type.DOUBLE' got 'Type.INTEGER'" names no
+        parameter; every refusal of the node starts with ``<name>: ``.
+        """
+        result = super()._apply_descriptor(parameter, descriptor, check_read_only)
+        if not result.successful and not result.reason.startswith(f'{parameter.name}: '):
+            result.reason = f'{parameter.name}: {result.reason}'
+        return result
 
     @property
     def params(self) -> ParamsFile:
