@@ -10,14 +10,22 @@ per figure as the last lines. Uses the bundled parameters, loss map and route.
   physics (the same kernels by ``np.convolve``, the model twice on every other sample, energy
   sums) measured in the same run: the target is ``predict_trip`` >= 10 M samples/s and at most
   3x the plain script's time;
-- ``model_streaming_cost``: ``StreamingEstimator.on_velocity`` per sample.
+- ``model_streaming_cost``: ``StreamingEstimator.on_velocity`` per sample, and where that time
+  goes (:func:`streaming_breakdown`, CPU time): the filter alone (window appends and the four
+  31-term dot products), the model calls (power, and the probe on every second sample), the
+  grade lookup, the energy accounting and queueing, the rest of ``on_velocity`` (acceptance,
+  segment, position, noise estimate, the result object), and ``on_power`` with the settling of
+  the compared intervals, per power sample at 10 Hz; a bare Python loop for scale.
 """
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
+from collections import deque
 from collections.abc import Callable
+from operator import mul
 from pathlib import Path
 
 import numpy as np
@@ -25,10 +33,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from busenergy_ros.core.estimator import (FilterSettings, StreamingEstimator,  # noqa: E402
-                                          filter_kernels, predict_trip)
+from busenergy_ros.core.estimator import (MAX_PENDING_INTERVALS, EnergyTotals,  # noqa: E402
+                                          FilterSettings, StreamingEstimator, filter_kernels,
+                                          predict_trip)
 from busenergy_ros.core.model import VehicleModel  # noqa: E402
-from busenergy_ros.core.settings import load_settings  # noqa: E402
+from busenergy_ros.core.settings import Settings, load_settings  # noqa: E402
 
 N_VECTOR = 2_000_000
 N_TRIP = 108_000  # 3 h at 10 Hz
@@ -57,6 +66,126 @@ def best_of(fn: Callable[[], object], repeats: int = REPEATS, label: str = '') -
     return min(times)
 
 
+def cpu_per_sample_us(fn: Callable[[], object], n: int, repeats: int = 3) -> float:
+    """Best CPU time of ``repeats`` calls of ``fn`` per sample [us]."""
+    best = math.inf
+    for _ in range(repeats):
+        c0 = time.process_time()
+        fn()
+        best = min(best, time.process_time() - c0)
+    return best / n * 1e6
+
+
+def streaming_breakdown(params: Settings, t: list[float], speed: list[float]
+                        ) -> dict[str, float]:
+    """Where ``on_velocity``'s time goes: CPU us per sample of each part, measured alone.
+
+    ``filter``: the window appends and the four 31-term dot products of a full window (the
+    estimator's own kernels); ``model``: ``power_probe_scalar`` on every second sample and
+    ``power_scalar`` on the others, at the stream's own filtered speed, acceleration and grade;
+    ``grade``: ``Route.grade_scalar``; ``accounting``: a replica of ``on_velocity``'s energy
+    lines (the split, the correction on every second sample, the totals, the queue of compared
+    intervals); ``rest``: ``on_velocity`` minus those four (acceptance, segment, position, noise
+    estimate, sigma_a, the result object);
+    ``power_and_settle``: ``on_power`` after every speed sample (with the settling of the
+    compared interval it triggers) minus ``on_velocity`` alone; ``bare_loop``: one iteration
+    of ``x += i * 0.5``, for the machine's scale.
+    """
+    n = len(t)
+    est = StreamingEstimator.from_settings(params)
+    results = [est.on_velocity(ti, vi) for ti, vi in zip(t, speed, strict=True)]
+    v_hat = [r.speed_mps for r in results if r is not None]
+    a_hat = [r.accel_mps2 for r in results if r is not None]
+    pos = [r.position_m for r in results if r is not None]
+    t_model = [r.t_model_s for r in results if r is not None]
+    power = [r.predicted_power_w for r in results if r is not None]
+    grade = [r.grade for r in results if r is not None]
+    assert len(v_hat) == n, 'the breakdown stream must be all accepted'
+    model, route = est.model, est.route
+    assert route is not None
+    window = est.settings.filter_window_samples
+    kern = filter_kernels(window, est.settings.polynomial_order)[-1]
+    h, g = kern.value, kern.slope
+    t0 = t[0]
+
+    def stream() -> None:
+        e = StreamingEstimator.from_settings(params)
+        on_velocity = e.on_velocity
+        for ti, vi in zip(t, speed, strict=True):
+            on_velocity(ti, vi)
+
+    def stream_power() -> None:
+        e = StreamingEstimator.from_settings(params)
+        on_velocity, on_power = e.on_velocity, e.on_power
+        for ti, vi in zip(t, speed, strict=True):
+            on_velocity(ti, vi)
+            on_power(ti + 0.05, 30e3)
+
+    def filt() -> None:
+        xs: deque[float] = deque([0.0] * window, maxlen=window)
+        vs: deque[float] = deque([0.0] * window, maxlen=window)
+        for ti, vi in zip(t, speed, strict=True):
+            xs.append(ti - t0)
+            vs.append(vi)
+            sum(map(mul, h, vs))
+            sum(map(mul, h, xs))
+            sum(map(mul, g, xs))
+            sum(map(mul, g, vs))
+
+    def model_calls() -> None:
+        probe, plain = model.power_probe_scalar, model.power_scalar
+        for i in range(0, n - 1, 2):
+            probe(v_hat[i], a_hat[i], 0.03, grade[i], 1.22)
+            plain(v_hat[i + 1], a_hat[i + 1], grade[i + 1], 1.22)
+
+    def accounting() -> None:
+        pred = EnergyTotals()
+        pending: deque[tuple[float, float, float, float]] = deque()
+        t_prev = t_model[0]
+        for i in range(1, n):
+            p, tm = power[i], t_model[i]
+            held = tm - t_prev
+            if held < 0.0:
+                held = 0.0
+            pos_w = p if p > 0.0 else 0.0
+            neg_w = -p if p < 0.0 else 0.0
+            if i & 1 == 0:
+                probe = 0.9 * p
+                pos_w = 3.0 * pos_w - 2.0 * (probe if probe > 0.0 else 0.0)
+                neg_w = 3.0 * neg_w - 2.0 * (-probe if probe < 0.0 else 0.0)
+            d0, r0 = pred.discharged_j, pred.regenerated_j
+            d_new = d0 + pos_w * held
+            r_new = r0 + neg_w * held
+            pred.discharged_j = d_new
+            pred.regenerated_j = r_new
+            if held > 0.0:
+                pending.append((t_prev, tm, d_new - d0, r_new - r0))
+                if len(pending) > MAX_PENDING_INTERVALS:
+                    pending.popleft()
+            t_prev = tm
+
+    def grades() -> None:
+        grade_scalar = route.grade_scalar
+        for s in pos:
+            grade_scalar(s)
+
+    def bare() -> None:
+        x = 0.0
+        for i in range(n):
+            x += i * 0.5
+
+    out = {'on_velocity': cpu_per_sample_us(stream, n),
+           'filter': cpu_per_sample_us(filt, n),
+           'model': cpu_per_sample_us(model_calls, n),
+           'grade': cpu_per_sample_us(grades, n),
+           'accounting': cpu_per_sample_us(accounting, n),
+           'bare_loop': cpu_per_sample_us(bare, n)}
+    out['rest'] = (out['on_velocity'] - out['filter'] - out['model'] - out['grade']
+                   - out['accounting'])
+    out['power_and_settle'] = cpu_per_sample_us(stream_power, n) - out['on_velocity']
+    return out
+
+
 def main() -> None:
     params = load_settings(ROOT / 'config' / 'estimator.yaml')
     model = VehicleModel.from_settings(params)
@@ -83,6 +212,7 @@ def main() -> None:
             on_velocity(ti, vi)
 
     stream_us = best_of(stream, 3, 'stream') / N_STREAM * 1e6
+    parts = streaming_breakdown(params, t, speed)
 
     v_n, a_n, g_n = v[:N_NAIVE], a[:N_NAIVE], g[:N_NAIVE]
 
@@ -183,6 +313,12 @@ def main() -> None:
     print(f'vectorised   {vector_throughput / 1e6:8.1f} M samples/s  (target >= 10)')
     print(f'streaming    {stream_us:8.2f} us/sample      (target <= 5; filter + model + '
           f'energy accounting; CPU {CPU["stream"] / N_STREAM * 1e6:.2f})')
+    print(f'  where on_velocity\'s time goes (CPU us/sample, each part measured alone): '
+          f'filter (appends + four 31-term dot products) {parts["filter"]:.2f}, model calls '
+          f'{parts["model"]:.2f}, grade {parts["grade"]:.2f}, energy accounting '
+          f'{parts["accounting"]:.2f}, the rest {parts["rest"]:.2f} '
+          f'(of {parts["on_velocity"]:.2f}); on_power + settle {parts["power_and_settle"]:.2f} '
+          f'per power sample; a bare loop iteration {parts["bare_loop"] * 1e3:.0f} ns')
     print(f'naive loop   {naive_throughput / 1e6:8.3f} M samples/s  (x'
           f'{vector_throughput / naive_throughput:.0f} slower than vectorised)')
     print(f'predict_trip {trip_throughput / 1e6:8.1f} M samples/s  (3 h 10 Hz trip with the '
@@ -199,6 +335,18 @@ def main() -> None:
                               ('model_streaming_cost', stream_us, 'us/sample'),
                               ('model_streaming_cpu_cost', CPU['stream'] / N_STREAM * 1e6,
                                'CPU us/sample'),
+                              ('model_streaming_filter_cpu_cost', parts['filter'],
+                               'CPU us/sample'),
+                              ('model_streaming_model_call_cpu_cost', parts['model'],
+                               'CPU us/sample'),
+                              ('model_streaming_grade_cpu_cost', parts['grade'], 'CPU us/sample'),
+                              ('model_streaming_accounting_cpu_cost', parts['accounting'],
+                               'CPU us/sample'),
+                              ('model_streaming_rest_cpu_cost', parts['rest'], 'CPU us/sample'),
+                              ('model_streaming_power_and_settle_cpu_cost',
+                               parts['power_and_settle'], 'CPU us/sample'),
+                              ('bare_python_loop_iteration_cpu_cost', parts['bare_loop'] * 1e3,
+                               'CPU ns'),
                               ('model_naive_loop_throughput', naive_throughput, 'samples/s'),
                               ('load_average_1min', load1[0], '-')):
         print(json.dumps({'name': name, 'value': float(f'{value:.4g}'), 'unit': unit}))

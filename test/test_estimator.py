@@ -98,6 +98,33 @@ def test_streaming_equals_vectorised_over_a_trip() -> None:
     assert vec.grade.min() < -0.03
 
 
+def test_snapshot_restore_replays_the_filter_noise_and_energy_state_exactly() -> None:
+    # Everything on_velocity carries from sample to sample (windows, the noise estimate's
+    # last intervals and speeds, the segment count of the variance correction's alternation,
+    # energies, the queue of compared intervals) is in the snapshot: replaying the same samples
+    # after restore gives the same results bit for bit, across a gap and a segment restart.
+    est = StreamingEstimator(model_with_map(), hilly_route(), FilterSettings())
+    t, v = synthetic_trip(n=16000)
+    samples = list(zip(t.tolist(), v.tolist(), strict=True))
+    for ti, vi in samples[:14990]:
+        est.on_velocity(ti, vi)
+        est.on_power(ti + 0.02, 25e3 * math.sin(ti / 9.0))
+    state = est.snapshot()
+
+    def rest() -> tuple[object, ...]:
+        out = []
+        for ti, vi in samples[14990:]:
+            out.append(est.on_velocity(ti, vi))
+            est.on_power(ti + 0.02, 25e3 * math.sin(ti / 9.0))
+        return (out, est.predicted, est.compared_predicted, est.compared_measured,
+                est.speed_noise_std_mps, est.noise_samples, est.position_m, est.counters)
+
+    first = rest()
+    assert est.counters.gaps == 1  # the 5 s gap at sample 15000 restarted the filter
+    est.restore(state)
+    assert rest() == first
+
+
 def test_derivative_filter_is_exact_for_constant_acceleration() -> None:
     est = StreamingEstimator(model_with_map())
     for k in range(60):

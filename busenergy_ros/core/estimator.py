@@ -331,7 +331,9 @@ class StreamingEstimator:
         self._t_segment = 0.0
         self._t_model_last: float | None = None
         self._seg_count = 0  # accepted samples in the segment before this one
-        self._hist: deque[tuple[float, float]] = deque(maxlen=4)  # for the noise estimate
+        # For the noise estimate: the two intervals and the two speeds before the newest sample
+        # (d1, d2, v0, v1 of the third difference; valid from the segment's 4th sample on).
+        self._noise_state = (0.0, 0.0, 0.0, 0.0)
         self._noise_sum = 0.0
         self._noise_count = 0
         self.t_last_s: float | None = None
@@ -477,35 +479,38 @@ class StreamingEstimator:
             self._speed_reject(t_s, v_mps)
             return None
         v = v_mps if v_mps > 0.0 else 0.0
-        xs, vs, hist = self._win_x, self._win_v, self._hist
+        xs, vs = self._win_x, self._win_v
+        v_prev = self.v_last_mps
         if t_last is None or t_s - t_last > settings.max_gap_s:
             restarted = True
             if t_last is not None:
                 self.counters.gaps += 1
             xs.clear()
             vs.clear()
-            hist.clear()
-            self._t_segment = t_s
+            self._t_segment = t_seg = t_s
             self._t_model_last = None
-            self._seg_count = 0
+            count = 0
+            dt = 0.0
         else:
             restarted = False
-            step = 0.5 * (self.v_last_mps + v) * (t_s - t_last)
+            dt = t_s - t_last
+            step = 0.5 * (v_prev + v) * dt
             self.position_m += step
             self.distance_m += step
-        t_seg = self._t_segment
+            t_seg = self._t_segment
+            count = self._seg_count  # accepted samples in the segment before this one
+        self._seg_count = count + 1
         xs.append(t_s - t_seg)
         vs.append(v)
-        hist.append((t_s, v))
-        if len(hist) == 4:  # the newest third difference, moving and on a regular grid
-            (t0, v0), (t1, v1), (t2, v2), (t3, v3) = hist
-            if (v0 > NOISE_MIN_SPEED_MPS and v1 > NOISE_MIN_SPEED_MPS
-                    and v2 > NOISE_MIN_SPEED_MPS and v3 > NOISE_MIN_SPEED_MPS):
-                d1, d2, d3 = t1 - t0, t2 - t1, t3 - t2
-                if not max(d1, d2, d3) > NOISE_MAX_DT_RATIO * min(d1, d2, d3):
-                    d = v3 - 3.0 * v2 + 3.0 * v1 - v0
-                    self._noise_sum += d * d
-                    self._noise_count += 1
+        # The newest third difference v - 3 v_prev + 3 v1 - v0, moving and on a regular grid.
+        d1, d2, v0, v1 = self._noise_state
+        self._noise_state = (d2, dt, v1, v_prev)
+        if (count >= 3 and v0 > NOISE_MIN_SPEED_MPS and v1 > NOISE_MIN_SPEED_MPS
+                and v_prev > NOISE_MIN_SPEED_MPS and v > NOISE_MIN_SPEED_MPS
+                and not max(d1, d2, dt) > NOISE_MAX_DT_RATIO * min(d1, d2, dt)):
+            d = v - 3.0 * v_prev + 3.0 * v1 - v0
+            self._noise_sum += d * d
+            self._noise_count += 1
         size = len(vs)
         kernel = self._kernels[size - 1]
         h = kernel.value
@@ -527,9 +532,6 @@ class StreamingEstimator:
         route = self.route
         grade = route.grade_scalar(s_model) if route is not None else 0.0
         rho = self.rho_kg_m3
-        count = self._seg_count
-        self._seg_count = count + 1
-        corrected = False
         if (count & 1 == 0 and size > 1 and v_hat >= STANDSTILL_SPEED_MPS
                 and settings.variance_correction):
             prior = settings.speed_noise_mps
@@ -538,6 +540,8 @@ class StreamingEstimator:
                                  / (NOISE_PRIOR_SAMPLES + self._noise_count))
                        * kernel.slope_norm / step_s)
             corrected = sigma_a > 0.0
+        else:
+            corrected = False
         if corrected:
             power, probe = self.model.power_probe_scalar(
                 v_hat, a_hat, sigma_a if count & 2 == 0 else -sigma_a, grade, rho)
@@ -559,12 +563,21 @@ class StreamingEstimator:
             e_neg = neg * held
             pred = self.predicted
             d0, r0 = pred.discharged_j, pred.regenerated_j
-            pred.discharged_j = d0 + e_pos
-            pred.regenerated_j = r0 + e_neg
+            d_new = d0 + e_pos
+            r_new = r0 + e_neg
+            pred.discharged_j = d_new
+            pred.regenerated_j = r_new
             if held > 0.0:
                 self.predicted_s += held
-                self._queue_interval(t_prev + lag, t_model + lag, pred.discharged_j - d0,
-                                     pred.regenerated_j - r0)
+                # Queued for the common basis (in measured-power time), settled at once if the
+                # measured power covers it; the oldest is left out after MAX_PENDING_INTERVALS.
+                pending = self._pending
+                pending.append((t_prev + lag, t_model + lag, d_new - d0, r_new - r0))
+                if len(pending) > MAX_PENDING_INTERVALS:
+                    pending.popleft()
+                t_power = self.power_t_last_s
+                if t_power is not None:
+                    self._settle(t_power)
         self._t_model_last = t_model
         self.filter_lag_s = t_s - t_model
         self.t_last_s = t_s
@@ -572,16 +585,6 @@ class StreamingEstimator:
         self.last_predicted_power_w = power
         self.counters.velocity_accepted += 1
         return SampleResult(t_s, t_model + lag, power, v_hat, a_hat, s_model, grade, restarted)
-
-    def _queue_interval(self, t0: float, t1: float, discharged_j: float,
-                        regenerated_j: float) -> None:
-        """Queue a prediction interval for the common basis; settle it if power covers it."""
-        pending = self._pending
-        pending.append((t0, t1, discharged_j, regenerated_j))
-        if len(pending) > MAX_PENDING_INTERVALS:  # no power for a long time: left out
-            pending.popleft()
-        if self.power_t_last_s is not None:
-            self._settle(self.power_t_last_s)
 
     def _settle(self, t_power_s: float) -> None:
         """Compare every pending interval that ends at or before the newest power sample.
@@ -614,20 +617,6 @@ class StreamingEstimator:
             self.compared_measured.discharged_j += m_pos
             self.compared_measured.regenerated_j += m_neg
             self.compared_s += t1 - t0
-
-    def _noise_update(self, hist: deque[tuple[float, float]]) -> None:
-        """Add the newest third difference to the noise estimate (moving, regular grid)."""
-        (t0, v0), (t1, v1), (t2, v2), (t3, v3) = hist
-        if (v0 <= NOISE_MIN_SPEED_MPS or v1 <= NOISE_MIN_SPEED_MPS
-                or v2 <= NOISE_MIN_SPEED_MPS or v3 <= NOISE_MIN_SPEED_MPS):
-            return
-        d1, d2, d3 = t1 - t0, t2 - t1, t3 - t2
-        lo = min(d1, d2, d3)
-        if max(d1, d2, d3) > NOISE_MAX_DT_RATIO * lo:
-            return
-        d = v3 - 3.0 * v2 + 3.0 * v1 - v0
-        self._noise_sum += d * d
-        self._noise_count += 1
 
 
 # ---- whole-trip (vectorised) evaluation ----------------------------------------------------
