@@ -75,3 +75,45 @@ def test_live_estimator_predicts_with_tracked_effects(tmp_path: Path) -> None:
     assert live.tracked_changes()['aux_power_w'] == 0.0
     live.track_effects([])
     assert live.estimator.model == live.model
+
+
+@pytest.mark.parametrize('name, measured', [('mass_const_ce', -0.032), ('mass_const', -0.025)])
+def test_causal_mass_tracker_pairs_power_with_the_filters_instant(tmp_path: Path, name: str,
+                                                                  measured: float) -> None:
+    """Speed and acceleration refer to the filter's window centre; so must the power.
+
+    On the evaluation trip B of a SYNTHETIC mass scenario (+2000 kg on the constant-efficiency
+    plant, +1800 kg on the loss-map one, calibration error on), the diagnose mass tracker run
+    causally in the LiveEstimator. Measured: the mean of its estimate over the second half of
+    the trip is -3.2 % / -2.5 % off the true mass. With the newest power (1.5 s after the
+    window centre) it was +5.9 % / -4.1 % (the power of a later instant read as mass), and the
+    net energy after diagnose +14.2 % on mass_const_ce. Pinned: within 4 %.
+    """
+    from busenergy_ros import bagio
+    from busenergy_ros.core.params import load_params_file
+    from busenergy_ros.core.replay import run_replay
+    from busenergy_ros.core.settings import load_settings
+    from busenergy_ros.synth.scenarios import SCENARIOS, build
+    root = Path(__file__).resolve().parents[1]
+    sc = next(s for s in SCENARIOS if s.name == name)
+    truth = build(sc, tmp_path, dict(load_params_file(root / 'config' / 'estimator.yaml').values))
+    settings = load_settings(tmp_path / 'params.yaml')
+    live = LiveEstimator(settings, adaptation=False)
+    ad = settings.adaptation
+    tracker = MassTracker(OnlineAdapter(live.model, settings.vehicle.max_payload_kg,
+                                        ad.forgetting_factor, ad.initial_mass_std_kg),
+                          door_std_kg=300.0)
+    live.track_effects([tracker])
+    estimates: list[tuple[float, float]] = []
+    update = tracker.update
+
+    def recording(model: VehicleModel, sample: TrackerSample) -> None:
+        update(model, sample)
+        estimates.append((sample.t_s, tracker.adapter.mass_kg))
+
+    tracker.update = recording  # type: ignore[method-assign]
+    run_replay(bagio.read_trip(str(tmp_path / 'B')), settings, live=live)
+    t, m = np.array(estimates).T
+    true_mass = settings.vehicle.mass_kg + truth['trips']['B']['values']['delta_mass_kg']
+    rel = float(np.mean(m[t > 0.5 * t[-1]]) / true_mass - 1.0)
+    assert abs(rel) <= 0.04, (rel, measured)

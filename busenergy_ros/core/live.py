@@ -460,17 +460,17 @@ class LiveEstimator:
                 self.mass_tracker.update(self.model, TrackerSample(
                     res.t_model_s, v_now, res.accel_mps2, res.grade, est.rho_kg_m3, p_meas))
         if trackers and est.window_full:
-            # Trackers take the newest measured power (within POWER_PAIRING_S of the sample):
-            # measured on the synthetic trips, this tracks f_r and wind closer to the truth
-            # than the power at t_model_s (0.0102 vs 0.0113 for a true 0.0103).
-            p_new, t_p = est.last_measured_power_w, est.power_t_last_s
-            if p_new is not None and t_p is not None and abs(t_s - t_p) <= POWER_PAIRING_S:
-                # Standstill at the filter's (delayed) window centre but moving now: not a
-                # standstill sample (the newest power is already the start-up's).
-                v = (res.speed_mps if res.speed_mps >= STANDSTILL_SPEED_MPS
-                     else (0.0 if v_mps <= 0.0 else STANDSTILL_SPEED_MPS))
+            # Speed, acceleration and grade belong to the window centre t_model_s (1.5 s back
+            # with the defaults): the trackers take the power measured then, as the node's own
+            # adaptation does. Pairing them with the newest power instead (as before) put the
+            # power of 1.5 s later against each acceleration, which the mass tracker read as
+            # mass: +1950 kg on a +1950 kg trip (SYNTHETIC scenario mass_const_ce, net energy
+            # +14.2 % after diagnose; -2.0 % with this pairing; doc/diagnose.md).
+            p_then = self._power_at(res.t_model_s)
+            if p_then is not None:
+                v = res.speed_mps if res.speed_mps >= STANDSTILL_SPEED_MPS else 0.0
                 sample = TrackerSample(res.t_model_s, v, res.accel_mps2, res.grade,
-                                       est.rho_kg_m3, p_new)
+                                       est.rho_kg_m3, p_then)
                 for tracker in trackers:
                     tracker.update(est.model, sample)
                     est.model = self._tracked_model()
