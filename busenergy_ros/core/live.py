@@ -455,17 +455,36 @@ class LiveEstimator:
                     res.t_model_s, v_now, res.accel_mps2, res.grade, est.rho_kg_m3, p_meas))
         if trackers and est.window_full:
             # Speed, acceleration and grade belong to the window centre t_model_s (1.5 s back
-            # with the defaults): the trackers take the power measured then, as the node's own
-            # adaptation does. Pairing them with the newest power instead (as before) put the
-            # power of 1.5 s later against each acceleration, which the mass tracker read as
-            # mass: +1950 kg on a +1950 kg trip (SYNTHETIC scenario mass_const_ce, net energy
-            # +14.2 % after diagnose; -2.0 % with this pairing; doc/diagnose.md).
+            # with the defaults). Each tracker says which power it pairs them with
+            # (EffectTracker.power_pairing). The mass tracker takes the power measured at the
+            # centre, as the node's own adaptation does: the newest power, 1.5 s later, set
+            # against each acceleration was read as mass (+1950 kg on a +1950 kg trip:
+            # SYNTHETIC scenario mass_const_ce, net energy +14.2 % after diagnose; -2.0 % with
+            # the centre). The cruise and standstill trackers (f_r, wind, aux) keep the newest
+            # power: with the centre, on test_diagnose's SYNTHETIC trips, f_r ends at 0.0110
+            # and the wind at 6.3 m/s for a true 0.0103 and 5 m/s (newest: 0.0093, 4.4 m/s)
+            # and the regenerated energy on B at -2.2 / -2.4 % (newest: -0.9 / -1.8 %); why
+            # is not pinned down (doc/diagnose.md).
             p_then = self._power_at(res.t_model_s)
+            p_new, t_p = est.last_measured_power_w, est.power_t_last_s
+            if not (p_new is not None and t_p is not None and abs(t_s - t_p) <= POWER_PAIRING_S):
+                p_new = None
+            centre = newest = None
             if p_then is not None:
-                v = res.speed_mps if res.speed_mps >= STANDSTILL_SPEED_MPS else 0.0
-                sample = TrackerSample(res.t_model_s, v, res.accel_mps2, res.grade,
-                                       est.rho_kg_m3, p_then)
-                for tracker in trackers:
+                centre = TrackerSample(res.t_model_s,
+                                       res.speed_mps if res.speed_mps >= STANDSTILL_SPEED_MPS
+                                       else 0.0, res.accel_mps2, res.grade, est.rho_kg_m3,
+                                       p_then)
+            if p_new is not None:
+                # Standstill at the filter's (delayed) window centre but moving now: not a
+                # standstill sample (the newest power is already the start-up's).
+                v = (res.speed_mps if res.speed_mps >= STANDSTILL_SPEED_MPS
+                     else (0.0 if v_mps <= 0.0 else STANDSTILL_SPEED_MPS))
+                newest = TrackerSample(res.t_model_s, v, res.accel_mps2, res.grade,
+                                       est.rho_kg_m3, p_new)
+            for tracker in trackers:
+                sample = centre if tracker.power_pairing == 'centre' else newest
+                if sample is not None:
                     tracker.update(est.model, sample)
                     est.model = self._tracked_model()
         if self.sample_listener is not None:  # after the adaptation, as the node publishes

@@ -60,6 +60,10 @@ class EffectTracker(Protocol):
     """What :meth:`LiveEstimator.track_effects` needs of a tracker."""
 
     name: str
+    #: Which measured power each sample carries: ``'centre'``, the power at the filter's window
+    #: centre (the instant speed and acceleration refer to), or ``'newest'``, the newest power
+    #: sample (:meth:`LiveEstimator.track_effects`; the choice is explained in ``live.py``).
+    power_pairing: str
 
     def changes(self) -> dict[str, float]:
         """Model fields to predict with now (SI)."""
@@ -89,6 +93,8 @@ class ScalarTracker:
         forgetting: Covariance inflation ``1 / forgetting`` per used sample.
         detect_steps: Run the CUSUM change detector.
     """
+
+    power_pairing = 'newest'
 
     def __init__(self, name: str, field: str, theta0: float, std0: float, step: float,
                  noise_w: float, bounds: tuple[float, float],
@@ -165,6 +171,7 @@ class MassTracker:
     """
 
     name = 'mass'
+    power_pairing = 'centre'
 
     def __init__(self, adapter: OnlineAdapter, door_std_kg: float = DOOR_MASS_STD_KG) -> None:
         self.adapter = adapter
