@@ -217,10 +217,20 @@ class Driver:
         self.last: dict[str, float] = {}
         self.odometry = node._velocity_type == 'odometry'
         self.battery_power = node._power_from_battery
+        self.ahead_s = 0.0
 
     def stamp(self, stream: str, mode: tuple[str, Any]) -> tuple[Time, float]:
-        """The stamp message and the time [s] the node will read from it."""
+        """The stamp message and the time [s] the node will read from it.
+
+        Sets :attr:`ahead_s`: how far the stamp is ahead of the node clock [s] (only for
+        the streams whose stamps the node uses as sample times: velocity, battery power).
+        """
         now = self.node.now_s()
+        stamp, t_s = self._stamp(stream, mode, now)
+        self.ahead_s = t_s - now if stream in ('velocity', 'battery') else 0.0
+        return stamp, t_s
+
+    def _stamp(self, stream: str, mode: tuple[str, Any], now: float) -> tuple[Time, float]:
         last = self.last.get(stream, now)
         kind, arg = mode
         if kind == 'zero':
@@ -261,6 +271,7 @@ class Driver:
             msg.header.frame_id = frame
             self.node._on_battery(msg)
         else:
+            self.ahead_s = 0.0  # no stamp: its time is the receive time
             self.node._on_power(Float64(data=p))
 
     def weather(self, kind: str, mode: tuple[str, Any], value: float, frame: str) -> None:
@@ -378,6 +389,9 @@ def run_sequence(node: EstimatorNode, sequence: list[tuple[str, Any]]) -> None:
             k = index[kind]
             if bad_on_its_own(kind, data[1], node):
                 assert after[k] > before[k], f'bad {kind} sample {data[1]!r} accepted'
+            if driver.ahead_s > node.settings.estimator.max_future_s + 0.5:
+                assert after[k] > before[k], \
+                    f'{kind} stamped {driver.ahead_s:.3g} s ahead of the clock accepted'
             if after[k] > before[k]:  # /diagnostics says why, naming the input
                 reason = node.live.estimator.counters.last_reject_reason
                 assert any(word in reason for word in REASON_WORDS[k]), (kind, reason)
@@ -577,3 +591,16 @@ def test_power_outliers_dropped_from_the_timeline_say_why() -> None:
     assert live.on_power(t_s + 0.1, 1_000.0)      # no: the old one goes on, that one dropped
     assert live._rejected_totals()[1] == 1
     assert 'dc_power' in live.estimator.counters.last_reject_reason
+
+
+def test_stamped_power_far_ahead_of_the_clock_is_rejected() -> None:
+    # Found with dc_power from BatteryState: one sample stamped 21 s ahead was accepted, so
+    # the real samples after it looked like time going backwards (issue 9, defect 9).
+    live = _live()
+    t_s = _drive_trip(live, 100.0, 20)
+    assert not live.on_power(t_s + 60.0, 1_000.0, now_s=t_s)
+    assert live._rejected_totals()[1] == 1
+    assert live.estimator.counters.last_reject_reason == 'dc_power stamp 60 s ahead of the clock'
+    for k in range(1, 6):  # the real samples go on; no reset
+        assert live.on_power(t_s + 0.1 * k, 1_000.0, now_s=t_s + 0.1 * k)
+    assert live.resets == 0

@@ -498,13 +498,22 @@ class LiveEstimator:
                 best = sample
         return None if best is None else best[1]
 
-    def on_power(self, t_s: float, p_w: float) -> bool:
+    def on_power(self, t_s: float, p_w: float, now_s: float | None = None) -> bool:
         """Measured DC power [W] at ``t_s``; False if rejected (counted) or held.
 
         A time going backwards by more than ``reset_backwards_s`` resets the trip only on a
-        consistent new timeline (module docstring).
+        consistent new timeline (module docstring). ``now_s``: the receiver's clock, for a
+        stamped power (``BatteryState``): a stamp more than ``estimator.max_future_s`` ahead
+        of it is rejected, as for velocity.
         """
         est = self.estimator
+        if (now_s is not None and math.isfinite(t_s) and math.isfinite(now_s)
+                and t_s > now_s + self.max_future_s):
+            self._seen('dc_power', now_s)
+            est.counters.power_rejected += 1
+            est.counters.last_reject_reason = (f'dc_power stamp {t_s - now_s:.3g} s ahead of '
+                                               'the clock')
+            return False
         if not (math.isfinite(t_s) and math.isfinite(p_w)
                 and abs(p_w) <= est.settings.max_abs_power_w):
             # Unusable on its own: rejected (and counted) now, never held as evidence of a

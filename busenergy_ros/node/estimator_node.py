@@ -514,8 +514,10 @@ class EstimatorNode(Node):
         try:
             if self._power_from_battery:
                 power_w = conv.battery_dc_power_w(msg)
+                sim = getattr(self.get_clock(), 'ros_time_is_active', False)  # as velocity
                 if not self.live.on_power(self._sample_time_s(msg.header.stamp),
-                                          math.nan if power_w is None else power_w):
+                                          math.nan if power_w is None else power_w,
+                                          now_s=None if sim else self.now_s()):
                     self._rejected('dc_power')
             if (not self.live.on_battery(self._sample_time_s(msg.header.stamp),
                                          *conv.battery_fields(msg))
