@@ -411,9 +411,12 @@ class LiveEstimator:
                 self._jump = (None if continued >= TIMELINE_CONFIRM_SAMPLES - 1
                               else (state, t_before, t_jump, continued))
             elif t_s > t_before:  # back to the old timeline: the jump was one outlier
-                rejected = est.counters.velocity_rejected
+                c = est.counters  # rejections since the jump stay counted (all inputs)
+                rejected = (c.velocity_rejected, c.power_rejected, c.weather_rejected)
                 est.restore(state)
-                est.counters.velocity_rejected = rejected + 1
+                est.counters.velocity_rejected = rejected[0] + 1
+                est.counters.power_rejected = rejected[1]
+                est.counters.weather_rejected = rejected[2]
                 est.counters.last_reject_reason = 'velocity stamp off the timeline (outlier)'
                 self._jump = None
         t_last = est.t_last_s
@@ -514,20 +517,33 @@ class LiveEstimator:
                 best = sample
         return None if best is None else best[1]
 
-    def on_power(self, t_s: float, p_w: float) -> bool:
+    def on_power(self, t_s: float, p_w: float, now_s: float | None = None) -> bool:
         """Measured DC power [W] at ``t_s``; False if rejected (counted) or held.
 
         A time going backwards by more than ``reset_backwards_s`` resets the trip only on a
-        consistent new timeline (module docstring).
+        consistent new timeline (module docstring). ``now_s``: the receiver's clock, for a
+        stamped power (``BatteryState``): a stamp more than ``estimator.max_future_s`` ahead
+        of it is rejected, as for velocity.
         """
         est = self.estimator
-        if not math.isfinite(t_s):
+        if (now_s is not None and math.isfinite(t_s) and math.isfinite(now_s)
+                and t_s > now_s + self.max_future_s):
+            self._seen('dc_power', now_s)
+            est.counters.power_rejected += 1
+            est.counters.last_reject_reason = (f'dc_power stamp {t_s - now_s:.3g} s ahead of '
+                                               'the clock')
+            return False
+        if not (math.isfinite(t_s) and math.isfinite(p_w)
+                and abs(p_w) <= est.settings.max_abs_power_w):
+            # Unusable on its own: rejected (and counted) now, never held as evidence of a
+            # new timeline (three such samples stamped back would reset the trip).
             self._seen('dc_power', t_s)
             return est.on_power(t_s, p_w)
         t_last = est.power_t_last_s
         samples, dropped, back = self._timeline(self._held_power, t_s, p_w, t_last, None)
         if dropped:
             est.counters.power_rejected += dropped
+            est.counters.last_reject_reason = 'dc_power stamp off the timeline (outlier)'
         if not samples:
             self._received['dc_power'] += 1
             return False

@@ -35,7 +35,8 @@ import rclpy
 from rclpy.clock import ClockChange, JumpThreshold, TimeJump
 from rclpy.duration import Duration
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
-                              ParameterException, ParameterUninitializedException)
+                              ParameterException, ParameterNotDeclaredException,
+                              ParameterUninitializedException)
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
@@ -364,6 +365,31 @@ class EstimatorNode(Node):
         return ParamsFile(values=values, base_dir=base_dir,
                           path=params_files[-1] if params_files else None)
 
+    # ---- rclpy's parameter refusals, with the parameter's name -----------------------------
+    def _check_undeclared_parameters(self, parameter_list: list[Parameter]) -> None:
+        """Refuse unknown names by name (``~/set_parameters`` returns this as the reason).
+
+        rclpy (Jazzy) raises with an empty list: its generator of undeclared names is used up
+        by ``any()`` before the list is made ("undeclared parameter(s): []").
+        """
+        unknown = [p.name for p in parameter_list
+                   if isinstance(p, Parameter) and p.name not in self._parameters]
+        if unknown and not self._allow_undeclared_parameters:
+            raise ParameterNotDeclaredException(unknown)
+        super()._check_undeclared_parameters(parameter_list)
+
+    def _apply_descriptor(self, parameter: Parameter, descriptor: ParameterDescriptor | None
+                          = None, check_read_only: bool = True) -> SetParametersResult:
+        """rclpy's descriptor check (type, range), its refusal prefixed with the name.
+
+        rclpy's "Wrong parameter type, expected 'Type.DOUBLE' got 'Type.INTEGER'" names no
+        parameter; every refusal of the node starts with ``<name>: ``.
+        """
+        result = super()._apply_descriptor(parameter, descriptor, check_read_only)
+        if not result.successful and not result.reason.startswith(f'{parameter.name}: '):
+            result.reason = f'{parameter.name}: {result.reason}'
+        return result
+
     @property
     def params(self) -> ParamsFile:
         """The parameters as dotted names (a view of :attr:`settings`)."""
@@ -488,8 +514,10 @@ class EstimatorNode(Node):
         try:
             if self._power_from_battery:
                 power_w = conv.battery_dc_power_w(msg)
+                sim = getattr(self.get_clock(), 'ros_time_is_active', False)  # as velocity
                 if not self.live.on_power(self._sample_time_s(msg.header.stamp),
-                                          math.nan if power_w is None else power_w):
+                                          math.nan if power_w is None else power_w,
+                                          now_s=None if sim else self.now_s()):
                     self._rejected('dc_power')
             if (not self.live.on_battery(self._sample_time_s(msg.header.stamp),
                                          *conv.battery_fields(msg))
