@@ -24,10 +24,10 @@ of the true speed.
 
 Bias = (estimator error - floor error) in percentage points of the measured energy, for the
 discharged, regenerated and net energy. Power RMSE is taken at the prediction's own time
-(``t_model``; measured power interpolated there). The *noise floor* is the RMSE of the measured
-power against the plant's true DC power at the measured times (sensor noise, sensor lag and the
-plant's fast torque ripple); the *floor RMSE* is that of the declared model on the noise-free
-speed against the measured power.
+(``t_model``) against the measured sample nearest to it, as ``replay`` pairs them. The *noise
+floor* is the RMSE of the measured power against the plant's true DC power at the measured
+times (sensor noise, sensor lag and the plant's fast torque ripple); the *floor RMSE* is that
+of the declared model on the noise-free speed against the measured power, paired the same way.
 
 The last lines are one JSON object per figure (CONTRACT section 6).
 """
@@ -46,7 +46,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from busenergy_ros.core.estimator import FilterSettings, predict_trip, rho_at  # noqa: E402
+from busenergy_ros.core.constants import POWER_PAIRING_S  # noqa: E402
+from busenergy_ros.core.estimator import (FilterSettings, nearest_samples,  # noqa: E402
+                                          predict_trip, rho_at)
 from busenergy_ros.core.replay import run_replay, score  # noqa: E402
 from busenergy_ros.core.settings import Settings, load_settings  # noqa: E402
 from busenergy_ros.synth.driver import generate_trip  # noqa: E402
@@ -116,8 +118,16 @@ def floor_prediction(trip: Any, truth: Any, params: Settings, live: Any) -> dict
                       route.grade_at(truth.s_m) if route is not None else 0.0, trip_rho(trip, t))
     held = np.diff(t, prepend=t[0])
     d, r = split_j(p, held)
-    meas = np.interp(t, trip.power_t_s, trip.power_w)
-    return {'d': d, 'r': r, 'rmse_kw': float(np.sqrt(np.mean((meas - p) ** 2))) / 1e3}
+    return {'d': d, 'r': r, 'rmse_kw': paired_rmse_kw(trip, t, p)}
+
+
+def paired_rmse_kw(trip: Any, t_s: np.ndarray, power_w: np.ndarray) -> float:
+    """RMSE [kW] of predictions at ``t_s`` against the measured power sample nearest in time
+    (within POWER_PAIRING_S, as ``replay`` pairs them; interpolating would average the
+    measured power's noise and understate the RMSE)."""
+    meas = nearest_samples(t_s, trip.power_t_s, trip.power_w, POWER_PAIRING_S)
+    ok = np.isfinite(meas)
+    return float(np.sqrt(np.mean((meas[ok] - power_w[ok]) ** 2))) / 1e3
 
 
 def noise_floor_kw(trip: Any, truth: Any) -> float:
@@ -138,8 +148,7 @@ def variant_row(trip: Any, params: Settings, live: Any, settings: FilterSettings
     pred = predict_trip(live.model, t, trip.velocity_mps, trip_rho(trip, t), live.route,
                         settings)
     d, r, n = bias_pp(pred.predicted.discharged_j, pred.predicted.regenerated_j, floor, meas)
-    meas_at = np.interp(pred.t_model_s, trip.power_t_s, trip.power_w)
-    rmse = float(np.sqrt(np.mean((meas_at - pred.power_w) ** 2))) / 1e3
+    rmse = paired_rmse_kw(trip, pred.t_model_s, pred.power_w)
     lag = float(np.median(pred.t_s - pred.t_model_s))
     return {'d': d, 'r': r, 'n': n, 'rmse_kw': rmse, 'lag_s': lag}
 
