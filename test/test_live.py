@@ -290,6 +290,29 @@ def test_one_outlier_stamp_does_not_reset_the_trip(tmp_path: Path) -> None:
         assert 'outlier' in live.estimator.counters.last_reject_reason
 
 
+def test_weather_and_battery_stamped_ahead_of_the_clock_are_rejected(tmp_path: Path) -> None:
+    """A weather or battery stamp far in the future is not used and does not freeze the
+    staleness at 0 (it would read "fresh" until the clock caught up with the stamp)."""
+    live = LiveEstimator(params(tmp_path), route=flat_route())
+    rho = live.estimator.rho_kg_m3
+    assert not live.on_temperature(1.0e6, -30.0, now_s=10.0)
+    assert 'temperature stamp' in live.estimator.counters.last_reject_reason
+    assert not live.on_pressure(1.0e6, 80000.0, now_s=10.0)
+    assert not live.on_humidity(1.0e6, 0.9, now_s=10.0)
+    assert not live.on_battery(1.0e6, 0.4, None, None, None, now_s=10.0)
+    assert 'battery stamp' in live.estimator.counters.last_reject_reason
+    assert live.estimator.rho_kg_m3 == rho and live.soc_now is None  # values not used
+    values = live.task_statuses(40.0)['inputs'].values
+    assert values['rejected_weather_since_start'] == '3'
+    assert values['rejected_battery_since_start'] == '1'
+    assert float(values['temperature_staleness_s']) == pytest.approx(30.0)  # seen at 10 s
+    assert float(values['battery_staleness_s']) == pytest.approx(30.0)
+    # within estimator.max_future_s (5 s): used
+    assert live.on_temperature(14.0, -30.0, now_s=10.0)
+    assert live.on_battery(14.0, 0.4, None, None, None, now_s=10.0)
+    assert live.estimator.rho_kg_m3 != rho and live.soc_now == 0.4
+
+
 def test_stamp_ahead_of_the_clock_is_rejected(tmp_path: Path) -> None:
     live = LiveEstimator(params(tmp_path), route=flat_route())
     t = feed(live, 100.0, 20)

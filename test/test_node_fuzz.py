@@ -222,12 +222,13 @@ class Driver:
     def stamp(self, stream: str, mode: tuple[str, Any]) -> tuple[Time, float]:
         """The stamp message and the time [s] the node will read from it.
 
-        Sets :attr:`ahead_s`: how far the stamp is ahead of the node clock [s] (only for
-        the streams whose stamps the node uses as sample times: velocity, battery power).
+        Sets :attr:`ahead_s`: how far the stamp is ahead of the node clock [s] (every
+        stamped stream: velocity, battery, weather; the node rejects each beyond
+        ``estimator.max_future_s``).
         """
         now = self.node.now_s()
         stamp, t_s = self._stamp(stream, mode, now)
-        self.ahead_s = t_s - now if stream in ('velocity', 'battery') else 0.0
+        self.ahead_s = t_s - now
         return stamp, t_s
 
     def _stamp(self, stream: str, mode: tuple[str, Any], now: float) -> tuple[Time, float]:

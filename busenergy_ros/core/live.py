@@ -541,37 +541,68 @@ class LiveEstimator:
                     self.sample_listener('dc_power', t, p, None)
         return ok
 
-    def on_temperature(self, t_s: float, c: float) -> bool:
-        """Ambient temperature [degC]; False if implausible (counted)."""
+    def _stamp_ahead(self, name: str, t_s: float, now_s: float | None) -> bool:
+        """True (the sample counted as rejected, with a reason) if ``t_s`` lies more than
+        ``estimator.max_future_s`` ahead of the receiver's clock ``now_s``.
+
+        Such a stamp would mark the input fresh until the clock reaches it; the sample is
+        seen at ``now_s`` (it did arrive) and its value is not used.
+        """
+        if not (now_s is not None and math.isfinite(t_s) and math.isfinite(now_s)
+                and t_s > now_s + self.max_future_s):
+            return False
+        self._seen(name, now_s)
+        counters = self.estimator.counters
+        if name == 'battery':
+            self._battery_rejected += 1
+        else:
+            counters.weather_rejected += 1
+        counters.last_reject_reason = f'{name} stamp {t_s - now_s:.3g} s ahead of the clock'
+        return True
+
+    def on_temperature(self, t_s: float, c: float, now_s: float | None = None) -> bool:
+        """Ambient temperature [degC]; False if implausible or stamped ahead of ``now_s``
+        (the receiver's clock; more than ``estimator.max_future_s``) (counted)."""
+        if self._stamp_ahead('temperature', t_s, now_s):
+            return False
         self._seen('temperature', t_s)
         ok = self.estimator.on_temperature(c)
         self._weather_ok['temperature'] |= ok
         return ok
 
-    def on_pressure(self, t_s: float, pa: float) -> bool:
-        """Ambient static pressure [Pa]; False if implausible (counted)."""
+    def on_pressure(self, t_s: float, pa: float, now_s: float | None = None) -> bool:
+        """Ambient static pressure [Pa]; False if implausible or stamped ahead (counted)."""
+        if self._stamp_ahead('pressure', t_s, now_s):
+            return False
         self._seen('pressure', t_s)
         ok = self.estimator.on_pressure(pa)
         self._weather_ok['pressure'] |= ok
         return ok
 
-    def on_humidity(self, t_s: float, rh: float) -> bool:
-        """Relative humidity [0..1]; False if implausible (counted)."""
+    def on_humidity(self, t_s: float, rh: float, now_s: float | None = None) -> bool:
+        """Relative humidity [0..1]; False if implausible or stamped ahead (counted)."""
+        if self._stamp_ahead('humidity', t_s, now_s):
+            return False
         self._seen('humidity', t_s)
         ok = self.estimator.on_humidity(rh)
         self._weather_ok['humidity'] |= ok
         return ok
 
     def on_battery(self, t_s: float, percentage: float | None, charge_ah: float | None,
-                   capacity_ah: float | None, voltage_v: float | None) -> bool:
+                   capacity_ah: float | None, voltage_v: float | None,
+                   now_s: float | None = None) -> bool:
         """Traction battery state (``sensor_msgs/BatteryState``: NaN or None = unknown).
 
         The state of charge is ``percentage`` [0..1] if known, else ``charge / capacity``.
         Known capacity [Ah] and voltage [V] are kept for the usable energy.
 
         Returns:
-            False (counted as rejected) if no state of charge follows from the message.
+            False (counted as rejected) if no state of charge follows from the message, or
+            if it is stamped more than ``estimator.max_future_s`` ahead of ``now_s`` (the
+            receiver's clock).
         """
+        if self._stamp_ahead('battery', t_s, now_s):
+            return False
         self._seen('battery', t_s)
 
         def known(x: float | None, lo: float, hi: float) -> float | None:
@@ -590,6 +621,9 @@ class LiveEstimator:
             soc = charge / capacity
         if soc is None:
             self._battery_rejected += 1
+            self.estimator.counters.last_reject_reason = (
+                'battery: no state of charge (no percentage, no charge and capacity, or out of '
+                'range)')
             return False
         self.soc_now = soc
         return True

@@ -164,8 +164,8 @@ PARAMS: tuple[ParamSpec, ...] = (
        'three consecutive samples confirm the new timeline (a single outlier is rejected); '
        'smaller backward steps are rejected samples.'),
     _d('estimator.max_future_s', 5.0, 's', 0.0, 3600.0,
-       'A velocity (or BatteryState dc_power) stamp more than this far ahead of the node '
-       'clock (replay: the log time) is '
+       'A velocity, BatteryState (its dc_power and state of charge) or weather stamp more '
+       'than this far ahead of the node clock (replay: the log time, velocity) is '
        'rejected (a sensor clock gone wrong must not become the trip\'s time). Not applied '
        'under sim time, where a player faster than real time runs ahead of /clock; there an '
        'outlier stamp is still caught by the timeline check of reset_backwards_s.'),

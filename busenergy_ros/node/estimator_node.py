@@ -424,6 +424,11 @@ class EstimatorNode(Node):
         """The node clock (ROS time with ``use_sim_time``) in float seconds."""
         return conv.time_to_s(self.get_clock().now().nanoseconds)
 
+    def _receiver_now_s(self) -> float | None:
+        """The node clock for the future-stamp check of every stamped input; None under sim
+        time, which a fast player's messages run ahead of (``estimator.max_future_s``)."""
+        return None if getattr(self.get_clock(), 'ros_time_is_active', False) else self.now_s()
+
     def _sample_time_s(self, stamp: Any) -> float:
         return self.now_s() if conv.stamp_is_zero(stamp) else conv.stamp_to_s(stamp)
 
@@ -465,10 +470,7 @@ class EstimatorNode(Node):
 
     def _velocity_sample(self, t_s: float, speed_mps: float) -> None:
         """One speed sample, from either velocity input: predict and publish, or count it."""
-        # The future-stamp check needs a clock the stamps can be held against: not sim
-        # time, which a fast player's messages run ahead of (estimator.max_future_s).
-        sim = getattr(self.get_clock(), 'ros_time_is_active', False)
-        result = self.live.on_velocity(t_s, speed_mps, now_s=None if sim else self.now_s())
+        result = self.live.on_velocity(t_s, speed_mps, now_s=self._receiver_now_s())
         if result is None:
             self._rejected('velocity')
             return
@@ -493,37 +495,36 @@ class EstimatorNode(Node):
     def _on_temperature(self, msg: Temperature) -> None:
         try:
             self.live.on_temperature(self._sample_time_s(msg.header.stamp),
-                                     conv.temperature_c(msg))
+                                     conv.temperature_c(msg), now_s=self._receiver_now_s())
         except Exception as err:  # noqa: BLE001
             self._callback_failed('temperature', err)
 
     def _on_pressure(self, msg: FluidPressure) -> None:
         try:
-            self.live.on_pressure(self._sample_time_s(msg.header.stamp), conv.pressure_pa(msg))
+            self.live.on_pressure(self._sample_time_s(msg.header.stamp), conv.pressure_pa(msg),
+                                  now_s=self._receiver_now_s())
         except Exception as err:  # noqa: BLE001
             self._callback_failed('pressure', err)
 
     def _on_humidity(self, msg: RelativeHumidity) -> None:
         try:
             self.live.on_humidity(self._sample_time_s(msg.header.stamp),
-                                  conv.relative_humidity(msg))
+                                  conv.relative_humidity(msg), now_s=self._receiver_now_s())
         except Exception as err:  # noqa: BLE001
             self._callback_failed('humidity', err)
 
     def _on_battery(self, msg: BatteryState) -> None:
         try:
-            if self._power_from_battery:
-                power_w = conv.battery_dc_power_w(msg)
-                sim = getattr(self.get_clock(), 'ros_time_is_active', False)  # as velocity
-                if not self.live.on_power(self._sample_time_s(msg.header.stamp),
-                                          math.nan if power_w is None else power_w,
-                                          now_s=None if sim else self.now_s()):
-                    self._rejected('dc_power')
-            if (not self.live.on_battery(self._sample_time_s(msg.header.stamp),
-                                         *conv.battery_fields(msg))
+            t_s, now_s = self._sample_time_s(msg.header.stamp), self._receiver_now_s()
+            if (not self.live.on_battery(t_s, *conv.battery_fields(msg), now_s=now_s)
                     and self._throttled('battery')):
-                self.get_logger().warn('battery sample unusable (no percentage, no charge and '
-                                       'capacity, or out of range)')
+                self.get_logger().warn(
+                    f'battery sample unusable: {self.live.estimator.counters.last_reject_reason}')
+            if self._power_from_battery:  # after the state of charge: its reason is the last
+                power_w = conv.battery_dc_power_w(msg)
+                if not self.live.on_power(t_s, math.nan if power_w is None else power_w,
+                                          now_s=now_s):
+                    self._rejected('dc_power')
         except Exception as err:  # noqa: BLE001
             self._callback_failed('battery', err)
 
