@@ -394,12 +394,7 @@ class LiveEstimator:
         is needed).
         """
         est = self.estimator
-        if (now_s is not None and math.isfinite(t_s) and math.isfinite(now_s)
-                and t_s > now_s + self.max_future_s):
-            self._seen('velocity', now_s)
-            est.counters.velocity_rejected += 1
-            est.counters.last_reject_reason = (f'velocity stamp {t_s - now_s:.3g} s ahead of '
-                                               'the clock')
+        if self._stamp_ahead('velocity', t_s, now_s):
             return None
         if reject_speed_reason(t_s, v_mps, est.settings):
             self._seen('velocity', t_s)
@@ -507,12 +502,7 @@ class LiveEstimator:
         of it is rejected, as for velocity.
         """
         est = self.estimator
-        if (now_s is not None and math.isfinite(t_s) and math.isfinite(now_s)
-                and t_s > now_s + self.max_future_s):
-            self._seen('dc_power', now_s)
-            est.counters.power_rejected += 1
-            est.counters.last_reject_reason = (f'dc_power stamp {t_s - now_s:.3g} s ahead of '
-                                               'the clock')
+        if self._stamp_ahead('dc_power', t_s, now_s):
             return False
         if not (math.isfinite(t_s) and math.isfinite(p_w)
                 and abs(p_w) <= est.settings.max_abs_power_w):
@@ -553,7 +543,11 @@ class LiveEstimator:
             return False
         self._seen(name, now_s)
         counters = self.estimator.counters
-        if name == 'battery':
+        if name == 'velocity':
+            counters.velocity_rejected += 1
+        elif name == 'dc_power':
+            counters.power_rejected += 1
+        elif name == 'battery':
             self._battery_rejected += 1
         else:
             counters.weather_rejected += 1
