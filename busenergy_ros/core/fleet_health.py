@@ -53,7 +53,8 @@ _SECONDS_PER_DAY = 86400.0
 #: Speed and air density at which the derived extra road-load force is evaluated.
 ROAD_LOAD_SPEED_MPS = 10.0
 RHO_STD_KG_M3 = ISA_AIR_DENSITY_KG_M3
-#: Declared vehicle values the derived road-load force needs (dotted name, default).
+
+
 @dataclass(frozen=True)
 class HealthParameter:
     """One learned parameter that fleet health tracks.
