@@ -187,6 +187,8 @@ class LiveEstimator:
         self.recomputes = 0
         # Trip effects tracked online (track_effects): none by default.
         self._trackers: list[EffectTracker] = []
+        #: Some tracker pairs its samples with the power at the window centre.
+        self._centre_pairing = False
         if self.route is not None:
             self.predictor = self._make_predictor(self.route)
             self._recompute(None)
@@ -361,6 +363,7 @@ class LiveEstimator:
             trackers: The trackers (:mod:`busenergy_ros.core.trackers`); empty = stop tracking.
         """
         self._trackers = list(trackers)
+        self._centre_pairing = any(t.power_pairing == 'centre' for t in self._trackers)
         self.estimator.model = self._tracked_model()
 
     @property
@@ -443,15 +446,29 @@ class LiveEstimator:
             return None
         if self._class_pending:
             self.select_class(t_s)
-        if self.adaptation_enabled and est.window_full:
-            # The estimator evaluates its line at the window centre t_model_s (mean speed and
-            # slope belong to that instant): pair them with the power measured then.
-            p_meas = self._power_at(res.t_model_s)
-            if p_meas is not None:
-                v_now = res.speed_mps if res.speed_mps >= STANDSTILL_SPEED_MPS else 0.0
-                self.mass_tracker.update(self.model, TrackerSample(
-                    res.t_model_s, v_now, res.accel_mps2, res.grade, est.rho_kg_m3, p_meas))
-        if trackers and est.window_full:
+        if est.window_full:
+            self._adapt(t_s, v_mps, res)
+        if self.sample_listener is not None:  # after the adaptation, as the node publishes
+            self.sample_listener('velocity', t_s, v_mps, res)
+        return res
+
+    def _adapt(self, t_s: float, v_mps: float, res: SampleResult) -> None:
+        """Feed one sample (the derivative window full) to the adaptation and the trackers."""
+        est, trackers = self.estimator, self._trackers
+        # The estimator evaluates its line at the window centre t_model_s (mean speed and
+        # slope belong to that instant): the sample with the power measured then, built once
+        # for the node's adaptation and the trackers that pair with the centre.
+        centre = None
+        if self.adaptation_enabled or self._centre_pairing:
+            p_then = self._power_at(res.t_model_s)
+            if p_then is not None:
+                centre = TrackerSample(res.t_model_s,
+                                       res.speed_mps if res.speed_mps >= STANDSTILL_SPEED_MPS
+                                       else 0.0, res.accel_mps2, res.grade, est.rho_kg_m3,
+                                       p_then)
+        if self.adaptation_enabled and centre is not None:
+            self.mass_tracker.update(self.model, centre)
+        if trackers:
             # Speed, acceleration and grade belong to the window centre t_model_s (1.5 s back
             # with the defaults). Each tracker says which power it pairs them with
             # (EffectTracker.power_pairing). The mass tracker takes the power measured at the
@@ -463,17 +480,9 @@ class LiveEstimator:
             # and the wind at 6.3 m/s for a true 0.0103 and 5 m/s (newest: 0.0093, 4.4 m/s)
             # and the regenerated energy on B at -2.2 / -2.4 % (newest: -0.9 / -1.8 %); why
             # is not pinned down (doc/diagnose.md).
-            p_then = self._power_at(res.t_model_s)
             p_new, t_p = est.last_measured_power_w, est.power_t_last_s
-            if not (p_new is not None and t_p is not None and abs(t_s - t_p) <= POWER_PAIRING_S):
-                p_new = None
-            centre = newest = None
-            if p_then is not None:
-                centre = TrackerSample(res.t_model_s,
-                                       res.speed_mps if res.speed_mps >= STANDSTILL_SPEED_MPS
-                                       else 0.0, res.accel_mps2, res.grade, est.rho_kg_m3,
-                                       p_then)
-            if p_new is not None:
+            newest = None
+            if p_new is not None and t_p is not None and abs(t_s - t_p) <= POWER_PAIRING_S:
                 # Standstill at the filter's (delayed) window centre but moving now: not a
                 # standstill sample (the newest power is already the start-up's).
                 v = (res.speed_mps if res.speed_mps >= STANDSTILL_SPEED_MPS
@@ -485,9 +494,6 @@ class LiveEstimator:
                 if sample is not None:
                     tracker.update(est.model, sample)
                     est.model = self._tracked_model()
-        if self.sample_listener is not None:  # after the adaptation, as the node publishes
-            self.sample_listener('velocity', t_s, v_mps, res)
-        return res
 
     def _power_at(self, t_s: float) -> float | None:
         """Measured power at ``t_s``, linear between the buffered samples around it.
