@@ -121,3 +121,53 @@ def test_vectorised_series_match_the_streaming_ones() -> None:
                  'cum_meas_regenerated_j', 'etg_t_s', 'etg_predicted_j', 'etg_lower_j'):
         np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=1e-9, atol=1e-6,
                                    err_msg=name)
+
+
+def test_batched_energy_to_go_tables_equal_the_predictor_ones() -> None:
+    """The batch replay's tables and lookups are the predictor's own numbers (bit for bit)."""
+    from busenergy_ros.core.energy_to_go import (energy_to_go_at_j, planned_band_tables_j,
+                                                 planned_tables_j)
+    from busenergy_ros.core.live import LiveEstimator
+    live = LiveEstimator(load_settings(PARAMS))
+    predictor = live.predictor
+    assert predictor is not None
+    rng = np.random.default_rng(7)
+    base = predictor.model
+    models = [base.with_changes(mass_kg=float(rng.uniform(11000.0, 21000.0)),
+                                rolling_resistance_coefficient=float(rng.uniform(0.004, 0.014)))
+              for _ in range(24)]
+    models += [models[3]] * 3  # repeated rows are evaluated once
+    rhos = [float(rng.uniform(1.05, 1.35)) for _ in models]
+    tables = planned_tables_j(predictor, models, rhos)
+    expected = np.array([predictor.table_j(m, r) for m, r in zip(models, rhos, strict=True)])
+    np.testing.assert_array_equal(tables, expected)
+    length = predictor.route.length_m
+    pos = np.concatenate([rng.uniform(-20.0, length + 20.0, 400),
+                          [0.0, 5.0, 10.0, length - 3.0, length, length + 1.0, -1.0]])
+    rows = rng.integers(0, len(models) - 1, len(pos))
+    low = planned_tables_j(predictor, models[::-1], rhos)  # band models at each row's rho
+    high = planned_tables_j(predictor, models[-1:] + models[:-1], rhos)
+    lo_t, hi_t = planned_band_tables_j(tables, low, high)
+    got = [energy_to_go_at_j(predictor, t, rows, pos) for t in (tables, lo_t, hi_t)]
+    for i, (r, x) in enumerate(zip(rows.tolist(), pos.tolist(), strict=True)):
+        predictor.recompute(models[r], rhos[r], band_models=(models[::-1][r],
+                                                             models[r - 1]))
+        assert got[0][i] == predictor.energy_to_go_j(x)
+        assert (got[1][i], got[2][i]) == predictor.energy_to_go_band_j(x)
+    # Models that differ in another parameter are refused (the replay evaluates them one by one).
+    with pytest.raises(ValueError, match='more than mass'):
+        planned_tables_j(predictor, [base, base.with_changes(aux_power_w=3000.0)], [1.2, 1.2])
+
+
+def test_batch_replay_equals_streaming_without_observed_ratio_and_other_model() -> None:
+    """Branches of the batch energy to go: no observed-ratio blend, a changed model, no power."""
+    trip = bagio.read_trip(ROOT / 'bags' / 'second_trip')
+    params = load_settings(PARAMS, overrides={'energy_to_go.observed_ratio_prior_fraction': 0.0,
+                                              'powertrain.aux_power_w': 2500.0,
+                                              'energy_to_go.model_error_pct': 0.0})
+    stream, vec = _both(trip, params)
+    assert vec['energy_to_go'] is not None
+    assert_same_report(stream, vec)
+    silent = dataclasses.replace(trip, power_t_s=trip.power_t_s[:0], power_w=trip.power_w[:0])
+    stream, vec = _both(silent, load_settings(PARAMS))
+    assert_same_report(stream, vec)

@@ -35,8 +35,10 @@ energy (``energy_std_j``), the online adaptation's uncertainty and the stated mo
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from statistics import NormalDist
 from typing import TYPE_CHECKING
@@ -780,3 +782,151 @@ class LearnedProfile:
         dwell_after = np.concatenate((np.cumsum(dwell_e[::-1])[::-1][1:], [0.0]))
         out: FloatArray = (after + dwell_after) * self.scale
         return out
+
+
+# ---- many recomputes at once (the vectorised replay) ------------------------------------------
+#: The parameters the online adaptation changes; :func:`planned_tables_j` batches models that
+#: differ in these only.
+_ADAPTED_FIELDS = ('mass_kg', 'rolling_resistance_coefficient')
+_SHARED_FIELDS = tuple(f.name for f in dataclasses.fields(VehicleModel)
+                       if f.name not in _ADAPTED_FIELDS)
+
+
+def planned_tables_j(predictor: EnergyToGoPredictor, models: Sequence[VehicleModel],
+                     rho_kg_m3: Sequence[float], chunk: int = 16384) -> FloatArray:
+    """Planned-profile tables of many models at once (the batch twin of :meth:`table_j`).
+
+    Row ``k`` is ``predictor.table_j(models[k], rho_kg_m3[k])`` on a declared route, computed
+    with the same arithmetic element by element (:meth:`VehicleModel.power_w`'s force terms in
+    its order, the same powertrain, the same reverse cumulative sums), so equal to it. Rows
+    with the same mass, f_r and air density are evaluated once; ``chunk`` bounds the elements
+    per model evaluation (the temporaries stay in the CPU cache).
+
+    Args:
+        predictor: A predictor on a declared route (no learned profile).
+        models: The models; they may differ from ``models[0]`` only in the mass and the rolling
+            resistance (the online adaptation's models).
+        rho_kg_m3: Air density of each row [kg/m^3].
+        chunk: Elements per model evaluation.
+
+    Returns:
+        ``(len(models), grid points)`` net energy from each grid point to the end [J].
+
+    Raises:
+        ValueError: A learned predictor, or models that differ in another parameter.
+    """
+    if predictor.learned is not None:
+        raise ValueError('planned_tables_j: the predictor has a learned profile')
+    n_out = len(models)
+    n_grid = len(predictor._s)
+    if n_out == 0:
+        return np.zeros((0, n_grid))
+    base = models[0]
+    shared = tuple(getattr(base, f) for f in _SHARED_FIELDS)
+    keys: dict[tuple[float, float, float], int] = {}
+    which = np.empty(n_out, dtype=np.intp)
+    for k, (model, rho) in enumerate(zip(models, rho_kg_m3, strict=True)):
+        if model is not base and tuple(getattr(model, f) for f in _SHARED_FIELDS) != shared:
+            raise ValueError('planned_tables_j: the models differ in more than mass and f_r')
+        key = (float(model.mass_kg), float(model.rolling_resistance_coefficient), float(rho))
+        which[k] = keys.setdefault(key, len(keys))
+    uniq = np.array(list(keys), dtype=np.float64).reshape(-1, 3)
+    mass, f_r, rho_u = uniq[:, 0:1], uniq[:, 1:2], uniq[:, 2:3]
+    v = np.maximum(predictor._v_mean, 0.0)
+    a, g = predictor._a, predictor._grade
+    # power_w's terms (tractive_force_n's order), per row of parameters.
+    cos_a = np.multiply(g, g)
+    cos_a += 1.0
+    np.sqrt(cos_a, out=cos_a)
+    np.divide(1.0, cos_a, out=cos_a)
+    sin_a = g * cos_a
+    g_acc = base.gravity_mps2
+    k_inertia = base.rotating_mass_factor * mass
+    k_roll = f_r * mass * g_acc
+    k_aero = 0.5 * base.drag_coefficient * base.frontal_area_m2
+    k_grade = mass * g_acc
+    rel = v + base.headwind_mps if base.headwind_mps != 0.0 else v
+    rel_abs = np.abs(rel)
+    power = np.empty((len(uniq), len(v)))
+    rows = max(1, chunk // max(len(v), 1))
+    for lo in range(0, len(uniq), rows):
+        sl = slice(lo, lo + rows)
+        force = a * k_inertia[sl]
+        force += cos_a * k_roll[sl]
+        aero = rho_u[sl] * k_aero * rel
+        aero *= rel_abs
+        force += aero
+        force += sin_a * k_grade[sl]
+        p_dc = base.powertrain_dc_w(v[None, :], force)
+        p_dc += base.aux_power_w
+        np.maximum(p_dc, -base.max_regen_power_w, out=power[sl])
+    # _planned_table_j, row by row at once.
+    seg = power * predictor._dt
+    standing = np.array([float(base.power_w(0.0, 0.0, 0.0, float(r))[()]) for r in rho_u[:, 0]])
+    after = np.zeros((len(uniq), n_grid))
+    after[:, :-1] = np.cumsum(seg[:, ::-1], axis=1)[:, ::-1]
+    dwell_e = predictor._dwell_inner * standing[:, None]
+    dwell_after = np.zeros((len(uniq), n_grid))
+    dwell_after[:, :-1] = np.cumsum(dwell_e[:, ::-1], axis=1)[:, ::-1][:, 1:]
+    out: FloatArray = (after + dwell_after)[which]
+    return out
+
+
+def planned_band_tables_j(point_j: FloatArray, low_j: FloatArray,
+                          high_j: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Lower and upper band tables from the point and band-model tables (as :meth:`recompute`)."""
+    lo: FloatArray = np.minimum(np.minimum(low_j, high_j), point_j)
+    hi: FloatArray = np.maximum(np.maximum(low_j, high_j), point_j)
+    return lo, hi
+
+
+def energy_to_go_at_j(predictor: EnergyToGoPredictor, tables_j: FloatArray,
+                      rows: npt.NDArray[np.intp], positions_m: FloatArray) -> FloatArray:
+    """Energy to go [J] at many positions, each from its own table (batch :meth:`energy_to_go_j`).
+
+    Element ``i`` equals ``predictor.energy_to_go_j(positions_m[i])`` after a recompute whose
+    table (or band table) was ``tables_j[rows[i]]``: the table resampled onto the lookup grid
+    with ``np.interp``'s arithmetic, then :meth:`_interp`'s, so the same numbers.
+
+    Args:
+        predictor: The predictor the tables belong to (its grid and lookup grid).
+        tables_j: ``(tables, grid points)`` tables [J] (:func:`planned_tables_j`).
+        rows: The table of each position.
+        positions_m: Positions along the route [m].
+    """
+    grid = predictor.learned.s if predictor.learned is not None else predictor._s
+    xs = predictor._lookup_s
+    step, length = predictor._step, predictor._length
+    n_grid, n_lookup = len(grid), len(xs)
+    pos = np.asarray(positions_m, dtype=np.float64)
+    rows = np.asarray(rows, dtype=np.intp)
+    inside = (pos > 0.0) & (pos < length)
+    idx = np.where(inside, pos / step, 0.0).astype(np.intp)
+    last = inside & (idx >= n_lookup - 1)
+    mid = inside & ~last
+    i0 = np.where(mid, idx, np.where(last, n_lookup - 1, 0))
+    i1 = np.minimum(i0 + 1, n_lookup - 1)
+    j_of = np.searchsorted(grid, xs, side='right') - 1  # np.interp's interval of each x
+
+    def lookup(i: npt.NDArray[np.intp]) -> FloatArray:
+        x = xs[i]
+        j = j_of[i]
+        jc = np.clip(j, 0, n_grid - 1)
+        y0 = tables_j[rows, jc]
+        value: FloatArray = y0.copy()
+        inner = (j >= 0) & (j < n_grid - 1) & (grid[jc] != x)
+        if np.any(inner):
+            jj = jc[inner]
+            y1 = tables_j[rows[inner], jj + 1]
+            slope = (y1 - y0[inner]) / (grid[jj + 1] - grid[jj])
+            value[inner] = slope * (x[inner] - grid[jj]) + y0[inner]
+        return value
+
+    e0, e1 = lookup(i0), lookup(i1)
+    s0 = i0.astype(np.float64) * step
+    s1 = np.minimum(s0 + step, length)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        f = (pos - s0) / (s1 - s0)
+        between = e0 * (1.0 - f) + e1 * f
+    out: FloatArray = np.where(mid, between, np.where(pos >= length, 0.0, e0))
+    return out

@@ -741,7 +741,9 @@ class LiveEstimator:
             return self.adapter.adapted_model()
         return self.model
 
-    def _recompute(self, now_s: float | None) -> None:
+    def _recompute(self, now_s: float | None,
+                   defer: list[tuple[VehicleModel, tuple[VehicleModel, VehicleModel], float]]
+                   | None = None) -> None:
         assert self.predictor is not None
         learned = self.predictor.learned
         if learned is not None:
@@ -759,18 +761,28 @@ class LiveEstimator:
         else:
             model = self._model_for_prediction()
             a = self.adapter
-            self.predictor.recompute(model, self.estimator.rho_kg_m3, band_models=(
-                a.model_at_sigma(-BAND_SIGMA), a.model_at_sigma(BAND_SIGMA)))
+            bands = (a.model_at_sigma(-BAND_SIGMA), a.model_at_sigma(BAND_SIGMA))
+            if defer is not None:  # the caller evaluates the tables (batch replay)
+                defer.append((model, bands, self.estimator.rho_kg_m3))
+            else:
+                self.predictor.recompute(model, self.estimator.rho_kg_m3, band_models=bands)
         self._mass_used_kg = model.mass_kg
         self._t_recompute = now_s
         self.recomputes += 1
 
-    def maybe_recompute(self, now_s: float) -> bool:
+    def maybe_recompute(self, now_s: float,
+                        defer: list[tuple[VehicleModel, tuple[VehicleModel, VehicleModel],
+                                          float]] | None = None) -> bool:
         """Recompute the energy-to-go table when due; True if it was recomputed.
 
         Due every ``energy_to_go.recompute_period_s`` of node time (and when the clock went
         backwards), or at once when the mass estimate moved by more than 2 % from the mass of
         the last table.
+
+        ``defer`` (a declared route only; the batch replay): the table is not evaluated, its
+        inputs ``(model, (low, high) band models, rho)`` are appended to ``defer`` instead
+        (:func:`~busenergy_ros.core.energy_to_go.planned_tables_j` evaluates many at once);
+        the bookkeeping of the recompute is the same.
         """
         if self.predictor is None:
             return False
@@ -781,7 +793,7 @@ class LiveEstimator:
                    > MASS_RECOMPUTE_SHARE * self._mass_used_kg)
         if not due:
             return False
-        self._recompute(now_s)
+        self._recompute(now_s, defer)
         return True
 
     # ---- status ------------------------------------------------------------------------

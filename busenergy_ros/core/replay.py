@@ -41,6 +41,7 @@ import numpy.typing as npt
 from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.estimator import SampleResult, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
+from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.settings import Settings
 from busenergy_ros.core.route import Route
 
@@ -486,6 +487,58 @@ def _timeline_rules_apply(trip: TripSignals, v_idx: npt.NDArray[np.intp], t_v: F
     return bool(np.any(valid & ~acc_v))
 
 
+def _batch_energy_to_go(live: LiveEstimator,
+                        deferred: list[tuple[VehicleModel, tuple[VehicleModel, VehicleModel],
+                                             float]],
+                        table_of: npt.NDArray[np.intp], position_m: FloatArray,
+                        n_power: npt.NDArray[np.intp], meas_cum_net_j: FloatArray
+                        ) -> tuple[list[float], list[float], list[float], list[float]]:
+    """The 1 Hz energy-to-go points of a declared route from deferred recomputes, at once.
+
+    ``deferred``: the inputs of each recompute (``LiveEstimator.maybe_recompute(defer=...)``);
+    per point: the recompute whose table it reads, the position and the accepted power samples
+    so far. Returns the predicted energy to go, the measured net energy so far and the band, as
+    ``LiveEstimator.energy_to_go_j`` / ``energy_to_go_band_j`` give them point by point (the
+    same arithmetic, vectorised); the predictor is left with the last recompute's table.
+    """
+    from busenergy_ros.core.energy_to_go import (OBSERVED_MIN_PLANNED_J, energy_to_go_at_j,
+                                                 planned_band_tables_j, planned_tables_j)
+    predictor = live.predictor
+    assert predictor is not None and live.route is not None
+    if len(table_of) and table_of[0] < 0:  # a point before any recompute: not expected
+        raise ValueError('batch energy to go: a point before the first recompute')
+    models = [m for model, bands, _ in deferred for m in (model, *bands)]
+    rhos = [rho for _, _, rho in deferred for _ in range(3)]
+    try:
+        tables = planned_tables_j(predictor, models, rhos)
+    except ValueError:  # models that differ in more than the adapted parameters
+        tables = np.array([predictor.table_j(m, rho) for m, rho in zip(models, rhos,
+                                                                       strict=True)])
+    point, low, high = tables[0::3], tables[1::3], tables[2::3]
+    lo_t, hi_t = planned_band_tables_j(point, low, high)
+    e = energy_to_go_at_j(predictor, point, table_of, position_m)
+    lo = energy_to_go_at_j(predictor, lo_t, table_of, position_m)
+    hi = energy_to_go_at_j(predictor, hi_t, table_of, position_m)
+    # LiveEstimator.observed_ratio, element by element.
+    measured = np.where(n_power > 0, meas_cum_net_j[np.maximum(n_power - 1, 0)], 0.0)
+    f0 = live.observed_prior_fraction
+    ratio = np.ones(len(e))
+    if f0 > 0.0:
+        planned = point[table_of, 0] - e
+        use = (n_power > 0) & ~(planned < OBSERVED_MIN_PLANNED_J)
+        with np.errstate(invalid='ignore', divide='ignore'):
+            rr = np.clip(measured / planned, 0.5, 2.0)
+            f = np.clip(position_m / live.route.length_m, 0.0, 1.0)
+            ratio = np.where(use, 1.0 + (rr - 1.0) * f / (f + f0), 1.0)
+    e, lo, hi = e * ratio, lo * ratio, hi * ratio
+    floor = np.abs(e) * live.model_error_pct / 100.0
+    lo = np.minimum(lo, e - floor)
+    hi = np.maximum(hi, e + floor)
+    last_model, last_bands, last_rho = deferred[-1]
+    predictor.recompute(last_model, last_rho, band_models=last_bands)
+    return e.tolist(), measured.tolist(), lo.tolist(), hi.tolist()
+
+
 def replay_vectorized(trip: TripSignals, settings: Settings,
                       route: Route | None = None, *,
                       adaptation: bool | None = None) -> ReplayResult:
@@ -630,6 +683,14 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
     while have_route and k < n:
         etg_at.append(k)
         k = bisect.bisect_left(t_acc, t_acc[k] + ENERGY_TO_GO_PERIOD_S, k + 1)
+    # A declared route: the tables of the recomputes are evaluated afterwards, all at once
+    # (they depend on the adapter's state at each recompute, not on each other).
+    batch = have_route and live.predictor is not None and live.predictor.learned is None
+    deferred: list[tuple[VehicleModel, tuple[VehicleModel, VehicleModel], float]] = []
+    point_table: list[int] = []  # per point: the recompute whose table it reads
+    point_pos: list[float] = []
+    point_m: list[int] = []
+    defer = deferred if batch else None
     # In sample order: every adapter update at or before a point, then the point.
     r = 0
     n_used = len(used)
@@ -651,7 +712,13 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
         est.measured = EnergyTotals(cum_pos_l[m - 1] if m else 0.0,
                                     cum_neg_l[m - 1] if m else 0.0)
         counters.power_accepted = m
-        live.maybe_recompute(t)
+        live.maybe_recompute(t, defer)
+        if batch:
+            point_table.append(len(deferred) - 1)
+            point_pos.append(dist_l[k])
+            point_m.append(m)
+            etg_t.append(t)
+            continue
         value = live.energy_to_go_j()
         if value is not None:
             band = live.energy_to_go_band_j()
@@ -660,6 +727,10 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
             etg_meas.append(est.measured.net_j)
             etg_lo.append(value if band is None else band[0])
             etg_hi.append(value if band is None else band[1])
+    if batch and etg_t:
+        etg_pred, etg_meas, etg_lo, etg_hi = _batch_energy_to_go(
+            live, deferred, np.asarray(point_table, dtype=np.intp), np.asarray(point_pos),
+            np.asarray(point_m, dtype=np.intp), meas_cum_net)
     del meas_cum_net
     # Final state of the estimator, as the streaming pass leaves it.
     est.predicted = pred.predicted
