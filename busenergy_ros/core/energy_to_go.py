@@ -98,6 +98,24 @@ class ProfileSettings:
         return cls(accel_mps2=etg.accel_mps2, decel_mps2=etg.decel_mps2, step_m=etg.step_m,
                    stop_dwell_scale=etg.stop_dwell_scale)
 
+def unique_sorted(x: FloatArray) -> FloatArray:
+    """``np.unique`` of a 1-D float array, the same array (sorted, each value once).
+
+    ``np.unique`` imports ``numpy.ma`` on its first call (~0.05 s of a process start).
+    """
+    if np.isnan(x).any():
+        out: FloatArray = np.unique(x)
+        return out
+    s = np.sort(x)
+    if len(s) < 2:
+        return s
+    keep = np.empty(len(s), dtype=bool)
+    keep[0] = True
+    np.not_equal(s[1:], s[:-1], out=keep[1:])
+    result: FloatArray = s[keep]
+    return result
+
+
 def _profile_grid(route: Route, step_m: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Grid positions, speed constraint [m/s] and dwell [s] at each grid point.
 
@@ -106,7 +124,7 @@ def _profile_grid(route: Route, step_m: float) -> tuple[FloatArray, FloatArray, 
     """
     length = route.length_m
     uniform = np.arange(0.0, length, step_m)
-    s = np.unique(np.concatenate((uniform, route.s_m)))
+    s = unique_sorted(np.concatenate((uniform, route.s_m)))
     s = s[(s >= 0.0) & (s <= length)]
     # Limit on the interval after and before each point (a row's limit holds until the next).
     after = route.speed_limit_at(s)

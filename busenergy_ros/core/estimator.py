@@ -746,7 +746,7 @@ def filter_vectorized(t_s: FloatArray, v_mps: FloatArray, restarted: npt.NDArray
     part = np.flatnonzero(pos < full) if window > 1 else idx
     if part.size:
         size = np.minimum(pos[part] + 1, window)
-        for m in np.unique(size).tolist():
+        for m in sorted(set(size.tolist())):  # (np.unique would import numpy.ma)
             rows = part[size == m]
             kern = kernels[m - 1]
             if m == 1:

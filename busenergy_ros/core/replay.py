@@ -317,7 +317,22 @@ def filter_lag_s(result: ReplayResult) -> float:
     if len(result.sample_t_s) != len(result.t_s) or len(result.t_s) == 0:
         return 0.0
     lag = result.live.estimator.settings.power_lag_s
-    return float(np.median(result.sample_t_s - (result.t_s - lag)))
+    return median(result.sample_t_s - (result.t_s - lag))
+
+
+def median(x: FloatArray) -> float:
+    """``np.median`` of a non-empty 1-D array, the same number (NaN if any is NaN).
+
+    ``np.median`` imports ``numpy.ma`` on its first call (~0.05 s of a replay process).
+    """
+    n = len(x)
+    if np.isnan(x).any():
+        return math.nan
+    half = n // 2
+    if n % 2:
+        return float(np.partition(x, half)[half])
+    part = np.partition(x, (half - 1, half))
+    return float((part[half - 1] + part[half]) / 2.0)
 
 
 def energy_to_go_block(result: ReplayResult) -> dict[str, Any] | None:
