@@ -141,6 +141,12 @@ def test_batched_energy_to_go_tables_equal_the_predictor_ones() -> None:
     tables = planned_tables_j(predictor, models, rhos)
     expected = np.array([predictor.table_j(m, r) for m, r in zip(models, rhos, strict=True)])
     np.testing.assert_array_equal(tables, expected)
+    # Tails only: from each row's first point on the same numbers, NaN before.
+    first = rng.integers(0, tables.shape[1], len(models))
+    tails = planned_tables_j(predictor, models, rhos, first)
+    for row, k in enumerate(first.tolist()):
+        np.testing.assert_array_equal(tails[row, k:], expected[row, k:])
+        assert np.isnan(tails[row, :k]).all()
     length = predictor.route.length_m
     pos = np.concatenate([rng.uniform(-20.0, length + 20.0, 400),
                           [0.0, 5.0, 10.0, length - 3.0, length, length + 1.0, -1.0]])

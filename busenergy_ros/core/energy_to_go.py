@@ -811,21 +811,25 @@ _SHARED_FIELDS = tuple(f.name for f in dataclasses.fields(VehicleModel)
 
 
 def planned_tables_j(predictor: EnergyToGoPredictor, models: Sequence[VehicleModel],
-                     rho_kg_m3: Sequence[float], chunk: int = 16384) -> FloatArray:
+                     rho_kg_m3: Sequence[float],
+                     first_point: npt.ArrayLike | None = None,
+                     chunk: int = 16384) -> FloatArray:
     """Planned-profile tables of many models at once (the batch twin of :meth:`table_j`).
 
     Row ``k`` is ``predictor.table_j(models[k], rho_kg_m3[k])`` on a declared route, computed
     with the same arithmetic element by element (:meth:`VehicleModel.power_w`'s force terms in
     its order, the same powertrain, the same reverse cumulative sums), so equal to it. Rows
-    with the same mass, f_r and air density are evaluated once; ``chunk`` bounds the elements
-    per model evaluation (the temporaries stay in the CPU cache).
+    with the same mass, f_r, air density and first point are evaluated once.
 
     Args:
         predictor: A predictor on a declared route (no learned profile).
         models: The models; they may differ from ``models[0]`` only in the mass and the rolling
             resistance (the online adaptation's models).
         rho_kg_m3: Air density of each row [kg/m^3].
-        chunk: Elements per model evaluation.
+        first_point: Per row, the first grid point whose value is wanted (None: all). The
+            table from there to the end only needs the segments from there on (the reverse sums
+            start at the end: the values are the full table's); the points before are NaN.
+        chunk: Elements per model evaluation (the temporaries stay in the CPU cache).
 
     Returns:
         ``(len(models), grid points)`` net energy from each grid point to the end [J].
@@ -837,57 +841,107 @@ def planned_tables_j(predictor: EnergyToGoPredictor, models: Sequence[VehicleMod
         raise ValueError('planned_tables_j: the predictor has a learned profile')
     n_out = len(models)
     n_grid = len(predictor._s)
+    n_seg = n_grid - 1
     if n_out == 0:
         return np.zeros((0, n_grid))
+    first = (np.zeros(n_out, dtype=np.intp) if first_point is None
+             else np.clip(np.asarray(first_point, dtype=np.intp), 0, n_seg))
     base = models[0]
     shared = tuple(getattr(base, f) for f in _SHARED_FIELDS)
-    keys: dict[tuple[float, float, float], int] = {}
+    keys: dict[tuple[float, float, float, int], int] = {}
     which = np.empty(n_out, dtype=np.intp)
     for k, (model, rho) in enumerate(zip(models, rho_kg_m3, strict=True)):
         if model is not base and tuple(getattr(model, f) for f in _SHARED_FIELDS) != shared:
             raise ValueError('planned_tables_j: the models differ in more than mass and f_r')
-        key = (float(model.mass_kg), float(model.rolling_resistance_coefficient), float(rho))
+        key = (float(model.mass_kg), float(model.rolling_resistance_coefficient), float(rho),
+               int(first[k]))
         which[k] = keys.setdefault(key, len(keys))
-    uniq = np.array(list(keys), dtype=np.float64).reshape(-1, 3)
-    mass, f_r, rho_u = uniq[:, 0:1], uniq[:, 1:2], uniq[:, 2:3]
-    v = np.maximum(predictor._v_mean, 0.0)
-    a, g = predictor._a, predictor._grade
-    # power_w's terms (tractive_force_n's order), per row of parameters.
-    cos_a = np.multiply(g, g)
-    cos_a += 1.0
-    np.sqrt(cos_a, out=cos_a)
-    np.divide(1.0, cos_a, out=cos_a)
-    sin_a = g * cos_a
+    uniq = np.array(list(keys), dtype=np.float64).reshape(-1, 4)
+    n_u = len(uniq)
+    start = uniq[:, 3].astype(np.intp)
+    # The segments evaluated, row after row: row u holds segments start[u] .. n_seg - 1.
+    count = n_seg - start
+    offset = np.concatenate(([0], np.cumsum(count)))
+    total = int(offset[-1])
+    row_of = np.repeat(np.arange(n_u), count)
+    seg_of = np.arange(total) - np.repeat(offset[:-1] - start, count)
+    v_all = np.maximum(predictor._v_mean, 0.0)
+    g_all = predictor._grade
+    cos_all = np.multiply(g_all, g_all)
+    cos_all += 1.0
+    np.sqrt(cos_all, out=cos_all)
+    np.divide(1.0, cos_all, out=cos_all)  # cos(alpha), as power_w
+    sin_all = g_all * cos_all
     g_acc = base.gravity_mps2
+    mass, f_r, rho_u = uniq[:, 0], uniq[:, 1], uniq[:, 2]
+    # power_w's constants per row, its terms in its order (tractive_force_n's).
     k_inertia = base.rotating_mass_factor * mass
     k_roll = f_r * mass * g_acc
     k_aero = 0.5 * base.drag_coefficient * base.frontal_area_m2
+    k_rho = rho_u * k_aero
     k_grade = mass * g_acc
-    rel = v + base.headwind_mps if base.headwind_mps != 0.0 else v
-    rel_abs = np.abs(rel)
-    power = np.empty((len(uniq), len(v)))
-    rows = max(1, chunk // max(len(v), 1))
-    for lo in range(0, len(uniq), rows):
-        sl = slice(lo, lo + rows)
-        force = a * k_inertia[sl]
-        force += cos_a * k_roll[sl]
-        aero = rho_u[sl] * k_aero * rel
-        aero *= rel_abs
-        force += aero
-        force += sin_a * k_grade[sl]
-        p_dc = base.powertrain_dc_w(v[None, :], force)
+    wind = base.headwind_mps
+    power = np.empty(total)
+    for lo in range(0, total, chunk):
+        hi = min(lo + chunk, total)
+        seg, row = seg_of[lo:hi], row_of[lo:hi]
+        v = v_all.take(seg)
+        force = predictor._a.take(seg)
+        force *= k_inertia.take(row)
+        tmp = cos_all.take(seg)
+        tmp *= k_roll.take(row)
+        force += tmp
+        rel = v + wind if wind != 0.0 else v
+        k_rho.take(row, out=tmp)
+        tmp *= rel
+        tmp *= np.abs(rel)
+        force += tmp
+        sin_all.take(seg, out=tmp)
+        tmp *= k_grade.take(row)
+        force += tmp
+        p_dc = base.powertrain_dc_w(v, force)
         p_dc += base.aux_power_w
-        np.maximum(p_dc, -base.max_regen_power_w, out=power[sl])
-    # _planned_table_j, row by row at once.
-    seg = power * predictor._dt
-    standing = np.array([float(base.power_w(0.0, 0.0, 0.0, float(r))[()]) for r in rho_u[:, 0]])
-    after = np.zeros((len(uniq), n_grid))
-    after[:, :-1] = np.cumsum(seg[:, ::-1], axis=1)[:, ::-1]
+        np.maximum(p_dc, -base.max_regen_power_w, out=power[lo:hi])
+    # _planned_table_j, every row at once: segment energies right-aligned in a zero-padded
+    # array (the reverse sums from the end see the same numbers in the same order).
+    seg_e = np.zeros((n_u, n_seg))
+    seg_e[row_of, seg_of] = power * predictor._dt.take(seg_of)
+    standing = np.array([float(base.power_w(0.0, 0.0, 0.0, float(r))[()]) for r in rho_u])
+    after = np.zeros((n_u, n_grid))
+    after[:, :-1] = np.cumsum(seg_e[:, ::-1], axis=1)[:, ::-1]
     dwell_e = predictor._dwell_inner * standing[:, None]
-    dwell_after = np.zeros((len(uniq), n_grid))
+    dwell_after = np.zeros((n_u, n_grid))
     dwell_after[:, :-1] = np.cumsum(dwell_e[:, ::-1], axis=1)[:, ::-1][:, 1:]
-    out: FloatArray = (after + dwell_after)[which]
+    tables = after + dwell_after
+    tables[np.arange(n_grid)[None, :] < start[:, None]] = np.nan
+    out: FloatArray = tables[which]
     return out
+
+
+def first_grid_points(predictor: EnergyToGoPredictor, positions_m: FloatArray
+                      ) -> npt.NDArray[np.intp]:
+    """The first grid point whose table value :func:`energy_to_go_at_j` reads at each position.
+
+    (:func:`planned_tables_j`'s ``first_point`` for tables read at these positions only.)
+    """
+    grid = predictor.learned.s if predictor.learned is not None else predictor._s
+    i0 = _lookup_cells(predictor, np.asarray(positions_m, dtype=np.float64))[0]
+    j = np.searchsorted(grid, predictor._lookup_s[i0], side='right') - 1
+    out: npt.NDArray[np.intp] = np.clip(j, 0, len(grid) - 1)
+    return out
+
+
+def _lookup_cells(predictor: EnergyToGoPredictor, pos: FloatArray
+                  ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.bool_]]:
+    """:meth:`_interp`'s lookup cells ``(i0, i1)`` at ``pos`` and where it interpolates."""
+    n_lookup = len(predictor._lookup_s)
+    inside = (pos > 0.0) & (pos < predictor._length)
+    idx = np.where(inside, pos / predictor._step, 0.0).astype(np.intp)
+    last = inside & (idx >= n_lookup - 1)
+    mid = inside & ~last
+    i0 = np.where(mid, idx, np.where(last, n_lookup - 1, 0))
+    i1 = np.minimum(i0 + 1, n_lookup - 1)
+    return i0, i1, mid
 
 
 def planned_band_tables_j(point_j: FloatArray, low_j: FloatArray,
@@ -915,15 +969,10 @@ def energy_to_go_at_j(predictor: EnergyToGoPredictor, tables_j: FloatArray,
     grid = predictor.learned.s if predictor.learned is not None else predictor._s
     xs = predictor._lookup_s
     step, length = predictor._step, predictor._length
-    n_grid, n_lookup = len(grid), len(xs)
+    n_grid = len(grid)
     pos = np.asarray(positions_m, dtype=np.float64)
     rows = np.asarray(rows, dtype=np.intp)
-    inside = (pos > 0.0) & (pos < length)
-    idx = np.where(inside, pos / step, 0.0).astype(np.intp)
-    last = inside & (idx >= n_lookup - 1)
-    mid = inside & ~last
-    i0 = np.where(mid, idx, np.where(last, n_lookup - 1, 0))
-    i1 = np.minimum(i0 + 1, n_lookup - 1)
+    i0, i1, mid = _lookup_cells(predictor, pos)
     j_of = np.searchsorted(grid, xs, side='right') - 1  # np.interp's interval of each x
 
     def lookup(i: npt.NDArray[np.intp]) -> FloatArray:

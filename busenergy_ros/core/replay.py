@@ -517,15 +517,23 @@ def _batch_energy_to_go(live: LiveEstimator,
     same arithmetic, vectorised); the predictor is left with the last recompute's table.
     """
     from busenergy_ros.core.energy_to_go import (OBSERVED_MIN_PLANNED_J, energy_to_go_at_j,
-                                                 planned_band_tables_j, planned_tables_j)
+                                                 first_grid_points, planned_band_tables_j,
+                                                 planned_tables_j)
     predictor = live.predictor
     assert predictor is not None and live.route is not None
     if len(table_of) and table_of[0] < 0:  # a point before any recompute: not expected
         raise ValueError('batch energy to go: a point before the first recompute')
     models = [m for model, bands, _ in deferred for m in (model, *bands)]
     rhos = [rho for _, _, rho in deferred for _ in range(3)]
+    # The band tables are read only from the first point after their recompute on; the point
+    # table whole (its total, for the observed ratio).
+    starts = np.flatnonzero(np.diff(table_of, prepend=-1))
+    first = np.zeros((len(deferred), 3), dtype=np.intp)
+    if len(starts) == len(deferred):  # every recompute is read (it is: at its own point)
+        first[:, 1:] = np.minimum.reduceat(first_grid_points(predictor, position_m),
+                                           starts)[:, None]
     try:
-        tables = planned_tables_j(predictor, models, rhos)
+        tables = planned_tables_j(predictor, models, rhos, first.reshape(-1))
     except ValueError:  # models that differ in more than the adapted parameters
         tables = np.array([predictor.table_j(m, rho) for m, rho in zip(models, rhos,
                                                                        strict=True)])
