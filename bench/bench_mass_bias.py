@@ -18,7 +18,13 @@ of the whole trip -- on the samples at the filter's window centre ``t_model``, f
   ``estimator.power_lag_s``).
 
 It prints the mass error against the trip's true mass (and f_r) per variant: which sensor
-property biases the estimate by how much. The last lines are JSON figures (CONTRACT section 6).
+property biases the estimate by how much.
+
+``--controls``: the floor under ``diagnose``'s after-loop energy. The control scenarios' trip B
+replayed (``replay_report``, the node's code) with the declared parameters (calibration error
+included), with the calibration check's own fit applied (``diagnose`` report, ``calibration``),
+and with the scenario's true mass, C_d and f_r. The last lines are JSON figures (CONTRACT
+section 6).
 """
 from __future__ import annotations
 
@@ -111,14 +117,67 @@ def decompose(name: str, which: str, work: Path) -> dict[str, Any]:
             'rows': rows}
 
 
+def control_floor(name: str, work: Path) -> dict[str, dict[str, float]]:
+    """Energy errors [%] on a control's trip B: declared, calibrated and true parameters."""
+    from busenergy_ros import bagio
+    from busenergy_ros.core.replay import replay_report
+    from busenergy_ros.tools.diagnose import main as diagnose_main
+    sc = by_name(name)
+    d = work / name
+    truth = build(sc, d, dict(load_params_file(ROOT / 'config' / 'estimator.yaml').values))
+    rc = diagnose_main([str(d / 'A'), '--params', str(d / 'params.yaml'), '--report',
+                        str(d / 'report.json'), '--quiet'])
+    if rc != 0:
+        raise SystemExit(f'diagnose of {name} failed')
+    cal = json.loads((d / 'report.json').read_text())['calibration']
+    err = truth['calibration_errors']
+    declared = load_settings(d / 'params.yaml')
+    veh = declared.vehicle
+    trip = bagio.read_trip(d / 'B')
+    keys = ('vehicle.mass_kg', 'vehicle.drag_coefficient',
+            'vehicle.rolling_resistance_coefficient')
+    values = (veh.mass_kg, veh.drag_coefficient, veh.rolling_resistance_coefficient)
+    cases = {
+        'declared': {},
+        'calibrated': {k: x * (1.0 + cal[f'{k.split(".")[1]}_relative_change'])
+                       for k, x in zip(keys, values, strict=True)},
+        'true': {k: x / (1.0 + err[e]) for k, x, e in zip(keys, values,
+                                                          ('mass', 'drag', 'rolling'),
+                                                          strict=True)},
+    }
+    out = {}
+    for label, overrides in cases.items():
+        settings = load_settings(d / 'params.yaml', overrides=overrides)
+        energy = replay_report(trip, settings)['energy']
+        out[label] = {'net_error_pct': energy['net_error_pct'],
+                      'discharged_error_pct': energy['discharged_error_pct'],
+                      'regenerated_error_pct': energy['regenerated_error_pct']}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Print the decomposition table per scenario and the JSON figures."""
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--scenario', nargs='*', default=['mass_const', 'mass_const_ce'])
     ap.add_argument('--trip', default='B', choices=('A', 'B'))
+    ap.add_argument('--controls', action='store_true',
+                    help='also the control trips B with declared / calibrated / true parameters')
     args = ap.parse_args(argv)
     figures = []
     with tempfile.TemporaryDirectory(prefix='bench_mass_bias_') as tmp:
+        if args.controls:
+            print('| control trip B (SYNTHETIC) | parameters | net [%] | discharged [%] | '
+                  'regenerated [%] |')
+            print('|---|---|---:|---:|---:|')
+            for name in ('control_12m', 'control_18m_const'):
+                for label, e in control_floor(name, Path(tmp)).items():
+                    print(f"| {name} | {label} | {e['net_error_pct']:+.2f} | "
+                          f"{e['discharged_error_pct']:+.2f} | "
+                          f"{e['regenerated_error_pct']:+.2f} |")
+                    if label == 'true':
+                        figures.append({'name': f'control_floor_{name}_true_regen_pct',
+                                        'value': round(e['regenerated_error_pct'], 3),
+                                        'unit': '%'})
         for name in args.scenario:
             r = decompose(name, args.trip, Path(tmp))
             print(f"\n{name} trip {args.trip} (SYNTHETIC): true mass {r['mass_true_kg']:.0f} kg, "
