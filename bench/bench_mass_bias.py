@@ -23,8 +23,9 @@ property biases the estimate by how much.
 ``--controls``: the floor under ``diagnose``'s after-loop energy. The control scenarios' trip B
 replayed (``replay_report``, the node's code) with the declared parameters (calibration error
 included), with the calibration check's own fit applied (``diagnose`` report, ``calibration``),
-and with the scenario's true mass, C_d and f_r. The last lines are JSON figures (CONTRACT
-section 6).
+and with the scenario's true mass, C_d and f_r; the regenerated error also against the measured
+energy less the sensor's rectified noise (``energy.measured_noise``). The last lines are JSON
+figures (CONTRACT section 6).
 """
 from __future__ import annotations
 
@@ -151,7 +152,9 @@ def control_floor(name: str, work: Path) -> dict[str, dict[str, float]]:
         energy = replay_report(trip, settings)['energy']
         out[label] = {'net_error_pct': energy['net_error_pct'],
                       'discharged_error_pct': energy['discharged_error_pct'],
-                      'regenerated_error_pct': energy['regenerated_error_pct']}
+                      'regenerated_error_pct': energy['regenerated_error_pct'],
+                      'regenerated_error_noise_corrected_pct':
+                          energy['measured_noise']['regenerated_error_pct']}
     return out
 
 
@@ -167,13 +170,14 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix='bench_mass_bias_') as tmp:
         if args.controls:
             print('| control trip B (SYNTHETIC) | parameters | net [%] | discharged [%] | '
-                  'regenerated [%] |')
-            print('|---|---|---:|---:|---:|')
+                  'regenerated [%] | regenerated, noise-corrected measurement [%] |')
+            print('|---|---|---:|---:|---:|---:|')
             for name in ('control_12m', 'control_18m_const'):
                 for label, e in control_floor(name, Path(tmp)).items():
                     print(f"| {name} | {label} | {e['net_error_pct']:+.2f} | "
                           f"{e['discharged_error_pct']:+.2f} | "
-                          f"{e['regenerated_error_pct']:+.2f} |")
+                          f"{e['regenerated_error_pct']:+.2f} | "
+                          f"{e['regenerated_error_noise_corrected_pct']:+.2f} |")
                     if label == 'true':
                         figures.append({'name': f'control_floor_{name}_true_regen_pct',
                                         'value': round(e['regenerated_error_pct'], 3),

@@ -135,12 +135,17 @@ def test_replay_is_deterministic(tmp_path: Path, reference_report: dict) -> None
     again = json.loads((tmp_path / 'again.json').read_text())
     # Without --output-bag the vectorised path runs (the fixture's --output-bag records the
     # node's 1 Hz outputs on the streaming path): the same figures to 1e-9.
+    def same(a: object, b: object, key: str) -> None:
+        if isinstance(b, dict):
+            assert isinstance(a, dict) and a.keys() == b.keys(), key
+            for k in b:
+                same(a[k], b[k], f'{key}.{k}')
+        elif isinstance(b, float):
+            assert a == pytest.approx(b, rel=1e-9), key
+        else:
+            assert a == b, key
     for block in ('energy', 'power'):
-        for key, value in reference_report[block].items():
-            if isinstance(value, (float, dict)):
-                assert again[block][key] == pytest.approx(value, rel=1e-9), key
-            else:
-                assert again[block][key] == value, key
+        same(again[block], reference_report[block], block)
 
 
 def _small_trip(n: int = 300, with_power: bool = True) -> bagio.TripData:

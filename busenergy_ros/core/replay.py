@@ -41,12 +41,17 @@ import numpy.typing as npt
 from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.estimator import SampleResult, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
+from busenergy_ros.core.model import STANDSTILL_SPEED_MPS
 from busenergy_ros.core.settings import Settings
 from busenergy_ros.core.route import Route
 
 FloatArray = npt.NDArray[np.float64]
 
 ENERGY_TO_GO_PERIOD_S = 1.0
+NOISE_MIN_DIFFERENCES = 30     # standstill differences needed for the power noise estimate
+NOISE_MAX_SPACING_S = 0.5      # two samples further apart are not a noise difference
+NOISE_MEDIAN_SAMPLES = 31      # running median (3 s at 10 Hz): the true power near each sample
+MAD_TO_STD = 1.4826            # std of a Gaussian per median absolute deviation
 
 _TEMPERATURE, _PRESSURE, _HUMIDITY, _POWER, _VELOCITY = range(5)
 
@@ -291,7 +296,114 @@ def energy_block(result: ReplayResult) -> dict[str, Any]:
                                         'measured_net_kwh', 'discharged_error_pct',
                                         'regenerated_error_pct', 'net_error_pct')})
     block['all_time'] = all_time
+    if result.has_power:
+        block['measured_noise'] = measured_noise_block(result, block)
     return block
+
+
+def _standstill_noise_std_w(t_s: FloatArray, p_w: FloatArray, still: npt.NDArray[np.bool_]
+                            ) -> tuple[float | None, int]:
+    """Noise std [W] of the measured power from its first differences at standstill.
+
+    At standstill the true DC power is the aux load, nearly constant, so the difference of two
+    consecutive samples is the noise's (std ``sqrt(2) sigma``); the median absolute deviation
+    keeps an aux step or a door cycle from counting. None below
+    :data:`NOISE_MIN_DIFFERENCES` usable differences.
+    """
+    pair = still[1:] & still[:-1] & (np.diff(t_s) <= NOISE_MAX_SPACING_S)
+    d = np.diff(p_w)[pair]
+    if d.size < NOISE_MIN_DIFFERENCES:
+        return None, int(d.size)
+    mad = float(np.median(np.abs(d - np.median(d))))
+    return MAD_TO_STD * mad / math.sqrt(2.0), int(d.size)
+
+
+def _rectified_noise_w(mu_w: FloatArray, sigma_w: float) -> FloatArray:
+    """``E[max(P + n, 0)] - max(P, 0)`` for Gaussian noise ``n`` of std ``sigma_w`` [W].
+
+    ``sigma h(|P| / sigma)`` with ``h(z) = phi(z) - z Phi(-z)`` (0.399 sigma at ``P = 0``, below
+    1e-6 sigma beyond 5 sigma); the same for ``max(-P - n, 0)``. Plain math on the few samples
+    near zero (no scipy on this path).
+    """
+    out = np.zeros_like(mu_w)
+    z = np.abs(mu_w) / sigma_w
+    near = np.flatnonzero(z < 6.0)
+    inv_sqrt_2pi = 1.0 / math.sqrt(2.0 * math.pi)
+    for k, zk in zip(near.tolist(), z[near].tolist(), strict=True):
+        out[k] = sigma_w * (inv_sqrt_2pi * math.exp(-0.5 * zk * zk)
+                            - zk * 0.5 * math.erfc(zk / math.sqrt(2.0)))
+    return out
+
+
+def measured_noise_block(result: ReplayResult, energy: dict[str, Any]) -> dict[str, Any]:
+    """How much of the measured discharged and regenerated energy is the sensor's noise.
+
+    Splitting a noisy power into ``max(P, 0)`` and ``max(-P, 0)`` adds energy to *both*
+    directions wherever the true power is near zero (at standstill with a small aux load, at
+    every change between driving and braking): ``sigma h(|P| / sigma)`` per sample and
+    direction (:func:`_rectified_noise_w`), the net unchanged. The noise std comes from the
+    measured power at standstill (:func:`_standstill_noise_std_w`, the filtered speed 0 at both
+    samples); the true power near each sample from a centred running median of
+    :data:`NOISE_MEDIAN_SAMPLES` measured samples, at a standstill of at least that many samples
+    the median of the whole stop. The correction is summed as the measured energy is (each
+    sample held back to the previous one, gaps over ``max_gap_s`` left out) and scaled to the
+    compared time; ``*_error_pct`` are the errors against the corrected measured energies.
+    None values with a ``note`` when the trip has too little standstill.
+    """
+    est = result.live.estimator
+    t = np.asarray(result.power_t_s, dtype=np.float64)
+    none: dict[str, Any] = {'power_noise_std_w': None, 'standstill_differences': 0,
+                            'rectified_kwh_each_direction': None,
+                            'measured_discharged_kwh': None, 'measured_regenerated_kwh': None,
+                            'discharged_error_pct': None, 'regenerated_error_pct': None,
+                            'net_error_pct': energy['net_error_pct']}
+    if len(t) < NOISE_MEDIAN_SAMPLES or len(result.t_s) < 2:
+        return {**none, 'note': 'too few measured power samples'}
+    e_d = np.diff(np.asarray(result.cum_meas_discharged_j, dtype=np.float64), prepend=0.0)
+    e_r = np.diff(np.asarray(result.cum_meas_regenerated_j, dtype=np.float64), prepend=0.0)
+    dt = np.diff(t, prepend=t[0])
+    held = (dt > 0.0) & (dt <= est.settings.max_gap_s)
+    p = np.zeros_like(t)
+    np.divide(e_d - e_r, dt, out=p, where=held)
+    # Samples without a hold (first, gaps, equal times) carry no energy; give them the
+    # neighbour's value so the running median and the differences do not see a false zero.
+    if not held.all():
+        idx = np.where(held, np.arange(len(t)), 0)
+        np.maximum.accumulate(idx, out=idx)
+        p = p[idx]
+    speed = np.interp(t, result.t_s, result.speed_mps)
+    still = speed < STANDSTILL_SPEED_MPS
+    sigma, n_diff = _standstill_noise_std_w(t, p, still)
+    none['standstill_differences'] = n_diff
+    if sigma is None or sigma <= 0.0:
+        return {**none, 'note': f'noise not estimated: {n_diff} standstill differences '
+                                f'(at least {NOISE_MIN_DIFFERENCES} needed)'}
+    half = NOISE_MEDIAN_SAMPLES // 2
+    padded = np.pad(p, half, mode='edge')
+    mu = np.median(np.lib.stride_tricks.sliding_window_view(padded, NOISE_MEDIAN_SAMPLES),
+                   axis=1)
+    # At standstill the true power is the aux load for the whole stop: the median of the stop
+    # is a far less noisy proxy than 31 samples (a proxy's own spread lowers h's mean: by ~20 %
+    # at standstill with a 31-sample median).
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], still.view(np.int8), [0]))))
+    for a, b in zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True):
+        if b - a >= NOISE_MEDIAN_SAMPLES:
+            mu[a:b] = np.median(p[a:b])
+    rect = _rectified_noise_w(mu, sigma)
+    rect_all_j = float(np.sum(rect[held] * dt[held]))
+    covered_s = float(np.sum(dt[held]))
+    rect_j = rect_all_j * min(1.0, est.compared_s / covered_s) if covered_s > 0.0 else 0.0
+    pd = est.compared_predicted.discharged_j
+    pr = est.compared_predicted.regenerated_j
+    md = est.compared_measured.discharged_j - rect_j
+    mr = est.compared_measured.regenerated_j - rect_j
+    return {'power_noise_std_w': sigma, 'standstill_differences': n_diff,
+            'rectified_kwh_each_direction': rect_j / J_PER_KWH,
+            'measured_discharged_kwh': md / J_PER_KWH,
+            'measured_regenerated_kwh': mr / J_PER_KWH,
+            'discharged_error_pct': _pct(pd, md), 'regenerated_error_pct': _pct(pr, mr),
+            'net_error_pct': energy['net_error_pct'],
+            'note': 'measured energies less the rectified sensor noise (net unchanged)'}
 
 
 def power_block(result: ReplayResult) -> dict[str, Any] | None:
