@@ -21,7 +21,6 @@ import fcntl
 import json
 import os
 import re
-import secrets
 import shutil
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -35,7 +34,7 @@ _PATTERN = re.compile(rf'^\.(?P<name>.+)\.{TAG}-(?P<pid>\d+)-[0-9a-f]+\.tmp(\.[^
 def temp_name(target_name: str) -> str:
     """A fresh hidden temporary name for an output called ``target_name``."""
     suffix = os.path.splitext(target_name)[1]
-    return f'.{target_name}.{TAG}-{os.getpid()}-{secrets.token_hex(4)}.tmp{suffix}'
+    return f'.{target_name}.{TAG}-{os.getpid()}-{os.urandom(4).hex()}.tmp{suffix}'
 
 
 def owner_pid(name: str) -> tuple[str, int] | None:

@@ -177,3 +177,34 @@ def test_batch_replay_equals_streaming_without_observed_ratio_and_other_model() 
     silent = dataclasses.replace(trip, power_t_s=trip.power_t_s[:0], power_w=trip.power_w[:0])
     stream, vec = _both(silent, load_settings(PARAMS))
     assert_same_report(stream, vec)
+
+
+def test_adapter_update_many_equals_update_with_force() -> None:
+    """The batch replay's RLS loop: the same state as update_with_force sample by sample,
+    through warm-up, outliers (gated), rejected (NaN) samples and the mass and f_r clamps."""
+    from busenergy_ros.core.adaptation import OnlineAdapter
+    from busenergy_ros.core.model import VehicleModel
+    model = VehicleModel.from_settings(load_settings(PARAMS))
+    rng = np.random.default_rng(11)
+    n = 3000
+    v = rng.uniform(1.0, 20.0, n)
+    a = rng.normal(0.0, 0.8, n)
+    grade = rng.normal(0.0, 0.03, n)
+    rho = rng.uniform(1.1, 1.3, n)
+    force = (1.02 * 16000.0 * a + 16000.0 * 9.81 * (0.009 + grade) + 0.5 * 0.7 * 8.2 * rho * v * v
+             + rng.normal(0.0, 300.0, n))
+    force[rng.random(n) < 0.03] *= 8.0  # outliers
+    force[rng.random(n) < 0.02] = np.nan  # rejected samples
+    force[1500:1700] *= 3.0  # a load jump the mass clamp bounds
+    one, many = OnlineAdapter(model), OnlineAdapter(model)
+    for k in range(n):
+        if force[k] == force[k]:
+            one.update_with_force(float(v[k]), float(a[k]), float(grade[k]), float(rho[k]),
+                                  float(force[k]))
+        else:
+            one.samples_rejected += 1
+    phi0, phi1, y = many.regression_rows(v, a, grade, rho, force)
+    for lo in range(0, n, 37):  # in pieces, as the replay calls it between its points
+        many.update_many(phi0.tolist(), phi1.tolist(), y.tolist(), lo, min(lo + 37, n))
+    assert one.outliers > 10 and one.samples_rejected > one.outliers
+    assert vars(one) == vars(many)

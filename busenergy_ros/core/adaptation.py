@@ -38,6 +38,7 @@ used); the estimate is clamped to ``m`` in ``[0.7 m_declared, m_declared + max_p
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -283,6 +284,77 @@ class OnlineAdapter:
         self._th1 = fr * th0
         self.samples_used += 1
         return True
+
+    def regression_rows(self, v: FloatArray, a: FloatArray, grade: FloatArray, rho: FloatArray,
+                        force: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The regressors and targets ``(phi0, phi1, y)`` of :meth:`update_with_force` for many
+        samples at once (the same arithmetic, element by element; declared headwind).
+
+        For :meth:`update_many` (the batch replay).
+        """
+        model = self.declared
+        g = model.gravity_mps2
+        inv = np.sqrt(1.0 + grade * grade)
+        np.divide(1.0, inv, out=inv)
+        rel = v + model.headwind_mps
+        y = force - self._aero_k * rho * rel * np.abs(rel)
+        phi0 = model.rotating_mass_factor * a + g * (grade * inv)
+        phi1 = g * inv
+        return phi0, phi1, y
+
+    def update_many(self, phi0: Sequence[float], phi1: Sequence[float], y: Sequence[float],
+                    start: int, stop: int) -> None:
+        """:meth:`update_with_force` on rows ``start .. stop - 1`` of :meth:`regression_rows`, in
+        order (NaN ``y``: a rejected sample, as a NaN measured force is); the same arithmetic
+        and state, with the state in local variables."""
+        lam0 = self.forgetting_factor
+        trace0, prior0 = self._trace0, self._prior[0]
+        p00, p01, p11 = self._p00, self._p01, self._p11
+        th0, th1, r_noise = self._th0, self._th1, self._r
+        used, rejected, outliers = self.samples_used, self.samples_rejected, self.outliers
+        last = self.last_residual_n
+        lo_m, hi_m = self.mass_bounds_kg
+        lo_f, hi_f = self.fr_bounds
+        gate = OUTLIER_SIGMA ** 2
+        floor = MIN_NOISE_STD_N ** 2
+        avg = NOISE_AVERAGING
+        for k in range(start, stop):
+            yk = y[k]
+            if yk != yk:  # NaN: no measured force
+                rejected += 1
+                continue
+            f0, f1 = phi0[k], phi1[k]
+            lam = 1.0 if (p00 + p11 > trace0 or p00 > prior0) else lam0
+            q00, q01, q11 = p00 / lam, p01 / lam, p11 / lam
+            pp0 = q00 * f0 + q01 * f1
+            pp1 = q01 * f0 + q11 * f1
+            s_pred = f0 * pp0 + f1 * pp1
+            s = s_pred + r_noise
+            e = yk - (f0 * th0 + f1 * th1)
+            last = e
+            if used >= WARMUP_SAMPLES and e * e > gate * s:
+                outliers += 1
+                rejected += 1
+                r_noise += avg * (e * e / gate - r_noise)
+                continue
+            k0, k1 = pp0 / s, pp1 / s
+            t0 = th0 + k0 * e
+            t1 = th1 + k1 * e
+            p00 = q00 - k0 * pp0
+            p01 = q01 - k0 * pp1
+            p11 = q11 - k1 * pp1
+            r_new = e * e - s_pred
+            r_noise += avg * ((r_new if r_new > floor else floor) - r_noise)
+            t0 = lo_m if t0 < lo_m else (hi_m if t0 > hi_m else t0)
+            fr = t1 / t0
+            fr = lo_f if fr < lo_f else (hi_f if fr > hi_f else fr)
+            th0 = t0
+            th1 = fr * t0
+            used += 1
+        self._p00, self._p01, self._p11 = p00, p01, p11
+        self._th0, self._th1, self._r = th0, th1, r_noise
+        self.samples_used, self.samples_rejected, self.outliers = used, rejected, outliers
+        self.last_residual_n = last
 
     def open_doors(self, std_kg: float) -> None:
         """The load may have changed (a stop): add ``std_kg`` [kg] of mass uncertainty.

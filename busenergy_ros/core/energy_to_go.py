@@ -40,7 +40,6 @@ import math
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
-from statistics import NormalDist
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -669,8 +668,22 @@ def band_j(energy_j: float, adapt_std_j: float, drive_std_j: float, model_error_
 
 
 def coverage_z(nominal: float) -> float:
-    """Two-sided normal quantile for a nominal coverage (0.9 -> 1.645)."""
-    return NormalDist().inv_cdf(0.5 + 0.5 * nominal)
+    """Two-sided normal quantile for a nominal coverage (0.9 -> 1.645).
+
+    ``statistics.NormalDist().inv_cdf``; its C implementation directly when there is one (the
+    same function, without importing ``statistics``, ``fractions`` and ``decimal`` at the
+    node's and every tool's start).
+    """
+    p = 0.5 + 0.5 * nominal
+    if 0.0 < p < 1.0:
+        try:
+            from _statistics import _normal_dist_inv_cdf
+        except ImportError:
+            pass
+        else:
+            return float(_normal_dist_inv_cdf(p, 0.0, 1.0))
+    from statistics import NormalDist
+    return NormalDist().inv_cdf(p)
 
 
 class LearnedProfile:

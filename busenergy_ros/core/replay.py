@@ -314,7 +314,7 @@ def _standstill_noise_std_w(t_s: FloatArray, p_w: FloatArray, still: npt.NDArray
     d = np.diff(p_w)[pair]
     if d.size < NOISE_MIN_DIFFERENCES:
         return None, int(d.size)
-    mad = float(np.median(np.abs(d - np.median(d))))
+    mad = median(np.abs(d - median(d)))
     return MAD_TO_STD * mad / math.sqrt(2.0), int(d.size)
 
 
@@ -380,15 +380,14 @@ def measured_noise_block(result: ReplayResult, energy: dict[str, Any]) -> dict[s
                                 f'(at least {NOISE_MIN_DIFFERENCES} needed)'}
     half = NOISE_MEDIAN_SAMPLES // 2
     padded = np.pad(p, half, mode='edge')
-    mu = np.median(np.lib.stride_tricks.sliding_window_view(padded, NOISE_MEDIAN_SAMPLES),
-                   axis=1)
+    mu = median_rows(np.lib.stride_tricks.sliding_window_view(padded, NOISE_MEDIAN_SAMPLES))
     # At standstill the true power is the aux load for the whole stop: the median of the stop
     # is a far less noisy proxy than 31 samples (a proxy's own spread lowers h's mean: by ~20 %
     # at standstill with a 31-sample median).
     edges = np.flatnonzero(np.diff(np.concatenate(([0], still.view(np.int8), [0]))))
     for a, b in zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True):
         if b - a >= NOISE_MEDIAN_SAMPLES:
-            mu[a:b] = np.median(p[a:b])
+            mu[a:b] = median(p[a:b])
     rect = _rectified_noise_w(mu, sigma)
     rect_all_j = float(np.sum(rect[held] * dt[held]))
     covered_s = float(np.sum(dt[held]))
@@ -431,13 +430,28 @@ def filter_lag_s(result: ReplayResult) -> float:
     return median(result.sample_t_s - (result.t_s - lag))
 
 
+def median_rows(x: FloatArray) -> FloatArray:
+    """``np.median(x, axis=1)`` of a 2-D array, the same numbers (without ``numpy.ma``)."""
+    n = x.shape[1]
+    if n == 0 or np.isnan(x).any():
+        out: FloatArray = np.median(x, axis=1)
+        return out
+    half = n // 2
+    if n % 2:
+        odd: FloatArray = np.partition(x, half, axis=1)[:, half]
+        return odd
+    part = np.partition(x, (half - 1, half), axis=1)
+    even: FloatArray = (part[:, half - 1] + part[:, half]) / 2.0
+    return even
+
+
 def median(x: FloatArray) -> float:
     """``np.median`` of a non-empty 1-D array, the same number (NaN if any is NaN).
 
     ``np.median`` imports ``numpy.ma`` on its first call (~0.05 s of a replay process).
     """
     n = len(x)
-    if np.isnan(x).any():
+    if n == 0 or np.isnan(x).any():
         return math.nan
     half = n // 2
     if n % 2:
@@ -790,9 +804,8 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
     used_rows = np.flatnonzero(adapt)
     used: list[int] = used_rows.tolist()
     adapter = live.adapter
-    update_with_force = adapter.update_with_force
-    cols = (pred.speed_mps.tolist(), pred.accel_mps2.tolist(), pred.grade.tolist(),
-            pred.rho_kg_m3.tolist(), p_meas.tolist())
+    update_many = adapter.update_many
+    rho_l = pred.rho_kg_m3.tolist()
     # OnlineAdapter.update's input checks and measured wheel force for every used sample at
     # once (NaN: the sample is rejected); the regression itself runs in order below.
     with np.errstate(invalid='ignore'):
@@ -802,7 +815,11 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
     forces = np.full(len(used_rows), np.nan)
     forces[force_ok] = adapter.measured_wheel_forces_n(pred.speed_mps[used_rows[force_ok]],
                                                       p_meas[used_rows[force_ok]])
-    force_l: list[float] = forces.tolist()
+    with np.errstate(invalid='ignore'):
+        phi0, phi1, target = adapter.regression_rows(
+            pred.speed_mps[used_rows], pred.accel_mps2[used_rows], pred.grade[used_rows],
+            pred.rho_kg_m3[used_rows], forces)
+    phi0_l, phi1_l, target_l = phi0.tolist(), phi1.tolist(), target.tolist()
     n_recv_l = n_recv.tolist()
     dist_l = pred.distance_m.tolist()
     cum_pos_l, cum_neg_l = cum_mpos.tolist(), cum_mneg.tolist()
@@ -827,22 +844,17 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
     defer = deferred if batch else None
     # In sample order: every adapter update at or before a point, then the point.
     r = 0
-    n_used = len(used)
     for k in etg_at + [n]:
-        while r < n_used and used[r] <= k:
-            j = used[r]
-            force = force_l[r]
-            if force == force:  # not NaN
-                update_with_force(cols[0][j], cols[1][j], cols[2][j], cols[3][j], force)
-            else:
-                adapter.samples_rejected += 1
-            r += 1
+        r_end = bisect.bisect_right(used, k, r)
+        if r_end > r:  # OnlineAdapter.update_with_force on each, in order
+            update_many(phi0_l, phi1_l, target_l, r, r_end)
+            r = r_end
         if k == n:
             break
         t = t_acc[k]
         m = n_recv_l[k]
         est.position_m = dist_l[k]
-        est.rho_kg_m3 = cols[3][k]
+        est.rho_kg_m3 = rho_l[k]
         est.measured = EnergyTotals(cum_pos_l[m - 1] if m else 0.0,
                                     cum_neg_l[m - 1] if m else 0.0)
         counters.power_accepted = m
