@@ -826,7 +826,7 @@ _SHARED_FIELDS = tuple(f.name for f in dataclasses.fields(VehicleModel)
 def planned_tables_j(predictor: EnergyToGoPredictor, models: Sequence[VehicleModel],
                      rho_kg_m3: Sequence[float],
                      first_point: npt.ArrayLike | None = None,
-                     chunk: int = 16384) -> FloatArray:
+                     chunk: int = 4096) -> FloatArray:
     """Planned-profile tables of many models at once (the batch twin of :meth:`table_j`).
 
     Row ``k`` is ``predictor.table_j(models[k], rho_kg_m3[k])`` on a declared route, computed
