@@ -2,7 +2,15 @@
 
 - ``replay_realtime_factor``: bundled (SYNTHETIC) reference trip duration divided by the wall
   time of the whole ``python -m busenergy_ros replay`` command (process start, imports, bag
-  reading, the vectorised estimator, report), best of 3; target >= 4000.
+  reading, the vectorised estimator, report), best of 3, run from the source tree (with
+  ``PYTHONDONTWRITEBYTECODE=1``, as in this project's shells, every module is compiled at each
+  start); ``replay_realtime_factor_bytecode``: the same from a byte-compiled copy of the
+  package, as pip and colcon install it; target >= 4000.
+- ``python_start_s``, ``python_numpy_import_s``: the floor in the same run, ``python -c pass``
+  and ``python -c "import numpy"`` with the same interpreter (this venv's
+  ``ros_wheels_bootstrapper.pth`` re-executes every interpreter once).
+- ``--compare REV``: the whole command of the package at git revision ``REV`` too
+  (byte-compiled), alternating with this code, for side-by-side figures in one run.
 - ``replay_model_time_per_hour``: in-process time of the vectorised replay
   (``replay_vectorized``, no bag reading: filter, model, energies, comparison basis, the
   sequential adaptation and 1 Hz energy to go) per hour of 10 Hz trip, on the two bundled
@@ -13,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import shutil
 import subprocess
 import sys
@@ -27,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from busenergy_ros import bagio  # noqa: E402
-from busenergy_ros.core.params import load_params_file  # noqa: E402
+from busenergy_ros.core.settings import load_settings  # noqa: E402
 from busenergy_ros.core.replay import replay_vectorized, run_replay  # noqa: E402
 
 
@@ -71,12 +80,47 @@ def _whole_command(report: Path, env: dict[str, str], cwd: Path = ROOT) -> tuple
     return wall, cpu
 
 
-def main() -> None:
+def _floor(code: str) -> tuple[float, float]:
+    """Best wall and CPU time [s] of 3 ``python -c CODE`` processes."""
+    import resource
+    best = (math.inf, math.inf)
+    for _ in range(3):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, '-c', code], check=True)
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        best = (min(best[0], wall), min(best[1], cpu))
+    return best
+
+
+def _compiled_copy(tmp: Path, name: str, rev: str | None) -> Path:
+    """A byte-compiled copy of the package (``rev``: from that git revision) in ``tmp/name``."""
+    site = tmp / name
+    if rev is None:
+        shutil.copytree(ROOT / 'busenergy_ros', site / 'busenergy_ros')
+    else:
+        site.mkdir(parents=True)
+        archive = subprocess.run(['git', '-C', str(ROOT), 'archive', rev, 'busenergy_ros'],
+                                 check=True, capture_output=True).stdout
+        subprocess.run(['tar', '-x', '-C', str(site)], input=archive, check=True)
+    subprocess.run([sys.executable, '-m', 'compileall', '-q', str(site)], check=True)
+    return site
+
+
+def main(argv: list[str] | None = None) -> None:
+    import argparse
     import os
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--compare', metavar='REV', help='also time the package at git REV')
+    args = parser.parse_args(argv)
     params_path = ROOT / 'config' / 'estimator.yaml'
     duration = bagio.read_trip(ROOT / 'bags' / 'reference_trip').duration_s
     load0 = os.getloadavg()
+    start, numpy_import = _floor('pass'), _floor('import numpy')
     walls, cpus, walls_pyc, cpus_pyc = [], [], [], []
+    walls_rev, cpus_rev = [], []
     with tempfiles_dir() as tmp:
         # As run from the source tree here (PYTHONDONTWRITEBYTECODE=1: every module of the
         # package is compiled at each start) ...
@@ -87,18 +131,22 @@ def main() -> None:
             cpus.append(cpu)
         # ... and as installed (pip and colcon byte-compile the package): a byte-compiled copy
         # of the package in a temporary folder, so the tree is not touched.
-        site = Path(tmp) / 'site'
-        shutil.copytree(ROOT / 'busenergy_ros', site / 'busenergy_ros')
-        subprocess.run([sys.executable, '-m', 'compileall', '-q', str(site)], check=True)
+        site = _compiled_copy(Path(tmp), 'site', None)
         env_pyc = dict(env, PYTHONPATH=str(site))
+        site_rev = _compiled_copy(Path(tmp), 'rev', args.compare) if args.compare else None
         for _ in range(3):
             wall, cpu = _whole_command(Path(tmp) / 'r.json', env_pyc, cwd=site)
             walls_pyc.append(wall)
             cpus_pyc.append(cpu)
+            if site_rev is not None:  # alternating, so both see the same machine
+                wall, cpu = _whole_command(Path(tmp) / 'r_rev.json',
+                                           dict(env, PYTHONPATH=str(site_rev)), cwd=site_rev)
+                walls_rev.append(wall)
+                cpus_rev.append(cpu)
     factor = duration / min(walls)
     factor_pyc = duration / min(walls_pyc)
     trip = joined_trip()
-    params = load_params_file(params_path)
+    params = load_settings(params_path)
     hours = trip.duration_s / 3600.0
 
     def best(fn: object) -> float:
@@ -117,6 +165,12 @@ def main() -> None:
           f'source tree; byte-compiled as installed {min(walls_pyc):.2f} s (CPU '
           f'{min(cpus_pyc):.2f} s) -> {factor_pyc:.0f} (target >= 4000); load average '
           f'{load0[0]:.1f} before, {load1[0]:.1f} after, {os.cpu_count()} cores')
+    print(f'# floor in this run: python -c pass {start[0]:.3f} s wall ({start[1]:.3f} s CPU), '
+          f'python -c "import numpy" {numpy_import[0]:.3f} s ({numpy_import[1]:.3f} s CPU)')
+    if walls_rev:
+        print(f'# revision {args.compare} (byte-compiled, alternating with this code): whole '
+              f'command {min(walls_rev):.2f} s (CPU {min(cpus_rev):.2f} s) -> real-time factor '
+              f'{duration / min(walls_rev):.0f}')
     print(f'# on a {trip.duration_s / 60:.0f} min joined trip: vectorised replay '
           f'{vec_per_hour:.3f} s, streaming (message by message) {stream_per_hour:.3f} s per '
           'hour of 10 Hz trip')
@@ -126,6 +180,15 @@ def main() -> None:
                       'unit': 'trip s / wall s'}))
     print(json.dumps({'name': 'replay_command_cpu_bytecode', 'value': round(min(cpus_pyc), 3),
                       'unit': 'CPU s'}))
+    print(json.dumps({'name': 'python_start_s', 'value': round(start[0], 3), 'unit': 's'}))
+    print(json.dumps({'name': 'python_numpy_import_s', 'value': round(numpy_import[0], 3),
+                      'unit': 's'}))
+    if walls_rev:
+        print(json.dumps({'name': 'replay_realtime_factor_bytecode_compare',
+                          'value': round(duration / min(walls_rev), 1),
+                          'unit': f'trip s / wall s ({args.compare})'}))
+        print(json.dumps({'name': 'replay_command_cpu_bytecode_compare',
+                          'value': round(min(cpus_rev), 3), 'unit': f'CPU s ({args.compare})'}))
     print(json.dumps({'name': 'replay_model_time_per_hour', 'value': round(vec_per_hour, 4),
                       'unit': 's per trip hour'}))
     print(json.dumps({'name': 'replay_streaming_time_per_hour',
