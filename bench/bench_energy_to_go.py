@@ -12,11 +12,17 @@
    command in-process), then ``replay`` of the two held-out evaluation trips (one peak, one
    off-peak) with the declared route and with the learned one. Prints a table per evaluation
    trip and writes ``--figure`` (predicted vs actual remaining energy with the band).
+3. **The design's own bound** (``--design-trips N``): N further trips of each evaluation trip's
+   class from fresh draws of the set design (``route_set.design_energy_to_go``, set seeds
+   1000..); the MAE of their mean remaining energy on the evaluation trip (what a predictor
+   that knows the class's true expectation, but nothing of the trip, reaches), and the share of
+   those design trips on which the mean of the others misses 3 % (how often the target is out
+   of reach of any class-mean prediction).
 
 Prints, as its last lines, one JSON object per figure (CONTRACT section 6).
 
 Usage: ``python bench/bench_energy_to_go.py [--routes flat,hilly,congested] [--figure F.png]
-[--json OUT.json] [--no-study]``
+[--json OUT.json] [--no-study] [--set-seed S] [--design-trips N]``
 """
 from __future__ import annotations
 
@@ -156,7 +162,34 @@ def _replay(bag: Path, params_path: Path) -> tuple[dict[str, Any], Any]:
     return score(result, str(bag)), result
 
 
-def study(routes: list[str], work: Path, set_seed: int = 0
+def _positions_m(bag: Path, t_s: np.ndarray, length_m: float) -> np.ndarray:
+    """The trip's position at ``t_s`` [m]: its integrated speed, scaled onto the route."""
+    from busenergy_ros import bagio
+    trip = bagio.read_trip(bag)
+    t = np.asarray(trip.velocity_t_s, dtype=np.float64)
+    v = np.maximum(np.asarray(trip.velocity_mps, dtype=np.float64), 0.0)
+    s = np.concatenate(([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))))
+    return np.interp(t_s, t, s * (length_m / s[-1]))
+
+
+def design_bound(curves: np.ndarray, positions: list[np.ndarray], grid: np.ndarray,
+                 trip_positions_m: np.ndarray, trip_actual_j: np.ndarray
+                 ) -> tuple[float, float, float]:
+    """MAE [% of the trip] of the design's mean remaining energy on a trip, and over the design
+    trips themselves (each against the mean of the others): the median MAE and the share above
+    3 % (see module docstring, part 3)."""
+    total = float(trip_actual_j[0]) if len(trip_actual_j) else 1.0
+    pred = np.interp(trip_positions_m, grid, curves.mean(axis=0))
+    mae = 100.0 * float(np.mean(np.abs(pred - trip_actual_j))) / abs(total)
+    own = []
+    for j in range(len(curves)):
+        others = np.delete(curves, j, axis=0).mean(axis=0)
+        err = np.interp(positions[j], grid, others) - np.interp(positions[j], grid, curves[j])
+        own.append(100.0 * float(np.mean(np.abs(err))) / abs(float(curves[j, 0])))
+    return mae, float(np.median(own)), float(np.mean(np.array(own) > 3.0))
+
+
+def study(routes: list[str], work: Path, set_seed: int = 0, design_trips: int = 0
           ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Learn on six trips per route, evaluate two; rows of the README table and series."""
     from busenergy_ros.synth import route_set
@@ -164,6 +197,7 @@ def study(routes: list[str], work: Path, set_seed: int = 0
     from busenergy_ros.tools import learn_route
     rows: list[dict[str, Any]] = []
     series: dict[str, Any] = {}
+    design: dict[tuple[str, bool], tuple[np.ndarray, list[np.ndarray]]] = {}
     for name in routes:
         folder = work / name
         folder.mkdir(parents=True)
@@ -202,6 +236,18 @@ def study(routes: list[str], work: Path, set_seed: int = 0
                          'mass_offset_gain': learned['mass_offset_gain'],
                          'classes_learned': learned['energy_to_go.classes']})
             total = result.live.estimator.measured.net_j
+            if design_trips > 0:
+                grid = np.linspace(0.0, truth_route.length_m, 841)
+                if (name, spec.peak) not in design:
+                    design[(name, spec.peak)] = route_set.design_energy_to_go(
+                        name, spec.peak, grid, design_trips)
+                curves, positions = design[(name, spec.peak)]
+                where = _positions_m(bags[k], result.etg_t_s, truth_route.length_m)
+                mae, median, share = design_bound(curves, positions, grid, where,
+                                                  total - result.etg_measured_net_so_far_j)
+                rows[-1].update({'design_mean_mae_pct': mae, 'design_trips': design_trips,
+                                 'design_median_mae_pct': median,
+                                 'design_share_above_3pct': share})
             series[spec.name] = {'t_s': result.etg_t_s,
                                  'actual_j': total - result.etg_measured_net_so_far_j,
                                  'predicted_j': result.etg_predicted_j,
@@ -253,11 +299,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--set-seed', type=int, default=0,
                         help='draw of the SYNTHETIC route set (0: the development set; 1..: '
                              'held-out sets of the same design)')
+    parser.add_argument('--design-trips', type=int, default=0,
+                        help='N further trips per evaluation class from fresh draws: the MAE '
+                             'of their mean on each evaluation trip (0: off)')
     args = parser.parse_args(argv)
     figures = recompute_bench()
     if not args.no_study:
         with tempfile.TemporaryDirectory(prefix='etg_study_') as tmp:
-            rows, series = study(args.routes.split(','), Path(tmp), args.set_seed)
+            rows, series = study(args.routes.split(','), Path(tmp), args.set_seed,
+                                 args.design_trips)
         print(f'{"trip":<22}{"class":<9}{"kWh":>6}  {"MAE decl":>8}{"MAE lrn":>8}'
               f'{"ratio":>6}  {"cov decl":>8}{"cov lrn":>8}{"width lrn":>10}')
         for r in rows:
@@ -265,7 +315,10 @@ def main(argv: list[str] | None = None) -> int:
                   f'{r["declared_mae_pct"]:7.2f}%{r["learned_mae_pct"]:7.2f}%'
                   f'{r["learned_mae_pct"] / r["declared_mae_pct"]:6.2f}  '
                   f'{r["declared_band_coverage"]:8.2f}{r["learned_band_coverage"]:8.2f}'
-                  f'{r["learned_band_width_pct"]:9.1f}%')
+                  f'{r["learned_band_width_pct"]:9.1f}%'
+                  + (f'  design mean {r["design_mean_mae_pct"]:.2f}% (design trips: median '
+                     f'{r["design_median_mae_pct"]:.2f}%, {100 * r["design_share_above_3pct"]:.0f}'
+                     '% above 3%)' if 'design_mean_mae_pct' in r else ''))
         if args.json:
             Path(args.json).write_text(json.dumps(rows, indent=1) + '\n')
         if args.figure:
@@ -287,6 +340,12 @@ def main(argv: list[str] | None = None) -> int:
              'unit': '% of trip energy'},
             {'name': 'learn_route_6_trips_max',
              'value': round(max(r['learn_route_s'] for r in rows), 2), 'unit': 's'}]
+        if args.design_trips > 0:
+            figures += [
+                {'name': 'energy_to_go_design_mean_mae_max', 'unit': '% of trip energy',
+                 'value': round(max(r['design_mean_mae_pct'] for r in rows), 3)},
+                {'name': 'energy_to_go_design_share_above_3pct_max', 'unit': '-',
+                 'value': round(max(r['design_share_above_3pct'] for r in rows), 3)}]
     for fig in figures:
         print(json.dumps(fig))
     return 0

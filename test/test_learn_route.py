@@ -317,3 +317,26 @@ def test_vectorised_replay_picks_the_class_as_the_streaming_one(learned: Path,
     assert fast['class'] == slow['class'] == 'peak'
     for key in ('mae_pct_of_trip', 'band_coverage', 'band_mean_width_pct_of_trip'):
         assert fast[key] == pytest.approx(slow[key], rel=1e-6, abs=1e-9), key
+
+
+def test_design_trips_are_fresh_draws_of_the_class_with_the_set_trips_energy() -> None:
+    # The design's own trips (bench --design-trips): the class's start times in turn from set
+    # seeds 1000.. (never the learned or evaluated draws 0, 1, 2), each the plant's true DC
+    # energy from each position to the end.
+    grid = np.linspace(0.0, make_route('short').length_m, 61)
+    energy, positions = route_set.design_energy_to_go('short', True, grid, 2, first_set_seed=1)
+    assert energy.shape == (2, 61) and len(positions) == 2
+    # trip 0 of the design = the peak trip 0 of set seed 1 (same seed, same plant): its truth
+    _, truth = route_set.make_trip(route_set.trip_spec('short', 0, set_seed=1))
+    dt = np.diff(truth.t_s)
+    net_j = float(np.sum(0.5 * (truth.dc_power_w[1:] + truth.dc_power_w[:-1]) * dt))
+    # the truth at the velocity samples (10 Hz) vs the 100 Hz plant the design integrates
+    assert energy[0, 0] == pytest.approx(net_j, rel=0.01)
+    assert energy[0, -1] == 0.0 and energy[1, -1] == 0.0
+    assert energy[0, 0] != energy[1, 0]    # trip 1: the next peak start time, other draw
+    # 1 Hz positions along the route, from the start to the end terminal
+    assert positions[0][0] == pytest.approx(0.0, abs=1.0)
+    assert positions[0][-1] == pytest.approx(grid[-1], abs=20.0)
+    assert np.all(np.diff(positions[0]) >= 0.0)
+    with pytest.raises(ValueError, match='n_trips'):
+        route_set.design_energy_to_go('short', True, grid, 0)

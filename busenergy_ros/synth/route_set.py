@@ -24,6 +24,11 @@ route's trips 6 / 2 (one peak and one off-peak trip held out).
 other traffic, passengers, light phases and weather, and start times moved by up to +-40 min
 (``set_seed`` 1.. are the held-out sets the tests and ``bench_energy_to_go.py --set-seed``
 check the same targets on).
+
+:func:`design_energy_to_go` simulates many further trips of one class from set seeds
+:data:`DESIGN_FIRST_SET_SEED`.. (never an evaluated draw): the mean of their remaining energy
+along the route is the design's own expectation for the class, what no predictor that knows the
+class but nothing of the trip can beat on average (``bench_energy_to_go.py --design-trips``).
 """
 from __future__ import annotations
 
@@ -34,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from busenergy_ros.bagio import SYNTHETIC_KEY, TripData, write_trip_bag
-from busenergy_ros.synth.driver import GroundTruth, TrafficConfig, generate_trip
+from busenergy_ros.synth.driver import GroundTruth, TrafficConfig, generate_trip, simulate
 from busenergy_ros.synth.plant import PlantConfig
 from busenergy_ros.synth.route_gen import RouteTruth, make_route
 
@@ -51,6 +56,9 @@ EVALUATE = (6, 7)
 HEAVY_ZONES = ((1500.0, 2100.0), (4300.0, 4800.0))
 #: Trip seeds per route; ``short`` (3 km) is for fast tests, not part of the set.
 _ROUTE_SEED = {'flat': 31, 'hilly': 32, 'congested': 33, 'short': 34}
+#: First set seed of the design trips (:func:`design_energy_to_go`), far from the draws that
+#: are learned from or evaluated (0 and the held-out 1, 2, ...).
+DESIGN_FIRST_SET_SEED = 1000
 
 
 @dataclass(frozen=True)
@@ -131,3 +139,47 @@ def write_route(route: str, out: Path) -> Path:
     path = out / f'{route}_route.csv'
     make_route(route).write_csv(path)
     return path
+
+
+def design_energy_to_go(route: str, peak: bool, grid_m: np.ndarray, n_trips: int,
+                        first_set_seed: int = DESIGN_FIRST_SET_SEED
+                        ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Remaining energy along the route of ``n_trips`` further SYNTHETIC trips of one class.
+
+    The trips are the class's trips of the set design (peak or off-peak, every start time of
+    :data:`TRIP_TIMES` in that class) drawn from set seeds ``first_set_seed``, +1, ...: other
+    traffic, passengers, light phases and weather, as a held-out draw. Only the plant is run
+    (no sensors, no bag): the true DC power, integrated over the true position.
+
+    Args:
+        route: Route name (:data:`ROUTES` or ``short``).
+        peak: The class: peak (True) or off-peak trips.
+        grid_m: Positions along the route [m].
+        n_trips: How many trips (>= 1).
+        first_set_seed: First set seed of the draws.
+
+    Returns:
+        ``(energy, positions)``: ``energy[n, i]`` the net energy of trip ``n`` from
+        ``grid_m[i]`` to the end [J]; ``positions[n]`` the trip's position every second [m]
+        (to weight its points like ``replay``'s 1 Hz energy-to-go samples).
+
+    Raises:
+        ValueError: ``n_trips < 1`` or an unknown route.
+    """
+    if n_trips < 1:
+        raise ValueError(f'n_trips must be >= 1, got {n_trips}')
+    truth = make_route(route)
+    grid = np.asarray(grid_m, dtype=np.float64)
+    indices = [k for k, (_, is_peak) in enumerate(TRIP_TIMES) if is_peak == peak]
+    out = np.empty((n_trips, len(grid)))
+    positions = []
+    for n in range(n_trips):
+        spec = trip_spec(route, indices[n % len(indices)], first_set_seed + n // len(indices))
+        fine, _, _ = simulate(truth, spec.plant, spec.seed, spec.traffic)
+        t = fine['t_s']
+        cum = np.concatenate(([0.0], np.cumsum(0.5 * (fine['dc_power_w'][1:]
+                                                       + fine['dc_power_w'][:-1]) * np.diff(t))))
+        along = np.maximum.accumulate(fine['s_m'])
+        out[n] = cum[-1] - np.interp(grid, along, cum)
+        positions.append(np.interp(np.arange(float(t[0]), float(t[-1]), 1.0), t, along))
+    return out, positions
