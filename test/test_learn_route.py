@@ -340,3 +340,40 @@ def test_design_trips_are_fresh_draws_of_the_class_with_the_set_trips_energy() -
     assert np.all(np.diff(positions[0]) >= 0.0)
     with pytest.raises(ValueError, match='n_trips'):
         route_set.design_energy_to_go('short', True, grid, 0)
+
+
+def test_band_scale_pooled_over_the_classes_covers_the_nominal_share() -> None:
+    # Two classes of three leave-one-out trips whose errors are a known multiple of the band's
+    # half width: one scale for both, the nominal quantile of all their |error| / half width
+    # (each times the fold-to-class factor of three trips, sqrt((1 + 1/3) / (1 + 1/2))).
+    from busenergy_ros.core.route_learning import LooPoints, LooTrip, calibrate_bands
+    rng = np.random.default_rng(5)
+
+    def trip(name: str, spread: float) -> LooTrip:
+        n = 200
+        actual = np.linspace(8.0e6, 0.0, n)
+        half = np.full(n, 0.3e6)
+        pred = actual + spread * half * rng.standard_normal(n)
+        return LooTrip(name, actual, pred, pred, np.full(n, 8.0e6), np.full(n, 8.0e6), half,
+                       np.linspace(0.0, 1.0, n), 8.0e6)
+
+    points = {'peak': LooPoints(3, [trip(f'p{k}', 0.5) for k in range(3)]),
+              'offpeak': LooPoints(3, [trip(f'o{k}', 1.0) for k in range(3)])}
+    result = calibrate_bands(points, 1.0, 0.9)
+    factor = math.sqrt((1.0 + 1.0 / 3.0) / (1.0 + 1.0 / 2.0))
+    ratios = np.concatenate([np.abs(t.with_j - t.actual_j) / t.half_j
+                             for p in points.values() for t in p.trips])
+    scale = float(np.quantile(ratios * factor, 0.9))
+    assert result['peak'].band_scale == pytest.approx(scale, rel=1e-12)
+    assert result['offpeak'].band_scale == result['peak'].band_scale
+    # each class's trips at that scale: the tight class covered more, the wide one less, and
+    # all points together the nominal share (times the fold factor's narrowing)
+    cov = {name: np.mean([r['band_coverage'] for r in res.trips.values()])
+           for name, res in result.items()}
+    assert cov['peak'] > 0.9 > cov['offpeak']
+    assert np.mean(ratios <= scale) == pytest.approx(0.9, abs=0.03)
+    for res in result.values():
+        for r in res.trips.values():
+            assert r['band_mean_width_pct_of_trip'] == pytest.approx(
+                100.0 * 2.0 * scale * 0.3e6 / 8.0e6, rel=1e-9)
+    assert calibrate_bands({}, 1.0, 0.9) == {}

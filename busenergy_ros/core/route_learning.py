@@ -32,6 +32,12 @@ by their durations: when they differ systematically (Welch t >= :data:`SPLIT_MIN
 split fixed in advance, the means more than :data:`SPLIT_MIN_SHARE` apart, at least two trips
 each) they are learned apart as ``peak`` (those windows) and ``offpeak`` (the rest of the day):
 ``energy_to_go.classes``. Otherwise one class.
+
+**Leave-one-out** (:func:`leave_one_out`): each learning trip is predicted, as the node would
+predict it, from its class learned without it. That chooses the gain on the trip's mass offset
+(:func:`mass_gain`), the observed-ratio weight (:func:`prior_fraction`) and the band's scale:
+the nominal quantile of ``|error| / half width`` over the trips of every class together
+(:func:`calibrate_bands`, one ``band_scale`` per route).
 """
 from __future__ import annotations
 
@@ -753,19 +759,27 @@ def prior_fraction(points: list[LooPoints], gain: float) -> tuple[float, dict[fl
     return best, mae
 
 
-def calibrate_band(points: LooPoints, gain: float, nominal: float,
+def calibrate_band(points: LooPoints | list[LooPoints], gain: float, nominal: float,
                    prior: float = 0.0) -> LooResult:
     """``band_scale``: the ``nominal`` quantile of ``|error| / half width`` over the points
     (errors at the mass ``gain`` and observed-ratio weight ``prior``), so that the band covers
-    the nominal share of them, times the fold-to-class factor; with the per-trip MAE,
-    coverage and width it gives."""
-    errs = [(t.name, *t.errors_j(gain, prior), _norm(t)) for t in points.trips]
-    ratios = np.concatenate([np.abs(e) / h for _, e, h, _ in errs])
-    # A fold learns from K - 1 trips, the class from K: its prediction error variance is
-    # ~(1 + 1/K) / (1 + 1/(K - 1)) of the folds' (the mean of K trips vs K - 1).
-    k = points.size
-    fold_to_class = math.sqrt((1.0 + 1.0 / k) / (1.0 + 1.0 / (k - 1)))
-    scale = float(np.clip(np.quantile(ratios, nominal) * fold_to_class, 0.1, 10.0))
+    the nominal share of them, each class's points times its fold-to-class factor; with the
+    per-trip MAE, coverage and width it gives.
+
+    A list of classes' points gives one scale for them all (:func:`calibrate_bands`)."""
+    groups = points if isinstance(points, list) else [points]
+    errs = []
+    adjusted = []
+    for group in groups:
+        # A fold learns from K - 1 trips, the class from K: its prediction error variance is
+        # ~(1 + 1/K) / (1 + 1/(K - 1)) of the folds' (the mean of K trips vs K - 1).
+        k = group.size
+        fold_to_class = math.sqrt((1.0 + 1.0 / k) / (1.0 + 1.0 / (k - 1)))
+        for t in group.trips:
+            err, half = t.errors_j(gain, prior)
+            errs.append((t.name, err, half, _norm(t)))
+            adjusted.append(np.abs(err) / half * fold_to_class)
+    scale = float(np.clip(np.quantile(np.concatenate(adjusted), nominal), 0.1, 10.0))
     trips = {}
     for trip_name, err, half, total in errs:
         trips[trip_name] = {
@@ -773,6 +787,36 @@ def calibrate_band(points: LooPoints, gain: float, nominal: float,
             'band_coverage': float(np.mean(np.abs(err) <= scale * half)),
             'band_mean_width_pct_of_trip': 100.0 * float(np.mean(2.0 * scale * half)) / total}
     return LooResult(scale, trips)
+
+
+def calibrate_bands(points: dict[str, LooPoints], gain: float, nominal: float,
+                    prior: float = 0.0) -> dict[str, LooResult]:
+    """One ``band_scale`` for every class of the route, from all their leave-one-out points.
+
+    The ratio ``|error| / half width`` is the error in units of each class's own band (its
+    trip-to-trip spread, the adaptation and the model error): if those are right, it has one
+    distribution in every class, and its nominal quantile is better estimated from the six
+    learning trips together than from the three of one class (per class the scales of one
+    route ranged 1.09-1.95 on a held-out draw of the SYNTHETIC set, with the same coverage
+    pooled). Each class's result holds its own trips' coverage and width at that scale.
+    """
+    if not points:
+        return {}
+    scale = calibrate_band(list(points.values()), gain, nominal, prior).band_scale
+    out = {}
+    for name, group in points.items():
+        own = calibrate_band(group, gain, nominal, prior)
+        pooled = LooResult(scale, {})
+        for t in group.trips:
+            err, half = t.errors_j(gain, prior)
+            total = _norm(t)
+            pooled.trips[t.name] = {
+                'mae_pct_of_trip': own.trips[t.name]['mae_pct_of_trip'],
+                'band_coverage': float(np.mean(np.abs(err) <= scale * half)),
+                'band_mean_width_pct_of_trip': 100.0 * float(np.mean(2.0 * scale * half))
+                / total}
+        out[name] = pooled
+    return out
 
 
 def learn(route: Route, trips: list[tuple[str, TripInput]], model: VehicleModel,
@@ -882,8 +926,7 @@ def learn(route: Route, trips: list[tuple[str, TripInput]], model: VehicleModel,
             points[name] = check
     gain = mass_gain(list(points.values()))
     prior, prior_mae = prior_fraction(list(points.values()), gain)
-    loo = {name: calibrate_band(p, gain, nominal_coverage, prior)
-           for name, p in points.items()}
+    loo = calibrate_bands(points, gain, nominal_coverage, prior)
     classes = [dataclasses.replace(c, mass_persistence=gain * np.asarray(c.mass_persistence),
                                    band_scale=loo[c.name].band_scale if c.name in loo
                                    else c.band_scale)
@@ -893,8 +936,8 @@ def learn(route: Route, trips: list[tuple[str, TripInput]], model: VehicleModel,
                      f'carried forward with gain {gain:.2f}; observed-ratio prior fraction '
                      f'{prior:g} (MAE ' + ', '.join(f'{f0:g}: {m:.2f} %'
                                                     for f0, m in prior_mae.items())
-                     + '); band scale '
-                     + ', '.join(f'{n} {r.band_scale:.2f}' for n, r in loo.items()))
+                     + f'); band scale {next(iter(loo.values())).band_scale:.2f} (from the '
+                     + ' and '.join(loo) + ' trips together)')
     if len(groups) > 1:
         # 'all' is only the fallback outside every class window: the widest class band.
         widest = max((c.band_scale for c in classes if c.name != ALL_CLASS), default=1.0)
