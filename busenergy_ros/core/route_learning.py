@@ -936,8 +936,9 @@ def learn(route: Route, trips: list[tuple[str, TripInput]], model: VehicleModel,
                      f'carried forward with gain {gain:.2f}; observed-ratio prior fraction '
                      f'{prior:g} (MAE ' + ', '.join(f'{f0:g}: {m:.2f} %'
                                                     for f0, m in prior_mae.items())
-                     + f'); band scale {next(iter(loo.values())).band_scale:.2f} (from the '
-                     + ' and '.join(loo) + ' trips together)')
+                     + f'); band scale {next(iter(loo.values())).band_scale:.2f} (from '
+                     + ('the ' + ' and '.join(loo) + ' trips together' if len(loo) > 1
+                        else f'its {len(next(iter(points.values())).trips)} trips') + ')')
     if len(groups) > 1:
         # 'all' is only the fallback outside every class window: the widest class band.
         widest = max((c.band_scale for c in classes if c.name != ALL_CLASS), default=1.0)
