@@ -97,6 +97,8 @@ def run_scenario(sc: Scenario, work: Path, base_values: dict[str, Any]) -> dict[
             'partly': partly, 'net_before': b['net_error_pct'], 'net_after': a['net_error_pct'],
             'regen_before': b['regenerated_error_pct'],
             'regen_after': a['regenerated_error_pct'],
+            'regen_after_noise_corrected': (a.get('measured_noise') or {}).get(
+                'regenerated_error_pct'),
             'params_ok': all(params_ok) if params_ok else None,
             'params': {k: param_of(report, k) for k, _ in sc.checks},
             'truth': {t: values[t] for _, t in sc.checks}, 'grade_iou': grade_iou,
@@ -110,17 +112,19 @@ def _f(x: float | None, fmt: str = '{:+.1f}') -> str:
 def table(rows: list[dict[str, Any]]) -> str:
     """Markdown table of the scenario results."""
     out = ['| scenario | expected | found | named | net % before → after | '
-           'regen % before → after | params ±25 % | grade IoU | s |',
-           '|---|---|---|---|---|---|---|---|---:|']
+           'regen % before → after | regen % after, noise-corrected measurement | '
+           'params ±25 % | grade IoU | s |',
+           '|---|---|---|---|---|---|---|---|---|---:|']
     for r in rows:
         if 'error' in r:
-            out.append(f"| {r['name']} | | {r['error']} | | | | | | {r['seconds']:.0f} |")
+            out.append(f"| {r['name']} | | {r['error']} | | | | | | | {r['seconds']:.0f} |")
             continue
         named = 'exact' if r['exact'] else ('partly' if r['partly'] else 'no')
         par = '—' if r['params_ok'] is None else ('yes' if r['params_ok'] else 'no')
         out.append(f"| {r['name']} | {', '.join(r['expected'])} | {', '.join(r['found'])} | "
                    f"{named} | {_f(r['net_before'])} → {_f(r['net_after'])} | "
-                   f"{_f(r['regen_before'])} → {_f(r['regen_after'])} | {par} | "
+                   f"{_f(r['regen_before'])} → {_f(r['regen_after'])} | "
+                   f"{_f(r['regen_after_noise_corrected'])} | {par} | "
                    f"{_f(r['grade_iou'], '{:.2f}')} | {r['seconds']:.0f} |")
     return '\n'.join(out)
 
@@ -166,6 +170,10 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, float]:
     def within(r: dict[str, Any]) -> bool:
         return all(x is not None and abs(x) <= ENERGY_TOLERANCE_PCT
                    for x in (r['net_after'], r['regen_after']))
+
+    def within_corrected(r: dict[str, Any]) -> bool:
+        return all(x is not None and abs(x) <= ENERGY_TOLERANCE_PCT
+                   for x in (r['net_after'], r['regen_after_noise_corrected']))
     with_params = [r for r in effects if r['params_ok'] is not None]
     with_grade = [r for r in effects if r['grade_iou'] is not None]
     return {
@@ -174,6 +182,10 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, float]:
         'diagnose_controls_none_share': (sum(r['exact'] for r in controls)
                                          / max(len(controls), 1)),
         'diagnose_energy_within_2pct_after_share': sum(within(r) for r in ok) / n,
+        # The same with the regenerated error against the measured energy less the sensor's
+        # rectified noise (report energy.measured_noise; the net is the same on both).
+        'diagnose_energy_within_2pct_after_noise_corrected_share': (
+            sum(within_corrected(r) for r in ok) / n),
         'diagnose_params_within_25pct_share': (sum(bool(r['params_ok']) for r in with_params)
                                                / max(len(with_params), 1)),
         'diagnose_grade_iou_ge_0_5_share': (sum((r['grade_iou'] or 0.0) >= IOU_MIN
