@@ -18,16 +18,20 @@
    that knows the class's true expectation, but nothing of the trip, reaches), and the share of
    those design trips on which the mean of the others misses 3 % (how often the target is out
    of reach of any class-mean prediction).
+4. **Per distance bin** (``--bins M``): for each evaluation trip, per M metres, its standstills
+   and measured energy against the mean of the six learning trips (``learn_route``'s own trip
+   features), to see where and why a trip departs from what was learned.
 
 Prints, as its last lines, one JSON object per figure (CONTRACT section 6).
 
 Usage: ``python bench/bench_energy_to_go.py [--routes flat,hilly,congested] [--figure F.png]
-[--json OUT.json] [--no-study] [--set-seed S] [--design-trips N]``
+[--json OUT.json] [--no-study] [--set-seed S] [--design-trips N] [--bins M]``
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import tempfile
 import time
@@ -189,8 +193,44 @@ def design_bound(curves: np.ndarray, positions: list[np.ndarray], grid: np.ndarr
     return mae, float(np.median(own)), float(np.mean(np.array(own) > 3.0))
 
 
-def study(routes: list[str], work: Path, set_seed: int = 0, design_trips: int = 0
-          ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+def _bin_stats(f: Any, a: float, b: float, ia: int, ib: int) -> tuple[float, float, float]:
+    """Standstills, their time [s] and the measured energy [kWh] of trip features ``f`` in
+    ``[a, b)`` (grid indices ``ia``, ``ib``)."""
+    ev = [d for x, d in f.events if a <= x < b]
+    to_go = f.measured_to_go_j
+    energy = math.nan if to_go is None else float(to_go[ia] - to_go[ib]) / J_PER_KWH
+    return float(len(ev)), float(sum(ev)), energy
+
+
+def bin_table(route_csv: Path, params_path: Path, bags: dict[int, Path], trip: int,
+              bin_m: float) -> list[str]:
+    """Lines of the per-bin comparison of evaluation ``trip`` with the learning trips."""
+    from busenergy_ros import bagio
+    from busenergy_ros.core.estimator import FilterSettings
+    from busenergy_ros.core.route_learning import trip_features
+    from busenergy_ros.synth import route_set
+    settings = load_settings(params_path)
+    model = VehicleModel.from_settings(settings)
+    route = Route.from_csv(route_csv)
+    grid = np.unique(np.concatenate((np.arange(0.0, route.length_m, 10.0), [route.length_m])))
+    filt = FilterSettings.from_settings(settings.estimator)
+    feats = {k: trip_features(str(bags[k]), bagio.read_trip(bags[k]), route, model, filt, grid)
+             for k in (*route_set.LEARN, trip)}
+    edges = np.append(np.arange(0.0, route.length_m, bin_m), route.length_m)
+    lines = [f'{bags[trip].name}: per {bin_m:.0f} m, trip vs the mean of the 6 learning trips '
+             '(standstills, standstill time [s], measured energy [kWh])']
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        ia, ib = int(np.searchsorted(grid, a)), min(int(np.searchsorted(grid, b)), len(grid) - 1)
+        own = _bin_stats(feats[trip], a, b, ia, ib)
+        mean = np.mean([_bin_stats(feats[k], a, b, ia, ib) for k in route_set.LEARN], axis=0)
+        lines.append(f'  {a / 1e3:5.1f}-{b / 1e3:4.1f} km  standstills {own[0]:3.0f} / '
+                     f'{mean[0]:4.1f}  time {own[1]:4.0f} / {mean[1]:4.0f}  energy '
+                     f'{own[2]:6.3f} / {mean[2]:6.3f}')
+    return lines
+
+
+def study(routes: list[str], work: Path, set_seed: int = 0, design_trips: int = 0,
+          bin_m: float = 0.0) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Learn on six trips per route, evaluate two; rows of the README table and series."""
     from busenergy_ros.synth import route_set
     from busenergy_ros.synth.route_gen import make_route
@@ -220,6 +260,8 @@ def study(routes: list[str], work: Path, set_seed: int = 0, design_trips: int = 
         for k in route_set.EVALUATE:
             spec = route_set.trip_spec(name, k, set_seed)
             declared, _ = _replay(bags[k], params_path)
+            if bin_m > 0.0:
+                print('\n'.join(bin_table(route_csv, params_path, bags, k, bin_m)))
             rep, result = _replay(bags[k], folder / 'learned' / 'params.yaml')
             d, lrn = declared['energy_to_go'], rep['energy_to_go']
             rows.append({'trip': spec.name, 'route': name, 'peak': spec.peak,
@@ -302,12 +344,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--design-trips', type=int, default=0,
                         help='N further trips per evaluation class from fresh draws: the MAE '
                              'of their mean on each evaluation trip (0: off)')
+    parser.add_argument('--bins', type=float, default=0.0, metavar='M',
+                        help='print each evaluation trip against the learning trips per M '
+                             'metres (standstills, their time, energy; 0: off)')
     args = parser.parse_args(argv)
     figures = recompute_bench()
     if not args.no_study:
         with tempfile.TemporaryDirectory(prefix='etg_study_') as tmp:
             rows, series = study(args.routes.split(','), Path(tmp), args.set_seed,
-                                 args.design_trips)
+                                 args.design_trips, args.bins)
         print(f'{"trip":<22}{"class":<9}{"kWh":>6}  {"MAE decl":>8}{"MAE lrn":>8}'
               f'{"ratio":>6}  {"cov decl":>8}{"cov lrn":>8}{"width lrn":>10}')
         for r in rows:
