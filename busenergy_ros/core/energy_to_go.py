@@ -35,10 +35,11 @@ energy (``energy_std_j``), the online adaptation's uncertainty and the stated mo
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
-from statistics import NormalDist
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -96,6 +97,24 @@ class ProfileSettings:
         return cls(accel_mps2=etg.accel_mps2, decel_mps2=etg.decel_mps2, step_m=etg.step_m,
                    stop_dwell_scale=etg.stop_dwell_scale)
 
+def unique_sorted(x: FloatArray) -> FloatArray:
+    """``np.unique`` of a 1-D float array, the same array (sorted, each value once).
+
+    ``np.unique`` imports ``numpy.ma`` on its first call (~0.05 s of a process start).
+    """
+    if np.isnan(x).any():
+        out: FloatArray = np.unique(x)
+        return out
+    s = np.sort(x)
+    if len(s) < 2:
+        return s
+    keep = np.empty(len(s), dtype=bool)
+    keep[0] = True
+    np.not_equal(s[1:], s[:-1], out=keep[1:])
+    result: FloatArray = s[keep]
+    return result
+
+
 def _profile_grid(route: Route, step_m: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Grid positions, speed constraint [m/s] and dwell [s] at each grid point.
 
@@ -104,7 +123,7 @@ def _profile_grid(route: Route, step_m: float) -> tuple[FloatArray, FloatArray, 
     """
     length = route.length_m
     uniform = np.arange(0.0, length, step_m)
-    s = np.unique(np.concatenate((uniform, route.s_m)))
+    s = unique_sorted(np.concatenate((uniform, route.s_m)))
     s = s[(s >= 0.0) & (s <= length)]
     # Limit on the interval after and before each point (a row's limit holds until the next).
     after = route.speed_limit_at(s)
@@ -649,8 +668,22 @@ def band_j(energy_j: float, adapt_std_j: float, drive_std_j: float, model_error_
 
 
 def coverage_z(nominal: float) -> float:
-    """Two-sided normal quantile for a nominal coverage (0.9 -> 1.645)."""
-    return NormalDist().inv_cdf(0.5 + 0.5 * nominal)
+    """Two-sided normal quantile for a nominal coverage (0.9 -> 1.645).
+
+    ``statistics.NormalDist().inv_cdf``; its C implementation directly when there is one (the
+    same function, without importing ``statistics``, ``fractions`` and ``decimal`` at the
+    node's and every tool's start).
+    """
+    p = 0.5 + 0.5 * nominal
+    if 0.0 < p < 1.0:
+        try:
+            from _statistics import _normal_dist_inv_cdf
+        except ImportError:
+            pass
+        else:
+            return float(_normal_dist_inv_cdf(p, 0.0, 1.0))
+    from statistics import NormalDist
+    return NormalDist().inv_cdf(p)
 
 
 class LearnedProfile:
@@ -780,3 +813,200 @@ class LearnedProfile:
         dwell_after = np.concatenate((np.cumsum(dwell_e[::-1])[::-1][1:], [0.0]))
         out: FloatArray = (after + dwell_after) * self.scale
         return out
+
+
+# ---- many recomputes at once (the vectorised replay) ------------------------------------------
+#: The parameters the online adaptation changes; :func:`planned_tables_j` batches models that
+#: differ in these only.
+_ADAPTED_FIELDS = ('mass_kg', 'rolling_resistance_coefficient')
+_SHARED_FIELDS = tuple(f.name for f in dataclasses.fields(VehicleModel)
+                       if f.name not in _ADAPTED_FIELDS)
+
+
+def planned_tables_j(predictor: EnergyToGoPredictor, models: Sequence[VehicleModel],
+                     rho_kg_m3: Sequence[float],
+                     first_point: npt.ArrayLike | None = None,
+                     chunk: int = 4096) -> FloatArray:
+    """Planned-profile tables of many models at once (the batch twin of :meth:`table_j`).
+
+    Row ``k`` is ``predictor.table_j(models[k], rho_kg_m3[k])`` on a declared route, computed
+    with the same arithmetic element by element (:meth:`VehicleModel.power_w`'s force terms in
+    its order, the same powertrain, the same reverse cumulative sums), so equal to it. Rows
+    with the same mass, f_r, air density and first point are evaluated once.
+
+    Args:
+        predictor: A predictor on a declared route (no learned profile).
+        models: The models; they may differ from ``models[0]`` only in the mass and the rolling
+            resistance (the online adaptation's models).
+        rho_kg_m3: Air density of each row [kg/m^3].
+        first_point: Per row, the first grid point whose value is wanted (None: all). The
+            table from there to the end only needs the segments from there on (the reverse sums
+            start at the end: the values are the full table's); the points before are NaN.
+        chunk: Elements per model evaluation (the temporaries stay in the CPU cache).
+
+    Returns:
+        ``(len(models), grid points)`` net energy from each grid point to the end [J].
+
+    Raises:
+        ValueError: A learned predictor, or models that differ in another parameter.
+    """
+    if predictor.learned is not None:
+        raise ValueError('planned_tables_j: the predictor has a learned profile')
+    n_out = len(models)
+    n_grid = len(predictor._s)
+    n_seg = n_grid - 1
+    if n_out == 0:
+        return np.zeros((0, n_grid))
+    first = (np.zeros(n_out, dtype=np.intp) if first_point is None
+             else np.clip(np.asarray(first_point, dtype=np.intp), 0, n_seg))
+    base = models[0]
+    shared = tuple(getattr(base, f) for f in _SHARED_FIELDS)
+    keys: dict[tuple[float, float, float, int], int] = {}
+    which = np.empty(n_out, dtype=np.intp)
+    for k, (model, rho) in enumerate(zip(models, rho_kg_m3, strict=True)):
+        if model is not base and tuple(getattr(model, f) for f in _SHARED_FIELDS) != shared:
+            raise ValueError('planned_tables_j: the models differ in more than mass and f_r')
+        key = (float(model.mass_kg), float(model.rolling_resistance_coefficient), float(rho),
+               int(first[k]))
+        which[k] = keys.setdefault(key, len(keys))
+    uniq = np.array(list(keys), dtype=np.float64).reshape(-1, 4)
+    n_u = len(uniq)
+    start = uniq[:, 3].astype(np.intp)
+    # The segments evaluated, row after row: row u holds segments start[u] .. n_seg - 1.
+    count = n_seg - start
+    offset = np.concatenate(([0], np.cumsum(count)))
+    total = int(offset[-1])
+    row_of = np.repeat(np.arange(n_u), count)
+    seg_of = np.arange(total) - np.repeat(offset[:-1] - start, count)
+    v_all = np.maximum(predictor._v_mean, 0.0)
+    g_all = predictor._grade
+    cos_all = np.multiply(g_all, g_all)
+    cos_all += 1.0
+    np.sqrt(cos_all, out=cos_all)
+    np.divide(1.0, cos_all, out=cos_all)  # cos(alpha), as power_w
+    sin_all = g_all * cos_all
+    g_acc = base.gravity_mps2
+    mass, f_r, rho_u = uniq[:, 0], uniq[:, 1], uniq[:, 2]
+    # power_w's constants per row, its terms in its order (tractive_force_n's).
+    k_inertia = base.rotating_mass_factor * mass
+    k_roll = f_r * mass * g_acc
+    k_aero = 0.5 * base.drag_coefficient * base.frontal_area_m2
+    k_rho = rho_u * k_aero
+    k_grade = mass * g_acc
+    wind = base.headwind_mps
+    power = np.empty(total)
+    for lo in range(0, total, chunk):
+        hi = min(lo + chunk, total)
+        seg, row = seg_of[lo:hi], row_of[lo:hi]
+        v = v_all.take(seg)
+        force = predictor._a.take(seg)
+        force *= k_inertia.take(row)
+        tmp = cos_all.take(seg)
+        tmp *= k_roll.take(row)
+        force += tmp
+        rel = v + wind if wind != 0.0 else v
+        k_rho.take(row, out=tmp)
+        tmp *= rel
+        tmp *= np.abs(rel)
+        force += tmp
+        sin_all.take(seg, out=tmp)
+        tmp *= k_grade.take(row)
+        force += tmp
+        p_dc = base.powertrain_dc_w(v, force)
+        p_dc += base.aux_power_w
+        np.maximum(p_dc, -base.max_regen_power_w, out=power[lo:hi])
+    # _planned_table_j, every row at once: segment energies right-aligned in a zero-padded
+    # array (the reverse sums from the end see the same numbers in the same order).
+    seg_e = np.zeros((n_u, n_seg))
+    seg_e[row_of, seg_of] = power * predictor._dt.take(seg_of)
+    standing = np.array([float(base.power_w(0.0, 0.0, 0.0, float(r))[()]) for r in rho_u])
+    after = np.zeros((n_u, n_grid))
+    after[:, :-1] = np.cumsum(seg_e[:, ::-1], axis=1)[:, ::-1]
+    dwell_e = predictor._dwell_inner * standing[:, None]
+    dwell_after = np.zeros((n_u, n_grid))
+    dwell_after[:, :-1] = np.cumsum(dwell_e[:, ::-1], axis=1)[:, ::-1][:, 1:]
+    tables = after + dwell_after
+    tables[np.arange(n_grid)[None, :] < start[:, None]] = np.nan
+    out: FloatArray = tables[which]
+    return out
+
+
+def first_grid_points(predictor: EnergyToGoPredictor, positions_m: FloatArray
+                      ) -> npt.NDArray[np.intp]:
+    """The first grid point whose table value :func:`energy_to_go_at_j` reads at each position.
+
+    (:func:`planned_tables_j`'s ``first_point`` for tables read at these positions only.)
+    """
+    grid = predictor.learned.s if predictor.learned is not None else predictor._s
+    i0 = _lookup_cells(predictor, np.asarray(positions_m, dtype=np.float64))[0]
+    j = np.searchsorted(grid, predictor._lookup_s[i0], side='right') - 1
+    out: npt.NDArray[np.intp] = np.clip(j, 0, len(grid) - 1)
+    return out
+
+
+def _lookup_cells(predictor: EnergyToGoPredictor, pos: FloatArray
+                  ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.bool_]]:
+    """:meth:`_interp`'s lookup cells ``(i0, i1)`` at ``pos`` and where it interpolates."""
+    n_lookup = len(predictor._lookup_s)
+    inside = (pos > 0.0) & (pos < predictor._length)
+    idx = np.where(inside, pos / predictor._step, 0.0).astype(np.intp)
+    last = inside & (idx >= n_lookup - 1)
+    mid = inside & ~last
+    i0 = np.where(mid, idx, np.where(last, n_lookup - 1, 0))
+    i1 = np.minimum(i0 + 1, n_lookup - 1)
+    return i0, i1, mid
+
+
+def planned_band_tables_j(point_j: FloatArray, low_j: FloatArray,
+                          high_j: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Lower and upper band tables from the point and band-model tables (as :meth:`recompute`)."""
+    lo: FloatArray = np.minimum(np.minimum(low_j, high_j), point_j)
+    hi: FloatArray = np.maximum(np.maximum(low_j, high_j), point_j)
+    return lo, hi
+
+
+def energy_to_go_at_j(predictor: EnergyToGoPredictor, tables_j: FloatArray,
+                      rows: npt.NDArray[np.intp], positions_m: FloatArray) -> FloatArray:
+    """Energy to go [J] at many positions, each from its own table (batch :meth:`energy_to_go_j`).
+
+    Element ``i`` equals ``predictor.energy_to_go_j(positions_m[i])`` after a recompute whose
+    table (or band table) was ``tables_j[rows[i]]``: the table resampled onto the lookup grid
+    with ``np.interp``'s arithmetic, then :meth:`_interp`'s, so the same numbers.
+
+    Args:
+        predictor: The predictor the tables belong to (its grid and lookup grid).
+        tables_j: ``(tables, grid points)`` tables [J] (:func:`planned_tables_j`).
+        rows: The table of each position.
+        positions_m: Positions along the route [m].
+    """
+    grid = predictor.learned.s if predictor.learned is not None else predictor._s
+    xs = predictor._lookup_s
+    step, length = predictor._step, predictor._length
+    n_grid = len(grid)
+    pos = np.asarray(positions_m, dtype=np.float64)
+    rows = np.asarray(rows, dtype=np.intp)
+    i0, i1, mid = _lookup_cells(predictor, pos)
+    j_of = np.searchsorted(grid, xs, side='right') - 1  # np.interp's interval of each x
+
+    def lookup(i: npt.NDArray[np.intp]) -> FloatArray:
+        x = xs[i]
+        j = j_of[i]
+        jc = np.clip(j, 0, n_grid - 1)
+        y0 = tables_j[rows, jc]
+        value: FloatArray = y0.copy()
+        inner = (j >= 0) & (j < n_grid - 1) & (grid[jc] != x)
+        if np.any(inner):
+            jj = jc[inner]
+            y1 = tables_j[rows[inner], jj + 1]
+            slope = (y1 - y0[inner]) / (grid[jj + 1] - grid[jj])
+            value[inner] = slope * (x[inner] - grid[jj]) + y0[inner]
+        return value
+
+    e0, e1 = lookup(i0), lookup(i1)
+    s0 = i0.astype(np.float64) * step
+    s1 = np.minimum(s0 + step, length)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        f = (pos - s0) / (s1 - s0)
+        between = e0 * (1.0 - f) + e1 * f
+    out: FloatArray = np.where(mid, between, np.where(pos >= length, 0.0, e0))
+    return out
