@@ -41,7 +41,7 @@ import numpy.typing as npt
 from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.estimator import SampleResult, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
-from busenergy_ros.core.model import STANDSTILL_SPEED_MPS
+from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.settings import Settings
 from busenergy_ros.core.route import Route
 
@@ -314,7 +314,7 @@ def _standstill_noise_std_w(t_s: FloatArray, p_w: FloatArray, still: npt.NDArray
     d = np.diff(p_w)[pair]
     if d.size < NOISE_MIN_DIFFERENCES:
         return None, int(d.size)
-    mad = float(np.median(np.abs(d - np.median(d))))
+    mad = median(np.abs(d - median(d)))
     return MAD_TO_STD * mad / math.sqrt(2.0), int(d.size)
 
 
@@ -380,15 +380,14 @@ def measured_noise_block(result: ReplayResult, energy: dict[str, Any]) -> dict[s
                                 f'(at least {NOISE_MIN_DIFFERENCES} needed)'}
     half = NOISE_MEDIAN_SAMPLES // 2
     padded = np.pad(p, half, mode='edge')
-    mu = np.median(np.lib.stride_tricks.sliding_window_view(padded, NOISE_MEDIAN_SAMPLES),
-                   axis=1)
+    mu = median_rows(np.lib.stride_tricks.sliding_window_view(padded, NOISE_MEDIAN_SAMPLES))
     # At standstill the true power is the aux load for the whole stop: the median of the stop
     # is a far less noisy proxy than 31 samples (a proxy's own spread lowers h's mean: by ~20 %
     # at standstill with a 31-sample median).
     edges = np.flatnonzero(np.diff(np.concatenate(([0], still.view(np.int8), [0]))))
     for a, b in zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True):
         if b - a >= NOISE_MEDIAN_SAMPLES:
-            mu[a:b] = np.median(p[a:b])
+            mu[a:b] = median(p[a:b])
     rect = _rectified_noise_w(mu, sigma)
     rect_all_j = float(np.sum(rect[held] * dt[held]))
     covered_s = float(np.sum(dt[held]))
@@ -428,7 +427,37 @@ def filter_lag_s(result: ReplayResult) -> float:
     if len(result.sample_t_s) != len(result.t_s) or len(result.t_s) == 0:
         return 0.0
     lag = result.live.estimator.settings.power_lag_s
-    return float(np.median(result.sample_t_s - (result.t_s - lag)))
+    return median(result.sample_t_s - (result.t_s - lag))
+
+
+def median_rows(x: FloatArray) -> FloatArray:
+    """``np.median(x, axis=1)`` of a 2-D array, the same numbers (without ``numpy.ma``)."""
+    n = x.shape[1]
+    if n == 0 or np.isnan(x).any():
+        out: FloatArray = np.median(x, axis=1)
+        return out
+    half = n // 2
+    if n % 2:
+        odd: FloatArray = np.partition(x, half, axis=1)[:, half]
+        return odd
+    part = np.partition(x, (half - 1, half), axis=1)
+    even: FloatArray = (part[:, half - 1] + part[:, half]) / 2.0
+    return even
+
+
+def median(x: FloatArray) -> float:
+    """``np.median`` of a non-empty 1-D array, the same number (NaN if any is NaN).
+
+    ``np.median`` imports ``numpy.ma`` on its first call (~0.05 s of a replay process).
+    """
+    n = len(x)
+    if n == 0 or np.isnan(x).any():
+        return math.nan
+    half = n // 2
+    if n % 2:
+        return float(np.partition(x, half)[half])
+    part = np.partition(x, (half - 1, half))
+    return float((part[half - 1] + part[half]) / 2.0)
 
 
 def energy_to_go_block(result: ReplayResult) -> dict[str, Any] | None:
@@ -598,6 +627,66 @@ def _timeline_rules_apply(trip: TripSignals, v_idx: npt.NDArray[np.intp], t_v: F
     return bool(np.any(valid & ~acc_v))
 
 
+def _batch_energy_to_go(live: LiveEstimator,
+                        deferred: list[tuple[VehicleModel, tuple[VehicleModel, VehicleModel],
+                                             float]],
+                        table_of: npt.NDArray[np.intp], position_m: FloatArray,
+                        n_power: npt.NDArray[np.intp], meas_cum_net_j: FloatArray
+                        ) -> tuple[list[float], list[float], list[float], list[float]]:
+    """The 1 Hz energy-to-go points of a declared route from deferred recomputes, at once.
+
+    ``deferred``: the inputs of each recompute (``LiveEstimator.maybe_recompute(defer=...)``);
+    per point: the recompute whose table it reads, the position and the accepted power samples
+    so far. Returns the predicted energy to go, the measured net energy so far and the band, as
+    ``LiveEstimator.energy_to_go_j`` / ``energy_to_go_band_j`` give them point by point (the
+    same arithmetic, vectorised); the predictor is left with the last recompute's table.
+    """
+    from busenergy_ros.core.energy_to_go import (OBSERVED_MIN_PLANNED_J, energy_to_go_at_j,
+                                                 first_grid_points, planned_band_tables_j,
+                                                 planned_tables_j)
+    predictor = live.predictor
+    assert predictor is not None and live.route is not None
+    if len(table_of) and table_of[0] < 0:  # a point before any recompute: not expected
+        raise ValueError('batch energy to go: a point before the first recompute')
+    models = [m for model, bands, _ in deferred for m in (model, *bands)]
+    rhos = [rho for _, _, rho in deferred for _ in range(3)]
+    # The band tables are read only from the first point after their recompute on; the point
+    # table whole (its total, for the observed ratio).
+    starts = np.flatnonzero(np.diff(table_of, prepend=-1))
+    first = np.zeros((len(deferred), 3), dtype=np.intp)
+    if len(starts) == len(deferred):  # every recompute is read (it is: at its own point)
+        first[:, 1:] = np.minimum.reduceat(first_grid_points(predictor, position_m),
+                                           starts)[:, None]
+    try:
+        tables = planned_tables_j(predictor, models, rhos, first.reshape(-1))
+    except ValueError:  # models that differ in more than the adapted parameters
+        tables = np.array([predictor.table_j(m, rho) for m, rho in zip(models, rhos,
+                                                                       strict=True)])
+    point, low, high = tables[0::3], tables[1::3], tables[2::3]
+    lo_t, hi_t = planned_band_tables_j(point, low, high)
+    e = energy_to_go_at_j(predictor, point, table_of, position_m)
+    lo = energy_to_go_at_j(predictor, lo_t, table_of, position_m)
+    hi = energy_to_go_at_j(predictor, hi_t, table_of, position_m)
+    # LiveEstimator.observed_ratio, element by element.
+    measured = np.where(n_power > 0, meas_cum_net_j[np.maximum(n_power - 1, 0)], 0.0)
+    f0 = live.observed_prior_fraction
+    ratio = np.ones(len(e))
+    if f0 > 0.0:
+        planned = point[table_of, 0] - e
+        use = (n_power > 0) & ~(planned < OBSERVED_MIN_PLANNED_J)
+        with np.errstate(invalid='ignore', divide='ignore'):
+            rr = np.clip(measured / planned, 0.5, 2.0)
+            f = np.clip(position_m / live.route.length_m, 0.0, 1.0)
+            ratio = np.where(use, 1.0 + (rr - 1.0) * f / (f + f0), 1.0)
+    e, lo, hi = e * ratio, lo * ratio, hi * ratio
+    floor = np.abs(e) * live.model_error_pct / 100.0
+    lo = np.minimum(lo, e - floor)
+    hi = np.maximum(hi, e + floor)
+    last_model, last_bands, last_rho = deferred[-1]
+    predictor.recompute(last_model, last_rho, band_models=last_bands)
+    return e.tolist(), measured.tolist(), lo.tolist(), hi.tolist()
+
+
 def replay_vectorized(trip: TripSignals, settings: Settings,
                       route: Route | None = None, *,
                       adaptation: bool | None = None) -> ReplayResult:
@@ -715,9 +804,8 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
     used_rows = np.flatnonzero(adapt)
     used: list[int] = used_rows.tolist()
     adapter = live.adapter
-    update_with_force = adapter.update_with_force
-    cols = (pred.speed_mps.tolist(), pred.accel_mps2.tolist(), pred.grade.tolist(),
-            pred.rho_kg_m3.tolist(), p_meas.tolist())
+    update_many = adapter.update_many
+    rho_l = pred.rho_kg_m3.tolist()
     # OnlineAdapter.update's input checks and measured wheel force for every used sample at
     # once (NaN: the sample is rejected); the regression itself runs in order below.
     with np.errstate(invalid='ignore'):
@@ -727,7 +815,11 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
     forces = np.full(len(used_rows), np.nan)
     forces[force_ok] = adapter.measured_wheel_forces_n(pred.speed_mps[used_rows[force_ok]],
                                                       p_meas[used_rows[force_ok]])
-    force_l: list[float] = forces.tolist()
+    with np.errstate(invalid='ignore'):
+        phi0, phi1, target = adapter.regression_rows(
+            pred.speed_mps[used_rows], pred.accel_mps2[used_rows], pred.grade[used_rows],
+            pred.rho_kg_m3[used_rows], forces)
+    phi0_l, phi1_l, target_l = phi0.tolist(), phi1.tolist(), target.tolist()
     n_recv_l = n_recv.tolist()
     dist_l = pred.distance_m.tolist()
     cum_pos_l, cum_neg_l = cum_mpos.tolist(), cum_mneg.tolist()
@@ -742,28 +834,37 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
     while have_route and k < n:
         etg_at.append(k)
         k = bisect.bisect_left(t_acc, t_acc[k] + ENERGY_TO_GO_PERIOD_S, k + 1)
+    # A declared route: the tables of the recomputes are evaluated afterwards, all at once
+    # (they depend on the adapter's state at each recompute, not on each other).
+    batch = have_route and live.predictor is not None and live.predictor.learned is None
+    deferred: list[tuple[VehicleModel, tuple[VehicleModel, VehicleModel], float]] = []
+    point_table: list[int] = []  # per point: the recompute whose table it reads
+    point_pos: list[float] = []
+    point_m: list[int] = []
+    defer = deferred if batch else None
     # In sample order: every adapter update at or before a point, then the point.
     r = 0
-    n_used = len(used)
     for k in etg_at + [n]:
-        while r < n_used and used[r] <= k:
-            j = used[r]
-            force = force_l[r]
-            if force == force:  # not NaN
-                update_with_force(cols[0][j], cols[1][j], cols[2][j], cols[3][j], force)
-            else:
-                adapter.samples_rejected += 1
-            r += 1
+        r_end = bisect.bisect_right(used, k, r)
+        if r_end > r:  # OnlineAdapter.update_with_force on each, in order
+            update_many(phi0_l, phi1_l, target_l, r, r_end)
+            r = r_end
         if k == n:
             break
         t = t_acc[k]
         m = n_recv_l[k]
         est.position_m = dist_l[k]
-        est.rho_kg_m3 = cols[3][k]
+        est.rho_kg_m3 = rho_l[k]
         est.measured = EnergyTotals(cum_pos_l[m - 1] if m else 0.0,
                                     cum_neg_l[m - 1] if m else 0.0)
         counters.power_accepted = m
-        live.maybe_recompute(t)
+        live.maybe_recompute(t, defer)
+        if batch:
+            point_table.append(len(deferred) - 1)
+            point_pos.append(dist_l[k])
+            point_m.append(m)
+            etg_t.append(t)
+            continue
         value = live.energy_to_go_j()
         if value is not None:
             band = live.energy_to_go_band_j()
@@ -772,6 +873,10 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
             etg_meas.append(est.measured.net_j)
             etg_lo.append(value if band is None else band[0])
             etg_hi.append(value if band is None else band[1])
+    if batch and etg_t:
+        etg_pred, etg_meas, etg_lo, etg_hi = _batch_energy_to_go(
+            live, deferred, np.asarray(point_table, dtype=np.intp), np.asarray(point_pos),
+            np.asarray(point_m, dtype=np.intp), meas_cum_net)
     del meas_cum_net
     # Final state of the estimator, as the streaming pass leaves it.
     est.predicted = pred.predicted
