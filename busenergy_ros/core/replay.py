@@ -322,16 +322,21 @@ def _rectified_noise_w(mu_w: FloatArray, sigma_w: float) -> FloatArray:
     """``E[max(P + n, 0)] - max(P, 0)`` for Gaussian noise ``n`` of std ``sigma_w`` [W].
 
     ``sigma h(|P| / sigma)`` with ``h(z) = phi(z) - z Phi(-z)`` (0.399 sigma at ``P = 0``, below
-    1e-6 sigma beyond 5 sigma); the same for ``max(-P - n, 0)``. Plain math on the few samples
-    near zero (no scipy on this path).
+    1e-6 sigma beyond 5 sigma); the same for ``max(-P - n, 0)``. ``Phi(-z) = erfc(z / sqrt 2) / 2``
+    by Abramowitz & Stegun 7.1.26 (absolute error below 1.5e-7, i.e. h within 1e-6; numpy has
+    no erfc and scipy stays off this path), vectorised over the samples within 6 sigma.
     """
     out = np.zeros_like(mu_w)
     z = np.abs(mu_w) / sigma_w
     near = np.flatnonzero(z < 6.0)
-    inv_sqrt_2pi = 1.0 / math.sqrt(2.0 * math.pi)
-    for k, zk in zip(near.tolist(), z[near].tolist(), strict=True):
-        out[k] = sigma_w * (inv_sqrt_2pi * math.exp(-0.5 * zk * zk)
-                            - zk * 0.5 * math.erfc(zk / math.sqrt(2.0)))
+    zk = z[near]
+    x = zk / math.sqrt(2.0)
+    t = 1.0 / (1.0 + 0.3275911 * x)
+    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741
+                                                        + t * (-1.453152027
+                                                               + t * 1.061405429))))
+    gauss = np.exp(-x * x)  # = exp(-z^2 / 2)
+    out[near] = sigma_w * (gauss / math.sqrt(2.0 * math.pi) - zk * 0.5 * poly * gauss)
     return out
 
 
@@ -378,16 +383,20 @@ def measured_noise_block(result: ReplayResult, energy: dict[str, Any]) -> dict[s
     if sigma is None or sigma <= 0.0:
         return {**none, 'note': f'noise not estimated: {n_diff} standstill differences '
                                 f'(at least {NOISE_MIN_DIFFERENCES} needed)'}
-    half = NOISE_MEDIAN_SAMPLES // 2
-    padded = np.pad(p, half, mode='edge')
-    mu = median_rows(np.lib.stride_tricks.sliding_window_view(padded, NOISE_MEDIAN_SAMPLES))
     # At standstill the true power is the aux load for the whole stop: the median of the stop
     # is a far less noisy proxy than 31 samples (a proxy's own spread lowers h's mean: by ~20 %
-    # at standstill with a 31-sample median).
+    # at standstill with a 31-sample median). Elsewhere a centred running median.
+    mu = np.empty_like(p)
+    rest = np.ones(len(p), dtype=bool)
     edges = np.flatnonzero(np.diff(np.concatenate(([0], still.view(np.int8), [0]))))
     for a, b in zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True):
         if b - a >= NOISE_MEDIAN_SAMPLES:
             mu[a:b] = median(p[a:b])
+            rest[a:b] = False
+    half = NOISE_MEDIAN_SAMPLES // 2
+    windows = np.lib.stride_tricks.sliding_window_view(np.pad(p, half, mode='edge'),
+                                                       NOISE_MEDIAN_SAMPLES)
+    mu[rest] = median_rows(windows[rest])
     rect = _rectified_noise_w(mu, sigma)
     rect_all_j = float(np.sum(rect[held] * dt[held]))
     covered_s = float(np.sum(dt[held]))
