@@ -43,8 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from busenergy_ros.core.adaptation import OnlineAdapter  # noqa: E402
-from busenergy_ros.core.estimator import predict_trip  # noqa: E402
-from busenergy_ros.core.live import LiveEstimator  # noqa: E402
+from busenergy_ros.core.estimator import FilterSettings, predict_trip  # noqa: E402
 from busenergy_ros.core.model import VehicleModel  # noqa: E402
 from busenergy_ros.core.params import load_params_file  # noqa: E402
 from busenergy_ros.core.settings import load_settings  # noqa: E402
@@ -74,11 +73,11 @@ def decompose(name: str, which: str, work: Path) -> dict[str, Any]:
     trip, gt = generate_trip(make_route('short'), plant_config(sc, which),
                              seed=sc.seed + (1000 if which == 'B' else 0))
     settings = load_settings(work / name / 'params.yaml')
-    live = LiveEstimator(settings, settings.route.route)
-    est = live.estimator
-    model = est.model
-    pred = predict_trip(model, trip.velocity_t_s, trip.velocity_mps, 1.2, None, est.settings)
-    tm = pred.t_model_s - est.settings.power_lag_s
+    model = VehicleModel.from_settings(settings)
+    filter_settings = FilterSettings.from_settings(settings.estimator)
+    pred = predict_trip(model, trip.velocity_t_s, trip.velocity_mps, 1.2, None,
+                        filter_settings)
+    tm = pred.t_model_s - filter_settings.power_lag_s
     tt = np.asarray(gt.t_s)
     mass_true = float(np.interp(tm[-1], tt, gt.mass_kg))
     rho = float(np.mean(gt.air_density_kg_m3))

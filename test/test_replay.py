@@ -14,6 +14,7 @@ from busenergy_ros.core.params import load_params_file
 from busenergy_ros.core.settings import load_settings
 from busenergy_ros.core.replay import run_replay
 from busenergy_ros.tools import replay
+from test_replay_vectorized import assert_same_report
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = ROOT / 'config' / 'estimator.yaml'
@@ -135,17 +136,8 @@ def test_replay_is_deterministic(tmp_path: Path, reference_report: dict) -> None
     again = json.loads((tmp_path / 'again.json').read_text())
     # Without --output-bag the vectorised path runs (the fixture's --output-bag records the
     # node's 1 Hz outputs on the streaming path): the same figures to 1e-9.
-    def same(a: object, b: object, key: str) -> None:
-        if isinstance(b, dict):
-            assert isinstance(a, dict) and a.keys() == b.keys(), key
-            for k in b:
-                same(a[k], b[k], f'{key}.{k}')
-        elif isinstance(b, float):
-            assert a == pytest.approx(b, rel=1e-9), key
-        else:
-            assert a == b, key
     for block in ('energy', 'power'):
-        same(again[block], reference_report[block], block)
+        assert_same_report(again[block], reference_report[block])
 
 
 def _small_trip(n: int = 300, with_power: bool = True) -> bagio.TripData:
