@@ -97,3 +97,15 @@ def test_without_standstill_the_block_says_why() -> None:
     assert block['power_noise_std_w'] is None and block['measured_regenerated_kwh'] is None
     assert 'standstill' in block['note'] and block['standstill_differences'] == 0
     assert block['net_error_pct'] == energy['net_error_pct']
+
+
+def test_a_noise_free_power_at_standstill_is_said_so() -> None:
+    t = np.arange(0.0, 200.0, 0.1)
+    v = np.where((t > 50.0) & (t < 150.0), 8.0, 0.0)
+    p = np.where(v > 0.0, 20_000.0, 3000.0)  # constant aux, no sensor noise
+    trip = bagio.TripData(velocity_t_s=t, velocity_mps=v, power_t_s=t + 0.01, power_w=p)
+    energy = replay_report(trip, load_settings(PARAMS, overrides={'route_file': ''}))['energy']
+    block = energy['measured_noise']
+    assert block['standstill_differences'] > 500
+    assert block['power_noise_std_w'] is None and block['measured_regenerated_kwh'] is None
+    assert block['note'].startswith('no noise seen')

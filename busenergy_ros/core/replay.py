@@ -380,9 +380,12 @@ def measured_noise_block(result: ReplayResult, energy: dict[str, Any]) -> dict[s
     still = speed < STANDSTILL_SPEED_MPS
     sigma, n_diff = _standstill_noise_std_w(t, p, still)
     none['standstill_differences'] = n_diff
-    if sigma is None or sigma <= 0.0:
+    if sigma is None:
         return {**none, 'note': f'noise not estimated: {n_diff} standstill differences '
                                 f'(at least {NOISE_MIN_DIFFERENCES} needed)'}
+    if sigma <= 0.0:  # e.g. a coarsely quantised sensor and a constant aux load
+        return {**none, 'note': f'no noise seen: the measured power does not vary at standstill '
+                                f'({n_diff} differences); no correction'}
     # At standstill the true power is the aux load for the whole stop: the median of the stop
     # is a far less noisy proxy than 31 samples (a proxy's own spread lowers h's mean: by ~20 %
     # at standstill with a 31-sample median). Elsewhere a centred running median.
