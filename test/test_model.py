@@ -138,3 +138,23 @@ def test_torque_limit_curve() -> None:
     m = const_eff_model()
     np.testing.assert_allclose(m.torque_limit_nm([0.0, 50.0, 100.0, 200.0]),
                                [2500.0, 2500.0, 2500.0, 1250.0])
+
+
+def test_with_changes_is_dataclasses_replace() -> None:
+    import dataclasses
+    m = const_eff_model()
+    for f in dataclasses.fields(VehicleModel):
+        value = getattr(m, f.name)
+        new_value = None if f.name == 'loss_map' else (
+            (value or 0.0) * 1.25 + 1.0 if isinstance(value, float) else value)
+        changed = m.with_changes(**{f.name: new_value})
+        assert changed == dataclasses.replace(m, **{f.name: new_value})
+        assert getattr(changed, f.name) == new_value and changed is not m
+    two = m.with_changes(mass_kg=18000.0, aux_power_w=3000.0)
+    assert (two.mass_kg, two.aux_power_w, m.mass_kg, m.aux_power_w) == (18000.0, 3000.0,
+                                                                         15000.0, 0.0)
+    assert hash(two) == hash(dataclasses.replace(m, mass_kg=18000.0, aux_power_w=3000.0))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        two.mass_kg = 1.0  # type: ignore[misc]
+    with pytest.raises(TypeError, match='no field'):
+        m.with_changes(mass=1.0)

@@ -26,7 +26,7 @@ from __future__ import annotations
 import functools
 import math
 import os
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -149,8 +149,24 @@ class VehicleModel:
         )
 
     def with_changes(self, **changes: Any) -> VehicleModel:
-        """A copy with some parameters replaced (e.g. an adapted mass)."""
-        return replace(self, **changes)
+        """A copy with some parameters replaced (e.g. an adapted mass).
+
+        What :func:`dataclasses.replace` does (the class has no ``__post_init__`` and no
+        ``InitVar``), without re-running the generated ``__init__`` over all 19 fields: the
+        online adaptation builds ~600 models per 36-minute replay, where ``replace`` was ~8 %
+        of a fleet job.
+
+        Raises:
+            TypeError: A name that is not a field (as ``replace``).
+        """
+        unknown = changes.keys() - _MODEL_FIELDS
+        if unknown:
+            raise TypeError(f'VehicleModel has no field(s) {sorted(unknown)}')
+        new = object.__new__(type(self))
+        state = new.__dict__
+        state.update(self.__dict__)
+        state.update(changes)
+        return new
 
     # ---- torque limit ------------------------------------------------------------------
     def torque_limit_nm(self, omega_rad_s: npt.ArrayLike) -> FloatArray:
@@ -349,3 +365,7 @@ class VehicleModel:
             p_pt = 0.0
         p_dc = p_pt + self.aux_power_w
         return p_dc if p_dc > -self.max_regen_power_w else -self.max_regen_power_w
+
+
+#: The field names of :class:`VehicleModel` (what :meth:`VehicleModel.with_changes` accepts).
+_MODEL_FIELDS = frozenset(f.name for f in fields(VehicleModel))
