@@ -70,6 +70,8 @@ CASES = (
 VARIANTS = (
     ('line N=11 (before)', 11, 1, False),
     ('line N=11 + correction', 11, 1, True),
+    ('p=5 N=11 + correction', 11, 5, True),
+    ('p=5 N=15 + correction', 15, 5, True),
     ('p=3 N=15 + correction', 15, 3, True),
     ('p=5 N=19 + correction', 19, 5, True),
     ('p=5 N=23 + correction', 23, 5, True),
@@ -204,6 +206,49 @@ def bias_sources(trip: Any, truth: Any, live: Any, settings: FilterSettings,
     return out
 
 
+#: Differentiators of the resolution table: (label, window N, polynomial order); N = 3 with
+#: order 1 is the centred difference (v[i+1] - v[i-1]) / (t[i+1] - t[i-1]).
+DIFFERENTIATORS = (
+    ('centred difference (3 samples)', 3, 1),
+    ('p=5 N=11', 11, 5),
+    ('p=5 N=15', 15, 5),
+    ('p=9 N=31', 31, 9),
+    ('p=5 N=31 (the default)', 31, 5),
+)
+
+
+def resolution_bound(trip: Any, truth: Any, live: Any, floor: dict[str, float],
+                     meas: tuple[float, float]) -> dict[str, tuple[float, float, float, float]]:
+    """What the 10 Hz speed samples can give at all: the floor with its acceleration replaced.
+
+    The declared model on the *noise-free* speed at the sample times, with the plant's true
+    acceleration replaced by the least-squares slope (centred window of N samples, order p) of
+    that same noise-free speed; everything else as the floor. Returns per differentiator the
+    bias against the floor (discharged, regenerated, net) [pp] and its noise gain: the
+    acceleration's std per m/s of white speed noise at the mean sample step [1/s].
+    """
+    model, route = live.model, live.route
+    t, v = truth.t_s, truth.speed_mps
+    grade = route.grade_at(truth.s_m) if route is not None else 0.0
+    rho = trip_rho(trip, t)
+    held = np.diff(t, prepend=t[0])
+    step = float(np.mean(np.diff(t)))
+    out = {}
+    for label, n, order in DIFFERENTIATORS:
+        k = np.arange(n, dtype=np.float64) - 0.5 * (n - 1)
+        g = np.linalg.pinv(np.vander(k, order + 1, increasing=True))[1]
+        if n == 3:
+            accel = np.gradient(v, t)
+        else:
+            accel = np.convolve(v, g[::-1], mode='same') / step
+            half = n // 2  # the ends, where the window does not fit: the centred difference
+            ends = np.gradient(v, t)
+            accel[:half], accel[-half:] = ends[:half], ends[-half:]
+        d, r = split_j(model.power_w(v, accel, grade, rho), held)
+        out[label] = (*bias_pp(d, r, floor, meas), float(np.sqrt(np.sum(g * g))) / step)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--seeds', type=int, default=3, help='trips per case (default 3)')
@@ -218,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     variants: dict[tuple[str, str], list[dict[str, float]]] = {}
     sources: dict[str, list[dict[str, tuple[float, float]]]] = {}
+    resolution: list[dict[str, tuple[float, float, float, float]]] = []
     for label, sigma, quantum, dropped in cases:
         for seed in seeds:
             plant = PlantConfig.baseline(speed_noise_mps=sigma, speed_quantum_mps=quantum)
@@ -241,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
             if dropped == 0.0 and quantum <= 0.01:
                 sources.setdefault(label, []).append(
                     bias_sources(trip, truth, live, base_settings, meas))
+            if label == 'clean':
+                resolution.append(resolution_bound(trip, truth, live, floor, meas))
             if label in ('bundled', '0.05'):
                 for vlabel, window, order, corr in VARIANTS:
                     settings = dataclasses.replace(base_settings, filter_window_samples=window,
@@ -305,6 +353,22 @@ def main(argv: list[str] | None = None) -> int:
             r = float(np.mean([x[key][1] for x in sources[lab]]))
             cells.append(f'{d:+.2f} / {r:+.2f}')
         print(f'| {key} | ' + ' | '.join(cells) + ' |')
+    print()
+    print('## What the 10 Hz speed can give: the floor with its acceleration taken from the '
+          'noise-free speed samples [pp], mean (worst trip)')
+    print()
+    print('| differentiator | discharged | regenerated | net | noise gain [1/s] | '
+          'σ_a at σ_v 0.03 / 0.05 m/s [m/s²] |')
+    print('|---|---|---|---|---|---|')
+    for dlabel, *_ in DIFFERENTIATORS:
+        cells = []
+        for j in range(3):
+            vals = np.array([x[dlabel][j] for x in resolution])
+            worst = vals[np.argmax(np.abs(vals))]
+            cells.append(f'{vals.mean():+.2f} ({worst:+.2f})')
+        gain = resolution[0][dlabel][3]
+        print(f"| {dlabel} | {' | '.join(cells)} | {gain:.2f} | "
+              f"{0.03 * gain:.3f} / {0.05 * gain:.3f} |")
     print(f'\n# {len(rows)} trips in {time.perf_counter() - t_start:.0f} s')
     figures = [
         ('fidelity_bias_worst_abs_bundled_noise', summary['bundled']['worst_abs_pp'], 'pp'),
@@ -312,6 +376,8 @@ def main(argv: list[str] | None = None) -> int:
         ('fidelity_power_rmse_bundled_noise', summary['bundled']['rmse_kw'], 'kW'),
         ('fidelity_floor_rmse_bundled_noise', summary['bundled']['floor_rmse_kw'], 'kW'),
         ('fidelity_power_noise_floor', summary['bundled']['noise_floor_kw'], 'kW'),
+        ('fidelity_resolution_bound_regen_centred_difference',
+         float(np.mean([x[DIFFERENTIATORS[0][0]][1] for x in resolution])), 'pp'),
     ]
     for name, value, unit in figures:
         print(json.dumps({'name': name, 'value': float(f'{value:.4g}'), 'unit': unit}))
