@@ -22,6 +22,10 @@ prediction's own time (``t_model``, each prediction held as the estimator holds 
 same with one input at a time taken from the filter, and the whole filter's difference per band
 of the true speed.
 
+A fourth table (:func:`resolution_bound`, the clean trips) asks what the 10 Hz samples can
+give at all: the floor with only its acceleration replaced by the slope of the noise-free speed
+samples (differentiators down to the centred difference), with each one's noise gain.
+
 Bias = (estimator error - floor error) in percentage points of the measured energy, for the
 discharged, regenerated and net energy. Power RMSE is taken at the prediction's own time
 (``t_model``) against the measured sample nearest to it, as ``replay`` pairs them. The *noise
