@@ -43,6 +43,16 @@ def cluster() -> Any:
         yield client
 
 
+def test_local_workers_get_one_blas_thread_and_the_malloc_settings(cluster: Any) -> None:
+    """The LocalCluster's worker processes start with procenv's thread and malloc variables
+    (glibc reads MALLOC_* only at process start: the environment is the only way in)."""
+    from busenergy_ros.procenv import MALLOC_ENV, THREAD_ENV
+    seen = cluster.run(lambda: {k: os.environ.get(k) for k in (*THREAD_ENV, *MALLOC_ENV)})
+    assert len(seen) == 2
+    for env in seen.values():
+        assert env == {**dict.fromkeys(THREAD_ENV, '1'), **MALLOC_ENV}, env
+
+
 @pytest.fixture(scope='module')
 def synth_fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
     folder = tmp_path_factory.mktemp('fleet') / 'synthetic_fleet'
