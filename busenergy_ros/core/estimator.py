@@ -73,7 +73,6 @@ import math
 import os
 from collections import deque
 from dataclasses import dataclass, field
-from operator import mul
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -189,6 +188,61 @@ def filter_kernels(window_samples: int, order: int) -> tuple[FilterKernel, ...]:
 
 
 _KERNEL_CACHE: dict[tuple[int, int], tuple[FilterKernel, ...]] = {}
+
+
+def ring_kernel_matrices(window_samples: int, order: int) -> tuple[FloatArray, ...]:
+    """The filter's kernels laid out for a ring buffer of ``N`` samples, one matrix a slot.
+
+    The streaming filter keeps its window as a ``(2, N)`` ring (row 0: sample times since the
+    segment start [s], row 1: speeds [m/s]), writing the ``c``-th sample of a segment
+    (``c`` = 0, 1, ...) into column ``c mod N``. One product ``ring @ K`` then gives, per row,
+    the three sums ``(sum(h_k w_k), sum(g_k w_k), w_newest - w_oldest)`` over the window in
+    time order: for the time row the model time, the fitted step and the window's span; for the
+    speed row the speed, the slope per step and a difference that is not used.
+
+    Matrix ``c`` (``c < N``) serves the growing window of ``c + 1`` samples after a segment
+    start (those samples in columns ``0..c``, the kernel of that length there, zeros below:
+    the rest of the ring does not enter); matrix ``N + i`` serves a full window whose newest
+    sample is in column ``i`` (the ``N``-sample kernel rotated so that its oldest weight meets
+    column ``i + 1 mod N``). The span column holds only +1 and -1, so it is exactly the
+    difference of the two samples whatever the order of summation.
+
+    Computed once per ``(window_samples, order)`` and shared (read-only arrays).
+    """
+    key = (window_samples, order)
+    cached = _RING_CACHE.get(key)
+    if cached is None:
+        cached = _RING_CACHE[key] = _compute_ring_matrices(filter_kernels(window_samples, order))
+    return cached
+
+
+_RING_CACHE: dict[tuple[int, int], tuple[FloatArray, ...]] = {}
+
+
+def _compute_ring_matrices(kernels: tuple[FilterKernel, ...]) -> tuple[FloatArray, ...]:
+    n = len(kernels)
+    out = []
+    for m, kern in enumerate(kernels, start=1):  # growing windows: columns 0..m-1
+        mat = np.zeros((n, 3))
+        mat[:m, 0] = kern.value
+        mat[:m, 1] = kern.slope
+        if m > 1:
+            mat[m - 1, 2] = 1.0
+            mat[0, 2] = -1.0
+        out.append(mat)
+    full = kernels[-1]
+    for i in range(n):  # full windows, newest sample in column i
+        mat = np.zeros((n, 3))
+        cols = (np.arange(n) + i + 1) % n  # column of the k-th oldest sample
+        mat[cols, 0] = full.value
+        mat[cols, 1] = full.slope
+        if n > 1:
+            mat[i, 2] = 1.0
+            mat[(i + 1) % n, 2] = -1.0
+        out.append(mat)
+    for mat in out:
+        mat.setflags(write=False)
+    return tuple(out)
 
 
 def _compute_kernels(window_samples: int, order: int) -> list[FilterKernel]:
@@ -326,8 +380,10 @@ class StreamingEstimator:
         """Forget the trip: filter, noise estimate, position, energies, counters (weather kept)."""
         n = self.settings.filter_window_samples
         self._kernels = filter_kernels(n, self.settings.polynomial_order)
-        self._win_x: deque[float] = deque(maxlen=n)  # sample times minus the segment start
-        self._win_v: deque[float] = deque(maxlen=n)
+        self._ring_kernels = ring_kernel_matrices(n, self.settings.polynomial_order)
+        # The filter's window (see ring_kernel_matrices): row 0 the sample times minus the
+        # segment start [s], row 1 the accepted (clamped) speeds [m/s].
+        self._ring: FloatArray = np.zeros((2, n))
         self._t_segment = 0.0
         self._t_model_last: float | None = None
         self._seg_count = 0  # accepted samples in the segment before this one
@@ -362,7 +418,7 @@ class StreamingEstimator:
     @property
     def window_full(self) -> bool:
         """True once the derivative filter holds N samples since its last restart."""
-        return len(self._win_v) == self.settings.filter_window_samples
+        return self._seg_count >= self.settings.filter_window_samples
 
     @property
     def speed_noise_std_mps(self) -> float:
@@ -467,8 +523,9 @@ class StreamingEstimator:
     def on_velocity(self, t_s: float, v_mps: float) -> SampleResult | None:
         """Process one speed sample; the prediction, or None if the sample was rejected.
 
-        Plain float arithmetic throughout (no numpy per message): the node calls this for
-        every ``velocity`` message.
+        Plain float arithmetic except for one numpy call, the window's dot products (a single
+        ``(2, N) @ (N, 3)`` product, see :func:`ring_kernel_matrices`): the node calls this
+        for every ``velocity`` message.
         """
         settings = self.settings
         t_last = self.t_last_s
@@ -479,14 +536,12 @@ class StreamingEstimator:
             self._speed_reject(t_s, v_mps)
             return None
         v = v_mps if v_mps > 0.0 else 0.0
-        xs, vs = self._win_x, self._win_v
         v_prev = self.v_last_mps
         if t_last is None or t_s - t_last > settings.max_gap_s:
             restarted = True
             if t_last is not None:
                 self.counters.gaps += 1
-            xs.clear()
-            vs.clear()
+            self._ring.fill(0.0)
             self._t_segment = t_seg = t_s
             self._t_model_last = None
             count = 0
@@ -500,8 +555,11 @@ class StreamingEstimator:
             t_seg = self._t_segment
             count = self._seg_count  # accepted samples in the segment before this one
         self._seg_count = count + 1
-        xs.append(t_s - t_seg)
-        vs.append(v)
+        n = len(self._kernels)
+        slot = count % n  # the ring's column of this sample
+        ring = self._ring
+        ring[0, slot] = t_s - t_seg
+        ring[1, slot] = v
         # The newest third difference v - 3 v_prev + 3 v1 - v0, moving and on a regular grid.
         d1, d2, v0, v1 = self._noise_state
         self._noise_state = (d2, dt, v1, v_prev)
@@ -511,18 +569,19 @@ class StreamingEstimator:
             d = v - 3.0 * v_prev + 3.0 * v1 - v0
             self._noise_sum += d * d
             self._noise_count += 1
-        size = len(vs)
-        kernel = self._kernels[size - 1]
-        h = kernel.value
-        v_hat = sum(map(mul, h, vs))
-        x_model = sum(map(mul, h, xs))
+        # The filter: the window's dot products as one product with the slot's kernel matrix.
+        if count < n:  # growing window after a segment start
+            size = count + 1
+            kernels = self._ring_kernels[count]
+        else:
+            size = n
+            kernels = self._ring_kernels[n + slot]
+        (x_model, step_s, span_s), (v_hat, slope_v, _) = ring.dot(kernels).tolist()
         if size > 1:
-            g = kernel.slope
-            step_s = sum(map(mul, g, xs))
-            mean_step_s = (xs[-1] - xs[0]) / (size - 1)
+            mean_step_s = span_s / (size - 1)
             if step_s < 0.5 * mean_step_s:  # pathological timing: use the mean period
                 step_s = mean_step_s
-            a_hat = sum(map(mul, g, vs)) / step_s
+            a_hat = slope_v / step_s
         else:
             a_hat = 0.0
         if v_hat < 0.0:
@@ -538,7 +597,7 @@ class StreamingEstimator:
             sigma_a = (math.sqrt((NOISE_PRIOR_SAMPLES * prior * prior
                                   + self._noise_sum / THIRD_DIFF_VARIANCE)
                                  / (NOISE_PRIOR_SAMPLES + self._noise_count))
-                       * kernel.slope_norm / step_s)
+                       * self._kernels[size - 1].slope_norm / step_s)
             corrected = sigma_a > 0.0
         else:
             corrected = False
