@@ -11,22 +11,36 @@ per figure as the last lines. Uses the bundled parameters, loss map and route.
   sums) measured in the same run: the target is ``predict_trip`` >= 10 M samples/s and at most
   3x the plain script's time;
 - ``model_streaming_cost``: ``StreamingEstimator.on_velocity`` per sample, and where that time
-  goes (:func:`streaming_breakdown`, CPU time): the filter alone (window appends and the four
-  31-term dot products), the model calls (power, and the probe on every second sample), the
-  grade lookup, the energy accounting and queueing, the rest of ``on_velocity`` (acceptance,
-  segment, position, noise estimate, the result object), and ``on_power`` with the settling of
-  the compared intervals, per power sample at 10 Hz; a bare Python loop for scale.
+  goes (:func:`streaming_breakdown`, CPU time): the speed and acceleration filter alone (the
+  two ring writes, the one ``(2, N) @ (N, 3)`` product of the window's dot products, the
+  timing check and the division; next to it, alternating, the same filter as it was before,
+  two deque appends and four 31-term ``sum(map(mul, ...))``), the model calls (power, and the
+  probe on every second sample), the grade lookup, the energy accounting and queueing, the
+  rest of ``on_velocity`` (acceptance, segment, position, noise estimate, the result object),
+  and ``on_power`` with the settling of the compared intervals, per power sample at 10 Hz; a
+  bare Python loop for scale.
+
+Options: ``--streaming-only`` (the streaming figures alone, ~1 min); ``--compare-estimator
+PATH``: also ``on_velocity`` of another version of ``core/estimator.py`` (e.g. extracted
+with ``git show REV:busenergy_ros/core/estimator.py > /tmp/old_estimator.py``), alternating
+with the current one round by round in this process, after checking both give the same
+results to 1e-9.
 """
 from __future__ import annotations
 
+import argparse
+import dataclasses
+import importlib.util
 import json
 import math
+import os
 import sys
 import time
 from collections import deque
 from collections.abc import Callable
 from operator import mul
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -35,7 +49,7 @@ sys.path.insert(0, str(ROOT))
 
 from busenergy_ros.core.estimator import (MAX_PENDING_INTERVALS, EnergyTotals,  # noqa: E402
                                           FilterSettings, StreamingEstimator, filter_kernels,
-                                          predict_trip)
+                                          predict_trip, ring_kernel_matrices)
 from busenergy_ros.core.model import VehicleModel  # noqa: E402
 from busenergy_ros.core.settings import Settings, load_settings  # noqa: E402
 
@@ -80,8 +94,11 @@ def streaming_breakdown(params: Settings, t: list[float], speed: list[float]
                         ) -> dict[str, float]:
     """Where ``on_velocity``'s time goes: CPU us per sample of each part, measured alone.
 
-    ``filter``: the window appends and the four 31-term dot products of a full window (the
-    estimator's own kernels); ``model``: ``power_probe_scalar`` on every second sample and
+    ``filter``: the speed and acceleration from a full window as ``on_velocity`` computes
+    them (ring writes, one product with the estimator's own kernel matrices, timing check,
+    division, clamp); ``filter_four_sums``: the same from two deques and four 31-term
+    ``sum(map(mul, ...))`` (the filter before the ring), the two alternating three times;
+    ``model``: ``power_probe_scalar`` on every second sample and
     ``power_scalar`` on the others, at the stream's own filtered speed, acceleration and grade;
     ``grade``: ``Route.grade_scalar``; ``accounting``: a replica of ``on_velocity``'s energy
     lines (the split, the correction on every second sample, the totals, the queue of compared
@@ -121,16 +138,43 @@ def streaming_breakdown(params: Settings, t: list[float], speed: list[float]
             on_velocity(ti, vi)
             on_power(ti + 0.05, 30e3)
 
+    mats = ring_kernel_matrices(window, est.settings.polynomial_order)
+
+    last = window - 1
+
     def filt() -> None:
-        xs: deque[float] = deque([0.0] * window, maxlen=window)
-        vs: deque[float] = deque([0.0] * window, maxlen=window)
-        for ti, vi in zip(t, speed, strict=True):
+        # The estimator's filter on full windows as on_velocity runs it: two ring writes, one
+        # (2, N) @ (N, 3) product, the timing check, the acceleration, the speed clamp.
+        ring = np.array([[ti - t0 for ti in t[:window]], speed[:window]])  # the first window
+        for c, (ti, vi) in enumerate(zip(t[window:], speed[window:], strict=True), window):
+            slot = c % window
+            ring[0, slot] = ti - t0
+            ring[1, slot] = vi
+            (_x, step_s, span_s), (v_hat, slope_v, _) = ring.dot(mats[window + slot]).tolist()
+            mean_step_s = span_s / last
+            if step_s < 0.5 * mean_step_s:
+                step_s = mean_step_s
+            _a = slope_v / step_s
+            if v_hat < 0.0:
+                v_hat = 0.0
+
+    def filt_four_sums() -> None:
+        # The same filter before the ring (up to b187937): two deque appends and four
+        # sum(map(mul, ...)), then the same timing check, acceleration and clamp.
+        xs = deque([ti - t0 for ti in t[:window]], maxlen=window)
+        vs = deque(speed[:window], maxlen=window)
+        for ti, vi in zip(t[window:], speed[window:], strict=True):
             xs.append(ti - t0)
             vs.append(vi)
-            sum(map(mul, h, vs))
-            sum(map(mul, h, xs))
-            sum(map(mul, g, xs))
-            sum(map(mul, g, vs))
+            v_hat = sum(map(mul, h, vs))
+            _x = sum(map(mul, h, xs))
+            step_s = sum(map(mul, g, xs))
+            mean_step_s = (xs[-1] - xs[0]) / last
+            if step_s < 0.5 * mean_step_s:
+                step_s = mean_step_s
+            _a = sum(map(mul, g, vs)) / step_s
+            if v_hat < 0.0:
+                v_hat = 0.0
 
     def model_calls() -> None:
         probe, plain = model.power_probe_scalar, model.power_scalar
@@ -174,8 +218,14 @@ def streaming_breakdown(params: Settings, t: list[float], speed: list[float]
         for i in range(n):
             x += i * 0.5
 
+    # The ring filter and the four-sum filter alternate, round by round, in this process.
+    filter_new, filter_old = math.inf, math.inf
+    for _ in range(3):
+        filter_new = min(filter_new, cpu_per_sample_us(filt, n - window, 1))
+        filter_old = min(filter_old, cpu_per_sample_us(filt_four_sums, n - window, 1))
     out = {'on_velocity': cpu_per_sample_us(stream, n),
-           'filter': cpu_per_sample_us(filt, n),
+           'filter': filter_new,
+           'filter_four_sums': filter_old,
            'model': cpu_per_sample_us(model_calls, n),
            'grade': cpu_per_sample_us(grades, n),
            'accounting': cpu_per_sample_us(accounting, n),
@@ -186,7 +236,63 @@ def streaming_breakdown(params: Settings, t: list[float], speed: list[float]
     return out
 
 
+def load_estimator_class(path: Path) -> type[StreamingEstimator]:
+    """``StreamingEstimator`` of another version of ``core/estimator.py`` (e.g. an older
+    checkout's), loaded as a separate module on top of this checkout's other modules."""
+    spec = importlib.util.spec_from_file_location('compared_estimator', path)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f'--compare-estimator: cannot load {path}')
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # (dataclasses look their module up there)
+    spec.loader.exec_module(module)
+    cls: type[StreamingEstimator] = module.StreamingEstimator
+    return cls
+
+
+def compare_streaming(params: Settings, t: list[float], speed: list[float], path: Path,
+                      rounds: int = 5) -> dict[str, float]:
+    """``on_velocity`` of this estimator and of the one in ``path``, alternating in one process.
+
+    Each round times one 100 000-sample stream of each (CPU time); the figures are the best
+    round of each and the median of the per-round ratios. Both must give the same results (to
+    1e-9 relative or 1e-6 in SI units, for a power near zero: the filter's order of summation
+    may differ).
+    """
+    other = load_estimator_class(path)
+    classes = {'current': StreamingEstimator, 'compared': other}
+
+    def run(cls: type[StreamingEstimator]) -> list[Any]:
+        e = cls.from_settings(params)
+        on_velocity = e.on_velocity
+        return [on_velocity(ti, vi) for ti, vi in zip(t, speed, strict=True)]
+
+    a, b = run(StreamingEstimator), run(other)
+    for ra, rb in zip(a, b, strict=True):
+        for x, y in zip(dataclasses.astuple(ra), dataclasses.astuple(rb), strict=True):
+            assert x == y or abs(x - y) <= max(1e-9 * max(abs(x), abs(y)), 1e-6), (ra, rb)
+    best = dict.fromkeys(classes, math.inf)
+    ratios = []
+    for _ in range(rounds):
+        cur = {}
+        for name, cls in classes.items():
+            c0 = time.process_time()
+            run(cls)
+            cur[name] = (time.process_time() - c0) / len(t) * 1e6
+            best[name] = min(best[name], cur[name])
+        ratios.append(cur['current'] / cur['compared'])
+    ratios.sort()
+    return {**best, 'ratio_median': ratios[len(ratios) // 2]}
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    parser.add_argument('--compare-estimator', type=Path, metavar='ESTIMATOR_PY',
+                        help='also time on_velocity of this estimator.py (e.g. an older '
+                             'checkout\'s busenergy_ros/core/estimator.py), alternating with '
+                             'the current one in this process')
+    parser.add_argument('--streaming-only', action='store_true',
+                        help='only the streaming figures (no vectorised or whole-trip ones)')
+    args = parser.parse_args()
     params = load_settings(ROOT / 'config' / 'estimator.yaml')
     model = VehicleModel.from_settings(params)
     assert model.loss_map is not None, 'benchmark needs the bundled loss map'
@@ -197,9 +303,10 @@ def main() -> None:
     a = rng.normal(0.0, 0.8, N_VECTOR)
     g = route.grade_at(rng.uniform(0.0, route.length_m, N_VECTOR))
     rho = np.full(N_VECTOR, 1.22)
-    model.power_w(v[:1000], a[:1000], g[:1000], rho[:1000])
-    vec_s = best_of(lambda: model.power_w(v, a, g, rho), label='vector')
-    vector_throughput = N_VECTOR / vec_s
+    if not args.streaming_only:
+        model.power_w(v[:1000], a[:1000], g[:1000], rho[:1000])
+        vec_s = best_of(lambda: model.power_w(v, a, g, rho), label='vector')
+        vector_throughput = N_VECTOR / vec_s
 
     t = (np.arange(N_STREAM) * 0.1 + rng.uniform(-0.002, 0.002, N_STREAM)).tolist()
     speed = np.clip(8 + 7 * np.sin(np.arange(N_STREAM) / 200.0)
@@ -211,8 +318,55 @@ def main() -> None:
         for ti, vi in zip(t, speed, strict=True):
             on_velocity(ti, vi)
 
+    load_stream = os.getloadavg()
     stream_us = best_of(stream, 3, 'stream') / N_STREAM * 1e6
     parts = streaming_breakdown(params, t, speed)
+    compared = (compare_streaming(params, t, speed, args.compare_estimator)
+                if args.compare_estimator else None)
+    load_stream_end = os.getloadavg()
+    stream_lines = [
+        f'# streaming figures: load average {load_stream[0]:.2f} before, '
+        f'{load_stream_end[0]:.2f} after',
+        f'streaming    {stream_us:8.2f} us/sample      (target <= 5; filter + model + '
+        f'energy accounting; CPU {CPU["stream"] / N_STREAM * 1e6:.2f})',
+        f'  where on_velocity\'s time goes (CPU us/sample, each part measured alone): '
+        f'filter (ring writes + one (2, N) @ (N, 3) product + the acceleration) '
+        f'{parts["filter"]:.2f} (the four sum(map(mul)) of before, alternating: '
+        f'{parts["filter_four_sums"]:.2f}), model calls {parts["model"]:.2f}, grade '
+        f'{parts["grade"]:.2f}, energy accounting {parts["accounting"]:.2f}, the rest '
+        f'{parts["rest"]:.2f} (of {parts["on_velocity"]:.2f}); on_power + settle '
+        f'{parts["power_and_settle"]:.2f} per power sample; a bare loop iteration '
+        f'{parts["bare_loop"] * 1e3:.0f} ns']
+    stream_figures = [
+        ('model_streaming_cost', stream_us, 'us/sample'),
+        ('model_streaming_cpu_cost', CPU['stream'] / N_STREAM * 1e6, 'CPU us/sample'),
+        ('model_streaming_filter_cpu_cost', parts['filter'], 'CPU us/sample'),
+        ('model_streaming_filter_four_sums_cpu_cost', parts['filter_four_sums'],
+         'CPU us/sample'),
+        ('model_streaming_model_call_cpu_cost', parts['model'], 'CPU us/sample'),
+        ('model_streaming_grade_cpu_cost', parts['grade'], 'CPU us/sample'),
+        ('model_streaming_accounting_cpu_cost', parts['accounting'], 'CPU us/sample'),
+        ('model_streaming_rest_cpu_cost', parts['rest'], 'CPU us/sample'),
+        ('model_streaming_power_and_settle_cpu_cost', parts['power_and_settle'],
+         'CPU us/sample'),
+        ('bare_python_loop_iteration_cpu_cost', parts['bare_loop'] * 1e3, 'CPU ns')]
+    if compared is not None:
+        stream_lines.append(
+            f'  on_velocity alternating with {args.compare_estimator} (best of 5 rounds, CPU '
+            f'us/sample): current {compared["current"]:.2f}, compared '
+            f'{compared["compared"]:.2f}, median ratio {compared["ratio_median"]:.3f}')
+        stream_figures += [
+            ('model_streaming_compared_current_cpu_cost', compared['current'],
+             'CPU us/sample'),
+            ('model_streaming_compared_other_cpu_cost', compared['compared'],
+             'CPU us/sample'),
+            ('model_streaming_compared_ratio', compared['ratio_median'], '-')]
+    if args.streaming_only:
+        print('\n'.join(stream_lines))
+        for name, value, unit in (*stream_figures,
+                                  ('load_average_1min', load_stream_end[0], '-')):
+            print(json.dumps({'name': name, 'value': float(f'{value:.4g}'), 'unit': unit}))
+        return
 
     v_n, a_n, g_n = v[:N_NAIVE], a[:N_NAIVE], g[:N_NAIVE]
 
@@ -295,7 +449,7 @@ def main() -> None:
         predict_trip(model, t_trip, v_trip, rho_trip, route, settings)
 
     whole()
-    load0 = __import__('os').getloadavg()
+    load0 = os.getloadavg()
     trip_s = best_of(whole, label='trip')
     plain_s = best_of(plain, label='plain')
     # The yardstick computes the same physics: its net energy is predict_trip's.
@@ -304,21 +458,14 @@ def main() -> None:
     assert abs(net_plain - net_trip) < 1e-3 * abs(net_trip), (net_plain, net_trip)
     trip_throughput = N_TRIP / trip_s
     plain_throughput = N_TRIP / plain_s
-    load1 = __import__('os').getloadavg()
-    cores = f'{len(__import__("os").sched_getaffinity(0))} cores available, numpy single thread'
+    load1 = os.getloadavg()
+    cores = f'{len(os.sched_getaffinity(0))} cores available, numpy single thread'
     print(f'# model core benchmark ({cores}; loss map {model.loss_map.loss_w.shape}, '
           f'route {route.length_m / 1e3:.1f} km); load average {load0[0]:.1f} before the trip '
           f'figures, {load1[0]:.1f} after: wall figures are best of {REPEATS}, CPU figures '
           '(process time) are less disturbed by other processes')
     print(f'vectorised   {vector_throughput / 1e6:8.1f} M samples/s  (target >= 10)')
-    print(f'streaming    {stream_us:8.2f} us/sample      (target <= 5; filter + model + '
-          f'energy accounting; CPU {CPU["stream"] / N_STREAM * 1e6:.2f})')
-    print(f'  where on_velocity\'s time goes (CPU us/sample, each part measured alone): '
-          f'filter (appends + four 31-term dot products) {parts["filter"]:.2f}, model calls '
-          f'{parts["model"]:.2f}, grade {parts["grade"]:.2f}, energy accounting '
-          f'{parts["accounting"]:.2f}, the rest {parts["rest"]:.2f} '
-          f'(of {parts["on_velocity"]:.2f}); on_power + settle {parts["power_and_settle"]:.2f} '
-          f'per power sample; a bare loop iteration {parts["bare_loop"] * 1e3:.0f} ns')
+    print('\n'.join(stream_lines))
     print(f'naive loop   {naive_throughput / 1e6:8.3f} M samples/s  (x'
           f'{vector_throughput / naive_throughput:.0f} slower than vectorised)')
     print(f'predict_trip {trip_throughput / 1e6:8.1f} M samples/s  (3 h 10 Hz trip with the '
@@ -332,21 +479,7 @@ def main() -> None:
                                'samples/CPU s'),
                               ('plain_numpy_trip_throughput', plain_throughput, 'samples/s'),
                               ('predict_trip_time_ratio_to_plain_numpy', trip_s / plain_s, '-'),
-                              ('model_streaming_cost', stream_us, 'us/sample'),
-                              ('model_streaming_cpu_cost', CPU['stream'] / N_STREAM * 1e6,
-                               'CPU us/sample'),
-                              ('model_streaming_filter_cpu_cost', parts['filter'],
-                               'CPU us/sample'),
-                              ('model_streaming_model_call_cpu_cost', parts['model'],
-                               'CPU us/sample'),
-                              ('model_streaming_grade_cpu_cost', parts['grade'], 'CPU us/sample'),
-                              ('model_streaming_accounting_cpu_cost', parts['accounting'],
-                               'CPU us/sample'),
-                              ('model_streaming_rest_cpu_cost', parts['rest'], 'CPU us/sample'),
-                              ('model_streaming_power_and_settle_cpu_cost',
-                               parts['power_and_settle'], 'CPU us/sample'),
-                              ('bare_python_loop_iteration_cpu_cost', parts['bare_loop'] * 1e3,
-                               'CPU ns'),
+                              *stream_figures,
                               ('model_naive_loop_throughput', naive_throughput, 'samples/s'),
                               ('load_average_1min', load1[0], '-')):
         print(json.dumps({'name': name, 'value': float(f'{value:.4g}'), 'unit': unit}))
