@@ -43,7 +43,7 @@ def cluster() -> Any:
         yield client
 
 
-def test_local_workers_get_one_blas_thread_and_the_malloc_settings(cluster: Any) -> None:
+def test_local_workers_get_one_blas_thread_the_malloc_settings_and_no_profiler(cluster: Any) -> None:
     """The LocalCluster's worker processes start with procenv's thread and malloc variables
     (glibc reads MALLOC_* only at process start: the environment is the only way in)."""
     from busenergy_ros.procenv import MALLOC_ENV, THREAD_ENV
@@ -51,6 +51,9 @@ def test_local_workers_get_one_blas_thread_and_the_malloc_settings(cluster: Any)
     assert len(seen) == 2
     for env in seen.values():
         assert env == {**dict.fromkeys(THREAD_ENV, '1'), **MALLOC_ENV}, env
+    # ... and without Dask's statistical profiler (its call tree grew every worker job by job).
+    profiling = cluster.run(lambda dask_worker: 'profile' in dask_worker.periodic_callbacks)
+    assert list(profiling.values()) == [False, False]
 
 
 @pytest.fixture(scope='module')
