@@ -43,7 +43,7 @@ def cluster() -> Any:
         yield client
 
 
-def test_local_workers_get_one_blas_thread_the_malloc_settings_and_no_profiler(cluster: Any) -> None:
+def test_local_workers_get_one_blas_thread_malloc_settings_no_profiler(cluster: Any) -> None:
     """The LocalCluster's worker processes start with procenv's thread and malloc variables
     (glibc reads MALLOC_* only at process start: the environment is the only way in)."""
     from busenergy_ros.procenv import MALLOC_ENV, THREAD_ENV
@@ -251,9 +251,15 @@ def test_fleet_on_a_real_dask_scheduler_and_two_workers(small: dict[str, Any],
     logs.mkdir()
     procs: list[subprocess.Popen[bytes]] = []
 
+    from busenergy_ros.procenv import MALLOC_ENV
+    # The worker environment the README gives for external workers.
+    worker_env = dict(env, OPENBLAS_NUM_THREADS='1',
+                      DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED='False', **MALLOC_ENV)
+
     def start(name: str, args: list[str]) -> subprocess.Popen[bytes]:
         with open(logs / f'{name}.log', 'wb') as log:
-            p = subprocess.Popen([str(dask)] + args, cwd=tmp_path, env=env, stdout=log,
+            p = subprocess.Popen([str(dask)] + args, cwd=tmp_path,
+                                 env=worker_env if name.startswith('worker') else env, stdout=log,
                                  stderr=subprocess.STDOUT)
         procs.append(p)
         return p
@@ -284,9 +290,12 @@ def test_fleet_on_a_real_dask_scheduler_and_two_workers(small: dict[str, Any],
             seen = client.run(lambda: (os.environ.get('OPENBLAS_NUM_THREADS'),
                                        'rclpy' in sys.modules,
                                        'busenergy_ros.core.replay' in sys.modules))
+            profiling = client.run(lambda dask_worker: 'profile' in
+                                   dask_worker.periodic_callbacks)
         assert len(seen) == 2
         assert all(v[0] == '1' and v[1] is False for v in seen.values()), seen
         assert any(v[2] for v in seen.values()), seen
+        assert list(profiling.values()) == [False, False]  # the README's environment works
     finally:
         for p in reversed(procs):
             if p.poll() is None:
