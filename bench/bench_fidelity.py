@@ -253,6 +253,20 @@ def resolution_bound(trip: Any, truth: Any, live: Any, floor: dict[str, float],
     return out
 
 
+def table_head(title: str, header: str) -> None:
+    """Print a markdown table's title, header row and separator (``header``: cells by ``|``)."""
+    print()
+    print(f'## {title}')
+    print()
+    print(f'| {header} |')
+    print('|' + '---|' * (header.count('|') + 1))
+
+
+def mean_worst(vals: np.ndarray) -> str:
+    """``mean (worst trip)``: the mean and the value largest in magnitude."""
+    return f'{vals.mean():+.2f} ({vals[np.argmax(np.abs(vals))]:+.2f})'
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--seeds', type=int, default=3, help='trips per case (default 3)')
@@ -316,21 +330,16 @@ def main(argv: list[str] | None = None) -> int:
         sel = [x for x in rows if x['case'] == label]
         cells = []
         for key in ('d', 'r', 'n'):
-            vals = np.array([x[key] for x in sel])
-            worst = vals[np.argmax(np.abs(vals))]
-            cells.append(f'{vals.mean():+.2f} ({worst:+.2f})')
+            cells.append(mean_worst(np.array([x[key] for x in sel])))
         mean = {k: float(np.mean([x[k] for x in sel])) for k in sel[0] if k not in ('case',)}
         worst_abs = max(abs(x[k]) for x in sel for k in ('d', 'r', 'n'))
         summary[label] = {**mean, 'worst_abs_pp': worst_abs}
         print(f"| {label} | {' | '.join(cells)} | {mean['rmse_kw']:.2f} | "
               f"{mean['floor_rmse_kw']:.2f} | {mean['noise_floor_kw']:.2f} | "
               f"{mean['noise_est_mps']:.3f} / {mean['noise_true_mps']:.3f} |")
-    print()
-    print('## Filter variants: lag vs power RMSE vs energy bias (predict_trip, same trips)')
-    print()
-    print('| filter | lag [s] | bundled noise: bias d / r / n [pp] | RMSE [kW] | '
-          'σ 0.05 m/s: bias d / r / n [pp] | RMSE [kW] |')
-    print('|---|---|---|---|---|---|')
+    table_head('Filter variants: lag vs power RMSE vs energy bias (predict_trip, same trips)',
+               'filter | lag [s] | bundled noise: bias d / r / n [pp] | RMSE [kW] | '
+               'σ 0.05 m/s: bias d / r / n [pp] | RMSE [kW]')
     for vlabel, *_ in VARIANTS:
         cells = []
         lag = 0.0
@@ -343,13 +352,10 @@ def main(argv: list[str] | None = None) -> int:
             lag = m['lag_s']
             cells += [f"{m['d']:+.2f} / {m['r']:+.2f} / {m['n']:+.2f}", f"{m['rmse_kw']:.2f}"]
         print(f'| {vlabel} | {lag:.2f} | ' + ' | '.join(cells) + ' |')
-    print()
-    print('## Where the bias comes from (default filter; declared model at the true inputs at '
-          't_model = reference) [pp], discharged / regenerated, mean of the trips')
-    print()
     labels = [lab for lab, *_ in cases if lab in sources]
-    print('| source | ' + ' | '.join(labels) + ' |')
-    print('|---|' + '---|' * len(labels))
+    table_head('Where the bias comes from (default filter; declared model at the true inputs at '
+               't_model = reference) [pp], discharged / regenerated, mean of the trips',
+               'source | ' + ' | '.join(labels))
     for key in sources[labels[0]][0]:
         cells = []
         for lab in labels:
@@ -357,19 +363,14 @@ def main(argv: list[str] | None = None) -> int:
             r = float(np.mean([x[key][1] for x in sources[lab]]))
             cells.append(f'{d:+.2f} / {r:+.2f}')
         print(f'| {key} | ' + ' | '.join(cells) + ' |')
-    print()
-    print('## What the 10 Hz speed can give: the floor with its acceleration taken from the '
-          'noise-free speed samples [pp], mean (worst trip)')
-    print()
-    print('| differentiator | discharged | regenerated | net | noise gain [1/s] | '
-          'σ_a at σ_v 0.03 / 0.05 m/s [m/s²] |')
-    print('|---|---|---|---|---|---|')
+    table_head('What the 10 Hz speed can give: the floor with its acceleration taken from the '
+               'noise-free speed samples [pp], mean (worst trip)',
+               'differentiator | discharged | regenerated | net | noise gain [1/s] | '
+               'σ_a at σ_v 0.03 / 0.05 m/s [m/s²]')
     for dlabel, *_ in DIFFERENTIATORS:
         cells = []
         for j in range(3):
-            vals = np.array([x[dlabel][j] for x in resolution])
-            worst = vals[np.argmax(np.abs(vals))]
-            cells.append(f'{vals.mean():+.2f} ({worst:+.2f})')
+            cells.append(mean_worst(np.array([x[dlabel][j] for x in resolution])))
         gain = resolution[0][dlabel][3]
         print(f"| {dlabel} | {' | '.join(cells)} | {gain:.2f} | "
               f"{0.03 * gain:.3f} / {0.05 * gain:.3f} |")

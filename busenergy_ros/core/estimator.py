@@ -174,22 +174,17 @@ class FilterKernel:
     slope_norm: float
 
 
+@functools.lru_cache(maxsize=16)
 def filter_kernels(window_samples: int, order: int) -> tuple[FilterKernel, ...]:
     """The kernels for windows of 1..N samples (index n - 1 holds the n-sample kernel).
 
     Computed once per ``(window_samples, order)`` (31 pseudo-inverses cost more than a whole
     36-minute trip's filtering) and shared: the kernels are immutable.
     """
-    key = (window_samples, order)
-    cached = _KERNEL_CACHE.get(key)
-    if cached is None:
-        cached = _KERNEL_CACHE[key] = tuple(_compute_kernels(window_samples, order))
-    return cached
+    return tuple(_compute_kernels(window_samples, order))
 
 
-_KERNEL_CACHE: dict[tuple[int, int], tuple[FilterKernel, ...]] = {}
-
-
+@functools.lru_cache(maxsize=16)
 def ring_kernel_matrices(window_samples: int, order: int) -> tuple[FloatArray, ...]:
     """The filter's kernels laid out for a ring buffer of ``N`` samples, one matrix a slot.
 
@@ -209,14 +204,7 @@ def ring_kernel_matrices(window_samples: int, order: int) -> tuple[FloatArray, .
 
     Computed once per ``(window_samples, order)`` and shared (read-only arrays).
     """
-    key = (window_samples, order)
-    cached = _RING_CACHE.get(key)
-    if cached is None:
-        cached = _RING_CACHE[key] = _compute_ring_matrices(filter_kernels(window_samples, order))
-    return cached
-
-
-_RING_CACHE: dict[tuple[int, int], tuple[FloatArray, ...]] = {}
+    return _compute_ring_matrices(filter_kernels(window_samples, order))
 
 
 def _compute_ring_matrices(kernels: tuple[FilterKernel, ...]) -> tuple[FloatArray, ...]:
