@@ -802,21 +802,9 @@ def calibrate_bands(points: dict[str, LooPoints], gain: float, nominal: float,
     """
     if not points:
         return {}
-    scale = calibrate_band(list(points.values()), gain, nominal, prior).band_scale
-    out = {}
-    for name, group in points.items():
-        own = calibrate_band(group, gain, nominal, prior)
-        pooled = LooResult(scale, {})
-        for t in group.trips:
-            err, half = t.errors_j(gain, prior)
-            total = _norm(t)
-            pooled.trips[t.name] = {
-                'mae_pct_of_trip': own.trips[t.name]['mae_pct_of_trip'],
-                'band_coverage': float(np.mean(np.abs(err) <= scale * half)),
-                'band_mean_width_pct_of_trip': 100.0 * float(np.mean(2.0 * scale * half))
-                / total}
-        out[name] = pooled
-    return out
+    pooled = calibrate_band(list(points.values()), gain, nominal, prior)
+    return {name: LooResult(pooled.band_scale, {t.name: pooled.trips[t.name] for t in group.trips})
+            for name, group in points.items()}
 
 
 def learn(route: Route, trips: list[tuple[str, TripInput]], model: VehicleModel,
