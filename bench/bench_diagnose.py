@@ -167,13 +167,9 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, float]:
     controls = [r for r in ok if r['control']]
     effects = [r for r in ok if not r['control']]
 
-    def within(r: dict[str, Any]) -> bool:
+    def within(r: dict[str, Any], regen: str = 'regen_after') -> bool:
         return all(x is not None and abs(x) <= ENERGY_TOLERANCE_PCT
-                   for x in (r['net_after'], r['regen_after']))
-
-    def within_corrected(r: dict[str, Any]) -> bool:
-        return all(x is not None and abs(x) <= ENERGY_TOLERANCE_PCT
-                   for x in (r['net_after'], r['regen_after_noise_corrected']))
+                   for x in (r['net_after'], r[regen]))
     with_params = [r for r in effects if r['params_ok'] is not None]
     with_grade = [r for r in effects if r['grade_iou'] is not None]
     return {
@@ -185,7 +181,7 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, float]:
         # The same with the regenerated error against the measured energy less the sensor's
         # rectified noise (report energy.measured_noise; the net is the same on both).
         'diagnose_energy_within_2pct_after_noise_corrected_share': (
-            sum(within_corrected(r) for r in ok) / n),
+            sum(within(r, 'regen_after_noise_corrected') for r in ok) / n),
         'diagnose_params_within_25pct_share': (sum(bool(r['params_ok']) for r in with_params)
                                                / max(len(with_params), 1)),
         'diagnose_grade_iou_ge_0_5_share': (sum((r['grade_iou'] or 0.0) >= IOU_MIN
