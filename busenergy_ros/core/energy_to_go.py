@@ -826,7 +826,7 @@ _SHARED_FIELDS = tuple(f.name for f in dataclasses.fields(VehicleModel)
 def planned_tables_j(predictor: EnergyToGoPredictor, models: Sequence[VehicleModel],
                      rho_kg_m3: Sequence[float],
                      first_point: npt.ArrayLike | None = None,
-                     chunk: int = 4096) -> FloatArray:
+                     chunk: int = 16384) -> FloatArray:
     """Planned-profile tables of many models at once (the batch twin of :meth:`table_j`).
 
     Row ``k`` is ``predictor.table_j(models[k], rho_kg_m3[k])`` on a declared route, computed
@@ -842,7 +842,9 @@ def planned_tables_j(predictor: EnergyToGoPredictor, models: Sequence[VehicleMod
         first_point: Per row, the first grid point whose value is wanted (None: all). The
             table from there to the end only needs the segments from there on (the reverse sums
             start at the end: the values are the full table's); the points before are NaN.
-        chunk: Elements per model evaluation (the temporaries stay in the CPU cache).
+        chunk: Elements per model evaluation: the temporaries stay in the L2/L3 cache, and the
+            ~45 numpy calls per chunk cost little against its elements (on the reference trip's
+            557 k elements: 4096 -> 16384 took the function from 71 to 54 ms here).
 
     Returns:
         ``(len(models), grid points)`` net energy from each grid point to the end [J].
@@ -915,18 +917,30 @@ def planned_tables_j(predictor: EnergyToGoPredictor, models: Sequence[VehicleMod
         p_dc = base.powertrain_dc_w(v, force)
         p_dc += base.aux_power_w
         np.maximum(p_dc, -base.max_regen_power_w, out=power[lo:hi])
-    # _planned_table_j, every row at once: segment energies right-aligned in a zero-padded
-    # array (the reverse sums from the end see the same numbers in the same order).
-    seg_e = np.zeros((n_u, n_seg))
-    seg_e[row_of, seg_of] = power * predictor._dt.take(seg_of)
-    standing = np.array([float(base.power_w(0.0, 0.0, 0.0, float(r))[()]) for r in rho_u])
-    after = np.zeros((n_u, n_grid))
-    after[:, :-1] = np.cumsum(seg_e[:, ::-1], axis=1)[:, ::-1]
-    dwell_e = predictor._dwell_inner * standing[:, None]
-    dwell_after = np.zeros((n_u, n_grid))
-    dwell_after[:, :-1] = np.cumsum(dwell_e[:, ::-1], axis=1)[:, ::-1][:, 1:]
-    tables = after + dwell_after
-    tables[np.arange(n_grid)[None, :] < start[:, None]] = np.nan
+    # _planned_table_j, every row at once: segment energies right-aligned in a NaN-padded
+    # array (the reverse sums from the end see the same numbers in the same order; the
+    # padding makes the points before a row's first point NaN), summed straight into place.
+    seg_e = np.full((n_u, n_seg), np.nan)
+    power *= predictor._dt.take(seg_of)
+    seg_e[np.arange(n_seg)[None, :] >= start[:, None]] = power  # row after row, as ``power``
+    tables = np.empty((n_u, n_grid))
+    tables[:, -1] = 0.0
+    np.cumsum(seg_e[:, ::-1], axis=1, out=tables[:, -2::-1])
+    # The dwell energies depend on the row only through the standing power (the aux load):
+    # their reverse sums once per distinct standing power.
+    dwell_rows: dict[float, list[int]] = {}
+    for u, r in enumerate(rho_u.tolist()):
+        dwell_rows.setdefault(float(base.power_w(0.0, 0.0, 0.0, r)[()]), []).append(u)
+    for standing, rows in dwell_rows.items():
+        dwell_e = predictor._dwell_inner * standing
+        dwell_after = np.zeros(n_grid)
+        dwell_after[:-1] = np.cumsum(dwell_e[::-1])[::-1][1:]
+        if len(rows) == n_u:
+            tables += dwell_after
+        else:
+            tables[rows] += dwell_after
+    if n_u == n_out:  # every row distinct: ``which`` is 0, 1, 2, ...
+        return tables
     out: FloatArray = tables[which]
     return out
 
