@@ -16,9 +16,15 @@ once; the core (a library) never does. Both settings only take what the user has
   each temporary is mapped, page-faulted in and unmapped again; the fleet's local workers get
   the same through their environment (:data:`MALLOC_ENV`), where it measured ~30 % of a job's
   CPU. On a whole ``replay``: 0.65 -> 0.62 s wall (with one BLAS thread: 0.61 -> 0.58).
+
+A tool also calls :func:`freeze_startup_objects` once its modules are imported: the ~24 k
+objects of numpy's and the package's modules live as long as the process, and without it every
+full collection, the interpreter's at exit included, traverses them again (on a whole
+``replay`` of the bundled trip: exit 34 -> 9 ms, ~30 ms of the command).
 """
 from __future__ import annotations
 
+import gc
 import os
 import sys
 
@@ -33,6 +39,7 @@ MALLOC_ENV = {'MALLOC_TRIM_THRESHOLD_': str(MALLOC_KEEP_BYTES),
 _MALLOPT = {'MALLOC_TRIM_THRESHOLD_': -1, 'MALLOC_MMAP_THRESHOLD_': -3}
 
 _done: dict[str, bool] | None = None
+_frozen = False
 
 
 def set_thread_env() -> None:
@@ -80,5 +87,24 @@ def tune_process() -> dict[str, bool]:
     return dict(_done)
 
 
-__all__ = ['MALLOC_ENV', 'MALLOC_KEEP_BYTES', 'THREAD_ENV', 'set_thread_env', 'tune_malloc',
-           'tune_process']
+def freeze_startup_objects() -> bool:
+    """Move every object the collector tracks now into its permanent generation, once per process.
+
+    For a tool, after its imports: module-level objects (functions, classes, their dicts) are
+    never garbage, so later collections need not look at them again; objects made afterwards
+    are collected as usual. Only the first call freezes (a process that runs tools in turn, a
+    test session, keeps any garbage of later calls collectable).
+
+    Returns:
+        True if this call froze the objects.
+    """
+    global _frozen
+    if _frozen:
+        return False
+    _frozen = True
+    gc.freeze()
+    return True
+
+
+__all__ = ['MALLOC_ENV', 'MALLOC_KEEP_BYTES', 'THREAD_ENV', 'freeze_startup_objects',
+           'set_thread_env', 'tune_malloc', 'tune_process']

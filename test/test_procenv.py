@@ -76,3 +76,20 @@ def test_the_users_settings_win() -> None:
         assert seen['threads'] == 2, seen
     # glibc took the user's trim threshold at start; only the mmap threshold is ours.
     assert seen['malloc'] == {'MALLOC_TRIM_THRESHOLD_': False, 'MALLOC_MMAP_THRESHOLD_': True}
+
+
+def test_a_tool_freezes_the_start_up_objects_once() -> None:
+    """freeze_startup_objects: the objects of the imports leave the collector, only once."""
+    code = ('import gc, json\n'
+            'from busenergy_ros.procenv import freeze_startup_objects\n'
+            'before = gc.get_freeze_count()\n'
+            'first = freeze_startup_objects()\n'
+            'frozen = gc.get_freeze_count()\n'
+            'garbage = [[] for _ in range(1000)]\n'
+            'second = freeze_startup_objects()\n'
+            'print(json.dumps([before, first, frozen, second, gc.get_freeze_count()]))\n')
+    res = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120, check=True)
+    before, first, frozen, second, after = json.loads(res.stdout.strip().splitlines()[-1])
+    assert before == 0 and first is True and frozen > 1000
+    assert second is False and after == frozen  # later objects stay collectable
