@@ -32,7 +32,6 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
-import sqlite3
 import struct
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -93,6 +92,8 @@ def _bad_data_errors() -> tuple[type[BaseException], ...]:
     The SQLite3 storage's errors too: rosbags reads SQLite3 bags with apsw when it is installed
     (``apsw.CorruptError: database disk image is malformed`` on a damaged .db3 was a traceback).
     """
+    import sqlite3
+
     from rosbags.highlevel import AnyReaderError
     from rosbags.rosbag2 import ReaderError
     from rosbags.serde import SerdeError

@@ -49,7 +49,7 @@ class ChannelMessages:
         msgtype: Schema name (e.g. ``std_msgs/msg/Float64``).
         encoding: Message encoding (``cdr``).
         log_time_ns: Log times [ns since the epoch].
-        buffer: Bytes holding every message's data.
+        buffer: Bytes holding every message's data (one buffer for all channels of a file).
         data_offset: Offset of each message's data (CDR, with its 4-byte header) in ``buffer``.
         data_length: Length of each message's data.
     """
@@ -73,7 +73,9 @@ class _Parts:
     topic: str = ''
     msgtype: str = ''
     encoding: str = ''
-    chunks: list[tuple[npt.NDArray[np.uint8], npt.NDArray[np.int64], npt.NDArray[np.int64],
+    #: Per chunk with messages of the channel: (chunk number, log times, data offsets in the
+    #: chunk, data lengths).
+    chunks: list[tuple[int, npt.NDArray[np.int64], npt.NDArray[np.int64],
                        npt.NDArray[np.int64]]] = field(default_factory=list)
 
 
@@ -147,7 +149,8 @@ def _read(buf: mmap.mmap, topics: set[str]) -> dict[str, ChannelMessages]:
             topic, p = _string(buf, start + 4)
             encoding, _ = _string(buf, p)
             channels.setdefault(cid, _Parts(topic, schemas.get(sid, ''), encoding))
-    chunk: bytes | None = None
+    chunks: list[npt.NDArray[np.uint8]] = []  # the decompressed chunks with wanted messages
+    chunk: npt.NDArray[np.uint8] | None = None
     for op, start, end in records:
         if op == OP_CHUNK:
             _, _, usize, _ = struct.unpack_from('<QQQI', buf, start)
@@ -155,7 +158,8 @@ def _read(buf: mmap.mmap, topics: set[str]) -> dict[str, ChannelMessages]:
             (clen,) = _U64.unpack_from(buf, p)
             if p + 8 + clen > end:
                 raise _Unsupported('chunk records beyond the chunk')
-            chunk = _decompress(kind, bytes(buf[p + 8:p + 8 + clen]), usize)
+            chunk = np.frombuffer(_decompress(kind, bytes(buf[p + 8:p + 8 + clen]), usize),
+                                  dtype=np.uint8)
         elif op == OP_MESSAGE_INDEX:
             if chunk is None:
                 raise _Unsupported('message index without a chunk')
@@ -171,21 +175,28 @@ def _read(buf: mmap.mmap, topics: set[str]) -> dict[str, ChannelMessages]:
             if parts is None:
                 raise _Unsupported('message index of an unknown channel')
             if parts.topic in topics and len(entries):
-                _add_indexed(parts, chunk, entries)
+                if not chunks or chunks[-1] is not chunk:
+                    chunks.append(chunk)
+                _add_indexed(parts, len(chunks) - 1, chunk, entries)
         elif op == OP_MESSAGE:
             raise _Unsupported('message outside a chunk')
+    # One buffer for every channel (the chunks interleave the channels' messages): each chunk
+    # is copied once, not once per channel.
+    buffer = (chunks[0] if len(chunks) == 1 else np.concatenate(chunks) if chunks
+              else np.zeros(0, np.uint8))
+    bases = np.concatenate(([0], np.cumsum([len(c) for c in chunks])[:-1])).astype(np.int64)
     out: dict[str, ChannelMessages] = {}
     for parts in channels.values():
         if parts.topic not in topics:
             continue
         if parts.topic in out:
             raise _Unsupported('two channels for one topic')
-        out[parts.topic] = _merge(parts)
+        out[parts.topic] = _merge(parts, buffer, bases)
     return out
 
 
-def _add_indexed(parts: _Parts, records: bytes, entries: npt.NDArray[np.int64]) -> None:
-    data = np.frombuffer(records, dtype=np.uint8)
+def _add_indexed(parts: _Parts, number: int, data: npt.NDArray[np.uint8],
+                 entries: npt.NDArray[np.int64]) -> None:
     offsets = entries[:, 1]
     if offsets.min() < 0 or offsets.max() + MESSAGE_PREFIX > len(data):
         raise _Unsupported('message offset outside the chunk')
@@ -196,7 +207,7 @@ def _add_indexed(parts: _Parts, records: bytes, entries: npt.NDArray[np.int64]) 
     if np.any(ops != OP_MESSAGE) or np.any(log_ns != entries[:, 0]) or np.any(
             offsets + 9 + lengths > len(data)) or np.any(lengths < MESSAGE_PREFIX - 9):
         raise _Unsupported('message index does not match the chunk')
-    parts.chunks.append((data, log_ns, offsets + MESSAGE_PREFIX,
+    parts.chunks.append((number, log_ns, offsets + MESSAGE_PREFIX,
                          lengths - (MESSAGE_PREFIX - 9)))
 
 
@@ -208,17 +219,16 @@ def _gather(data: npt.NDArray[np.uint8], offsets: npt.NDArray[np.int64],
     return np.ascontiguousarray(picked).view(dtype).reshape(-1)
 
 
-def _merge(parts: _Parts) -> ChannelMessages:
+def _merge(parts: _Parts, buffer: npt.NDArray[np.uint8],
+           bases: npt.NDArray[np.int64]) -> ChannelMessages:
+    """A channel's messages in log-time order, as offsets into ``buffer`` (the chunks one after
+    the other, chunk ``k`` from byte ``bases[k]`` on)."""
     if not parts.chunks:
         empty = np.zeros(0, np.int64)
         return ChannelMessages(parts.topic, parts.msgtype, parts.encoding, empty,
                                np.zeros(0, np.uint8), empty, empty)
-    sizes = [len(c[0]) for c in parts.chunks]
-    base = np.concatenate(([0], np.cumsum(sizes)[:-1])).astype(np.int64)
-    buffer = (parts.chunks[0][0] if len(parts.chunks) == 1
-              else np.concatenate([c[0] for c in parts.chunks]))
     log_ns = np.concatenate([c[1] for c in parts.chunks])
-    offsets = np.concatenate([c[2] + b for c, b in zip(parts.chunks, base, strict=True)])
+    offsets = np.concatenate([c[2] + bases[c[0]] for c in parts.chunks])
     lengths = np.concatenate([c[3] for c in parts.chunks])
     order = np.lexsort((offsets, log_ns))  # log time, then file order (as rosbags)
     return ChannelMessages(parts.topic, parts.msgtype, parts.encoding, log_ns[order], buffer,
