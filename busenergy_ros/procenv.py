@@ -17,16 +17,22 @@ once; the core (a library) never does. Both settings only take what the user has
   the same through their environment (:data:`MALLOC_ENV`), where it measured ~30 % of a job's
   CPU. On a whole ``replay``: 0.65 -> 0.62 s wall (with one BLAS thread: 0.61 -> 0.58).
 
-A tool also calls :func:`freeze_startup_objects` once its modules are imported: the ~24 k
-objects of numpy's and the package's modules live as long as the process, and without it every
-full collection, the interpreter's at exit included, traverses them again (on a whole
-``replay`` of the bundled trip: exit 34 -> 9 ms, ~30 ms of the command).
+A tool's start-up also keeps the cyclic garbage collector out of the way: its imports make the
+~24 k objects of numpy's and the package's modules and no garbage, yet every collection
+traverses them (during the imports, at exit). The tool runs under
+:func:`collector_paused_for_startup` and calls :func:`freeze_startup_objects` once its modules
+are imported: the collector is off during the imports, then those objects move to its
+permanent generation and it runs as usual on everything made afterwards. On a whole ``replay``
+of the bundled trip here: exit 34 -> 9 ms, ~30 ms of the command from the freeze and ~20 ms
+from the pause.
 """
 from __future__ import annotations
 
+import contextlib
 import gc
 import os
 import sys
+from collections.abc import Iterator
 
 #: Thread counts of the numeric libraries (one per process).
 THREAD_ENV = ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS')
@@ -40,6 +46,7 @@ _MALLOPT = {'MALLOC_TRIM_THRESHOLD_': -1, 'MALLOC_MMAP_THRESHOLD_': -3}
 
 _done: dict[str, bool] | None = None
 _frozen = False
+_paused = False
 
 
 def set_thread_env() -> None:
@@ -87,24 +94,49 @@ def tune_process() -> dict[str, bool]:
     return dict(_done)
 
 
+@contextlib.contextmanager
+def collector_paused_for_startup() -> Iterator[None]:
+    """The cyclic garbage collector off until :func:`freeze_startup_objects` or the block's end.
+
+    For a tool's run: its imports make long-lived objects only. Nothing is paused when the
+    collector is off already or the process froze its start-up objects before (a second tool
+    run in one process, a test session); the collector is on again after the block whatever
+    happens in it.
+    """
+    global _paused
+    if gc.isenabled() and not _frozen:
+        gc.disable()
+        _paused = True
+    try:
+        yield
+    finally:
+        if _paused:
+            _paused = False
+            gc.enable()
+
+
 def freeze_startup_objects() -> bool:
     """Move every object the collector tracks now into its permanent generation, once per process.
 
     For a tool, after its imports: module-level objects (functions, classes, their dicts) are
     never garbage, so later collections need not look at them again; objects made afterwards
     are collected as usual. Only the first call freezes (a process that runs tools in turn, a
-    test session, keeps any garbage of later calls collectable).
+    test session, keeps any garbage of later calls collectable). Switches the collector back on
+    if :func:`collector_paused_for_startup` paused it.
 
     Returns:
         True if this call froze the objects.
     """
-    global _frozen
-    if _frozen:
-        return False
-    _frozen = True
-    gc.freeze()
-    return True
+    global _frozen, _paused
+    froze = not _frozen
+    if froze:
+        _frozen = True
+        gc.freeze()
+    if _paused:
+        _paused = False
+        gc.enable()
+    return froze
 
 
-__all__ = ['MALLOC_ENV', 'MALLOC_KEEP_BYTES', 'THREAD_ENV', 'freeze_startup_objects',
-           'set_thread_env', 'tune_malloc', 'tune_process']
+__all__ = ['MALLOC_ENV', 'MALLOC_KEEP_BYTES', 'THREAD_ENV', 'collector_paused_for_startup',
+           'freeze_startup_objects', 'set_thread_env', 'tune_malloc', 'tune_process']

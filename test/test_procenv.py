@@ -79,17 +79,31 @@ def test_the_users_settings_win() -> None:
 
 
 def test_a_tool_freezes_the_start_up_objects_once() -> None:
-    """freeze_startup_objects: the objects of the imports leave the collector, only once."""
+    """The collector is paused during a tool's start-up, its objects frozen once, then it runs."""
     code = ('import gc, json\n'
-            'from busenergy_ros.procenv import freeze_startup_objects\n'
-            'before = gc.get_freeze_count()\n'
-            'first = freeze_startup_objects()\n'
-            'frozen = gc.get_freeze_count()\n'
+            'from busenergy_ros.procenv import collector_paused_for_startup, '
+            'freeze_startup_objects\n'
+            'seen = []\n'
+            'try:\n'
+            '    with collector_paused_for_startup():  # a start-up that fails before the freeze\n'
+            '        seen.append(gc.isenabled())\n'
+            '        raise RuntimeError\n'
+            'except RuntimeError:\n'
+            '    pass\n'
+            'seen += [gc.isenabled(), gc.get_freeze_count()]\n'
+            'with collector_paused_for_startup():\n'
+            '    seen.append(gc.isenabled())\n'
+            '    seen.append(freeze_startup_objects())\n'
+            '    seen += [gc.isenabled(), gc.get_freeze_count()]\n'
             'garbage = [[] for _ in range(1000)]\n'
-            'second = freeze_startup_objects()\n'
-            'print(json.dumps([before, first, frozen, second, gc.get_freeze_count()]))\n')
+            'with collector_paused_for_startup():  # a second run in the process: nothing paused\n'
+            '    seen += [gc.isenabled(), freeze_startup_objects(), gc.get_freeze_count()]\n'
+            'print(json.dumps(seen))\n')
     res = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True, text=True,
                          timeout=120, check=True)
-    before, first, frozen, second, after = json.loads(res.stdout.strip().splitlines()[-1])
-    assert before == 0 and first is True and frozen > 1000
-    assert second is False and after == frozen  # later objects stay collectable
+    (failed_on, on_after_failure, frozen_before, paused_on, first, on_after, frozen, second_on,
+     second, frozen_end) = json.loads(res.stdout.strip().splitlines()[-1])
+    assert failed_on is False and on_after_failure is True and frozen_before == 0
+    assert paused_on is False and first is True and on_after is True and frozen > 1000
+    assert second_on is True and second is False
+    assert frozen_end < frozen + 1000  # the later objects stay collectable

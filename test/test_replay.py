@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -387,3 +389,34 @@ def test_output_bag_has_soc_topics_with_a_battery(tmp_path: Path) -> None:
     assert 0.0 < soc < 0.79 and lo <= soc <= hi
     statuses = last['/diagnostics'].status  # type: ignore[attr-defined]
     assert {st.hardware_id for st in statuses} == {'bus_7'}
+
+
+#: Modules the replay command has no use for on a plain MCAP bag (each costs start-up time:
+#: scipy ~0.45 s, rclpy and rosbags more; numpy.ma comes with np.median/np.unique).
+NOT_ON_THE_REPLAY_PATH = ('scipy', 'rclpy', 'rosbags', 'sqlite3', 'numpy.ma', 'numpy.random',
+                          'statistics', 'secrets', 'matplotlib', 'pyarrow', 'dask', 'mcap')
+
+
+def test_replay_process_imports_only_what_it_needs_and_freezes_its_start_up(
+        tmp_path: Path) -> None:
+    """``python -m busenergy_ros replay`` of the reference trip, looked at from inside."""
+    code = ('import gc, json, runpy, sys\n'
+            f'sys.argv = ["busenergy_ros", "replay", {str(REFERENCE)!r}, "--params", '
+            f'{str(PARAMS)!r}, "--report", {str(tmp_path / "r.json")!r}, "--quiet"]\n'
+            'try:\n'
+            '    runpy.run_module("busenergy_ros", run_name="__main__", alter_sys=True)\n'
+            'except SystemExit as exc:\n'
+            '    assert not exc.code, exc.code\n'
+            'print(json.dumps({"modules": sorted(sys.modules), "frozen": gc.get_freeze_count(),\n'
+            '                  "gc_on": gc.isenabled()}))\n')
+    res = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    seen = json.loads(res.stdout.strip().splitlines()[-1])
+    loaded = set(seen['modules'])
+    assert 'busenergy_ros.core.replay' in loaded and 'numpy' in loaded  # it did run
+    unwanted = sorted(m for m in loaded
+                      if any(m == n or m.startswith(n + '.') for n in NOT_ON_THE_REPLAY_PATH))
+    assert not unwanted, unwanted
+    assert seen['frozen'] > 10_000 and seen['gc_on'] is True  # the modules' objects frozen
+    assert json.loads((tmp_path / 'r.json').read_text())['samples'] > 0

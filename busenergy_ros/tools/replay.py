@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from busenergy_ros.core.constants import J_PER_KWH
-from busenergy_ros.procenv import freeze_startup_objects
+from busenergy_ros.procenv import collector_paused_for_startup, freeze_startup_objects
 from busenergy_ros.progress import ProgressBar
 from busenergy_ros.tools.common import (EXIT_OK, WRITTEN_BY_KEY, Outputs, ToolError,
                                         make_parser, run_tool, use_agg_backend)
@@ -146,7 +146,7 @@ def _body(argv: list[str]) -> int:
     from busenergy_ros import bagio
     from busenergy_ros.core.params import load_params_file
     from busenergy_ros.core.replay import replay_vectorized, run_replay, score
-    freeze_startup_objects()  # the modules are loaded: their objects out of the collector's way
+    freeze_startup_objects()  # modules loaded: their objects frozen, the collector on again
     args = build_parser().parse_args(argv)
     params = load_params_file(args.params)
     with Outputs(PROG, inputs=[args.bag, args.params, args.route,
@@ -206,7 +206,8 @@ def _body(argv: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point (``ros2 run busenergy_ros replay`` / ``python -m busenergy_ros replay``)."""
-    return run_tool(PROG, _body, argv)
+    with collector_paused_for_startup():  # until _body has its modules (freeze_startup_objects)
+        return run_tool(PROG, _body, argv)
 
 
 if __name__ == '__main__':
