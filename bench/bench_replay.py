@@ -2,10 +2,11 @@
 
 - ``replay_realtime_factor``: bundled (SYNTHETIC) reference trip duration divided by the wall
   time of the whole ``python -m busenergy_ros replay`` command (process start, imports, bag
-  reading, the vectorised estimator, report), best of 3, run from the source tree (with
-  ``PYTHONDONTWRITEBYTECODE=1``, as in this project's shells, every module is compiled at each
-  start); ``replay_realtime_factor_bytecode``: the same from a byte-compiled copy of the
-  package, as pip and colcon install it; target >= 4000.
+  reading, the vectorised estimator, report), best of ``--runs`` (5), run from the source tree
+  (with ``PYTHONDONTWRITEBYTECODE=1``, as in this project's shells, every module is compiled at
+  each start); ``replay_realtime_factor_bytecode``: the same from a byte-compiled copy of the
+  package, as pip and colcon install it; target >= 4000; ``..._console_script``: the same
+  package started as the console script ``replay`` they install.
 - ``python_start_s``, ``python_numpy_import_s``: the floor in the same run, ``python -c pass``
   and ``python -c "import numpy"`` with the same interpreter (this venv's
   ``ros_wheels_bootstrapper.pth`` re-executes every interpreter once).
@@ -65,12 +66,19 @@ def joined_trip() -> bagio.TripData:
     return bagio.TripData(t0_ns=a.t0_ns, has_power=True, **fields)
 
 
-def _whole_command(report: Path, env: dict[str, str], cwd: Path = ROOT) -> tuple[float, float]:
-    """Wall and CPU time [s] of one ``python -m busenergy_ros replay`` process."""
+#: What the console script ``replay`` that pip and colcon install runs (setup.py's entry point).
+CONSOLE_SCRIPT = 'import sys; from busenergy_ros.tools.replay import main; sys.exit(main())'
+
+
+def _whole_command(report: Path, env: dict[str, str], cwd: Path = ROOT,
+                   console: bool = False) -> tuple[float, float]:
+    """Wall and CPU time [s] of one ``python -m busenergy_ros replay`` process (``console``:
+    of the installed console script ``replay`` instead)."""
     import resource
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, '-m', 'busenergy_ros', 'replay',
+    start = ['-c', CONSOLE_SCRIPT] if console else ['-m', 'busenergy_ros', 'replay']
+    subprocess.run([sys.executable, *start,
                     str(ROOT / 'bags' / 'reference_trip'), '--params',
                     str(ROOT / 'config' / 'estimator.yaml'), '--report', str(report), '--quiet'],
                    check=True, cwd=cwd, env=env)
@@ -114,18 +122,20 @@ def main(argv: list[str] | None = None) -> None:
     import os
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--compare', metavar='REV', help='also time the package at git REV')
+    parser.add_argument('--runs', type=int, default=5,
+                        help='whole-command runs of each variant (best taken; default 5)')
     args = parser.parse_args(argv)
     params_path = ROOT / 'config' / 'estimator.yaml'
     duration = bagio.read_trip(ROOT / 'bags' / 'reference_trip').duration_s
     load0 = os.getloadavg()
     start, numpy_import = _floor('pass'), _floor('import numpy')
     walls, cpus, walls_pyc, cpus_pyc = [], [], [], []
-    walls_rev, cpus_rev = [], []
+    walls_rev, cpus_rev, walls_console = [], [], []
     with tempfiles_dir() as tmp:
         # As run from the source tree here (PYTHONDONTWRITEBYTECODE=1: every module of the
         # package is compiled at each start) ...
         env = dict(os.environ)
-        for _ in range(3):
+        for _ in range(args.runs):
             wall, cpu = _whole_command(Path(tmp) / 'r.json', env)
             walls.append(wall)
             cpus.append(cpu)
@@ -134,10 +144,12 @@ def main(argv: list[str] | None = None) -> None:
         site = _compiled_copy(Path(tmp), 'site', None)
         env_pyc = dict(env, PYTHONPATH=str(site))
         site_rev = _compiled_copy(Path(tmp), 'rev', args.compare) if args.compare else None
-        for _ in range(3):
+        for _ in range(args.runs):
             wall, cpu = _whole_command(Path(tmp) / 'r.json', env_pyc, cwd=site)
             walls_pyc.append(wall)
             cpus_pyc.append(cpu)
+            walls_console.append(_whole_command(Path(tmp) / 'r.json', env_pyc, cwd=site,
+                                                console=True)[0])
             if site_rev is not None:  # alternating, so both see the same machine
                 wall, cpu = _whole_command(Path(tmp) / 'r_rev.json',
                                            dict(env, PYTHONPATH=str(site_rev)), cwd=site_rev)
@@ -163,7 +175,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f'# replay of the bundled SYNTHETIC reference trip ({duration:.0f} s): whole command '
           f'{min(walls):.2f} s (CPU {min(cpus):.2f} s) -> real-time factor {factor:.0f} from the '
           f'source tree; byte-compiled as installed {min(walls_pyc):.2f} s (CPU '
-          f'{min(cpus_pyc):.2f} s) -> {factor_pyc:.0f} (target >= 4000); load average '
+          f'{min(cpus_pyc):.2f} s) -> {factor_pyc:.0f} (target >= 4000), as the installed '
+          f'console script {min(walls_console):.2f} s -> {duration / min(walls_console):.0f}; '
+          'load average '
           f'{load0[0]:.1f} before, {load1[0]:.1f} after, {os.cpu_count()} cores')
     print(f'# floor in this run: python -c pass {start[0]:.3f} s wall ({start[1]:.3f} s CPU), '
           f'python -c "import numpy" {numpy_import[0]:.3f} s ({numpy_import[1]:.3f} s CPU)')
@@ -180,6 +194,9 @@ def main(argv: list[str] | None = None) -> None:
                       'unit': 'trip s / wall s'}))
     print(json.dumps({'name': 'replay_command_cpu_bytecode', 'value': round(min(cpus_pyc), 3),
                       'unit': 'CPU s'}))
+    print(json.dumps({'name': 'replay_realtime_factor_console_script',
+                      'value': round(duration / min(walls_console), 1),
+                      'unit': 'trip s / wall s'}))
     print(json.dumps({'name': 'python_start_s', 'value': round(start[0], 3), 'unit': 's'}))
     print(json.dumps({'name': 'python_numpy_import_s', 'value': round(numpy_import[0], 3),
                       'unit': 's'}))
