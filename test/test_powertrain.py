@@ -32,6 +32,31 @@ def test_bilinear_reproduces_bilinear_function_inside(uniform: bool) -> None:
     assert not lm.outside(w, t).any()
 
 
+@pytest.mark.parametrize('uniform', [True, False])
+def test_vector_and_scalar_paths_agree_exactly_everywhere(uniform: bool) -> None:
+    """The two paths share their arithmetic: equal bit for bit inside, on cell edges and grid
+    lines, outside (extrapolated) and at the corners; NaN gives NaN, never an index error."""
+    lm = bilinear_map(uniform)
+    rng = np.random.default_rng(5)
+    w = np.concatenate((rng.uniform(-50, 600, 400), lm.speeds_rad_s, [0.0, 400.0, 650.0]))
+    t = np.concatenate((rng.uniform(-3500, 3500, 400), np.resize(lm.torques_nm, 11 if uniform
+                                                                 else 6), [-2000.0, 2000.0,
+                                                                           -3000.0]))
+    vec = lm.loss(w, t)
+    scal = [lm.loss_scalar(a, b) for a, b in zip(w.tolist(), t.tolist(), strict=True)]
+    np.testing.assert_array_equal(vec, scal)
+    inside = ~lm.outside(w, t)
+    np.testing.assert_allclose(vec[inside], truth(np.clip(w, 0, None), t)[inside], rtol=1e-12)
+    # One NaN in a batch: its loss is NaN, the others are unchanged.
+    w_nan, t_nan = w.copy(), t.copy()
+    w_nan[3], t_nan[7] = np.nan, np.nan
+    out = lm.loss(w_nan, t_nan)
+    assert np.isnan(out[[3, 7]]).all()
+    keep = np.ones(len(w), dtype=bool)
+    keep[[3, 7]] = False
+    np.testing.assert_array_equal(out[keep], vec[keep])
+
+
 def test_extrapolation_rule_and_flag() -> None:
     lm = bilinear_map()
     edge = float(truth(np.array([200.0]), np.array([2000.0]))[0])

@@ -28,6 +28,10 @@ def test_constant_slope_and_flat_unknown(tmp_path: Path) -> None:
     s = np.linspace(-10, 2010, 777)
     np.testing.assert_allclose(route.grade_at(s), [route.grade_scalar(x) for x in s.tolist()],
                                rtol=1e-13, atol=1e-15)
+    # Every position on the route (the whole-trip path without masks): the same numbers as
+    # the scalar path, bit for bit, grid points included.
+    on = np.concatenate((np.linspace(0.0, 1999.9, 501), np.arange(0.0, 1995.0, 5.0)))
+    np.testing.assert_array_equal(route.grade_at(on), [route.grade_scalar(x) for x in on.tolist()])
 
 
 def test_smoothing_spreads_a_step(tmp_path: Path) -> None:

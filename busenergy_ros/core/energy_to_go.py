@@ -880,14 +880,12 @@ def planned_tables_j(predictor: EnergyToGoPredictor, models: Sequence[VehicleMod
     seg_of = np.arange(total) - np.repeat(offset[:-1] - start, count)
     v_all = np.maximum(predictor._v_mean, 0.0)
     g_all = predictor._grade
-    cos_all = np.multiply(g_all, g_all)
-    cos_all += 1.0
-    np.sqrt(cos_all, out=cos_all)
-    np.divide(1.0, cos_all, out=cos_all)  # cos(alpha), as power_w
-    sin_all = g_all * cos_all
+    root_all = np.multiply(g_all, g_all)
+    root_all += 1.0
+    np.sqrt(root_all, out=root_all)  # sqrt(1 + tan^2(alpha)), as power_w
     g_acc = base.gravity_mps2
     mass, f_r, rho_u = uniq[:, 0], uniq[:, 1], uniq[:, 2]
-    # power_w's constants per row, its terms in its order (tractive_force_n's).
+    # power_w's constants per row, its terms in its order.
     k_inertia = base.rotating_mass_factor * mass
     k_roll = f_r * mass * g_acc
     k_aero = 0.5 * base.drag_coefficient * base.frontal_area_m2
@@ -899,19 +897,18 @@ def planned_tables_j(predictor: EnergyToGoPredictor, models: Sequence[VehicleMod
         hi = min(lo + chunk, total)
         seg, row = seg_of[lo:hi], row_of[lo:hi]
         v = v_all.take(seg)
+        slope_force = g_all.take(seg)
+        slope_force *= k_grade.take(row)
+        slope_force += k_roll.take(row)
+        slope_force /= root_all.take(seg)
         force = predictor._a.take(seg)
         force *= k_inertia.take(row)
-        tmp = cos_all.take(seg)
-        tmp *= k_roll.take(row)
-        force += tmp
+        force += slope_force
         rel = v + wind if wind != 0.0 else v
-        k_rho.take(row, out=tmp)
-        tmp *= rel
-        tmp *= np.abs(rel)
-        force += tmp
-        sin_all.take(seg, out=tmp)
-        tmp *= k_grade.take(row)
-        force += tmp
+        aero = k_rho.take(row, out=slope_force)
+        aero *= rel
+        aero *= np.abs(rel) if wind != 0.0 else rel
+        force += aero
         p_dc = base.powertrain_dc_w(v, force)
         p_dc += base.aux_power_w
         np.maximum(p_dc, -base.max_regen_power_w, out=power[lo:hi])

@@ -207,6 +207,62 @@ def ring_kernel_matrices(window_samples: int, order: int) -> tuple[FloatArray, .
     return _compute_ring_matrices(filter_kernels(window_samples, order))
 
 
+# Outputs per block of the whole-trip filter's banded product (see full_window_sums): 16 was
+# the fastest with this numpy/OpenBLAS on a 2-core x86 (8: 1.3x slower, 32: 1.3x, 64: 1.5x).
+FILTER_BLOCK_SAMPLES = 16
+
+
+@functools.lru_cache(maxsize=16)
+def banded_kernel_matrix(window_samples: int, order: int,
+                         block: int = FILTER_BLOCK_SAMPLES) -> FloatArray:
+    """The full-window kernels as one banded ``(block + N - 1, 2 block)`` matrix.
+
+    Column ``j`` holds the ``N``-sample value kernel and column ``block + j`` the slope kernel,
+    both in rows ``j .. j + N - 1``: a row of ``block + N - 1`` consecutive samples times the
+    matrix gives the value and slope sums of the ``block`` windows that end in its last
+    ``block`` samples. Read-only, shared.
+    """
+    kern = filter_kernels(window_samples, order)[-1]
+    n = window_samples
+    mat = np.zeros((block + n - 1, 2 * block))
+    for j in range(block):
+        mat[j:j + n, j] = kern.value
+        mat[j:j + n, block + j] = kern.slope
+    mat.setflags(write=False)
+    return mat
+
+
+def full_window_sums(rows: FloatArray, window_samples: int, order: int
+                     ) -> tuple[FloatArray, FloatArray]:
+    """``sum(h_k w_k)`` and ``sum(g_k w_k)`` over every full window of each row of ``rows``.
+
+    ``rows`` is ``(r, n)`` with ``n >= N``; the results are ``(r, n - N + 1)``, column ``c`` for
+    the window of samples ``c .. c + N - 1`` (what ``np.convolve(row, kernel[::-1], 'valid')``
+    gives). The windows are cut into blocks of :data:`FILTER_BLOCK_SAMPLES` consecutive
+    outputs; each block is one row of a strided view of the samples times
+    :func:`banded_kernel_matrix`, so one matrix product serves all rows and both kernels
+    instead of ``2 r`` convolutions: ~3x faster on a 3 h trip (numpy's convolution takes one
+    short dot product per output). The sums agree with the convolutions and with the
+    streaming ring's products to rounding (~1e-11 relative for the fitted step of a 3 h
+    segment's times, whose terms are ~1e4 s).
+    """
+    mat = banded_kernel_matrix(window_samples, order)
+    block = mat.shape[1] // 2
+    r, n = rows.shape
+    n_out = n - window_samples + 1
+    blocks = -(-n_out // block)
+    padded = np.zeros((r, blocks * block + window_samples - 1))
+    padded[:, :n] = rows
+    item = padded.strides[1]
+    windows = np.lib.stride_tricks.as_strided(
+        padded, (r, blocks, block + window_samples - 1),
+        (padded.strides[0], block * item, item), writeable=False)
+    sums = np.matmul(windows, mat)  # (r, blocks, 2 block): value sums, then slope sums
+    value = sums[:, :, :block].reshape(r, blocks * block)[:, :n_out]
+    slope = sums[:, :, block:].reshape(r, blocks * block)[:, :n_out]
+    return value, slope
+
+
 def _compute_ring_matrices(kernels: tuple[FilterKernel, ...]) -> tuple[FloatArray, ...]:
     n = len(kernels)
     out = []
@@ -702,6 +758,8 @@ def accept_speed_samples(t_s: FloatArray, v_mps: FloatArray,
         valid = (np.isfinite(t_s) & np.isfinite(v_mps)
                  & (v_mps > -settings.negative_speed_tolerance_mps)
                  & (v_mps <= settings.max_speed_mps))
+    if valid.all() and (t_s.size < 2 or bool((t_s[1:] > t_s[:-1]).all())):
+        return valid  # every sample valid and the stamps strictly increasing: all accepted
     t_valid = np.where(valid, t_s, -np.inf)
     prior_max = np.concatenate(([-np.inf], np.maximum.accumulate(t_valid)[:-1]))
     accepted: npt.NDArray[np.bool_] = valid & (t_s > prior_max)
@@ -758,9 +816,9 @@ def filter_vectorized(t_s: FloatArray, v_mps: FloatArray, restarted: npt.NDArray
                       settings: FilterSettings) -> FilterOutput:
     """Vectorised twin of the streaming speed/acceleration filter (see module docstring).
 
-    Full windows (the bulk of a trip) are four convolutions over the whole trip with the
-    ``N``-sample kernels; the few samples near a segment start, whose windows are shorter,
-    are then recomputed group by group with their own kernels.
+    Full windows (the bulk of a trip) are one banded matrix product over the whole trip with
+    the ``N``-sample kernels (:func:`full_window_sums`); the few samples near a segment start,
+    whose windows are shorter, are then recomputed group by group with their own kernels.
     """
     n = len(t_s)
     window = settings.filter_window_samples
@@ -779,13 +837,13 @@ def filter_vectorized(t_s: FloatArray, v_mps: FloatArray, restarted: npt.NDArray
     full = window - 1  # rows from here on may hold a full window
     if window > 1 and n >= window:
         kern = kernels[window - 1]
-        h = np.asarray(kern.value)[::-1]
-        g = np.asarray(kern.slope)[::-1]
-        # Samples i - N + 1 .. i: output index i - N + 1 of a 'valid' convolution.
-        v_hat[full:] = np.convolve(v_mps, h, 'valid')
-        x_model[full:] = np.convolve(x, h, 'valid')
-        slope_v[full:] = np.convolve(v_mps, g, 'valid')
-        step[full:] = np.convolve(x, g, 'valid')
+        # Samples i - N + 1 .. i: column i - N + 1 of the full-window sums.
+        value, slope = full_window_sums(np.stack((v_mps, x)), window,
+                                        settings.polynomial_order)
+        v_hat[full:] = value[0]
+        x_model[full:] = value[1]
+        slope_v[full:] = slope[0]
+        step[full:] = slope[1]
         np.subtract(x[full:], x[:n - full], out=mean_step[full:])
         mean_step[full:] /= full
         norm[full:] = kern.slope_norm

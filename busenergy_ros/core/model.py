@@ -212,15 +212,15 @@ class VehicleModel:
         """
         ratio = self.gear_ratio / self.wheel_radius_m
         omega = v * ratio
-        driving = force > 0.0
+        braking = force <= 0.0
         torque = np.divide(force, ratio, out=force)
         # Regenerating torque beyond the torque-limit curve goes to the friction brakes;
-        # driving torque is never below -t_lim, so one maximum serves both branches.
-        # At standstill P_max / omega is huge, so the peak torque applies.
+        # driving torque is never below -t_lim, so one maximum serves both branches:
+        # -t_lim = max(-P_max / omega, -T_max). At standstill P_max / omega is huge, so the
+        # peak torque applies.
         t_lim = np.maximum(omega, 1e-300)
-        np.divide(self.max_motor_power_w, t_lim, out=t_lim)
-        np.minimum(t_lim, self.max_motor_torque_nm, out=t_lim)
-        np.negative(t_lim, out=t_lim)
+        np.divide(-self.max_motor_power_w, t_lim, out=t_lim)
+        np.maximum(t_lim, -self.max_motor_torque_nm, out=t_lim)
         t_motor = np.maximum(torque, t_lim, out=torque)
         p_pt = np.multiply(t_motor, omega, out=t_lim)  # p_mech
         if self.loss_map is not None:
@@ -234,7 +234,7 @@ class VehicleModel:
             p_pt /= self.drive_efficiency_scale
         if self.regen_efficiency_scale != 1.0:
             regen *= self.regen_efficiency_scale
-        np.copyto(p_pt, regen, where=~driving)
+        np.copyto(p_pt, regen, where=braking)
         np.copyto(p_pt, 0.0, where=v < STANDSTILL_SPEED_MPS)
         return p_pt
 
@@ -276,23 +276,22 @@ class VehicleModel:
         for lo in range(0, flat_out.size, chunk):
             v, a, g, r = (x[lo:lo + chunk] if isinstance(x, np.ndarray) else x for x in flats)
             v = np.maximum(v, 0.0)
-            # F_wheel = inertia + rolling + aero + grade, in this order (tractive_force_n).
+            # F_wheel = inertia + (rolling + grade) + aero: f_r m g cos(alpha) + m g sin(alpha)
+            # = (f_r m g + m g tan(alpha)) / sqrt(1 + tan^2(alpha)), with the grade as tan.
             size = len(v)
-            inv = np.multiply(g, g, out=np.empty(size))  # (grade or accel may be scalars)
-            inv += 1.0
-            np.sqrt(inv, out=inv)
-            np.divide(1.0, inv, out=inv)  # cos(alpha)
-            force = np.multiply(a, k_inertia, out=np.empty(size))
-            tmp = np.multiply(inv, k_roll)
-            force += tmp
+            root = np.multiply(g, g, out=np.empty(size))  # (grade or accel may be scalars)
+            root += 1.0
+            np.sqrt(root, out=root)
+            slope_force = np.multiply(g, k_grade, out=np.empty(size))
+            slope_force += k_roll
+            slope_force /= root
+            force = np.multiply(a, k_inertia, out=root)
+            force += slope_force
             rel = v + wind if wind != 0.0 else v
-            np.multiply(r, k_aero, out=tmp)
-            tmp *= rel
-            tmp *= np.abs(rel)
-            force += tmp
-            np.multiply(g, inv, out=tmp)  # sin(alpha)
-            tmp *= k_grade
-            force += tmp
+            aero = np.multiply(r, k_aero, out=slope_force)
+            aero *= rel
+            aero *= np.abs(rel) if wind != 0.0 else rel  # (v >= 0 here)
+            force += aero
             p_dc = self._powertrain_dc_chunk(v, force)
             p_dc += self.aux_power_w
             np.maximum(p_dc, -self.max_regen_power_w, out=flat_out[lo:lo + chunk])
@@ -305,15 +304,14 @@ class VehicleModel:
         v = speed_mps if speed_mps > 0.0 else 0.0
         if v < STANDSTILL_SPEED_MPS:
             return self.aux_power_w
-        inv = 1.0 / math.sqrt(1.0 + grade * grade)
-        sin_a, cos_a = grade * inv, inv
         m, g = self.mass_kg, self.gravity_mps2
         rel = v + self.headwind_mps
+        # power_w's terms in its order: f_r m g cos(alpha) + m g sin(alpha) as one quotient.
         force = (accel_mps2 * (self.rotating_mass_factor * m)
-                 + cos_a * (self.rolling_resistance_coefficient * m * g)
-                 + (0.5 * self.drag_coefficient * self.frontal_area_m2) * rho_kg_m3 * rel
-                 * abs(rel)
-                 + sin_a * (m * g))
+                 + (grade * (m * g) + self.rolling_resistance_coefficient * m * g)
+                 / math.sqrt(1.0 + grade * grade)
+                 + rho_kg_m3 * (0.5 * self.drag_coefficient * self.frontal_area_m2) * rel
+                 * abs(rel))
         return self.power_from_force_scalar(v, force)
 
     def power_probe_scalar(self, speed_mps: float, accel_mps2: float, delta_mps2: float,
@@ -326,14 +324,13 @@ class VehicleModel:
         v = speed_mps if speed_mps > 0.0 else 0.0
         if v < STANDSTILL_SPEED_MPS:
             return self.aux_power_w, self.aux_power_w
-        inv = 1.0 / math.sqrt(1.0 + grade * grade)
         m, g = self.mass_kg, self.gravity_mps2
         rel = v + self.headwind_mps
         m_eff = self.rotating_mass_factor * m
-        resist = (inv * (self.rolling_resistance_coefficient * m * g)
-                  + (0.5 * self.drag_coefficient * self.frontal_area_m2) * rho_kg_m3 * rel
-                  * abs(rel)
-                  + grade * inv * (m * g))
+        resist = ((grade * (m * g) + self.rolling_resistance_coefficient * m * g)
+                  / math.sqrt(1.0 + grade * grade)
+                  + rho_kg_m3 * (0.5 * self.drag_coefficient * self.frontal_area_m2) * rel
+                  * abs(rel))
         dc = self.power_from_force_scalar
         return (dc(v, accel_mps2 * m_eff + resist),
                 dc(v, (accel_mps2 + delta_mps2) * m_eff + resist))

@@ -125,31 +125,22 @@ class LossMap:
         grid = self.loss_w
         self._corners = tuple(np.ascontiguousarray(c).ravel() for c in (
             grid[:-1, :-1], grid[1:, :-1], grid[:-1, 1:], grid[1:, 1:]))
+        # For a uniform grid: the inverse steps, and each cell's bilinear coefficients
+        # (c00, d10, d01, d11) of ``c00 + fx d10 + fy (d01 + fx d11)``.
+        self._inv_dw = 1.0 / self._dw if self._dw > 0.0 else 0.0
+        self._inv_dt = 1.0 / self._dt if self._dt > 0.0 else 0.0
+        c00, c10, c01, c11 = self._corners
+        self._cell_coefficients = (c00, c10 - c00, c01 - c00, c11 - c10 - c01 + c00)
+        self._coefficient_lists = tuple(c.tolist() for c in self._cell_coefficients)
+        self._regular = self._dw > 0.0 and self._dt > 0.0
 
     # ---- scalar path -------------------------------------------------------------------
-    @staticmethod
-    def _index(axis: list[float], step: float, x: float) -> int:
-        n = len(axis)
-        i = int((x - axis[0]) / step) if step > 0.0 else bisect.bisect_right(axis, x) - 1
-        return 0 if i < 0 else (n - 2 if i > n - 2 else i)
-
-    def _bilinear_scalar(self, w: float, t: float) -> float:
-        i = self._index(self._w, self._dw, w)
-        j = self._index(self._t, self._dt, t)
-        w_lo, w_hi = self._w[i], self._w[i + 1]
-        t_lo, t_hi = self._t[j], self._t[j + 1]
-        fx = (w - w_lo) / (w_hi - w_lo)
-        fy = (t - t_lo) / (t_hi - t_lo)
-        row0, row1 = self._l[i], self._l[i + 1]
-        value: float = ((row0[j] * (1.0 - fx) + row1[j] * fx) * (1.0 - fy)
-                        + (row0[j + 1] * (1.0 - fx) + row1[j + 1] * fx) * fy)
-        return value
-
     def loss_scalar(self, omega_rad_s: float, torque_nm: float) -> float:
         """Loss [W] at one operating point (plain floats); see module docstring outside grid.
 
-        :meth:`_index` and :meth:`_bilinear_scalar` inline (this runs up to three times per
-        speed message), with the same arithmetic.
+        The same arithmetic as the vector path (:meth:`_bilinear_regular` on a uniform grid,
+        :meth:`_bilinear_irregular` otherwise), written out for plain floats: this runs up to
+        three times per speed message.
         """
         w = omega_rad_s
         scale = 1.0
@@ -167,13 +158,28 @@ class LossMap:
             r = t / self._t_min
             scale *= r * r
             t = self._t_min
+        if self._regular:
+            # _bilinear_regular's arithmetic, element for element.
+            q = (w - self._w0) * self._inv_dw
+            i = int(q)
+            last = len(self._w) - 2
+            i = 0 if i < 0 else (last if i > last else i)
+            fx = q - i
+            q = (t - self._t_min) * self._inv_dt
+            j = int(q)
+            last = len(self._t) - 2
+            j = 0 if j < 0 else (last if j > last else j)
+            fy = q - j
+            k = i * (last + 1) + j
+            c00, d10, d01, d11 = self._coefficient_lists
+            value: float = (d11[k] * fx + d01[k]) * fy + d10[k] * fx + c00[k]
+            return value * scale
+        # _bilinear_irregular's arithmetic.
         axis_w, axis_t = self._w, self._t
-        step = self._dw
-        i = int((w - self._w0) / step) if step > 0.0 else bisect.bisect_right(axis_w, w) - 1
+        i = bisect.bisect_right(axis_w, w) - 1
         last = len(axis_w) - 2
         i = 0 if i < 0 else (last if i > last else i)
-        step = self._dt
-        j = int((t - self._t_min) / step) if step > 0.0 else bisect.bisect_right(axis_t, t) - 1
+        j = bisect.bisect_right(axis_t, t) - 1
         last = len(axis_t) - 2
         j = 0 if j < 0 else (last if j > last else j)
         w_lo = axis_w[i]
@@ -181,8 +187,8 @@ class LossMap:
         fx = (w - w_lo) / (axis_w[i + 1] - w_lo)
         fy = (t - t_lo) / (axis_t[j + 1] - t_lo)
         row0, row1 = self._l[i], self._l[i + 1]
-        value: float = ((row0[j] * (1.0 - fx) + row1[j] * fx) * (1.0 - fy)
-                        + (row0[j + 1] * (1.0 - fx) + row1[j + 1] * fx) * fy)
+        value = ((row0[j] * (1.0 - fx) + row1[j] * fx) * (1.0 - fy)
+                 + (row0[j + 1] * (1.0 - fx) + row1[j + 1] * fx) * fy)
         return value * scale
 
     # ---- vector path -------------------------------------------------------------------
@@ -201,33 +207,55 @@ class LossMap:
         np.minimum(idx, n - 2, out=idx)
         return idx
 
-    def loss(self, omega_rad_s: npt.ArrayLike, torque_nm: npt.ArrayLike) -> FloatArray:
-        """Loss [W] at arrays of operating points (vectorised twin of :meth:`loss_scalar`)."""
-        w_in = np.asarray(omega_rad_s, dtype=np.float64)
-        t_in = np.asarray(torque_nm, dtype=np.float64)
-        if w_in.shape != t_in.shape:
-            w_in, t_in = np.broadcast_arrays(w_in, t_in)
-        shape = w_in.shape
-        if w_in.ndim != 1:
-            w_in, t_in = w_in.reshape(-1), t_in.reshape(-1)
-        if w_in.size == 0:
-            return np.zeros(shape)
-        # Outside the grid (rare): extrapolation scale; NaN inputs take this path too.
-        extrapolate = not (w_in.max() <= self._w_max and self._t_min <= t_in.min()
-                           and t_in.max() <= self._t_max)
-        if extrapolate:
-            w_hi = w_in > self._w_max
-            t_hi = t_in > self._t_max
-            t_lo = t_in < self._t_min
-            scale = np.where(w_hi, w_in / self._w_max, 1.0)
-            r_hi = t_in / self._t_max
-            r_lo = t_in / self._t_min
-            scale = np.where(t_hi, scale * (r_hi * r_hi),
-                             np.where(t_lo, scale * (r_lo * r_lo), scale))
-        w = np.maximum(w_in, self._w0)
-        np.minimum(w, self._w_max, out=w)
-        t = np.maximum(t_in, self._t_min)
-        np.minimum(t, self._t_max, out=t)
+    def _bilinear_regular(self, w: FloatArray, t: FloatArray, guard: bool) -> FloatArray:
+        """Bilinear loss [W] on a uniform grid at points inside it (``w``, ``t`` not changed).
+
+        ``guard``: also clamp the cell indices below (a NaN input gives a garbage index; its
+        loss stays NaN).
+
+        The cell and the fractions come from one scaled coordinate per axis, and each cell's
+        bilinear form is ``c00 + fx d10 + fy (d01 + fx d11)`` with its coefficients tabled:
+        about half the array operations of the corner-by-corner form (the scalar path's), equal
+        to it to rounding (~1e-15 relative).
+        """
+        qw = w - self._w0
+        qw *= self._inv_dw
+        if guard:
+            with np.errstate(invalid='ignore'):  # NaN: any index, clamped below
+                i = qw.astype(np.intp)
+            np.maximum(i, 0, out=i)
+        else:
+            i = qw.astype(np.intp)
+        np.minimum(i, len(self._w) - 2, out=i)
+        fx = np.subtract(qw, i, out=qw)
+        qt = t - self._t_min
+        qt *= self._inv_dt
+        if guard:
+            with np.errstate(invalid='ignore'):  # NaN: any index, clamped below
+                j = qt.astype(np.intp)
+            np.maximum(j, 0, out=j)
+        else:
+            j = qt.astype(np.intp)
+        np.minimum(j, len(self._t) - 2, out=j)
+        fy = np.subtract(qt, j, out=qt)
+        k = i
+        k *= len(self._t) - 1
+        k += j
+        c00, d10, d01, d11 = self._cell_coefficients
+        a: FloatArray = d11.take(k)
+        a *= fx
+        tmp = d01.take(k)
+        a += tmp
+        a *= fy
+        d10.take(k, out=tmp)
+        tmp *= fx
+        a += tmp
+        c00.take(k, out=tmp)
+        a += tmp
+        return a
+
+    def _bilinear_irregular(self, w: FloatArray, t: FloatArray) -> FloatArray:
+        """Bilinear loss [W] at points inside a non-uniform grid (``w``, ``t`` overwritten)."""
         i = self._cell(self.speeds_rad_s, self._dw, w)
         j = self._cell(self.torques_nm, self._dt, t)
         # fx = (w - w_lo) / (w_hi - w_lo), fy likewise (the scalar path's arithmetic).
@@ -256,6 +284,46 @@ class LossMap:
         b += tmp
         b *= fy
         a += b
+        return a
+
+    def loss(self, omega_rad_s: npt.ArrayLike, torque_nm: npt.ArrayLike) -> FloatArray:
+        """Loss [W] at arrays of operating points (vectorised twin of :meth:`loss_scalar`)."""
+        w_in = np.asarray(omega_rad_s, dtype=np.float64)
+        t_in = np.asarray(torque_nm, dtype=np.float64)
+        if w_in.shape != t_in.shape:
+            w_in, t_in = np.broadcast_arrays(w_in, t_in)
+        shape = w_in.shape
+        if w_in.ndim != 1:
+            w_in, t_in = w_in.reshape(-1), t_in.reshape(-1)
+        if w_in.size == 0:
+            return np.zeros(shape)
+        # Outside the grid (rare): extrapolation scale; NaN inputs take this path too.
+        extrapolate = not (w_in.max() <= self._w_max and self._t_min <= t_in.min()
+                           and t_in.max() <= self._t_max)
+        if extrapolate:
+            w_hi = w_in > self._w_max
+            t_hi = t_in > self._t_max
+            t_lo = t_in < self._t_min
+            scale = np.where(w_hi, w_in / self._w_max, 1.0)
+            r_hi = t_in / self._t_max
+            r_lo = t_in / self._t_min
+            scale = np.where(t_hi, scale * (r_hi * r_hi),
+                             np.where(t_lo, scale * (r_lo * r_lo), scale))
+        if extrapolate or w_in.min() < self._w0:
+            w = np.maximum(w_in, self._w0)
+            np.minimum(w, self._w_max, out=w)
+        else:
+            w = w_in
+        if extrapolate:
+            t = np.maximum(t_in, self._t_min)
+            np.minimum(t, self._t_max, out=t)
+        else:
+            t = t_in
+        if self._regular:
+            a = self._bilinear_regular(w, t, extrapolate)
+        else:
+            a = self._bilinear_irregular(w.copy() if w is w_in else w,
+                                         t.copy() if t is t_in else t)
         if extrapolate:
             a *= scale
         out: FloatArray = a.reshape(shape)

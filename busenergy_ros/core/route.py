@@ -114,6 +114,7 @@ class Route:
             both_known = known[row] & known[row + 1]
             grade[~both_known] = 0.0
         self.grade_grid = grade
+        self._grade_above = np.ascontiguousarray(grade[1:])  # grid point i + 1, at index i
         self._grade_list = grade.tolist()
         self._n = n
 
@@ -130,6 +131,16 @@ class Route:
     def grade_at(self, s_m: npt.ArrayLike) -> FloatArray:
         """Grade (rise over run) at positions (vectorised twin of :meth:`grade_scalar`)."""
         x = np.asarray(s_m, dtype=np.float64) / GRADE_GRID_STEP_M
+        if x.ndim == 1 and x.size and x.min() >= 0.0 and x.max() < self._n - 1:
+            # The usual case, every position on the route: no masks (the same arithmetic).
+            i = x.astype(np.intp)
+            f = x - i
+            below: FloatArray = self.grade_grid.take(i)
+            below *= 1.0 - f
+            above = self._grade_above.take(i)
+            above *= f
+            below += above
+            return below
         inside = (x >= 0.0) & (x < self._n - 1)
         xc = np.where(inside, x, 0.0)
         i = xc.astype(np.intp)
