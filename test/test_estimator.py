@@ -98,6 +98,30 @@ def test_streaming_equals_vectorised_over_a_trip() -> None:
     assert vec.grade.min() < -0.03
 
 
+def test_streaming_equals_vectorised_over_one_3h_segment() -> None:
+    """Three hours without a gap: the window sums of the sample times (since the segment
+    start, ~1e4 s at the end) come from a banded matrix product in the vectorised path and
+    from the ring buffer's products in the streaming one; they must still agree to 1e-9."""
+    model = model_with_map()
+    rng = np.random.default_rng(11)
+    n = 108_000
+    t = np.cumsum(0.1 + rng.uniform(-0.002, 0.002, n))
+    v = np.clip(8.0 + 7.0 * np.sin(t / 40.0) + 3.0 * np.sin(t / 7.0), 0.0, None)
+    v = np.maximum(np.round((v + rng.normal(0.0, 0.03, n)) / 0.01) * 0.01, 0.0)
+    est = StreamingEstimator(model, hilly_route(), FilterSettings())
+    on_velocity = est.on_velocity
+    out = [(r.predicted_power_w, r.accel_mps2) for r in
+           (on_velocity(ti, vi) for ti, vi in zip(t.tolist(), v.tolist(), strict=True))
+           if r is not None]
+    vec = predict_trip(model, t, v, est.rho_kg_m3, hilly_route(), FilterSettings())
+    stream = np.array(out)
+    assert len(stream) == n and int(vec.restarted.sum()) == 1
+    np.testing.assert_allclose(stream[:, 1], vec.accel_mps2, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(stream[:, 0], vec.power_w, rtol=1e-9, atol=1e-6)
+    assert est.predicted.discharged_j == pytest.approx(vec.predicted.discharged_j, rel=1e-9)
+    assert est.predicted.regenerated_j == pytest.approx(vec.predicted.regenerated_j, rel=1e-9)
+
+
 def test_snapshot_restore_replays_the_filter_noise_and_energy_state_exactly() -> None:
     # Everything on_velocity carries from sample to sample (windows, the noise estimate's
     # last intervals and speeds, the segment count of the variance correction's alternation,

@@ -1175,6 +1175,25 @@ def test_a_valid_run_through_a_process_matches_the_in_process_one(tmp_path: Path
     assert not hidden_temporaries(tmp_path)
 
 
+@pytest.mark.parametrize('seed', [0, 1, 2, 3])
+def test_streaming_and_vectorised_reports_agree_on_regular_stamps(tmp_path: Path,
+                                                                  seed: int) -> None:
+    """A generated bag's stamps are exact multiples of 0.1 s: model times fall half-way
+    between power samples, where the two estimators' last bits used to pick different samples
+    (power MAE 93.375 vs 93.374 kW on seed 2). Ties now go to the earlier sample in both."""
+    from busenergy_ros.core.replay import run_replay, replay_vectorized, score
+    from busenergy_ros.core.settings import load_settings
+    bag = write_bag(tmp_path / 'trip_bag', BagSpec(300, seed))
+    params = load_settings(write_params(tmp_path / 'the_params.yaml', ParamsSpec()))
+    trip = bagio.read_trip(bag)
+    stream = score(run_replay(trip, params), 'b')
+    vec = score(replay_vectorized(trip, params), 'b')
+    for block in ('power', 'energy'):
+        for key, value in stream[block].items():
+            if isinstance(value, float):
+                assert vec[block][key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
+
+
 @pytest.mark.parametrize('error', [KeyError, AssertionError, IndexError, ValueError])
 def test_a_program_bug_is_a_crash_not_a_corrupt_bag(tmp_path: Path, error: type[Exception],
                                                     monkeypatch: pytest.MonkeyPatch) -> None:

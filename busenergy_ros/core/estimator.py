@@ -156,6 +156,9 @@ _INF = math.inf
 #: Prediction intervals kept waiting for measured power (at 10 Hz: 7 min); older ones are left
 #: out of the comparison.
 MAX_PENDING_INTERVALS = 4096
+# Time differences below this are ties when pairing a model time with a measured sample
+# (nearest_samples) [s]: 1 ns, the stamp resolution of a bag.
+PAIRING_TIE_S = 1e-9
 
 
 @dataclass(frozen=True)
@@ -261,6 +264,27 @@ def full_window_sums(rows: FloatArray, window_samples: int, order: int
     value = sums[:, :, :block].reshape(r, blocks * block)[:, :n_out]
     slope = sums[:, :, block:].reshape(r, blocks * block)[:, :n_out]
     return value, slope
+
+
+@functools.lru_cache(maxsize=16)
+def short_window_tables(window_samples: int, order: int
+                        ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The growing-window kernels as ``(N, N)`` tables, and their noise gains ``(N,)``.
+
+    Row ``m - 1`` holds the ``m``-sample value (first table) or slope (second) kernel in its
+    last ``m`` columns and zeros before, for a window of the ``N`` newest samples (oldest
+    first); the third array holds each kernel's ``slope_norm``. Read-only, shared.
+    """
+    kernels = filter_kernels(window_samples, order)
+    n = window_samples
+    value, slope = np.zeros((n, n)), np.zeros((n, n))
+    for m, kern in enumerate(kernels, start=1):
+        value[m - 1, n - m:] = kern.value
+        slope[m - 1, n - m:] = kern.slope
+    norms = np.array([kern.slope_norm for kern in kernels])
+    for table in (value, slope, norms):
+        table.setflags(write=False)
+    return value, slope, norms
 
 
 def _compute_ring_matrices(kernels: tuple[FilterKernel, ...]) -> tuple[FloatArray, ...]:
@@ -818,15 +842,20 @@ def filter_vectorized(t_s: FloatArray, v_mps: FloatArray, restarted: npt.NDArray
 
     Full windows (the bulk of a trip) are one banded matrix product over the whole trip with
     the ``N``-sample kernels (:func:`full_window_sums`); the few samples near a segment start,
-    whose windows are shorter, are then recomputed group by group with their own kernels.
+    whose windows are shorter, are then recomputed with their own kernels in one pass.
     """
     n = len(t_s)
     window = settings.filter_window_samples
     kernels = filter_kernels(window, settings.polynomial_order)
     idx = np.arange(n)
-    seg_start = np.maximum.accumulate(np.where(restarted, idx, 0))
-    pos = idx - seg_start
-    t_seg = t_s[seg_start]
+    starts = np.flatnonzero(restarted)  # restarted[0] is True: the trip starts a segment
+    if len(starts) <= 1:  # one segment (the usual case)
+        pos = idx
+        t_seg: FloatArray | float = float(t_s[0]) if n else 0.0
+    else:
+        lengths = np.diff(starts, append=n)
+        pos = idx - np.repeat(starts, lengths)
+        t_seg = np.repeat(t_s[starts], lengths)
     x = t_s - t_seg
     v_hat = np.empty(n)
     x_model = np.empty(n)
@@ -847,31 +876,28 @@ def filter_vectorized(t_s: FloatArray, v_mps: FloatArray, restarted: npt.NDArray
         np.subtract(x[full:], x[:n - full], out=mean_step[full:])
         mean_step[full:] /= full
         norm[full:] = kern.slope_norm
-    # Shorter windows (segment starts): pos < N - 1, grouped by their length.
+    # Shorter windows (a segment's first N - 1 samples), all at once: each row's window of N
+    # samples times its own kernel zero-padded to N (the streaming ring's growing-window
+    # matrices); the weights before the segment start are zero.
     part = np.flatnonzero(pos < full) if window > 1 else idx
     if part.size:
-        size = np.minimum(pos[part] + 1, window)
-        for m in sorted(set(size.tolist())):  # (np.unique would import numpy.ma)
-            rows = part[size == m]
-            kern = kernels[m - 1]
-            if m == 1:
-                v_hat[rows] = v_mps[rows]
-                x_model[rows] = x[rows]
-                slope_v[rows] = 0.0
-                step[rows] = 1.0
-                mean_step[rows] = 1.0
-                norm[rows] = 0.0
-                continue
-            cols = rows[:, None] + np.arange(1 - m, 1)[None, :]
-            xw, vw = x[cols], v_mps[cols]
-            h = np.asarray(kern.value)
-            g = np.asarray(kern.slope)
-            v_hat[rows] = vw @ h
-            x_model[rows] = xw @ h
-            slope_v[rows] = vw @ g
-            step[rows] = xw @ g
-            mean_step[rows] = (xw[:, -1] - xw[:, 0]) / (m - 1)
-            norm[rows] = kern.slope_norm
+        size = pos[part] + 1  # 1 .. N - 1 samples (N = 1: 1)
+        value_tab, slope_tab, norm_tab = short_window_tables(window, settings.polynomial_order)
+        cols = part[:, None] + np.arange(1 - window, 1)[None, :]
+        np.maximum(cols, 0, out=cols)  # before the trip start (weight 0)
+        xw, vw = x[cols], v_mps[cols]
+        h, g = value_tab[size - 1], slope_tab[size - 1]
+        v_hat[part] = np.einsum('ij,ij->i', vw, h)
+        x_model[part] = np.einsum('ij,ij->i', xw, h)
+        slope_v[part] = np.einsum('ij,ij->i', vw, g)
+        fitted = np.einsum('ij,ij->i', xw, g)
+        span = xw[:, -1] - x[part - size + 1]
+        single = size == 1  # the segment's first sample: speed as is, no slope
+        np.copyto(fitted, 1.0, where=single)
+        np.copyto(span, 1.0, where=single)
+        step[part] = fitted
+        mean_step[part] = span / np.maximum(size - 1, 1)
+        norm[part] = norm_tab[size - 1]
     # Pathological timing: the mean period instead of the fitted one.
     np.copyto(step, mean_step, where=step < 0.5 * mean_step)
     accel = np.divide(slope_v, step, out=slope_v)  # 0 / 1 = 0 for single samples
@@ -885,16 +911,25 @@ def filter_vectorized(t_s: FloatArray, v_mps: FloatArray, restarted: npt.NDArray
 
 def nearest_samples(t_query: FloatArray, t_s: FloatArray, values: FloatArray,
                     max_dt_s: float) -> FloatArray:
-    """Value of the sample nearest in time to each query (NaN if none within ``max_dt_s``)."""
+    """Value of the sample nearest in time to each query (NaN if none within ``max_dt_s``).
+
+    Distances within :data:`PAIRING_TIE_S` count as equal: a query half-way between two
+    samples takes the earlier one, and a sample ``max_dt_s`` away counts. Regular stamps
+    (a simulator's, a generator's) put a model time exactly half-way or exactly ``max_dt_s``
+    away, where the last bit of the model time -- which the streaming and the vectorised
+    estimators round differently -- would otherwise pick the sample.
+    """
     if len(t_s) == 0:
         return np.full(len(t_query), np.nan)
+    limit = max_dt_s + PAIRING_TIE_S
     if len(t_s) == 1:
-        single: FloatArray = np.where(np.abs(t_s[0] - t_query) <= max_dt_s, values[0], np.nan)
+        single: FloatArray = np.where(np.abs(t_s[0] - t_query) <= limit, values[0], np.nan)
         return single
     hi = np.clip(np.searchsorted(t_s, t_query), 1, max(len(t_s) - 1, 1))
     lo = hi - 1
-    pick = np.where(np.abs(t_s[hi] - t_query) < np.abs(t_query - t_s[lo]), hi, lo)
-    out: FloatArray = np.where(np.abs(t_s[pick] - t_query) <= max_dt_s, values[pick], np.nan)
+    pick = np.where(np.abs(t_s[hi] - t_query) < np.abs(t_query - t_s[lo]) - PAIRING_TIE_S, hi,
+                    lo)
+    out: FloatArray = np.where(np.abs(t_s[pick] - t_query) <= limit, values[pick], np.nan)
     return out
 
 
