@@ -207,37 +207,37 @@ class LossMap:
         np.minimum(idx, n - 2, out=idx)
         return idx
 
+    @staticmethod
+    def _uniform_cell(x: FloatArray, origin: float, inv_step: float, cells: int,
+                      guard: bool) -> tuple[npt.NDArray[np.intp], FloatArray]:
+        """Cell index (``0 .. cells - 1``) and fraction of each ``x`` on a uniform axis.
+
+        ``guard``: also clamp the indices below (a NaN ``x`` casts to any index; its fraction
+        stays NaN, and so does its loss).
+        """
+        q = x - origin
+        q *= inv_step
+        if guard:
+            with np.errstate(invalid='ignore'):
+                idx = q.astype(np.intp)
+            np.maximum(idx, 0, out=idx)
+        else:
+            idx = q.astype(np.intp)
+        np.minimum(idx, cells - 1, out=idx)
+        frac = np.subtract(q, idx, out=q)
+        return idx, frac
+
     def _bilinear_regular(self, w: FloatArray, t: FloatArray, guard: bool) -> FloatArray:
         """Bilinear loss [W] on a uniform grid at points inside it (``w``, ``t`` not changed).
 
-        ``guard``: also clamp the cell indices below (a NaN input gives a garbage index; its
-        loss stays NaN).
-
         The cell and the fractions come from one scaled coordinate per axis, and each cell's
         bilinear form is ``c00 + fx d10 + fy (d01 + fx d11)`` with its coefficients tabled:
-        about half the array operations of the corner-by-corner form (the scalar path's), equal
-        to it to rounding (~1e-15 relative).
+        about half the array operations of the corner-by-corner form
+        (:meth:`_bilinear_irregular`); :meth:`loss_scalar` does the same arithmetic.
+        ``guard``: see :meth:`_uniform_cell`.
         """
-        qw = w - self._w0
-        qw *= self._inv_dw
-        if guard:
-            with np.errstate(invalid='ignore'):  # NaN: any index, clamped below
-                i = qw.astype(np.intp)
-            np.maximum(i, 0, out=i)
-        else:
-            i = qw.astype(np.intp)
-        np.minimum(i, len(self._w) - 2, out=i)
-        fx = np.subtract(qw, i, out=qw)
-        qt = t - self._t_min
-        qt *= self._inv_dt
-        if guard:
-            with np.errstate(invalid='ignore'):  # NaN: any index, clamped below
-                j = qt.astype(np.intp)
-            np.maximum(j, 0, out=j)
-        else:
-            j = qt.astype(np.intp)
-        np.minimum(j, len(self._t) - 2, out=j)
-        fy = np.subtract(qt, j, out=qt)
+        i, fx = self._uniform_cell(w, self._w0, self._inv_dw, len(self._w) - 1, guard)
+        j, fy = self._uniform_cell(t, self._t_min, self._inv_dt, len(self._t) - 1, guard)
         k = i
         k *= len(self._t) - 1
         k += j
