@@ -113,3 +113,23 @@ def test_a_segment_after_a_restart_does_not_see_the_previous_one() -> None:
         assert a is not None and b is not None
         assert (a.speed_mps, a.accel_mps2, a.t_model_s) == (b.speed_mps, b.accel_mps2,
                                                              b.t_model_s)
+
+
+@pytest.mark.parametrize(('window', 'order'), [(31, 5), (11, 2), (15, 3), (2, 5), (1, 5)])
+def test_kernels_are_each_windows_own_least_squares_fit(window: int, order: int) -> None:
+    """The kernels come from pseudo-inverses batched by shape over zero-padded Vandermonde
+    matrices; each must equal its own window's fit (one pinv per window), and keep the
+    defining sums: the value kernel sums to 1, the slope kernel to 0 with sum(g_k k) = 1."""
+    for n, kern in enumerate(filter_kernels(window, order), start=1):
+        if n == 1:
+            assert kern.value == (1.0,) and kern.slope == (0.0,) and kern.slope_norm == 0.0
+            continue
+        k = np.arange(n, dtype=np.float64) - 0.5 * (n - 1)
+        value = np.linalg.pinv(np.vander(k, min(2, n - 1) + 1, increasing=True))[0]
+        slope = np.linalg.pinv(np.vander(k, max(1, min(order, n - 1)) + 1, increasing=True))[1]
+        np.testing.assert_allclose(kern.value, value, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(kern.slope, slope, rtol=0, atol=1e-13)
+        assert math.fsum(kern.value) == pytest.approx(1.0, abs=1e-13)
+        assert math.fsum(kern.slope) == pytest.approx(0.0, abs=1e-13)
+        assert math.fsum(g * i for i, g in enumerate(kern.slope)) == pytest.approx(1.0, abs=1e-12)
+        assert kern.slope_norm == pytest.approx(float(np.sqrt(np.sum(slope * slope))), rel=1e-12)
