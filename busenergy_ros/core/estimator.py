@@ -266,27 +266,6 @@ def full_window_sums(rows: FloatArray, window_samples: int, order: int
     return value, slope
 
 
-@functools.lru_cache(maxsize=16)
-def short_window_tables(window_samples: int, order: int
-                        ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """The growing-window kernels as ``(N, N)`` tables, and their noise gains ``(N,)``.
-
-    Row ``m - 1`` holds the ``m``-sample value (first table) or slope (second) kernel in its
-    last ``m`` columns and zeros before, for a window of the ``N`` newest samples (oldest
-    first); the third array holds each kernel's ``slope_norm``. Read-only, shared.
-    """
-    kernels = filter_kernels(window_samples, order)
-    n = window_samples
-    value, slope = np.zeros((n, n)), np.zeros((n, n))
-    for m, kern in enumerate(kernels, start=1):
-        value[m - 1, n - m:] = kern.value
-        slope[m - 1, n - m:] = kern.slope
-    norms = np.array([kern.slope_norm for kern in kernels])
-    for table in (value, slope, norms):
-        table.setflags(write=False)
-    return value, slope, norms
-
-
 def _compute_ring_matrices(kernels: tuple[FilterKernel, ...]) -> tuple[FloatArray, ...]:
     n = len(kernels)
     out = []
@@ -876,28 +855,26 @@ def filter_vectorized(t_s: FloatArray, v_mps: FloatArray, restarted: npt.NDArray
         np.subtract(x[full:], x[:n - full], out=mean_step[full:])
         mean_step[full:] /= full
         norm[full:] = kern.slope_norm
-    # Shorter windows (a segment's first N - 1 samples), all at once: each row's window of N
-    # samples times its own kernel zero-padded to N (the streaming ring's growing-window
-    # matrices); the weights before the segment start are zero.
+    # Shorter windows (a segment's first N - 1 samples), all at once, as the streaming ring
+    # computes them: the segment's first N samples times the growing-window matrix of the
+    # row's size (ring_kernel_matrices; the samples after the row get zero weight), which
+    # gives the value and slope sums and the span.
     part = np.flatnonzero(pos < full) if window > 1 else idx
     if part.size:
         size = pos[part] + 1  # 1 .. N - 1 samples (N = 1: 1)
-        value_tab, slope_tab, norm_tab = short_window_tables(window, settings.polynomial_order)
-        cols = part[:, None] + np.arange(1 - window, 1)[None, :]
-        np.maximum(cols, 0, out=cols)  # before the trip start (weight 0)
-        xw, vw = x[cols], v_mps[cols]
-        h, g = value_tab[size - 1], slope_tab[size - 1]
-        v_hat[part] = np.einsum('ij,ij->i', vw, h)
-        x_model[part] = np.einsum('ij,ij->i', xw, h)
-        slope_v[part] = np.einsum('ij,ij->i', vw, g)
-        fitted = np.einsum('ij,ij->i', xw, g)
-        span = xw[:, -1] - x[part - size + 1]
+        growing = np.stack(ring_kernel_matrices(window, settings.polynomial_order)[:window])
+        cols = (part - pos[part])[:, None] + np.arange(window)[None, :]
+        np.minimum(cols, n - 1, out=cols)  # beyond the trip end (weight 0)
+        mats = growing[size - 1]  # (rows, N, 3)
+        sums_x = np.einsum('ij,ijk->ik', x[cols], mats)
+        sums_v = np.einsum('ij,ijk->ik', v_mps[cols], mats)
+        v_hat[part] = sums_v[:, 0]
+        slope_v[part] = sums_v[:, 1]
+        x_model[part] = sums_x[:, 0]
         single = size == 1  # the segment's first sample: speed as is, no slope
-        np.copyto(fitted, 1.0, where=single)
-        np.copyto(span, 1.0, where=single)
-        step[part] = fitted
-        mean_step[part] = span / np.maximum(size - 1, 1)
-        norm[part] = norm_tab[size - 1]
+        step[part] = np.where(single, 1.0, sums_x[:, 1])
+        mean_step[part] = np.where(single, 1.0, sums_x[:, 2] / np.maximum(size - 1, 1))
+        norm[part] = np.array([kern.slope_norm for kern in kernels])[size - 1]
     # Pathological timing: the mean period instead of the fitted one.
     np.copyto(step, mean_step, where=step < 0.5 * mean_step)
     accel = np.divide(slope_v, step, out=slope_v)  # 0 / 1 = 0 for single samples
