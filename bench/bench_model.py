@@ -10,6 +10,9 @@ per figure as the last lines. Uses the bundled parameters, loss map and route.
   physics (the same kernels by ``np.convolve``, the model twice on every other sample, energy
   sums) measured in the same run: the target is ``predict_trip`` >= 10 M samples/s and at most
   3x the plain script's time;
+- ``predict_trip_*_cpu_ms``: where that trip's time goes (:func:`trip_breakdown`, CPU ms,
+  each part alone): the filter, its banded matrix product, the model on every sample, the
+  probe on every second one, the grade lookup;
 - ``model_streaming_cost``: ``StreamingEstimator.on_velocity`` per sample, and where that time
   goes (:func:`streaming_breakdown`, CPU time): the speed and acceleration filter alone (the
   two ring writes, the one ``(2, N) @ (N, 3)`` product of the window's dot products, the
@@ -49,6 +52,7 @@ sys.path.insert(0, str(ROOT))
 
 from busenergy_ros.core.estimator import (MAX_PENDING_INTERVALS, EnergyTotals,  # noqa: E402
                                           FilterSettings, StreamingEstimator, filter_kernels,
+                                          filter_vectorized, full_window_sums,
                                           predict_trip, ring_kernel_matrices)
 from busenergy_ros.core.model import VehicleModel  # noqa: E402
 from busenergy_ros.core.settings import Settings, load_settings  # noqa: E402
@@ -88,6 +92,43 @@ def cpu_per_sample_us(fn: Callable[[], object], n: int, repeats: int = 3) -> flo
         fn()
         best = min(best, time.process_time() - c0)
     return best / n * 1e6
+
+
+def trip_breakdown(model: VehicleModel, route: Any, settings: FilterSettings,
+                   t: np.ndarray, v: np.ndarray, rho: np.ndarray) -> dict[str, float]:
+    """Where ``predict_trip``'s time goes: best CPU ms of each part, measured alone.
+
+    ``filter``: ``filter_vectorized`` (window sums, growing windows, noise estimate, timing);
+    ``window_sums``: its banded matrix product alone (part of ``filter``); ``model``:
+    ``VehicleModel.power_w`` on every sample; ``probe``: ``power_w`` on every second sample
+    (the variance correction's probe, gathered as predict_trip does); ``grade``:
+    ``Route.grade_at`` at the estimated positions.
+    """
+    pred = predict_trip(model, t, v, rho, route, settings)
+    v_in = np.maximum(v[pred.accepted], 0.0)
+    t_in = pred.t_s
+    every = np.arange(0, len(t_in), 2)
+    rows = np.stack((v_in, t_in - t_in[0]))
+    order = settings.polynomial_order
+    parts = {
+        'filter': lambda: filter_vectorized(t_in, v_in, pred.restarted, settings),
+        'window_sums': lambda: full_window_sums(rows, settings.filter_window_samples, order),
+        'model': lambda: model.power_w(pred.speed_mps, pred.accel_mps2, pred.grade,
+                                       pred.rho_kg_m3),
+        'probe': lambda: model.power_w(pred.speed_mps.take(every),
+                                       pred.accel_mps2.take(every), pred.grade.take(every),
+                                       pred.rho_kg_m3.take(every)),
+        'grade': lambda: route.grade_at(pred.position_m),
+    }
+    out = {}
+    for name, fn in parts.items():
+        best = math.inf
+        for _ in range(REPEATS):
+            c0 = time.process_time()
+            fn()
+            best = min(best, time.process_time() - c0)
+        out[name] = best * 1e3
+    return out
 
 
 def streaming_breakdown(params: Settings, t: list[float], speed: list[float]
@@ -458,6 +499,7 @@ def main() -> None:
     assert abs(net_plain - net_trip) < 1e-3 * abs(net_trip), (net_plain, net_trip)
     trip_throughput = N_TRIP / trip_s
     plain_throughput = N_TRIP / plain_s
+    parts = trip_breakdown(model, route, settings, t_trip, v_trip, rho_trip)
     load1 = os.getloadavg()
     cores = f'{len(os.sched_getaffinity(0))} cores available, numpy single thread'
     print(f'# model core benchmark ({cores}; loss map {model.loss_map.loss_w.shape}, '
@@ -473,12 +515,20 @@ def main() -> None:
     print(f'plain numpy  {plain_throughput / 1e6:8.1f} M samples/s  (the same physics written '
           f'plainly; predict_trip takes x{trip_s / plain_s:.2f} its time, target <= 3; CPU '
           f'{N_TRIP / CPU["plain"] / 1e6:.1f}, x{CPU["trip"] / CPU["plain"]:.2f})')
+    trip_ms = CPU['trip'] * 1e3
+    rest_ms = trip_ms - sum(parts[k] for k in ('filter', 'model', 'probe', 'grade'))
+    print(f'  where predict_trip\'s {trip_ms:.1f} CPU-ms go (each part alone): filter '
+          f'{parts["filter"]:.1f} (its banded product {parts["window_sums"]:.1f}), model '
+          f'{parts["model"]:.1f}, probe on every second sample {parts["probe"]:.1f}, grade '
+          f'{parts["grade"]:.1f}, the rest {rest_ms:.1f}')
+    trip_figures = [(f'predict_trip_{k}_cpu_ms', ms, 'CPU ms') for k, ms in parts.items()]
     for name, value, unit in (('model_vectorized_throughput', vector_throughput, 'samples/s'),
                               ('predict_trip_throughput', trip_throughput, 'samples/s'),
                               ('predict_trip_cpu_throughput', N_TRIP / CPU['trip'],
                                'samples/CPU s'),
                               ('plain_numpy_trip_throughput', plain_throughput, 'samples/s'),
                               ('predict_trip_time_ratio_to_plain_numpy', trip_s / plain_s, '-'),
+                              *trip_figures,
                               *stream_figures,
                               ('model_naive_loop_throughput', naive_throughput, 'samples/s'),
                               ('load_average_1min', load1[0], '-')):
