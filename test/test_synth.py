@@ -125,3 +125,18 @@ def test_baseline_switches_effects() -> None:
     _, truth = generate_trip(route, P.PlantConfig.baseline(), seed=1)
     np.testing.assert_allclose(truth.mass_kg, 15000.0)
     assert np.all(np.abs(np.diff(truth.fine['elevation_m'])) < 0.05)
+
+
+def test_bundled_files_regenerate_bit_for_bit(tmp_path: Path) -> None:
+    """``python -m busenergy_ros.synth.generate --out .`` reproduces every bundled SYNTHETIC
+    file byte for byte (README, bags/README): a change of the generator, the plant or the core
+    arithmetic it uses must come with the regenerated files. Until 17 Dec 2026 the trips' truth
+    JSON lacked six plant fields and the dyno bag differed in the last bit of 41 powers."""
+    from busenergy_ros.synth.generate import generate_all
+    generate_all(tmp_path, log=False)
+    root = Path(__file__).resolve().parents[1]
+    written = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob('*') if p.is_file())
+    assert len(written) > 20
+    differ = [str(rel) for rel in written
+              if (root / rel).read_bytes() != (tmp_path / rel).read_bytes()]
+    assert not differ, differ

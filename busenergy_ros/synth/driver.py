@@ -26,7 +26,6 @@ from busenergy_ros.synth.route_gen import RouteTruth, TrafficLight
 FloatArray = npt.NDArray[np.float64]
 
 DT_S = 0.01               # simulation step (100 Hz)
-SAMPLE_PERIOD_S = 0.1     # velocity and power sensors (10 Hz)
 WEATHER_PERIOD_S = 1.0    # weather sensors (1 Hz)
 ACCEL_MPS2 = 1.0          # comfortable acceleration
 DECEL_MPS2 = 1.1          # comfortable deceleration (service braking)
@@ -489,7 +488,7 @@ def generate_trip(route: RouteTruth, plant: P.PlantConfig | None = None, seed: i
     t_fine = fine['t_s']
     duration = float(t_fine[-1])
     # Speed sensor.
-    tv = _sample_times(duration, SAMPLE_PERIOD_S, plant.stamp_jitter_s, rng)
+    tv = _sample_times(duration, plant.sample_period_s, plant.stamp_jitter_s, rng)
     v_true = np.interp(tv, t_fine, fine['speed_mps'])
     v_meas = v_true + plant.speed_noise_mps * rng.standard_normal(tv.size)
     if plant.speed_quantum_mps > 0:
@@ -500,7 +499,7 @@ def generate_trip(route: RouteTruth, plant: P.PlantConfig | None = None, seed: i
     if plant.power_sensor_tau_s > 0:
         alpha = DT_S / (plant.power_sensor_tau_s + DT_S)
         p = lfilter([alpha], [1.0, alpha - 1.0], p, zi=[p[0] * (1 - alpha)])[0]
-    tp = _sample_times(duration, SAMPLE_PERIOD_S, plant.stamp_jitter_s, rng)
+    tp = _sample_times(duration, plant.sample_period_s, plant.stamp_jitter_s, rng)
     p_meas = np.interp(tp - plant.power_lag_s, t_fine, p, left=p[0])
     p_meas = p_meas + plant.power_noise_w * rng.standard_normal(tp.size)
     # Weather sensors at 1 Hz.

@@ -104,6 +104,8 @@ class PlantConfig:
         power_noise_w: DC power sensor noise sigma [W].
         power_sensor_tau_s: First-order lag of the power sensor [s].
         stamp_jitter_s: Half-width of the uniform timestamp jitter [s].
+        sample_period_s: Period of the velocity and DC power sensors [s] (10 Hz; other
+            loggers: ``bench/bench_rates.py``).
         temperature_c: Mean ambient temperature [degC].
         pressure_pa: Mean ambient pressure [Pa].
         relative_humidity: Mean relative humidity [0..1].
@@ -144,6 +146,7 @@ class PlantConfig:
     power_noise_w: float = 1000.0
     power_sensor_tau_s: float = 0.05
     stamp_jitter_s: float = 0.002
+    sample_period_s: float = 0.1
     temperature_c: float = 12.0
     pressure_pa: float = 101200.0
     relative_humidity: float = 0.75
