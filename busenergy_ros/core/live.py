@@ -55,6 +55,7 @@ from busenergy_ros.core.estimator import SampleResult, StreamingEstimator, rejec
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.params import ParamError
 from busenergy_ros.core.route import Route
+from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
 from busenergy_ros.core.trackers import EffectTracker, MassTracker, TrackerSample
 
@@ -62,10 +63,19 @@ OK, WARN, ERROR, STALE = 0, 1, 2, 3
 #: The diagnostics tasks, one ``/diagnostics`` status each (``<node FQN>: <task>``).
 TASKS = ('inputs', 'estimation', 'adaptation', 'energy to go')
 POWER_BUFFER = 64
+#: Intervals between predicted speed samples kept for the rate check of the diagnostics.
+RATE_INTERVALS = 101
 MASS_RECOMPUTE_SHARE = 0.02
 INPUTS = ('velocity', 'dc_power', 'temperature', 'pressure', 'humidity', 'battery')
 #: Consecutive samples that must continue a jumped-to timeline before it is believed.
 TIMELINE_CONFIRM_SAMPLES = 3
+
+
+def _median(values: Sequence[float] | deque[float]) -> float:
+    """Median of a non-empty sequence (plain Python: no ``statistics`` import at start-up)."""
+    xs = sorted(values)
+    mid = len(xs) // 2
+    return xs[mid] if len(xs) % 2 else 0.5 * (xs[mid - 1] + xs[mid])
 
 
 @dataclass
@@ -176,6 +186,10 @@ class LiveEstimator:
         self._snapshots: deque[_Snapshot] = deque()
         # Recent accepted power samples (t, p) for pairing with the filter's centre time.
         self._power_buf: deque[tuple[float, float]] = deque(maxlen=POWER_BUFFER)
+        # Intervals between the latest predicted speed samples: the rate check of the
+        # diagnostics (sampling_fit).
+        self._velocity_intervals: deque[float] = deque(maxlen=RATE_INTERVALS)
+        self._velocity_prev_t: float | None = None
         # Battery state.
         self.soc_now: float | None = None
         self.capacity_ah: float | None = None
@@ -242,6 +256,7 @@ class LiveEstimator:
         self._gaps_offset += c.gaps
         self.estimator.reset()
         self._power_buf.clear()
+        self._velocity_prev_t = None
         self._jump = None  # the state before a jump belongs to the old trip
         self._class_pending = True
         for tracker in self._trackers:
@@ -444,6 +459,10 @@ class LiveEstimator:
         res = est.on_velocity(t_s, v_mps)
         if res is None:
             return None
+        t_prev = self._velocity_prev_t
+        if t_prev is not None and t_s > t_prev:
+            self._velocity_intervals.append(t_s - t_prev)
+        self._velocity_prev_t = t_s
         if self._class_pending:
             self.select_class(t_s)
         if est.window_full:
@@ -813,6 +832,20 @@ class LiveEstimator:
         t0 = self._t_first if self._t_first is not None else now_s
         return _Snapshot(min(t0, now_s), (0,) * len(INPUTS), (0, 0, 0, 0), 0)
 
+    def sampling_fit(self) -> WindowFit | None:
+        """Do the filter's windows fit the rates the velocity and DC power arrive at? From the
+        median of the last :data:`RATE_INTERVALS` intervals between predicted speed samples and
+        of the intervals in the recent power buffer (:mod:`busenergy_ros.core.sampling`); None
+        before :data:`~busenergy_ros.core.sampling.MIN_INTERVALS` speed intervals."""
+        if len(self._velocity_intervals) < MIN_INTERVALS:
+            return None
+        buf = list(self._power_buf)
+        power = [b[0] - a[0] for a, b in zip(buf, buf[1:]) if b[0] > a[0]]
+        s = self.estimator.settings
+        return window_fit(_median(self._velocity_intervals), s.filter_window_samples,
+                          s.polynomial_order, s.window_samples, s.max_gap_s,
+                          _median(power) if len(power) >= MIN_INTERVALS else None)
+
     def status(self, now_s: float) -> StatusRecord:
         """All tasks of :meth:`task_statuses` merged into one record (worst level, reasons
         joined by ``'; '``, values united)."""
@@ -877,6 +910,15 @@ class LiveEstimator:
                                         if self._battery_rejected else ''))
         if sum(in_window) > 0:
             inputs.add(WARN, 'rejected samples in window')
+        fit = self.sampling_fit()
+        iv['velocity_median_interval_s'] = _fmt(None if fit is None else fit.median_interval_s)
+        iv['dc_power_median_interval_s'] = _fmt(None if fit is None
+                                                else fit.power_median_interval_s)
+        iv['filter_window_span_s'] = _fmt(None if fit is None else fit.filter_window_span_s)
+        if fit is not None and not fit.fits:
+            iv['sampling_suggested'] = ', '.join(f'estimator.{k}={v:g}'
+                                                 for k, v in fit.changes().items())
+            inputs.add(WARN, 'estimator windows do not fit the input rates')
 
         # ---- estimation
         estimation = tasks['estimation']

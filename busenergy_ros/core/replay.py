@@ -42,6 +42,7 @@ from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.estimator import SampleResult, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
+from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
 from busenergy_ros.core.route import Route
 
@@ -538,9 +539,31 @@ def operating_point_block(result: ReplayResult) -> dict[str, Any]:
             'torque_limit_exceeded_share': float(np.mean(torque > limit))}
 
 
+def sampling_fit(result: ReplayResult) -> WindowFit | None:
+    """Do the estimator's windows fit the rates the trip's velocity and DC power came at
+    (:mod:`busenergy_ros.core.sampling`)? None with fewer than
+    :data:`~busenergy_ros.core.sampling.MIN_INTERVALS` positive intervals between the speed
+    samples that were predicted; the power is checked from as many accepted samples."""
+    dt = np.diff(result.sample_t_s)
+    dt = dt[dt > 0.0]
+    if len(dt) < MIN_INTERVALS:
+        return None
+    dtp = np.diff(result.power_t_s)
+    dtp = dtp[dtp > 0.0]
+    s = result.live.estimator.settings
+    return window_fit(median(dt), s.filter_window_samples, s.polynomial_order,
+                      s.window_samples, s.max_gap_s,
+                      median(dtp) if len(dtp) >= MIN_INTERVALS else None)
+
+
 def score(result: ReplayResult, bag: str) -> dict[str, Any]:
     """The CONTRACT section 5 replay report for a result."""
     est = result.live.estimator
+    fit = sampling_fit(result)
+    notes = list(result.notes)
+    note = fit.note() if fit is not None else None
+    if note is not None:
+        notes.append(note)
     return {
         'bag': bag,
         'duration_s': result.duration_s,
@@ -556,7 +579,8 @@ def score(result: ReplayResult, bag: str) -> dict[str, Any]:
                      'gaps': est.counters.gaps},
         'weather_source': est.weather_source,
         'operating_points': operating_point_block(result),
-        'notes': list(result.notes),
+        'sampling': fit.block() if fit is not None else None,
+        'notes': notes,
     }
 
 
