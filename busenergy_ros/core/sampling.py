@@ -153,6 +153,7 @@ def window_fit(median_interval_s: float, filter_window_samples: int, polynomial_
         'max_gap_s': round(max(max_gap_s, GAP_INTERVALS * longest), 3),
     }
     current: dict[str, float | int] = {
-        'filter_window_samples': filter_window_samples, 'filter_polynomial_order': polynomial_order,
+        'filter_window_samples': filter_window_samples,
+        'filter_polynomial_order': polynomial_order,
         'derivative_window_samples': derivative_window_samples, 'max_gap_s': max_gap_s}
     return WindowFit(dt, dtp, span, not problems, suggested, current, tuple(problems))
