@@ -54,6 +54,7 @@ from busenergy_ros.core.energy_to_go import (ALL_CLASS, BAND_SIGMA, DrivingClass
 from busenergy_ros.core.estimator import SampleResult, StreamingEstimator, reject_speed_reason
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.params import ParamError
+from busenergy_ros.core.plausibility import energy_checks
 from busenergy_ros.core.route import Route
 from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
@@ -840,7 +841,7 @@ class LiveEstimator:
         if len(self._velocity_intervals) < MIN_INTERVALS:
             return None
         buf = list(self._power_buf)
-        power = [b[0] - a[0] for a, b in zip(buf, buf[1:]) if b[0] > a[0]]
+        power = [b[0] - a[0] for a, b in zip(buf[:-1], buf[1:], strict=True) if b[0] > a[0]]
         s = self.estimator.settings
         return window_fit(_median(self._velocity_intervals), s.filter_window_samples,
                           s.polynomial_order, s.window_samples, s.max_gap_s,
@@ -942,6 +943,17 @@ class LiveEstimator:
         ev['energy_error_pct'] = _fmt(100.0 * (c_pred - c_meas) / c_meas if have_meas
                                       else None)
         ev['energy_compared_s'] = _fmt(est.compared_s)
+        check = energy_checks(est.compared_predicted.discharged_j,
+                              est.compared_predicted.regenerated_j,
+                              est.compared_measured.discharged_j,
+                              est.compared_measured.regenerated_j)
+        ev['dc_power_energy_scale'] = _fmt(None if check is None else check.scale)
+        if check is not None and check.sign_inverted:
+            estimation.add(WARN, 'measured dc_power looks sign-inverted')
+        if check is not None and check.unit_hint is not None:
+            ev['dc_power_unit_hint'] = check.unit_hint
+        if check is not None and check.unit_error:
+            estimation.add(WARN, 'measured dc_power is off the prediction by a unit factor')
         ev['filter_lag_s'] = _fmt(est.filter_lag_s)
         ev['air_density_kg_m3'] = _fmt(est.rho_kg_m3)
         ev['aux_power_w'] = _fmt(self.model.aux_power_w)

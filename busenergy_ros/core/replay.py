@@ -42,6 +42,7 @@ from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.estimator import SampleResult, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
+from busenergy_ros.core.plausibility import energy_checks, lag_check
 from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
 from busenergy_ros.core.route import Route
@@ -102,6 +103,7 @@ class ReplayResult:
     etg_lower_j: FloatArray = field(default_factory=lambda: np.empty(0))
     etg_upper_j: FloatArray = field(default_factory=lambda: np.empty(0))
     sample_t_s: FloatArray = field(default_factory=lambda: np.empty(0))  # speed sample times
+    power_w: FloatArray = field(default_factory=lambda: np.empty(0))  # at power_t_s
 
     @property
     def duration_s(self) -> float:
@@ -241,7 +243,7 @@ def run_replay(trip: TripSignals, settings: Settings,
                         a['rho'], a['cum_pd'], a['cum_pr'], a['pw_t'], a['cum_md'],
                         a['cum_mr'], a['etg_t'], a['etg_pred'], a['etg_meas'], live,
                         has_power, notes, etg_lower_j=a['etg_lo'], etg_upper_j=a['etg_hi'],
-                        sample_t_s=a['ts'])
+                        sample_t_s=a['ts'], power_w=a['pw_v'])
 
 
 def _pct(predicted: float, measured: float) -> float | None:
@@ -556,6 +558,35 @@ def sampling_fit(result: ReplayResult) -> WindowFit | None:
                       median(dtp) if len(dtp) >= MIN_INTERVALS else None)
 
 
+def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]]:
+    """The report's ``power_checks`` block and its notes: is the measured power in W, with
+    the CONTRACT's sign, and stamped in time with the speed
+    (:mod:`busenergy_ros.core.plausibility`)? None without measured power."""
+    if not result.has_power:
+        return None, []
+    est = result.live.estimator
+    pd, pr = est.compared_predicted.discharged_j, est.compared_predicted.regenerated_j
+    md, mr = est.compared_measured.discharged_j, est.compared_measured.regenerated_j
+    energy = energy_checks(pd, pr, md, mr)
+    lag = lag_check(result.t_s, result.predicted_w, result.power_t_s, result.power_w)
+    notes = [] if energy is None else list(energy.problems)
+    if lag is not None and lag.significant and not notes:
+        configured = est.settings.power_lag_s
+        when = 'later' if lag.lag_s > 0.0 else 'earlier'
+        notes.append(f'measured dc_power fits the prediction best paired {abs(lag.lag_s):.2f} s '
+                     f'{when} (RMSE {lag.rmse_kw:.1f} -> {lag.rmse_at_lag_kw:.1f} kW): a logger '
+                     f'or clock delay? set estimator.power_lag_s {configured + lag.lag_s:g}')
+    block = {
+        'energy_scale': None if energy is None else energy.scale,
+        'sign_inverted': None if energy is None else energy.sign_inverted,
+        'unit_hint': None if energy is None else energy.unit_hint,
+        'best_lag_s': None if lag is None else lag.lag_s,
+        'rmse_at_best_lag_kw': None if lag is None else lag.rmse_at_lag_kw,
+        'lag_significant': None if lag is None else lag.significant,
+    }
+    return block, notes
+
+
 def score(result: ReplayResult, bag: str) -> dict[str, Any]:
     """The CONTRACT section 5 replay report for a result."""
     est = result.live.estimator
@@ -564,6 +595,8 @@ def score(result: ReplayResult, bag: str) -> dict[str, Any]:
     note = fit.note() if fit is not None else None
     if note is not None:
         notes.append(note)
+    checks, check_notes = power_checks(result)
+    notes += check_notes
     return {
         'bag': bag,
         'duration_s': result.duration_s,
@@ -580,6 +613,7 @@ def score(result: ReplayResult, bag: str) -> dict[str, Any]:
         'weather_source': est.weather_source,
         'operating_points': operating_point_block(result),
         'sampling': fit.block() if fit is not None else None,
+        'power_checks': checks,
         'notes': notes,
     }
 
@@ -943,7 +977,7 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
                         np.asarray(etg_pred),
                         np.asarray(etg_meas), live, has_power, notes,
                         etg_lower_j=np.asarray(etg_lo), etg_upper_j=np.asarray(etg_hi),
-                        sample_t_s=pred.t_s)
+                        sample_t_s=pred.t_s, power_w=ppa)
 
 
 def replay_report(trip: TripSignals, settings: Settings,

@@ -1,0 +1,167 @@
+"""Is the measured DC power what the CONTRACT says it is? Sign, unit and time checks.
+
+A wiring or logger configuration error does not make a bag unreadable: a DC power logged with
+regeneration positive, in kW instead of W, or stamped a second late is read, compared and
+reported like any other -- on the bundled SYNTHETIC trip as a net error of −208 % (sign),
++107 756 % (kW), or an RMSE of 37 kW instead of 11.6 (1 s late), each without a word of why.
+The checks here compare the measured power with the physics prediction, which knows neither
+sensor's convention, and name the likely cause:
+
+- :func:`energy_checks`: from the energies on the common basis (also what the node has, at no
+  per-message cost): the measured split *crossed* (measured discharged against predicted
+  regenerated and vice versa) fits much better than the direct one -> the sign is inverted;
+  the measured energy is a power of 1000 off the predicted -> a unit prefix (kW, MW, mW).
+- :func:`lag_check` (offline, ``replay``): the shift of the measured power against the
+  prediction that minimises the RMSE, from a coarse then a fine grid; when it is at least
+  :data:`MIN_LAG_S` and lowers the RMSE by :data:`MIN_LAG_GAIN`, the note names
+  ``estimator.power_lag_s`` (``diagnose`` learns it as ``time_shift`` too).
+
+A model that is wrong by tens of percent (a real effect: ``diagnose``'s job) passes: the sign
+check needs the crossed split to fit at least :data:`SIGN_MARGIN` times better than the direct
+one, the unit check a factor of :data:`UNIT_FACTOR` or more.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Least predicted and measured energy in each direction for the energy checks [J] (0.1 kWh).
+MIN_ENERGY_J = 3.6e5
+#: The crossed split must fit this many times better (sum of |log ratio|) than the direct one.
+SIGN_MARGIN = 3.0
+#: The direct split is off by at least this factor in one direction before a sign is doubted.
+SIGN_MIN_OFF = 1.5
+#: Measured / predicted energy beyond this factor (either way) is a unit error, not physics.
+UNIT_FACTOR = 5.0
+#: Shortest lag worth a note [s], and the RMSE share it must save.
+MIN_LAG_S = 0.3
+MIN_LAG_GAIN = 0.2
+#: Lags searched [s]: coarse grid over +-MAX_LAG_S, then two parabola steps around the best,
+#: rounded to FINE_STEP_S.
+MAX_LAG_S = 5.0
+COARSE_STEP_S = 0.25
+FINE_STEP_S = 0.02
+#: Predictions used by the coarse search and by the refinement (every k-th, for speed).
+COARSE_POINTS = 2000
+FINE_POINTS = 8000
+
+_PREFIX = {3: 'kW', 6: 'MW', 9: 'GW', -3: 'mW', -6: 'uW'}
+
+
+@dataclass(frozen=True)
+class EnergyCheck:
+    """Sign and unit of the measured power from the energy split.
+
+    Attributes:
+        scale: Measured / predicted total (discharged + regenerated) energy [-].
+        sign_inverted: The crossed split fits the prediction much better than the direct one.
+        unit_hint: ``'kW'`` etc. when ``scale`` is a power of 1000 off, else None.
+        problems: One clause per finding (empty: plausible).
+    """
+
+    scale: float
+    sign_inverted: bool
+    unit_hint: str | None
+    problems: tuple[str, ...]
+
+    @property
+    def unit_error(self) -> bool:
+        """The measured energy is :data:`UNIT_FACTOR` or more off the predicted."""
+        return not 1.0 / UNIT_FACTOR <= self.scale <= UNIT_FACTOR
+
+
+def energy_checks(pred_discharged_j: float, pred_regenerated_j: float,
+                  meas_discharged_j: float, meas_regenerated_j: float) -> EnergyCheck | None:
+    """Sign and unit checks from the energies on one basis; None while the predicted energy is
+    below :data:`MIN_ENERGY_J` in either direction (too little to tell). The sign is judged
+    only once the measured energies are as large too."""
+    pd, pr, md, mr = (float(x) for x in (pred_discharged_j, pred_regenerated_j,
+                                          meas_discharged_j, meas_regenerated_j))
+    if not (pd >= MIN_ENERGY_J and pr >= MIN_ENERGY_J and math.isfinite(md + mr)):
+        return None
+    scale = (md + mr) / (pd + pr)
+    problems: list[str] = []
+    hint = None
+    if not 1.0 / UNIT_FACTOR <= scale <= UNIT_FACTOR:
+        hint = _PREFIX.get(3 * round(math.log10(1.0 / scale) / 3)) if scale > 0.0 else None
+        problems.append(f'measured dc_power energy is {scale:.3g} times the predicted'
+                        + (f': logged in {hint} instead of W?' if hint else
+                           ': a unit or scale error?'))
+    if min(md, mr) <= 0.0 or min(md, mr) < MIN_ENERGY_J * (scale if problems else 1.0):
+        return EnergyCheck(scale, False, hint, tuple(problems))
+    k = scale if problems else 1.0  # judge the sign on the split rescaled to the prediction's
+    direct = abs(math.log(md / (k * pd))) + abs(math.log(mr / (k * pr)))
+    crossed = abs(math.log(md / (k * pr))) + abs(math.log(mr / (k * pd)))
+    inverted = (direct > math.log(SIGN_MIN_OFF) and crossed * SIGN_MARGIN < direct)
+    if inverted:
+        problems.append('measured dc_power looks sign-inverted: its discharged energy matches '
+                        'the predicted regenerated one and vice versa (CONTRACT: W, positive '
+                        'while discharging)')
+    return EnergyCheck(scale, inverted, hint, tuple(problems))
+
+
+@dataclass(frozen=True)
+class LagCheck:
+    """The shift of the measured power against the prediction that fits best.
+
+    Attributes:
+        lag_s: Best shift [s]: the measured power at ``t + lag_s`` pairs with the prediction
+            for ``t`` (positive: the measured power comes late), on top of the configured
+            ``estimator.power_lag_s``.
+        rmse_kw: RMSE at the configured pairing [kW] (by interpolation: this search's own).
+        rmse_at_lag_kw: RMSE at the best shift [kW].
+        significant: ``|lag_s| >= MIN_LAG_S`` and the RMSE drops by ``MIN_LAG_GAIN`` or more.
+    """
+
+    lag_s: float
+    rmse_kw: float
+    rmse_at_lag_kw: float
+    significant: bool
+
+
+def _rmse(t: FloatArray, pred: FloatArray, tp: FloatArray, pw: FloatArray, lag: float) -> float:
+    meas = np.interp(t + lag, tp, pw)
+    d = meas - pred
+    return float(np.sqrt(np.dot(d, d) / len(d)))
+
+
+def lag_check(t_s: FloatArray, predicted_w: FloatArray, power_t_s: FloatArray,
+              power_w: FloatArray) -> LagCheck | None:
+    """Best shift of the measured power (accepted samples ``power_t_s``, ``power_w``) against
+    the predictions ``predicted_w`` at ``t_s``; None with fewer than 100 predictions inside the
+    measured span."""
+    t = np.asarray(t_s, dtype=np.float64)
+    p = np.asarray(predicted_w, dtype=np.float64)
+    tp = np.asarray(power_t_s, dtype=np.float64)
+    pw = np.asarray(power_w, dtype=np.float64)
+    if len(tp) < 2:
+        return None
+    inside = (t - MAX_LAG_S >= tp[0]) & (t + MAX_LAG_S <= tp[-1]) & np.isfinite(p)
+    t, p = t[inside], p[inside]
+    if len(t) < 100:
+        return None
+    step = max(len(t) // COARSE_POINTS, 1)
+    tc, pc = t[::step], p[::step]
+    coarse = np.arange(-MAX_LAG_S, MAX_LAG_S + 1e-9, COARSE_STEP_S)
+    errs = [_rmse(tc, pc, tp, pw, lag) for lag in coarse]
+    lag = float(coarse[int(np.argmin(errs))])
+    step = max(len(t) // FINE_POINTS, 1)
+    t, p = t[::step], p[::step]
+    # Refine on more points: the vertex of a parabola through the mean squared error at
+    # lag - h, lag, lag + h, twice (h = the coarse step, then a fifth of it).
+    for h in (COARSE_STEP_S, COARSE_STEP_S / 5.0):
+        e_lo, e_mid, e_hi = (_rmse(t, p, tp, pw, lag + d) ** 2 for d in (-h, 0.0, h))
+        curve = e_lo - 2.0 * e_mid + e_hi
+        if curve > 0.0:
+            lag += min(max(0.5 * h * (e_lo - e_hi) / curve, -h), h)
+    lag = round(lag / FINE_STEP_S) * FINE_STEP_S
+    at_zero = _rmse(t, p, tp, pw, 0.0)
+    at_lag = min(_rmse(t, p, tp, pw, lag), at_zero) if abs(lag) > 0.0 else at_zero
+    lag = round(lag, 2)
+    significant = abs(lag) >= MIN_LAG_S and at_lag <= (1.0 - MIN_LAG_GAIN) * at_zero
+    return LagCheck(lag, at_zero / 1e3, at_lag / 1e3, significant)

@@ -1,0 +1,159 @@
+"""Sign, unit and time checks of the measured DC power (replay report and node diagnostics).
+
+The bundled reference trip is SYNTHETIC (the project's generator); the faults are made from it:
+the power negated, divided by 1000, stamped late or early.
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from busenergy_ros import bagio
+from busenergy_ros.core.live import LiveEstimator
+from busenergy_ros.core.plausibility import MIN_ENERGY_J, energy_checks, lag_check
+from busenergy_ros.core.replay import replay_report, run_replay, score
+from busenergy_ros.core.settings import load_settings
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / 'config' / 'estimator.yaml'
+KWH = 3.6e6
+
+
+@pytest.fixture(scope='module')
+def trip() -> Any:
+    return bagio.read_trip(ROOT / 'bags' / 'reference_trip')
+
+
+@pytest.fixture(scope='module')
+def params() -> Any:
+    return load_settings(CONFIG)
+
+
+def _checks(report: dict[str, Any]) -> list[str]:
+    return [n for n in report['notes'] if n.startswith('measured dc_power')]
+
+
+def test_the_bundled_trip_passes(trip: Any, params: Any) -> None:
+    report = replay_report(trip, params, bag='reference_trip')
+    block = report['power_checks']
+    assert _checks(report) == []
+    assert block['energy_scale'] == pytest.approx(0.995, abs=0.01)
+    assert block['sign_inverted'] is False and block['unit_hint'] is None
+    # The sensor's 0.05 s first-order lag is all the lag there is.
+    assert block['best_lag_s'] == pytest.approx(0.05, abs=0.05)
+    assert block['lag_significant'] is False
+
+
+@pytest.mark.parametrize(('fault', 'expect'), [
+    ('negated', 'measured dc_power looks sign-inverted'),
+    ('kW', 'measured dc_power energy is 0.000995 times the predicted: logged in kW instead of W?'),
+    ('MW', 'logged in MW instead of W?'),
+    ('negated kW', 'logged in kW instead of W?'),
+])
+def test_sign_and_unit_faults_are_named(trip: Any, params: Any, fault: str, expect: str) -> None:
+    power = trip.power_w
+    if 'negated' in fault:
+        power = -power
+    if 'kW' in fault:
+        power = power / 1e3
+    if 'MW' in fault:
+        power = power / 1e6
+    report = replay_report(dataclasses.replace(trip, power_w=power), params, bag='faulty')
+    notes = _checks(report)
+    assert any(expect in n for n in notes), notes
+    block = report['power_checks']
+    assert block['sign_inverted'] is ('negated' in fault)
+    assert block['unit_hint'] == ('kW' if 'kW' in fault else 'MW' if 'MW' in fault else None)
+
+
+@pytest.mark.parametrize('shift_s', [0.4, 1.0, -0.7, 3.0])
+def test_a_late_or_early_power_is_named_and_the_suggestion_fixes_it(
+        trip: Any, shift_s: float) -> None:
+    shifted = dataclasses.replace(trip, power_t_s=trip.power_t_s + shift_s)
+    report = replay_report(shifted, load_settings(CONFIG), bag='shifted')
+    block = report['power_checks']
+    # The best lag is the shift plus the trip's own 0.05 s (sensor lag), to 0.03 s.
+    assert block['best_lag_s'] == pytest.approx(shift_s + 0.05, abs=0.03)
+    assert block['lag_significant'] is True
+    notes = _checks(report)
+    assert len(notes) == 1
+    assert ('later' in notes[0]) == (shift_s > 0)
+    suggested = float(notes[0].rsplit('estimator.power_lag_s ', 1)[1])
+    fixed = replay_report(shifted, load_settings(
+        CONFIG, overrides={'estimator.power_lag_s': suggested}), bag='shifted')
+    assert _checks(fixed) == []
+    base = replay_report(trip, load_settings(CONFIG), bag='reference_trip')
+    # Paired at the suggested lag the RMSE is the unshifted trip's, within 0.3 kW (11.6 kW).
+    assert fixed['power']['rmse_kw'] == pytest.approx(base['power']['rmse_kw'], abs=0.3)
+    assert report['power']['rmse_kw'] > base['power']['rmse_kw'] + 3.0
+
+
+def test_streaming_and_vectorised_reports_carry_the_same_checks(trip: Any, params: Any) -> None:
+    shifted = dataclasses.replace(trip, power_t_s=trip.power_t_s + 1.0, power_w=-trip.power_w)
+    stream = score(run_replay(shifted, params), 'b')
+    vec = replay_report(shifted, params, bag='b')
+    assert stream['notes'] == vec['notes']
+    assert stream['power_checks']['sign_inverted'] is True
+    for key, value in stream['power_checks'].items():
+        if isinstance(value, float):
+            assert vec['power_checks'][key] == pytest.approx(value, rel=1e-9), key
+        else:
+            assert vec['power_checks'][key] == value, key
+
+
+def test_energy_checks_thresholds() -> None:
+    kwh = KWH
+    # Too little energy to tell: no verdict.
+    assert energy_checks(0.5 * MIN_ENERGY_J, kwh, kwh, kwh) is None
+    # A model 40 % off (a real effect, diagnose's job) is not a fault.
+    ok = energy_checks(10 * kwh, 4 * kwh, 14 * kwh, 2.5 * kwh)
+    assert ok is not None and ok.problems == () and not ok.sign_inverted and not ok.unit_error
+    # Predicted 10 / 4 kWh, measured 4.2 / 9.6: crossed.
+    inv = energy_checks(10 * kwh, 4 * kwh, 4.2 * kwh, 9.6 * kwh)
+    assert inv is not None and inv.sign_inverted and len(inv.problems) == 1
+    # A dead sensor (all zeros) is a scale fault without a prefix.
+    dead = energy_checks(10 * kwh, 4 * kwh, 0.0, 0.0)
+    assert dead is not None and dead.unit_error and dead.unit_hint is None
+    assert 'a unit or scale error?' in dead.problems[0]
+    # Five times off but no power of 1000: named as a scale error.
+    five = energy_checks(10 * kwh, 4 * kwh, 70 * kwh, 30 * kwh)
+    assert five is not None and five.unit_error and five.unit_hint is None
+
+
+def test_lag_check_needs_enough_predictions() -> None:
+    import numpy as np
+    t = np.arange(50) * 0.1
+    assert lag_check(t, np.ones(50), t, np.ones(50)) is None
+    assert lag_check(t, np.ones(50), t[:1], np.ones(1)) is None
+
+
+def _node_estimation(trip: Any, params: Any, power_w: Any) -> Any:
+    live = LiveEstimator(params)
+    events = sorted([(t, 0, v) for t, v in zip(trip.velocity_t_s.tolist(),
+                                                trip.velocity_mps.tolist(), strict=True)]
+                    + [(t, 1, p) for t, p in zip(trip.power_t_s.tolist(), power_w.tolist(),
+                                                  strict=True)])
+    for t, kind, value in events[:len(events) // 3]:
+        if kind == 0:
+            live.on_velocity(t, value)
+        else:
+            live.on_power(t, value)
+    return live.task_statuses(events[len(events) // 3][0])['estimation']
+
+
+@pytest.mark.parametrize(('scale', 'message', 'hint'), [
+    (1.0, None, None),
+    (-1.0, 'measured dc_power looks sign-inverted', None),
+    (1e-3, 'measured dc_power is off the prediction by a unit factor', 'kW'),
+])
+def test_node_diagnostics_warn(trip: Any, params: Any, scale: float, message: str | None,
+                               hint: str | None) -> None:
+    status = _node_estimation(trip, params, trip.power_w * scale)
+    for text in ('measured dc_power looks sign-inverted',
+                 'measured dc_power is off the prediction by a unit factor'):
+        assert (text in status.message) == (text == message), status.message
+    assert status.values.get('dc_power_unit_hint') == hint
+    assert float(status.values['dc_power_energy_scale']) == pytest.approx(abs(scale), rel=0.1)
