@@ -43,6 +43,10 @@ def bags(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
                                 'power_w': np.empty(0), 'has_power': False})
     write_trip_bag(d / 'nopower', nopower)
     out['nopower'] = d / 'nopower'
+    # Logger faults: regeneration logged positive; the power logged in kW.
+    for name, power in (('negated', -trip.power_w), ('kw', trip.power_w / 1e3)):
+        write_trip_bag(d / name, trip.__class__(**{**trip.__dict__, 'power_w': power}))
+        out[name] = d / name
     return out
 
 
@@ -93,7 +97,11 @@ def test_end_to_end_finds_the_ramp_and_learns_a_route(bags: dict[str, Path],
         r['before']['energy']['regenerated_error_pct'])
 
 
-@pytest.mark.parametrize('which,needle', [('still', 'no motion'), ('nopower', 'dc_power')])
+@pytest.mark.parametrize('which,needle', [
+    ('still', 'no motion'), ('nopower', 'dc_power'),
+    ('negated', 'measured dc_power looks sign-inverted'),
+    ('kw', 'logged in kW instead of W? -- not diagnosed'),
+])
 def test_degenerate_trips_exit_2_and_write_nothing(bags: dict[str, Path], tmp_path: Path,
                                                    capsys: pytest.CaptureFixture[str],
                                                    which: str, needle: str) -> None:
@@ -114,6 +122,11 @@ def test_degenerate_evaluation_trip_is_named(bags: dict[str, Path], tmp_path: Pa
                '--evaluate', str(bags['still'])])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and f"diagnose: {bags['still']}: " in err and 'no motion' in err, err
+    assert not rep.exists()
+    rc = main([str(bags['trip1']), '--params', str(bags['params']), '--report', str(rep),
+               '--evaluate', str(bags['negated'])])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and f"diagnose: {bags['negated']}: " in err and 'sign-inverted' in err, err
     assert not rep.exists()
 
 

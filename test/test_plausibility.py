@@ -157,3 +157,17 @@ def test_node_diagnostics_warn(trip: Any, params: Any, scale: float, message: st
         assert (text in status.message) == (text == message), status.message
     assert status.values.get('dc_power_unit_hint') == hint
     assert float(status.values['dc_power_energy_scale']) == pytest.approx(abs(scale), rel=0.1)
+
+
+def test_fleet_rows_carry_the_failed_checks(trip: Any, params: Any) -> None:
+    from busenergy_ros.tools.fleet import COLUMN_NAMES, input_warnings
+    assert 'input_warnings' in COLUMN_NAMES
+    ok = replay_report(trip, params, bag='ok')
+    faulty = replay_report(dataclasses.replace(trip, power_w=-trip.power_w / 1e3), params,
+                           bag='faulty')
+    late = replay_report(dataclasses.replace(trip, power_t_s=trip.power_t_s + 1.0), params,
+                         bag='late')
+    assert input_warnings(ok) == []
+    assert input_warnings(faulty) == ['dc_power_sign', 'dc_power_unit']
+    assert input_warnings(late) == ['dc_power_lag']
+    assert input_warnings({'sampling': {'fits': False}, 'power_checks': None}) == ['input_rates']

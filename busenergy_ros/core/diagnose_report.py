@@ -17,7 +17,8 @@ from busenergy_ros.core import diagnose as D
 from busenergy_ros.core.estimator import FilterSettings
 from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.params import validate_params
-from busenergy_ros.core.replay import ReplayResult, TripSignals, score
+from busenergy_ros.core.plausibility import energy_checks
+from busenergy_ros.core.replay import ReplayResult, TripSignals, replay_vectorized, score
 from busenergy_ros.core.route import Route
 from busenergy_ros.core.settings import Settings
 
@@ -101,9 +102,24 @@ def diagnose_trip(trip: TripSignals, settings: Settings, *, bag: str,
         except D.DiagnoseError as err:
             raise D.DiagnoseError(f'{name}: {err}') from err
 
+    def checked_power(name: str, data: TripSignals) -> None:
+        # A sign-inverted or wrongly scaled dc_power is a logger fault, not an effect: fitted,
+        # it came out as -6000 kg and a drive efficiency of 1.25 (after 180 s).
+        result = replay_vectorized(data, settings, adaptation=False)
+        est = result.live.estimator
+        check = energy_checks(est.compared_predicted.discharged_j,
+                              est.compared_predicted.regenerated_j,
+                              est.compared_measured.discharged_j,
+                              est.compared_measured.regenerated_j)
+        if check is not None and (check.sign_inverted or check.unit_error):
+            raise D.DiagnoseError(f'{name}: ' + '; '.join(check.problems)
+                                  + ' -- not diagnosed: fix the dc_power convention first')
+
     series = checked_series(bag, trip)
+    checked_power(bag, trip)
     if trip2 is not None:  # the evaluation trip must be usable too (checked, not kept)
         checked_series(evaluate or 'evaluation trip', trip2)
+        checked_power(evaluate or 'evaluation trip', trip2)
     base = D.Spec(model, route)
     diag = D.diagnose(series, base,
                       calibration_uncertainty=settings.diagnose.calibration_uncertainty)

@@ -91,6 +91,7 @@ COLUMNS: tuple[tuple[str, str], ...] = (
     ('measured_kwh_per_km', 'float'),
     ('predicted_kwh_per_km', 'float'),
     ('synthetic', 'bool'),
+    ('input_warnings', 'str'),
 )
 COLUMN_NAMES = tuple(name for name, _ in COLUMNS)
 
@@ -326,8 +327,28 @@ def empty_row(task: RowTask, status: str, vehicle_id: str | None = None) -> dict
     row.update({'row': task.n, 'bag': task.bag, 'params': task.params, 'status': status,
                 'vehicle_id': vehicle_id if vehicle_id is not None
                 else (task.vehicle_id or task.params),
-                'effects': '', 'synthetic': False})
+                'effects': '', 'synthetic': False, 'input_warnings': ''})
     return row
+
+
+def input_warnings(report: Mapping[str, Any]) -> list[str]:
+    """Short codes of the replay report's input checks that failed: ``dc_power_sign``,
+    ``dc_power_unit``, ``dc_power_lag`` (``power_checks``), ``input_rates`` (``sampling``)."""
+    from busenergy_ros.core.plausibility import UNIT_FACTOR
+    checks = report.get('power_checks') or {}
+    sampling = report.get('sampling') or {}
+    scale = checks.get('energy_scale')
+    codes = []
+    if checks.get('sign_inverted'):
+        codes.append('dc_power_sign')
+    if checks.get('unit_hint') or (scale is not None
+                                   and not 1.0 / UNIT_FACTOR <= scale <= UNIT_FACTOR):
+        codes.append('dc_power_unit')
+    if checks.get('lag_significant'):
+        codes.append('dc_power_lag')
+    if sampling.get('fits') is False:
+        codes.append('input_rates')
+    return codes
 
 
 def row_from_reports(task: RowTask, report: Mapping[str, Any],
@@ -345,6 +366,7 @@ def row_from_reports(task: RowTask, report: Mapping[str, Any],
         'rmse_kw': p.get('rmse_kw'), 'energy_to_go_mae_pct': etg.get('mae_pct_of_trip'),
         'start_time': meta.get('start_time'), 'start_unix_s': meta.get('start_unix_s'),
         'synthetic': 'data' in report,
+        'input_warnings': ';'.join(input_warnings(report)),
     })
     for key in ('measured_discharged_kwh', 'measured_regenerated_kwh',
                 'predicted_discharged_kwh', 'predicted_regenerated_kwh', 'discharged_error_pct',
@@ -695,9 +717,12 @@ def fleet_summary(manifest: str, table: Sequence[Mapping[str, Any]],
         km = None if km is None else km / 1e3
         meas, pred = _sum(ok, 'measured_net_kwh'), _sum(ok, 'predicted_net_kwh')
         effects: dict[str, int] = {}
+        warnings: dict[str, int] = {}
         for r in ok:
             for name in filter(None, str(r.get('effects') or '').split(';')):
                 effects[name] = effects.get(name, 0) + 1
+            for code in filter(None, str(r.get('input_warnings') or '').split(';')):
+                warnings[code] = warnings.get(code, 0) + 1
         item: dict[str, Any] = {
             'rows': [r['row'] for r in rows], 'trips': len(rows),
             'ok': sum(1 for r in rows if r['status'] == 'ok'),
@@ -716,6 +741,7 @@ def fleet_summary(manifest: str, table: Sequence[Mapping[str, Any]],
             'rmse_kw': _stats([r['rmse_kw'] for r in ok]),
             'energy_to_go_mae_pct': _stats([r['energy_to_go_mae_pct'] for r in ok]),
             'effects': effects if diagnose else None,
+            'input_warnings': warnings,
         }
         if diagnose:
             diagnosed = [(results[i]['row'].get('start_unix_s'), results[i]['health'],
