@@ -20,6 +20,8 @@ from busenergy_ros.core.settings import load_settings
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'estimator.yaml'
 KWH = 3.6e6
+UNIT_WARN = ('measured dc_power and the prediction differ by a unit factor (dc_power in W? '
+             'velocity in m/s?)')
 
 
 @pytest.fixture(scope='module')
@@ -67,6 +69,22 @@ def test_sign_and_unit_faults_are_named(trip: Any, params: Any, fault: str, expe
     block = report['power_checks']
     assert block['sign_inverted'] is ('negated' in fault)
     assert block['unit_hint'] == ('kW' if 'kW' in fault else 'MW' if 'MW' in fault else None)
+
+
+def test_velocity_in_kmh_is_named_instead_of_the_power(trip: Any, params: Any) -> None:
+    kmh = replay_report(dataclasses.replace(trip, velocity_mps=trip.velocity_mps * 3.6), params,
+                        bag='kmh')
+    block = kmh['power_checks']
+    assert block['energy_scale'] == pytest.approx(0.11, abs=0.02)
+    # Read as km/h the prediction matches the measurement (SYNTHETIC: 1.02).
+    assert block['energy_scale_speed_as_kmh'] == pytest.approx(1.0, abs=0.1)
+    notes = [n for n in kmh['notes'] if 'km/h' in n or 'dc_power' in n]
+    assert len(notes) == 1 and notes[0].startswith('velocity looks logged in km/h'), notes
+    # A factor of 2 is neither a unit nor km/h: nothing is claimed.
+    double = replay_report(dataclasses.replace(trip, velocity_mps=trip.velocity_mps * 2.0),
+                           params, bag='double')
+    assert double['power_checks']['energy_scale_speed_as_kmh'] is None
+    assert not any('km/h' in n for n in double['notes'])
 
 
 @pytest.mark.parametrize('shift_s', [0.4, 1.0, -0.7, 3.0])
@@ -147,13 +165,12 @@ def _node_estimation(trip: Any, params: Any, power_w: Any) -> Any:
 @pytest.mark.parametrize(('scale', 'message', 'hint'), [
     (1.0, None, None),
     (-1.0, 'measured dc_power looks sign-inverted', None),
-    (1e-3, 'measured dc_power is off the prediction by a unit factor', 'kW'),
+    (1e-3, UNIT_WARN, 'kW'),
 ])
 def test_node_diagnostics_warn(trip: Any, params: Any, scale: float, message: str | None,
                                hint: str | None) -> None:
     status = _node_estimation(trip, params, trip.power_w * scale)
-    for text in ('measured dc_power looks sign-inverted',
-                 'measured dc_power is off the prediction by a unit factor'):
+    for text in ('measured dc_power looks sign-inverted', UNIT_WARN):
         assert (text in status.message) == (text == message), status.message
     assert status.values.get('dc_power_unit_hint') == hint
     assert float(status.values['dc_power_energy_scale']) == pytest.approx(abs(scale), rel=0.1)

@@ -953,7 +953,8 @@ class LiveEstimator:
         if check is not None and check.unit_hint is not None:
             ev['dc_power_unit_hint'] = check.unit_hint
         if check is not None and check.unit_error:
-            estimation.add(WARN, 'measured dc_power is off the prediction by a unit factor')
+            estimation.add(WARN, 'measured dc_power and the prediction differ by a unit factor '
+                                 '(dc_power in W? velocity in m/s?)')
         ev['filter_lag_s'] = _fmt(est.filter_lag_s)
         ev['air_density_kg_m3'] = _fmt(est.rho_kg_m3)
         ev['aux_power_w'] = _fmt(self.model.aux_power_w)

@@ -11,6 +11,8 @@ sensor's convention, and name the likely cause:
   per-message cost): the measured split *crossed* (measured discharged against predicted
   regenerated and vice versa) fits much better than the direct one -> the sign is inverted;
   the measured energy is a power of 1000 off the predicted -> a unit prefix (kW, MW, mW).
+- :func:`kmh_scale` (offline): when the energy is off by a factor that is no power of 1000,
+  the prediction with the speed read as km/h: a match names the velocity's unit instead.
 - :func:`lag_check` (offline, ``replay``): the shift of the measured power against the
   prediction that minimises the RMSE, from a coarse then a fine grid; when it is at least
   :data:`MIN_LAG_S` and lowers the RMSE by :data:`MIN_LAG_GAIN`, the note names
@@ -23,6 +25,7 @@ one, the unit check a factor of :data:`UNIT_FACTOR` or more.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -103,6 +106,31 @@ def energy_checks(pred_discharged_j: float, pred_regenerated_j: float,
                         'the predicted regenerated one and vice versa (CONTRACT: W, positive '
                         'while discharging)')
     return EnergyCheck(scale, inverted, hint, tuple(problems))
+
+
+#: Speed logged in km/h instead of m/s.
+KMH_PER_MPS = 3.6
+#: The km/h reading must bring the energy scale this close to 1 (either way).
+KMH_MATCH = 1.5
+
+
+def kmh_scale(power_w: Callable[[FloatArray, FloatArray], FloatArray], t_s: FloatArray,
+              speed_mps: FloatArray, accel_mps2: FloatArray, max_gap_s: float,
+              meas_discharged_j: float, meas_regenerated_j: float) -> float | None:
+    """Measured / predicted energy if the speed had been logged in km/h: the predictions'
+    speed and acceleration divided by 3.6 (``power_w(speed, accel)``: the declared model at the
+    samples' grade and air density), each held to the next prediction (gaps over
+    ``max_gap_s`` left out, as the common basis does). None without two predictions."""
+    t = np.asarray(t_s, dtype=np.float64)
+    if len(t) < 2:
+        return None
+    p = power_w(np.asarray(speed_mps) / KMH_PER_MPS, np.asarray(accel_mps2) / KMH_PER_MPS)
+    dt = np.diff(t, append=t[-1])
+    dt[dt > max_gap_s] = 0.0
+    total = float(np.sum(np.abs(p) * dt))
+    if not total > 0.0:
+        return None
+    return (meas_discharged_j + meas_regenerated_j) / total
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,7 @@ from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.estimator import SampleResult, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
-from busenergy_ros.core.plausibility import energy_checks, lag_check
+from busenergy_ros.core.plausibility import KMH_MATCH, energy_checks, kmh_scale, lag_check
 from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
 from busenergy_ros.core.route import Route
@@ -570,6 +570,17 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
     energy = energy_checks(pd, pr, md, mr)
     lag = lag_check(result.t_s, result.predicted_w, result.power_t_s, result.power_w)
     notes = [] if energy is None else list(energy.problems)
+    kmh = None
+    if energy is not None and energy.unit_error and energy.unit_hint is None:
+        model, n = result.live.model, len(result.t_s)
+        grade, rho = result.grade[:n], result.rho_kg_m3[:n]
+        kmh = kmh_scale(lambda v, a: model.power_w(v, a, grade, rho), result.t_s,
+                        result.speed_mps[:n], result.accel_mps2[:n], est.settings.max_gap_s,
+                        md, mr)
+        if kmh is not None and 1.0 / KMH_MATCH <= kmh <= KMH_MATCH:
+            notes = [f'velocity looks logged in km/h: read as km/h, the predicted energy matches '
+                     f'the measured (scale {kmh:.2f} instead of {energy.scale:.2f}; CONTRACT: '
+                     'm/s)']
     if lag is not None and lag.significant and not notes:
         configured = est.settings.power_lag_s
         when = 'later' if lag.lag_s > 0.0 else 'earlier'
@@ -580,6 +591,7 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
         'energy_scale': None if energy is None else energy.scale,
         'sign_inverted': None if energy is None else energy.sign_inverted,
         'unit_hint': None if energy is None else energy.unit_hint,
+        'energy_scale_speed_as_kmh': kmh,
         'best_lag_s': None if lag is None else lag.lag_s,
         'rmse_at_best_lag_kw': None if lag is None else lag.rmse_at_lag_kw,
         'lag_significant': None if lag is None else lag.significant,
