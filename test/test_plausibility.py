@@ -188,3 +188,24 @@ def test_fleet_rows_carry_the_failed_checks(trip: Any, params: Any) -> None:
     assert input_warnings(faulty) == ['dc_power_sign', 'dc_power_unit']
     assert input_warnings(late) == ['dc_power_lag']
     assert input_warnings({'sampling': {'fits': False}, 'power_checks': None}) == ['input_rates']
+
+
+@pytest.mark.parametrize(('method', 'value', 'hint'), [
+    ('on_temperature', 285.15, ' (in kelvin?)'),
+    ('on_temperature', 100.0, ' (in degrees Fahrenheit?)'),
+    ('on_pressure', 1012.5, ' (in hPa?)'),
+    ('on_pressure', 101.25, ' (in kPa?)'),
+    ('on_humidity', 75.0, ' (in percent?)'),
+    ('on_pressure', 3.0e6, ''),
+])
+def test_a_weather_value_in_another_unit_is_rejected_with_a_hint(params: Any, method: str,
+                                                                  value: float,
+                                                                  hint: str) -> None:
+    from busenergy_ros.core.estimator import FilterSettings, StreamingEstimator
+    from busenergy_ros.core.model import VehicleModel
+    est = StreamingEstimator(VehicleModel.from_settings(params), None, FilterSettings())
+    assert getattr(est, method)(value) is False
+    reason = est.counters.last_reject_reason
+    assert f'{value!r} outside (' in reason
+    assert reason.endswith(')' + hint)  # the bounds, then the hint (none for 3e6 Pa)
+    assert est.counters.weather_rejected == 1

@@ -72,6 +72,7 @@ import functools
 import math
 import os
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -359,6 +360,29 @@ class Counters:
         return self.velocity_rejected + self.power_rejected + self.weather_rejected
 
 
+#: Unit mix-ups of the weather inputs, per input: (unit, conversion to the expected unit).
+_WEATHER_UNITS: dict[str, tuple[tuple[str, Callable[[float], float]], ...]] = {
+    'temperature': (('kelvin', lambda x: x - 273.15),
+                    ('degrees Fahrenheit', lambda x: (x - 32.0) * 5.0 / 9.0)),
+    'pressure': (('hPa', lambda x: 100.0 * x), ('kPa', lambda x: 1000.0 * x),
+                 ('bar', lambda x: 1.0e5 * x)),
+    'relative humidity': (('percent', lambda x: x / 100.0),),
+}
+
+
+def weather_unit_hint(what: str, value: float, bounds: tuple[float, float]) -> str:
+    """``' (in kelvin?)'`` etc. when a rejected weather value converted from a common wrong
+    unit would lie inside ``bounds`` ('' otherwise): temperature in K or degF (degC expected),
+    pressure in hPa, kPa or bar (Pa), humidity in percent (a fraction, as
+    ``sensor_msgs/RelativeHumidity``)."""
+    if not math.isfinite(value):
+        return ''
+    for unit, convert in _WEATHER_UNITS.get(what, ()):
+        if bounds[0] <= convert(value) <= bounds[1]:
+            return f' (in {unit}?)'
+    return ''
+
+
 def reject_speed_reason(t_s: float, v_mps: float, settings: FilterSettings) -> str:
     """Why a speed sample is unusable on its own ('' if it is usable)."""
     if not math.isfinite(t_s):
@@ -497,7 +521,8 @@ class StreamingEstimator:
         if math.isfinite(value) and bounds[0] <= value <= bounds[1]:
             return True
         self.counters.weather_rejected += 1
-        self.counters.last_reject_reason = f'{what} {value!r} outside {bounds}'
+        self.counters.last_reject_reason = (f'{what} {value!r} outside {bounds}'
+                                            + weather_unit_hint(what, value, bounds))
         return False
 
     def on_temperature(self, temperature_c: float) -> bool:
