@@ -6,6 +6,7 @@ study is ``bench/bench_energy_to_go.py``.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -229,6 +230,22 @@ def test_trip_of_another_route_is_refused(trips: dict[str, Any], tmp_path: Path,
     assert rc == 2 and len(err.strip().splitlines()) == 1
     assert err.startswith('learn_route:') and 'km' in err
     assert not out2.exists()
+
+
+def test_trip_with_a_sign_inverted_power_is_refused(trips: dict[str, Any], tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    from busenergy_ros.bagio import read_trip, write_trip_bag
+    trip = read_trip(trips['bags'][2])
+    negated = tmp_path / 'negated'
+    write_trip_bag(negated, dataclasses.replace(trip, power_w=-trip.power_w))
+    out = tmp_path / 'learned'
+    rc = learn_route.main([str(trips['bags'][0]), str(negated), '--params',
+                           str(trips['params']), '--out', str(out), '--quiet'])
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert 'negated' in err and 'looks sign-inverted' in err
+    report = json.loads((out / 'learn_route.json').read_text())
+    assert [r['bag'] for r in report['refused']] == [str(negated)]
 
 
 def test_bad_inputs_exit_2_and_write_nothing(trips: dict[str, Any], tmp_path: Path,

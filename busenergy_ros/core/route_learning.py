@@ -60,6 +60,7 @@ from busenergy_ros.core.adaptation import (MIN_DRIVE_POWER_W, MIN_SPEED_MPS, WAR
 from busenergy_ros.core.estimator import (FilterSettings, accept_speed_samples, predict_trip,
                                           rho_at)
 from busenergy_ros.core.model import VehicleModel
+from busenergy_ros.core.plausibility import energy_checks
 from busenergy_ros.core.replay import TripSignals
 from busenergy_ros.core.route import Route
 
@@ -273,6 +274,14 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
         e_cum = np.concatenate(([0.0], np.cumsum(pw[1:] * np.where(pdt <= settings.max_gap_s,
                                                                      pdt, 0.0))))
         measured = float(e_cum[-1])
+        # A sign-inverted or wrongly scaled power is a logger fault: refused, not learned.
+        held_p = np.where(pdt <= settings.max_gap_s, pdt, 0.0)
+        check = energy_checks(float(np.sum(np.maximum(pred.power_w, 0.0) * held)),
+                              float(np.sum(np.maximum(-pred.power_w, 0.0) * held)),
+                              float(np.sum(np.maximum(pw[1:], 0.0) * held_p)),
+                              float(np.sum(np.maximum(-pw[1:], 0.0) * held_p)))
+        if check is not None and (check.sign_inverted or check.unit_error):
+            raise LearnError(f'{name}: ' + '; '.join(check.problems))
         # measured energy so far at each bin: at the time the trip first reaches it
         t_at = np.interp(grid, np.maximum.accumulate(s), t)
         measured_to_go = measured - np.interp(t_at, pt, e_cum)
