@@ -100,7 +100,7 @@ def test_end_to_end_finds_the_ramp_and_learns_a_route(bags: dict[str, Path],
 @pytest.mark.parametrize('which,needle', [
     ('still', 'no motion'), ('nopower', 'dc_power'),
     ('negated', 'measured dc_power looks sign-inverted'),
-    ('kw', 'logged in kW instead of W? -- not diagnosed'),
+    ('kw', 'logged in kW instead of W? -- not diagnosed: fix the logger first'),
 ])
 def test_degenerate_trips_exit_2_and_write_nothing(bags: dict[str, Path], tmp_path: Path,
                                                    capsys: pytest.CaptureFixture[str],

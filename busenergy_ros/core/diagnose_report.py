@@ -18,7 +18,8 @@ from busenergy_ros.core.estimator import FilterSettings
 from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.params import validate_params
 from busenergy_ros.core.plausibility import energy_checks
-from busenergy_ros.core.replay import ReplayResult, TripSignals, replay_vectorized, score
+from busenergy_ros.core.replay import (ReplayResult, TripSignals, power_checks,
+                                      replay_vectorized, score)
 from busenergy_ros.core.route import Route
 from busenergy_ros.core.settings import Settings
 
@@ -103,8 +104,8 @@ def diagnose_trip(trip: TripSignals, settings: Settings, *, bag: str,
             raise D.DiagnoseError(f'{name}: {err}') from err
 
     def checked_power(name: str, data: TripSignals) -> None:
-        # A sign-inverted or wrongly scaled dc_power is a logger fault, not an effect: fitted,
-        # it came out as -6000 kg and a drive efficiency of 1.25 (after 180 s).
+        # A sign-inverted or wrongly scaled dc_power (or a speed in km/h) is a logger fault,
+        # not an effect: fitted, it came out as -6000 kg and a drive efficiency of 1.25.
         result = replay_vectorized(data, settings, adaptation=False)
         est = result.live.estimator
         check = energy_checks(est.compared_predicted.discharged_j,
@@ -112,8 +113,9 @@ def diagnose_trip(trip: TripSignals, settings: Settings, *, bag: str,
                               est.compared_measured.discharged_j,
                               est.compared_measured.regenerated_j)
         if check is not None and (check.sign_inverted or check.unit_error):
-            raise D.DiagnoseError(f'{name}: ' + '; '.join(check.problems)
-                                  + ' -- not diagnosed: fix the dc_power convention first')
+            _, notes = power_checks(result)  # the same words as replay's (km/h named)
+            raise D.DiagnoseError(f'{name}: ' + '; '.join(notes or check.problems)
+                                  + ' -- not diagnosed: fix the logger first')
 
     series = checked_series(bag, trip)
     checked_power(bag, trip)
