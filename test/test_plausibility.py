@@ -109,6 +109,24 @@ def test_a_late_or_early_power_is_named_and_the_suggestion_fixes_it(
     assert report['power']['rmse_kw'] > base['power']['rmse_kw'] + 3.0
 
 
+def test_a_clock_offset_beyond_the_lag_parameter_or_the_trip_is_named(trip: Any,
+                                                                      params: Any) -> None:
+    late = replay_report(dataclasses.replace(trip, power_t_s=trip.power_t_s + 30.0), params,
+                         bag='late')
+    assert late['power_checks']['best_lag_s'] == pytest.approx(30.05, abs=0.03)
+    notes = _checks(late)
+    assert len(notes) == 1 and notes[0].endswith(
+        'correct the dc_power clock (estimator.power_lag_s covers +-5 s)')
+    # An hour off (a time zone): nothing overlaps, nothing is compared, and the note says why.
+    hour = replay_report(dataclasses.replace(trip, power_t_s=trip.power_t_s + 3600.0), params,
+                         bag='hour')
+    assert hour['energy']['net_error_pct'] is None
+    assert hour['power_checks']['best_lag_s'] is None
+    overlap = [n for n in hour['notes'] if n.startswith('velocity and dc_power overlap')]
+    assert len(overlap) == 1 and 'overlap for 0 of 2167 s' in overlap[0]
+    assert 'clocks +3600 s apart?' in overlap[0]
+
+
 def test_streaming_and_vectorised_reports_carry_the_same_checks(trip: Any, params: Any) -> None:
     shifted = dataclasses.replace(trip, power_t_s=trip.power_t_s + 1.0, power_w=-trip.power_w)
     stream = score(run_replay(shifted, params), 'b')

@@ -44,14 +44,18 @@ UNIT_FACTOR = 5.0
 #: Shortest lag worth a note [s], and the RMSE share it must save.
 MIN_LAG_S = 0.3
 MIN_LAG_GAIN = 0.2
-#: Lags searched [s]: coarse grid over +-MAX_LAG_S, then two parabola steps around the best,
-#: rounded to FINE_STEP_S.
-MAX_LAG_S = 5.0
+#: Lags searched [s]: whole seconds over +-MAX_LAG_S on a 1 Hz grid, then a COARSE_STEP_S grid
+#: over +-1 s around the best, then two parabola steps, rounded to FINE_STEP_S.
+MAX_LAG_S = 60
 COARSE_STEP_S = 0.25
 FINE_STEP_S = 0.02
-#: Predictions used by the coarse search and by the refinement (every k-th, for speed).
+#: Predictions used by the quarter-second search and by the refinement (every k-th, for speed).
 COARSE_POINTS = 2000
 FINE_POINTS = 8000
+#: A lag counts on the 1 Hz grid only where at least this share of the grid is paired.
+MIN_OVERLAP = 0.5
+#: Largest lag ``estimator.power_lag_s`` takes [s] (its range in core.params).
+MAX_POWER_LAG_S = 5.0
 
 _PREFIX = {3: 'kW', 6: 'MW', 9: 'GW', -3: 'mW', -6: 'uW'}
 
@@ -158,38 +162,72 @@ def _rmse(t: FloatArray, pred: FloatArray, tp: FloatArray, pw: FloatArray, lag: 
     return float(np.sqrt(np.dot(d, d) / len(d)))
 
 
+def _whole_seconds_lag(t: FloatArray, p: FloatArray, tp: FloatArray, pw: FloatArray
+                       ) -> int | None:
+    """The whole-second lag in +-MAX_LAG_S with the least mean squared difference on a 1 Hz
+    grid (None: no lag pairs MIN_OVERLAP of the grid)."""
+    grid = np.arange(math.ceil(t[0]), math.floor(t[-1]) + 1.0)
+    if len(grid) < 20:
+        return None
+    pred = np.interp(grid, t, p)
+    lags = np.arange(-MAX_LAG_S, MAX_LAG_S + 1)
+    span = np.arange(grid[0] - MAX_LAG_S, grid[-1] + MAX_LAG_S + 1.0)
+    meas = np.interp(span, tp, pw)
+    meas[(span < tp[0]) | (span > tp[-1])] = np.nan
+    windows = np.lib.stride_tricks.sliding_window_view(meas, len(lags))  # [i, k]: lag k
+    d = windows - pred[:, None]
+    valid = np.isfinite(d)
+    count = valid.sum(axis=0)
+    mse = np.where(valid, d * d, 0.0).sum(axis=0) / np.maximum(count, 1)
+    mse[count < MIN_OVERLAP * len(grid)] = np.inf
+    k = int(np.argmin(mse))
+    return int(lags[k]) if math.isfinite(mse[k]) else None
+
+
 def lag_check(t_s: FloatArray, predicted_w: FloatArray, power_t_s: FloatArray,
               power_w: FloatArray) -> LagCheck | None:
     """Best shift of the measured power (accepted samples ``power_t_s``, ``power_w``) against
-    the predictions ``predicted_w`` at ``t_s``; None with fewer than 100 predictions inside the
-    measured span."""
+    the predictions ``predicted_w`` at ``t_s``, within +-:data:`MAX_LAG_S`; None with fewer than
+    100 predictions inside the measured span, or none paired at any lag."""
     t = np.asarray(t_s, dtype=np.float64)
     p = np.asarray(predicted_w, dtype=np.float64)
     tp = np.asarray(power_t_s, dtype=np.float64)
     pw = np.asarray(power_w, dtype=np.float64)
-    if len(tp) < 2:
+    if len(tp) < 2 or len(t) < 100:
         return None
-    inside = (t - MAX_LAG_S >= tp[0]) & (t + MAX_LAG_S <= tp[-1]) & np.isfinite(p)
-    t, p = t[inside], p[inside]
+    ok = np.isfinite(p)
+    t, p = t[ok], p[ok]
     if len(t) < 100:
         return None
-    step = max(len(t) // COARSE_POINTS, 1)
-    tc, pc = t[::step], p[::step]
-    coarse = np.arange(-MAX_LAG_S, MAX_LAG_S + 1e-9, COARSE_STEP_S)
-    errs = [_rmse(tc, pc, tp, pw, lag) for lag in coarse]
-    lag = float(coarse[int(np.argmin(errs))])
-    step = max(len(t) // FINE_POINTS, 1)
-    t, p = t[::step], p[::step]
-    # Refine on more points: the vertex of a parabola through the mean squared error at
-    # lag - h, lag, lag + h, twice (h = the coarse step, then a fifth of it).
+    seconds = _whole_seconds_lag(t, p, tp, pw)
+    if seconds is None:
+        return None
+
+    def paired(lag: float, points: int) -> tuple[FloatArray, FloatArray]:
+        # Predictions whose shifted time lies inside the measured span (with a margin).
+        inside = (t + lag - 1.5 >= tp[0]) & (t + lag + 1.5 <= tp[-1])
+        step = max(int(np.count_nonzero(inside)) // points, 1)
+        return t[inside][::step], p[inside][::step]
+
+    tc, pc = paired(seconds, COARSE_POINTS)
+    if len(tc) < 100:
+        return None
+    quarter = seconds + np.arange(-1.0, 1.0 + 1e-9, COARSE_STEP_S)
+    errs = [_rmse(tc, pc, tp, pw, lag) for lag in quarter]
+    lag = float(quarter[int(np.argmin(errs))])
+    tf, pf = paired(lag, FINE_POINTS)
+    # Refine: the vertex of a parabola through the mean squared error at lag - h, lag,
+    # lag + h, twice (h = the quarter-second step, then a fifth of it).
     for h in (COARSE_STEP_S, COARSE_STEP_S / 5.0):
-        e_lo, e_mid, e_hi = (_rmse(t, p, tp, pw, lag + d) ** 2 for d in (-h, 0.0, h))
+        e_lo, e_mid, e_hi = (_rmse(tf, pf, tp, pw, lag + d) ** 2 for d in (-h, 0.0, h))
         curve = e_lo - 2.0 * e_mid + e_hi
         if curve > 0.0:
             lag += min(max(0.5 * h * (e_lo - e_hi) / curve, -h), h)
-    lag = round(lag / FINE_STEP_S) * FINE_STEP_S
-    at_zero = _rmse(t, p, tp, pw, 0.0)
-    at_lag = min(_rmse(t, p, tp, pw, lag), at_zero) if abs(lag) > 0.0 else at_zero
-    lag = round(lag, 2)
+    lag = round(round(lag / FINE_STEP_S) * FINE_STEP_S, 2)
+    t0, p0 = paired(0.0, FINE_POINTS)
+    if len(t0) < 100:  # no overlap at the configured pairing: nothing to compare it with
+        return LagCheck(lag, math.nan, _rmse(tf, pf, tp, pw, lag) / 1e3, True)
+    at_zero = _rmse(t0, p0, tp, pw, 0.0)
+    at_lag = min(_rmse(tf, pf, tp, pw, lag), at_zero) if abs(lag) > 0.0 else at_zero
     significant = abs(lag) >= MIN_LAG_S and at_lag <= (1.0 - MIN_LAG_GAIN) * at_zero
     return LagCheck(lag, at_zero / 1e3, at_lag / 1e3, significant)

@@ -42,7 +42,8 @@ from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.estimator import SampleResult, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
-from busenergy_ros.core.plausibility import KMH_MATCH, energy_checks, kmh_scale, lag_check
+from busenergy_ros.core.plausibility import (KMH_MATCH, MAX_POWER_LAG_S, energy_checks,
+                                            kmh_scale, lag_check)
 from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
 from busenergy_ros.core.route import Route
@@ -558,6 +559,11 @@ def sampling_fit(result: ReplayResult) -> WindowFit | None:
                       median(dtp) if len(dtp) >= MIN_INTERVALS else None)
 
 
+#: The velocity and dc_power time spans overlapping less than this share of the velocity's
+#: get a note (a clock offset between the loggers).
+MIN_OVERLAP_SHARE = 0.5
+
+
 def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]]:
     """The report's ``power_checks`` block and its notes: is the measured power in W, with
     the CONTRACT's sign, and stamped in time with the speed
@@ -584,9 +590,21 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
     if lag is not None and lag.significant and not notes:
         configured = est.settings.power_lag_s
         when = 'later' if lag.lag_s > 0.0 else 'earlier'
+        total = configured + lag.lag_s
+        fix = (f'set estimator.power_lag_s {total:g}' if abs(total) <= MAX_POWER_LAG_S else
+               f'correct the dc_power clock (estimator.power_lag_s covers '
+               f'+-{MAX_POWER_LAG_S:g} s)')
         notes.append(f'measured dc_power fits the prediction best paired {abs(lag.lag_s):.2f} s '
                      f'{when} (RMSE {lag.rmse_kw:.1f} -> {lag.rmse_at_lag_kw:.1f} kW): a logger '
-                     f'or clock delay? set estimator.power_lag_s {configured + lag.lag_s:g}')
+                     f'or clock delay? {fix}')
+    if len(result.power_t_s) > 1 and len(result.t_s) > 1:
+        tv0, tv1 = float(result.t_s[0]), float(result.t_s[-1])
+        tp0, tp1 = float(result.power_t_s[0]), float(result.power_t_s[-1])
+        overlap = max(min(tv1, tp1) - max(tv0, tp0), 0.0)
+        if overlap < MIN_OVERLAP_SHARE * (tv1 - tv0):
+            notes.append(f'velocity and dc_power overlap for {overlap:.0f} of {tv1 - tv0:.0f} s '
+                         f'(velocity {tv0:.0f}..{tv1:.0f} s, dc_power {tp0:.0f}..{tp1:.0f} s):'
+                         f' clocks {tp0 - tv0:+.0f} s apart? only the overlap is compared')
     block = {
         'energy_scale': None if energy is None else energy.scale,
         'sign_inverted': None if energy is None else energy.sign_inverted,
