@@ -170,6 +170,31 @@ def test_fleet_json_and_a_self_contained_page(small: dict[str, Any]) -> None:
         assert f'id="v-{vid}"' in page
 
 
+def test_a_miswired_bus_shows_its_failed_input_checks(synth_fleet: Path, cluster: Any) -> None:
+    """A bus whose logger writes regeneration positive: its rows carry ``dc_power_sign``,
+    fleet.json counts it for that vehicle, and the page lists the trips."""
+    import dataclasses
+    from busenergy_ros.bagio import read_trip, write_trip_bag
+    trip = read_trip(synth_fleet / 'bus_healthy' / 'day002')
+    write_trip_bag(synth_fleet / 'miswired_day002',
+                   dataclasses.replace(trip, power_w=-trip.power_w), t0_ns=trip.t0_ns)
+    manifest = _write_manifest(synth_fleet / 'miswired.csv', 'bag,params,vehicle_id',
+                               ['bus_healthy/day001,params.yaml,bus_healthy',
+                                'miswired_day002,params.yaml,bus_miswired'])
+    out = synth_fleet / 'out_miswired'
+    run_fleet(manifest, out, client=cluster)
+    table = _read_csv(out / 'trips.csv')
+    assert [r['status'] for r in table] == ['ok', 'ok']
+    assert [r['input_warnings'] for r in table] == ['', 'dc_power_sign']
+    vehicles = json.loads((out / 'fleet.json').read_text())['vehicles']
+    assert vehicles['bus_healthy']['input_warnings'] == {}
+    assert vehicles['bus_miswired']['input_warnings'] == {'dc_power_sign': 1}
+    page = (out / 'fleet.html').read_text(encoding='utf-8')
+    assert 'Input checks failed on 1 trip(s): dc_power_sign ×1' in page
+    report = json.loads((out / 'reports' / '2.json').read_text())
+    assert any('sign-inverted' in n for n in report['notes'])
+
+
 def test_resume_skips_rows_whose_report_exists(small: dict[str, Any], tmp_path: Path,
                                                cluster: Any) -> None:
     out = tmp_path / 'out'

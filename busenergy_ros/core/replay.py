@@ -587,7 +587,9 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
             notes = [f'velocity looks logged in km/h: read as km/h, the predicted energy matches '
                      f'the measured (scale {kmh:.2f} instead of {energy.scale:.2f}; CONTRACT: '
                      'm/s)']
-    if lag is not None and lag.significant and not notes:
+    # A lag means something only for a power with the right sign and unit.
+    lag_counts = lag is not None and lag.significant and not notes
+    if lag is not None and lag_counts:
         configured = est.settings.power_lag_s
         when = 'later' if lag.lag_s > 0.0 else 'earlier'
         total = configured + lag.lag_s
@@ -612,7 +614,7 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
         'energy_scale_speed_as_kmh': kmh,
         'best_lag_s': None if lag is None else lag.lag_s,
         'rmse_at_best_lag_kw': None if lag is None else lag.rmse_at_lag_kw,
-        'lag_significant': None if lag is None else lag.significant,
+        'lag_significant': None if lag is None else lag_counts,
     }
     return block, notes
 

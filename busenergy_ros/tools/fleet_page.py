@@ -212,6 +212,18 @@ def build_page(summary: Mapping[str, Any], table: Sequence[Mapping[str, Any]]) -
             uri = _health_figure(plt, rows, h, vid)
             if uri:
                 out.append(f'<img alt="effects and parameters of {e(vid)}" src="{uri}">')
+        warned = [r for r in rows if r.get('input_warnings')]
+        if warned:
+            counts = ', '.join(f'{e(code)} ×{n}' for code, n in
+                               (v.get('input_warnings') or {}).items())
+            out.append(f'<p class=flag>Input checks failed on {len(warned)} trip(s): {counts} '
+                       '(the replay reports\' notes say what to fix).</p>')
+            out.append('<table><tr><th>row</th><th class=l>bag</th>'
+                       '<th class=l>input checks</th></tr>')
+            for r in warned:
+                out.append(f"<tr><td>{r['row']}</td><td class=l>{e(str(r['bag']))}</td>"
+                           f"<td class=l>{e(str(r['input_warnings']))}</td></tr>")
+            out.append('</table>')
         failed = [r for r in rows if r['status'] != 'ok']
         if failed:
             out.append('<table><tr><th>row</th><th class=l>bag</th><th class=l>status</th></tr>')
