@@ -212,3 +212,14 @@ def test_sparse_power_is_named_and_the_suggested_gap_rule_compares_the_trip() ->
     # seed 35; 1 Hz: +1.5 %), so the tolerance is 6 %.
     assert fixed['energy']['measured_net_kwh'] == pytest.approx(
         full['energy']['measured_net_kwh'], rel=0.06)
+
+
+def test_diagnose_reports_the_misfit_with_its_before_figures(two_hz: tuple[Any, Any, Any]
+                                                             ) -> None:
+    from busenergy_ros.core.diagnose_report import diagnose_trip
+    from busenergy_ros.tools.diagnose import _stdout_summary
+    trip, _, params = two_hz
+    report = diagnose_trip(trip, params, bag='two_hz').report
+    notes = [n for n in report['before']['notes'] if n.startswith('velocity every 0.5 s')]
+    assert len(notes) == 1 and 'estimator.derivative_window_samples 3' in notes[0]
+    assert f'note: {notes[0]}' in _stdout_summary(report)

@@ -66,7 +66,8 @@ def finite(x: Any) -> Any:
 def _blocks(result: ReplayResult, bag: str) -> dict[str, Any]:
     rep = score(result, bag)
     return {'bag': bag, 'energy': rep['energy'], 'power': rep['power'],
-            'energy_to_go': rep['energy_to_go'], 'rejected_samples': rep['rejected_samples']}
+            'energy_to_go': rep['energy_to_go'], 'rejected_samples': rep['rejected_samples'],
+            'notes': rep['notes']}
 
 
 def _drop_pct(before: float | None, after: float | None) -> float | None:

@@ -128,6 +128,7 @@ def _stdout_summary(report: dict[str, Any]) -> str:
         lines.append(f"  {e['name']} ({e['kind']}): {par}; {len(e['windows'])} window(s)")
     lines.append(f"evaluated on {report['evaluated_on']}:")
     lines.append(_table(report))
+    lines += [f'note: {note}' for note in report['before'].get('notes') or []]
     return '\n'.join(lines)
 
 
