@@ -6,14 +6,16 @@ the power negated, divided by 1000, stamped late or early.
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from busenergy_ros import bagio
 from busenergy_ros.core.live import LiveEstimator
-from busenergy_ros.core.plausibility import MIN_ENERGY_J, energy_checks, lag_check
+from busenergy_ros.core.plausibility import MIN_ENERGY_J, energy_checks, lag_check, unit_prefix
 from busenergy_ros.core.replay import replay_report, run_replay, score
 from busenergy_ros.core.settings import load_settings
 
@@ -159,11 +161,32 @@ def test_energy_checks_thresholds() -> None:
     assert five is not None and five.unit_error and five.unit_hint is None
 
 
-def test_lag_check_needs_enough_predictions() -> None:
-    import numpy as np
+def test_lag_check_needs_enough_predictions_and_a_misfit() -> None:
     t = np.arange(50) * 0.1
     assert lag_check(t, np.ones(50), t, np.ones(50)) is None
     assert lag_check(t, np.ones(50), t[:1], np.ones(1)) is None
+    # Identical or all-zero signals fit at every lag: no lag, nothing significant.
+    t = np.arange(3000) * 0.1
+    for signal in (np.zeros(3000), np.sin(t)):
+        check = lag_check(t, signal, t, signal)
+        assert check is not None and check.lag_s == 0.0 and not check.significant
+
+
+def test_unit_prefix_only_near_a_power_of_1000() -> None:
+    assert unit_prefix(0.000995) == 'kW' and unit_prefix(1.0e-6) == 'MW'
+    assert unit_prefix(1.0e3) == 'mW'
+    for scale in (0.003, 0.03, 0.1, 0.3, 1.0, 30.0, 0.0, math.nan):
+        assert unit_prefix(scale) is None, scale
+
+
+def test_a_power_that_stops_early_is_not_called_a_clock_offset(trip: Any, params: Any) -> None:
+    keep = trip.power_t_s < 700.0
+    early = replay_report(dataclasses.replace(trip, power_t_s=trip.power_t_s[keep],
+                                              power_w=trip.power_w[keep]), params, bag='early')
+    overlap = [n for n in early['notes'] if n.startswith('velocity and dc_power overlap')]
+    assert len(overlap) == 1
+    assert 'dc_power covers only part of the trip; only the overlap is compared' in overlap[0]
+    assert 'clocks' not in overlap[0]
 
 
 def _node_estimation(trip: Any, params: Any, power_w: Any) -> Any:
@@ -206,6 +229,9 @@ def test_fleet_rows_carry_the_failed_checks(trip: Any, params: Any) -> None:
     assert input_warnings(faulty) == ['dc_power_sign', 'dc_power_unit']
     assert input_warnings(late) == ['dc_power_lag']
     assert input_warnings({'sampling': {'fits': False}, 'power_checks': None}) == ['input_rates']
+    kmh = replay_report(dataclasses.replace(trip, velocity_mps=trip.velocity_mps * 3.6), params,
+                        bag='kmh')
+    assert input_warnings(kmh) == ['velocity_kmh']
 
 
 @pytest.mark.parametrize(('method', 'value', 'hint'), [
@@ -214,6 +240,7 @@ def test_fleet_rows_carry_the_failed_checks(trip: Any, params: Any) -> None:
     ('on_pressure', 1012.5, ' (in hPa?)'),
     ('on_pressure', 101.25, ' (in kPa?)'),
     ('on_humidity', 75.0, ' (in percent?)'),
+    ('on_humidity', 1.03, ''),  # a saturated sensor in fog, not percent
     ('on_pressure', 3.0e6, ''),
 ])
 def test_a_weather_value_in_another_unit_is_rejected_with_a_hint(params: Any, method: str,

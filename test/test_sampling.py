@@ -51,7 +51,7 @@ def test_the_defaults_are_the_design_spans_at_10_hz() -> None:
 @pytest.mark.parametrize(('interval_s', 'window', 'order', 'deriv', 'gap'), [
     (1.0, 5, 3, 3, 2.5),      # telematics at 1 Hz: order capped at window - 2, gaps widened
     (0.5, 7, 5, 3, 1.25),
-    (0.2, 17, 5, 7, 1.0),
+    (0.2, 17, 5, 5, 1.0),
     (0.02, 151, 5, 51, 1.0),
     (0.005, 199, 5, 199, 1.0),  # 200 Hz: the parameters' bound, not 601
 ])
@@ -60,18 +60,35 @@ def test_suggestions_give_the_design_spans(interval_s: float, window: int, order
     fit = window_fit(interval_s, *_defaults())
     assert fit.suggested == {'filter_window_samples': window, 'filter_polynomial_order': order,
                              'derivative_window_samples': deriv, 'max_gap_s': gap}
-    # A suggestion is a valid parameter set, and it fits (except beyond the bound).
+    # A suggestion is a valid parameter set, and it fits (at 200 Hz the bound of 199 samples,
+    # 1 s, is as close as the parameters get and counts as fitting).
     for key, value in fit.suggested.items():
         spec = PARAMS_BY_NAME[f'estimator.{key}']
         assert spec.min <= value <= spec.max, key
     again = window_fit(interval_s, window, order, deriv, gap)
-    assert again.fits == (interval_s >= 0.01)
+    assert again.fits
     note = fit.note()
     assert note is not None and f'estimator.filter_window_samples {window}' in note
     assert ('max_gap_s 1 s is shorter' in note) == (interval_s > 1.0 / 1.5)
     # The note names only what changes.
     assert ('estimator.filter_polynomial_order' in note) == (order != 5)
     assert ('estimator.max_gap_s' in note) == (gap != 1.0)
+
+
+def test_every_rate_from_250_hz_to_a_third_of_a_hz_fits_with_its_suggestion() -> None:
+    """Round trip over a sweep of intervals: the suggested values fit when checked again, and a
+    misfit always names a change (at the slowest and fastest rates the nearest window is as
+    good as it gets and counts as fitting)."""
+    for dt in np.exp(np.linspace(np.log(0.004), np.log(3.0), 400)):
+        fit = window_fit(float(dt), *_defaults())
+        s = fit.suggested
+        again = window_fit(float(dt), int(s['filter_window_samples']),
+                           int(s['filter_polynomial_order']),
+                           int(s['derivative_window_samples']), float(s['max_gap_s']))
+        assert again.fits, (dt, again.problems)
+        assert fit.fits or fit.changes(), dt
+        note = fit.note()
+        assert note is None or not note.endswith('set '), note
 
 
 def test_window_bound_is_the_parameters_bound() -> None:

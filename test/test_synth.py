@@ -127,16 +127,97 @@ def test_baseline_switches_effects() -> None:
     assert np.all(np.abs(np.diff(truth.fine['elevation_m'])) < 0.05)
 
 
+def _close(a: object, b: object, rel: float = 1e-9) -> bool:
+    """Equal, numbers to ``rel`` (recursively through JSON-like and message structures)."""
+    import dataclasses
+    import math
+    if isinstance(a, bool) or isinstance(b, bool) or isinstance(a, str) or isinstance(b, str):
+        return a == b
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return a == b or (math.isnan(a) and math.isnan(b)) or abs(a - b) <= rel * max(
+            abs(a), abs(b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k], rel) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_close(x, y, rel) for x, y in zip(a, b, strict=True))
+    if isinstance(a, np.ndarray) and isinstance(b, np.ndarray):
+        return a.shape == b.shape and bool(np.allclose(a, b, rtol=rel, atol=0.0))
+    if dataclasses.is_dataclass(a) and type(a).__name__ == type(b).__name__:  # two typestores
+        return all(_close(getattr(a, f.name), getattr(b, f.name), rel)
+                   for f in dataclasses.fields(a))
+    return a == b
+
+
+def _cells(text: str) -> list[list[object]]:
+    def cell(x: str) -> object:
+        try:
+            return float(x)
+        except ValueError:
+            return x
+    return [[cell(x) for x in line.split(',')] for line in text.splitlines()]
+
+
+def _same_content(a: Path, b: Path) -> bool:
+    """The bytes, or -- where numbers may differ in the last bit between CPUs' vector paths --
+    the same numbers to 1e-9 relative: JSON, CSV (also gzipped), YAML and MCAP messages."""
+    import gzip
+    import json
+    if a.read_bytes() == b.read_bytes():
+        return True
+    name = a.name
+    if name.endswith('.json'):
+        return _close(json.loads(a.read_text()), json.loads(b.read_text()))
+    if name.endswith('.csv'):
+        return _close(_cells(a.read_text()), _cells(b.read_text()))
+    if name.endswith('.csv.gz'):
+        return _close(_cells(gzip.decompress(a.read_bytes()).decode()),
+                      _cells(gzip.decompress(b.read_bytes()).decode()))
+    if name.endswith('.yaml'):
+        import yaml
+        return _close(yaml.safe_load(a.read_text()), yaml.safe_load(b.read_text()))
+    if name.endswith('.mcap'):
+        from rosbags.highlevel import AnyReader
+
+        def messages(bag: Path) -> list[tuple[str, int, object]]:
+            with AnyReader([bag.parent]) as reader:
+                return [(c.topic, t, reader.deserialize(raw, c.msgtype))
+                        for c, t, raw in reader.messages()]
+        return _close(messages(a), messages(b))
+    return False
+
+
 def test_bundled_files_regenerate_bit_for_bit(tmp_path: Path) -> None:
     """``python -m busenergy_ros.synth.generate --out .`` reproduces every bundled SYNTHETIC
-    file byte for byte (README, bags/README): a change of the generator, the plant or the core
-    arithmetic it uses must come with the regenerated files. Until 17 Dec 2026 the trips' truth
-    JSON lacked six plant fields and the dyno bag differed in the last bit of 41 powers."""
+    file (README, bags/README): a change of the generator, the plant or the core arithmetic it
+    uses must come with the regenerated files. Bytes here; numbers to 1e-9 relative on another
+    CPU, whose vector paths may round a last bit differently. Until 17 Dec 2026 the trips'
+    truth JSON lacked six plant fields and the dyno bag differed in the last bit of 41 powers
+    (a code change: the bytes differed on this machine)."""
     from busenergy_ros.synth.generate import generate_all
     generate_all(tmp_path, log=False)
     root = Path(__file__).resolve().parents[1]
     written = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob('*') if p.is_file())
     assert len(written) > 20
-    differ = [str(rel) for rel in written
-              if (root / rel).read_bytes() != (tmp_path / rel).read_bytes()]
+    differ = [str(rel) for rel in written if not _same_content(root / rel, tmp_path / rel)]
     assert not differ, differ
+
+
+def test_the_content_comparison_sees_a_changed_number(tmp_path: Path) -> None:
+    a, b = tmp_path / 'a.csv', tmp_path / 'b.csv'
+    a.write_text('t,v\n0.0,1.0\n')
+    b.write_text('t,v\n0.0,1.0000000000001\n')
+    assert _same_content(a, b)
+    b.write_text('t,v\n0.0,1.001\n')
+    assert not _same_content(a, b)
+    ja, jb = tmp_path / 'a.json', tmp_path / 'b.json'
+    ja.write_text('{"x": [1.0, "s"]}')
+    jb.write_text('{"x": [1.0, "t"]}')
+    assert not _same_content(ja, jb)
+    from busenergy_ros.bagio import write_float64_topics
+    t = np.arange(5) * 0.1
+    values = np.linspace(1.0, 2.0, 5)
+    for name, v in (('ref', values), ('ulp', np.nextafter(values, 3.0)), ('off', values + 1e-3)):
+        write_float64_topics(tmp_path / name, 10**18, {'/x': (t, v)})
+    ref = next((tmp_path / 'ref').glob('*.mcap'))
+    assert _same_content(ref, next((tmp_path / 'ulp').glob('*.mcap')))
+    assert not _same_content(ref, next((tmp_path / 'off').glob('*.mcap')))

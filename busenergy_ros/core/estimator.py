@@ -366,7 +366,8 @@ _WEATHER_UNITS: dict[str, tuple[tuple[str, Callable[[float], float]], ...]] = {
                     ('degrees Fahrenheit', lambda x: (x - 32.0) * 5.0 / 9.0)),
     'pressure': (('hPa', lambda x: 100.0 * x), ('kPa', lambda x: 1000.0 * x),
                  ('bar', lambda x: 1.0e5 * x)),
-    'relative humidity': (('percent', lambda x: x / 100.0),),
+    # A fraction a little above 1 is a saturated sensor (fog), not percent.
+    'relative humidity': (('percent', lambda x: x / 100.0 if x > 1.5 else math.nan),),
 }
 
 

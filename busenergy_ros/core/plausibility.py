@@ -54,9 +54,14 @@ COARSE_POINTS = 2000
 FINE_POINTS = 8000
 #: A lag counts on the 1 Hz grid only where at least this share of the grid is paired.
 MIN_OVERLAP = 0.5
+#: Lags per block of the 1 Hz search (its memory: grid points x this).
+LAG_CHUNK = 16
 #: Largest lag ``estimator.power_lag_s`` takes [s] (its range in core.params).
 MAX_POWER_LAG_S = 5.0
 
+#: A scale counts as a unit prefix within this factor of a power of 1000 (the model's own error
+#: and the physics the model lacks stay well inside it).
+PREFIX_TOLERANCE = 2.0
 _PREFIX = {3: 'kW', 6: 'MW', 9: 'GW', -3: 'mW', -6: 'uW'}
 
 
@@ -82,6 +87,19 @@ class EnergyCheck:
         return not 1.0 / UNIT_FACTOR <= self.scale <= UNIT_FACTOR
 
 
+def unit_prefix(scale: float) -> str | None:
+    """``'kW'`` etc. when ``scale`` (measured / predicted) lies within a factor of
+    :data:`PREFIX_TOLERANCE` of a power of 1000 (a value logged in that unit instead of W),
+    else None."""
+    if not (scale > 0.0 and math.isfinite(scale)):
+        return None
+    exponent = math.log10(1.0 / scale)
+    k = 3 * round(exponent / 3)
+    if abs(exponent - k) > math.log10(PREFIX_TOLERANCE):
+        return None
+    return _PREFIX.get(k)
+
+
 def energy_checks(pred_discharged_j: float, pred_regenerated_j: float,
                   meas_discharged_j: float, meas_regenerated_j: float) -> EnergyCheck | None:
     """Sign and unit checks from the energies on one basis; None while the predicted energy is
@@ -95,7 +113,7 @@ def energy_checks(pred_discharged_j: float, pred_regenerated_j: float,
     problems: list[str] = []
     hint = None
     if not 1.0 / UNIT_FACTOR <= scale <= UNIT_FACTOR:
-        hint = _PREFIX.get(3 * round(math.log10(1.0 / scale) / 3)) if scale > 0.0 else None
+        hint = unit_prefix(scale)
         problems.append(f'measured dc_power energy is {scale:.3g} times the predicted'
                         + (f': logged in {hint} instead of W?' if hint else
                            ': a unit or scale error?'))
@@ -118,19 +136,36 @@ KMH_PER_MPS = 3.6
 KMH_MATCH = 1.5
 
 
+def covered_by_power(t_s: FloatArray, power_t_s: FloatArray, max_gap_s: float
+                     ) -> npt.NDArray[np.bool_]:
+    """Which times ``t_s`` lie inside the measured power's span and not in one of its gaps
+    (an interval between power samples longer than ``max_gap_s``): the basis on which the
+    two energies can be compared."""
+    t = np.asarray(t_s, dtype=np.float64)
+    tp = np.asarray(power_t_s, dtype=np.float64)
+    if len(tp) < 2:
+        return np.zeros(t.shape, dtype=bool)
+    k = np.searchsorted(tp, t, side='right')
+    inside = (k > 0) & (k < len(tp))
+    kk = np.clip(k, 1, len(tp) - 1)
+    return inside & ((tp[kk] - tp[kk - 1]) <= max_gap_s)
+
+
 def kmh_scale(power_w: Callable[[FloatArray, FloatArray], FloatArray], t_s: FloatArray,
               speed_mps: FloatArray, accel_mps2: FloatArray, max_gap_s: float,
-              meas_discharged_j: float, meas_regenerated_j: float) -> float | None:
+              power_t_s: FloatArray, meas_discharged_j: float,
+              meas_regenerated_j: float) -> float | None:
     """Measured / predicted energy if the speed had been logged in km/h: the predictions'
     speed and acceleration divided by 3.6 (``power_w(speed, accel)``: the declared model at the
-    samples' grade and air density), each held to the next prediction (gaps over
-    ``max_gap_s`` left out, as the common basis does). None without two predictions."""
+    samples' grade and air density), each held to the next prediction, on the time the
+    measured power covers (gaps over ``max_gap_s`` in either stream left out, as the common
+    basis does). None without two predictions or any predicted energy."""
     t = np.asarray(t_s, dtype=np.float64)
     if len(t) < 2:
         return None
     p = power_w(np.asarray(speed_mps) / KMH_PER_MPS, np.asarray(accel_mps2) / KMH_PER_MPS)
     dt = np.diff(t, append=t[-1])
-    dt[dt > max_gap_s] = 0.0
+    dt[(dt > max_gap_s) | ~covered_by_power(t, power_t_s, max_gap_s)] = 0.0
     total = float(np.sum(np.abs(p) * dt))
     if not total > 0.0:
         return None
@@ -175,13 +210,21 @@ def _whole_seconds_lag(t: FloatArray, p: FloatArray, tp: FloatArray, pw: FloatAr
     meas = np.interp(span, tp, pw)
     meas[(span < tp[0]) | (span > tp[-1])] = np.nan
     windows = np.lib.stride_tricks.sliding_window_view(meas, len(lags))  # [i, k]: lag k
-    d = windows - pred[:, None]
-    valid = np.isfinite(d)
-    count = valid.sum(axis=0)
-    mse = np.where(valid, d * d, 0.0).sum(axis=0) / np.maximum(count, 1)
+    mse = np.empty(len(lags))
+    count = np.empty(len(lags))
+    for k0 in range(0, len(lags), LAG_CHUNK):  # chunks of lags: memory ~ grid x LAG_CHUNK
+        d = windows[:, k0:k0 + LAG_CHUNK] - pred[:, None]
+        valid = np.isfinite(d)
+        count[k0:k0 + LAG_CHUNK] = valid.sum(axis=0)
+        mse[k0:k0 + LAG_CHUNK] = np.where(valid, d * d, 0.0).sum(axis=0)
+    mse /= np.maximum(count, 1.0)
     mse[count < MIN_OVERLAP * len(grid)] = np.inf
-    k = int(np.argmin(mse))
-    return int(lags[k]) if math.isfinite(mse[k]) else None
+    best = float(np.min(mse))
+    if not math.isfinite(best):
+        return None
+    # Of the lags as good as the best (within 0.1 %), the smallest shift.
+    near = np.flatnonzero(mse <= best * 1.001)
+    return int(lags[near[np.argmin(np.abs(lags[near]))]])
 
 
 def lag_check(t_s: FloatArray, predicted_w: FloatArray, power_t_s: FloatArray,
@@ -213,8 +256,10 @@ def lag_check(t_s: FloatArray, predicted_w: FloatArray, power_t_s: FloatArray,
     if len(tc) < 100:
         return None
     quarter = seconds + np.arange(-1.0, 1.0 + 1e-9, COARSE_STEP_S)
-    errs = [_rmse(tc, pc, tp, pw, lag) for lag in quarter]
-    lag = float(quarter[int(np.argmin(errs))])
+    quarter = quarter[np.abs(quarter) <= MAX_LAG_S]
+    errs = np.array([_rmse(tc, pc, tp, pw, lag) for lag in quarter])
+    near = np.flatnonzero(errs <= np.min(errs) * 1.0005)  # ties: the smallest shift
+    lag = float(quarter[near[np.argmin(np.abs(quarter[near]))]])
     tf, pf = paired(lag, FINE_POINTS)
     # Refine: the vertex of a parabola through the mean squared error at lag - h, lag,
     # lag + h, twice (h = the quarter-second step, then a fifth of it).
@@ -223,11 +268,13 @@ def lag_check(t_s: FloatArray, predicted_w: FloatArray, power_t_s: FloatArray,
         curve = e_lo - 2.0 * e_mid + e_hi
         if curve > 0.0:
             lag += min(max(0.5 * h * (e_lo - e_hi) / curve, -h), h)
-    lag = round(round(lag / FINE_STEP_S) * FINE_STEP_S, 2)
+    lag = round(round(min(max(lag, -MAX_LAG_S), MAX_LAG_S) / FINE_STEP_S) * FINE_STEP_S, 2)
     t0, p0 = paired(0.0, FINE_POINTS)
     if len(t0) < 100:  # no overlap at the configured pairing: nothing to compare it with
         return LagCheck(lag, math.nan, _rmse(tf, pf, tp, pw, lag) / 1e3, True)
     at_zero = _rmse(t0, p0, tp, pw, 0.0)
     at_lag = min(_rmse(tf, pf, tp, pw, lag), at_zero) if abs(lag) > 0.0 else at_zero
-    significant = abs(lag) >= MIN_LAG_S and at_lag <= (1.0 - MIN_LAG_GAIN) * at_zero
+    # A lag must lower a real misfit: identical (or all-zero) signals fit at every lag.
+    significant = (abs(lag) >= MIN_LAG_S and at_zero > 0.0
+                   and at_lag < (1.0 - MIN_LAG_GAIN) * at_zero)
     return LagCheck(lag, at_zero / 1e3, at_lag / 1e3, significant)

@@ -582,7 +582,7 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
         grade, rho = result.grade[:n], result.rho_kg_m3[:n]
         kmh = kmh_scale(lambda v, a: model.power_w(v, a, grade, rho), result.t_s,
                         result.speed_mps[:n], result.accel_mps2[:n], est.settings.max_gap_s,
-                        md, mr)
+                        result.power_t_s, md, mr)
         if kmh is not None and 1.0 / KMH_MATCH <= kmh <= KMH_MATCH:
             notes = [f'velocity looks logged in km/h: read as km/h, the predicted energy matches '
                      f'the measured (scale {kmh:.2f} instead of {energy.scale:.2f}; CONTRACT: '
@@ -596,17 +596,25 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
         fix = (f'set estimator.power_lag_s {total:g}' if abs(total) <= MAX_POWER_LAG_S else
                f'correct the dc_power clock (estimator.power_lag_s covers '
                f'+-{MAX_POWER_LAG_S:g} s)')
+        rmse = (f'RMSE {lag.rmse_kw:.1f} -> {lag.rmse_at_lag_kw:.1f} kW'
+                if math.isfinite(lag.rmse_kw) else
+                f'RMSE {lag.rmse_at_lag_kw:.1f} kW there, no overlap without it')
         notes.append(f'measured dc_power fits the prediction best paired {abs(lag.lag_s):.2f} s '
-                     f'{when} (RMSE {lag.rmse_kw:.1f} -> {lag.rmse_at_lag_kw:.1f} kW): a logger '
-                     f'or clock delay? {fix}')
+                     f'{when} ({rmse}): a logger or clock delay? {fix}')
     if len(result.power_t_s) > 1 and len(result.t_s) > 1:
         tv0, tv1 = float(result.t_s[0]), float(result.t_s[-1])
         tp0, tp1 = float(result.power_t_s[0]), float(result.power_t_s[-1])
         overlap = max(min(tv1, tp1) - max(tv0, tp0), 0.0)
         if overlap < MIN_OVERLAP_SHARE * (tv1 - tv0):
+            # Both ends shifted alike: one clock is off; otherwise the power stopped early or
+            # started late (the HV system off while the speed kept coming).
+            shift = tp0 - tv0
+            alike = abs(shift - (tp1 - tv1)) <= max(60.0, 0.1 * (tv1 - tv0))
+            why = (f'clocks {shift:+.0f} s apart?' if alike else
+                   'dc_power covers only part of the trip;')
             notes.append(f'velocity and dc_power overlap for {overlap:.0f} of {tv1 - tv0:.0f} s '
                          f'(velocity {tv0:.0f}..{tv1:.0f} s, dc_power {tp0:.0f}..{tp1:.0f} s):'
-                         f' clocks {tp0 - tv0:+.0f} s apart? only the overlap is compared')
+                         f' {why} only the overlap is compared')
     block = {
         'energy_scale': None if energy is None else energy.scale,
         'sign_inverted': None if energy is None else energy.sign_inverted,

@@ -60,7 +60,7 @@ from busenergy_ros.core.adaptation import (MIN_DRIVE_POWER_W, MIN_SPEED_MPS, WAR
 from busenergy_ros.core.estimator import (FilterSettings, accept_speed_samples, predict_trip,
                                           rho_at)
 from busenergy_ros.core.model import VehicleModel
-from busenergy_ros.core.plausibility import energy_checks
+from busenergy_ros.core.plausibility import covered_by_power, energy_checks
 from busenergy_ros.core.replay import TripSignals
 from busenergy_ros.core.route import Route
 
@@ -275,9 +275,12 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
                                                                      pdt, 0.0))))
         measured = float(e_cum[-1])
         # A sign-inverted or wrongly scaled power is a logger fault: refused, not learned.
-        held_p = np.where(pdt <= settings.max_gap_s, pdt, 0.0)
-        check = energy_checks(float(np.sum(np.maximum(pred.power_w, 0.0) * held)),
-                              float(np.sum(np.maximum(-pred.power_w, 0.0) * held)),
+        # Both energies on the time the measured power covers, the estimator's rejections out.
+        usable = np.abs(pw[1:]) <= settings.max_abs_power_w
+        held_p = np.where((pdt <= settings.max_gap_s) & usable, pdt, 0.0)
+        held_c = np.where(covered_by_power(pred.t_model_s, pt, settings.max_gap_s), held, 0.0)
+        check = energy_checks(float(np.sum(np.maximum(pred.power_w, 0.0) * held_c)),
+                              float(np.sum(np.maximum(-pred.power_w, 0.0) * held_c)),
                               float(np.sum(np.maximum(pw[1:], 0.0) * held_p)),
                               float(np.sum(np.maximum(-pw[1:], 0.0) * held_p)))
         if check is not None and (check.sign_inverted or check.unit_error):

@@ -6,9 +6,10 @@ The defaults were chosen at 10 Hz, where the filter's 31 samples span 3.0 s: lon
 average the speed noise, short enough to follow the jerk corners (README, power fidelity). A
 logger at another rate changes the span and with it the physics of the filter, silently: at
 2 Hz the same 31 samples span 15 s and smear every acceleration phase (on the SYNTHETIC city
-trips −4.4 / −6.5 pp of discharged / regenerated energy against the declared model on the
-noise-free speed), at 50 Hz they span 0.6 s and the power RMSE doubles; at 1 Hz most intervals
-exceed ``max_gap_s`` = 1 s and count as gaps (``bench/bench_rates.py``).
+trips −4.3 / −6.7 % of discharged / regenerated energy against the declared model on the
+plant's true motion), at 50 Hz they span 0.6 s and the power RMSE is 2.4 times the 3 s
+window's; at 1 Hz most intervals exceed ``max_gap_s`` = 1 s and count as gaps
+(``bench/bench_rates.py``).
 
 This module states the time spans the defaults stand for (:data:`DESIGN_FILTER_SPAN_S`,
 :data:`DESIGN_DERIVATIVE_SPAN_S`, :data:`GAP_INTERVALS`) and, from a median sample interval,
@@ -45,12 +46,10 @@ MAX_WINDOW_SAMPLES = 200
 
 
 def odd_window(span_s: float, interval_s: float) -> int:
-    """The odd sample count (3 to :data:`MAX_WINDOW_SAMPLES` - 1) whose window spans about
-    ``span_s`` at ``interval_s``."""
-    n = int(round(min(span_s / interval_s, MAX_WINDOW_SAMPLES)))
-    n += 1
-    if n % 2 == 0:
-        n += 1
+    """The odd sample count (3 to :data:`MAX_WINDOW_SAMPLES` - 1) whose window spans closest to
+    ``span_s`` at ``interval_s``: the nearest even number of intervals, plus one."""
+    half = round(min(span_s / interval_s, MAX_WINDOW_SAMPLES) / 2.0)
+    n = 2 * int(half) + 1
     while n > MAX_WINDOW_SAMPLES:
         n -= 2
     return max(n, 3)
@@ -65,8 +64,9 @@ class WindowFit:
         power_median_interval_s: Median interval between accepted DC power samples [s]
             (None: not known).
         filter_window_span_s: Time span of ``estimator.filter_window_samples`` there [s].
-        fits: The span is within :data:`SPAN_TOLERANCE` of :data:`DESIGN_FILTER_SPAN_S` and
-            ``max_gap_s`` holds at least :data:`MIN_GAP_INTERVALS` intervals of either stream.
+        fits: The span is within :data:`SPAN_TOLERANCE` of :data:`DESIGN_FILTER_SPAN_S` (or
+            no other window is closer at this rate) and ``max_gap_s`` holds at least
+            :data:`MIN_GAP_INTERVALS` intervals of either stream.
         suggested: Parameter name (without ``estimator.``) -> value giving the design spans at
             these intervals.
         current: The same parameters as set.
@@ -136,14 +136,17 @@ def window_fit(median_interval_s: float, filter_window_samples: int, polynomial_
     span = (filter_window_samples - 1) * dt
     problems = []
     lo, hi = SPAN_TOLERANCE
-    if not lo * DESIGN_FILTER_SPAN_S <= span <= hi * DESIGN_FILTER_SPAN_S:
+    n = odd_window(DESIGN_FILTER_SPAN_S, dt)
+    # Outside the band, and another window would be closer (at a very slow or very fast rate
+    # no window reaches it: the nearest one is then as good as it gets).
+    if (not lo * DESIGN_FILTER_SPAN_S <= span <= hi * DESIGN_FILTER_SPAN_S
+            and filter_window_samples != n):
         problems.append(f'the speed filter\'s {filter_window_samples} samples span {span:.3g} s, '
                         f'designed for {DESIGN_FILTER_SPAN_S:g} s')
     for interval, stream in ((dt, 'velocity'), (dtp, 'dc_power')):
         if interval is not None and max_gap_s < MIN_GAP_INTERVALS * interval:
             problems.append(f'max_gap_s {max_gap_s:g} s is shorter than {MIN_GAP_INTERVALS:g} '
                             f'{stream} intervals, so most of them count as gaps')
-    n = odd_window(DESIGN_FILTER_SPAN_S, dt)
     longest = max(dt, dtp or 0.0)
     suggested: dict[str, float | int] = {
         'filter_window_samples': n,
