@@ -47,6 +47,9 @@ def bags(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     for name, power in (('negated', -trip.power_w), ('kw', trip.power_w / 1e3)):
         write_trip_bag(d / name, trip.__class__(**{**trip.__dict__, 'power_w': power}))
         out[name] = d / name
+    mph = trip.__class__(**{**trip.__dict__, 'velocity_mps': trip.velocity_mps / 0.44704})
+    write_trip_bag(d / 'mph', mph)
+    out['mph'] = d / 'mph'
     return out
 
 
@@ -101,6 +104,7 @@ def test_end_to_end_finds_the_ramp_and_learns_a_route(bags: dict[str, Path],
     ('still', 'no motion'), ('nopower', 'dc_power'),
     ('negated', 'measured dc_power looks sign-inverted'),
     ('kw', 'logged in kW instead of W? -- not diagnosed: fix the logger first'),
+    ('mph', 'velocity looks logged in mph'),
 ])
 def test_degenerate_trips_exit_2_and_write_nothing(bags: dict[str, Path], tmp_path: Path,
                                                    capsys: pytest.CaptureFixture[str],

@@ -73,20 +73,27 @@ def test_sign_and_unit_faults_are_named(trip: Any, params: Any, fault: str, expe
     assert block['unit_hint'] == ('kW' if 'kW' in fault else 'MW' if 'MW' in fault else None)
 
 
-def test_velocity_in_kmh_is_named_instead_of_the_power(trip: Any, params: Any) -> None:
-    kmh = replay_report(dataclasses.replace(trip, velocity_mps=trip.velocity_mps * 3.6), params,
-                        bag='kmh')
-    block = kmh['power_checks']
-    assert block['energy_scale'] == pytest.approx(0.11, abs=0.02)
-    # Read as km/h the prediction matches the measurement (SYNTHETIC: 1.02).
-    assert block['energy_scale_speed_as_kmh'] == pytest.approx(1.0, abs=0.1)
-    notes = [n for n in kmh['notes'] if 'km/h' in n or 'dc_power' in n]
-    assert len(notes) == 1 and notes[0].startswith('velocity looks logged in km/h'), notes
-    # A factor of 2 is neither a unit nor km/h: nothing is claimed.
+@pytest.mark.parametrize(('unit', 'per_mps', 'scale'), [('km/h', 3.6, 0.11),
+                                                         ('mph', 2.23694, 0.25)])
+def test_a_speed_in_another_unit_is_named_instead_of_the_power(trip: Any, params: Any,
+                                                               unit: str, per_mps: float,
+                                                               scale: float) -> None:
+    report = replay_report(dataclasses.replace(trip, velocity_mps=trip.velocity_mps * per_mps),
+                           params, bag=unit)
+    block = report['power_checks']
+    assert block['energy_scale'] == pytest.approx(scale, abs=0.02)
+    # Read in that unit the prediction matches the measurement (SYNTHETIC: 1.02 for km/h).
+    assert block['speed_unit_hint'] == unit
+    assert block['energy_scale_in_speed_unit'] == pytest.approx(1.0, abs=0.1)
+    notes = [n for n in report['notes'] if unit in n or 'dc_power' in n]
+    assert len(notes) == 1 and notes[0].startswith(f'velocity looks logged in {unit}'), notes
+
+
+def test_a_factor_that_is_no_unit_is_not_named(trip: Any, params: Any) -> None:
     double = replay_report(dataclasses.replace(trip, velocity_mps=trip.velocity_mps * 2.0),
                            params, bag='double')
-    assert double['power_checks']['energy_scale_speed_as_kmh'] is None
-    assert not any('km/h' in n for n in double['notes'])
+    assert double['power_checks']['speed_unit_hint'] is None
+    assert not any('logged in' in n for n in double['notes'])
 
 
 @pytest.mark.parametrize('shift_s', [0.4, 1.0, -0.7, 3.0])
@@ -231,7 +238,7 @@ def test_fleet_rows_carry_the_failed_checks(trip: Any, params: Any) -> None:
     assert input_warnings({'sampling': {'fits': False}, 'power_checks': None}) == ['input_rates']
     kmh = replay_report(dataclasses.replace(trip, velocity_mps=trip.velocity_mps * 3.6), params,
                         bag='kmh')
-    assert input_warnings(kmh) == ['velocity_kmh']
+    assert input_warnings(kmh) == ['velocity_unit']
 
 
 @pytest.mark.parametrize(('method', 'value', 'hint'), [

@@ -105,16 +105,18 @@ def diagnose_trip(trip: TripSignals, settings: Settings, *, bag: str,
             raise D.DiagnoseError(f'{name}: {err}') from err
 
     def checked_power(name: str, data: TripSignals) -> None:
-        # A sign-inverted or wrongly scaled dc_power (or a speed in km/h) is a logger fault,
-        # not an effect: fitted, it came out as -6000 kg and a drive efficiency of 1.25.
+        # A sign-inverted or wrongly scaled dc_power (or a speed in km/h or mph) is a logger
+        # fault, not an effect: fitted, it came out as -6000 kg and a drive efficiency of 1.25.
         result = replay_vectorized(data, settings, adaptation=False)
         est = result.live.estimator
         check = energy_checks(est.compared_predicted.discharged_j,
                               est.compared_predicted.regenerated_j,
                               est.compared_measured.discharged_j,
                               est.compared_measured.regenerated_j)
-        if check is not None and (check.sign_inverted or check.unit_error):
-            _, notes = power_checks(result)  # the same words as replay's (km/h named)
+        if check is None:
+            return
+        block, notes = power_checks(result)  # the same words as replay's
+        if check.sign_inverted or check.unit_error or (block or {}).get('speed_unit_hint'):
             raise D.DiagnoseError(f'{name}: ' + '; '.join(notes or check.problems)
                                   + ' -- not diagnosed: fix the logger first')
 

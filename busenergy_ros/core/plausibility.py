@@ -11,8 +11,9 @@ sensor's convention, and name the likely cause:
   per-message cost): the measured split *crossed* (measured discharged against predicted
   regenerated and vice versa) fits much better than the direct one -> the sign is inverted;
   the measured energy is a power of 1000 off the predicted -> a unit prefix (kW, MW, mW).
-- :func:`kmh_scale` (offline): when the energy is off by a factor that is no power of 1000,
-  the prediction with the speed read as km/h: a match names the velocity's unit instead.
+- :func:`speed_unit` (offline): when the energy is off by 2.5x or more and no unit prefix of
+  the power explains it, the prediction with the speed read as km/h or mph: a match names the
+  velocity's unit instead.
 - :func:`lag_check` (offline, ``replay``): the shift of the measured power against the
   prediction that minimises the RMSE, from a coarse then a fine grid; when it is at least
   :data:`MIN_LAG_S` and lowers the RMSE by :data:`MIN_LAG_GAIN`, the note names
@@ -130,10 +131,14 @@ def energy_checks(pred_discharged_j: float, pred_regenerated_j: float,
     return EnergyCheck(scale, inverted, hint, tuple(problems))
 
 
-#: Speed logged in km/h instead of m/s.
-KMH_PER_MPS = 3.6
-#: The km/h reading must bring the energy scale this close to 1 (either way).
-KMH_MATCH = 1.5
+#: Speeds logged in another unit than m/s: (unit, value in that unit per m/s).
+SPEED_UNITS: tuple[tuple[str, float], ...] = (('km/h', 3.6), ('mph', 1.0 / 0.44704))
+#: The speed's unit is questioned when the energy scale is off by this factor or more.
+SPEED_CHECK_FACTOR = 2.5
+#: Read in the other unit, the energy scale must come this close to 1 (either way). On the
+#: bundled SYNTHETIC trips the right unit gives 0.985-1.017, the nearest wrong factors (a speed
+#: doubled read as mph, tripled or quadrupled read as km/h) 1.20, 1.41 and 0.81.
+SPEED_MATCH = 1.12
 
 
 def covered_by_power(t_s: FloatArray, power_t_s: FloatArray, max_gap_s: float
@@ -151,25 +156,44 @@ def covered_by_power(t_s: FloatArray, power_t_s: FloatArray, max_gap_s: float
     return inside & ((tp[kk] - tp[kk - 1]) <= max_gap_s)
 
 
-def kmh_scale(power_w: Callable[[FloatArray, FloatArray], FloatArray], t_s: FloatArray,
-              speed_mps: FloatArray, accel_mps2: FloatArray, max_gap_s: float,
-              power_t_s: FloatArray, meas_discharged_j: float,
-              meas_regenerated_j: float) -> float | None:
-    """Measured / predicted energy if the speed had been logged in km/h: the predictions'
-    speed and acceleration divided by 3.6 (``power_w(speed, accel)``: the declared model at the
-    samples' grade and air density), each held to the next prediction, on the time the
-    measured power covers (gaps over ``max_gap_s`` in either stream left out, as the common
-    basis does). None without two predictions or any predicted energy."""
+def speed_unit_scale(power_w: Callable[[FloatArray, FloatArray], FloatArray],
+                     t_s: FloatArray, speed_mps: FloatArray, accel_mps2: FloatArray,
+                     per_mps: float, max_gap_s: float, power_t_s: FloatArray,
+                     meas_discharged_j: float, meas_regenerated_j: float) -> float | None:
+    """Measured / predicted energy if the speed had been logged in a unit with ``per_mps``
+    units per m/s (km/h: 3.6): the predictions' speed and acceleration divided by it
+    (``power_w(speed, accel)``: the declared model at the samples' grade and air density),
+    each held to the next prediction, on the time the measured power covers (gaps over
+    ``max_gap_s`` in either stream left out, as the common basis does). None without two
+    predictions or any predicted energy."""
     t = np.asarray(t_s, dtype=np.float64)
     if len(t) < 2:
         return None
-    p = power_w(np.asarray(speed_mps) / KMH_PER_MPS, np.asarray(accel_mps2) / KMH_PER_MPS)
+    p = power_w(np.asarray(speed_mps) / per_mps, np.asarray(accel_mps2) / per_mps)
     dt = np.diff(t, append=t[-1])
     dt[(dt > max_gap_s) | ~covered_by_power(t, power_t_s, max_gap_s)] = 0.0
     total = float(np.sum(np.abs(p) * dt))
     if not total > 0.0:
         return None
     return (meas_discharged_j + meas_regenerated_j) / total
+
+
+def speed_unit(check: EnergyCheck, scale_in: Callable[[float], float | None]
+               ) -> tuple[str, float] | None:
+    """The unit of :data:`SPEED_UNITS` the speed looks logged in, and the energy scale with it
+    (``scale_in(per_mps)``: :func:`speed_unit_scale` of the trip); None when the energy scale
+    is within :data:`SPEED_CHECK_FACTOR`, the power is sign-inverted or a unit prefix of the
+    power explains it, or no unit brings the scale within :data:`SPEED_MATCH` of 1."""
+    if (check.sign_inverted or check.unit_hint is not None
+            or 1.0 / SPEED_CHECK_FACTOR <= check.scale <= SPEED_CHECK_FACTOR):
+        return None
+    best: tuple[str, float] | None = None
+    for unit, per_mps in SPEED_UNITS:
+        scale = scale_in(per_mps)
+        if scale is not None and 1.0 / SPEED_MATCH <= scale <= SPEED_MATCH and (
+                best is None or abs(math.log(scale)) < abs(math.log(best[1]))):
+            best = (unit, scale)
+    return best
 
 
 @dataclass(frozen=True)

@@ -42,8 +42,8 @@ from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.estimator import SampleResult, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
-from busenergy_ros.core.plausibility import (KMH_MATCH, MAX_POWER_LAG_S, energy_checks,
-                                            kmh_scale, lag_check)
+from busenergy_ros.core.plausibility import (MAX_POWER_LAG_S, energy_checks, lag_check,
+                                            speed_unit, speed_unit_scale)
 from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
 from busenergy_ros.core.route import Route
@@ -576,17 +576,17 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
     energy = energy_checks(pd, pr, md, mr)
     lag = lag_check(result.t_s, result.predicted_w, result.power_t_s, result.power_w)
     notes = [] if energy is None else list(energy.problems)
-    kmh = None
-    if energy is not None and energy.unit_error and energy.unit_hint is None:
+    unit = None
+    if energy is not None:
         model, n = result.live.model, len(result.t_s)
         grade, rho = result.grade[:n], result.rho_kg_m3[:n]
-        kmh = kmh_scale(lambda v, a: model.power_w(v, a, grade, rho), result.t_s,
-                        result.speed_mps[:n], result.accel_mps2[:n], est.settings.max_gap_s,
-                        result.power_t_s, md, mr)
-        if kmh is not None and 1.0 / KMH_MATCH <= kmh <= KMH_MATCH:
-            notes = [f'velocity looks logged in km/h: read as km/h, the predicted energy matches '
-                     f'the measured (scale {kmh:.2f} instead of {energy.scale:.2f}; CONTRACT: '
-                     'm/s)']
+        unit = speed_unit(energy, lambda per_mps: speed_unit_scale(
+            lambda v, a: model.power_w(v, a, grade, rho), result.t_s, result.speed_mps[:n],
+            result.accel_mps2[:n], per_mps, est.settings.max_gap_s, result.power_t_s, md, mr))
+        if unit is not None:
+            notes = [f'velocity looks logged in {unit[0]}: read as {unit[0]}, the predicted '
+                     f'energy matches the measured (scale {unit[1]:.2f} instead of '
+                     f'{energy.scale:.2f}; CONTRACT: m/s)']
     # A lag means something only for a power with the right sign and unit.
     lag_counts = lag is not None and lag.significant and not notes
     if lag is not None and lag_counts:
@@ -619,7 +619,8 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
         'energy_scale': None if energy is None else energy.scale,
         'sign_inverted': None if energy is None else energy.sign_inverted,
         'unit_hint': None if energy is None else energy.unit_hint,
-        'energy_scale_speed_as_kmh': kmh,
+        'speed_unit_hint': None if unit is None else unit[0],
+        'energy_scale_in_speed_unit': None if unit is None else unit[1],
         'best_lag_s': None if lag is None else lag.lag_s,
         'rmse_at_best_lag_kw': None if lag is None else lag.rmse_at_lag_kw,
         'lag_significant': None if lag is None else lag_counts,

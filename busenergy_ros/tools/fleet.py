@@ -333,18 +333,17 @@ def empty_row(task: RowTask, status: str, vehicle_id: str | None = None) -> dict
 
 def input_warnings(report: Mapping[str, Any]) -> list[str]:
     """Short codes of the replay report's input checks that failed: ``dc_power_sign``,
-    ``dc_power_unit``, ``velocity_kmh``, ``dc_power_lag`` (``power_checks``), ``input_rates``
+    ``dc_power_unit``, ``velocity_unit``, ``dc_power_lag`` (``power_checks``), ``input_rates``
     (``sampling``)."""
-    from busenergy_ros.core.plausibility import KMH_MATCH, UNIT_FACTOR
+    from busenergy_ros.core.plausibility import UNIT_FACTOR
     checks = report.get('power_checks') or {}
     sampling = report.get('sampling') or {}
     scale = checks.get('energy_scale')
     codes = []
     if checks.get('sign_inverted'):
         codes.append('dc_power_sign')
-    kmh = checks.get('energy_scale_speed_as_kmh')
-    if kmh is not None and 1.0 / KMH_MATCH <= kmh <= KMH_MATCH:
-        codes.append('velocity_kmh')
+    if checks.get('speed_unit_hint'):
+        codes.append('velocity_unit')
     elif checks.get('unit_hint') or (scale is not None
                                      and not 1.0 / UNIT_FACTOR <= scale <= UNIT_FACTOR):
         codes.append('dc_power_unit')
