@@ -17,7 +17,7 @@ from busenergy_ros.core import diagnose as D
 from busenergy_ros.core.estimator import FilterSettings
 from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.params import validate_params
-from busenergy_ros.core.plausibility import energy_checks
+from busenergy_ros.core.plausibility import split_checks
 from busenergy_ros.core.replay import (ReplayResult, TripSignals, power_checks,
                                       replay_vectorized, score)
 from busenergy_ros.core.route import Route
@@ -109,10 +109,7 @@ def diagnose_trip(trip: TripSignals, settings: Settings, *, bag: str,
         # fault, not an effect: fitted, it came out as -6000 kg and a drive efficiency of 1.25.
         result = replay_vectorized(data, settings, adaptation=False)
         est = result.live.estimator
-        check = energy_checks(est.compared_predicted.discharged_j,
-                              est.compared_predicted.regenerated_j,
-                              est.compared_measured.discharged_j,
-                              est.compared_measured.regenerated_j)
+        check = split_checks(est.compared_predicted, est.compared_measured)
         if check is None:
             return
         block, notes = power_checks(result)  # the same words as replay's

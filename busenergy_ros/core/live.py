@@ -54,7 +54,7 @@ from busenergy_ros.core.energy_to_go import (ALL_CLASS, BAND_SIGMA, DrivingClass
 from busenergy_ros.core.estimator import SampleResult, StreamingEstimator, reject_speed_reason
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.params import ParamError
-from busenergy_ros.core.plausibility import energy_checks
+from busenergy_ros.core.plausibility import split_checks
 from busenergy_ros.core.route import Route
 from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
@@ -943,10 +943,7 @@ class LiveEstimator:
         ev['energy_error_pct'] = _fmt(100.0 * (c_pred - c_meas) / c_meas if have_meas
                                       else None)
         ev['energy_compared_s'] = _fmt(est.compared_s)
-        check = energy_checks(est.compared_predicted.discharged_j,
-                              est.compared_predicted.regenerated_j,
-                              est.compared_measured.discharged_j,
-                              est.compared_measured.regenerated_j)
+        check = split_checks(est.compared_predicted, est.compared_measured)
         ev['dc_power_energy_scale'] = _fmt(None if check is None else check.scale)
         if check is not None and check.sign_inverted:
             estimation.add(WARN, 'measured dc_power looks sign-inverted')

@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -129,6 +130,20 @@ def energy_checks(pred_discharged_j: float, pred_regenerated_j: float,
                         'the predicted regenerated one and vice versa (CONTRACT: W, positive '
                         'while discharging)')
     return EnergyCheck(scale, inverted, hint, tuple(problems))
+
+
+class EnergySplit(Protocol):
+    """Discharged and regenerated energy [J] (the estimator's ``EnergyTotals``)."""
+
+    discharged_j: float
+    regenerated_j: float
+
+
+def split_checks(predicted: EnergySplit, measured: EnergySplit) -> EnergyCheck | None:
+    """:func:`energy_checks` of a predicted and a measured split on one basis (e.g. the
+    estimator's ``compared_predicted`` and ``compared_measured``)."""
+    return energy_checks(predicted.discharged_j, predicted.regenerated_j,
+                         measured.discharged_j, measured.regenerated_j)
 
 
 #: Speeds logged in another unit than m/s: (unit, value in that unit per m/s).
