@@ -304,3 +304,51 @@ def test_mass_per_stop_to_stop_segment(setup: Setup) -> None:
     assert len(got) >= 6
     assert float(np.corrcoef(got, want)[0, 1]) >= 0.8
     assert float(np.median(np.abs(np.array(got) - want))) <= 800.0
+
+
+@pytest.mark.parametrize('delay_s', [0.0, 0.08])
+def test_sub_sample_power_lag_is_measured_not_named(setup: Setup, delay_s: float) -> None:
+    # A pure delay of the measured power below MIN_LAG_S (no sensor time constant here):
+    # not a time_shift effect, but measured (the plant's sampling adds ~0.01 s of its own:
+    # 0.014 s found for no delay, 0.083 s for 0.08 s) and carried over as
+    # estimator.power_lag_s once it is TIMING_MIN_S from the declared 0.
+    trip, _ = generate_trip(setup.route_truth, PlantConfig.baseline(
+        power_sensor_tau_s=0.0, power_lag_s=delay_s), seed=SEED_LEARN)
+    _, diag = _diagnose(setup, trip)
+    assert diag.names == ['none']
+    lag = diag.timing['power_lag_s']
+    assert abs(lag - delay_s) <= 0.02, diag.timing
+    learned = D.learned_values(setup.params.values, diag)
+    if abs(lag) >= D.TIMING_MIN_S:
+        assert learned['estimator.power_lag_s'] == pytest.approx(lag)
+    else:
+        assert learned['estimator.power_lag_s'] == setup.params.values['estimator.power_lag_s']
+    if delay_s:
+        assert diag.timing['sse_drop_pct'] > 10.0  # a 0.08 s lag is a fifth of the SSE
+
+
+def test_carried_over_power_lag_lowers_the_online_mass_bias(setup: Setup) -> None:
+    # The power sensor's 0.05 s time constant (the plant's default) read as a late power:
+    # the online mass adapter on the evaluation trip, pairing each acceleration with the
+    # power measured at the same instant, comes out low (doc/diagnose.md). With the lag the
+    # diagnosis measured on the learning trip it comes out closer to the truth.
+    trip, _ = generate_trip(setup.route_truth, PlantConfig.baseline(extra_mass_kg=3000.0),
+                            seed=SEED_LEARN)
+    _, diag = _diagnose(setup, trip)
+    assert diag.names == ['mass']
+    assert 0.04 <= diag.timing['power_lag_s'] <= 0.08, diag.timing
+    trip2, truth2 = generate_trip(setup.route_truth, PlantConfig.baseline(extra_mass_kg=2000.0),
+                                  seed=SEED_EVAL)
+    true_kg = float(np.mean(truth2.mass_kg))
+    errors = {}
+    for carried in (True, False):
+        learned, learned_route = _learned(setup, diag)
+        if not carried:
+            learned = learned.with_values({'estimator.power_lag_s': 0.0})
+        _, _, reest = D.before_after(trip2, setup.params, setup.route, learned,
+                                     learned_route, diag, causal=True)
+        errors[carried] = reest['mass_kg'] - true_kg
+    # Measured: -428 kg with the power paired at the instant, -190 kg with the 0.058 s lag.
+    assert errors[False] < -100.0  # the bias this removes part of
+    assert errors[True] - errors[False] >= 100.0, errors
+    assert abs(errors[True]) < abs(errors[False])

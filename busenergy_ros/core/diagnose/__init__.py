@@ -32,7 +32,7 @@ from busenergy_ros.core.diagnose.grade import (
                                                  grade_windows,
                                                  route_with_grades,
 )
-from busenergy_ros.core.diagnose.selection import Diagnosis, diagnose, learned_values
+from busenergy_ros.core.diagnose.selection import TIMING_MIN_S, Diagnosis, diagnose, learned_values
 from busenergy_ros.core.diagnose.series import (
                                                  POWER_PAIRING_S,
                                                  DiagnoseError,
@@ -50,5 +50,5 @@ __all__ = ['EFFECTS', 'EFFECT_NAMES', 'POWER_PAIRING_S', 'ROUTE_KIND', 'TRIP_KIN
            'DiagnoseError', 'Diagnosis', 'Effect', 'Fit', 'Piecewise', 'Series', 'Spec',
            'autocorrelation_time_s', 'before_after', 'build_series', 'centred_line', 'diagnose',
            'effective_efficiencies', 'energies_j', 'grade_profile', 'grade_windows',
-           'learned_values', 'noise_std_w', 'predict', 'route_with_grades',
+           'TIMING_MIN_S', 'learned_values', 'noise_std_w', 'predict', 'route_with_grades',
            'segment_residual']

@@ -595,6 +595,20 @@ class Mass(Effect):
         return MassTracker(adapter, door_std_kg=max(spread, MIN_DOOR_STD_KG))
 
 
+def lag_misfit(series: Series, spec: Spec, mask: BoolArray) -> Callable[[float], float]:
+    """SSE of the measured power against ``spec``'s prediction shifted by a lag [s] (linear
+    between samples; ``spec``'s own lag left out), for :class:`TimeShift` and the timing
+    nuisance (:func:`~busenergy_ros.core.diagnose.selection.timing_nuisance`)."""
+    p0 = predict(series, replace(spec, lag_s=0.0))
+    t = series.t_s
+    meas = series.meas_w[mask]
+
+    def f(lag: float) -> float:
+        r = meas - np.interp(t - lag, t, p0)[mask]
+        return float(np.dot(r, r))
+    return f
+
+
 class TimeShift(Effect):
     """Measured power lags (or leads) the speed: residual = P(t - L) - P(t); moves no energy."""
 
@@ -602,14 +616,7 @@ class TimeShift(Effect):
     param_keys = {'lag_s': 'estimator.power_lag_s'}
 
     def fit(self, series: Series, spec: Spec, mask: BoolArray) -> Fit:
-        p0 = predict(series, replace(spec, lag_s=0.0))
-        t = series.t_s
-        meas = series.meas_w[mask]
-
-        def f(lag: float) -> float:
-            r = meas - np.interp(t - lag, t, p0)[mask]
-            return float(np.dot(r, r))
-        lag = search(f, -2.0, 3.0, grid=51)
+        lag = search(lag_misfit(series, spec, mask), -2.0, 3.0, grid=51)
         return Fit(self, replace(spec, lag_s=lag), {'lag_s': lag})
 
     def undo(self, spec: Spec, base: Spec) -> Spec:

@@ -38,7 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from busenergy_ros.core.diagnose.effects import EFFECTS, Effect, Fit
+from busenergy_ros.core.diagnose.effects import (EFFECTS, MIN_LAG_S, Effect, Fit, TimeShift,
+                                                 lag_misfit)
 from busenergy_ros.core.diagnose.grade import grade_profile, grade_windows
 from busenergy_ros.core.diagnose.series import (
     BoolArray,
@@ -64,6 +65,9 @@ CALIBRATION_UNCERTAINTY = 0.015
 CALIBRATION_SSE_FACTOR = 1.0
 CALIBRATION_FLOOR_FACTOR = 1.5
 CALIBRATED_FIELDS = ('mass_kg', 'drag_coefficient', 'rolling_resistance_coefficient')
+#: A sub-sample lag of the measured power at least this far from the declared
+#: ``estimator.power_lag_s`` is carried over as the logger's timing (:func:`timing_nuisance`) [s].
+TIMING_MIN_S = 0.01
 
 
 def time_folds(series: Series, k: int) -> list[BoolArray]:
@@ -131,6 +135,8 @@ class Diagnosis:
         calibration: The nuisance fit within the calibration uncertainty: relative change of
             mass, C_d and f_r, the uncertainty, and the energy floor it sets [%].
         start: The declared model with the calibration nuisance (where selection starts).
+        timing: The sub-sample lag of the measured power behind the diagnosed model
+            (:func:`timing_nuisance`); empty when ``time_shift`` was named.
     """
 
     effects: list[Fit]
@@ -144,6 +150,7 @@ class Diagnosis:
     profile_windows: list[tuple[float, float]] = field(default_factory=list)
     calibration: dict[str, float] = field(default_factory=dict)
     start: Spec | None = None
+    timing: dict[str, float] = field(default_factory=dict)
 
     @property
     def names(self) -> list[str]:
@@ -548,8 +555,33 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
         chosen, spec = prune(series, start, chosen, spec, ok, floors, energy_share)
     for fit in chosen:
         fit.effect.finish(series, base, spec, fit, ok)
+    timing = ({} if any(isinstance(f.effect, TimeShift) for f in chosen)
+              else timing_nuisance(series, spec, ok))
     return Diagnosis(chosen, spec, base, noise, tau, candidates, segs, profile, pwins,
-                     calibration, start)
+                     calibration, start, timing)
+
+
+def timing_nuisance(series: Series, spec: Spec, mask: BoolArray) -> dict[str, float]:
+    """The lag of the measured power behind the diagnosed model's prediction, below a sample.
+
+    A lag under :data:`~busenergy_ros.core.diagnose.effects.MIN_LAG_S` moves no energy and is
+    not named (``time_shift``), but it is the logger's timing -- the power sensor's own time
+    constant, a CAN latency -- and it biases what pairs the power with the speed at one instant:
+    the online mass adapter (the power of an acceleration onset read 0.05 s late gives about
+    -1 % mass, doc/diagnose.md). Measured like ``time_shift`` (the SSE of the measured power
+    against the prediction shifted, linear between samples; the series pairs them without a
+    lag) within +-MIN_LAG_S of the spec's lag; :func:`learned_values` carries it over as
+    ``estimator.power_lag_s`` when the declared value is below MIN_LAG_S and at least
+    :data:`TIMING_MIN_S` away from it.
+
+    Returns:
+        ``power_lag_s`` (the lag found [s]) and ``sse_drop_pct`` (against no lag).
+    """
+    f = lag_misfit(series, spec, mask)
+    lag = search(f, spec.lag_s - MIN_LAG_S, spec.lag_s + MIN_LAG_S, grid=21)
+    at_zero = f(0.0)
+    drop = 100.0 * (at_zero - f(lag)) / at_zero if at_zero > 0 else 0.0
+    return {'power_lag_s': lag, 'sse_drop_pct': drop}
 
 
 def refine(series: Series, start: Spec, chosen: list[Fit], spec: Spec,
@@ -608,4 +640,9 @@ def learned_values(values: dict[str, Any], diag: Diagnosis) -> dict[str, Any]:
     out = dict(values)
     for fit in diag.effects:
         out.update(fit.effect.learned(diag.spec))
+    lag = diag.timing.get('power_lag_s')
+    declared = float(values.get('estimator.power_lag_s') or 0.0)
+    if (lag is not None and abs(declared) < MIN_LAG_S
+            and abs(lag - declared) >= TIMING_MIN_S):
+        out['estimator.power_lag_s'] = float(lag)
     return out
