@@ -44,6 +44,64 @@ def test_aux_tracker_follows_an_on_step_and_dates_it(tmp_path: Path) -> None:
     assert steps and 150.0 <= steps[0] <= 152.0   # detected within 2 s, never before
 
 
+def _fr_tracker(steady_s: float) -> ScalarTracker:
+    return ScalarTracker('rolling_resistance', 'rolling_resistance_coefficient', 0.0085,
+                         0.004, 0.0004, 1000.0, (0.0005, 0.05),
+                         lambda v, a, p: v > 3.0 and abs(a) < 0.3 and p > 0.0,
+                         power_pairing='centre', steady_s=steady_s)
+
+
+def test_steady_tracker_uses_only_samples_inside_a_steady_stretch(tmp_path: Path) -> None:
+    # Cruise at 10 m/s; every 5 s a 1.5 s launch whose first second the filter's (3 s)
+    # acceleration still reads as cruise (0) while the power already climbs (by 3 kW, within
+    # the outlier gate), and whose last 0.5 s read |a| = 0.6 > 0.3. Every sample used: the
+    # estimate sits high; with steady_s = 1 s no sample within 1 s of the out-of-cruise ones
+    # is used, each use waits 1 s, and the estimate is the true f_r.
+    model = VehicleModel.from_settings(_params(tmp_path))
+    true_fr = 0.0100
+    plant = model.with_changes(rolling_resistance_coefficient=true_fr)
+    means = {}
+    for steady in (0.0, 1.0):
+        tr = _fr_tracker(steady)
+        assert tr.power_pairing == 'centre'
+        used_t: list[float] = []
+        bad_t: list[float] = []
+        history: list[float] = []
+        step = tr._step
+
+        def spy(m: VehicleModel, s: TrackerSample, step: object = step,
+                used_t: list[float] = used_t) -> None:
+            used_t.append(s.t_s)
+            step(m, s)  # type: ignore[operator]
+        tr._step = spy  # type: ignore[method-assign]
+        for k in range(6000):
+            t = 0.1 * k
+            phase = t % 5.0
+            burst = phase >= 3.5
+            a = 0.6 if phase >= 4.5 else 0.0
+            if a > 0.3:
+                bad_t.append(t)
+            p = plant.power_scalar(10.0, 0.02 if burst and a == 0.0 else a, 0.0, 1.2)
+            tr.update(model.with_changes(**tr.changes()),
+                      TrackerSample(t, 10.0, a, 0.0, 1.2, p))
+            history.append(tr.theta)
+        means[steady] = float(np.mean(history[3000:]))
+        if steady:
+            bad = np.array(bad_t)
+            near = [t for t in used_t if np.min(np.abs(bad - t)) < 1.0 - 1e-9]
+            assert used_t and not near  # nothing within 1 s of a sample outside cruise
+            assert max(used_t) <= 0.1 * 5999 - 1.0 + 1e-9  # each use waits 1 s
+    # Measured: 1.046 x and 1.000 x the true f_r.
+    assert means[0.0] > 1.025 * true_fr
+    assert means[1.0] == pytest.approx(true_fr, rel=0.005)
+
+
+def test_scalar_tracker_refuses_an_unknown_pairing() -> None:
+    with pytest.raises(ValueError, match='power_pairing'):
+        ScalarTracker('x', 'aux_power_w', 0.0, 1.0, 0.1, 1.0, (0.0, 1.0),
+                      lambda v, a, p: True, power_pairing='later')
+
+
 def test_mass_tracker_reopens_only_after_a_stop(tmp_path: Path) -> None:
     model = VehicleModel.from_settings(_params(tmp_path))
     tr = MassTracker(OnlineAdapter(model), door_std_kg=2000.0)

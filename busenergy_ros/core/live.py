@@ -495,11 +495,13 @@ class LiveEstimator:
             # centre, as the node's own adaptation does: the newest power, 1.5 s later, set
             # against each acceleration was read as mass (+1950 kg on a +1950 kg trip:
             # SYNTHETIC scenario mass_const_ce, net energy +14.2 % after diagnose; -2.0 % with
-            # the centre). The cruise and standstill trackers (f_r, wind, aux) keep the newest
-            # power: with the centre, on test_diagnose's SYNTHETIC trips, f_r ends at 0.0110
-            # and the wind at 6.3 m/s for a true 0.0103 and 5 m/s (newest: 0.0093, 4.4 m/s)
-            # and the regenerated energy on B at -2.2 / -2.4 % (newest: -0.9 / -1.8 %); why
-            # is not pinned down (doc/diagnose.md).
+            # the centre). The cruise trackers (f_r, wind) take the centre too, but only on
+            # samples that stay in cruise for ScalarTracker.steady_s before and after: the
+            # filter's 3 s acceleration lets the first second of a launch or a braking pass as
+            # cruise while the power then already climbs or falls (on test_diagnose's
+            # SYNTHETIC trips f_r ended at 0.0110 and the wind at 6.3 m/s for a true 0.0103
+            # and 5 m/s with the centre alone, 0.0093 and 4.4 with the newest power; 0.0102
+            # and 4.8 now). The standstill tracker (aux) keeps the newest power.
             p_new, t_p = est.last_measured_power_w, est.power_t_last_s
             newest = None
             if p_new is not None and t_p is not None and abs(t_s - t_p) <= POWER_PAIRING_S:

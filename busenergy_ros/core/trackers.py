@@ -11,7 +11,11 @@ online adaptation use these same classes.
 - :class:`ScalarTracker`: Kalman filter of one model field on the model's sensitivity
   ``J = dP/dtheta`` (central difference through the full model), with forgetting, an outlier
   gate and a CUSUM change detector: a run of innovations of one sign (a step: the HVAC
-  switching on) re-opens the covariance so the estimate follows the step at once.
+  switching on) re-opens the covariance so the estimate follows the step at once. A tracker of
+  a steady regime (cruise: rolling resistance, wind) uses a sample only when every sample
+  within ``steady_s`` of it is in that regime too, so it waits ``steady_s``: the filter's
+  acceleration is a 3 s average, and the first second of a launch or of a braking still reads
+  as cruise (|a| < 0.3 m/s^2) while the power at that instant already climbs or falls.
 - :class:`MassTracker`: the node's :class:`~busenergy_ros.core.adaptation.OnlineAdapter`
   (RLS of mass and f_r on the wheel force); doors open only at stops, so after every standstill
   of at least :data:`MIN_STOP_S` the mass covariance is re-opened (:meth:`OnlineAdapter.
@@ -22,6 +26,7 @@ Per-sample work is plain Python arithmetic (three scalar model evaluations per t
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
@@ -92,14 +97,20 @@ class ScalarTracker:
         use: Which samples inform it: ``use(speed_mps, accel_mps2, power_w)``.
         forgetting: Covariance inflation ``1 / forgetting`` per used sample.
         detect_steps: Run the CUSUM change detector.
+        power_pairing: ``'newest'`` or ``'centre'`` (:class:`EffectTracker`).
+        steady_s: Use a sample only once every sample within this time of it [s] has passed
+            ``use`` (0: each sample as it comes).
     """
-
-    power_pairing = 'newest'
 
     def __init__(self, name: str, field: str, theta0: float, std0: float, step: float,
                  noise_w: float, bounds: tuple[float, float],
                  use: Callable[[float, float, float], bool], forgetting: float = 0.9995,
-                 detect_steps: bool = False) -> None:
+                 detect_steps: bool = False, power_pairing: str = 'newest',
+                 steady_s: float = 0.0) -> None:
+        if power_pairing not in ('newest', 'centre'):
+            raise ValueError(f"power_pairing must be 'newest' or 'centre', not {power_pairing!r}")
+        self.power_pairing = power_pairing
+        self.steady_s = steady_s
         self.name = name
         self.field = field
         self.theta0 = theta0
@@ -119,6 +130,9 @@ class ScalarTracker:
         self.samples = 0
         self._g_hi = self._g_lo = 0.0
         self._changes: list[float] = []
+        # Samples of the last 2 steady_s, whether each passed use(), and those not yet decided.
+        self._recent: deque[tuple[float, bool]] = deque()
+        self._waiting: deque[TrackerSample] = deque()
 
     def changes(self) -> dict[str, float]:
         """``{field: estimate}``."""
@@ -129,10 +143,31 @@ class ScalarTracker:
         return list(self._changes)
 
     def update(self, model: VehicleModel, sample: TrackerSample) -> None:
-        """One Kalman step on the sample (skipped when ``use`` says no)."""
-        v, a, p_meas = sample.speed_mps, sample.accel_mps2, sample.power_w
-        if not self.use(v, a, p_meas):
+        """One Kalman step on the sample (skipped when ``use`` says no); with ``steady_s``, on
+        each waiting sample whose neighbours within ``steady_s`` are now all known."""
+        ok = self.use(sample.speed_mps, sample.accel_mps2, sample.power_w)
+        if self.steady_s <= 0.0:
+            if ok:
+                self._step(model, sample)
             return
+        t_new, span = sample.t_s, self.steady_s
+        recent, waiting = self._recent, self._waiting
+        if recent and t_new <= recent[-1][0]:  # time went back (a new timeline): start over
+            recent.clear()
+            waiting.clear()
+        recent.append((t_new, ok))
+        if ok:
+            waiting.append(sample)
+        while waiting and waiting[0].t_s <= t_new - span:
+            cand = waiting.popleft()
+            t_c = cand.t_s
+            if all(o for t, o in recent if abs(t - t_c) <= span):
+                self._step(model, cand)
+        while recent and recent[0][0] < t_new - 2.0 * span:
+            recent.popleft()
+
+    def _step(self, model: VehicleModel, sample: TrackerSample) -> None:
+        v, a, p_meas = sample.speed_mps, sample.accel_mps2, sample.power_w
         g, rho = sample.grade, sample.rho_kg_m3
         f, th, h = self.field, self.theta, self.step
         p_hi = model.with_changes(**{f: th + h}).power_scalar(v, a, g, rho)

@@ -51,6 +51,9 @@ TRIP_KIND = 'trip'
 ROUTE_KIND = 'route/vehicle'
 GRADE_FIT_MARGIN_M = 300.0
 MIN_LAG_S = 0.2
+#: The cruise trackers (rolling resistance, wind) use a sample only when the speed has been in
+#: cruise for this long before and after it [s] (ScalarTracker.steady_s).
+CRUISE_STEADY_S = 1.0
 MIN_SEGMENT_SAMPLES = 50
 MIN_SEGMENT_SPEED_MPS = 3.0
 MIN_DOOR_STD_KG = 300.0
@@ -379,7 +382,8 @@ class RollingResistance(_ModelParamEffect):
         fr = start.rolling_resistance_coefficient
         return ScalarTracker(self.name, 'rolling_resistance_coefficient', fr, 0.5 * fr,
                              0.05 * fr, max(noise_w, 3000.0), (0.0005, 0.05),
-                             lambda v, a, p: v > 3.0 and abs(a) < 0.3 and p > 0.0)
+                             lambda v, a, p: v > 3.0 and abs(a) < 0.3 and p > 0.0,
+                             power_pairing='centre', steady_s=CRUISE_STEADY_S)
 
 
 class Headwind(_ModelParamEffect):
@@ -396,7 +400,8 @@ class Headwind(_ModelParamEffect):
                 fit: Fit) -> EffectTracker | None:
         return ScalarTracker(self.name, 'headwind_mps', start.headwind_mps, 5.0, 0.2,
                              max(noise_w, 3000.0), (-30.0, 30.0),
-                             lambda v, a, p: v > 6.0 and abs(a) < 0.3 and p > 0.0)
+                             lambda v, a, p: v > 6.0 and abs(a) < 0.3 and p > 0.0,
+                             power_pairing='centre', steady_s=CRUISE_STEADY_S)
 
 
 class RegenLimit(_ModelParamEffect):
