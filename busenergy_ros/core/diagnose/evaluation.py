@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 
 from busenergy_ros.core.diagnose.effects import TRIP_KIND
 from busenergy_ros.core.diagnose.selection import Diagnosis
@@ -47,9 +46,10 @@ def before_after(trip: Any, params: Settings, route: Route | None,
     reestimated: dict[str, Any] = {}
     if not (causal and trip_fits):
         return before, run_replay(trip, learned, learned_route), reestimated
-    resid = before.predicted_w - before.measured_w
-    resid = resid[np.isfinite(resid)]
-    noise = float(np.sqrt(np.mean(resid ** 2))) if resid.size else 5000.0
+    # The trackers' measurement noise: the power sensor's, as the diagnosis measured it at
+    # standstill (not the declared model's misfit on this trip, which holds the very effects
+    # they track: with it an HVAC step of 6 kW against a 9 kW misfit was never detected).
+    noise = diag.noise_w
     # Trip effects start at their declared values (structure carries over, not the value).
     values = dict(learned.values)
     for fit in trip_fits:
