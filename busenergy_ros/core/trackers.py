@@ -152,7 +152,7 @@ class ScalarTracker:
             return
         t_new, span = sample.t_s, self.steady_s
         recent, waiting = self._recent, self._waiting
-        if recent and t_new <= recent[-1][0]:  # time went back (a new timeline): start over
+        if recent and t_new < recent[-1][0]:  # time went back (a new timeline): start over
             recent.clear()
             waiting.clear()
         recent.append((t_new, ok))
