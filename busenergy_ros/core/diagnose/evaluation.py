@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from typing import Any
 
-
 from busenergy_ros.core.diagnose.effects import TRIP_KIND
 from busenergy_ros.core.diagnose.selection import Diagnosis
 from busenergy_ros.core.route import Route
