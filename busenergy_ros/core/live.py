@@ -500,8 +500,8 @@ class LiveEstimator:
             # filter's 3 s acceleration lets the first second of a launch or a braking pass as
             # cruise while the power then already climbs or falls (on test_diagnose's
             # SYNTHETIC trips f_r ended at 0.0110 and the wind at 6.3 m/s for a true 0.0103
-            # and 5 m/s with the centre alone, 0.0093 and 4.4 with the newest power; 0.0102
-            # and 4.8 now). The standstill tracker (aux) keeps the newest power.
+            # and 5 m/s with the centre alone, 0.0093 and 4.4 with the newest power; 0.0100
+            # and 4.6 now). The standstill tracker (aux) keeps the newest power.
             p_new, t_p = est.last_measured_power_w, est.power_t_last_s
             newest = None
             if p_new is not None and t_p is not None and abs(t_s - t_p) <= POWER_PAIRING_S:
