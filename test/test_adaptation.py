@@ -73,6 +73,42 @@ def test_converges_to_the_true_mass_and_rolling_resistance(with_map: bool) -> No
     assert adapted.drag_coefficient == model.drag_coefficient
 
 
+def _diluted_cycle(model: VehicleModel, true: VehicleModel, seed: int
+                   ) -> list[tuple[float, float, float, float]]:
+    # (speed, filtered acceleration, grade, power): the power is the true model's at the
+    # true acceleration, the adapter sees an acceleration with an error of its own
+    # (sigma 0.1 m/s^2, like a filter's smoothing of jerk corners): regression dilution.
+    rng = random.Random(seed)
+    out = []
+    for v, a, grade in drive_cycle(6000, seed=seed):
+        p = true.power_scalar(v, a, grade, 1.2) + rng.gauss(0.0, 1000.0)
+        out.append((v, a + rng.gauss(0.0, 0.1), grade, p))
+    return out
+
+
+def test_mass_only_keeps_the_declared_rolling_resistance_and_the_slope() -> None:
+    # The tracker of a diagnosed mass effect estimates the mass alone. With f_r free the
+    # intercept takes what the diluted slope loses (f_r high, mass low); with f_r at its
+    # declared (here: true) value the mass is closer to the truth, and f_r stays exactly put.
+    model = declared(True)
+    true = model.with_changes(mass_kg=model.mass_kg + 2000.0)
+    data = _diluted_cycle(model, true, seed=5)
+    errors = {}
+    for free in (True, False):
+        adapter = OnlineAdapter(model, forgetting_factor=1.0,
+                                estimate_rolling_resistance=free)
+        for v, a, grade, p in data:
+            adapter.update(v, a, grade, 1.2, p)
+            if not free:
+                assert adapter.rolling_resistance == model.rolling_resistance_coefficient
+        errors[free] = adapter.mass_kg - true.mass_kg
+        if free:
+            assert adapter.rolling_resistance > 1.05 * model.rolling_resistance_coefficient
+    # Measured: -1138 kg (f_r 1.51x) with f_r free, -327 kg with f_r fixed.
+    assert errors[True] < -100.0
+    assert abs(errors[False]) < 0.5 * abs(errors[True]), errors
+
+
 def test_loss_map_inversion_recovers_the_wheel_force() -> None:
     model = declared(True)
     adapter = OnlineAdapter(model)

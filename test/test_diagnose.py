@@ -348,7 +348,12 @@ def test_carried_over_power_lag_lowers_the_online_mass_bias(setup: Setup) -> Non
         _, _, reest = D.before_after(trip2, setup.params, setup.route, learned,
                                      learned_route, diag, causal=True)
         errors[carried] = reest['mass_kg'] - true_kg
-    # Measured: -428 kg with the power paired at the instant, -190 kg with the 0.058 s lag.
-    assert errors[False] < -100.0  # the bias this removes part of
-    assert errors[True] - errors[False] >= 100.0, errors
+    # Measured: -94 kg with the power paired at the instant, -44 kg with the 0.058 s lag
+    # (with f_r estimated alongside, before the mass tracker went mass-only: -428 / -190 kg).
+    assert errors[False] < -50.0  # the bias this removes part of
+    assert errors[True] - errors[False] >= 30.0, errors
     assert abs(errors[True]) < abs(errors[False])
+    # The mass effect's tracker estimates the mass alone (f_r is another effect's).
+    tracker = diag.effects[0].effect.tracker(setup.model, setup.params, diag.noise_w,
+                                             diag.effects[0])
+    assert tracker is not None and not tracker.adapter.estimate_rolling_resistance

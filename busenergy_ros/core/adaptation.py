@@ -69,17 +69,28 @@ class OnlineAdapter:
         max_payload_kg: Upper bound on the load above the declared mass [kg].
         forgetting_factor: lambda per used sample (1.0 = no forgetting).
         initial_mass_std_kg: Prior standard deviation of the mass [kg].
+        estimate_rolling_resistance: Estimate f_r too (the node's adaptation). False: f_r
+            stays at the declared value and only the mass is estimated (``theta_1 = f_r
+            theta_0`` with a rank-one covariance, so every update keeps it): the tracker of a
+            ``mass`` effect, where f_r is not the effect -- free, the intercept takes the
+            regression dilution of the acceleration's slope and the mass comes out low
+            (doc/diagnose.md).
     """
 
     def __init__(self, model: VehicleModel, max_payload_kg: float = 6000.0,
-                 forgetting_factor: float = 0.999, initial_mass_std_kg: float = 3000.0) -> None:
+                 forgetting_factor: float = 0.999, initial_mass_std_kg: float = 3000.0,
+                 estimate_rolling_resistance: bool = True) -> None:
         self.declared = model
         self.forgetting_factor = forgetting_factor
         self.initial_mass_std_kg = initial_mass_std_kg
+        self.estimate_rolling_resistance = estimate_rolling_resistance
         self.mass_bounds_kg = (MASS_LOWER_FACTOR * model.mass_kg,
                                model.mass_kg + max_payload_kg)
         fr = model.rolling_resistance_coefficient
-        self.fr_bounds = (FR_BOUNDS_FACTOR[0] * fr, FR_BOUNDS_FACTOR[1] * fr)
+        # Without f_r estimation its bounds are the declared value: the sanity clamp of every
+        # update then keeps theta_1 = f_r theta_0 exactly (not only to rounding).
+        self.fr_bounds = ((FR_BOUNDS_FACTOR[0] * fr, FR_BOUNDS_FACTOR[1] * fr)
+                          if estimate_rolling_resistance else (fr, fr))
         self._ratio = model.gear_ratio / model.wheel_radius_m
         self._aero_k = 0.5 * model.drag_coefficient * model.frontal_area_m2
         lm = model.loss_map
@@ -95,7 +106,7 @@ class OnlineAdapter:
         self._th0 = m
         self._th1 = m * fr
         var_m = self.initial_mass_std_kg ** 2
-        var_fr = (INITIAL_FR_STD_SHARE * fr) ** 2
+        var_fr = (INITIAL_FR_STD_SHARE * fr) ** 2 if self.estimate_rolling_resistance else 0.0
         # theta_1 = m f_r: var = f_r^2 var_m + m^2 var_fr, covariance f_r var_m.
         self._p00 = var_m
         self._p01 = fr * var_m

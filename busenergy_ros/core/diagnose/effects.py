@@ -595,8 +595,11 @@ class Mass(Effect):
         deltas = fit.report_extra.get('segment_delta_mass_kg', [])
         spread = float(np.std(deltas)) if len(deltas) >= 2 else 0.0
         ad = settings.adaptation
+        # Mass only: f_r is not this effect (rolling_resistance has its own tracker). With f_r
+        # free the regression dilution of the filtered acceleration moved into the intercept:
+        # on the SYNTHETIC suite's B trips f_r came out 20-30 % high and the mass 2-5 % low.
         adapter = OnlineAdapter(start, settings.vehicle.max_payload_kg, ad.forgetting_factor,
-                                ad.initial_mass_std_kg)
+                                ad.initial_mass_std_kg, estimate_rolling_resistance=False)
         return MassTracker(adapter, door_std_kg=max(spread, MIN_DOOR_STD_KG))
 
 
