@@ -35,7 +35,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from bench_fidelity import mean_worst, split_j  # noqa: E402
 from busenergy_ros.core.replay import run_replay, score  # noqa: E402
 from busenergy_ros.core.settings import Settings, load_settings  # noqa: E402
 from busenergy_ros.synth.driver import GroundTruth, generate_trip  # noqa: E402
@@ -55,8 +57,7 @@ def floor_j(truth: GroundTruth, settings: Settings) -> tuple[float, float]:
     grade = route.grade_at(fine['s_m']) if route is not None else 0.0
     rho = np.interp(fine['t_s'], truth.t_s, truth.air_density_kg_m3)
     p = model.power_w(fine['speed_mps'], fine['accel_mps2'], grade, rho)
-    dt = np.diff(fine['t_s'], append=fine['t_s'][-1])
-    return float(np.sum(np.maximum(p, 0.0) * dt)), float(np.sum(np.maximum(-p, 0.0) * dt))
+    return split_j(p, np.diff(fine['t_s'], append=fine['t_s'][-1]))
 
 
 def one_run(trip: Any, settings: Settings, floor: tuple[float, float]) -> dict[str, Any]:
@@ -72,11 +73,6 @@ def one_run(trip: Any, settings: Settings, floor: tuple[float, float]) -> dict[s
             'rmse_kw': report['power']['rmse_kw'],
             'compared_share': est.compared_s / result.duration_s,
             'sampling': report['sampling']}
-
-
-def mean_worst(values: list[float]) -> str:
-    arr = np.asarray(values)
-    return f'{np.mean(arr):+.2f} ({arr[np.argmax(np.abs(arr))]:+.2f})'
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -120,9 +116,9 @@ def main(argv: list[str] | None = None) -> int:
             label = ('default' if which == 'default' else
                      f"N={sugg['filter_window_samples']} p={sugg['filter_polynomial_order']} "
                      f"max_gap {sugg['max_gap_s']:g} s")
-            errors = ' / '.join(mean_worst([x[k] for x in runs]) for k in (
+            errors = ' / '.join(mean_worst(np.array([x[k] for x in runs])) for k in (
                 'discharged_error_pct', 'regenerated_error_pct', 'net_error_pct'))
-            bias = ' / '.join(mean_worst([x[k] for x in runs]) for k in (
+            bias = ' / '.join(mean_worst(np.array([x[k] for x in runs])) for k in (
                 'bias_discharged_pct', 'bias_regenerated_pct'))
             rmse = float(np.mean([x['rmse_kw'] for x in runs]))
             share = float(np.mean([x['compared_share'] for x in runs]))
