@@ -17,7 +17,7 @@ from busenergy_ros.core import diagnose as D
 from busenergy_ros.core.estimator import FilterSettings
 from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.params import validate_params
-from busenergy_ros.core.plausibility import split_checks
+from busenergy_ros.core.plausibility import off_by_unit
 from busenergy_ros.core.replay import (ReplayResult, TripSignals, power_checks,
                                       replay_vectorized, score)
 from busenergy_ros.core.route import Route
@@ -107,14 +107,13 @@ def diagnose_trip(trip: TripSignals, settings: Settings, *, bag: str,
     def checked_power(name: str, data: TripSignals) -> None:
         # A sign-inverted or wrongly scaled dc_power (or a speed in km/h or mph) is a logger
         # fault, not an effect: fitted, it came out as -6000 kg and a drive efficiency of 1.25.
-        result = replay_vectorized(data, settings, adaptation=False)
-        est = result.live.estimator
-        check = split_checks(est.compared_predicted, est.compared_measured)
-        if check is None:
+        block, notes = power_checks(replay_vectorized(data, settings, adaptation=False))
+        if block is None or block['energy_scale'] is None:  # too little energy to tell
             return
-        block, notes = power_checks(result)  # the same words as replay's
-        if check.sign_inverted or check.unit_error or (block or {}).get('speed_unit_hint'):
-            raise D.DiagnoseError(f'{name}: ' + '; '.join(notes or check.problems)
+        # The notes say it in replay's words (each fault below has one).
+        if (block['sign_inverted'] or off_by_unit(block['energy_scale'])
+                or block['speed_unit_hint']):
+            raise D.DiagnoseError(f'{name}: ' + '; '.join(notes)
                                   + ' -- not diagnosed: fix the logger first')
 
     series = checked_series(bag, trip)

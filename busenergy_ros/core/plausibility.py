@@ -86,7 +86,13 @@ class EnergyCheck:
     @property
     def unit_error(self) -> bool:
         """The measured energy is :data:`UNIT_FACTOR` or more off the predicted."""
-        return not 1.0 / UNIT_FACTOR <= self.scale <= UNIT_FACTOR
+        return off_by_unit(self.scale)
+
+
+def off_by_unit(scale: float) -> bool:
+    """Measured / predicted energy ``scale`` is :data:`UNIT_FACTOR` or more off (either way):
+    a unit or scale error, not physics."""
+    return not 1.0 / UNIT_FACTOR <= scale <= UNIT_FACTOR
 
 
 def unit_prefix(scale: float) -> str | None:
@@ -114,7 +120,7 @@ def energy_checks(pred_discharged_j: float, pred_regenerated_j: float,
     scale = (md + mr) / (pd + pr)
     problems: list[str] = []
     hint = None
-    if not 1.0 / UNIT_FACTOR <= scale <= UNIT_FACTOR:
+    if off_by_unit(scale):
         hint = unit_prefix(scale)
         problems.append(f'measured dc_power energy is {scale:.3g} times the predicted'
                         + (f': logged in {hint} instead of W?' if hint else

@@ -42,8 +42,8 @@ from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.estimator import SampleResult, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
-from busenergy_ros.core.plausibility import (MAX_POWER_LAG_S, energy_checks, lag_check,
-                                            speed_unit, speed_unit_scale)
+from busenergy_ros.core.plausibility import (MAX_POWER_LAG_S, lag_check, speed_unit,
+                                            speed_unit_scale, split_checks)
 from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
 from busenergy_ros.core.route import Route
@@ -571,9 +571,8 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
     if not result.has_power:
         return None, []
     est = result.live.estimator
-    pd, pr = est.compared_predicted.discharged_j, est.compared_predicted.regenerated_j
+    energy = split_checks(est.compared_predicted, est.compared_measured)
     md, mr = est.compared_measured.discharged_j, est.compared_measured.regenerated_j
-    energy = energy_checks(pd, pr, md, mr)
     lag = lag_check(result.t_s, result.predicted_w, result.power_t_s, result.power_w)
     notes = [] if energy is None else list(energy.problems)
     unit = None

@@ -335,7 +335,7 @@ def input_warnings(report: Mapping[str, Any]) -> list[str]:
     """Short codes of the replay report's input checks that failed: ``dc_power_sign``,
     ``dc_power_unit``, ``velocity_unit``, ``dc_power_lag`` (``power_checks``), ``input_rates``
     (``sampling``)."""
-    from busenergy_ros.core.plausibility import UNIT_FACTOR
+    from busenergy_ros.core.plausibility import off_by_unit
     checks = report.get('power_checks') or {}
     sampling = report.get('sampling') or {}
     scale = checks.get('energy_scale')
@@ -344,8 +344,7 @@ def input_warnings(report: Mapping[str, Any]) -> list[str]:
         codes.append('dc_power_sign')
     if checks.get('speed_unit_hint'):
         codes.append('velocity_unit')
-    elif checks.get('unit_hint') or (scale is not None
-                                     and not 1.0 / UNIT_FACTOR <= scale <= UNIT_FACTOR):
+    elif checks.get('unit_hint') or (scale is not None and off_by_unit(scale)):
         codes.append('dc_power_unit')
     if checks.get('lag_significant'):
         codes.append('dc_power_lag')
