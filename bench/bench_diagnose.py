@@ -13,7 +13,8 @@ tool exactly as a user would (``main([...])``) and prints one table row:
 Then the timing figure: ``diagnose`` of the bundled 36-minute reference trip with
 ``--evaluate`` the second trip (one process, one core).
 
-Usage: ``python bench/bench_diagnose.py [--only NAME ...] [--no-timing] [--out DIR]``.
+Usage: ``python bench/bench_diagnose.py [--only NAME ...] [--no-timing] [--out DIR]
+[--set KEY=VALUE ...]``.
 The last lines are JSON figures ``{"name", "value", "unit"}`` (CONTRACT section 6).
 """
 from __future__ import annotations
@@ -26,6 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -213,8 +215,18 @@ def main() -> int:
     ap.add_argument('--no-timing', action='store_true', help='skip the 36-minute timing')
     ap.add_argument('--out', default=None, help='keep the scenario files and reports here')
     ap.add_argument('--json', default=None, help='write the rows as JSON here')
+    ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                    help='a parameter of the scenarios\' declared files instead of '
+                         'config/estimator.yaml\'s (repeatable; e.g. '
+                         'estimator.filter_window_samples=27; not the 36-minute timing)')
     args = ap.parse_args()
     base = dict(load_params_file(ROOT / 'config' / 'estimator.yaml').values)
+    for item in args.set:
+        key, sep, text = item.partition('=')
+        if not sep or key not in base:
+            ap.error(f'--set {item!r}: expected KEY=VALUE with a parameter of '
+                     'config/estimator.yaml')
+        base[key] = yaml.safe_load(text)
     chosen = [s for s in SCENARIOS if args.only is None or s.name in args.only]
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(args.out) if args.out else Path(tmp)
