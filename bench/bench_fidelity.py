@@ -79,9 +79,10 @@ VARIANTS = (
     ('p=3 N=15 + correction', 15, 3, True),
     ('p=5 N=19 + correction', 19, 5, True),
     ('p=5 N=23 + correction', 23, 5, True),
-    ('p=5 N=27 + correction', 27, 5, True),
+    ('p=5 N=27, no correction', 27, 5, False),
+    ('p=5 N=27 + correction (default)', 27, 5, True),
     ('p=5 N=31, no correction', 31, 5, False),
-    ('p=5 N=31 + correction (default)', 31, 5, True),
+    ('p=5 N=31 + correction (default until 17 Dec 2026)', 31, 5, True),
     ('p=5 N=41 + correction', 41, 5, True),
 )
 
@@ -217,7 +218,8 @@ DIFFERENTIATORS = (
     ('p=5 N=11', 11, 5),
     ('p=5 N=15', 15, 5),
     ('p=9 N=31', 31, 9),
-    ('p=5 N=31 (the default)', 31, 5),
+    ('p=5 N=27 (the default)', 27, 5),
+    ('p=5 N=31', 31, 5),
 )
 
 

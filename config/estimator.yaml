@@ -49,9 +49,9 @@ estimator:
       # Window of the centred least-squares line diagnose fits effects through (offline).
       derivative_window_samples: 11
       # Live speed/acceleration filter: Savitzky-Golay fit through the last N speed samples,
-      # evaluated at the window centre ((N - 1)/2 samples = 1.5 s back at 10 Hz); the slope
+      # evaluated at the window centre ((N - 1)/2 samples = 1.3 s back at 10 Hz); the slope
       # polynomial's order (1 = least-squares line). Chosen by bench/bench_fidelity.py.
-      filter_window_samples: 31
+      filter_window_samples: 27
       filter_polynomial_order: 5
       # Prior speed-noise std [m/s]; the node estimates it from the data as it drives.
       speed_noise_mps: 0.03

@@ -6,8 +6,8 @@ passengers; replay runs with and without adaptation. Measured (seed 303):
 
 | extra load | adaptation | energy-to-go MAE | max error | mass at the end |
 |---|---|---|---|---|
-| +4000 kg | on / off | 5.3 / 4.7 % | 17.0 / 23.4 % | 17 810 / 15 000 kg (true 18 055) |
-| -1500 kg | on / off | 5.5 / 7.7 % | 30.5 / 30.5 % | 12 408 / 15 000 kg (true 12 555) |
+| +4000 kg | on / off | 5.3 / 4.7 % | 17.0 / 23.4 % | 17 780 / 15 000 kg (true 18 055) |
+| -1500 kg | on / off | 5.6 / 7.7 % | 30.5 / 30.5 % | 12 388 / 15 000 kg (true 12 555) |
 """
 from __future__ import annotations
 

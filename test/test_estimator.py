@@ -158,9 +158,11 @@ def test_derivative_filter_is_exact_for_constant_acceleration() -> None:
         res = est.on_velocity(t, 2.0 + 0.8 * t)
         assert res is not None
     assert res.accel_mps2 == pytest.approx(0.8, rel=1e-9)
-    # Speed is exact at the window's weighted centre time: (31 - 1)/2 = 15 samples back on a
+    # Speed is exact at the window's weighted centre time: (27 - 1)/2 = 13 samples back on a
     # regular grid, here a little more (3 of the window's samples were dropped).
-    assert t - 1.85 < res.t_model_s < t - 1.5
+    n = est.settings.filter_window_samples
+    assert n == 27
+    assert t - 0.1 * (n - 1) / 2 - 0.35 < res.t_model_s < t - 0.1 * (n - 1) / 2
     assert res.speed_mps == pytest.approx(2.0 + 0.8 * res.t_model_s, rel=1e-12)
     assert est.position_m == pytest.approx(2.0 * t + 0.4 * t * t, rel=1e-3)
 

@@ -53,7 +53,7 @@ def test_the_bundled_trip_passes(trip: Any, params: Any) -> None:
 
 @pytest.mark.parametrize(('fault', 'expect'), [
     ('negated', 'measured dc_power looks sign-inverted'),
-    ('kW', 'measured dc_power energy is 0.000995 times the predicted: logged in kW instead of W?'),
+    ('kW', 'measured dc_power energy is 0.000994 times the predicted: logged in kW instead of W?'),
     ('MW', 'logged in MW instead of W?'),
     ('negated kW', 'logged in kW instead of W?'),
 ])

@@ -74,7 +74,7 @@ def test_scattered_rejections_are_bridged_and_gaps_excluded(trip_and_params: tup
     assert gapped['excluded_s'] == pytest.approx(base['excluded_s'] + 30.0, abs=2.0)
     assert gapped['net_error_pct'] == pytest.approx(base['net_error_pct'], abs=3.0)
     # The power stream ends 60 s before the speed: that minute is excluded for both (it holds
-    # the 1.5 s at the end that no prediction reaches anyway).
+    # the 1.3 s at the end that no prediction reaches anyway).
     end = trip.power_t_s < trip.power_t_s[-1] - 60.0
     early = _report(dataclasses.replace(trip, power_t_s=trip.power_t_s[end],
                                         power_w=trip.power_w[end]), params)['energy']
@@ -85,7 +85,7 @@ def test_prediction_time_and_filter_lag_are_reported(trip_and_params: tuple[Any,
     trip, params = trip_and_params
     result = run_replay(trip, params, adaptation=False)
     report = score(result, 'synthetic')
-    # 31-sample window at 10 Hz: the prediction refers to 15 samples before its newest.
-    assert report['power']['filter_lag_s'] == pytest.approx(1.5, abs=0.02)
+    # 27-sample window at 10 Hz: the prediction refers to 13 samples before its newest.
+    assert report['power']['filter_lag_s'] == pytest.approx(1.3, abs=0.02)
     assert report['duration_s'] == pytest.approx(trip.velocity_t_s[-1] - trip.velocity_t_s[0])
     assert np.all(result.t_s <= result.sample_t_s)

@@ -40,8 +40,8 @@ def test_the_defaults_are_the_design_spans_at_10_hz() -> None:
     # Asked what would fit 10 Hz, it names the defaults themselves.
     assert fit.suggested == {'filter_window_samples': n, 'filter_polynomial_order': order,
                              'derivative_window_samples': deriv, 'max_gap_s': gap}
-    # Jitter of a few ms does not matter; 20 Hz (1.5 s) still fits, 50 Hz (0.6 s) and 5 Hz
-    # (6 s) do not.
+    # Jitter of a few ms does not matter; 20 Hz (1.3 s) still fits, 50 Hz (0.52 s) and 5 Hz
+    # (5.2 s) do not.
     assert window_fit(0.1025, n, order, deriv, gap).fits
     assert window_fit(0.05, n, order, deriv, gap).fits
     assert not window_fit(0.02, n, order, deriv, gap).fits
@@ -49,10 +49,10 @@ def test_the_defaults_are_the_design_spans_at_10_hz() -> None:
 
 
 @pytest.mark.parametrize(('interval_s', 'window', 'order', 'deriv', 'gap'), [
-    (1.0, 5, 3, 3, 2.5),      # telematics at 1 Hz: order capped at window - 2, gaps widened
+    (1.0, 5, 3, 3, 2.5),      # 1 Hz: 5 samples at least, order capped at window - 2, gaps widened
     (0.5, 7, 5, 3, 1.25),
-    (0.2, 17, 5, 5, 1.0),
-    (0.02, 151, 5, 51, 1.0),
+    (0.2, 13, 5, 5, 1.0),
+    (0.02, 131, 5, 51, 1.0),
     (0.005, 199, 5, 199, 1.0),  # 200 Hz: the parameters' bound, not 601
 ])
 def test_suggestions_give_the_design_spans(interval_s: float, window: int, order: int,
@@ -96,6 +96,7 @@ def test_window_bound_is_the_parameters_bound() -> None:
         assert PARAMS_BY_NAME[f'estimator.{key}'].max == MAX_WINDOW_SAMPLES
     assert odd_window(3.0, 1e-6) == MAX_WINDOW_SAMPLES - 1
     assert odd_window(3.0, 100.0) == 3
+    assert odd_window(3.0, 100.0, 5) == 5 and odd_window(2.6, 1.0, 5) == 5
 
 
 def test_power_interval_widens_the_gap_rule() -> None:
@@ -145,7 +146,7 @@ def test_replay_names_the_misfit_and_the_suggestion_removes_the_bias(
     report = score(result, 'synthetic')
     block = report['sampling']
     assert block['velocity_median_interval_s'] == pytest.approx(0.5, abs=0.005)
-    assert block['filter_window_span_s'] == pytest.approx(15.0, abs=0.2)
+    assert block['filter_window_span_s'] == pytest.approx(13.0, abs=0.2)
     assert block['fits'] is False
     assert block['suggested']['filter_window_samples'] == 7
     assert any('estimator.filter_window_samples 7' in note for note in report['notes'])
@@ -195,7 +196,7 @@ def test_node_diagnostics_warn_with_the_suggestion(two_hz: tuple[Any, Any, Any])
         warned = 'estimator windows do not fit the input rates' in inputs.message
         assert warned == expect_warn
         assert float(inputs.values['filter_window_span_s']) == pytest.approx(
-            15.0 if expect_warn else 3.0, rel=0.02)
+            13.0 if expect_warn else 2.6, rel=0.02)
         if expect_warn:
             assert inputs.values['sampling_suggested'] == (
                 'estimator.filter_window_samples=7, estimator.derivative_window_samples=3, '

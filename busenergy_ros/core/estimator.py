@@ -120,7 +120,7 @@ class FilterSettings:
     """
 
     window_samples: int = 11
-    filter_window_samples: int = 31
+    filter_window_samples: int = 27
     polynomial_order: int = 5
     speed_noise_mps: float = 0.03
     variance_correction: bool = True

@@ -489,15 +489,15 @@ class LiveEstimator:
         if self.adaptation_enabled and centre is not None:
             self.mass_tracker.update(self.model, centre)
         if trackers:
-            # Speed, acceleration and grade belong to the window centre t_model_s (1.5 s back
+            # Speed, acceleration and grade belong to the window centre t_model_s (1.3 s back
             # with the defaults). Each tracker says which power it pairs them with
             # (EffectTracker.power_pairing). The mass tracker takes the power measured at the
-            # centre, as the node's own adaptation does: the newest power, 1.5 s later, set
+            # centre, as the node's own adaptation does: the newest power, 1.5 s later (N=31), set
             # against each acceleration was read as mass (+1950 kg on a +1950 kg trip:
             # SYNTHETIC scenario mass_const_ce, net energy +14.2 % after diagnose; -2.0 % with
             # the centre). The cruise trackers (f_r, wind) take the centre too, but only on
             # samples that stay in cruise for ScalarTracker.steady_s before and after: the
-            # filter's 3 s acceleration lets the first second of a launch or a braking pass as
+            # filter's 2.6 s acceleration lets the first second of a launch or a braking pass as
             # cruise while the power then already climbs or falls (on test_diagnose's
             # SYNTHETIC trips f_r ended at 0.0110 and the wind at 6.3 m/s for a true 0.0103
             # and 5 m/s with the centre alone, 0.0093 and 4.4 with the newest power; 0.0100

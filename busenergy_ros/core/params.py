@@ -127,11 +127,11 @@ PARAMS: tuple[ParamSpec, ...] = (
               'Window of the centred (zero-lag, offline) least-squares line through which '
               'diagnose fits its effects (11 = 1.0 s at 10 Hz); the live filter is '
               'estimator.filter_window_samples.'),
-    ParamSpec('estimator.filter_window_samples', 'int', 31, 'samples', 2, 200,
+    ParamSpec('estimator.filter_window_samples', 'int', 27, 'samples', 2, 200,
               'Speed/acceleration filter window N: speed and acceleration are the value of a '
               'local quadratic and the slope of a local polynomial (Savitzky-Golay) through the '
               'last N accepted speed samples, both at the window centre, (N - 1)/2 samples '
-              'before the newest (31: 1.5 s at 10 Hz); each prediction carries that time.'),
+              'before the newest (27: 1.3 s at 10 Hz); each prediction carries that time.'),
     ParamSpec('estimator.filter_polynomial_order', 'int', 5, '-', 1, 9,
               'Order of the local polynomial whose slope at the window centre is the '
               'acceleration (1 = least-squares line); capped at the samples in the window - 1.'),

@@ -2,14 +2,14 @@
 
 The estimator's windows are counted in samples (``estimator.filter_window_samples``,
 ``estimator.derivative_window_samples``) and its gap rule in seconds (``estimator.max_gap_s``).
-The defaults were chosen at 10 Hz, where the filter's 31 samples span 3.0 s: long enough to
+The defaults were chosen at 10 Hz, where the filter's 27 samples span 2.6 s: long enough to
 average the speed noise, short enough to follow the jerk corners (README, power fidelity). A
 logger at another rate changes the span and with it the physics of the filter, silently: at
-2 Hz the same 31 samples span 15 s and smear every acceleration phase (on the SYNTHETIC city
-trips −4.3 / −6.7 % of discharged / regenerated energy against the declared model on the
-plant's true motion), at 50 Hz they span 0.6 s and the power RMSE is 2.4 times the 3 s
-window's; at 1 Hz most intervals exceed ``max_gap_s`` = 1 s and count as gaps
-(``bench/bench_rates.py``).
+2 Hz the same 27 samples span 13 s and smear every acceleration phase (on the SYNTHETIC city
+trips −3.7 / −6.1 % of discharged / regenerated energy against the declared model on the
+plant's true motion), at 50 Hz they span 0.52 s and the power RMSE is 3.5 times that of the
+suggested window (19.0 against 5.4 kW); at 1 Hz most intervals exceed ``max_gap_s`` = 1 s and
+count as gaps (``bench/bench_rates.py``).
 
 This module states the time spans the defaults stand for (:data:`DESIGN_FILTER_SPAN_S`,
 :data:`DESIGN_DERIVATIVE_SPAN_S`, :data:`GAP_INTERVALS`) and, from a median sample interval,
@@ -23,14 +23,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-#: Time span of the speed filter's window that the default (31 samples at 10 Hz) stands for [s].
-DESIGN_FILTER_SPAN_S = 3.0
+#: Time span of the speed filter's window that the default (27 samples at 10 Hz) stands for [s].
+DESIGN_FILTER_SPAN_S = 2.6
 #: Time span of diagnose's centred derivative line (11 samples at 10 Hz) [s].
 DESIGN_DERIVATIVE_SPAN_S = 1.0
 #: The filter's span counts as fitting the rate within these factors of the design span
-#: (1.35-4.05 s). Below: the power RMSE grows as the window shortens (at 0.6 s, 50 Hz with
-#: 31 samples, 2.4x the 3 s window's); above: the energy bias grows (4 s, N=41 at 10 Hz,
-#: doubles it; README, power fidelity and other logger rates).
+#: (1.17-3.51 s). Below: the power RMSE grows as the window shortens (at 0.52 s, 50 Hz with
+#: 27 samples, 3.5x the 2.6 s window's); above: the energy bias grows (4 s, N=41 at 10 Hz,
+#: 2.5-2.9x the 2.6 s window's; README, power fidelity and other logger rates).
 SPAN_TOLERANCE = (0.45, 1.35)
 #: ``max_gap_s`` should hold this many median sample intervals (jitter and a dropped sample
 #: must not make a gap).
@@ -41,18 +41,23 @@ MIN_GAP_INTERVALS = 1.5
 MIN_INTERVALS = 20
 #: Largest window a suggestion names: the upper bound of ``estimator.filter_window_samples`` and
 #: ``estimator.derivative_window_samples`` in :mod:`busenergy_ros.core.params` (at 10 Hz 20 s;
-#: above 66 Hz the 3 s filter span is not reachable and the suggestion is this bound).
+#: above 77 Hz the 2.6 s filter span is not reachable and the suggestion is this bound).
 MAX_WINDOW_SAMPLES = 200
+#: Smallest speed-filter window a suggestion names. Three samples are a plain difference (the
+#: order capped at 1); at 1 Hz, where 2.6 s rounds to 3 samples, they gave -3.2 / -4.0 % of
+#: discharged / regenerated energy against the declared model on the true motion, five
+#: samples (order 3, 4 s) -1.6 / -2.6 % (``bench/bench_rates.py``, SYNTHETIC, 17 Dec 2026).
+MIN_FILTER_WINDOW_SAMPLES = 5
 
 
-def odd_window(span_s: float, interval_s: float) -> int:
-    """The odd sample count (3 to :data:`MAX_WINDOW_SAMPLES` - 1) whose window spans closest to
-    ``span_s`` at ``interval_s``: the nearest even number of intervals, plus one."""
+def odd_window(span_s: float, interval_s: float, minimum: int = 3) -> int:
+    """The odd sample count (``minimum`` to :data:`MAX_WINDOW_SAMPLES` - 1) whose window spans
+    closest to ``span_s`` at ``interval_s``: the nearest even number of intervals, plus one."""
     half = round(min(span_s / interval_s, MAX_WINDOW_SAMPLES) / 2.0)
     n = 2 * int(half) + 1
     while n > MAX_WINDOW_SAMPLES:
         n -= 2
-    return max(n, 3)
+    return max(n, minimum)
 
 
 @dataclass(frozen=True)
@@ -136,7 +141,7 @@ def window_fit(median_interval_s: float, filter_window_samples: int, polynomial_
     span = (filter_window_samples - 1) * dt
     problems = []
     lo, hi = SPAN_TOLERANCE
-    n = odd_window(DESIGN_FILTER_SPAN_S, dt)
+    n = odd_window(DESIGN_FILTER_SPAN_S, dt, MIN_FILTER_WINDOW_SAMPLES)
     # Outside the band, and another window would be closer (at a very slow or very fast rate
     # no window reaches it: the nearest one is then as good as it gets).
     if (not lo * DESIGN_FILTER_SPAN_S <= span <= hi * DESIGN_FILTER_SPAN_S

@@ -14,8 +14,9 @@ online adaptation use these same classes.
   switching on) re-opens the covariance so the estimate follows the step at once. A tracker of
   a steady regime (cruise: rolling resistance, wind) uses a sample only when every sample
   within ``steady_s`` of it is in that regime too, so it waits ``steady_s``: the filter's
-  acceleration is a 3 s average, and the first second of a launch or of a braking still reads
-  as cruise (|a| < 0.3 m/s^2) while the power at that instant already climbs or falls.
+  acceleration is a 2.6 s average (the defaults), and the first second of a launch or of a
+  braking still reads as cruise (|a| < 0.3 m/s^2) while the power at that instant already
+  climbs or falls.
 - :class:`MassTracker`: the node's :class:`~busenergy_ros.core.adaptation.OnlineAdapter`
   (RLS of mass and f_r on the wheel force); doors open only at stops, so after every standstill
   of at least :data:`MIN_STOP_S` the mass covariance is re-opened (:meth:`OnlineAdapter.
