@@ -175,3 +175,30 @@ def test_causal_mass_tracker_pairs_power_with_the_filters_instant(tmp_path: Path
     true_mass = settings.vehicle.mass_kg + truth['trips']['B']['values']['delta_mass_kg']
     rel = float(np.mean(m[t > 0.5 * t[-1]]) / true_mass - 1.0)
     assert abs(rel) <= 0.04, (rel, measured)
+
+
+def test_outlier_gate_follows_the_innovations_spread_not_only_the_sensor_noise(
+        tmp_path: Path) -> None:
+    # Cruise at 10 m/s with a model misfit much wider than the 1 kW sensor noise the tracker
+    # is told about, and skewed (most samples a little low, a few far high: transients that
+    # pass as cruise), mean zero. Gated at 5 kW (5 sigma of the sensor alone) the tracker
+    # would skip most of the high side and end low; gated on the innovations' own spread it
+    # is unbiased. A real outlier (a 300 kW spike, 1 % of the samples) is still skipped.
+    model = VehicleModel.from_settings(_params(tmp_path))
+    true_fr = 0.0100
+    truth = model.with_changes(rolling_resistance_coefficient=true_fr)
+    p_true = truth.power_scalar(10.0, 0.0, 0.0, 1.2)
+    rng = np.random.default_rng(7)
+    n = 6000
+    misfit = 6000.0 * (rng.exponential(1.0, n) - 1.0) + 1000.0 * rng.standard_normal(n)
+    spikes = rng.random(n) < 0.01
+    tr = _fr_tracker(0.0)
+    for k in range(n):
+        p = p_true + misfit[k] + (300000.0 if spikes[k] else 0.0)
+        tr.update(model.with_changes(**tr.changes()), TrackerSample(0.1 * k, 10.0, 0.0, 0.0,
+                                                                    1.2, p))
+    # Sensitivity at 10 m/s: ~1.6 kW per 0.001 of f_r; the misfit's mean over the last
+    # ~2000 effective samples is within ~0.15 kW, so 2 % (0.0002) is 2 sigma or more.
+    assert tr.theta == pytest.approx(true_fr, rel=0.02)
+    # Without the spikes skipped the estimate would be ~+1.8x off (3 kW of mean shift).
+    assert tr.samples < n - 0.8 * int(spikes.sum())

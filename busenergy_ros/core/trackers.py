@@ -10,13 +10,13 @@ online adaptation use these same classes.
 
 - :class:`ScalarTracker`: Kalman filter of one model field on the model's sensitivity
   ``J = dP/dtheta`` (central difference through the full model), with forgetting, an outlier
-  gate and a CUSUM change detector: a run of innovations of one sign (a step: the HVAC
-  switching on) re-opens the covariance so the estimate follows the step at once. A tracker of
-  a steady regime (cruise: rolling resistance, wind) uses a sample only when every sample
-  within ``steady_s`` of it is in that regime too, so it waits ``steady_s``: the filter's
-  acceleration is a 2.6 s average (the defaults), and the first second of a launch or of a
-  braking still reads as cruise (|a| < 0.3 m/s^2) while the power at that instant already
-  climbs or falls.
+  gate on the innovations' own spread (:data:`GATE_SIGMAS`) and a CUSUM change detector: a
+  run of innovations of one sign (a step: the HVAC switching on) re-opens the covariance so
+  the estimate follows the step at once. A tracker of a steady regime (cruise: rolling
+  resistance, wind) uses a sample only when every sample within ``steady_s`` of it is in that
+  regime too, so it waits ``steady_s``: the filter's acceleration is a 2.6 s average (the
+  defaults), and the first second of a launch or of a braking still reads as cruise
+  (|a| < 0.3 m/s^2) while the power at that instant already climbs or falls.
 - :class:`MassTracker`: the node's :class:`~busenergy_ros.core.adaptation.OnlineAdapter`
   (RLS of mass and f_r on the wheel force); doors open only at stops, so after every standstill
   of at least :data:`MIN_STOP_S` the mass covariance is re-opened (:meth:`OnlineAdapter.
@@ -39,6 +39,18 @@ MIN_STOP_S = 2.0
 CUSUM_DRIFT = 0.5      # per-sample allowance of the normalized innovation
 CUSUM_LIMIT = 12.0     # alarm level of the CUSUM (normalized units)
 DOOR_MASS_STD_KG = 2500.0
+#: Outlier gate of a tracker without the change detector: an innovation beyond this many
+#: standard deviations is skipped. The standard deviation is the larger of the Kalman one
+#: (the power sensor's noise and the estimate's) and the innovations' own robust spread
+#: (mean absolute innovation, each clipped at the gate, over the last
+#: :data:`GATE_SPREAD_SAMPLES` used samples, times sqrt(pi/2)). On cruise the model's misfit
+#: (acceleration noise and the transients that pass as cruise) is several times the sensor's
+#: 1 kW and skewed: gated on the sensor's noise alone, the rolling-resistance tracker skipped
+#: mostly the positive innovations and ended 5 % low (SYNTHETIC scenario
+#: `rolling_resistance`, evaluation trip: net -2.6 % after the loop; -1.8 % with the spread).
+GATE_SIGMAS = 5.0
+GATE_SPREAD_SAMPLES = 200
+_MEAN_ABS_TO_STD = math.sqrt(math.pi / 2.0)
 
 
 @dataclass(frozen=True)
@@ -130,6 +142,7 @@ class ScalarTracker:
         self.p = self.std0 * self.std0
         self.samples = 0
         self._g_hi = self._g_lo = 0.0
+        self._abs_innovation = 0.0
         self._changes: list[float] = []
         # Samples of the last 2 steady_s, whether each passed use(), and those not yet decided.
         self._recent: deque[tuple[float, bool]] = deque()
@@ -189,8 +202,20 @@ class ScalarTracker:
                 self.p = max(self.p, self.std0 * self.std0)
                 s = jac * jac * self.p + self.r
                 self._changes.append(sample.t_s)
-        elif e * e > 25.0 * s and self.samples > 50:
-            return
+        else:
+            # Outlier gate on the larger of the Kalman and the innovations' own spread.
+            sigma = math.sqrt(s)
+            if self.samples > 0:
+                sigma = max(sigma, _MEAN_ABS_TO_STD * self._abs_innovation)
+            limit = GATE_SIGMAS * sigma
+            clipped = min(abs(e), limit)
+            if self.samples > 0:
+                self._abs_innovation += ((clipped - self._abs_innovation)
+                                         / min(self.samples + 1, GATE_SPREAD_SAMPLES))
+            else:
+                self._abs_innovation = clipped
+            if abs(e) > limit and self.samples > 50:
+                return
         k = self.p * jac / s
         self.theta = min(max(self.theta + k * e, self.bounds[0]), self.bounds[1])
         self.p *= (1.0 - k * jac)
