@@ -122,6 +122,33 @@ def test_loss_map_inversion_recovers_the_wheel_force() -> None:
             assert adapter.measured_wheel_force_n(v, p_dc) == pytest.approx(force, rel=1e-5)
 
 
+@pytest.mark.parametrize('with_map', [True, False])
+@pytest.mark.parametrize('scale', [0.9, 1.07])
+def test_inversion_undoes_the_models_drive_efficiency_scale(with_map: bool,
+                                                            scale: float) -> None:
+    # A model with drive_efficiency_scale != 1 (set by the user, or learned by diagnose's
+    # `efficiency` effect) draws P_pt / scale at the battery. The adapter inverts exactly that
+    # power to the wheel force the model was given, scalar and vectorised alike: before, it
+    # ignored the scale, and a scale of 0.9 read every wheel force 11 % high (the online mass
+    # +11 %, SYNTHETIC scenario `efficiency`: +15 % net on the evaluation trip).
+    model = declared(with_map).with_changes(drive_efficiency_scale=scale)
+    adapter = OnlineAdapter(model)
+    speeds, forces, powers = [], [], []
+    for v in (3.5, 6.0, 10.0, 16.0):
+        for force in (3000.0, 9000.0, 20000.0):
+            p_dc = model.power_from_force_scalar(v, force) + model.aux_power_w
+            got = adapter.measured_wheel_force_n(v, p_dc)
+            if got is None:   # beyond the torque limit or the map: not a usable sample
+                continue
+            assert got == pytest.approx(force, rel=1e-5)
+            speeds.append(v)
+            forces.append(force)
+            powers.append(p_dc)
+    assert len(forces) >= 8
+    vec = adapter.measured_wheel_forces_n(speeds, powers)
+    assert vec == pytest.approx(forces, rel=1e-5)
+
+
 def test_no_update_on_regen_standstill_low_speed_or_low_power() -> None:
     adapter = OnlineAdapter(declared(False))
     before = (adapter.mass_kg, adapter.rolling_resistance, adapter.mass_std_kg)

@@ -169,7 +169,10 @@ class OnlineAdapter:
         model = self.declared
         if not (measured_power_w > MIN_DRIVE_POWER_W and v_mps > MIN_SPEED_MPS):
             return None
-        p_pt = measured_power_w - (model.aux_power_w if aux_power_w is None else aux_power_w)
+        # The model divides the powertrain's DC power by drive_efficiency_scale (a powertrain
+        # that lost efficiency draws more); the inverse multiplies it back before the loss map.
+        p_pt = ((measured_power_w - (model.aux_power_w if aux_power_w is None else aux_power_w))
+                * model.drive_efficiency_scale)
         if p_pt <= 0.0:
             return None
         omega = v_mps * self._ratio
@@ -209,7 +212,7 @@ class OnlineAdapter:
         p = np.asarray(measured_power_w, dtype=np.float64)
         out = np.full(v.shape, np.nan)
         with np.errstate(invalid='ignore', divide='ignore'):
-            p_pt = p - model.aux_power_w
+            p_pt = (p - model.aux_power_w) * model.drive_efficiency_scale
             ok = (p > MIN_DRIVE_POWER_W) & (v > MIN_SPEED_MPS) & (p_pt > 0.0)
             rows = np.flatnonzero(ok)
             vv, pp = v[rows], p_pt[rows]
