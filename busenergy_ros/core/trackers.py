@@ -17,10 +17,11 @@ online adaptation use these same classes.
   regime too, so it waits ``steady_s``: the filter's acceleration is a 2.6 s average (the
   defaults), and the first second of a launch or of a braking still reads as cruise
   (|a| < 0.3 m/s^2) while the power at that instant already climbs or falls.
-- :class:`MassTracker`: the node's :class:`~busenergy_ros.core.adaptation.OnlineAdapter`
-  (RLS of mass and f_r on the wheel force); doors open only at stops, so after every standstill
-  of at least :data:`MIN_STOP_S` the mass covariance is re-opened (:meth:`OnlineAdapter.
-  open_doors`): the estimate follows the load per stop-to-stop segment, and only there.
+- :class:`MassTracker`: an :class:`~busenergy_ros.core.adaptation.OnlineAdapter` (RLS on the
+  wheel force; the ``mass`` effect's holds f_r at the model's value); doors open only at
+  stops, so after every standstill of at least :data:`MIN_STOP_S` the mass covariance is
+  re-opened (:meth:`OnlineAdapter.open_doors`): the estimate follows the load per
+  stop-to-stop segment, and only there.
 
 Per-sample work is plain Python arithmetic (three scalar model evaluations per tracker).
 """
@@ -203,17 +204,11 @@ class ScalarTracker:
                 s = jac * jac * self.p + self.r
                 self._changes.append(sample.t_s)
         else:
-            # Outlier gate on the larger of the Kalman and the innovations' own spread.
-            sigma = math.sqrt(s)
-            if self.samples > 0:
-                sigma = max(sigma, _MEAN_ABS_TO_STD * self._abs_innovation)
-            limit = GATE_SIGMAS * sigma
-            clipped = min(abs(e), limit)
-            if self.samples > 0:
-                self._abs_innovation += ((clipped - self._abs_innovation)
-                                         / min(self.samples + 1, GATE_SPREAD_SAMPLES))
-            else:
-                self._abs_innovation = clipped
+            # Outlier gate on the larger of the Kalman and the innovations' own spread (the
+            # running mean of |e| starts at 0 and takes the first innovation whole).
+            limit = GATE_SIGMAS * max(math.sqrt(s), _MEAN_ABS_TO_STD * self._abs_innovation)
+            self._abs_innovation += ((min(abs(e), limit) - self._abs_innovation)
+                                     / min(self.samples + 1, GATE_SPREAD_SAMPLES))
             if abs(e) > limit and self.samples > 50:
                 return
         k = self.p * jac / s
