@@ -10,6 +10,7 @@ Three tables of the README that had been copied from a tool run or a test's prin
   fault made from it (power negated, in kW, speed in km/h or mph, power stamped late, a power
   that stops early), replayed by the vectorised path that ``replay`` and ``fleet`` use; per
   fault the net error, the power RMSE, the report's energy scale and best lag, and the note;
+  and the speed sensor's faults (negated, reading 0 while the bus drives, stopping early);
 - ``adaptation`` (README *Energy to go, with and without online adaptation*): the bundled
   trips with adaptation on and off, and the city trips of ``test/test_adaptation_trips.py``
   (seed 303) with a plant load +4000 / -1500 kg off the declared mass;
@@ -73,6 +74,15 @@ def input_check_rows() -> tuple[list[str], list[dict[str, Any]]]:
          dataclasses.replace(trip, power_t_s=trip.power_t_s + 3600.0)),
         ('stops_700s', 'power stops after 700 s',
          dataclasses.replace(trip, power_t_s=trip.power_t_s[keep], power_w=trip.power_w[keep])),
+        ('speed_negated', 'speed negated',
+         dataclasses.replace(trip, velocity_mps=-trip.velocity_mps)),
+        ('speed_stuck', 'speed reads 0 from 600 to 900 s',
+         dataclasses.replace(trip, velocity_mps=np.where(
+             (trip.velocity_t_s >= 600.0) & (trip.velocity_t_s < 900.0), 0.0,
+             trip.velocity_mps))),
+        ('speed_stops_700s', 'speed stops after 700 s',
+         dataclasses.replace(trip, velocity_t_s=trip.velocity_t_s[trip.velocity_t_s < 700.0],
+                             velocity_mps=trip.velocity_mps[trip.velocity_t_s < 700.0])),
     )
     lines = ['| fault made from the bundled trip | net error [%] | power RMSE [kW] | '
              'energy scale | best lag [s] | note |', '|---|---:|---:|---:|---:|---|']
@@ -82,13 +92,15 @@ def input_check_rows() -> tuple[list[str], list[dict[str, Any]]]:
         checks = report['power_checks'] or {}
         notes = [n for n in report['notes']
                  if n.startswith(('measured dc_power', 'velocity looks', 'velocity and dc_power'))]
+        speed = report['speed_checks']
         net = report['energy']['net_error_pct']
         rmse = (report['power'] or {}).get('rmse_kw')
         lines.append(f"| {label} | {_fmt(net, '+.1f')} | {_fmt(rmse, '.1f')} | "
                      f"{_fmt(checks.get('energy_scale'), '.3f')} | "
                      f"{_fmt(checks.get('best_lag_s'), '+.2f')} | "
                      f"{'; '.join(f'`{n}`' for n in notes) or '(none)'} |")
-        for name, value, unit in (('net_error_pct', net, '%'), ('rmse_kw', rmse, 'kW')):
+        for name, value, unit in (('net_error_pct', net, '%'), ('rmse_kw', rmse, 'kW'),
+                                  ('standstill_regen_s', speed['standstill_regen_s'], 's')):
             if value is not None:
                 figures.append({'name': f'input_check_{key}_{name}', 'value': float(value),
                                 'unit': unit})

@@ -39,6 +39,15 @@ def bags(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     still = trip.__class__(**{**trip.__dict__, 'velocity_mps': np.zeros_like(trip.velocity_mps)})
     write_trip_bag(d / 'still', still)
     out['still'] = d / 'still'
+    # Standing for real (a parked bus with the HVAC on): no regeneration, so no logger fault.
+    rng = np.random.default_rng(5)
+    parked = trip.__class__(**{**still.__dict__, 'power_w': 5000.0 + 1000.0 * rng.standard_normal(
+        len(trip.power_w))})
+    write_trip_bag(d / 'parked', parked)
+    out['parked'] = d / 'parked'
+    speed_negated = trip.__class__(**{**trip.__dict__, 'velocity_mps': -trip.velocity_mps})
+    write_trip_bag(d / 'speed_negated', speed_negated)
+    out['speed_negated'] = d / 'speed_negated'
     nopower = trip.__class__(**{**trip.__dict__, 'power_t_s': np.empty(0),
                                 'power_w': np.empty(0), 'has_power': False})
     write_trip_bag(d / 'nopower', nopower)
@@ -101,7 +110,10 @@ def test_end_to_end_finds_the_ramp_and_learns_a_route(bags: dict[str, Path],
 
 
 @pytest.mark.parametrize('which,needle', [
-    ('still', 'no motion'), ('nopower', 'dc_power'),
+    ('parked', 'no motion'), ('nopower', 'dc_power'),
+    # The speed stuck at 0 while the bus drove (the power regenerates), or logged negated.
+    ('still', 'while the velocity reads standstill: a standing bus cannot regenerate'),
+    ('speed_negated', 'velocity looks sign-inverted'),
     ('negated', 'measured dc_power looks sign-inverted'),
     ('kw', 'logged in kW instead of W? -- not diagnosed: fix the logger first'),
     ('mph', 'velocity looks logged in mph'),
@@ -123,9 +135,9 @@ def test_degenerate_evaluation_trip_is_named(bags: dict[str, Path], tmp_path: Pa
                                               capsys: pytest.CaptureFixture[str]) -> None:
     rep = tmp_path / 'r.json'
     rc = main([str(bags['trip1']), '--params', str(bags['params']), '--report', str(rep),
-               '--evaluate', str(bags['still'])])
+               '--evaluate', str(bags['parked'])])
     err = capsys.readouterr().err.strip()
-    assert rc == 2 and f"diagnose: {bags['still']}: " in err and 'no motion' in err, err
+    assert rc == 2 and f"diagnose: {bags['parked']}: " in err and 'no motion' in err, err
     assert not rep.exists()
     rc = main([str(bags['trip1']), '--params', str(bags['params']), '--report', str(rep),
                '--evaluate', str(bags['negated'])])

@@ -394,3 +394,27 @@ def test_band_scale_pooled_over_the_classes_covers_the_nominal_share() -> None:
             assert r['band_mean_width_pct_of_trip'] == pytest.approx(
                 100.0 * 2.0 * scale * 0.3e6 / 8.0e6, rel=1e-9)
     assert calibrate_bands({}, 1.0, 0.9) == {}
+
+
+def test_trip_with_a_speed_dropping_out_or_negated_is_refused(
+        trips: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from busenergy_ros.bagio import read_trip, write_trip_bag
+    trip = read_trip(trips['bags'][2])
+    # The speed reads 0 for 12 s from the first hard braking on (a sensor dropping out): the
+    # distance stays within the route's tolerance, the regeneration meanwhile does not fit.
+    t_brake = float(trip.power_t_s[(trip.power_w < -60e3) & (trip.power_t_s > 100.0)][0])
+    v = trip.velocity_mps.copy()
+    v[(trip.velocity_t_s >= t_brake - 2.0) & (trip.velocity_t_s < t_brake + 10.0)] = 0.0
+    faults = {'dropout': dataclasses.replace(trip, velocity_mps=v),
+              'speed_negated': dataclasses.replace(trip, velocity_mps=-trip.velocity_mps)}
+    for name, faulty in faults.items():
+        write_trip_bag(tmp_path / name, faulty)
+    out = tmp_path / 'learned'
+    rc = learn_route.main([str(trips['bags'][0])] + [str(tmp_path / n) for n in faults]
+                          + ['--params', str(trips['params']), '--out', str(out), '--quiet'])
+    assert rc == 0
+    report = json.loads((out / 'learn_route.json').read_text())
+    reasons = {Path(r['bag']).name: r['reason'] for r in report['refused']}
+    assert set(reasons) == set(faults)
+    assert 'while the velocity reads standstill' in reasons['dropout']
+    assert 'velocity looks sign-inverted' in reasons['speed_negated']

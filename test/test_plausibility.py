@@ -261,3 +261,111 @@ def test_a_weather_value_in_another_unit_is_rejected_with_a_hint(params: Any, me
     assert f'{value!r} outside (' in reason
     assert reason.endswith(')' + hint)  # the bounds, then the hint (none for 3e6 Pa)
     assert est.counters.weather_rejected == 1
+
+
+# ---- the speed sensor: negated, stuck at standstill, stopping early --------------------------
+def test_speed_sign_rule() -> None:
+    from busenergy_ros.core.model import STANDSTILL_SPEED_MPS
+    from busenergy_ros.core.plausibility import STANDSTILL_READ_MPS, speed_sign_inverted
+    assert STANDSTILL_READ_MPS == STANDSTILL_SPEED_MPS  # "standstill" means one thing
+    assert speed_sign_inverted(13671, 21682)
+    assert not speed_sign_inverted(49, 100)       # too few to tell
+    assert not speed_sign_inverted(200, 20000)    # reversing out of a bay: 1 % of the trip
+    assert speed_sign_inverted(5000, 20000)       # a quarter of the trip
+
+
+def test_standstill_regen_counts_only_standing_samples_away_from_motion() -> None:
+    from busenergy_ros.core.plausibility import standstill_regen
+    tv = np.arange(0.0, 60.0, 0.1)
+    v = np.where((tv >= 10.0) & (tv < 40.0), 0.0, 8.0)  # reads standstill 10..40 s
+    tp = tv + 0.01
+    pw = np.full(len(tp), -50e3)  # regenerating throughout
+    seconds, energy = standstill_regen(tv, v, tp, pw, 1.0)
+    # Counted from 3 s after the last moving sample (9.9 s) to the end of the standstill.
+    assert seconds == pytest.approx(40.0 - 12.9, abs=0.15)
+    assert energy == pytest.approx(50e3 * seconds, rel=1e-9)
+    # Noise and a large aux load at standstill are no regeneration.
+    quiet = np.where(v == 0.0, 8e3 + 3e3 * np.sin(tp * 7.0), -50e3)
+    assert standstill_regen(tv, v, tp, quiet, 1.0) == (0.0, 0.0)
+    # A velocity more than max_gap_s old does not read standstill (the velocity stopped).
+    assert standstill_regen(tv[:100], v[:100], tp[200:], pw[200:], 1.0) == (0.0, 0.0)
+
+
+@pytest.mark.parametrize('window', [(600.0, 900.0), (1000.0, 1060.0)])
+def test_a_speed_stuck_at_0_while_driving_is_named(trip: Any, params: Any,
+                                                   window: tuple[float, float]) -> None:
+    v = trip.velocity_mps.copy()
+    v[(trip.velocity_t_s >= window[0]) & (trip.velocity_t_s < window[1])] = 0.0
+    stuck = dataclasses.replace(trip, velocity_mps=v)
+    report = replay_report(stuck, params, bag='stuck')
+    block = report['speed_checks']
+    # SYNTHETIC reference trip: it brakes 47 s (1.09 kWh) and 15 s (0.42 kWh) below -20 kW
+    # inside these windows, away from the stops.
+    assert block['standstill_regen_s'] > 10.0 and block['standstill_regen_kwh'] > 0.3
+    notes = [n for n in report['notes'] if 'reads standstill' in n]
+    assert len(notes) == 1 and 'velocity stuck at 0 or dropping out' in notes[0]
+    # The streaming path (the node's code) gives the same block, and its counter the same sum.
+    streamed = run_replay(stuck, params)
+    assert score(streamed, 'stuck')['speed_checks'] == block
+    assert streamed.live.estimator.counters.standstill_regen_s == pytest.approx(
+        block['standstill_regen_s'], rel=1e-9)
+    status = _node_estimation_all(stuck, params)
+    assert 'measured dc_power regenerates while the velocity reads standstill' in status.message
+    assert float(status.values['standstill_regen_s']) == pytest.approx(  # printed rounded
+        block['standstill_regen_s'], rel=1e-4)
+    from busenergy_ros.tools.fleet import input_warnings
+    assert input_warnings(report) == ['velocity_stuck']
+
+
+def _node_estimation_all(trip: Any, params: Any) -> Any:
+    live = LiveEstimator(params)
+    events = sorted([(t, 0, v) for t, v in zip(trip.velocity_t_s.tolist(),
+                                                trip.velocity_mps.tolist(), strict=True)]
+                    + [(t, 1, p) for t, p in zip(trip.power_t_s.tolist(),
+                                                  trip.power_w.tolist(), strict=True)])
+    for t, kind, value in events:
+        (live.on_velocity if kind == 0 else live.on_power)(t, value)
+    return live.task_statuses(events[-1][0])['estimation']
+
+
+def test_the_bundled_trips_and_a_late_power_have_no_speed_fault(trip: Any, params: Any) -> None:
+    for bag in ('reference_trip', 'second_trip'):
+        report = replay_report(bagio.read_trip(ROOT / 'bags' / bag), params, bag=bag)
+        assert report['speed_checks'] == {'negative_samples': 0, 'sign_inverted': False,
+                                          'standstill_regen_s': 0.0,
+                                          'standstill_regen_kwh': 0.0}
+    status = _node_estimation_all(trip, params)
+    assert 'velocity' not in status.message, status.message
+    # 30 s late, braking falls into the next standstill: the clock is named, not the speed.
+    late = replay_report(dataclasses.replace(trip, power_t_s=trip.power_t_s + 30.0), params,
+                         bag='late')
+    assert late['speed_checks']['standstill_regen_s'] > 60.0
+    assert [n for n in late['notes'] if 'reads standstill' in n] == []
+    assert any('paired 30.04 s later' in n for n in late['notes'])
+
+
+def test_a_negated_speed_is_named(trip: Any, params: Any) -> None:
+    negated = dataclasses.replace(trip, velocity_mps=-trip.velocity_mps)
+    report = replay_report(negated, params, bag='negated')
+    block = report['speed_checks']
+    assert block['sign_inverted'] is True
+    assert block['negative_samples'] == report['rejected']['velocity'] > 10000
+    notes = [n for n in report['notes'] if n.startswith('velocity looks sign-inverted')]
+    assert len(notes) == 1 and 'positive forward' in notes[0]
+    assert score(run_replay(negated, params), 'negated')['speed_checks'] == block
+    status = _node_estimation_all(negated, params)
+    assert 'velocity looks sign-inverted' in status.message
+    assert int(status.values['negative_speed_samples']) == block['negative_samples']
+    from busenergy_ros.tools.fleet import input_warnings
+    assert 'velocity_sign' in input_warnings(report)
+
+
+def test_a_speed_that_stops_early_is_named(trip: Any, params: Any) -> None:
+    keep = trip.velocity_t_s < 700.0
+    early = replay_report(dataclasses.replace(trip, velocity_t_s=trip.velocity_t_s[keep],
+                                              velocity_mps=trip.velocity_mps[keep]),
+                          params, bag='early')
+    overlap = [n for n in early['notes'] if n.startswith('velocity and dc_power overlap')]
+    assert len(overlap) == 1
+    assert 'of 2168 s of dc_power' in overlap[0]
+    assert 'velocity covers only part of the trip; only the overlap is compared' in overlap[0]

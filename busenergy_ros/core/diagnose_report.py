@@ -18,7 +18,7 @@ from busenergy_ros.core.estimator import FilterSettings
 from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.params import validate_params
 from busenergy_ros.core.plausibility import off_by_unit
-from busenergy_ros.core.replay import (ReplayResult, TripSignals, power_checks,
+from busenergy_ros.core.replay import (ReplayResult, TripSignals, power_checks, speed_checks,
                                       replay_vectorized, score)
 from busenergy_ros.core.route import Route
 from busenergy_ros.core.settings import Settings
@@ -102,18 +102,23 @@ def diagnose_trip(trip: TripSignals, settings: Settings, *, bag: str,
         try:
             return D.build_series(data, filter_settings)
         except D.DiagnoseError as err:
+            checked_power(name, data)  # a logger fault explains it better (a negated speed)
             raise D.DiagnoseError(f'{name}: {err}') from err
 
     def checked_power(name: str, data: TripSignals) -> None:
         # A sign-inverted or wrongly scaled dc_power (or a speed in km/h or mph) is a logger
         # fault, not an effect: fitted, it came out as -6000 kg and a drive efficiency of 1.25.
-        block, notes = power_checks(replay_vectorized(data, settings, adaptation=False))
-        if block is None or block['energy_scale'] is None:  # too little energy to tell
-            return
-        # The notes say it in replay's words (each fault below has one).
-        if (block['sign_inverted'] or off_by_unit(block['energy_scale'])
+        # So is a speed that is negated or reads standstill while the power regenerates.
+        result = replay_vectorized(data, settings, adaptation=False)
+        block, notes = power_checks(result)
+        _, speed_notes = speed_checks(result, notes)
+        fault = speed_notes
+        if block is not None and block['energy_scale'] is not None and (
+                block['sign_inverted'] or off_by_unit(block['energy_scale'])
                 or block['speed_unit_hint']):
-            raise D.DiagnoseError(f'{name}: ' + '; '.join(notes)
+            fault = notes  # the notes say it in replay's words (each fault here has one)
+        if fault:
+            raise D.DiagnoseError(f'{name}: ' + '; '.join(fault)
                                   + ' -- not diagnosed: fix the logger first')
 
     series = checked_series(bag, trip)

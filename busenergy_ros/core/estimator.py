@@ -85,6 +85,8 @@ from busenergy_ros.core.atmosphere import (STANDARD_PRESSURE_PA, STANDARD_RELATI
                                            air_density_scalar)
 from busenergy_ros.core.constants import HUMIDITY_RANGE, PRESSURE_RANGE_PA, TEMPERATURE_RANGE_C
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
+from busenergy_ros.core.plausibility import (STANDSTILL_EDGE_S, STANDSTILL_READ_MPS,
+                                            STANDSTILL_REGEN_W)
 from busenergy_ros.core.route import Route
 
 if TYPE_CHECKING:
@@ -353,6 +355,11 @@ class Counters:
     weather_rejected: int = 0
     gaps: int = 0
     last_reject_reason: str = ''
+    #: Velocity samples rejected as negative (see ``plausibility.speed_sign_inverted``).
+    negative_speed: int = 0
+    #: Time the measured power regenerated while the speed read standstill [s]
+    #: (``plausibility.standstill_regen``, summed as the samples come).
+    standstill_regen_s: float = 0.0
 
     @property
     def rejected(self) -> int:
@@ -467,6 +474,7 @@ class StreamingEstimator:
         self.t_last_s: float | None = None
         self.filter_lag_s = 0.0  # newest sample time - the time its prediction refers to
         self.v_last_mps = 0.0
+        self.t_moving_s = -_INF  # the last speed sample that did not read standstill
         self.position_m = 0.0
         self.distance_m = 0.0
         self.predicted = EnergyTotals()
@@ -573,6 +581,8 @@ class StreamingEstimator:
                 self.measured.add(power_w, dt)
                 if dt > 0.0:
                     self._holds.append((t_prev, t_s, power_w))
+                if power_w < -STANDSTILL_REGEN_W:
+                    self._standstill_regen(t_s, dt)
             else:
                 self._power_gaps.append((t_prev, t_s))
         else:
@@ -584,6 +594,15 @@ class StreamingEstimator:
         self.counters.power_accepted += 1
         return True
 
+    def _standstill_regen(self, t_s: float, dt_s: float) -> None:
+        """Count a regenerating power sample if the speed reads standstill (the streaming twin
+        of :func:`busenergy_ros.core.plausibility.standstill_regen`)."""
+        t_v = self.t_last_s
+        if (t_v is not None and self.v_last_mps < STANDSTILL_READ_MPS
+                and t_v <= t_s and t_s - t_v <= self.settings.max_gap_s
+                and t_s - self.t_moving_s >= STANDSTILL_EDGE_S):
+            self.counters.standstill_regen_s += dt_s
+
     # ---- speed -------------------------------------------------------------------------
     def _speed_reject(self, t_s: float, v_mps: float) -> None:
         """Count a rejected speed sample with its reason (the fast check failed)."""
@@ -592,6 +611,8 @@ class StreamingEstimator:
             reason = 'velocity stamp not increasing'
         self.counters.velocity_rejected += 1
         self.counters.last_reject_reason = reason
+        if reason.startswith('negative speed'):
+            self.counters.negative_speed += 1
 
     def on_velocity(self, t_s: float, v_mps: float) -> SampleResult | None:
         """Process one speed sample; the prediction, or None if the sample was rejected.
@@ -714,6 +735,8 @@ class StreamingEstimator:
         self.filter_lag_s = t_s - t_model
         self.t_last_s = t_s
         self.v_last_mps = v
+        if v >= STANDSTILL_READ_MPS:
+            self.t_moving_s = t_s
         self.last_predicted_power_w = power
         self.counters.velocity_accepted += 1
         return SampleResult(t_s, t_model + lag, power, v_hat, a_hat, s_model, grade, restarted)

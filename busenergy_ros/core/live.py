@@ -54,7 +54,8 @@ from busenergy_ros.core.energy_to_go import (ALL_CLASS, BAND_SIGMA, DrivingClass
 from busenergy_ros.core.estimator import SampleResult, StreamingEstimator, reject_speed_reason
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.params import ParamError
-from busenergy_ros.core.plausibility import split_checks
+from busenergy_ros.core.plausibility import (STANDSTILL_REGEN_MIN_S, speed_sign_inverted,
+                                            split_checks)
 from busenergy_ros.core.route import Route
 from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
@@ -954,6 +955,17 @@ class LiveEstimator:
         if check is not None and check.unit_error:
             estimation.add(WARN, 'measured dc_power and the prediction differ by a unit factor '
                                  '(dc_power in W? velocity in m/s?)')
+        counters = est.counters
+        ev['negative_speed_samples'] = str(counters.negative_speed)
+        ev['standstill_regen_s'] = _fmt(counters.standstill_regen_s)
+        if speed_sign_inverted(counters.negative_speed,
+                               counters.velocity_accepted + counters.velocity_rejected):
+            estimation.add(WARN, 'velocity looks sign-inverted (mostly negative: rejected; '
+                                 'CONTRACT: m/s, positive forward)')
+        elif (counters.standstill_regen_s >= STANDSTILL_REGEN_MIN_S
+              and not (check is not None and (check.sign_inverted or check.unit_error))):
+            estimation.add(WARN, 'measured dc_power regenerates while the velocity reads '
+                                 'standstill (velocity stuck at 0?)')
         ev['filter_lag_s'] = _fmt(est.filter_lag_s)
         ev['air_density_kg_m3'] = _fmt(est.rho_kg_m3)
         ev['aux_power_w'] = _fmt(self.model.aux_power_w)

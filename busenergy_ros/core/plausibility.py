@@ -19,6 +19,13 @@ sensor's convention, and name the likely cause:
   :data:`MIN_LAG_S` and lowers the RMSE by :data:`MIN_LAG_GAIN`, the note names
   ``estimator.power_lag_s`` (``diagnose`` learns it as ``time_shift`` too).
 
+- :func:`speed_sign_inverted` and :func:`standstill_regen` (the speed sensor): a velocity
+  that is negative on a large share of its samples (logged with the sign inverted; every such
+  sample is rejected, so the trip reads as standing), and a measured power that *regenerates*
+  while the speed reads standstill, which a standing bus cannot do (a speed sensor stuck at 0
+  or dropping out while the bus drives). Without them a stuck speed gave a net error of
+  −100 % and an inverted one the same, without a word.
+
 A model that is wrong by tens of percent (a real effect: ``diagnose``'s job) passes: the sign
 check needs the crossed split to fit at least :data:`SIGN_MARGIN` times better than the direct
 one, the unit check a factor of :data:`UNIT_FACTOR` or more.
@@ -323,3 +330,71 @@ def lag_check(t_s: FloatArray, predicted_w: FloatArray, power_t_s: FloatArray,
     significant = (abs(lag) >= MIN_LAG_S and at_zero > 0.0
                    and at_lag < (1.0 - MIN_LAG_GAIN) * at_zero)
     return LagCheck(lag, at_zero / 1e3, at_lag / 1e3, significant)
+
+
+#: A velocity looks logged with the sign inverted when at least this many of its samples are
+#: at or below ``-estimator.negative_speed_tolerance_mps`` (each is rejected) and they make up
+#: at least NEGATIVE_SPEED_SHARE of all its samples (a bus reversing out of a depot bay gives a
+#: few seconds of negative speed, not a quarter of the trip).
+NEGATIVE_SPEED_MIN_SAMPLES = 50
+NEGATIVE_SPEED_SHARE = 0.25
+#: Measured power below minus this [W] while the speed reads standstill is regeneration that a
+#: standing bus cannot have: the sensor noise (1-3 kW) and any aux load stay far above it,
+#: braking from speed gives -50 to -250 kW.
+STANDSTILL_REGEN_W = 20.0e3
+#: Speed below which a velocity sample reads standstill [m/s] (``core.model``'s value).
+STANDSTILL_READ_MPS = 0.05
+#: A power sample counts only this long after the last moving speed sample [s] (the sensor
+#: lags, the pairing and the regeneration fading out at the stop stay inside it).
+STANDSTILL_EDGE_S = 3.0
+#: Time of such regeneration [s] that gets a note (replay) and a WARN (node).
+STANDSTILL_REGEN_MIN_S = 2.0
+
+
+def speed_sign_inverted(negative_samples: int, samples: int) -> bool:
+    """Does a velocity with ``negative_samples`` of its ``samples`` at or below the negative
+    tolerance look logged with the sign inverted (CONTRACT: m/s, positive forward)?"""
+    return (negative_samples >= NEGATIVE_SPEED_MIN_SAMPLES
+            and negative_samples >= NEGATIVE_SPEED_SHARE * samples)
+
+
+def speed_sign_note(negative_samples: int, samples: int, lowest_mps: float) -> str:
+    """The note for :func:`speed_sign_inverted`."""
+    return (f'velocity looks sign-inverted: {negative_samples} of {samples} samples are '
+            f'negative (down to {lowest_mps:.3g} m/s) and were rejected, so the trip reads as '
+            'standing (CONTRACT: m/s, positive forward)')
+
+
+def standstill_regen(velocity_t_s: FloatArray, speed_mps: FloatArray, power_t_s: FloatArray,
+                     power_w: FloatArray, max_gap_s: float) -> tuple[float, float]:
+    """Time [s] and energy [J] of measured regeneration while the speed reads standstill.
+
+    A power sample counts (its interval since the previous one, at most ``max_gap_s``) when it
+    is below ``-STANDSTILL_REGEN_W``, the latest speed sample at or before it reads standstill
+    (below :data:`STANDSTILL_READ_MPS`, at most ``max_gap_s`` old) and the last moving one is
+    :data:`STANDSTILL_EDGE_S` or more older. Inputs are the accepted samples, each stream in
+    time order. The streaming estimator keeps the same sum as it goes
+    (``Counters.standstill_regen_s``): this is its twin for a whole trip.
+    """
+    tv = np.asarray(velocity_t_s, dtype=np.float64)
+    v = np.asarray(speed_mps, dtype=np.float64)
+    tp = np.asarray(power_t_s, dtype=np.float64)
+    pw = np.asarray(power_w, dtype=np.float64)
+    if len(tv) == 0 or len(tp) < 2:
+        return 0.0, 0.0
+    j = np.searchsorted(tv, tp, side='right') - 1
+    jj = np.maximum(j, 0)
+    last_moving = np.maximum.accumulate(np.where(v >= STANDSTILL_READ_MPS, tv, -np.inf))
+    dt = np.concatenate(([np.inf], np.diff(tp)))
+    hit = ((j >= 0) & (pw < -STANDSTILL_REGEN_W) & (v[jj] < STANDSTILL_READ_MPS)
+           & (tp - tv[jj] <= max_gap_s) & (tp - last_moving[jj] >= STANDSTILL_EDGE_S)
+           & (dt <= max_gap_s))
+    return float(np.sum(dt[hit])), float(np.sum(-pw[hit] * dt[hit]))
+
+
+def standstill_regen_note(seconds: float, energy_j: float) -> str:
+    """The note for :func:`standstill_regen` beyond :data:`STANDSTILL_REGEN_MIN_S`."""
+    return (f'measured dc_power regenerates for {seconds:.0f} s ({energy_j / 3.6e6:.2f} kWh, '
+            f'below {-STANDSTILL_REGEN_W / 1e3:.0f} kW) while the velocity reads standstill: a '
+            'standing bus cannot regenerate; velocity stuck at 0 or dropping out, or the two '
+            'clocks apart?')

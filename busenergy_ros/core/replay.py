@@ -39,11 +39,13 @@ import numpy as np
 import numpy.typing as npt
 
 from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
-from busenergy_ros.core.estimator import SampleResult, nearest_samples
+from busenergy_ros.core.estimator import SampleResult, accept_speed_samples, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
-from busenergy_ros.core.plausibility import (MAX_POWER_LAG_S, lag_check, speed_unit,
-                                            speed_unit_scale, split_checks)
+from busenergy_ros.core.plausibility import (MAX_POWER_LAG_S, STANDSTILL_REGEN_MIN_S,
+                                            lag_check, speed_sign_inverted, speed_sign_note,
+                                            speed_unit, speed_unit_scale, split_checks,
+                                            standstill_regen, standstill_regen_note)
 from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
 from busenergy_ros.core.route import Route
@@ -105,6 +107,9 @@ class ReplayResult:
     etg_upper_j: FloatArray = field(default_factory=lambda: np.empty(0))
     sample_t_s: FloatArray = field(default_factory=lambda: np.empty(0))  # speed sample times
     power_w: FloatArray = field(default_factory=lambda: np.empty(0))  # at power_t_s
+    # Every velocity sample of the trip as read (stamps and speeds), for the speed checks.
+    velocity_raw_t_s: FloatArray = field(default_factory=lambda: np.empty(0))
+    velocity_raw_mps: FloatArray = field(default_factory=lambda: np.empty(0))
 
     @property
     def duration_s(self) -> float:
@@ -244,7 +249,9 @@ def run_replay(trip: TripSignals, settings: Settings,
                         a['rho'], a['cum_pd'], a['cum_pr'], a['pw_t'], a['cum_md'],
                         a['cum_mr'], a['etg_t'], a['etg_pred'], a['etg_meas'], live,
                         has_power, notes, etg_lower_j=a['etg_lo'], etg_upper_j=a['etg_hi'],
-                        sample_t_s=a['ts'], power_w=a['pw_v'])
+                        sample_t_s=a['ts'], power_w=a['pw_v'],
+                        velocity_raw_t_s=np.asarray(trip.velocity_t_s, dtype=np.float64),
+                        velocity_raw_mps=np.asarray(trip.velocity_mps, dtype=np.float64))
 
 
 def _pct(predicted: float, measured: float) -> float | None:
@@ -614,6 +621,13 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
             notes.append(f'velocity and dc_power overlap for {overlap:.0f} of {tv1 - tv0:.0f} s '
                          f'(velocity {tv0:.0f}..{tv1:.0f} s, dc_power {tp0:.0f}..{tp1:.0f} s):'
                          f' {why} only the overlap is compared')
+        elif overlap < MIN_OVERLAP_SHARE * (tp1 - tp0):
+            # The mirror case: the speed stopped early or started late (its logger or sensor
+            # failed) while the power kept coming; the report's duration is the speed's.
+            notes.append(f'velocity and dc_power overlap for {overlap:.0f} of {tp1 - tp0:.0f} s '
+                         f'of dc_power (velocity {tv0:.0f}..{tv1:.0f} s, dc_power '
+                         f'{tp0:.0f}..{tp1:.0f} s): velocity covers only part of the trip; only '
+                         'the overlap is compared')
     block = {
         'energy_scale': None if energy is None else energy.scale,
         'sign_inverted': None if energy is None else energy.sign_inverted,
@@ -627,6 +641,33 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
     return block, notes
 
 
+def speed_checks(result: ReplayResult, power_notes: list[str]
+                 ) -> tuple[dict[str, Any], list[str]]:
+    """The report's ``speed_checks`` block and its notes: a velocity logged with the sign
+    inverted, a measured power that regenerates while the speed reads standstill
+    (:func:`~busenergy_ros.core.plausibility.standstill_regen`; its note only when the power
+    checks found nothing, whose causes -- a clock offset, a sign -- come first)."""
+    settings = result.live.estimator.settings
+    t, v = result.velocity_raw_t_s, result.velocity_raw_mps
+    with np.errstate(invalid='ignore'):
+        negative = np.isfinite(t) & np.isfinite(v) & (v <= -settings.negative_speed_tolerance_mps)
+    n_negative = int(np.count_nonzero(negative))
+    inverted = speed_sign_inverted(n_negative, len(v))
+    notes = [speed_sign_note(n_negative, len(v), float(np.min(v[negative])))] if inverted else []
+    regen_s: float | None = None
+    regen_j: float | None = None
+    if result.has_power and len(t):
+        accepted = accept_speed_samples(t, v, settings)
+        regen_s, regen_j = standstill_regen(t[accepted], v[accepted], result.power_t_s,
+                                            result.power_w, settings.max_gap_s)
+        if regen_s >= STANDSTILL_REGEN_MIN_S and not power_notes and not inverted:
+            notes.append(standstill_regen_note(regen_s, regen_j))
+    block = {'negative_samples': n_negative, 'sign_inverted': inverted,
+             'standstill_regen_s': regen_s,
+             'standstill_regen_kwh': None if regen_j is None else regen_j / J_PER_KWH}
+    return block, notes
+
+
 def score(result: ReplayResult, bag: str) -> dict[str, Any]:
     """The CONTRACT section 5 replay report for a result."""
     est = result.live.estimator
@@ -637,6 +678,8 @@ def score(result: ReplayResult, bag: str) -> dict[str, Any]:
         notes.append(note)
     checks, check_notes = power_checks(result)
     notes += check_notes
+    speed, speed_notes = speed_checks(result, check_notes)
+    notes += speed_notes
     return {
         'bag': bag,
         'duration_s': result.duration_s,
@@ -654,6 +697,7 @@ def score(result: ReplayResult, bag: str) -> dict[str, Any]:
         'operating_points': operating_point_block(result),
         'sampling': fit.block() if fit is not None else None,
         'power_checks': checks,
+        'speed_checks': speed,
         'notes': notes,
     }
 
@@ -1017,7 +1061,9 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
                         np.asarray(etg_pred),
                         np.asarray(etg_meas), live, has_power, notes,
                         etg_lower_j=np.asarray(etg_lo), etg_upper_j=np.asarray(etg_hi),
-                        sample_t_s=pred.t_s, power_w=ppa)
+                        sample_t_s=pred.t_s, power_w=ppa,
+                        velocity_raw_t_s=np.asarray(trip.velocity_t_s, dtype=np.float64),
+                        velocity_raw_mps=np.asarray(trip.velocity_mps, dtype=np.float64))
 
 
 def replay_report(trip: TripSignals, settings: Settings,

@@ -60,7 +60,9 @@ from busenergy_ros.core.adaptation import (MIN_DRIVE_POWER_W, MIN_SPEED_MPS, WAR
 from busenergy_ros.core.estimator import (FilterSettings, accept_speed_samples, predict_trip,
                                           rho_at)
 from busenergy_ros.core.model import VehicleModel
-from busenergy_ros.core.plausibility import covered_by_power, energy_checks
+from busenergy_ros.core.plausibility import (STANDSTILL_REGEN_MIN_S, covered_by_power,
+                                            energy_checks, speed_sign_inverted, speed_sign_note,
+                                            standstill_regen, standstill_regen_note)
 from busenergy_ros.core.replay import TripSignals
 from busenergy_ros.core.route import Route
 
@@ -207,6 +209,12 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
     t_all = np.asarray(trip.velocity_t_s, dtype=np.float64)
     v_all = np.asarray(trip.velocity_mps, dtype=np.float64)
     ok = accept_speed_samples(t_all, v_all, settings)
+    with np.errstate(invalid='ignore'):
+        negative = (np.isfinite(t_all) & np.isfinite(v_all)
+                    & (v_all <= -settings.negative_speed_tolerance_mps))
+    if speed_sign_inverted(int(np.count_nonzero(negative)), len(v_all)):
+        raise LearnError(f'{name}: ' + speed_sign_note(int(np.count_nonzero(negative)),
+                                                       len(v_all), float(np.min(v_all[negative]))))
     t, v = t_all[ok], np.maximum(v_all[ok], 0.0)
     if len(t) < 10:
         raise LearnError(f'{name}: fewer than 10 usable speed samples')
@@ -285,6 +293,12 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
                               float(np.sum(np.maximum(-pw[1:], 0.0) * held_p)))
         if check is not None and (check.sign_inverted or check.unit_error):
             raise LearnError(f'{name}: ' + '; '.join(check.problems))
+        # A speed stuck at standstill while the bus drove (the power regenerates) is a
+        # sensor fault too: the route's energy would be learned at the wrong places.
+        ok_p = np.abs(pw) <= settings.max_abs_power_w
+        regen_s, regen_j = standstill_regen(t, v, pt[ok_p], pw[ok_p], settings.max_gap_s)
+        if regen_s >= STANDSTILL_REGEN_MIN_S:
+            raise LearnError(f'{name}: ' + standstill_regen_note(regen_s, regen_j))
         # measured energy so far at each bin: at the time the trip first reaches it
         t_at = np.interp(grid, np.maximum.accumulate(s), t)
         measured_to_go = measured - np.interp(t_at, pt, e_cum)

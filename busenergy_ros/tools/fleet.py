@@ -333,10 +333,12 @@ def empty_row(task: RowTask, status: str, vehicle_id: str | None = None) -> dict
 
 def input_warnings(report: Mapping[str, Any]) -> list[str]:
     """Short codes of the replay report's input checks that failed: ``dc_power_sign``,
-    ``dc_power_unit``, ``velocity_unit``, ``dc_power_lag`` (``power_checks``), ``input_rates``
-    (``sampling``)."""
-    from busenergy_ros.core.plausibility import off_by_unit
+    ``dc_power_unit``, ``velocity_unit``, ``dc_power_lag`` (``power_checks``), ``velocity_sign``,
+    ``velocity_stuck`` (``speed_checks``: negative, or standstill while the power regenerates),
+    ``input_rates`` (``sampling``)."""
+    from busenergy_ros.core.plausibility import STANDSTILL_REGEN_MIN_S, off_by_unit
     checks = report.get('power_checks') or {}
+    speed = report.get('speed_checks') or {}
     sampling = report.get('sampling') or {}
     scale = checks.get('energy_scale')
     codes = []
@@ -348,6 +350,10 @@ def input_warnings(report: Mapping[str, Any]) -> list[str]:
         codes.append('dc_power_unit')
     if checks.get('lag_significant'):
         codes.append('dc_power_lag')
+    if speed.get('sign_inverted'):
+        codes.append('velocity_sign')
+    elif (speed.get('standstill_regen_s') or 0.0) >= STANDSTILL_REGEN_MIN_S and not codes:
+        codes.append('velocity_stuck')  # as the note: only when the power checks passed
     if sampling.get('fits') is False:
         codes.append('input_rates')
     return codes
