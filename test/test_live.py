@@ -63,7 +63,8 @@ def test_all_inputs_and_route_is_ok(tmp_path: Path) -> None:
                      'energy_to_go_class', 'energy_to_go_profile', 'adaptation_enabled',
                      'rolling_resistance_estimate', 'rolling_resistance_std', 'soc_now',
                      'soc_at_route_end', 'soc_at_route_end_lower', 'soc_at_route_end_upper',
-                     'dc_power_energy_scale', 'dc_power_unit_hint', 'sampling_suggested'}
+                     'dc_power_energy_scale', 'dc_power_unit_hint', 'sampling_suggested',
+                     'negative_speed_samples'}
     unlabelled = [key for key in st.values
                   if not (key.endswith(unit_suffixes) or key.endswith(counts)
                           or key in dimensionless)]
