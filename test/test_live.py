@@ -170,6 +170,17 @@ def test_soc_at_route_end_arithmetic(tmp_path: Path) -> None:
     assert live.on_battery(1.0, 0.8, math.nan, math.nan, math.nan)  # keeps capacity, voltage
     assert live.soc_at_route_end() == pytest.approx(0.8 - etg / usable, rel=1e-12)
     assert not live.on_battery(2.0, math.nan, math.nan, math.nan, math.nan)
+    # A percentage in percent, a charge in coulombs: rejected with the likely unit, SoC kept.
+    assert not live.on_battery(3.0, 80.0, math.nan, math.nan, math.nan)
+    reason = live.estimator.counters.last_reject_reason
+    assert reason == ('battery: percentage 80 outside [0, 1] (in percent? '
+                      'sensor_msgs/BatteryState: 0..1)')
+    assert not live.on_battery(4.0, math.nan, 150.0 * 3600.0, 300.0, math.nan)
+    assert 'charge / capacity 1800 above 1' in live.estimator.counters.last_reject_reason
+    assert 'charge in coulombs?' in live.estimator.counters.last_reject_reason
+    assert live.soc_now == 0.8
+    # A charge a little above the rated capacity reads full.
+    assert live.on_battery(5.0, math.nan, 306.0, 300.0, math.nan) and live.soc_now == 1.0
     # usable energy from the parameter; below 0 = will not make it (not clamped)
     small = LiveEstimator(params(tmp_path, **{'battery.usable_energy_kwh': 0.5}),
                           route=flat_route())

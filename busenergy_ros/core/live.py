@@ -110,6 +110,10 @@ class _Snapshot:
     resets: int
 
 
+#: A charge / capacity this far above 1 still reads as full (a fresh pack's charge can exceed
+#: its rated capacity a little); beyond it the message is rejected.
+SOC_TOLERANCE = 0.05
+
 class LiveEstimator:
     """Streaming estimator + adaptation + energy to go + status (see module docstring).
 
@@ -659,13 +663,24 @@ class LiveEstimator:
         if voltage is not None:
             self.voltage_v = voltage
         soc = pct
+        reason = ('battery: no state of charge (no percentage, no charge and capacity, or out '
+                  'of range)')
         if soc is None and charge is not None and capacity is not None:
-            soc = charge / capacity
+            ratio = charge / capacity
+            if ratio <= 1.0 + SOC_TOLERANCE:
+                soc = min(ratio, 1.0)
+            else:  # a charge in coulombs against a capacity in Ah reads 3600 times too full
+                reason = (f'battery: charge / capacity {ratio:.4g} above 1 (charge '
+                          f'{charge:.4g} Ah for a capacity of {capacity:.4g} Ah'
+                          + (': charge in coulombs?' if 1000.0 < ratio < 1.0e4 else '')
+                          + ' sensor_msgs/BatteryState: both in Ah)')
         if soc is None:
+            if (percentage is not None and math.isfinite(percentage)
+                    and 1.0 < percentage <= 100.0):
+                reason = (f'battery: percentage {percentage:.4g} outside [0, 1] (in percent? '
+                          'sensor_msgs/BatteryState: 0..1)')
             self._battery_rejected += 1
-            self.estimator.counters.last_reject_reason = (
-                'battery: no state of charge (no percentage, no charge and capacity, or out of '
-                'range)')
+            self.estimator.counters.last_reject_reason = reason
             return False
         self.soc_now = soc
         return True
