@@ -166,6 +166,8 @@ def _run(name: str, t: np.ndarray, v: np.ndarray) -> CoastdownRun:
     ('accel', 'accelerates'),
     ('nan', 'NaN'),
     ('time', 'not strictly increasing'),
+    ('kmh', r'speed up to \d+\.\d m/s, above the 40 m/s a bus reaches \(logged in km/h\?'),
+    ('absurd', r'above the 40 m/s a bus reaches; speed_mps must be in m/s'),
 ])
 def test_bad_runs_are_refused_with_the_reason(case: str, match: str) -> None:
     rng = np.random.default_rng(3)
@@ -187,6 +189,10 @@ def test_bad_runs_are_refused_with_the_reason(case: str, match: str) -> None:
     elif case == 'time':
         t = t.copy()
         t[50] = t[49]
+    elif case == 'kmh':  # the speed column in km/h: a coastdown from ~80 "m/s"
+        v = v * 3.6
+    elif case == 'absurd':  # no unit brings it below 40 m/s
+        v = v * 100.0
     with pytest.raises(CoastdownError, match=match):
         fit_coastdown([_run('r1', t, v)], MASS_KG, FACTOR, AREA_M2, G)
 

@@ -36,6 +36,9 @@ import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.float64]
 
+#: Highest speed a coastdown of a bus can start from [m/s] (144 km/h; city buses are limited to
+#: ~25 m/s): above it the speed column is in another unit.
+MAX_COASTDOWN_SPEED_MPS = 40.0
 #: Samples below this speed are not fitted (creeping to a stop, brake drag, wheel-speed dropout).
 DEFAULT_MIN_SPEED_MPS = 1.0
 #: A run needs at least this many samples in the fitted speed window.
@@ -156,6 +159,14 @@ def check_run(run: CoastdownRun, min_speed_mps: float = DEFAULT_MIN_SPEED_MPS) -
     if t.size >= 2 and np.any(np.diff(t) <= 0):
         i = int(np.argmax(np.diff(t) <= 0)) + 1
         raise CoastdownError(f'{run.name}: sample times not strictly increasing at sample {i}')
+    top = float(v.max()) if v.size else 0.0
+    if top > MAX_COASTDOWN_SPEED_MPS:
+        hint = next((f' (logged in {unit}? {top / per:.1f} m/s then)'
+                     for unit, per in (('km/h', 3.6), ('mph', 2.23694))
+                     if top / per <= MAX_COASTDOWN_SPEED_MPS), '')
+        raise CoastdownError(f'{run.name}: speed up to {top:.1f} m/s, above the '
+                             f'{MAX_COASTDOWN_SPEED_MPS:g} m/s a bus reaches{hint}; '
+                             'speed_mps must be in m/s')
     keep = v >= min_speed_mps
     n = int(keep.sum())
     if n < MIN_SAMPLES_PER_RUN:
