@@ -45,10 +45,22 @@ from operator import mul
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+# The process as the tools, the node and fleet's workers run it (busenergy_ros.procenv): one
+# BLAS/OpenMP thread (before numpy is imported) and glibc malloc keeping up to 16 MiB. Left
+# alone, OpenBLAS starts a thread per core that spins around the filter's small matrix
+# products, and every ~0.9 MB temporary of a 3 h trip is mapped and page-faulted in afresh
+# unless something larger was freed before (the 2 M-sample arrays above it happened to raise
+# glibc's threshold): on 24 Dec 2026, predict_trip alone in a fresh process took 26.4 CPU-ms
+# a 3 h trip, 19.0 with one thread, 9.8 with both settings.
+from busenergy_ros.procenv import set_thread_env, tune_malloc  # noqa: E402
+
+set_thread_env()
+MALLOC_TUNED = tune_malloc()
+
+import numpy as np  # noqa: E402
 
 from busenergy_ros.core.estimator import (MAX_PENDING_INTERVALS, EnergyTotals,  # noqa: E402
                                           FilterSettings, StreamingEstimator, filter_kernels,
@@ -501,7 +513,9 @@ def main() -> None:
     plain_throughput = N_TRIP / plain_s
     parts = trip_breakdown(model, route, settings, t_trip, v_trip, rho_trip)
     load1 = os.getloadavg()
-    cores = f'{len(os.sched_getaffinity(0))} cores available, numpy single thread'
+    cores = (f'{len(os.sched_getaffinity(0))} cores available, BLAS threads '
+             f'{os.environ.get("OPENBLAS_NUM_THREADS")}, malloc keeps 16 MiB '
+             f'{all(MALLOC_TUNED.values()) or "(set by the environment)"}')
     print(f'# model core benchmark ({cores}; loss map {model.loss_map.loss_w.shape}, '
           f'route {route.length_m / 1e3:.1f} km); load average {load0[0]:.1f} before the trip '
           f'figures, {load1[0]:.1f} after: wall figures are best of {REPEATS}, CPU figures '

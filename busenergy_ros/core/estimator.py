@@ -834,7 +834,8 @@ def speed_noise_vectorized(t_s: FloatArray, v_mps: FloatArray, pos_in_segment: n
         np.intp], prior_mps: float) -> FloatArray:
     """Vectorised twin of the streaming noise estimate (value after each sample) [m/s]."""
     n = len(t_s)
-    count: FloatArray = np.zeros(n)
+    # The running count in integers: exact, and its cumsum ~8x faster than one into floats.
+    count = np.zeros(n, dtype=np.int64)
     total: FloatArray = np.zeros(n)
     if n >= 4:
         v0, v1, v2, v3 = v_mps[:-3], v_mps[1:-2], v_mps[2:-1], v_mps[3:]
@@ -858,8 +859,7 @@ def speed_noise_vectorized(t_s: FloatArray, v_mps: FloatArray, pos_in_segment: n
         np.cumsum(ok, out=count[3:])
     total /= THIRD_DIFF_VARIANCE
     total += NOISE_PRIOR_SAMPLES * prior_mps * prior_mps
-    count += NOISE_PRIOR_SAMPLES
-    total /= count
+    total /= count + NOISE_PRIOR_SAMPLES  # the count as float64 exactly (far below 2**53)
     out: FloatArray = np.sqrt(total, out=total)
     return out
 
