@@ -10,7 +10,8 @@ Three tables of the README that had been copied from a tool run or a test's prin
   fault made from it (power negated, in kW, speed in km/h or mph, power stamped late, a power
   that stops early), replayed by the vectorised path that ``replay`` and ``fleet`` use; per
   fault the net error, the power RMSE, the report's energy scale and best lag, and the note;
-  and the speed sensor's faults (negated, reading 0 while the bus drives, stopping early);
+  and the speed sensor's faults (negated, reading 0 while the bus drives, stopping early),
+  and the route file of the other direction;
 - ``adaptation`` (README *Energy to go, with and without online adaptation*): the bundled
   trips with adaptation on and off, and the city trips of ``test/test_adaptation_trips.py``
   (seed 303) with a plant load +4000 / -1500 kg off the declared mass;
@@ -84,14 +85,24 @@ def input_check_rows() -> tuple[list[str], list[dict[str, Any]]]:
          dataclasses.replace(trip, velocity_t_s=trip.velocity_t_s[trip.velocity_t_s < 700.0],
                              velocity_mps=trip.velocity_mps[trip.velocity_t_s < 700.0])),
     )
+    from busenergy_ros.core.route import Route
+    route = params.route.route
+    assert route is not None
+    length = route.length_m
+    reversed_route = Route((length - route.s_m)[::-1].copy(), route.elevation_m[::-1].copy(),
+                           route.speed_limit_mps[::-1].copy(), route.stop_dwell_s[::-1].copy())
     lines = ['| fault made from the bundled trip | net error [%] | power RMSE [kW] | '
              'energy scale | best lag [s] | note |', '|---|---:|---:|---:|---:|---|']
     figures: list[dict[str, Any]] = []
-    for key, label, faulty in faults:
-        report = replay_report(faulty, params, bag=key)
+    runs = [(key, label, faulty, None) for key, label, faulty in faults]
+    runs.append(('route_reversed', 'the route file of the other direction', trip,
+                 reversed_route))
+    for key, label, faulty, other_route in runs:
+        report = replay_report(faulty, params, other_route, bag=key)
         checks = report['power_checks'] or {}
         notes = [n for n in report['notes']
-                 if n.startswith(('measured dc_power', 'velocity looks', 'velocity and dc_power'))]
+                 if n.startswith(('measured dc_power', 'velocity looks', 'velocity and dc_power',
+                                  'route looks', 'the bus stood'))]
         speed = report['speed_checks']
         net = report['energy']['net_error_pct']
         rmse = (report['power'] or {}).get('rmse_kw')

@@ -369,3 +369,62 @@ def test_a_speed_that_stops_early_is_named(trip: Any, params: Any) -> None:
     assert len(overlap) == 1
     assert 'of 2168 s of dc_power' in overlap[0]
     assert 'velocity covers only part of the trip; only the overlap is compared' in overlap[0]
+
+
+# ---- the route: the stops of the other direction --------------------------------------------
+def _reversed_route(route: Any) -> Any:
+    from busenergy_ros.core.route import Route
+    length = route.length_m
+    return Route((length - route.s_m)[::-1].copy(), route.elevation_m[::-1].copy(),
+                 route.speed_limit_mps[::-1].copy(), route.stop_dwell_s[::-1].copy())
+
+
+def test_route_stop_match_counts_both_directions() -> None:
+    from busenergy_ros.core.plausibility import route_note, route_stop_match
+    stops = np.array([0.0, 300.0, 700.0, 1200.0, 1500.0, 2000.0])  # terminals at 0 and 2000
+    assert route_stop_match(stops, 2000.0, np.array([310.0, 690.0, 1230.0, 1500.0])) == (
+        4, 4, 0)
+    assert route_stop_match(stops, 2000.0, 2000.0 - np.array([300.0, 700.0, 1200.0])) == (
+        4, 0, 3)
+    assert route_stop_match(stops, 2000.0, np.empty(0)) == (4, 0, 0)
+    assert route_note(4, 4, 0, 2000.0, 2000.0) is None
+    assert 'other direction' in str(route_note(4, 0, 3, 2000.0, 2000.0))
+    assert 'not this route?' in str(route_note(4, 0, 0, 2000.0, 2000.0))
+    # Skipped request stops on the right route: half or fewer, no note ...
+    assert route_note(8, 2, 1, 2000.0, 2000.0) is None
+    # ... nor for a trip that covers too little of the route, or a route of few stops.
+    assert route_note(4, 0, 0, 1000.0, 2000.0) is None
+    assert route_note(3, 0, 0, 2000.0, 2000.0) is None
+
+
+def test_a_route_of_the_other_direction_is_named(trip: Any, params: Any, tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    ok = replay_report(trip, params, bag='ok')
+    # SYNTHETIC reference trip: it stands at all 24 declared stops (and at lights).
+    assert ok['route_checks'] == {'declared_stops': 24, 'stood_at_declared_stops': 24,
+                                  'stood_at_reversed_stops': 6, 'fits': True}
+    rev = tmp_path / 'reversed.csv'
+    _reversed_route(params.route.route).to_csv(rev)
+    wrong = load_settings(CONFIG, overrides={'route_file': str(rev)})
+    report = replay_report(trip, wrong, bag='reversed')
+    assert report['route_checks'] == {'declared_stops': 24, 'stood_at_declared_stops': 6,
+                                      'stood_at_reversed_stops': 24, 'fits': False}
+    notes = [n for n in report['notes'] if n.startswith('route looks driven in the other')]
+    assert len(notes) == 1 and 'the route file of the opposite direction?' in notes[0]
+    assert score(run_replay(trip, wrong), 'reversed')['route_checks'] == report['route_checks']
+    from busenergy_ros.tools.fleet import input_warnings
+    assert input_warnings(report) == ['route_mismatch'] and input_warnings(ok) == []
+    # diagnose refuses it (its grade windows would be the route's, not an effect).
+    from busenergy_ros.tools.diagnose import main as diagnose_main
+    out = tmp_path / 'r.json'
+    params_file = tmp_path / 'params.yaml'
+    from busenergy_ros.core.params import load_params_file, params_to_yaml
+    values = dict(load_params_file(CONFIG).values)
+    values['route_file'] = str(rev)
+    values['powertrain.loss_map_file'] = str(ROOT / 'config' / 'loss_map.csv')
+    params_file.write_text(params_to_yaml(values))
+    assert diagnose_main([str(ROOT / 'bags' / 'reference_trip'), '--params', str(params_file),
+                          '--report', str(out), '--quiet']) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith('diagnose:') and '\n' not in err
+    assert 'route looks driven in the other direction' in err and not out.exists()

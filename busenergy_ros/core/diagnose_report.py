@@ -18,8 +18,8 @@ from busenergy_ros.core.estimator import FilterSettings
 from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.params import validate_params
 from busenergy_ros.core.plausibility import off_by_unit
-from busenergy_ros.core.replay import (ReplayResult, TripSignals, power_checks, speed_checks,
-                                      replay_vectorized, score)
+from busenergy_ros.core.replay import (ReplayResult, TripSignals, power_checks,
+                                      replay_vectorized, route_checks, score, speed_checks)
 from busenergy_ros.core.route import Route
 from busenergy_ros.core.settings import Settings
 
@@ -112,7 +112,9 @@ def diagnose_trip(trip: TripSignals, settings: Settings, *, bag: str,
         result = replay_vectorized(data, settings, adaptation=False)
         block, notes = power_checks(result)
         _, speed_notes = speed_checks(result, notes)
-        fault = speed_notes
+        # A reversed or another route is no effect either (after the power and speed faults).
+        _, route_notes = route_checks(result, notes + speed_notes)
+        fault = speed_notes + route_notes
         if block is not None and block['energy_scale'] is not None and (
                 block['sign_inverted'] or off_by_unit(block['energy_scale'])
                 or block['speed_unit_hint']):

@@ -398,3 +398,99 @@ def standstill_regen_note(seconds: float, energy_j: float) -> str:
             f'below {-STANDSTILL_REGEN_W / 1e3:.0f} kW) while the velocity reads standstill: a '
             'standing bus cannot regenerate; velocity stuck at 0 or dropping out, or the two '
             'clocks apart?')
+
+
+def median(x: FloatArray) -> float:
+    """``np.median`` of a non-empty 1-D array, the same number (NaN if any is NaN).
+
+    ``np.median`` imports ``numpy.ma`` on its first call (~0.05 s of a replay process).
+    """
+    n = len(x)
+    if n == 0 or np.isnan(x).any():
+        return math.nan
+    half = n // 2
+    if n % 2:
+        return float(np.partition(x, half)[half])
+    part = np.partition(x, (half - 1, half))
+    return float((part[half - 1] + part[half]) / 2.0)
+
+
+#: The route check: a standstill of at least ROUTE_STANDSTILL_S below ROUTE_STANDSTILL_MPS
+#: within ROUTE_STOP_MATCH_M of a declared stop counts as standing there (the values of
+#: ``learn_route``'s own check). It judges a trip whose distance is within
+#: ROUTE_MIN_COVERAGE .. 1 / ROUTE_MIN_COVERAGE of the length of a route with at least
+#: ROUTE_MIN_STOPS inner stops. It names the other direction when the bus stood at fewer than
+#: ROUTE_MIN_STOP_SHARE of the declared stops but at that share or more of the stops counted
+#: from the route's end (and twice as many), and another route when it stood at fewer than
+#: ROUTE_UNMATCHED_SHARE of them: a bus skips request stops where nobody waits, so a quiet
+#: trip may stand at well under half of them on the right route.
+ROUTE_STANDSTILL_MPS = 0.3
+ROUTE_STANDSTILL_S = 1.0
+ROUTE_STOP_MATCH_M = 40.0
+ROUTE_TERMINAL_M = 15.0
+ROUTE_MIN_COVERAGE = 0.8
+ROUTE_MIN_STOPS = 4
+ROUTE_MIN_STOP_SHARE = 0.5
+ROUTE_UNMATCHED_SHARE = 0.25
+
+
+def standstill_positions(t_s: FloatArray, speed_mps: FloatArray, max_gap_s: float,
+                         length_m: float) -> tuple[FloatArray, float]:
+    """Positions [m] where the bus stood (runs below :data:`ROUTE_STANDSTILL_MPS` of at least
+    :data:`ROUTE_STANDSTILL_S`) and the trip's distance [m], from accepted speed samples (time
+    order). The positions are scaled onto ``length_m`` when the distance is within 5 % of it
+    (the odometry's scale error, as ``learn_route`` does)."""
+    t = np.asarray(t_s, dtype=np.float64)
+    v = np.maximum(np.asarray(speed_mps, dtype=np.float64), 0.0)
+    if len(t) < 2:
+        return np.empty(0), 0.0
+    dt = np.diff(t)
+    step = np.where(dt <= max_gap_s, 0.5 * (v[1:] + v[:-1]) * dt, 0.0)
+    s = np.concatenate(([0.0], np.cumsum(step)))
+    dist = float(s[-1])
+    if dist > 0.0 and abs(dist - length_m) <= 0.05 * length_m:
+        s *= length_m / dist
+    still = np.concatenate(([0], (v < ROUTE_STANDSTILL_MPS).astype(np.int8), [0]))
+    edges = np.diff(still)
+    i0, i1 = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    period = median(dt) if len(dt) else 0.1
+    long = (t[i1 - 1] - t[i0] + period) >= ROUTE_STANDSTILL_S
+    return s[i0[long]], dist
+
+
+def route_stop_match(stop_s: FloatArray, length_m: float, stood_s: FloatArray
+                     ) -> tuple[int, int, int]:
+    """``(inner stops, stood at, stood at with the route reversed)``: the declared stops away
+    from the terminals, how many have a standstill within :data:`ROUTE_STOP_MATCH_M`, and as
+    many for the stops counted from the route's end (``length - s``: the other direction)."""
+    stops = np.asarray(stop_s, dtype=np.float64)
+    inner = stops[(stops > ROUTE_TERMINAL_M) & (stops < length_m - ROUTE_TERMINAL_M)]
+    stood = np.sort(np.asarray(stood_s, dtype=np.float64))
+
+    def hits(x: FloatArray) -> int:
+        if not len(stood):
+            return 0
+        k = np.searchsorted(stood, x)
+        last = len(stood) - 1
+        near = np.minimum(np.abs(stood[np.clip(k - 1, 0, last)] - x),
+                          np.abs(stood[np.clip(k, 0, last)] - x))
+        return int(np.count_nonzero(near <= ROUTE_STOP_MATCH_M))
+
+    return len(inner), hits(inner), hits(length_m - inner)
+
+
+def route_note(inner: int, stood: int, reversed_stood: int, distance_m: float,
+               length_m: float) -> str | None:
+    """The note of the route check (None: the route fits, or the trip says too little)."""
+    if (inner < ROUTE_MIN_STOPS or stood >= ROUTE_MIN_STOP_SHARE * inner
+            or not ROUTE_MIN_COVERAGE * length_m <= distance_m <= length_m / ROUTE_MIN_COVERAGE):
+        return None
+    where = f'the bus stood at only {stood} of the route\'s {inner} declared stops'
+    if reversed_stood >= ROUTE_MIN_STOP_SHARE * inner and reversed_stood >= 2 * stood:
+        return (f'route looks driven in the other direction: {where}, at {reversed_stood} of '
+                'them counted from the route\'s end (the route file of the opposite '
+                'direction?); grade and energy to go are wrong')
+    if stood < ROUTE_UNMATCHED_SHARE * inner:
+        return (f'{where} (within {ROUTE_STOP_MATCH_M:.0f} m): not this route? grade and '
+                'energy to go are wrong')
+    return None

@@ -44,7 +44,8 @@ from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.plausibility import (MAX_POWER_LAG_S, STANDSTILL_REGEN_MIN_S,
                                             lag_check, speed_sign_inverted, speed_sign_note,
-                                            speed_unit, speed_unit_scale, split_checks,
+                                            median, route_note, route_stop_match, speed_unit,
+                                            speed_unit_scale, split_checks, standstill_positions,
                                             standstill_regen, standstill_regen_note)
 from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
@@ -468,19 +469,6 @@ def median_rows(x: FloatArray) -> FloatArray:
     return even
 
 
-def median(x: FloatArray) -> float:
-    """``np.median`` of a non-empty 1-D array, the same number (NaN if any is NaN).
-
-    ``np.median`` imports ``numpy.ma`` on its first call (~0.05 s of a replay process).
-    """
-    n = len(x)
-    if n == 0 or np.isnan(x).any():
-        return math.nan
-    half = n // 2
-    if n % 2:
-        return float(np.partition(x, half)[half])
-    part = np.partition(x, (half - 1, half))
-    return float((part[half - 1] + part[half]) / 2.0)
 
 
 def energy_to_go_block(result: ReplayResult) -> dict[str, Any] | None:
@@ -668,6 +656,29 @@ def speed_checks(result: ReplayResult, power_notes: list[str]
     return block, notes
 
 
+def route_checks(result: ReplayResult, input_notes: list[str] | None = None
+                 ) -> tuple[dict[str, Any] | None, list[str]]:
+    """The report's ``route_checks`` block and its note: did the bus stand at the route's
+    declared stops, or at the stops counted from the route's end (the route of the other
+    direction)? None without a route (:func:`~busenergy_ros.core.plausibility.route_note`).
+    No note (``fits`` stays true) when ``input_notes`` already name a fault of the speed or
+    the power, which comes first (a speed in km/h puts every standstill elsewhere)."""
+    route = result.live.route
+    if route is None or not len(result.velocity_raw_t_s):
+        return None, []
+    settings = result.live.estimator.settings
+    t, v = result.velocity_raw_t_s, result.velocity_raw_mps
+    accepted = accept_speed_samples(t, v, settings)
+    stood, distance = standstill_positions(t[accepted], v[accepted], settings.max_gap_s,
+                                           route.length_m)
+    inner, hits, hits_reversed = route_stop_match(route.stops[0], route.length_m, stood)
+    note = None if input_notes else route_note(inner, hits, hits_reversed, distance,
+                                                route.length_m)
+    block = {'declared_stops': inner, 'stood_at_declared_stops': hits,
+             'stood_at_reversed_stops': hits_reversed, 'fits': note is None}
+    return block, [] if note is None else [note]
+
+
 def score(result: ReplayResult, bag: str) -> dict[str, Any]:
     """The CONTRACT section 5 replay report for a result."""
     est = result.live.estimator
@@ -680,6 +691,8 @@ def score(result: ReplayResult, bag: str) -> dict[str, Any]:
     notes += check_notes
     speed, speed_notes = speed_checks(result, check_notes)
     notes += speed_notes
+    route_block, route_notes = route_checks(result, check_notes + speed_notes)
+    notes += route_notes
     return {
         'bag': bag,
         'duration_s': result.duration_s,
@@ -698,6 +711,7 @@ def score(result: ReplayResult, bag: str) -> dict[str, Any]:
         'sampling': fit.block() if fit is not None else None,
         'power_checks': checks,
         'speed_checks': speed,
+        'route_checks': route_block,
         'notes': notes,
     }
 

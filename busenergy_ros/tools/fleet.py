@@ -335,6 +335,7 @@ def input_warnings(report: Mapping[str, Any]) -> list[str]:
     """Short codes of the replay report's input checks that failed: ``dc_power_sign``,
     ``dc_power_unit``, ``velocity_unit``, ``dc_power_lag`` (``power_checks``), ``velocity_sign``,
     ``velocity_stuck`` (``speed_checks``: negative, or standstill while the power regenerates),
+    ``route_mismatch`` (``route_checks``: the stops of the other direction or another route),
     ``input_rates`` (``sampling``)."""
     from busenergy_ros.core.plausibility import STANDSTILL_REGEN_MIN_S, off_by_unit
     checks = report.get('power_checks') or {}
@@ -354,6 +355,8 @@ def input_warnings(report: Mapping[str, Any]) -> list[str]:
         codes.append('velocity_sign')
     elif (speed.get('standstill_regen_s') or 0.0) >= STANDSTILL_REGEN_MIN_S and not codes:
         codes.append('velocity_stuck')  # as the note: only when the power checks passed
+    if (report.get('route_checks') or {}).get('fits') is False:
+        codes.append('route_mismatch')
     if sampling.get('fits') is False:
         codes.append('input_rates')
     return codes
