@@ -388,9 +388,12 @@ def test_route_stop_match_counts_both_directions() -> None:
         4, 0, 3)
     assert route_stop_match(stops, 2000.0, np.empty(0)) == (4, 0, 0)
     assert route_note(4, 4, 0, 2000.0, 2000.0) is None
-    assert 'other direction' in str(route_note(4, 0, 3, 2000.0, 2000.0))
-    assert 'not this route?' in str(route_note(4, 0, 0, 2000.0, 2000.0))
-    # Skipped request stops on the right route: half or fewer, no note ...
+    assert 'other direction' in str(route_note(4, 0, 4, 2000.0, 2000.0))
+    # The wrong direction still stands at many stops by chance (lights, queues) ...
+    assert 'other direction' in str(route_note(20, 13, 20, 2000.0, 2000.0))
+    assert route_note(20, 16, 20, 2000.0, 2000.0) is None  # ... too close to tell
+    assert 'not this route?' in str(route_note(8, 1, 2, 2000.0, 2000.0))
+    # Skipped request stops on the right route (a quarter or more stood at), no note ...
     assert route_note(8, 2, 1, 2000.0, 2000.0) is None
     # ... nor for a trip that covers too little of the route, or a route of few stops.
     assert route_note(4, 0, 0, 1000.0, 2000.0) is None
@@ -410,6 +413,7 @@ def test_a_route_of_the_other_direction_is_named(trip: Any, params: Any, tmp_pat
     assert report['route_checks'] == {'declared_stops': 24, 'stood_at_declared_stops': 6,
                                       'stood_at_reversed_stops': 24, 'fits': False}
     notes = [n for n in report['notes'] if n.startswith('route looks driven in the other')]
+    assert 'stood at 24 of the route\'s 24 stops counted from its end, at 6' in notes[0]
     assert len(notes) == 1 and 'the route file of the opposite direction?' in notes[0]
     assert score(run_replay(trip, wrong), 'reversed')['route_checks'] == report['route_checks']
     from busenergy_ros.tools.fleet import input_warnings

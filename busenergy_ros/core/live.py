@@ -114,6 +114,7 @@ class _Snapshot:
 #: its rated capacity a little); beyond it the message is rejected.
 SOC_TOLERANCE = 0.05
 
+
 class LiveEstimator:
     """Streaming estimator + adaptation + energy to go + status (see module docstring).
 

@@ -419,11 +419,13 @@ def median(x: FloatArray) -> float:
 #: within ROUTE_STOP_MATCH_M of a declared stop counts as standing there (the values of
 #: ``learn_route``'s own check). It judges a trip whose distance is within
 #: ROUTE_MIN_COVERAGE .. 1 / ROUTE_MIN_COVERAGE of the length of a route with at least
-#: ROUTE_MIN_STOPS inner stops. It names the other direction when the bus stood at fewer than
-#: ROUTE_MIN_STOP_SHARE of the declared stops but at that share or more of the stops counted
-#: from the route's end (and twice as many), and another route when it stood at fewer than
-#: ROUTE_UNMATCHED_SHARE of them: a bus skips request stops where nobody waits, so a quiet
-#: trip may stand at well under half of them on the right route.
+#: ROUTE_MIN_STOPS inner stops, by the share of the stops with a standstill, for the declared
+#: stops and for those counted from the route's end. A bus stands at lights and in queues too,
+#: so the wrong set of stops still gets 30-70 % by chance (SYNTHETIC route set): the other
+#: direction is named when its share is ROUTE_REVERSED_SHARE or more and ROUTE_REVERSED_MARGIN
+#: above the declared one; another route when neither direction reaches ROUTE_UNMATCHED_SHARE
+#: and ROUTE_MIN_STOP_SHARE. A bus skips request stops where nobody waits, so the declared share
+#: alone is no evidence.
 ROUTE_STANDSTILL_MPS = 0.3
 ROUTE_STANDSTILL_S = 1.0
 ROUTE_STOP_MATCH_M = 40.0
@@ -432,6 +434,8 @@ ROUTE_MIN_COVERAGE = 0.8
 ROUTE_MIN_STOPS = 4
 ROUTE_MIN_STOP_SHARE = 0.5
 ROUTE_UNMATCHED_SHARE = 0.25
+ROUTE_REVERSED_SHARE = 0.8
+ROUTE_REVERSED_MARGIN = 0.25
 
 
 def standstill_positions(t_s: FloatArray, speed_mps: FloatArray, max_gap_s: float,
@@ -479,18 +483,32 @@ def route_stop_match(stop_s: FloatArray, length_m: float, stood_s: FloatArray
     return len(inner), hits(inner), hits(length_m - inner)
 
 
+def route_verdict(inner: int, stood: int, reversed_stood: int) -> str | None:
+    """``'reversed'`` (the stops of the other direction fit), ``'other'`` (neither direction
+    fits) or None, by the counts of :func:`route_stop_match`."""
+    if inner < ROUTE_MIN_STOPS:
+        return None
+    share, share_reversed = stood / inner, reversed_stood / inner
+    if (share_reversed >= ROUTE_REVERSED_SHARE
+            and share_reversed - share >= ROUTE_REVERSED_MARGIN):
+        return 'reversed'
+    if share < ROUTE_UNMATCHED_SHARE and share_reversed < ROUTE_MIN_STOP_SHARE:
+        return 'other'
+    return None
+
+
 def route_note(inner: int, stood: int, reversed_stood: int, distance_m: float,
                length_m: float) -> str | None:
     """The note of the route check (None: the route fits, or the trip says too little)."""
-    if (inner < ROUTE_MIN_STOPS or stood >= ROUTE_MIN_STOP_SHARE * inner
-            or not ROUTE_MIN_COVERAGE * length_m <= distance_m <= length_m / ROUTE_MIN_COVERAGE):
+    if not ROUTE_MIN_COVERAGE * length_m <= distance_m <= length_m / ROUTE_MIN_COVERAGE:
         return None
-    where = f'the bus stood at only {stood} of the route\'s {inner} declared stops'
-    if reversed_stood >= ROUTE_MIN_STOP_SHARE * inner and reversed_stood >= 2 * stood:
-        return (f'route looks driven in the other direction: {where}, at {reversed_stood} of '
-                'them counted from the route\'s end (the route file of the opposite '
-                'direction?); grade and energy to go are wrong')
-    if stood < ROUTE_UNMATCHED_SHARE * inner:
-        return (f'{where} (within {ROUTE_STOP_MATCH_M:.0f} m): not this route? grade and '
-                'energy to go are wrong')
+    verdict = route_verdict(inner, stood, reversed_stood)
+    if verdict == 'reversed':
+        return (f'route looks driven in the other direction: the bus stood at {reversed_stood} '
+                f'of the route\'s {inner} stops counted from its end, at {stood} of them as '
+                'declared (the route file of the opposite direction?); grade and energy to go '
+                'are wrong')
+    if verdict == 'other':
+        return (f'the bus stood at only {stood} of the route\'s {inner} declared stops (within '
+                f'{ROUTE_STOP_MATCH_M:.0f} m): not this route? grade and energy to go are wrong')
     return None
