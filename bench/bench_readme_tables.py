@@ -62,6 +62,10 @@ def input_check_rows() -> tuple[list[str], list[dict[str, Any]]]:
     faults: tuple[tuple[str, str, Any], ...] = (
         ('none', 'none', trip),
         ('negated', 'power negated', dataclasses.replace(trip, power_w=-trip.power_w)),
+        ('magnitude', 'power logged as a magnitude (abs)',
+         dataclasses.replace(trip, power_w=np.abs(trip.power_w))),
+        ('clipped', 'power clipped at 0 (negative values logged as 0)',
+         dataclasses.replace(trip, power_w=np.maximum(trip.power_w, 0.0))),
         ('kw', 'power / 1000', dataclasses.replace(trip, power_w=trip.power_w / 1e3)),
         ('kmh', 'speed logged in km/h',
          dataclasses.replace(trip, velocity_mps=trip.velocity_mps * 3.6)),

@@ -52,8 +52,9 @@ def bags(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
                                 'power_w': np.empty(0), 'has_power': False})
     write_trip_bag(d / 'nopower', nopower)
     out['nopower'] = d / 'nopower'
-    # Logger faults: regeneration logged positive; the power logged in kW.
-    for name, power in (('negated', -trip.power_w), ('kw', trip.power_w / 1e3)):
+    # Logger faults: regeneration logged positive; the power logged in kW; as |P|.
+    for name, power in (('negated', -trip.power_w), ('kw', trip.power_w / 1e3),
+                        ('magnitude', np.abs(trip.power_w))):
         write_trip_bag(d / name, trip.__class__(**{**trip.__dict__, 'power_w': power}))
         out[name] = d / name
     mph = trip.__class__(**{**trip.__dict__, 'velocity_mps': trip.velocity_mps / 0.44704})
@@ -117,6 +118,8 @@ def test_end_to_end_finds_the_ramp_and_learns_a_route(bags: dict[str, Path],
     ('negated', 'measured dc_power looks sign-inverted'),
     ('kw', 'logged in kW instead of W? -- not diagnosed: fix the logger first'),
     ('mph', 'velocity looks logged in mph'),
+    ('magnitude', 'logged as a magnitude? (CONTRACT: W, negative while regenerating) -- not '
+                  'diagnosed'),
 ])
 def test_degenerate_trips_exit_2_and_write_nothing(bags: dict[str, Path], tmp_path: Path,
                                                    capsys: pytest.CaptureFixture[str],

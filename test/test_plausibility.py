@@ -432,3 +432,41 @@ def test_a_route_of_the_other_direction_is_named(trip: Any, params: Any, tmp_pat
     err = capsys.readouterr().err.strip()
     assert err.startswith('diagnose:') and '\n' not in err
     assert 'route looks driven in the other direction' in err and not out.exists()
+
+
+# ---- a power that never regenerates: logged as a magnitude, or clipped at 0 ------------------
+@pytest.mark.parametrize(('fault', 'expect', 'warn'), [
+    ('magnitude', 'matches the predicted discharged plus regenerated (0.994 times): logged as '
+                  'a magnitude?', '(logged as a magnitude?)'),
+    ('clipped', 'is exactly 0 on 37 % of its samples and never negative while the prediction '
+                'regenerates 8.03 kWh: negative values clipped to 0', '(negative values '
+                                                                      'clipped to 0?)'),
+])
+def test_a_power_that_never_regenerates_is_named(trip: Any, params: Any, fault: str,
+                                                 expect: str, warn: str) -> None:
+    power = np.abs(trip.power_w) if fault == 'magnitude' else np.maximum(trip.power_w, 0.0)
+    faulty = dataclasses.replace(trip, power_w=power)
+    report = replay_report(faulty, params, bag=fault)
+    # SYNTHETIC reference trip: net -57 % (magnitude) and -39 % (clipped), without a word before.
+    assert report['power_checks']['regen_missing'] == fault
+    notes = _checks(report)
+    assert len(notes) == 1 and expect in notes[0], notes
+    assert score(run_replay(faulty, params), fault)['power_checks']['regen_missing'] == fault
+    from busenergy_ros.tools.fleet import input_warnings
+    assert input_warnings(report) == ['dc_power_never_negative']
+    status = _node_estimation_all(faulty, params)
+    assert f'measured dc_power never regenerates where the prediction does {warn}' in \
+        status.message
+
+
+def test_regeneration_really_off_is_no_logger_fault() -> None:
+    # Regeneration off (a full battery): the braking power is the aux load, no zeros; the
+    # discharged energy is the predicted discharged one, not discharged + regenerated.
+    kwh = 3.6e6
+    assert energy_checks(19.8 * kwh, 8.0 * kwh, 19.3 * kwh, 0.0, 0.0).regen_missing is None
+    assert energy_checks(19.8 * kwh, 8.0 * kwh, 27.7 * kwh, 0.0).regen_missing == 'magnitude'
+    assert energy_checks(19.8 * kwh, 8.0 * kwh, 19.3 * kwh, 0.0, 0.3).regen_missing == 'clipped'
+    # 30 % more energy with the regeneration off is physics (an aux load), not |P|.
+    assert energy_checks(19.8 * kwh, 8.0 * kwh, 25.7 * kwh, 0.0).regen_missing is None
+    # Some regeneration measured: no finding.
+    assert energy_checks(19.8 * kwh, 8.0 * kwh, 27.7 * kwh, 1.0 * kwh, 0.3).regen_missing is None

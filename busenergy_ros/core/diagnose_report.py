@@ -117,7 +117,7 @@ def diagnose_trip(trip: TripSignals, settings: Settings, *, bag: str,
         fault = speed_notes + route_notes
         if block is not None and block['energy_scale'] is not None and (
                 block['sign_inverted'] or off_by_unit(block['energy_scale'])
-                or block['speed_unit_hint']):
+                or block['speed_unit_hint'] or block['regen_missing']):
             fault = notes  # the notes say it in replay's words (each fault here has one)
         if fault:
             raise D.DiagnoseError(f'{name}: ' + '; '.join(fault)

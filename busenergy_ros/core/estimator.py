@@ -357,6 +357,8 @@ class Counters:
     last_reject_reason: str = ''
     #: Velocity samples rejected as negative (see ``plausibility.speed_sign_inverted``).
     negative_speed: int = 0
+    #: Accepted power samples that are exactly 0 (a logger clipping negative values).
+    power_zero: int = 0
     #: Time the measured power regenerated while the speed read standstill [s]
     #: (``plausibility.standstill_regen``, summed as the samples come).
     standstill_regen_s: float = 0.0
@@ -592,6 +594,8 @@ class StreamingEstimator:
             self._settle(t_s)
         self.last_measured_power_w = power_w
         self.counters.power_accepted += 1
+        if power_w == 0.0:
+            self.counters.power_zero += 1
         return True
 
     def _standstill_regen(self, t_s: float, dt_s: float) -> None:

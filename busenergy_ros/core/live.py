@@ -962,7 +962,9 @@ class LiveEstimator:
         ev['energy_error_pct'] = _fmt(100.0 * (c_pred - c_meas) / c_meas if have_meas
                                       else None)
         ev['energy_compared_s'] = _fmt(est.compared_s)
-        check = split_checks(est.compared_predicted, est.compared_measured)
+        c = est.counters
+        check = split_checks(est.compared_predicted, est.compared_measured,
+                             c.power_zero / c.power_accepted if c.power_accepted else 0.0)
         ev['dc_power_energy_scale'] = _fmt(None if check is None else check.scale)
         if check is not None and check.sign_inverted:
             estimation.add(WARN, 'measured dc_power looks sign-inverted')
@@ -971,6 +973,10 @@ class LiveEstimator:
         if check is not None and check.unit_error:
             estimation.add(WARN, 'measured dc_power and the prediction differ by a unit factor '
                                  '(dc_power in W? velocity in m/s?)')
+        if check is not None and check.regen_missing is not None:
+            estimation.add(WARN, 'measured dc_power never regenerates where the prediction does '
+                                 + ('(logged as a magnitude?)' if check.regen_missing ==
+                                    'magnitude' else '(negative values clipped to 0?)'))
         counters = est.counters
         ev['negative_speed_samples'] = str(counters.negative_speed)
         ev['standstill_regen_s'] = _fmt(counters.standstill_regen_s)
@@ -979,7 +985,7 @@ class LiveEstimator:
             estimation.add(WARN, 'velocity looks sign-inverted (mostly negative: rejected; '
                                  'CONTRACT: m/s, positive forward)')
         elif (counters.standstill_regen_s >= STANDSTILL_REGEN_MIN_S
-              and not (check is not None and (check.sign_inverted or check.unit_error))):
+              and not (check is not None and check.logger_fault)):
             estimation.add(WARN, 'measured dc_power regenerates while the velocity reads '
                                  'standstill (velocity stuck at 0?)')
         ev['filter_lag_s'] = _fmt(est.filter_lag_s)

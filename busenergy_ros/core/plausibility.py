@@ -50,6 +50,15 @@ SIGN_MARGIN = 3.0
 SIGN_MIN_OFF = 1.5
 #: Measured / predicted energy beyond this factor (either way) is a unit error, not physics.
 UNIT_FACTOR = 5.0
+#: A measured regeneration below this share of the predicted one counts as none.
+NO_REGEN_SHARE = 0.02
+#: Logged as a magnitude: the measured discharged energy within this factor of the predicted
+#: discharged + regenerated, and at least MAGNITUDE_MIN_OFF off the predicted discharged alone.
+MAGNITUDE_MATCH = 1.08
+MAGNITUDE_MIN_OFF = 1.2
+#: Clipped at 0: at least this share of the measured samples exactly 0 (a sensor's noise
+#: makes exact zeros rare; a bus whose regeneration is off draws its aux load while braking).
+ZERO_SHARE = 0.05
 #: Shortest lag worth a note [s], and the RMSE share it must save.
 MIN_LAG_S = 0.3
 MIN_LAG_GAIN = 0.2
@@ -83,12 +92,23 @@ class EnergyCheck:
         sign_inverted: The crossed split fits the prediction much better than the direct one.
         unit_hint: ``'kW'`` etc. when ``scale`` is a power of 1000 off, else None.
         problems: One clause per finding (empty: plausible).
+        regen_missing: The measured power never regenerates where the prediction does, and
+            the logger looks at fault: ``'magnitude'`` (logged as ``|P|``: its discharged
+            energy is the predicted discharged plus regenerated) or ``'clipped'`` (negative
+            values logged as exactly 0); None otherwise. A bus whose regeneration is really
+            off (a full battery) shows neither: its braking power is the aux load, with noise.
     """
 
     scale: float
     sign_inverted: bool
     unit_hint: str | None
     problems: tuple[str, ...]
+    regen_missing: str | None = None
+
+    @property
+    def logger_fault(self) -> bool:
+        """Sign, unit or a missing regeneration: the power is not what the CONTRACT says."""
+        return self.sign_inverted or self.unit_error or self.regen_missing is not None
 
     @property
     def unit_error(self) -> bool:
@@ -116,10 +136,17 @@ def unit_prefix(scale: float) -> str | None:
 
 
 def energy_checks(pred_discharged_j: float, pred_regenerated_j: float,
-                  meas_discharged_j: float, meas_regenerated_j: float) -> EnergyCheck | None:
+                  meas_discharged_j: float, meas_regenerated_j: float,
+                  zero_share: float = 0.0) -> EnergyCheck | None:
     """Sign and unit checks from the energies on one basis; None while the predicted energy is
     below :data:`MIN_ENERGY_J` in either direction (too little to tell). The sign is judged
-    only once the measured energies are as large too."""
+    only once the measured energies are as large too. A measured power that never regenerates
+    (under :data:`NO_REGEN_SHARE` of the predicted regeneration) is a logger fault when its
+    discharged energy matches the predicted discharged *plus* regenerated one (within
+    :data:`MAGNITUDE_MATCH`, at least :data:`MAGNITUDE_MIN_OFF` off the discharged alone and
+    :data:`SIGN_MARGIN` times closer: logged as a magnitude), or when ``zero_share`` -- the
+    share of the measured samples that are exactly 0 -- is :data:`ZERO_SHARE` or more
+    (negative values clipped to 0)."""
     pd, pr, md, mr = (float(x) for x in (pred_discharged_j, pred_regenerated_j,
                                           meas_discharged_j, meas_regenerated_j))
     if not (pd >= MIN_ENERGY_J and pr >= MIN_ENERGY_J and math.isfinite(md + mr)):
@@ -132,6 +159,22 @@ def energy_checks(pred_discharged_j: float, pred_regenerated_j: float,
         problems.append(f'measured dc_power energy is {scale:.3g} times the predicted'
                         + (f': logged in {hint} instead of W?' if hint else
                            ': a unit or scale error?'))
+    if not problems and md >= MIN_ENERGY_J and mr <= NO_REGEN_SHARE * pr:
+        direct = abs(math.log(md / pd))
+        folded = abs(math.log(md / (pd + pr)))
+        if (folded < math.log(MAGNITUDE_MATCH) and direct > math.log(MAGNITUDE_MIN_OFF)
+                and folded * SIGN_MARGIN < direct):
+            problems.append('measured dc_power never regenerates and its discharged energy '
+                            'matches the predicted discharged plus regenerated '
+                            f'({md / (pd + pr):.3f} times): logged as a magnitude? (CONTRACT: '
+                            'W, negative while regenerating)')
+            return EnergyCheck(scale, False, hint, tuple(problems), 'magnitude')
+        if zero_share >= ZERO_SHARE:
+            problems.append(f'measured dc_power is exactly 0 on {100.0 * zero_share:.0f} % of '
+                            f'its samples and never negative while the prediction regenerates '
+                            f'{pr / 3.6e6:.2f} kWh: negative values clipped to 0 by the logger? '
+                            '(CONTRACT: W, negative while regenerating)')
+            return EnergyCheck(scale, False, hint, tuple(problems), 'clipped')
     if min(md, mr) <= 0.0 or min(md, mr) < MIN_ENERGY_J * (scale if problems else 1.0):
         return EnergyCheck(scale, False, hint, tuple(problems))
     k = scale if problems else 1.0  # judge the sign on the split rescaled to the prediction's
@@ -152,11 +195,12 @@ class EnergySplit(Protocol):
     regenerated_j: float
 
 
-def split_checks(predicted: EnergySplit, measured: EnergySplit) -> EnergyCheck | None:
+def split_checks(predicted: EnergySplit, measured: EnergySplit,
+                 zero_share: float = 0.0) -> EnergyCheck | None:
     """:func:`energy_checks` of a predicted and a measured split on one basis (e.g. the
     estimator's ``compared_predicted`` and ``compared_measured``)."""
     return energy_checks(predicted.discharged_j, predicted.regenerated_j,
-                         measured.discharged_j, measured.regenerated_j)
+                         measured.discharged_j, measured.regenerated_j, zero_share)
 
 
 #: Speeds logged in another unit than m/s: (unit, value in that unit per m/s).

@@ -566,7 +566,8 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
     if not result.has_power:
         return None, []
     est = result.live.estimator
-    energy = split_checks(est.compared_predicted, est.compared_measured)
+    zeros = float(np.mean(result.power_w == 0.0)) if len(result.power_w) else 0.0
+    energy = split_checks(est.compared_predicted, est.compared_measured, zeros)
     md, mr = est.compared_measured.discharged_j, est.compared_measured.regenerated_j
     lag = lag_check(result.t_s, result.predicted_w, result.power_t_s, result.power_w)
     notes = [] if energy is None else list(energy.problems)
@@ -620,6 +621,7 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
         'energy_scale': None if energy is None else energy.scale,
         'sign_inverted': None if energy is None else energy.sign_inverted,
         'unit_hint': None if energy is None else energy.unit_hint,
+        'regen_missing': None if energy is None else energy.regen_missing,
         'speed_unit_hint': None if unit is None else unit[0],
         'energy_scale_in_speed_unit': None if unit is None else unit[1],
         'best_lag_s': None if lag is None else lag.lag_s,

@@ -290,8 +290,9 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
         check = energy_checks(float(np.sum(np.maximum(pred.power_w, 0.0) * held_c)),
                               float(np.sum(np.maximum(-pred.power_w, 0.0) * held_c)),
                               float(np.sum(np.maximum(pw[1:], 0.0) * held_p)),
-                              float(np.sum(np.maximum(-pw[1:], 0.0) * held_p)))
-        if check is not None and (check.sign_inverted or check.unit_error):
+                              float(np.sum(np.maximum(-pw[1:], 0.0) * held_p)),
+                              float(np.mean(pw[1:][usable] == 0.0)) if usable.any() else 0.0)
+        if check is not None and check.logger_fault:
             raise LearnError(f'{name}: ' + '; '.join(check.problems))
         # A speed stuck at standstill while the bus drove (the power regenerates) is a
         # sensor fault too: the route's energy would be learned at the wrong places.

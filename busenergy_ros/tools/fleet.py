@@ -333,8 +333,9 @@ def empty_row(task: RowTask, status: str, vehicle_id: str | None = None) -> dict
 
 def input_warnings(report: Mapping[str, Any]) -> list[str]:
     """Short codes of the replay report's input checks that failed: ``dc_power_sign``,
-    ``dc_power_unit``, ``velocity_unit``, ``dc_power_lag`` (``power_checks``), ``velocity_sign``,
-    ``velocity_stuck`` (``speed_checks``: negative, or standstill while the power regenerates),
+    ``dc_power_unit``, ``velocity_unit``, ``dc_power_never_negative`` (logged as a magnitude or
+    clipped at 0), ``dc_power_lag`` (``power_checks``), ``velocity_sign``, ``velocity_stuck``
+    (``speed_checks``: negative, or standstill while the power regenerates),
     ``route_mismatch`` (``route_checks``: the stops of the other direction or another route),
     ``input_rates`` (``sampling``)."""
     from busenergy_ros.core.plausibility import STANDSTILL_REGEN_MIN_S, off_by_unit
@@ -349,6 +350,8 @@ def input_warnings(report: Mapping[str, Any]) -> list[str]:
         codes.append('velocity_unit')
     elif checks.get('unit_hint') or (scale is not None and off_by_unit(scale)):
         codes.append('dc_power_unit')
+    if checks.get('regen_missing'):
+        codes.append('dc_power_never_negative')
     if checks.get('lag_significant'):
         codes.append('dc_power_lag')
     if speed.get('sign_inverted'):
