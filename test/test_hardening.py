@@ -318,13 +318,16 @@ def test_estimator_refuses_a_bad_params_file_in_one_line(tmp_path: Path,
 
 def test_replay_refuses_a_bag_without_usable_speed(tmp_path: Path,
                                                    capsys: pytest.CaptureFixture[str]) -> None:
-    for name, speed in (('nan', np.nan), ('absurd', 1e9)):
+    for name, speed, why in (('nan', np.nan, 'non-finite speed'),
+                             ('absurd', 1e9, 'absurd speed 1e+09 m/s')):
         trip = small_trip(100)
         trip.velocity_mps = np.full(100, speed)
         bag = write_bag(tmp_path / name, trip)
         assert replay.main([str(bag), '--params', str(params_file(tmp_path)), '--report',
                             str(tmp_path / 'r.json')]) == 2
-        assert 'no usable /velocity samples' in one_line(capsys)
+        line = one_line(capsys)
+        # The reason of the last rejected sample (the vectorised path keeps none of its own).
+        assert 'no usable /velocity samples' in line and line.endswith(f'; last: {why})'), line
         assert not (tmp_path / 'r.json').exists()
 
 

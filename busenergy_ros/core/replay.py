@@ -469,8 +469,6 @@ def median_rows(x: FloatArray) -> FloatArray:
     return even
 
 
-
-
 def energy_to_go_block(result: ReplayResult) -> dict[str, Any] | None:
     """CONTRACT ``energy_to_go`` block, None without a route or measured power."""
     if not result.has_power or len(result.etg_t_s) == 0:

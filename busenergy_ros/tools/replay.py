@@ -177,7 +177,7 @@ def _body(argv: list[str]) -> int:
             counters = result.live.estimator.counters
             raise ToolError(f'{args.bag}: no usable /velocity samples ({len(trip.velocity_t_s)} '
                             f'messages, {counters.velocity_rejected} rejected; last: '
-                            f'{counters.last_reject_reason or "none"})')
+                            f'{counters.last_reject_reason or _last_reason(trip, result)})')
         report = score(result, str(args.bag))
         if trip.synthetic:
             report['data'] = SYNTHETIC_NOTE
@@ -203,6 +203,19 @@ def _body(argv: list[str]) -> int:
         print(format_table(report, trip.synthetic))
     return EXIT_OK
 
+
+
+def _last_reason(trip: Any, result: Any) -> str:
+    """Why the last rejected speed sample was rejected (the vectorised replay counts the
+    rejections but keeps no reason): the fast checks of the streaming path, else its stamp."""
+    from busenergy_ros.core.estimator import reject_speed_reason
+    settings = result.live.estimator.settings
+    for t_s, v_mps in zip(reversed(trip.velocity_t_s.tolist()),
+                          reversed(trip.velocity_mps.tolist()), strict=True):
+        reason = reject_speed_reason(t_s, v_mps, settings)
+        if reason:
+            return reason
+    return 'velocity stamp not increasing' if len(trip.velocity_t_s) else 'none'
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point (``ros2 run busenergy_ros replay`` / ``python -m busenergy_ros replay``)."""
