@@ -93,7 +93,7 @@ class EnergyCheck:
         unit_hint: ``'kW'`` etc. when ``scale`` is a power of 1000 off, else None.
         problems: One clause per finding (empty: plausible).
         regen_missing: The measured power never regenerates where the prediction does, and
-            the logger looks at fault: ``'magnitude'`` (logged as ``|P|``: its discharged
+            the logger shows in it: ``'magnitude'`` (logged as ``|P|``: its discharged
             energy is the predicted discharged plus regenerated) or ``'clipped'`` (negative
             values logged as exactly 0); None otherwise. A bus whose regeneration is really
             off (a full battery) shows neither: its braking power is the aux load, with noise.
