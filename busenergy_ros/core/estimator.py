@@ -615,8 +615,8 @@ class StreamingEstimator:
             reason = 'velocity stamp not increasing'
         self.counters.velocity_rejected += 1
         self.counters.last_reject_reason = reason
-        if reason.startswith('negative speed'):
-            self.counters.negative_speed += 1
+        if math.isfinite(t_s) and v_mps <= -self.settings.negative_speed_tolerance_mps:
+            self.counters.negative_speed += 1  # (a NaN speed fails the comparison)
 
     def on_velocity(self, t_s: float, v_mps: float) -> SampleResult | None:
         """Process one speed sample; the prediction, or None if the sample was rejected.

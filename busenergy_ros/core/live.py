@@ -962,9 +962,10 @@ class LiveEstimator:
         ev['energy_error_pct'] = _fmt(100.0 * (c_pred - c_meas) / c_meas if have_meas
                                       else None)
         ev['energy_compared_s'] = _fmt(est.compared_s)
-        c = est.counters
+        counters = est.counters
         check = split_checks(est.compared_predicted, est.compared_measured,
-                             c.power_zero / c.power_accepted if c.power_accepted else 0.0)
+                             counters.power_zero / counters.power_accepted
+                             if counters.power_accepted else 0.0)
         ev['dc_power_energy_scale'] = _fmt(None if check is None else check.scale)
         if check is not None and check.sign_inverted:
             estimation.add(WARN, 'measured dc_power looks sign-inverted')
@@ -977,7 +978,6 @@ class LiveEstimator:
             estimation.add(WARN, 'measured dc_power never regenerates where the prediction does '
                                  + ('(logged as a magnitude?)' if check.regen_missing ==
                                     'magnitude' else '(negative values clipped to 0?)'))
-        counters = est.counters
         ev['negative_speed_samples'] = str(counters.negative_speed)
         ev['standstill_regen_s'] = _fmt(counters.standstill_regen_s)
         if speed_sign_inverted(counters.negative_speed,

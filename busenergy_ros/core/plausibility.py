@@ -40,6 +40,8 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
+from busenergy_ros.core.model import STANDSTILL_SPEED_MPS
+
 FloatArray = npt.NDArray[np.float64]
 
 #: Least predicted and measured energy in each direction for the energy checks [J] (0.1 kWh).
@@ -386,8 +388,8 @@ NEGATIVE_SPEED_SHARE = 0.25
 #: standing bus cannot have: the sensor noise (1-3 kW) and any aux load stay far above it,
 #: braking from speed gives -50 to -250 kW.
 STANDSTILL_REGEN_W = 20.0e3
-#: Speed below which a velocity sample reads standstill [m/s] (``core.model``'s value).
-STANDSTILL_READ_MPS = 0.05
+#: Speed below which a velocity sample reads standstill [m/s]: the model's own.
+STANDSTILL_READ_MPS = STANDSTILL_SPEED_MPS
 #: A power sample counts only this long after the last moving speed sample [s] (the sensor
 #: lags, the pairing and the regeneration fading out at the stop stay inside it).
 STANDSTILL_EDGE_S = 3.0
@@ -402,11 +404,21 @@ def speed_sign_inverted(negative_samples: int, samples: int) -> bool:
             and negative_samples >= NEGATIVE_SPEED_SHARE * samples)
 
 
-def speed_sign_note(negative_samples: int, samples: int, lowest_mps: float) -> str:
-    """The note for :func:`speed_sign_inverted`."""
-    return (f'velocity looks sign-inverted: {negative_samples} of {samples} samples are '
-            f'negative (down to {lowest_mps:.3g} m/s) and were rejected, so the trip reads as '
-            'standing (CONTRACT: m/s, positive forward)')
+def speed_sign_check(t_s: FloatArray, v_mps: FloatArray, tolerance_mps: float
+                     ) -> tuple[int, str | None]:
+    """The velocity samples rejected as negative (finite stamp and speed at or below
+    ``-tolerance_mps``, as the estimator's rejection counts them) and, when
+    :func:`speed_sign_inverted`, the note naming it (None otherwise)."""
+    t = np.asarray(t_s, dtype=np.float64)
+    v = np.asarray(v_mps, dtype=np.float64)
+    with np.errstate(invalid='ignore'):
+        negative = np.isfinite(t) & np.isfinite(v) & (v <= -tolerance_mps)
+    count = int(np.count_nonzero(negative))
+    if not speed_sign_inverted(count, len(v)):
+        return count, None
+    return count, (f'velocity looks sign-inverted: {count} of {len(v)} samples are negative '
+                   f'(down to {float(np.min(v[negative])):.3g} m/s) and were rejected, so the '
+                   'trip reads as standing (CONTRACT: m/s, positive forward)')
 
 
 def standstill_regen(velocity_t_s: FloatArray, speed_mps: FloatArray, power_t_s: FloatArray,

@@ -43,9 +43,9 @@ from busenergy_ros.core.estimator import SampleResult, accept_speed_samples, nea
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.plausibility import (MAX_POWER_LAG_S, STANDSTILL_REGEN_MIN_S,
-                                            lag_check, speed_sign_inverted, speed_sign_note,
-                                            median, route_note, route_stop_match, speed_unit,
-                                            speed_unit_scale, split_checks, standstill_positions,
+                                            lag_check, median, route_note, route_stop_match,
+                                            speed_sign_check, speed_unit, speed_unit_scale,
+                                            split_checks, standstill_positions,
                                             standstill_regen, standstill_regen_note)
 from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
@@ -637,11 +637,9 @@ def speed_checks(result: ReplayResult, power_notes: list[str]
     checks found nothing, whose causes -- a clock offset, a sign -- come first)."""
     settings = result.live.estimator.settings
     t, v = result.velocity_raw_t_s, result.velocity_raw_mps
-    with np.errstate(invalid='ignore'):
-        negative = np.isfinite(t) & np.isfinite(v) & (v <= -settings.negative_speed_tolerance_mps)
-    n_negative = int(np.count_nonzero(negative))
-    inverted = speed_sign_inverted(n_negative, len(v))
-    notes = [speed_sign_note(n_negative, len(v), float(np.min(v[negative])))] if inverted else []
+    n_negative, sign_note = speed_sign_check(t, v, settings.negative_speed_tolerance_mps)
+    inverted = sign_note is not None
+    notes = [sign_note] if sign_note is not None else []
     regen_s: float | None = None
     regen_j: float | None = None
     if result.has_power and len(t):

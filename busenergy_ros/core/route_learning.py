@@ -60,20 +60,24 @@ from busenergy_ros.core.adaptation import (MIN_DRIVE_POWER_W, MIN_SPEED_MPS, WAR
 from busenergy_ros.core.estimator import (FilterSettings, accept_speed_samples, predict_trip,
                                           rho_at)
 from busenergy_ros.core.model import VehicleModel
-from busenergy_ros.core.plausibility import (STANDSTILL_REGEN_MIN_S, covered_by_power,
-                                            energy_checks, speed_sign_inverted, speed_sign_note,
-                                            standstill_regen, standstill_regen_note)
+from busenergy_ros.core.plausibility import (ROUTE_MIN_STOP_SHARE, ROUTE_STANDSTILL_MPS,
+                                            ROUTE_STANDSTILL_S, ROUTE_STOP_MATCH_M,
+                                            ROUTE_TERMINAL_M, STANDSTILL_REGEN_MIN_S,
+                                            covered_by_power, energy_checks, route_stop_match,
+                                            speed_sign_check, standstill_regen,
+                                            standstill_regen_note)
 from busenergy_ros.core.replay import TripSignals
 from busenergy_ros.core.route import Route
 
 FloatArray = npt.NDArray[np.float64]
 
 LENGTH_TOLERANCE = 0.05
-MIN_DECLARED_STOP_SHARE = 0.5
-STOP_MATCH_M = 40.0
-STANDSTILL_MPS = 0.3
-MIN_STANDSTILL_S = 1.0
-TERMINAL_M = 15.0
+# The stop rules are replay's route check's (core.plausibility): one rule for both.
+MIN_DECLARED_STOP_SHARE = ROUTE_MIN_STOP_SHARE
+STOP_MATCH_M = ROUTE_STOP_MATCH_M
+STANDSTILL_MPS = ROUTE_STANDSTILL_MPS
+MIN_STANDSTILL_S = ROUTE_STANDSTILL_S
+TERMINAL_M = ROUTE_TERMINAL_M
 CLUSTER_SPAN_M = 40.0
 RAMP_TOLERANCE_MPS = 0.25
 RAMP_MAX_M = 400.0
@@ -209,12 +213,9 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
     t_all = np.asarray(trip.velocity_t_s, dtype=np.float64)
     v_all = np.asarray(trip.velocity_mps, dtype=np.float64)
     ok = accept_speed_samples(t_all, v_all, settings)
-    with np.errstate(invalid='ignore'):
-        negative = (np.isfinite(t_all) & np.isfinite(v_all)
-                    & (v_all <= -settings.negative_speed_tolerance_mps))
-    if speed_sign_inverted(int(np.count_nonzero(negative)), len(v_all)):
-        raise LearnError(f'{name}: ' + speed_sign_note(int(np.count_nonzero(negative)),
-                                                       len(v_all), float(np.min(v_all[negative]))))
+    _, sign_note = speed_sign_check(t_all, v_all, settings.negative_speed_tolerance_mps)
+    if sign_note is not None:
+        raise LearnError(f'{name}: {sign_note}')
     t, v = t_all[ok], np.maximum(v_all[ok], 0.0)
     if len(t) < 10:
         raise LearnError(f'{name}: fewer than 10 usable speed samples')
@@ -237,14 +238,11 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
         pos = float(s[i0])
         if duration >= MIN_STANDSTILL_S and TERMINAL_M < pos < length - TERMINAL_M:
             events.append((pos, duration))
-    stop_s, _ = route.stops
-    inner = stop_s[(stop_s > TERMINAL_M) & (stop_s < length - TERMINAL_M)]
-    if len(inner):
-        ev = np.array([e[0] for e in events]) if events else np.empty(0)
-        hit = sum(1 for x in inner if len(ev) and np.min(np.abs(ev - x)) <= STOP_MATCH_M)
-        if hit < MIN_DECLARED_STOP_SHARE * len(inner):
-            raise LearnError(f'{name}: stands still at only {hit} of the {len(inner)} declared '
-                             f'stops (within {STOP_MATCH_M:.0f} m): not this route?')
+    inner_stops, hit, _ = route_stop_match(route.stops[0], length,
+                                           np.array([e[0] for e in events]))
+    if inner_stops and hit < MIN_DECLARED_STOP_SHARE * inner_stops:
+        raise LearnError(f'{name}: stands still at only {hit} of the {inner_stops} declared '
+                         f'stops (within {STOP_MATCH_M:.0f} m): not this route?')
     # cruise speed per bin (moving samples, positions strictly increasing)
     moving = v >= STANDSTILL_MPS
     s_mov, v_mov = s[moving], v[moving]
