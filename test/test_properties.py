@@ -209,12 +209,19 @@ BAD_CELLS = ['nan', 'NaN', 'inf', '-inf', '', ' ', 'abc', '1e300', '-1e300', '1e
 
 
 def base_trip(n: int, seed: int) -> dict[str, np.ndarray]:
-    """A 10 Hz trip: accelerate, cruise, brake; crude power with a little noise (SYNTHETIC)."""
+    """A 10 Hz trip: accelerate, cruise, brake; crude power with a little noise (SYNTHETIC).
+
+    The power is a 15 t bus's road load and inertia (``F v``, no losses), so it regenerates
+    while braking as a bus does: a power that stays positive through a 1.2 m/s^2 braking is
+    what a logger of magnitudes writes, and ``diagnose`` rightly refuses it
+    (``plausibility.EnergyCheck.regen_missing``; hypothesis found that with the crude
+    ``15000 v + 3000 a v`` of before).
+    """
     rng = np.random.default_rng(seed)
     t = np.arange(n) * 0.1
     v = np.clip(np.minimum(t * 1.0, (t[-1] - t) * 1.2), 0.0, 12.0)
     v = np.maximum(v + rng.normal(0.0, 0.02, n), 0.0)
-    p = 15000.0 * v + 3000.0 * np.gradient(v, t) * v + rng.normal(0.0, 300.0, n)
+    p = (1300.0 + 15300.0 * np.gradient(v, t)) * v + rng.normal(0.0, 300.0, n)
     return {'t': t, 'v': v, 'p': p}
 
 
