@@ -287,3 +287,25 @@ def test_tool_bad_input_exits_2_and_writes_nothing(tmp_path: Path,
     assert tool.main([str(tmp_path / 'bad.csv'), '--params', str(CONFIG), '--out',
                       str(out)]) == 2
     assert 'header must be file,surface,direction' in capsys.readouterr().err
+
+
+def test_tool_names_the_runs_file_for_a_fault_of_the_whole_set(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A fault of one run names the run (above); one of the whole set (a singular fit, too
+    few points in all) names the runs file, so the line always says which input is wrong."""
+    from busenergy_ros.core import coastdown
+    rng = np.random.default_rng(9)
+    t, v = simulate(0.008, 0.65, 1.2, 0.0, 0.0, rng)
+    runs_csv = _write_runs(tmp_path / 'in', [_run('one', t, v)], weather=False)
+
+    def singular(*args: object, **kwargs: object) -> None:
+        raise coastdown.CoastdownError('the runs cannot separate rolling resistance, drag and '
+                                       'the direction offsets (singular fit)')
+    monkeypatch.setattr(coastdown, 'fit_coastdown', singular)
+    out = tmp_path / 'out'
+    assert tool.main([str(runs_csv), '--params', str(CONFIG), '--out', str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (f'fit_coastdown: {runs_csv}: the runs cannot separate rolling resistance, '
+                   'drag and the direction offsets (singular fit)')
+    assert not out.exists()

@@ -268,3 +268,10 @@ def test_tool_bad_input_exits_2_and_writes_nothing(tmp_path: Path,
                       str(out)]) == 2
     assert "missing column 'motor_speed_rad_s'" in capsys.readouterr().err
     assert not out.exists()
+    # A set too small to fit names the file (hypothesis found it said only "too few points").
+    few = {k: v[:1] for k, v in pts.items()}
+    assert tool.main([str(_write(tmp_path / 'one.csv', few)), '--params', str(CONFIG),
+                      '--out', str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f'fit_loss_map: {tmp_path / "one.csv"}: too few points'), err
+    assert not out.exists()

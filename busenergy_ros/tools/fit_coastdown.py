@@ -258,7 +258,11 @@ def _body(argv: list[str]) -> int:
                                        fixed['frontal_area_m2'], fixed['gravity_mps2'],
                                        args.min_speed_mps)
         except CoastdownError as err:
-            raise ToolError(str(err)) from err
+            # A run's fault names the run; one of the whole set names the runs file.
+            message = str(err)
+            if not any(message.startswith(f'{run.name}:') for run in runs):
+                message = f'{args.runs}: {message}'
+            raise ToolError(message) from err
         report = build_report(result, runs, fixed, args.manufacturer_fr)
         outputs.write_json(out / 'coastdown.json', report)
         outputs.write_text(out / 'coastdown_params.yaml',

@@ -218,11 +218,15 @@ def _body(argv: list[str]) -> int:
         fit = fit_loss(pts['motor_speed_rad_s'], pts['motor_torque_nm'], pts['p_dc_w'],
                        pts['p_wheel_w'], t_max, p_max, args.folds, top_speed)
     except LossFitError as err:
+        # Every message names the input: the point's row, or the file for the whole set
+        # ("too few points", "no speed range").
         message = str(err)
         if message.startswith('point '):
             index = int(message.split()[1].rstrip(':'))
             message = f'{args.points}: data row {index + 1} (line {index + 2}):' + \
                 message.split(':', 1)[1]
+        else:
+            message = f'{args.points}: {message}'
         raise ToolError(message) from err
     if args.max_speed_rad_s is not None:
         if not args.max_speed_rad_s > 0:
