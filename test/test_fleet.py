@@ -436,3 +436,26 @@ def test_fleet_health_flags_the_drifting_buses_and_not_the_healthy_one(
     assert page.count('FLAG rolling_resistance.rolling_resistance_coefficient') == 1
     assert page.count('FLAG aux_power.aux_power_w') == 1
     assert page.count('src="data:image/png;base64,') >= 6  # energy + health figure per bus
+
+
+def test_page_histogram_takes_errors_that_coincide_or_explode() -> None:
+    """The page's error histogram: two trips whose errors differ in the last bits made numpy's
+    automatic range fail ("Too many bins for data range", found by hypothesis on a fleet of two
+    degenerate bags); errors of any size are drawn in the end bins, and the title says so."""
+    from busenergy_ros.tools import fleet_page
+    from busenergy_ros.tools.common import use_agg_backend
+    groups, value_range, clipped = fleet_page.histogram_groups([[1.0, 1.0 + 1e-15], [], []])
+    assert value_range == pytest.approx((0.5, 1.5)) and not clipped
+    groups, value_range, clipped = fleet_page.histogram_groups([[2.0, 5e6], [-3.0], []])
+    assert groups == [[2.0, fleet_page.HISTOGRAM_CLIP_PCT], [-3.0], []] and clipped
+    assert value_range == (-3.0, fleet_page.HISTOGRAM_CLIP_PCT)
+
+    def row(err: float) -> dict[str, float]:
+        return {'measured_kwh_per_km': 1.5, 'predicted_kwh_per_km': 1.5, 'start_unix_s': 1.7e9,
+                'measured_net_kwh': 3.0, 'predicted_net_kwh': 3.0,
+                'measured_discharged_kwh': 4.0, 'predicted_discharged_kwh': 4.0,
+                'net_error_pct': err, 'discharged_error_pct': err, 'regenerated_error_pct': err}
+    plt = use_agg_backend()
+    for rows in ([row(1.0), row(1.0 + 1e-15)], [row(1.0), row(5e6)], [row(float('nan'))]):
+        uri = fleet_page._energy_figure(plt, rows, 'bus_1')
+        assert uri.startswith('data:image/png;base64,') and len(uri) > 10000

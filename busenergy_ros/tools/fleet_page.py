@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import html
 import io
+import math
 from collections.abc import Mapping, Sequence
 from datetime import datetime, timezone
 from typing import Any
@@ -39,6 +40,30 @@ def _dates(values: Sequence[float]) -> list[datetime]:
 
 def _fmt(x: Any, spec: str = '.2f') -> str:
     return '—' if x is None else format(x, spec)
+
+
+#: Errors beyond this [%] are drawn in the histogram's end bins (a trip with almost no measured
+#: energy has an error of any size; the table keeps the value).
+HISTOGRAM_CLIP_PCT = 1000.0
+
+
+def histogram_groups(groups: Sequence[Sequence[float]]
+                     ) -> tuple[list[list[float]], tuple[float, float], bool]:
+    """The error histogram's groups clipped to +-:data:`HISTOGRAM_CLIP_PCT`, their common value
+    range, and whether anything was clipped. The range is the groups' min and max, widened about
+    the centre when they (almost) coincide: numpy's automatic range fails for values closer
+    together than its bins can resolve (two trips whose errors differ in the last bits: "Too
+    many bins for data range", found by hypothesis)."""
+    c = HISTOGRAM_CLIP_PCT
+    clipped = [[min(max(x, -c), c) for x in group] for group in groups]
+    changed = any(a != b for g0, g1 in zip(groups, clipped, strict=True)
+                  for a, b in zip(g0, g1, strict=True))
+    values = [x for group in clipped for x in group]
+    lo, hi = min(values), max(values)
+    if hi - lo <= 1e-9 * max(1.0, abs(lo), abs(hi)):
+        centre = 0.5 * (lo + hi)
+        return clipped, (centre - 0.5, centre + 0.5), changed
+    return clipped, (lo, hi), changed
 
 
 def _energy_figure(plt: Any, rows: Sequence[Mapping[str, Any]], vid: str) -> str:
@@ -81,18 +106,22 @@ def _energy_figure(plt: Any, rows: Sequence[Mapping[str, Any]], vid: str) -> str
     ax_s.set_ylabel('predicted [kWh]')
     ax_s.set_title('predicted vs measured energy', fontsize=9)
     ax_s.grid(alpha=0.3)
-    errors = {name: [r[key] for r in rows if r.get(key) is not None]
+    errors = {name: [float(r[key]) for r in rows if r.get(key) is not None
+                     and math.isfinite(r[key])]
               for name, key in (('net', 'net_error_pct'), ('discharged', 'discharged_error_pct'),
                                 ('regenerated', 'regenerated_error_pct'))}
+    clipped = False
     if any(errors.values()):
-        ax_h.hist([errors['net'], errors['discharged'], errors['regenerated']],
-                  bins=min(20, max(5, len(rows))), label=list(errors),
-                  color=['tab:blue', 'tab:orange', 'tab:green'])
+        groups, value_range, clipped = histogram_groups(
+            [errors['net'], errors['discharged'], errors['regenerated']])
+        ax_h.hist(groups, bins=min(20, max(5, len(rows))), range=value_range,
+                  label=list(errors), color=['tab:blue', 'tab:orange', 'tab:green'])
         ax_h.legend(fontsize=7)
     ax_h.axvline(0.0, color='k', lw=0.6)
     ax_h.set_xlabel('energy error per trip [%] (predicted - measured)/measured')
     ax_h.set_ylabel('trips')
-    ax_h.set_title('error distribution', fontsize=9)
+    ax_h.set_title('error distribution' + (f' (clipped at ±{HISTOGRAM_CLIP_PCT:g} %)'
+                                            if clipped else ''), fontsize=9)
     fig.tight_layout()
     uri = _png(fig)
     plt.close(fig)
