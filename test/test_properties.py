@@ -671,7 +671,11 @@ def read_rows(path: Path) -> list[list[str]]:
 
 def route_rows(length_m: float, step_m: float = 25.0, stop: bool = True) -> list[list[str]]:
     """A gently graded route of ``length_m`` (with a stop in the middle if ``stop``)."""
-    s = np.append(np.arange(0.0, length_m, step_m), length_m)
+    s = np.arange(0.0, length_m, step_m)
+    # The end, written to 0.1 m like every row: not within 0.1 m of the last grid point
+    # (hypothesis found a length of 180.03 m written as "180.0" twice: a route file that the
+    # tools rightly refuse).
+    s = np.append(s[s < length_m - 0.1], length_m)
     rows = [['s_m', 'elevation_m', 'speed_limit_mps', 'stop_dwell_s']]
     for k, x in enumerate(s):
         dwell = 20.0 if stop and k == len(s) // 2 else 0.0
