@@ -16,6 +16,9 @@ For every trip, three predictions are compared with the same measured ``dc_power
 - **filter variants** (second table): :func:`predict_trip` (the vectorised twin, equal to the
   streaming estimator to 1e-9) with other filter settings, for the lag/RMSE/bias trade-off.
 
+A second table gives what the speed noise alone costs: each noisy case against the clean
+case's prediction of the same trip (the generator drives a seed's trip alike in every case).
+
 A third table splits the bias of the default filter on the cases without dropped samples
 (:func:`bias_sources`): the declared model at the true speed, acceleration and position at the
 prediction's own time (``t_model``, each prediction held as the estimator holds it) against the
@@ -339,6 +342,24 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {label} | {' | '.join(cells)} | {mean['rmse_kw']:.2f} | "
               f"{mean['floor_rmse_kw']:.2f} | {mean['noise_floor_kw']:.2f} | "
               f"{mean['noise_est_mps']:.3f} / {mean['noise_true_mps']:.3f} |")
+    # The same trip (seed) is driven alike in every case; only its speed noise, quantum and
+    # dropped samples differ. Against the clean case's prediction of that trip, the bias is
+    # what the speed noise costs, apart from the filter's smoothing on perfect samples.
+    clean = {x['seed']: x for x in rows if x['case'] == 'clean'}
+    noise_cost: dict[str, float] = {}
+    if clean:
+        table_head('What the speed noise costs: bias against the same estimator on the same '
+                   "trip's noise-free speed (the clean row) [pp], mean (worst trip)",
+                   'speed noise case | discharged | regenerated | net')
+        for label, *_ in cases:
+            sel = [x for x in rows if x['case'] == label and x['seed'] in clean]
+            if label == 'clean' or not sel:
+                continue
+            cells = [mean_worst(np.array([x[k] - clean[x['seed']][k] for x in sel]))
+                     for k in ('d', 'r', 'n')]
+            noise_cost[label] = max(abs(x[k] - clean[x['seed']][k]) for x in sel
+                                    for k in ('d', 'r', 'n'))
+            print(f"| {label} | {' | '.join(cells)} |")
     table_head('Filter variants: lag vs power RMSE vs energy bias (predict_trip, same trips)',
                'filter | lag [s] | bundled noise: bias d / r / n [pp] | RMSE [kW] | '
                'σ 0.05 m/s: bias d / r / n [pp] | RMSE [kW]')
@@ -383,6 +404,9 @@ def main(argv: list[str] | None = None) -> int:
         ('fidelity_power_rmse_bundled_noise', summary['bundled']['rmse_kw'], 'kW'),
         ('fidelity_floor_rmse_bundled_noise', summary['bundled']['floor_rmse_kw'], 'kW'),
         ('fidelity_power_noise_floor', summary['bundled']['noise_floor_kw'], 'kW'),
+        ('fidelity_noise_cost_worst_abs_bundled_noise',
+         noise_cost.get('bundled', float('nan')), 'pp'),
+        ('fidelity_noise_cost_worst_abs_noise_0.05', noise_cost.get('0.05', float('nan')), 'pp'),
         ('fidelity_resolution_bound_regen_centred_difference',
          float(np.mean([x[DIFFERENTIATORS[0][0]][1] for x in resolution])), 'pp'),
     ]
