@@ -13,19 +13,19 @@ For every trip, three predictions are compared with the same measured ``dc_power
   weather, each sample held until the next);
 - **streaming**: ``replay --no-adaptation`` (the node's own :class:`LiveEstimator`, sample by
   sample) on the noisy, quantised speed;
-- **filter variants** (second table): :func:`predict_trip` (the vectorised twin, equal to the
+- **filter variants** (third table): :func:`predict_trip` (the vectorised twin, equal to the
   streaming estimator to 1e-9) with other filter settings, for the lag/RMSE/bias trade-off.
 
 A second table gives what the speed noise alone costs: each noisy case against the clean
 case's prediction of the same trip (the generator drives a seed's trip alike in every case).
 
-A third table splits the bias of the default filter on the cases without dropped samples
+A fourth table splits the bias of the default filter on the cases without dropped samples
 (:func:`bias_sources`): the declared model at the true speed, acceleration and position at the
 prediction's own time (``t_model``, each prediction held as the estimator holds it) against the
 same with one input at a time taken from the filter, and the whole filter's difference per band
 of the true speed.
 
-A fourth table (:func:`resolution_bound`, the clean trips) asks what the 10 Hz samples can
+A fifth table (:func:`resolution_bound`, the clean trips) asks what the 10 Hz samples can
 give at all: the floor with only its acceleration replaced by the slope of the noise-free speed
 samples (differentiators down to the centred difference), with each one's noise gain.
 
