@@ -459,3 +459,37 @@ def test_page_histogram_takes_errors_that_coincide_or_explode() -> None:
     for rows in ([row(1.0), row(1.0 + 1e-15)], [row(1.0), row(5e6)], [row(float('nan'))]):
         uri = fleet_page._energy_figure(plt, rows, 'bus_1')
         assert uri.startswith('data:image/png;base64,') and len(uri) > 10000
+
+
+def test_a_row_without_two_usable_speed_samples_is_refused_as_replay_refuses_it(
+        synth_fleet: Path, tmp_path: Path) -> None:
+    """A bag of two velocity messages, one NaN: ``replay`` exits 2 ("no usable /velocity
+    samples"); fleet had written a report of one sample for it (found by hypothesis). Now the
+    row's status carries replay's reason and no report is written."""
+    import dataclasses
+
+    import numpy as np
+
+    from busenergy_ros import bagio
+    from busenergy_ros.core.replay import UnusableTripError, replay_report
+    from busenergy_ros.core.settings import load_settings
+    trip = bagio.read_trip(synth_fleet / 'bus_healthy' / 'day001')
+    two = dataclasses.replace(trip, velocity_t_s=trip.velocity_t_s[:2],
+                              velocity_mps=np.array([np.nan, 3.0]))
+    with pytest.raises(UnusableTripError, match='no usable /velocity samples'):
+        replay_report(two, load_settings(synth_fleet / 'params.yaml'), bag='b')
+    bag = tmp_path / 'two_samples'
+    bagio.write_trip_bag(bag, two, t0_ns=trip.t0_ns)
+    from busenergy_ros.tools import replay
+    assert replay.main([str(bag), '--params', str(synth_fleet / 'params.yaml'), '--report',
+                        str(tmp_path / 'r.json'), '--quiet']) == 2
+    manifest = _write_manifest(tmp_path / 'm.csv', 'bag,params,vehicle_id',
+                               [f'{bag},{synth_fleet / "params.yaml"},bus_1'])
+    rows, folder = fleet.read_manifest(manifest)
+    out = tmp_path / 'out'
+    (out / 'reports').mkdir(parents=True)
+    (task,) = fleet.make_tasks(rows, folder, out, False, False)
+    status = process_row(task)['row']['status']
+    assert status.startswith(f'{bag}: no usable /velocity samples (2 messages, 1 rejected; '
+                             'last: non-finite speed)'), status
+    assert list((out / 'reports').iterdir()) == []

@@ -1078,6 +1078,34 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
                         velocity_raw_mps=np.asarray(trip.velocity_mps, dtype=np.float64))
 
 
+class UnusableTripError(ValueError):
+    """A trip with fewer than two usable speed samples: there is nothing to replay."""
+
+
+def unusable_speed(trip: TripSignals, result: ReplayResult) -> str | None:
+    """Why a replayed trip cannot be scored, or None: fewer than two usable speed samples
+    (the rule of ``replay``, ``fleet`` and ``diagnose``), with the count and the last rejected
+    sample's reason (the vectorised path counts rejections without reasons: then the streaming
+    path's checks are run backwards over the raw samples for it)."""
+    if len(result.t_s) >= 2:
+        return None
+    counters = result.live.estimator.counters
+    return (f'no usable /velocity samples ({len(trip.velocity_t_s)} messages, '
+            f'{counters.velocity_rejected} rejected; last: '
+            f'{counters.last_reject_reason or _last_speed_reason(trip, result)})')
+
+
+def _last_speed_reason(trip: TripSignals, result: ReplayResult) -> str:
+    from busenergy_ros.core.estimator import reject_speed_reason
+    settings = result.live.estimator.settings
+    for t_s, v_mps in zip(reversed(trip.velocity_t_s.tolist()),
+                          reversed(trip.velocity_mps.tolist()), strict=True):
+        reason = reject_speed_reason(t_s, v_mps, settings)
+        if reason:
+            return reason
+    return 'velocity stamp not increasing' if len(trip.velocity_t_s) else 'none'
+
+
 def replay_report(trip: TripSignals, settings: Settings,
                   route: Route | None = None, *,
                   adaptation: bool | None = None, bag: str = '') -> dict[str, Any]:
@@ -1085,5 +1113,13 @@ def replay_report(trip: TripSignals, settings: Settings,
 
     The function for batch use (``fleet``): ``trip`` as :func:`busenergy_ros.bagio.read_trip`
     returns it, ``settings`` loaded; equal to ``score(run_replay(...), bag)`` to 1e-9.
+
+    Raises:
+        UnusableTripError: fewer than two usable speed samples (:func:`unusable_speed`), as
+            the ``replay`` tool refuses them; ``fleet`` makes it the row's status.
     """
-    return score(replay_vectorized(trip, settings, route, adaptation=adaptation), bag)
+    result = replay_vectorized(trip, settings, route, adaptation=adaptation)
+    problem = unusable_speed(trip, result)
+    if problem is not None:
+        raise UnusableTripError(f'{bag}: {problem}' if bag else problem)
+    return score(result, bag)

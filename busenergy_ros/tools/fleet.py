@@ -271,10 +271,17 @@ def load_params(path: str) -> Any:
 
 
 def replay_report(trip: Any, params: Any, bag: str) -> dict[str, Any]:
-    """The ``replay`` report of a decoded trip (what ``replay BAG --params P`` writes)."""
-    from busenergy_ros.core.replay import replay_vectorized, score
+    """The ``replay`` report of a decoded trip (what ``replay BAG --params P`` writes).
+
+    Raises:
+        ToolError: what ``replay`` refuses too: fewer than two usable speed samples.
+    """
+    from busenergy_ros.core.replay import replay_vectorized, score, unusable_speed
     # The vectorised path replay itself uses (equal to the streaming one to 1e-9).
     result = replay_vectorized(trip, params, None)
+    problem = unusable_speed(trip, result)
+    if problem is not None:
+        raise ToolError(f'{bag}: {problem}')
     report = score(result, bag)
     if trip.synthetic:
         report['data'] = SYNTHETIC_NOTE

@@ -145,7 +145,8 @@ def plot_replay(result: Any, path: Path, title: str) -> None:
 def _body(argv: list[str]) -> int:
     from busenergy_ros import bagio
     from busenergy_ros.core.params import load_params_file
-    from busenergy_ros.core.replay import replay_vectorized, run_replay, score
+    from busenergy_ros.core.replay import (replay_vectorized, run_replay, score,
+                                           unusable_speed)
     freeze_startup_objects()  # modules loaded: their objects frozen, the collector on again
     args = build_parser().parse_args(argv)
     params = load_params_file(args.params)
@@ -173,11 +174,9 @@ def _body(argv: list[str]) -> int:
             # message (run_replay; test_replay_vectorized pins them equal to 1e-9).
             result = replay_vectorized(trip, settings,
                                        adaptation=False if args.no_adaptation else None)
-        if len(result.t_s) < 2:  # the same rule as diagnose: a trip needs usable speed
-            counters = result.live.estimator.counters
-            raise ToolError(f'{args.bag}: no usable /velocity samples ({len(trip.velocity_t_s)} '
-                            f'messages, {counters.velocity_rejected} rejected; last: '
-                            f'{counters.last_reject_reason or _last_reason(trip, result)})')
+        problem = unusable_speed(trip, result)  # the rule of fleet and diagnose too
+        if problem is not None:
+            raise ToolError(f'{args.bag}: {problem}')
         report = score(result, str(args.bag))
         if trip.synthetic:
             report['data'] = SYNTHETIC_NOTE
@@ -203,19 +202,6 @@ def _body(argv: list[str]) -> int:
         print(format_table(report, trip.synthetic))
     return EXIT_OK
 
-
-
-def _last_reason(trip: Any, result: Any) -> str:
-    """Why the last rejected speed sample was rejected (the vectorised replay counts the
-    rejections but keeps no reason): the fast checks of the streaming path, else its stamp."""
-    from busenergy_ros.core.estimator import reject_speed_reason
-    settings = result.live.estimator.settings
-    for t_s, v_mps in zip(reversed(trip.velocity_t_s.tolist()),
-                          reversed(trip.velocity_mps.tolist()), strict=True):
-        reason = reject_speed_reason(t_s, v_mps, settings)
-        if reason:
-            return reason
-    return 'velocity stamp not increasing' if len(trip.velocity_t_s) else 'none'
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point (``ros2 run busenergy_ros replay`` / ``python -m busenergy_ros replay``)."""
