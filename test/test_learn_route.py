@@ -229,6 +229,8 @@ def test_trip_of_another_route_is_refused(trips: dict[str, Any], tmp_path: Path,
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1
     assert err.startswith('learn_route:') and 'km' in err
+    # A mismatch is the trip's fault or the route file's: the line names both.
+    assert str(trips['other']) in err and '[route ' in err and 'route.csv]' in err, err
     assert not out2.exists()
 
 

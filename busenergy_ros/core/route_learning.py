@@ -103,6 +103,11 @@ class LearnError(ValueError):
     """No usable trip, or the trips cannot be learned from; the message says why."""
 
 
+class RouteMismatchError(LearnError):
+    """A trip does not match the route (its distance, its stops): a fault of the trip or of the
+    route file, so the tool names both."""
+
+
 class TripInput(TripSignals, Protocol):
     """What the learning needs of a trip: replay's signals and the bag's start time
     (``bagio.TripData`` satisfies it)."""
@@ -225,9 +230,9 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
     length = route.length_m
     dist = float(s_raw[-1])
     if not abs(dist - length) <= LENGTH_TOLERANCE * length:
-        raise LearnError(f'{name}: distance {dist / 1e3:.2f} km does not match the route '
-                         f'length {length / 1e3:.2f} km (more than '
-                         f'{100 * LENGTH_TOLERANCE:.0f} % off)')
+        raise RouteMismatchError(f'{name}: distance {dist / 1e3:.2f} km does not match the '
+                                 f'route length {length / 1e3:.2f} km (more than '
+                                 f'{100 * LENGTH_TOLERANCE:.0f} % off)')
     scale = length / dist
     s = s_raw * scale
     # standstills
@@ -241,8 +246,9 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
     inner_stops, hit, _ = route_stop_match(route.stops[0], length,
                                            np.array([e[0] for e in events]))
     if inner_stops and hit < MIN_DECLARED_STOP_SHARE * inner_stops:
-        raise LearnError(f'{name}: stands still at only {hit} of the {inner_stops} declared '
-                         f'stops (within {STOP_MATCH_M:.0f} m): not this route?')
+        raise RouteMismatchError(f'{name}: stands still at only {hit} of the {inner_stops} '
+                                 f'declared stops (within {STOP_MATCH_M:.0f} m): not this '
+                                 'route?')
     # cruise speed per bin (moving samples, positions strictly increasing)
     moving = v >= STANDSTILL_MPS
     s_mov, v_mov = s[moving], v[moving]
@@ -865,13 +871,15 @@ def learn(route: Route, trips: list[tuple[str, TripInput]], model: VehicleModel,
     grid = np.unique(np.concatenate((np.arange(0.0, length, step_m), [length])))
     feats: list[TripFeatures] = []
     refused: list[tuple[str, str]] = []
+    first: LearnError | None = None
     for name, trip in trips:
         try:
             feats.append(trip_features(name, trip, route, model, settings, grid, adapter))
         except LearnError as err:
             refused.append((name, str(err)))
+            first = first or err
     if not feats:
-        raise LearnError(refused[0][1] if refused else 'no trips given')
+        raise first or LearnError('no trips given')
     notes: list[str] = []
     if len(feats) == 1:
         notes.append('one trip: the spread between trips is unknown (the band uses the model '

@@ -62,7 +62,8 @@ def _body(argv: list[str]) -> int:
     from busenergy_ros.core.model import VehicleModel
     from busenergy_ros.core.params import load_params_file, params_to_yaml
     from busenergy_ros.core.route import ROUTE_HEADER
-    from busenergy_ros.core.route_learning import (ADAPT_STRIDE, LearnError, TripInput, learn,
+    from busenergy_ros.core.route_learning import (ADAPT_STRIDE, LearnError,
+                                                   RouteMismatchError, TripInput, learn,
                                                    summary)
     from busenergy_ros.core.settings import load_settings
     args = build_parser().parse_args(argv)
@@ -95,6 +96,8 @@ def _body(argv: list[str]) -> int:
         result = learn(route, trips, model, FilterSettings.from_settings(settings.estimator),
                        ProfileSettings.from_settings(etg), peak, adapter,
                        etg.model_error_pct / 100.0, etg.band_coverage_nominal)
+    except RouteMismatchError as err:  # the trip's fault or the route file's: name both
+        raise ToolError(f'{PROG}: {err} [route {route_path}]') from err
     except LearnError as err:
         raise ToolError(f'{PROG}: {err}') from err
     for _bag, reason in result.refused:
