@@ -108,9 +108,11 @@ def _bad_data_errors() -> tuple[type[BaseException], ...]:
 
 
 # Built-in errors that mean bad data only when a reading library raised them (rosbags' MCAP and
-# SQLite readers and deserializers index, unpack and assert on the file's bytes). Raised by our
-# own code they are program bugs and propagate as such (a traceback, exit 1), never as "corrupt".
-_LIBRARY_ERRORS = (ValueError, KeyError, IndexError, AssertionError, TypeError, AttributeError)
+# SQLite readers and deserializers index, unpack and assert on the file's bytes; a corrupt length
+# field makes them read an impossible size: OverflowError, MemoryError). Raised by our own code
+# they are program bugs and propagate as such (a traceback, exit 1), never as "corrupt".
+_LIBRARY_ERRORS = (ValueError, KeyError, IndexError, AssertionError, TypeError, AttributeError,
+                   OverflowError, MemoryError)
 _READING_LIBRARIES = frozenset({'rosbags', 'mcap', 'ruamel', 'yaml', 'sqlite3', 'zstandard',
                                 'lz4'})
 

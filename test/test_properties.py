@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
-from hypothesis import HealthCheck, Phase, event, given, settings
+from hypothesis import HealthCheck, Phase, event, example, given, settings
 from hypothesis.control import currently_in_test_context
 from hypothesis import strategies as st
 from rosbags.rosbag2 import StoragePlugin, Writer
@@ -790,6 +790,11 @@ def _replay_example(base: Path, case: dict[str, Any]) -> tuple[Path, list[str], 
 
 @examples(60)
 @given(case=replay_cases())
+# Found by the dev profile: one flipped byte made a chunk's length field enormous, and rosbags'
+# MCAP reader raised OverflowError (a traceback, not "corrupt bag").
+@example(case={'bag': BagSpec(n=150, seed=0, mutations=[('flip', 1)]),
+               'params': ParamsSpec(mutations=[], files={}), 'route': None, 'route_mut': [],
+               'loss_map': False, 'loss_mut': [], 'output_bag': False, 'plot': True})
 def test_replay_property(base_dir: Path, case: dict[str, Any]) -> None:
     root, argv, names, validate = _replay_example(base_dir, case)
     before = snapshot(root)
