@@ -33,7 +33,7 @@ import contextlib
 import os
 import shutil
 import struct
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
@@ -508,6 +508,37 @@ def _custom_data(bag: Path, doc: Any = None) -> dict[str, str]:
     except (OSError, KeyError, TypeError, AttributeError, ValueError):
         return {}
     return {str(k): str(v) for k, v in data.items()} if isinstance(data, dict) else {}
+
+
+@dataclass(frozen=True)
+class RawConnection:
+    """A recorded connection as :func:`read_raw_messages` gives it."""
+
+    id: int
+    topic: str
+    msgtype: str
+    offered_qos_profiles: list[Any]
+
+
+def read_raw_messages(path: str | os.PathLike[str], topics: Iterable[str]
+                      ) -> tuple[list[RawConnection], list[tuple[int, int, bytes]]]:
+    """The connections of ``topics`` in a bag and all their messages, undecoded, in log order:
+    ``(connections, [(connection id, log time [ns], CDR bytes)])`` (to copy them elsewhere).
+
+    Raises:
+        BagError: missing, unreadable or corrupt bag (the message names it).
+    """
+    bag = Path(path)
+    _check_path(bag)
+    wanted = set(topics)
+    with _reading(bag) as reader:
+        conns = [c for c in reader.connections if c.topic in wanted]
+        out = [RawConnection(c.id, c.topic, c.msgtype,
+                             list(getattr(c.ext, 'offered_qos_profiles', None) or ()))
+               for c in conns]
+        messages = [(c.id, int(t_ns), bytes(raw))
+                    for c, t_ns, raw in reader.messages(connections=conns)]
+    return out, messages
 
 
 def read_float64_topics(path: str | os.PathLike[str], topics: tuple[str, ...],

@@ -158,12 +158,15 @@ def write_output_bag(path: str | Path, source_bag: str | Path, t0_ns: int,
         custom_data: ``metadata.yaml`` ``custom_data`` to keep (e.g. the SYNTHETIC marker).
 
     Raises:
-        OSError, ValueError: the source cannot be read or the bag cannot be written (the
-            target is then left as it was).
+        busenergy_ros.bagio.BagError: the source bag cannot be read (the message names it).
+        OSError, ValueError: the bag cannot be written.
+
+    Either way the target is left as it was.
     """
-    from rosbags.highlevel import AnyReader, AnyReaderError
-    from rosbags.rosbag2 import ReaderError, StoragePlugin, Writer, WriterError
+    from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
     from rosbags.typesys import Stores, get_typestore
+
+    from busenergy_ros.bagio import read_raw_messages
 
     store = get_typestore(Stores.ROS2_JAZZY)
     out = Path(path)
@@ -191,32 +194,32 @@ def write_output_bag(path: str | Path, source_bag: str | Path, t0_ns: int,
                         _diagnostics(store, ns(t_s), records, ticks.hardware_id)))
     streams.sort(key=lambda s: (s[0], s[1]))
     try:
-        with AnyReader([Path(source_bag)], default_typestore=store) as reader, \
-                Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        # The inputs first, whole: a fault of the source bag is named as the source's (rosbags
+        # reads every byte of it here; the replay's own reader may have skipped a bad one).
+        inputs, copied = read_raw_messages(source_bag, INPUT_TOPICS)
+        with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
             for key, value in (custom_data or {}).items():
                 writer.set_custom_data(key, value)
             conns: dict[int | str, Any] = {}
-            inputs = [c for c in reader.connections if c.topic in INPUT_TOPICS]
             for c in inputs:
-                qos = list(getattr(c.ext, 'offered_qos_profiles', None) or ())
                 conns[c.id] = writer.add_connection(c.topic, c.msgtype, typestore=store,
-                                                    offered_qos_profiles=qos)
+                                                    offered_qos_profiles=c.offered_qos_profiles)
             for topic, (msgtype, depth, latched) in OUTPUT_TOPICS.items():
                 conns[topic] = writer.add_connection(topic, msgtype, typestore=store,
                                                      offered_qos_profiles=[_qos(depth, latched)])
             # Merge the copied inputs (in log order) with the outputs (in log order).
             k = 0
-            for c, t_ns, raw in reader.messages(connections=inputs):
+            for conn_id, t_ns, raw in copied:
                 while k < len(streams) and streams[k][0] < t_ns:
                     writer.write(conns[streams[k][2]], streams[k][0], streams[k][3])
                     k += 1
-                writer.write(conns[c.id], t_ns, raw)
+                writer.write(conns[conn_id], t_ns, raw)
             for log_ns, _, topic, payload in streams[k:]:
                 writer.write(conns[topic], log_ns, payload)
         if out.exists():
             out.rename(tmpdir / 'old')
         tmp.rename(out)
-    except (WriterError, AnyReaderError, ReaderError) as err:
+    except WriterError as err:
         raise ValueError(str(err)) from err
     finally:
         shutil.rmtree(tmpdir, ignore_errors=True)

@@ -795,6 +795,11 @@ def _replay_example(base: Path, case: dict[str, Any]) -> tuple[Path, list[str], 
 @example(case={'bag': BagSpec(n=150, seed=0, mutations=[('flip', 1)]),
                'params': ParamsSpec(mutations=[], files={}), 'route': None, 'route_mut': [],
                'loss_map': False, 'loss_mut': [], 'output_bag': False, 'plot': True})
+# And one flipped byte that the replay's reader skips but rosbags, copying the inputs into
+# --output-bag, cannot decode: named as the output bag's fault before, now as the input's.
+@example(case={'bag': BagSpec(n=2, seed=1, mutations=[('flip', 1)]),
+               'params': ParamsSpec(mutations=[], files={}), 'route': None, 'route_mut': [],
+               'loss_map': False, 'loss_mut': [], 'output_bag': True, 'plot': True})
 def test_replay_property(base_dir: Path, case: dict[str, Any]) -> None:
     root, argv, names, validate = _replay_example(base_dir, case)
     before = snapshot(root)
