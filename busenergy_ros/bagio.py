@@ -512,7 +512,7 @@ def _custom_data(bag: Path, doc: Any = None) -> dict[str, str]:
 
 @dataclass(frozen=True)
 class RawConnection:
-    """A recorded connection as :func:`read_raw_messages` gives it."""
+    """A recorded connection as :func:`raw_messages` gives it."""
 
     id: int
     topic: str
@@ -520,25 +520,59 @@ class RawConnection:
     offered_qos_profiles: list[Any]
 
 
-def read_raw_messages(path: str | os.PathLike[str], topics: Iterable[str]
-                      ) -> tuple[list[RawConnection], list[tuple[int, int, bytes]]]:
-    """The connections of ``topics`` in a bag and all their messages, undecoded, in log order:
-    ``(connections, [(connection id, log time [ns], CDR bytes)])`` (to copy them elsewhere).
+def _read_mapped(bag: Path, read: Callable[[], Any]) -> Any:
+    """``read()``, with what bad data makes the reading libraries raise mapped to a one-line
+    BagError naming ``bag`` (as :func:`_reading` maps it; anything else propagates)."""
+    try:
+        return read()
+    except BagError:
+        raise
+    except _bad_data_errors() as err:
+        raise BagError(f'{bag}: unreadable, corrupt or truncated bag '
+                       f'({type(err).__name__}: {err})') from err
+    except _LIBRARY_ERRORS as err:
+        if not _raised_by_library(err):
+            raise
+        raise BagError(f'{bag}: unreadable, corrupt or truncated bag '
+                       f'({type(err).__name__}: {err})') from err
+
+
+@contextlib.contextmanager
+def raw_messages(path: str | os.PathLike[str], topics: Iterable[str]
+                 ) -> Iterator[tuple[list[RawConnection], Iterator[tuple[int, int, bytes]]]]:
+    """The connections of ``topics`` in a bag and an iterator over their messages, undecoded,
+    in log order: ``(connection id, log time [ns], CDR bytes)`` (to copy them elsewhere).
+
+    Only the reading is mapped to BagError (the opening and each next message): what the body
+    of the ``with`` raises -- a writer's error, say -- propagates as it is.
 
     Raises:
         BagError: missing, unreadable or corrupt bag (the message names it).
     """
+    from rosbags.highlevel import AnyReader
     bag = Path(path)
     _check_path(bag)
     wanted = set(topics)
-    with _reading(bag) as reader:
+    reader = _read_mapped(bag, lambda: AnyReader([bag], default_typestore=typestore()))
+    _read_mapped(bag, reader.open)
+    try:
         conns = [c for c in reader.connections if c.topic in wanted]
         out = [RawConnection(c.id, c.topic, c.msgtype,
                              list(getattr(c.ext, 'offered_qos_profiles', None) or ()))
                for c in conns]
-        messages = [(c.id, int(t_ns), bytes(raw))
-                    for c, t_ns, raw in reader.messages(connections=conns)]
-    return out, messages
+        source = _read_mapped(bag, lambda: reader.messages(connections=conns))
+
+        def messages() -> Iterator[tuple[int, int, bytes]]:
+            while True:
+                try:
+                    c, t_ns, raw = _read_mapped(bag, lambda: next(source))
+                except StopIteration:
+                    return
+                yield c.id, int(t_ns), raw
+        yield out, messages()
+    finally:
+        with contextlib.suppress(Exception):
+            reader.close()
 
 
 def read_float64_topics(path: str | os.PathLike[str], topics: tuple[str, ...],

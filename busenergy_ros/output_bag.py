@@ -166,7 +166,7 @@ def write_output_bag(path: str | Path, source_bag: str | Path, t0_ns: int,
     from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
     from rosbags.typesys import Stores, get_typestore
 
-    from busenergy_ros.bagio import read_raw_messages
+    from busenergy_ros.bagio import raw_messages
 
     store = get_typestore(Stores.ROS2_JAZZY)
     out = Path(path)
@@ -194,10 +194,10 @@ def write_output_bag(path: str | Path, source_bag: str | Path, t0_ns: int,
                         _diagnostics(store, ns(t_s), records, ticks.hardware_id)))
     streams.sort(key=lambda s: (s[0], s[1]))
     try:
-        # The inputs first, whole: a fault of the source bag is named as the source's (rosbags
-        # reads every byte of it here; the replay's own reader may have skipped a bad one).
-        inputs, copied = read_raw_messages(source_bag, INPUT_TOPICS)
-        with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        # A fault of the source bag is named as the source's (rosbags reads every byte of it
+        # here; the replay's own reader may have skipped a bad one), the writer's as the output's.
+        with raw_messages(source_bag, INPUT_TOPICS) as (inputs, copied), \
+                Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
             for key, value in (custom_data or {}).items():
                 writer.set_custom_data(key, value)
             conns: dict[int | str, Any] = {}
