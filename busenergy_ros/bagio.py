@@ -260,10 +260,19 @@ def _reading(bag: Path) -> Iterator[AnyReader]:
     bag; a BagError raised in the body passes unchanged; anything else (a bug) propagates.
     """
     from rosbags.highlevel import AnyReader
-    try:
+    with _bad_data_as_bag_error(bag):
         reader = AnyReader([bag], default_typestore=typestore())
         with reader:
             yield reader
+
+
+@contextlib.contextmanager
+def _bad_data_as_bag_error(bag: Path) -> Iterator[None]:
+    """Map what bad data makes the reading raise in the body to a one-line BagError naming
+    ``bag`` (:func:`_bad_data_errors`; :data:`_LIBRARY_ERRORS` only when a reading library
+    raised them); a BagError passes unchanged, anything else propagates."""
+    try:
+        yield
     except BagError:
         raise
     except _bad_data_errors() as err:
@@ -521,20 +530,9 @@ class RawConnection:
 
 
 def _read_mapped(bag: Path, read: Callable[[], Any]) -> Any:
-    """``read()``, with what bad data makes the reading libraries raise mapped to a one-line
-    BagError naming ``bag`` (as :func:`_reading` maps it; anything else propagates)."""
-    try:
+    """``read()``, its bad-data errors mapped as :func:`_reading` maps them."""
+    with _bad_data_as_bag_error(bag):
         return read()
-    except BagError:
-        raise
-    except _bad_data_errors() as err:
-        raise BagError(f'{bag}: unreadable, corrupt or truncated bag '
-                       f'({type(err).__name__}: {err})') from err
-    except _LIBRARY_ERRORS as err:
-        if not _raised_by_library(err):
-            raise
-        raise BagError(f'{bag}: unreadable, corrupt or truncated bag '
-                       f'({type(err).__name__}: {err})') from err
 
 
 @contextlib.contextmanager
