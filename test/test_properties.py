@@ -382,6 +382,8 @@ def write_bag(path: Path, spec: BagSpec) -> Path:
         elif kind == 'flip':
             for f in data_files:
                 raw = bytearray(f.read_bytes())
+                if not raw:  # truncated to nothing before: no byte to flip
+                    continue
                 for pos in rng.integers(0, len(raw), size=arg).tolist():
                     raw[pos] ^= 0xFF
                 f.write_bytes(bytes(raw))
