@@ -168,6 +168,10 @@ def _run(name: str, t: np.ndarray, v: np.ndarray) -> CoastdownRun:
     ('time', 'not strictly increasing'),
     ('kmh', r'speed up to \d+\.\d m/s, above the 40 m/s a bus reaches \(logged in km/h\?'),
     ('absurd', r'above the 40 m/s a bus reaches; speed_mps must be in m/s'),
+    # times in ms (found by hypothesis as times x 1e6: a singular fit that named no run)
+    ('ms', r"r1: mean deceleration 0\.000\d+ m/s\^2 is not a coastdown's \(0\.01-3 m/s\^2\): "
+           r't_s must be in seconds'),
+    ('ks', r"r1: mean deceleration \d+ m/s\^2 is not a coastdown's"),
 ])
 def test_bad_runs_are_refused_with_the_reason(case: str, match: str) -> None:
     rng = np.random.default_rng(3)
@@ -193,6 +197,10 @@ def test_bad_runs_are_refused_with_the_reason(case: str, match: str) -> None:
         v = v * 3.6
     elif case == 'absurd':  # no unit brings it below 40 m/s
         v = v * 100.0
+    elif case == 'ms':
+        t = t * 1000.0
+    elif case == 'ks':  # times in kiloseconds: a "braking" of hundreds of m/s^2
+        t = t / 1000.0
     with pytest.raises(CoastdownError, match=match):
         fit_coastdown([_run('r1', t, v)], MASS_KG, FACTOR, AREA_M2, G)
 

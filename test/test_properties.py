@@ -877,6 +877,10 @@ def coastdown_cases(draw: Any) -> dict[str, Any]:
 
 @examples(12)
 @given(case=coastdown_cases())
+# Found by the dev profile: one run's times x 1e6 gave a singular fit that named no run; the
+# run's implausible mean deceleration is now refused by name.
+@example(case={'runs_mut': [], 'run_mut': [('scale', (0, 1000000.0))], 'which': 0,
+               'params': ParamsSpec(mutations=[], files={}), 'weather': None, 'as_bag': False})
 def test_fit_coastdown_property(base_dir: Path, case: dict[str, Any]) -> None:
     root = fresh(base_dir)
     ins, out = root / 'in', root / 'out'

@@ -47,6 +47,10 @@ MIN_SAMPLES_PER_RUN = 20
 MIN_SPEED_SPAN_MPS = 3.0
 #: A run "accelerates" when its 1-s moving average rises this much above its running minimum.
 ACCELERATION_TOLERANCE_MPS = 0.3
+#: A coasting vehicle's mean deceleration over a run lies in this range [m/s^2]: rolling
+#: resistance alone gives ~0.06-0.1 (f_r 0.006-0.01), drag adds up to ~0.5 at 40 m/s; far below
+#: the times are not in seconds (ms, us), far above the vehicle brakes.
+COAST_DECELERATION_RANGE_MPS2 = (0.01, 3.0)
 
 
 class CoastdownError(ValueError):
@@ -143,7 +147,8 @@ def check_run(run: CoastdownRun, min_speed_mps: float = DEFAULT_MIN_SPEED_MPS) -
 
     Raises:
         CoastdownError: NaN/inf, times not increasing, too few points, too small a speed range,
-            or the vehicle accelerates during the run.
+            a mean deceleration no coasting vehicle has (times not in seconds), or the
+            vehicle accelerates during the run.
     """
     t, v = run.t_s, run.speed_mps
     if t.shape != v.shape:
@@ -176,6 +181,13 @@ def check_run(run: CoastdownRun, min_speed_mps: float = DEFAULT_MIN_SPEED_MPS) -
     if span < MIN_SPEED_SPAN_MPS:
         raise CoastdownError(f'{run.name}: no speed range (speed spans only {span:.2f} m/s; '
                              f'need {MIN_SPEED_SPAN_MPS:g} m/s to separate rolling and drag)')
+    t_fit, v_fit = t[keep], v[keep]
+    decel = float(v_fit[0] - v_fit[-1]) / float(t_fit[-1] - t_fit[0])
+    lo, hi = COAST_DECELERATION_RANGE_MPS2
+    if decel > 0.0 and not lo <= decel <= hi:
+        raise CoastdownError(f'{run.name}: mean deceleration {decel:.3g} m/s^2 is not a '
+                             f"coastdown's ({lo:g}-{hi:g} m/s^2): t_s must be in seconds and "
+                             'speed_mps in m/s')
     dt = float(np.median(np.diff(t)))
     width = max(1, int(round(1.0 / dt)))
     smooth = np.convolve(v, np.ones(width) / width, mode='valid')
