@@ -111,6 +111,17 @@ class ReplayResult:
     # Every velocity sample of the trip as read (stamps and speeds), for the speed checks.
     velocity_raw_t_s: FloatArray = field(default_factory=lambda: np.empty(0))
     velocity_raw_mps: FloatArray = field(default_factory=lambda: np.empty(0))
+    _raw_accepted: npt.NDArray[np.bool_] | None = field(default=None, init=False, repr=False,
+                                                        compare=False)
+
+    def raw_accepted(self) -> npt.NDArray[np.bool_]:
+        """Which of the raw velocity samples the estimator's acceptance keeps (the speed and
+        the route checks both need it; computed once)."""
+        if self._raw_accepted is None:
+            self._raw_accepted = accept_speed_samples(self.velocity_raw_t_s,
+                                                      self.velocity_raw_mps,
+                                                      self.live.estimator.settings)
+        return self._raw_accepted
 
     @property
     def duration_s(self) -> float:
@@ -643,7 +654,7 @@ def speed_checks(result: ReplayResult, power_notes: list[str]
     regen_s: float | None = None
     regen_j: float | None = None
     if result.has_power and len(t):
-        accepted = accept_speed_samples(t, v, settings)
+        accepted = result.raw_accepted()
         regen_s, regen_j = standstill_regen(t[accepted], v[accepted], result.power_t_s,
                                             result.power_w, settings.max_gap_s)
         if regen_s >= STANDSTILL_REGEN_MIN_S and not power_notes and not inverted:
@@ -666,7 +677,7 @@ def route_checks(result: ReplayResult, input_notes: list[str] | None = None
         return None, []
     settings = result.live.estimator.settings
     t, v = result.velocity_raw_t_s, result.velocity_raw_mps
-    accepted = accept_speed_samples(t, v, settings)
+    accepted = result.raw_accepted()
     stood, distance = standstill_positions(t[accepted], v[accepted], settings.max_gap_s,
                                            route.length_m)
     inner, hits, hits_reversed = route_stop_match(route.stops[0], route.length_m, stood)
