@@ -276,13 +276,12 @@ def replay_report(trip: Any, params: Any, bag: str) -> dict[str, Any]:
     Raises:
         ToolError: what ``replay`` refuses too: fewer than two usable speed samples.
     """
-    from busenergy_ros.core.replay import replay_vectorized, score, unusable_speed
+    from busenergy_ros.core import replay
     # The vectorised path replay itself uses (equal to the streaming one to 1e-9).
-    result = replay_vectorized(trip, params, None)
-    problem = unusable_speed(trip, result)
-    if problem is not None:
-        raise ToolError(f'{bag}: {problem}')
-    report = score(result, bag)
+    try:
+        report = replay.replay_report(trip, params, bag=bag)
+    except replay.UnusableTripError as err:  # bad input, the row's status: not "internal"
+        raise ToolError(str(err)) from err
     if trip.synthetic:
         report['data'] = SYNTHETIC_NOTE
     return report
