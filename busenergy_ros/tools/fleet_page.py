@@ -56,8 +56,7 @@ def histogram_groups(groups: Sequence[Sequence[float]]
     many bins for data range", found by hypothesis)."""
     c = HISTOGRAM_CLIP_PCT
     clipped = [[min(max(x, -c), c) for x in group] for group in groups]
-    changed = any(a != b for g0, g1 in zip(groups, clipped, strict=True)
-                  for a, b in zip(g0, g1, strict=True))
+    changed = any(abs(x) > c for group in groups for x in group)
     values = [x for group in clipped for x in group]
     lo, hi = min(values), max(values)
     if hi - lo <= 1e-9 * max(1.0, abs(lo), abs(hi)):
