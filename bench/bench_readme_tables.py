@@ -89,12 +89,9 @@ def input_check_rows() -> tuple[list[str], list[dict[str, Any]]]:
          dataclasses.replace(trip, velocity_t_s=trip.velocity_t_s[trip.velocity_t_s < 700.0],
                              velocity_mps=trip.velocity_mps[trip.velocity_t_s < 700.0])),
     )
-    from busenergy_ros.core.route import Route
     route = params.route.route
     assert route is not None
-    length = route.length_m
-    reversed_route = Route((length - route.s_m)[::-1].copy(), route.elevation_m[::-1].copy(),
-                           route.speed_limit_mps[::-1].copy(), route.stop_dwell_s[::-1].copy())
+    reversed_route = route.reversed()
     lines = ['| fault made from the bundled trip | net error [%] | power RMSE [kW] | '
              'energy scale | best lag [s] | note |', '|---|---:|---:|---:|---:|---|']
     figures: list[dict[str, Any]] = []

@@ -372,13 +372,6 @@ def test_a_speed_that_stops_early_is_named(trip: Any, params: Any) -> None:
 
 
 # ---- the route: the stops of the other direction --------------------------------------------
-def _reversed_route(route: Any) -> Any:
-    from busenergy_ros.core.route import Route
-    length = route.length_m
-    return Route((length - route.s_m)[::-1].copy(), route.elevation_m[::-1].copy(),
-                 route.speed_limit_mps[::-1].copy(), route.stop_dwell_s[::-1].copy())
-
-
 def test_route_stop_match_counts_both_directions() -> None:
     from busenergy_ros.core.plausibility import route_note, route_stop_match
     stops = np.array([0.0, 300.0, 700.0, 1200.0, 1500.0, 2000.0])  # terminals at 0 and 2000
@@ -407,7 +400,7 @@ def test_a_route_of_the_other_direction_is_named(trip: Any, params: Any, tmp_pat
     assert ok['route_checks'] == {'declared_stops': 24, 'stood_at_declared_stops': 24,
                                   'stood_at_reversed_stops': 6, 'fits': True}
     rev = tmp_path / 'reversed.csv'
-    _reversed_route(params.route.route).to_csv(rev)
+    params.route.route.reversed().to_csv(rev)
     wrong = load_settings(CONFIG, overrides={'route_file': str(rev)})
     report = replay_report(trip, wrong, bag='reversed')
     assert report['route_checks'] == {'declared_stops': 24, 'stood_at_declared_stops': 6,

@@ -52,6 +52,30 @@ def test_speed_limits_and_stops(tmp_path: Path) -> None:
     assert s.tolist() == [300.0, 1200.0] and dwell.tolist() == [20.0, 30.0]
 
 
+def test_reversed_is_the_other_direction(tmp_path: Path) -> None:
+    rows = ['0,100,8.33,0', '300,103,13.89,20', '900,109,19.44,0', '1200,112,13.89,30']
+    route = Route.from_csv(write(tmp_path, rows))
+    back = route.reversed()
+    assert back.s_m.tolist() == [0.0, 300.0, 900.0, 1200.0]
+    # Each stretch keeps its limit: 900-1200 m (19.44) is 0-300 m driven back, and so on.
+    np.testing.assert_allclose(back.speed_limit_at([0.0, 299.0, 300.0, 899.0, 1000.0]),
+                               [19.44, 19.44, 13.89, 13.89, 8.33])
+    s, dwell = back.stops
+    assert s.tolist() == [0.0, 900.0] and dwell.tolist() == [30.0, 20.0]
+    # Uphill one way (1 %) is downhill the other, at the mirrored position.
+    assert back.grade_scalar(150.0) == pytest.approx(-route.grade_scalar(1050.0), rel=1e-9)
+    assert route.grade_scalar(1050.0) == pytest.approx(0.01, rel=1e-6)
+    assert back.source.endswith('(reversed)')
+    twice = back.reversed()
+    for name in ('s_m', 'elevation_m', 'stop_dwell_s'):
+        np.testing.assert_array_equal(getattr(twice, name), getattr(route, name))
+    np.testing.assert_array_equal(twice.speed_limit_mps[:-1], route.speed_limit_mps[:-1])
+    learned = Route(route.s_m, route.elevation_m, route.speed_limit_mps, route.stop_dwell_s,
+                    extra={'learned_speed_mps': np.full(4, 9.0)})
+    with pytest.raises(RouteError, match='learned columns .learned_speed_mps.'):
+        learned.reversed()
+
+
 @pytest.mark.parametrize(('rows', 'pattern'), [
     (['5,,10,0', '10,,10,0'], 'first row must be s_m = 0'),
     (['0,,10,0', '100,,10,0', '50,,10,0'], 's_m must increase'),

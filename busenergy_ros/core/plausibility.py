@@ -494,28 +494,54 @@ ROUTE_REVERSED_SHARE = 0.8
 ROUTE_REVERSED_MARGIN = 0.25
 
 
-def standstill_positions(t_s: FloatArray, speed_mps: FloatArray, max_gap_s: float,
-                         length_m: float) -> tuple[FloatArray, float]:
-    """Positions [m] where the bus stood (runs below :data:`ROUTE_STANDSTILL_MPS` of at least
-    :data:`ROUTE_STANDSTILL_S`) and the trip's distance [m], from accepted speed samples (time
-    order). The positions are scaled onto ``length_m`` when the distance is within 5 % of it
-    (the odometry's scale error, as ``learn_route`` does)."""
+@dataclass(frozen=True)
+class Standstills:
+    """Where and how long a bus stood, from its accepted speed samples (:func:`standstills`)."""
+
+    s_m: FloatArray  # distance travelled at each sample (trapezoid, nothing across a gap)
+    start_m: FloatArray  # distance at the start of each standstill
+    duration_s: FloatArray  # each standstill's duration (its samples' span + one period)
+
+    @property
+    def distance_m(self) -> float:
+        """The trip's distance [m]."""
+        return float(self.s_m[-1]) if len(self.s_m) else 0.0
+
+
+def standstills(t_s: FloatArray, speed_mps: FloatArray, max_gap_s: float) -> Standstills:
+    """Runs below :data:`ROUTE_STANDSTILL_MPS` of at least :data:`ROUTE_STANDSTILL_S`.
+
+    From accepted speed samples in time order; the distance is the trapezoidal integral of
+    the speed, bridged over steps up to ``max_gap_s`` and not integrated over longer gaps, as
+    the estimator integrates it. One scan for ``replay``'s route check and ``learn_route``.
+    """
     t = np.asarray(t_s, dtype=np.float64)
     v = np.maximum(np.asarray(speed_mps, dtype=np.float64), 0.0)
     if len(t) < 2:
-        return np.empty(0), 0.0
+        return Standstills(np.zeros(len(t)), np.empty(0), np.empty(0))
     dt = np.diff(t)
     step = np.where(dt <= max_gap_s, 0.5 * (v[1:] + v[:-1]) * dt, 0.0)
     s = np.concatenate(([0.0], np.cumsum(step)))
-    dist = float(s[-1])
-    if dist > 0.0 and abs(dist - length_m) <= 0.05 * length_m:
-        s *= length_m / dist
     still = np.concatenate(([0], (v < ROUTE_STANDSTILL_MPS).astype(np.int8), [0]))
     edges = np.diff(still)
     i0, i1 = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-    period = median(dt) if len(dt) else 0.1
-    long = (t[i1 - 1] - t[i0] + period) >= ROUTE_STANDSTILL_S
-    return s[i0[long]], dist
+    duration = t[i1 - 1] - t[i0] + median(dt)
+    long = duration >= ROUTE_STANDSTILL_S
+    return Standstills(s, s[i0[long]], duration[long])
+
+
+def standstill_positions(t_s: FloatArray, speed_mps: FloatArray, max_gap_s: float,
+                         length_m: float) -> tuple[FloatArray, float]:
+    """Positions [m] where the bus stood (:func:`standstills`) and the trip's distance [m].
+
+    The positions are scaled onto ``length_m`` when the distance is within 5 % of it (the
+    odometry's scale error, as ``learn_route`` does).
+    """
+    found = standstills(t_s, speed_mps, max_gap_s)
+    dist = found.distance_m
+    if dist > 0.0 and abs(dist - length_m) <= 0.05 * length_m:
+        return found.start_m * (length_m / dist), dist
+    return found.start_m, dist
 
 
 def route_stop_match(stop_s: FloatArray, length_m: float, stood_s: FloatArray

@@ -171,6 +171,26 @@ class Route:
         mask = self.stop_dwell_s > 0
         return self.s_m[mask], self.stop_dwell_s[mask]
 
+    def reversed(self) -> Route:
+        """The same road driven the other way: the route file of the other direction.
+
+        Positions are measured from the other end, elevation and stops are mirrored, and each
+        row's speed limit is that of the segment it now starts (the original segment ending
+        there). Optional learned columns describe how one direction is driven and do not
+        carry over: a route with :attr:`extra` columns is refused.
+        """
+        if self.extra:
+            raise RouteError(f'route {self.source or "(unnamed)"}: cannot reverse a route with '
+                             f'learned columns ({", ".join(self.extra)}); they hold for one '
+                             'direction only')
+        limit = np.empty_like(self.speed_limit_mps)
+        limit[:-1] = self.speed_limit_mps[-2::-1]  # segment k of the reversed route
+        limit[-1] = self.speed_limit_mps[0]
+        source = f'{self.source} (reversed)' if self.source else ''
+        return Route((self.length_m - self.s_m)[::-1].copy(), self.elevation_m[::-1].copy(),
+                     limit, self.stop_dwell_s[::-1].copy(),
+                     grade_smoothing_m=self.grade_smoothing_m, source=source)
+
     @classmethod
     def from_csv(cls, path: str | Path, grade_smoothing_m: float = 40.0) -> Route:
         """Read a CONTRACT section 3 route CSV.

@@ -63,9 +63,10 @@ from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.plausibility import (ROUTE_MIN_STOP_SHARE, ROUTE_STANDSTILL_MPS,
                                             ROUTE_STANDSTILL_S, ROUTE_STOP_MATCH_M,
                                             ROUTE_TERMINAL_M, STANDSTILL_REGEN_MIN_S,
-                                            covered_by_power, energy_checks, route_stop_match,
+                                            covered_by_power, energy_checks, median,
+                                            route_stop_match,
                                             speed_sign_check, standstill_regen,
-                                            standstill_regen_note)
+                                            standstill_regen_note, standstills)
 from busenergy_ros.core.replay import TripSignals
 from busenergy_ros.core.route import Route
 
@@ -168,14 +169,6 @@ class LearnResult:
         return format_class_schedule(self.schedule)
 
 
-def _runs(mask: npt.NDArray[np.bool_]) -> list[tuple[int, int]]:
-    """Index ranges ``[i0, i1)`` of the True runs of ``mask``."""
-    d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
-    starts = np.flatnonzero(d == 1)
-    ends = np.flatnonzero(d == -1)
-    return list(zip(starts.tolist(), ends.tolist(), strict=True))
-
-
 def _smooth(x: FloatArray, width: int) -> FloatArray:
     if width <= 1 or len(x) < width:
         return x.copy()
@@ -224,25 +217,19 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
     t, v = t_all[ok], np.maximum(v_all[ok], 0.0)
     if len(t) < 10:
         raise LearnError(f'{name}: fewer than 10 usable speed samples')
-    dt = np.diff(t)
-    step = np.where(dt <= settings.max_gap_s, 0.5 * (v[1:] + v[:-1]) * dt, 0.0)
-    s_raw = np.concatenate(([0.0], np.cumsum(step)))
+    found = standstills(t, v, settings.max_gap_s)
     length = route.length_m
-    dist = float(s_raw[-1])
+    dist = found.distance_m
     if not abs(dist - length) <= LENGTH_TOLERANCE * length:
         raise RouteMismatchError(f'{name}: distance {dist / 1e3:.2f} km does not match the '
                                  f'route length {length / 1e3:.2f} km (more than '
                                  f'{100 * LENGTH_TOLERANCE:.0f} % off)')
     scale = length / dist
-    s = s_raw * scale
-    # standstills
-    events: list[tuple[float, float]] = []
-    period = float(np.median(dt)) if len(dt) else 0.1
-    for i0, i1 in _runs(v < STANDSTILL_MPS):
-        duration = float(t[i1 - 1] - t[i0]) + period
-        pos = float(s[i0])
-        if duration >= MIN_STANDSTILL_S and TERMINAL_M < pos < length - TERMINAL_M:
-            events.append((pos, duration))
+    s = found.s_m * scale
+    # standstills away from the terminals
+    events = [(pos, duration) for pos, duration in zip((found.start_m * scale).tolist(),
+                                                       found.duration_s.tolist(), strict=True)
+              if TERMINAL_M < pos < length - TERMINAL_M]
     inner_stops, hit, _ = route_stop_match(route.stops[0], length,
                                            np.array([e[0] for e in events]))
     if inner_stops and hit < MIN_DECLARED_STOP_SHARE * inner_stops:
@@ -259,6 +246,7 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
     v_bin = np.interp(grid, s_mov, v_mov)
     mask = _ramp_mask(grid, v_bin, [e[0] for e in events])
     # acceleration and deceleration away from and into standstills
+    period = median(np.diff(t))
     win = max(int(round(1.0 / period)), 1)
     a = _smooth(np.gradient(_smooth(v, win), t), win)
     band = (v > 1.5) & (v < 8.0)
