@@ -86,6 +86,26 @@ def drive_cycle_speed(t_s: float) -> float:
     return 0.0
 
 
+def drive_cycle_accel(t_s: float) -> float:
+    """The acceleration of :func:`drive_cycle_speed` [m/s^2]."""
+    phase = t_s % 60.0
+    if phase < 15.0:
+        return 0.8
+    if phase < 35.0:
+        return 0.3 * math.cos(phase)
+    if phase < 45.0:
+        return -1.2
+    return 0.0
+
+
+def drive_cycle_power(model: Any, t_s: float) -> float:
+    """A measured DC power for the cycle [W]: the node's declared model at the cycle's speed and
+    acceleration (flat, standard air). It regenerates while braking, as a real logger's does,
+    so the node's input checks stay quiet; a power that never regenerates is a logger fault
+    the node warns about once per trip, and each loop of the cycle is a trip."""
+    return float(model.power_scalar(drive_cycle_speed(t_s), drive_cycle_accel(t_s), 0.0, 1.2))
+
+
 def set_stamp(stamp: Any, t_s: float) -> None:
     sec = math.floor(t_s)
     stamp.sec = int(sec)
@@ -120,7 +140,7 @@ def bench_callback_cost(n: int = 20_000) -> tuple[float, float]:
         t = t0 + 0.01 * k
         set_stamp(msg.header.stamp, t)
         msg.twist.linear.x = drive_cycle_speed(t)
-        power.data = 20_000.0 + 8_000.0 * msg.twist.linear.x
+        power.data = drive_cycle_power(node.live.model, t)
         a = time.perf_counter_ns()
         node._on_velocity(msg)
         costs.append(time.perf_counter_ns() - a)
@@ -227,7 +247,7 @@ def bench_memory_24h(hours: float) -> tuple[float, float, float]:
         set_stamp(msg.header.stamp, t)
         msg.twist.linear.x = drive_cycle_speed(t)
         node._on_velocity(msg)
-        power.data = 15_000.0 + 9_000.0 * msg.twist.linear.x
+        power.data = drive_cycle_power(node.live.model, t)
         node._on_power(power)
         if k % 100 == 0:
             for m, cb in ((temp, node._on_temperature), (pres, node._on_pressure),
