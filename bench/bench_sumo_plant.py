@@ -1,0 +1,178 @@
+"""Power fidelity on an independent plant: a bus driven and powered by Eclipse SUMO.
+
+Run: ``python bench/bench_sumo_plant.py [--seeds N] [--quick] [--workdir DIR]``. Needs Eclipse
+SUMO's PyPI wheel (``pip install -r requirements-test.txt``). Everything here is SYNTHETIC:
+SUMO simulates the trips (``busenergy_ros/synth/sumo_plant.py``: the corridor, the four
+drivers, SUMO's Energy model as the plant, the sensors); nothing is measured on a bus.
+
+``bench_fidelity.py`` measures the estimator on the project's own generator, whose driver is
+jerk-limited. The issues' held-out trips come from another plant (SUMO's EV model); this
+benchmark asks the same question there. For every trip the energies are compared with the same
+measured ``dc_power`` energy, on the time the estimator predicts (from its first to its last
+prediction: the trip ends at speed where the bus leaves the network, and the last (N - 1)/2
+samples have no prediction yet):
+
+- **floor**: the declared model on SUMO's noise-free speed and step acceleration
+  (:func:`~busenergy_ros.synth.sumo_plant.floor_power_w`);
+- **streaming**: ``replay --no-adaptation`` (the node's own estimator, sample by sample);
+- **windows**: :func:`predict_trip` (the vectorised twin) with other filter windows.
+
+Bias = (estimator error - floor error) in percentage points of the measured energy, discharged /
+regenerated / net. The last lines are one JSON object per figure (CONTRACT section 6).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from busenergy_ros.core.estimator import FilterSettings, predict_trip  # noqa: E402
+from busenergy_ros.core.replay import run_replay  # noqa: E402
+from busenergy_ros.core.settings import load_settings  # noqa: E402
+from busenergy_ros.synth.sumo_plant import (DRIVERS, SUMO_RHO, SumoMissing,  # noqa: E402
+                                            build_network, declared_overrides,
+                                            floor_power_w, sensor_trip, simulate, sumo_home)
+
+SPEED_NOISE = (0.0, 0.03, 0.05)
+WINDOWS = (11, 15, 19, 23, 27, 31)
+
+
+def split_j(power_w: np.ndarray, held_s: np.ndarray) -> tuple[float, float]:
+    return (float(np.sum(np.maximum(power_w, 0.0) * held_s)),
+            float(np.sum(np.maximum(-power_w, 0.0) * held_s)))
+
+
+def bias_pp(d: float, r: float, ref: tuple[float, float], meas: tuple[float, float]
+            ) -> tuple[float, float, float]:
+    md, mr = meas
+    return (100.0 * (d - ref[0]) / md, 100.0 * (r - ref[1]) / mr,
+            100.0 * ((d - r) - (ref[0] - ref[1])) / (md - mr))
+
+
+def mean_worst(vals: np.ndarray) -> str:
+    worst = vals[int(np.argmax(np.abs(vals)))]
+    return f'{np.mean(vals):+.2f} ({worst:+.2f})'
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    parser.add_argument('--seeds', type=int, default=3, help='trips per driver (default 3)')
+    parser.add_argument('--quick', action='store_true', help='2 seeds, first two drivers')
+    parser.add_argument('--workdir', help='keep SUMO\'s files here (default: a temporary dir)')
+    args = parser.parse_args(argv)
+    try:
+        home = sumo_home()
+    except SumoMissing as exc:
+        print(f'bench_sumo_plant: {exc}', file=sys.stderr)
+        return 2
+    seeds = list(range(11, 11 + (2 if args.quick else args.seeds)))
+    drivers = DRIVERS[:3] if args.quick else DRIVERS
+    settings = load_settings(ROOT / 'config' / 'estimator.yaml',
+                             overrides=declared_overrides())
+    base = FilterSettings.from_settings(settings.estimator)
+    rows: list[dict[str, Any]] = []
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix='bench_sumo_') as tmp:
+        work = Path(args.workdir) if args.workdir else Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        build_network(work, home)
+        for label, follow, sigma, action in drivers:
+            for seed in seeds:
+                t, v, a, p = simulate(work, home, seed, follow, sigma, action)
+                for sigma_v in SPEED_NOISE:
+                    trip = sensor_trip(t, v, p, sigma_v, seed)
+                    result = run_replay(trip, settings, adaptation=False)
+                    # The basis: the time the estimator predicts, from its first to its last
+                    # prediction's t_model (the trip ends at speed where the bus leaves the
+                    # network; the last (N - 1)/2 samples have no prediction yet).
+                    first, last = float(result.t_s[0]), float(result.t_s[-1])
+                    held = np.where((t[:-1] >= first - 1e-9) & (t[1:] <= last + 1e-9),
+                                    np.diff(t), 0.0)
+                    meas = split_j(trip.power_w[1:], held)
+                    model = result.live.model
+                    rho = np.full(len(t), SUMO_RHO)
+                    floor = split_j(floor_power_w(model, v, a)[1:], held)
+                    plant = split_j(p[1:], held)
+                    if not np.all(np.isfinite(result.t_s)):
+                        raise RuntimeError('non-finite prediction time')
+                    est = result.live.estimator
+                    row: dict[str, Any] = {
+                        'driver': label, 'seed': seed, 'sigma_v': sigma_v,
+                        'duration_s': float(t[-1]), 'measured_kwh': [x / 3.6e6 for x in meas],
+                        'floor_err_pct': [100.0 * (f - m) / m for f, m in zip(floor, meas,
+                                                                             strict=True)],
+                        'plant_err_pct': [100.0 * (f - m) / m for f, m in zip(plant, meas,
+                                                                             strict=True)],
+                        'streaming': bias_pp(est.predicted.discharged_j,
+                                             est.predicted.regenerated_j, floor, meas)}
+                    for window in WINDOWS:
+                        fs = dataclasses.replace(base, filter_window_samples=window)
+                        pred = predict_trip(model, t, trip.velocity_mps, rho, None, fs)
+                        row[f'N={window}'] = bias_pp(pred.predicted.discharged_j,
+                                                     pred.predicted.regenerated_j, floor, meas)
+                    rows.append(row)
+                    d, r, n = row['streaming']
+                    print(f'# {label}, seed {seed}, speed noise {sigma_v:.2f}: '
+                          f'{t[-1]:.0f} s, floor {row["floor_err_pct"][0]:+.2f} / '
+                          f'{row["floor_err_pct"][1]:+.2f} %, streaming bias {d:+.2f} / '
+                          f'{r:+.2f} / {n:+.2f} pp', file=sys.stderr, flush=True)
+    elapsed = time.perf_counter() - started
+
+    print('## The estimator on an Eclipse SUMO plant (SYNTHETIC; SUMO 1.28 Energy model, '
+          'IDM and Krauss drivers, 3 km signalised corridor)')
+    print(f'{len(seeds)} trips per driver and noise level; bias = estimator error - floor '
+          'error [pp], mean (worst trip); the floor\'s own error against the measured energy '
+          'in the last column')
+    print()
+    print('| driver | speed noise [m/s] | discharged | regenerated | net | floor error d / r '
+          '[%] |')
+    print('|---|---|---|---|---|---|')
+    figures: list[dict[str, Any]] = []
+    for label, *_ in drivers:
+        for sigma_v in SPEED_NOISE:
+            sel = [x for x in rows if x['driver'] == label and x['sigma_v'] == sigma_v]
+            vals = np.array([x['streaming'] for x in sel])
+            fl = np.array([x['floor_err_pct'] for x in sel])
+            print(f'| {label} | {sigma_v:.2f} | ' + ' | '.join(mean_worst(vals[:, k])
+                                                            for k in range(3))
+                  + f' | {np.mean(fl[:, 0]):+.2f} / {np.mean(fl[:, 1]):+.2f} |')
+            for k, what in enumerate(('discharged', 'regenerated', 'net')):
+                figures.append({'name': f'sumo_bias_{what}_pp', 'driver': label,
+                                'speed_noise_mps': sigma_v,
+                                'value': round(float(np.mean(vals[:, k])), 3),
+                                'worst': round(float(vals[np.argmax(np.abs(vals[:, k])), k]),
+                                               3), 'unit': 'pp'})
+    print()
+    print('Filter window (order 5, variance correction on; `predict_trip`, equal to the '
+          'streaming estimator at N=27): bias discharged / regenerated / net [pp], mean of the '
+          'trips')
+    print()
+    print('| driver | speed noise [m/s] | ' + ' | '.join(f'N={w}' for w in WINDOWS) + ' |')
+    print('|---|---|' + '---|' * len(WINDOWS))
+    for label, *_ in drivers:
+        for sigma_v in SPEED_NOISE:
+            sel = [x for x in rows if x['driver'] == label and x['sigma_v'] == sigma_v]
+            cells = []
+            for window in WINDOWS:
+                m = np.mean(np.array([x[f'N={window}'] for x in sel]), axis=0)
+                cells.append(f'{m[0]:+.2f} / {m[1]:+.2f} / {m[2]:+.2f}')
+            print(f'| {label} | {sigma_v:.2f} | ' + ' | '.join(cells) + ' |')
+    print()
+    print(f'({len(rows)} trips x noise levels in {elapsed:.0f} s)')
+    for fig in figures:
+        print(json.dumps(fig))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,203 @@
+"""SYNTHETIC trips from an independent plant: a bus driven and powered by Eclipse SUMO.
+
+The project's own generator (``driver.py``, ``plant.py``) has a jerk-limited driver and a
+loss-map powertrain. The issues' held-out trips come from another plant, SUMO's EV model, so
+this module builds such trips without any of the generator's code, for
+``bench/bench_sumo_plant.py`` and ``test/test_sumo_plant.py``:
+
+- **Trip**: a 12 m bus along a 3 km signalised corridor (``netgenerate`` grid of 13 x 3
+  junctions 250 m apart, traffic lights at every junction, background traffic from SUMO's
+  ``randomTrips.py``), six bus stops with 15-30 s dwell; SUMO's step 0.1 s (10 Hz); four driver
+  variants (:data:`DRIVERS`): IDM (smooth, continuous acceleration), Krauss without dawdling
+  (constant-acceleration phases with instant steps between them), Krauss dawdling once a second
+  (sigma 0.5, 1 s action step) and Krauss dawdling at every 0.1 s step (SUMO's default sigma
+  with a 0.1 s step: a white acceleration of ~0.6 m/s^2 at cruise, which no 10 Hz speed signal
+  resolves; the limit case).
+- **Plant power**: SUMO's ``Energy`` model (emission output, one value per step) with the
+  declared vehicle (:data:`VEHICLE`): mass, frontal area, C_d, f_r, rotating mass, auxiliary
+  power, constant drive and regeneration efficiencies, no torque limit (SUMO has none; the
+  declared limits are set out of reach, :func:`declared_overrides`) and SUMO's fixed air
+  density (:data:`SUMO_RHO`, given to the estimator as :data:`WEATHER`).
+- **Sensors** (:func:`sensor_trip`): the speed with white noise and a 0.01 m/s quantum, the
+  measured power with 1.5 kW white noise, both at SUMO's steps.
+
+Needs the ``eclipse-sumo`` wheel (``requirements-test.txt``); :func:`sumo_home` names it
+when it is missing. Everything here is simulated; nothing is measured on a bus.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+from xml.etree import ElementTree
+
+import numpy as np
+import numpy.typing as npt
+
+from busenergy_ros.bagio import TripData
+
+FloatArray = npt.NDArray[np.float64]
+
+#: The declared vehicle, given to SUMO's Energy model and to the estimator alike.
+VEHICLE = {'mass_kg': 15000.0, 'frontal_area_m2': 8.2, 'drag_coefficient': 0.7,
+           'rotating_mass_kg': 300.0, 'rolling_resistance': 0.0085, 'aux_power_w': 3000.0,
+           'drive_efficiency': 0.90, 'regen_efficiency': 0.85}
+#: SUMO's fixed air density [kg/m^3] and the weather that gives it to the estimator.
+SUMO_RHO = 1.2041
+WEATHER = (20.0, 101325.0, 0.0)
+STEP_S = 0.1
+#: (label, car-following model, sigma, action step [s])
+DRIVERS = (('IDM', 'IDM', 0.0, 0.1),
+           ('Krauss sigma 0 (no dawdling)', 'Krauss', 0.0, 0.1),
+           ('Krauss sigma 0.5, 1 s action step', 'Krauss', 0.5, 1.0),
+           ('Krauss sigma 0.5 at every 0.1 s step', 'Krauss', 0.5, 0.1))
+SPEED_QUANTUM_MPS = 0.01
+POWER_NOISE_W = 1500.0
+#: The bus's route: the middle row of the grid, west to east (12 x 250 m).
+EDGES = ' '.join(f'{a}1{b}1' for a, b in zip('ABCDEFGHIJKL', 'BCDEFGHIJKLM', strict=True))
+#: (stop, edge, start [m] on the edge, dwell [s])
+STOPS = (('s1', 'B1C1', 150, 20), ('s2', 'D1E1', 120, 15), ('s3', 'E1F1', 180, 25),
+         ('s4', 'G1H1', 100, 20), ('s5', 'I1J1', 150, 30), ('s6', 'K1L1', 160, 15))
+
+
+class SumoMissing(RuntimeError):
+    """Eclipse SUMO's wheel is not installed."""
+
+
+def sumo_home() -> Path:
+    """SUMO_HOME of the installed ``eclipse-sumo`` wheel (its ``bin/`` and ``tools/``)."""
+    try:
+        import sumo  # type: ignore[import-not-found, import-untyped, unused-ignore]
+    except ImportError as exc:
+        raise SumoMissing('the SUMO plant needs Eclipse SUMO: pip install -r '
+                          'requirements-test.txt (the eclipse-sumo wheel)') from exc
+    return Path(sumo.SUMO_HOME)
+
+
+def _run(cmd: list[str], home: Path, work: Path) -> None:
+    """Run a SUMO program in ``work`` (randomTrips.py writes a side file into its cwd)."""
+    env = {**os.environ, 'SUMO_HOME': str(home)}
+    done = subprocess.run(cmd, env=env, cwd=work, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f'{Path(cmd[0]).name} failed ({done.returncode}): '
+                           f'{done.stderr.strip()[-500:]}')
+
+
+def build_network(work: Path, home: Path) -> None:
+    """The corridor: a 13 x 3 grid, 250 m x 150 m blocks, traffic lights everywhere."""
+    _run([str(home / 'bin' / 'netgenerate'), '--grid', '--grid.x-number', '13',
+          '--grid.y-number', '3', '--grid.x-length', '250', '--grid.y-length', '150',
+          '--default.speed', '13.89', '--tls.guess', 'true', '--tls.guess.threshold', '0',
+          '--no-turnarounds', 'true', '-o', str(work / 'grid.net.xml')], home, work)
+    stops = ''.join(f'<busStop id="{s}" lane="{e}_0" startPos="{p}" endPos="{p + 30}"/>'
+                    for s, e, p, _ in STOPS)
+    (work / 'stops.add.xml').write_text(f'<additional>{stops}</additional>\n')
+
+
+def _vtype(follow: str, sigma: float) -> str:
+    v = VEHICLE
+    params = {'vehicleMass': v['mass_kg'], 'frontSurfaceArea': v['frontal_area_m2'],
+              'airDragCoefficient': v['drag_coefficient'], 'rotatingMass': v['rotating_mass_kg'],
+              'radialDragCoefficient': 0.0, 'rollDragCoefficient': v['rolling_resistance'],
+              'constantPowerIntake': v['aux_power_w'],
+              'propulsionEfficiency': v['drive_efficiency'],
+              'recuperationEfficiency': v['regen_efficiency']}
+    body = ''.join(f'<param key="{k}" value="{x}"/>' for k, x in params.items())
+    return (f'<vType id="bus" vClass="bus" carFollowModel="{follow}" accel="1.0" decel="1.6" '
+            f'sigma="{sigma}" length="12" maxSpeed="13.89" emissionClass="Energy/unknown" '
+            f'mass="{v["mass_kg"]}">{body}</vType>')
+
+
+def _series(path: Path, attrs: tuple[str, ...]) -> dict[float, tuple[float, ...]]:
+    """``bus0``'s attributes per time step from an FCD or emission output file."""
+    out: dict[float, tuple[float, ...]] = {}
+    t = None
+    for _, elem in ElementTree.iterparse(path, events=('start',)):
+        if elem.tag == 'timestep':
+            t = round(float(elem.attrib['time']), 3)
+        elif elem.tag == 'vehicle' and elem.attrib.get('id') == 'bus0' and t is not None:
+            out[t] = tuple(float(elem.attrib[a]) for a in attrs)
+    return out
+
+
+def simulate(work: Path, home: Path, seed: int, follow: str, sigma: float, action_s: float
+             ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """One trip: times from the departure [s], speed [m/s], step acceleration [m/s^2] and
+    SUMO's Energy-model power [W] (``electricity`` is given in Wh per s)."""
+    tag = f'{seed}_{follow}_{sigma}_{action_s}'
+    stops = ''.join(f'<stop busStop="{s}" duration="{d}"/>' for s, _, _, d in STOPS)
+    (work / f'bus_{tag}.rou.xml').write_text(
+        f'<routes>{_vtype(follow, sigma)}<vehicle id="bus0" type="bus" depart="60" '
+        f'departSpeed="0" departPos="1"><route edges="{EDGES}"/>{stops}</vehicle></routes>\n')
+    trips = work / f'bg_{seed}.trips.xml'
+    if not trips.exists():
+        _run([sys.executable, str(home / 'tools' / 'randomTrips.py'), '-n',
+              str(work / 'grid.net.xml'), '-o', str(trips), '-e', '1500', '-p', '2.0',
+              '--seed', str(seed), '--fringe-factor', '5'], home, work)
+    fcd, emis = work / f'fcd_{tag}.xml', work / f'emis_{tag}.xml'
+    _run([str(home / 'bin' / 'sumo'), '-n', str(work / 'grid.net.xml'), '-r',
+          f'{trips},{work / f"bus_{tag}.rou.xml"}', '-a', str(work / 'stops.add.xml'),
+          '--step-length', str(STEP_S), '--default.action-step-length', str(action_s),
+          '--seed', str(seed), '--precision', '6', '--fcd-output', str(fcd),
+          '--fcd-output.acceleration', '--device.fcd.explicit', 'bus0',
+          '--emission-output', str(emis), '--device.emissions.explicit', 'bus0',
+          '--end', '2400', '--no-step-log', '--duration-log.disable', '-W'], home, work)
+    motion = _series(fcd, ('speed', 'acceleration'))
+    energy = _series(emis, ('electricity',))
+    times = sorted(motion)
+    if not times or times[-1] - times[0] < 300.0:
+        raise RuntimeError(f'SUMO trip {tag}: bus0 drove only {len(times)} steps')
+    t = np.array(times)
+    v = np.array([motion[x][0] for x in times])
+    a = np.array([motion[x][1] for x in times])
+    p = np.array([energy[x][0] for x in times]) * 3600.0
+    return t - t[0], v, a, p
+
+
+def declared_overrides() -> dict[str, Any]:
+    """Parameter overrides (dotted names) that declare :data:`VEHICLE` to the estimator: the
+    constant efficiencies instead of a loss map, regeneration down to standstill, the torque,
+    power and regeneration limits out of reach (SUMO's Energy model has none), a flat road."""
+    v = VEHICLE
+    return {'vehicle.mass_kg': v['mass_kg'], 'vehicle.frontal_area_m2': v['frontal_area_m2'],
+            'vehicle.drag_coefficient': v['drag_coefficient'],
+            'vehicle.rolling_resistance_coefficient': v['rolling_resistance'],
+            'vehicle.rotating_mass_factor': 1.0 + v['rotating_mass_kg'] / v['mass_kg'],
+            'powertrain.loss_map_file': '', 'powertrain.drive_efficiency': v['drive_efficiency'],
+            'powertrain.regen_efficiency': v['regen_efficiency'],
+            'powertrain.aux_power_w': v['aux_power_w'], 'powertrain.regen_min_speed_mps': 0.0,
+            'powertrain.max_regen_power_w': 2.0e6, 'powertrain.max_motor_torque_nm': 1.0e5,
+            'powertrain.max_motor_power_w': 5.0e6, 'route_file': ''}
+
+
+def floor_power_w(model: Any, v: FloatArray, a: FloatArray) -> FloatArray:
+    """The declared model on SUMO's noise-free speed and step acceleration [W].
+
+    SUMO integrates each step with a constant acceleration, so the speed that goes with a
+    step's acceleration is the step's mean speed; pairing it with the step's end speed would
+    add ``m * dt/2 * sum(a^2 dt)`` of phantom energy (+2 to +3 % net on these trips). Flat
+    road, SUMO's air density.
+    """
+    mid = np.concatenate((v[:1], 0.5 * (v[1:] + v[:-1])))
+    out: FloatArray = model.power_w(mid, a, np.zeros_like(v), np.full(len(v), SUMO_RHO))
+    return out
+
+
+def sensor_trip(t: FloatArray, v: FloatArray, p: FloatArray, sigma_v: float,
+                seed: int) -> TripData:
+    """The logged trip: noisy, quantised speed and noisy power at SUMO's steps; weather at
+    1 Hz (constant, SUMO's air density)."""
+    rng = np.random.default_rng([seed, int(round(1000 * sigma_v))])
+    speed = v.copy()
+    if sigma_v > 0.0:
+        speed = np.round((v + rng.normal(0.0, sigma_v, len(v))) / SPEED_QUANTUM_MPS) \
+            * SPEED_QUANTUM_MPS
+    power = p + rng.normal(0.0, POWER_NOISE_W, len(p))
+    tw = np.arange(0.0, t[-1] + 1.0, 1.0)
+    temp, pres, hum = WEATHER
+    return TripData(velocity_t_s=t, velocity_mps=speed, power_t_s=t, power_w=power,
+                    temperature_t_s=tw, temperature_c=np.full(len(tw), temp),
+                    pressure_t_s=tw, pressure_pa=np.full(len(tw), pres),
+                    humidity_t_s=tw, humidity_rel=np.full(len(tw), hum))

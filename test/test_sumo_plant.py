@@ -1,0 +1,112 @@
+"""The model and the estimator against an independent plant: Eclipse SUMO (SYNTHETIC trips).
+
+SUMO drives a bus along a signalised corridor and powers it with its own Energy model
+(``busenergy_ros/synth/sumo_plant.py``); nothing of the project's generator is involved. The
+tolerances are the issues' and the measured values (``bench/bench_sumo_plant.py``, README).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytest.importorskip('sumo', reason='needs the eclipse-sumo wheel (requirements-test.txt)')
+
+from busenergy_ros.core.replay import run_replay  # noqa: E402
+from busenergy_ros.core.settings import load_settings  # noqa: E402
+from busenergy_ros.synth import sumo_plant  # noqa: E402
+
+CONFIG = Path(__file__).resolve().parents[1] / 'config' / 'estimator.yaml'
+
+
+@pytest.fixture(scope='module')
+def trips(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """SUMO's trips, seed 11: an IDM driver and a Krauss driver without dawdling."""
+    home = sumo_plant.sumo_home()
+    work = tmp_path_factory.mktemp('sumo')
+    sumo_plant.build_network(work, home)
+    return {follow: sumo_plant.simulate(work, home, 11, follow, 0.0, 0.1)
+            for follow in ('IDM', 'Krauss')}
+
+
+@pytest.fixture(scope='module')
+def settings() -> Any:
+    return load_settings(CONFIG, overrides=sumo_plant.declared_overrides())
+
+
+def split_j(power_w: np.ndarray, held_s: np.ndarray) -> tuple[float, float]:
+    return (float(np.sum(np.maximum(power_w, 0.0) * held_s)),
+            float(np.sum(np.maximum(-power_w, 0.0) * held_s)))
+
+
+def test_the_trips_are_a_bus_in_city_traffic(trips: dict[str, Any]) -> None:
+    for follow, (t, v, a, p) in trips.items():
+        assert 450.0 < t[-1] < 900.0, follow  # 3 km with six stops and lights
+        np.testing.assert_allclose(np.diff(t), 0.1, atol=1e-6)
+        assert np.sum(v * 0.1) == pytest.approx(3000.0, rel=0.02)
+        stands = int(np.sum(np.diff((v < 0.1).astype(int)) == 1))
+        assert stands >= 6, follow  # at least the six stops
+        assert v.max() <= 13.9 and a.min() < -0.5 and a.max() > 0.5
+        # SUMO's power: the 3 kW auxiliary load while standing, regeneration while braking.
+        assert np.median(p[v < 0.01]) == pytest.approx(3000.0, rel=1e-3)
+        assert p.min() < -50e3 and p.max() > 100e3
+
+
+def test_declared_model_reproduces_sumos_energy_model(trips: dict[str, Any],
+                                                      settings: Any) -> None:
+    """Two implementations of the same physics on the same trip: the declared model on SUMO's
+    speed and step acceleration against SUMO's own power (measured: -0.06 … -0.07 %
+    discharged, -0.10 … -0.12 % regenerated; SUMO's kinetic term differs in the last bits)."""
+    t, v, _, p = trips['IDM']
+    model = run_replay(sumo_plant.sensor_trip(t, v, p, 0.0, 11), settings,
+                       adaptation=False).live.model
+    for follow, (t, v, a, p) in trips.items():
+        held = np.diff(t)
+        ours = split_j(sumo_plant.floor_power_w(model, v, a)[1:], held)
+        sumo = split_j(p[1:], held)
+        for mine, theirs in zip(ours, sumo, strict=True):
+            assert mine == pytest.approx(theirs, rel=0.002), follow
+    # Pairing the step acceleration with the step's end speed instead of its mean adds
+    # m * dt/2 * sum(a^2 dt) to the wheel energy: the net comes out 2-3 % high.
+    t, v, a, p = trips['Krauss']
+    d_end, r_end = split_j(model.power_w(v, a, np.zeros_like(v),
+                                         np.full(len(v), sumo_plant.SUMO_RHO))[1:], np.diff(t))
+    d_sumo, r_sumo = split_j(p[1:], np.diff(t))
+    assert d_end - r_end > 1.02 * (d_sumo - r_sumo)
+
+
+def bias_pp(trip: Any, settings: Any, t: np.ndarray, v: np.ndarray, a: np.ndarray
+            ) -> tuple[float, float, float]:
+    """The streaming estimator's error minus the floor's [pp], on the time it predicts."""
+    result = run_replay(trip, settings, adaptation=False)
+    held = np.where((t[:-1] >= result.t_s[0] - 1e-9) & (t[1:] <= result.t_s[-1] + 1e-9),
+                    np.diff(t), 0.0)
+    md, mr = split_j(trip.power_w[1:], held)
+    fd, fr = split_j(sumo_plant.floor_power_w(result.live.model, v, a)[1:], held)
+    est = result.live.estimator
+    d, r = est.predicted.discharged_j, est.predicted.regenerated_j
+    return (100.0 * (d - fd) / md, 100.0 * (r - fr) / mr,
+            100.0 * ((d - r) - (fd - fr)) / (md - mr))
+
+
+def test_estimator_meets_the_fidelity_target_on_a_smooth_driver(trips: dict[str, Any],
+                                                                settings: Any) -> None:
+    """Issue 14's target, +-0.2 pp of the floor, from 10 Hz speed with sigma 0.05 m/s noise and
+    1.5 kW power noise, on SUMO's IDM driver (measured: -0.09 / -0.08 / -0.09 pp)."""
+    t, v, a, p = trips['IDM']
+    for k, bias in enumerate(bias_pp(sumo_plant.sensor_trip(t, v, p, 0.05, 11), settings,
+                                     t, v, a)):
+        assert abs(bias) <= 0.2, (k, bias)
+
+
+def test_instant_acceleration_steps_cost_the_smoothing(trips: dict[str, Any],
+                                                       settings: Any) -> None:
+    """Krauss without dawdling steps the acceleration instantly (1 m/s^2 to 0, 0 to -3 m/s^2):
+    the 2.6 s filter smears every step, and the split loses energy in both directions
+    (measured -0.69 / -1.15 / -0.27 pp at sigma 0.03 m/s; README, *Power fidelity on an
+    independent plant*). Bounded here so that a regression shows; not the target."""
+    t, v, a, p = trips['Krauss']
+    d, r, n = bias_pp(sumo_plant.sensor_trip(t, v, p, 0.03, 11), settings, t, v, a)
+    assert abs(d) <= 1.5 and abs(r) <= 1.5 and abs(n) <= 0.5
