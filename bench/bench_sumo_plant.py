@@ -18,7 +18,15 @@ samples have no prediction yet):
 - **windows**: :func:`predict_trip` (the vectorised twin) with other filter windows.
 
 Bias = (estimator error - floor error) in percentage points of the measured energy, discharged /
-regenerated / net. The last lines are one JSON object per figure (CONTRACT section 6).
+regenerated / net.
+
+A second part (skip it with ``--no-diagnose``) runs ``diagnose A --evaluate B --quiet`` as a
+user does on SUMO trip pairs (:data:`DIAGNOSE_CASES`: a control and four effects SUMO's Energy
+model can express, with both the IDM and the Krauss driver; the declared vehicle with a seeded
+calibration error within +-1.5 % on mass, C_d and f_r) and prints what was named, the
+evaluation trip's energy errors before and after, and whether the parameter is within 25 %.
+
+The last lines are one JSON object per figure (CONTRACT section 6).
 """
 from __future__ import annotations
 
@@ -36,15 +44,114 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from busenergy_ros.bagio import SYNTHETIC_KEY, write_trip_bag  # noqa: E402
 from busenergy_ros.core.estimator import FilterSettings, predict_trip  # noqa: E402
+from busenergy_ros.core.params import load_params_file, params_to_yaml  # noqa: E402
 from busenergy_ros.core.replay import run_replay  # noqa: E402
 from busenergy_ros.core.settings import load_settings  # noqa: E402
-from busenergy_ros.synth.sumo_plant import (DRIVERS, SUMO_RHO, SumoMissing,  # noqa: E402
-                                            build_network, declared_overrides,
+from busenergy_ros.synth.sumo_plant import (DRIVERS, SUMO_RHO, VEHICLE,  # noqa: E402
+                                            SumoMissing, build_network, declared_overrides,
                                             floor_power_w, sensor_trip, simulate, sumo_home)
+from busenergy_ros.tools.diagnose import main as diagnose_main  # noqa: E402
 
 SPEED_NOISE = (0.0, 0.03, 0.05)
 WINDOWS = (11, 15, 19, 23, 27, 31)
+
+
+#: ``diagnose A --evaluate B`` on SUMO trips: (case, expected names, plant change on trip A,
+#: on trip B, (reported parameter, its true value on A)). The declared vehicle carries a
+#: calibration error as in ``synth/scenarios.py`` (mass, C_d, f_r each within +-1.5 %).
+DIAGNOSE_CASES: tuple[tuple[str, tuple[str, ...], dict[str, float], dict[str, float],
+                            tuple[tuple[str, float], ...]], ...] = (
+    ('control', ('none',), {}, {}, ()),
+    ('mass', ('mass',), {'mass_kg': 17500.0}, {'mass_kg': 16800.0}, (('mass_kg', 17500.0),)),
+    ('aux', ('aux_power',), {'aux_power_w': 9000.0}, {'aux_power_w': 7000.0},
+     (('aux_power_w', 9000.0),)),
+    ('rolling', ('rolling_resistance',), {'rolling_resistance': 0.0085 * 1.30},
+     {'rolling_resistance': 0.0085 * 1.25}, (('rolling_resistance_coefficient', 0.0085 * 1.30),)),
+    ('efficiency', ('efficiency',), {'drive_efficiency': 0.81}, {'drive_efficiency': 0.81},
+     (('one_minus:drive_efficiency_scale', 0.10),)),
+)
+DIAGNOSE_DRIVERS = DRIVERS[:2]
+DIAGNOSE_SPEED_NOISE_MPS = 0.05
+CALIBRATION_ERROR = 0.015
+PARAM_TOLERANCE = 0.25
+
+
+def _param(report: dict[str, Any], key: str) -> float | None:
+    """A reported parameter (``one_minus:`` prefix: 1 - value) from any effect."""
+    transform = key.startswith('one_minus:')
+    k = key.split(':', 1)[1] if transform else key
+    for e in report['effects']:
+        if k in e['parameters']:
+            v = float(e['parameters'][k])
+            return 1.0 - v if transform else v
+    return None
+
+
+def diagnose_case(work: Path, home: Path, driver: tuple[str, str, float, float],
+                  case: tuple[str, tuple[str, ...], dict[str, float], dict[str, float],
+                              tuple[tuple[str, float], ...]], calibration_seed: int
+                  ) -> dict[str, Any]:
+    """Write trips A and B and the declared parameters of one case; diagnose as a user does."""
+    label, follow, sigma, action = driver
+    name, expected, change_a, change_b, checks = case
+    d = work / f'diagnose_{follow}_{name}'
+    d.mkdir(parents=True, exist_ok=True)
+    for which, seed, change in (('A', 11, change_a), ('B', 12, change_b)):
+        t, v, _, p = simulate(work, home, seed, follow, sigma, action, {**VEHICLE, **change})
+        trip = sensor_trip(t, v, p, DIAGNOSE_SPEED_NOISE_MPS, seed)
+        write_trip_bag(d / which, trip, t0_ns=1_766_620_800_000_000_000 + seed * 3_600_000_000_000,
+                       overwrite=True, custom_data={
+                           SYNTHETIC_KEY: 'true',
+                           'busenergy_ros.generator': f'Eclipse SUMO 1.28, {label}, case {name} '
+                                                      f'{which} (simulated, not a measurement)'})
+    err = np.random.default_rng([calibration_seed, 99]).uniform(-CALIBRATION_ERROR,
+                                                                 CALIBRATION_ERROR, 3)
+    declared = {**VEHICLE, 'mass_kg': round(VEHICLE['mass_kg'] * (1.0 + err[0]), 1),
+                'drag_coefficient': round(VEHICLE['drag_coefficient'] * (1.0 + err[1]), 5),
+                'rolling_resistance': round(VEHICLE['rolling_resistance'] * (1.0 + err[2]), 6)}
+    values = {**load_params_file(ROOT / 'config' / 'estimator.yaml').values,
+              **declared_overrides(declared)}
+    (d / 'params.yaml').write_text(params_to_yaml(
+        values, comments=f'SYNTHETIC SUMO case {name}: declared vehicle with calibration error'))
+    report_path = d / 'report.json'
+    started = time.perf_counter()
+    rc = diagnose_main([str(d / 'A'), '--params', str(d / 'params.yaml'), '--report',
+                        str(report_path), '--evaluate', str(d / 'B'), '--quiet'])
+    seconds = time.perf_counter() - started
+    if rc != 0:
+        raise RuntimeError(f'diagnose of SUMO case {name} ({label}) exited {rc}')
+    report = json.loads(report_path.read_text())
+    found = sorted(e['name'] for e in report['effects'])
+    ok = []
+    for key, true in checks:
+        got = _param(report, key)
+        ok.append(got is not None and abs(got - true) <= PARAM_TOLERANCE * abs(true))
+    b, a = report['before']['energy'], report['after']['energy']
+    return {'driver': label, 'case': name, 'expected': sorted(expected), 'found': found,
+            'exact': found == sorted(expected),
+            'partly': bool(set(found) & set(expected)) and found != sorted(expected),
+            'calibration_pct': [round(100.0 * x, 2) for x in err],
+            'net_before': b['net_error_pct'], 'net_after': a['net_error_pct'],
+            'regen_before': b['regenerated_error_pct'],
+            'regen_after': a['regenerated_error_pct'],
+            'params_ok': all(ok) if ok else None,
+            'params': {k: _param(report, k) for k, _ in checks},
+            'truth': dict(checks), 'seconds': seconds}
+
+
+def diagnose_table(rows: list[dict[str, Any]]) -> list[str]:
+    out = ['| driver | case | calibration error mass / C_d / f_r [%] | expected | found | '
+           'net % on B before → after | regen % on B before → after | params ±25 % |',
+           '|---|---|---|---|---|---|---|---|']
+    for r in rows:
+        par = '—' if r['params_ok'] is None else ('yes' if r['params_ok'] else 'no')
+        cal = ' / '.join(f'{x:+.1f}' for x in r['calibration_pct'])
+        out.append(f"| {r['driver']} | {r['case']} | {cal} | {', '.join(r['expected'])} | "
+                   f"{', '.join(r['found'])} | {r['net_before']:+.1f} → {r['net_after']:+.1f} | "
+                   f"{r['regen_before']:+.1f} → {r['regen_after']:+.1f} | {par} |")
+    return out
 
 
 def split_j(power_w: np.ndarray, held_s: np.ndarray) -> tuple[float, float]:
@@ -69,6 +176,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--seeds', type=int, default=3, help='trips per driver (default 3)')
     parser.add_argument('--quick', action='store_true', help='2 seeds, first two drivers')
     parser.add_argument('--workdir', help='keep SUMO\'s files here (default: a temporary dir)')
+    parser.add_argument('--no-diagnose', action='store_true',
+                        help='skip diagnose A --evaluate B on the SUMO cases')
     args = parser.parse_args(argv)
     try:
         home = sumo_home()
@@ -126,7 +235,16 @@ def main(argv: list[str] | None = None) -> int:
                           f'{t[-1]:.0f} s, floor {row["floor_err_pct"][0]:+.2f} / '
                           f'{row["floor_err_pct"][1]:+.2f} %, streaming bias {d:+.2f} / '
                           f'{r:+.2f} / {n:+.2f} pp', file=sys.stderr, flush=True)
-    elapsed = time.perf_counter() - started
+        elapsed = time.perf_counter() - started
+        diagnosed: list[dict[str, Any]] = []
+        if not args.no_diagnose:
+            for k, case in enumerate(DIAGNOSE_CASES):
+                for driver in DIAGNOSE_DRIVERS:
+                    diagnosed.append(diagnose_case(work, home, driver, case, 31 + k))
+                    r = diagnosed[-1]
+                    print(f"# diagnose {r['driver']}, {r['case']}: {', '.join(r['found'])}, "
+                          f"net on B {r['net_before']:+.2f} -> {r['net_after']:+.2f} %",
+                          file=sys.stderr, flush=True)
 
     print('## The estimator on an Eclipse SUMO plant (SYNTHETIC; SUMO 1.28 Energy model, '
           'IDM and Krauss drivers, 3 km signalised corridor)')
@@ -169,6 +287,24 @@ def main(argv: list[str] | None = None) -> int:
             print(f'| {label} | {sigma_v:.2f} | ' + ' | '.join(cells) + ' |')
     print()
     print(f'({len(rows)} trips x noise levels in {elapsed:.0f} s)')
+    if diagnosed:
+        print()
+        print('## diagnose A --evaluate B on SUMO trips (SYNTHETIC; speed noise '
+              f'{DIAGNOSE_SPEED_NOISE_MPS} m/s, declared vehicle with calibration error)')
+        print()
+        print('\n'.join(diagnose_table(diagnosed)))
+        within = [abs(r['net_after']) <= 2.0 and abs(r['regen_after']) <= 2.0 for r in diagnosed]
+        with_params = [r for r in diagnosed if r['params_ok'] is not None]
+        figures += [
+            {'name': 'sumo_diagnose_named_exactly_share',
+             'value': round(sum(r['exact'] for r in diagnosed) / len(diagnosed), 3), 'unit': ''},
+            {'name': 'sumo_diagnose_within_2pct_share',
+             'value': round(sum(within) / len(diagnosed), 3), 'unit': ''},
+            {'name': 'sumo_diagnose_params_within_25pct_share',
+             'value': round(sum(bool(r['params_ok']) for r in with_params) / len(with_params), 3)
+             if with_params else None, 'unit': ''},
+            {'name': 'sumo_diagnose_seconds_max',
+             'value': round(max(r['seconds'] for r in diagnosed), 1), 'unit': 's'}]
     for fig in figures:
         print(json.dumps(fig))
     return 0

@@ -110,3 +110,36 @@ def test_instant_acceleration_steps_cost_the_smoothing(trips: dict[str, Any],
     t, v, a, p = trips['Krauss']
     d, r, n = bias_pp(sumo_plant.sensor_trip(t, v, p, 0.03, 11), settings, t, v, a)
     assert abs(d) <= 1.5 and abs(r) <= 1.5 and abs(n) <= 0.5
+
+
+def test_diagnose_finds_an_aux_load_on_sumos_trips(tmp_path: Path) -> None:
+    """``diagnose A --evaluate B`` as a user runs it, on SUMO trips whose plant draws 6 kW
+    (A) and 4 kW (B) more auxiliary power than declared (measured: aux_power 9.04 kW for
+    9 kW, B -16.8 % -> -1.3 % net; bench/bench_sumo_plant.py)."""
+    import json
+
+    from busenergy_ros.bagio import SYNTHETIC_KEY, write_trip_bag
+    from busenergy_ros.core.params import load_params_file, params_to_yaml
+    from busenergy_ros.tools.diagnose import main as diagnose_main
+    home = sumo_plant.sumo_home()
+    work = tmp_path / 'sumo'
+    work.mkdir()
+    sumo_plant.build_network(work, home)
+    for which, seed, aux in (('A', 11, 9000.0), ('B', 12, 7000.0)):
+        t, v, _, p = sumo_plant.simulate(work, home, seed, 'IDM', 0.0, 0.1,
+                                         {**sumo_plant.VEHICLE, 'aux_power_w': aux})
+        write_trip_bag(tmp_path / which, sumo_plant.sensor_trip(t, v, p, 0.05, seed),
+                       t0_ns=1_766_620_800_000_000_000 + seed * 3_600_000_000_000,
+                       custom_data={SYNTHETIC_KEY: 'true'})
+    values = {**load_params_file(CONFIG).values, **sumo_plant.declared_overrides()}
+    (tmp_path / 'params.yaml').write_text(params_to_yaml(values, comments='SYNTHETIC'))
+    report = tmp_path / 'report.json'
+    assert diagnose_main([str(tmp_path / 'A'), '--params', str(tmp_path / 'params.yaml'),
+                          '--report', str(report), '--evaluate', str(tmp_path / 'B'),
+                          '--quiet']) == 0
+    out = json.loads(report.read_text())
+    assert [e['name'] for e in out['effects']] == ['aux_power']
+    assert out['effects'][0]['parameters']['aux_power_w'] == pytest.approx(9000.0, rel=0.10)
+    assert out['before']['energy']['net_error_pct'] < -10.0
+    assert abs(out['after']['energy']['net_error_pct']) <= 2.0
+    assert abs(out['after']['energy']['regenerated_error_pct']) <= 2.0

@@ -29,6 +29,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 from xml.etree import ElementTree
@@ -96,8 +97,8 @@ def build_network(work: Path, home: Path) -> None:
     (work / 'stops.add.xml').write_text(f'<additional>{stops}</additional>\n')
 
 
-def _vtype(follow: str, sigma: float) -> str:
-    v = VEHICLE
+def _vtype(follow: str, sigma: float, vehicle: Mapping[str, float]) -> str:
+    v = vehicle
     params = {'vehicleMass': v['mass_kg'], 'frontSurfaceArea': v['frontal_area_m2'],
               'airDragCoefficient': v['drag_coefficient'], 'rotatingMass': v['rotating_mass_kg'],
               'radialDragCoefficient': 0.0, 'rollDragCoefficient': v['rolling_resistance'],
@@ -122,14 +123,25 @@ def _series(path: Path, attrs: tuple[str, ...]) -> dict[float, tuple[float, ...]
     return out
 
 
-def simulate(work: Path, home: Path, seed: int, follow: str, sigma: float, action_s: float
+def simulate(work: Path, home: Path, seed: int, follow: str, sigma: float, action_s: float,
+             vehicle: Mapping[str, float] = VEHICLE
              ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """One trip: times from the departure [s], speed [m/s], step acceleration [m/s^2] and
-    SUMO's Energy-model power [W] (``electricity`` is given in Wh per s)."""
+    SUMO's Energy-model power [W] (``electricity`` is given in Wh per s).
+
+    Args:
+        work: Folder with the network (:func:`build_network`); SUMO's files go there.
+        home: SUMO_HOME (:func:`sumo_home`).
+        seed: Seed of the background traffic and of SUMO's own randomness.
+        follow: Car-following model (``IDM``, ``Krauss``).
+        sigma: Krauss's dawdling (0: none).
+        action_s: The driver's action step [s] (0.1: every simulation step).
+        vehicle: The plant's vehicle (:data:`VEHICLE` keys); default the declared one.
+    """
     tag = f'{seed}_{follow}_{sigma}_{action_s}'
     stops = ''.join(f'<stop busStop="{s}" duration="{d}"/>' for s, _, _, d in STOPS)
     (work / f'bus_{tag}.rou.xml').write_text(
-        f'<routes>{_vtype(follow, sigma)}<vehicle id="bus0" type="bus" depart="60" '
+        f'<routes>{_vtype(follow, sigma, vehicle)}<vehicle id="bus0" type="bus" depart="60" '
         f'departSpeed="0" departPos="1"><route edges="{EDGES}"/>{stops}</vehicle></routes>\n')
     trips = work / f'bg_{seed}.trips.xml'
     if not trips.exists():
@@ -156,11 +168,11 @@ def simulate(work: Path, home: Path, seed: int, follow: str, sigma: float, actio
     return t - t[0], v, a, p
 
 
-def declared_overrides() -> dict[str, Any]:
-    """Parameter overrides (dotted names) that declare :data:`VEHICLE` to the estimator: the
+def declared_overrides(vehicle: Mapping[str, float] = VEHICLE) -> dict[str, Any]:
+    """Parameter overrides (dotted names) that declare ``vehicle`` to the estimator: the
     constant efficiencies instead of a loss map, regeneration down to standstill, the torque,
     power and regeneration limits out of reach (SUMO's Energy model has none), a flat road."""
-    v = VEHICLE
+    v = vehicle
     return {'vehicle.mass_kg': v['mass_kg'], 'vehicle.frontal_area_m2': v['frontal_area_m2'],
             'vehicle.drag_coefficient': v['drag_coefficient'],
             'vehicle.rolling_resistance_coefficient': v['rolling_resistance'],
