@@ -53,6 +53,7 @@ from busenergy_ros.synth.sumo_plant import (DRIVERS, SUMO_RHO, VEHICLE,  # noqa:
                                             SumoMissing, build_network, declared_overrides,
                                             floor_power_w, sensor_trip, simulate, sumo_home)
 from busenergy_ros.tools.diagnose import main as diagnose_main  # noqa: E402
+from bench_diagnose import PARAM_TOLERANCE, param_of  # noqa: E402  (bench/: this folder)
 
 SPEED_NOISE = (0.0, 0.03, 0.05)
 WINDOWS = (11, 15, 19, 23, 27, 31)
@@ -75,18 +76,6 @@ DIAGNOSE_CASES: tuple[tuple[str, tuple[str, ...], dict[str, float], dict[str, fl
 DIAGNOSE_DRIVERS = DRIVERS[:2]
 DIAGNOSE_SPEED_NOISE_MPS = 0.05
 CALIBRATION_ERROR = 0.015
-PARAM_TOLERANCE = 0.25
-
-
-def _param(report: dict[str, Any], key: str) -> float | None:
-    """A reported parameter (``one_minus:`` prefix: 1 - value) from any effect."""
-    transform = key.startswith('one_minus:')
-    k = key.split(':', 1)[1] if transform else key
-    for e in report['effects']:
-        if k in e['parameters']:
-            v = float(e['parameters'][k])
-            return 1.0 - v if transform else v
-    return None
 
 
 def diagnose_case(work: Path, home: Path, driver: tuple[str, str, float, float],
@@ -126,7 +115,7 @@ def diagnose_case(work: Path, home: Path, driver: tuple[str, str, float, float],
     found = sorted(e['name'] for e in report['effects'])
     ok = []
     for key, true in checks:
-        got = _param(report, key)
+        got = param_of(report, key)
         ok.append(got is not None and abs(got - true) <= PARAM_TOLERANCE * abs(true))
     b, a = report['before']['energy'], report['after']['energy']
     return {'driver': label, 'case': name, 'expected': sorted(expected), 'found': found,
@@ -137,7 +126,7 @@ def diagnose_case(work: Path, home: Path, driver: tuple[str, str, float, float],
             'regen_before': b['regenerated_error_pct'],
             'regen_after': a['regenerated_error_pct'],
             'params_ok': all(ok) if ok else None,
-            'params': {k: _param(report, k) for k, _ in checks},
+            'params': {k: param_of(report, k) for k, _ in checks},
             'truth': dict(checks), 'seconds': seconds}
 
 
@@ -174,7 +163,8 @@ def mean_worst(vals: np.ndarray) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--seeds', type=int, default=3, help='trips per driver (default 3)')
-    parser.add_argument('--quick', action='store_true', help='2 seeds, first two drivers')
+    parser.add_argument('--quick', action='store_true',
+                        help='2 seeds, without the 0.1 s dawdling driver')
     parser.add_argument('--workdir', help='keep SUMO\'s files here (default: a temporary dir)')
     parser.add_argument('--no-diagnose', action='store_true',
                         help='skip diagnose A --evaluate B on the SUMO cases')
