@@ -47,6 +47,7 @@ sys.path.insert(0, str(ROOT))
 from busenergy_ros.bagio import SYNTHETIC_KEY, write_trip_bag  # noqa: E402
 from busenergy_ros.core.estimator import FilterSettings, predict_trip  # noqa: E402
 from busenergy_ros.core.params import load_params_file, params_to_yaml  # noqa: E402
+from busenergy_ros.core.powertrain import LossMap  # noqa: E402
 from busenergy_ros.core.replay import run_replay  # noqa: E402
 from busenergy_ros.core.settings import load_settings  # noqa: E402
 from busenergy_ros.synth.sumo_plant import (DRIVERS, SUMO_RHO, VEHICLE,  # noqa: E402
@@ -74,21 +75,32 @@ DIAGNOSE_CASES: tuple[tuple[str, tuple[str, ...], dict[str, float], dict[str, fl
      (('one_minus:drive_efficiency_scale', 0.10),)),
 )
 DIAGNOSE_DRIVERS = DRIVERS[:2]
+#: The two SUMO powertrain models: (label, the loss map of MMPEVEM or None for Energy). The
+#: MMPEVEM plant uses the project's dynamometer map, so the declared map is the plant's.
+LOSS_MAP_CSV = ROOT / 'config' / 'loss_map.csv'
+PLANTS: tuple[tuple[str, Path | None], ...] = (('Energy', None), ('MMPEVEM', LOSS_MAP_CSV))
+#: The MMPEVEM plant runs the smooth and the instant-step driver, and every diagnose case but
+#: the drive efficiency (its map has no efficiency to change).
+MMPEVEM_DRIVERS = DRIVERS[:2]
 DIAGNOSE_SPEED_NOISE_MPS = 0.05
 CALIBRATION_ERROR = 0.015
 
 
-def diagnose_case(work: Path, home: Path, driver: tuple[str, str, float, float],
+def diagnose_case(work: Path, home: Path, plant: tuple[str, Path | None],
+                  driver: tuple[str, str, float, float],
                   case: tuple[str, tuple[str, ...], dict[str, float], dict[str, float],
                               tuple[tuple[str, float], ...]], calibration_seed: int
                   ) -> dict[str, Any]:
     """Write trips A and B and the declared parameters of one case; diagnose as a user does."""
+    plant_label, map_csv = plant
+    loss_map = LossMap.from_csv(map_csv) if map_csv is not None else None
     label, follow, sigma, action = driver
     name, expected, change_a, change_b, checks = case
-    d = work / f'diagnose_{follow}_{name}'
+    d = work / f'diagnose_{plant_label}_{follow}_{name}'
     d.mkdir(parents=True, exist_ok=True)
     for which, seed, change in (('A', 11, change_a), ('B', 12, change_b)):
-        t, v, _, p = simulate(work, home, seed, follow, sigma, action, {**VEHICLE, **change})
+        t, v, _, p = simulate(work, home, seed, follow, sigma, action, {**VEHICLE, **change},
+                              loss_map)
         trip = sensor_trip(t, v, p, DIAGNOSE_SPEED_NOISE_MPS, seed)
         write_trip_bag(d / which, trip, t0_ns=1_766_620_800_000_000_000 + seed * 3_600_000_000_000,
                        overwrite=True, custom_data={
@@ -101,7 +113,7 @@ def diagnose_case(work: Path, home: Path, driver: tuple[str, str, float, float],
                 'drag_coefficient': round(VEHICLE['drag_coefficient'] * (1.0 + err[1]), 5),
                 'rolling_resistance': round(VEHICLE['rolling_resistance'] * (1.0 + err[2]), 6)}
     values = {**load_params_file(ROOT / 'config' / 'estimator.yaml').values,
-              **declared_overrides(declared)}
+              **declared_overrides(declared, map_csv)}
     (d / 'params.yaml').write_text(params_to_yaml(
         values, comments=f'SYNTHETIC SUMO case {name}: declared vehicle with calibration error'))
     report_path = d / 'report.json'
@@ -118,7 +130,8 @@ def diagnose_case(work: Path, home: Path, driver: tuple[str, str, float, float],
         got = param_of(report, key)
         ok.append(got is not None and abs(got - true) <= PARAM_TOLERANCE * abs(true))
     b, a = report['before']['energy'], report['after']['energy']
-    return {'driver': label, 'case': name, 'expected': sorted(expected), 'found': found,
+    return {'plant': plant_label, 'driver': label, 'case': name,
+            'expected': sorted(expected), 'found': found,
             'exact': found == sorted(expected),
             'partly': bool(set(found) & set(expected)) and found != sorted(expected),
             'calibration_pct': [round(100.0 * x, 2) for x in err],
@@ -131,13 +144,14 @@ def diagnose_case(work: Path, home: Path, driver: tuple[str, str, float, float],
 
 
 def diagnose_table(rows: list[dict[str, Any]]) -> list[str]:
-    out = ['| driver | case | calibration error mass / C_d / f_r [%] | expected | found | '
-           'net % on B before → after | regen % on B before → after | params ±25 % |',
-           '|---|---|---|---|---|---|---|---|']
+    out = ['| plant | driver | case | calibration error mass / C_d / f_r [%] | expected | '
+           'found | net % on B before → after | regen % on B before → after | params ±25 % |',
+           '|---|---|---|---|---|---|---|---|---|']
     for r in rows:
         par = '—' if r['params_ok'] is None else ('yes' if r['params_ok'] else 'no')
         cal = ' / '.join(f'{x:+.1f}' for x in r['calibration_pct'])
-        out.append(f"| {r['driver']} | {r['case']} | {cal} | {', '.join(r['expected'])} | "
+        out.append(f"| {r['plant']} | {r['driver']} | {r['case']} | {cal} | "
+                   f"{', '.join(r['expected'])} | "
                    f"{', '.join(r['found'])} | {r['net_before']:+.1f} → {r['net_after']:+.1f} | "
                    f"{r['regen_before']:+.1f} → {r['regen_after']:+.1f} | {par} |")
     return out
@@ -160,6 +174,43 @@ def mean_worst(vals: np.ndarray) -> str:
     return f'{np.mean(vals):+.2f} ({worst:+.2f})'
 
 
+def fidelity_row(t: np.ndarray, v: np.ndarray, a: np.ndarray, p: np.ndarray, sigma_v: float,
+                 seed: int, settings: Any, base: FilterSettings, group: str) -> dict[str, Any]:
+    """One trip at one speed-noise level: the streaming estimator's and the windows' bias."""
+    trip = sensor_trip(t, v, p, sigma_v, seed)
+    result = run_replay(trip, settings, adaptation=False)
+    if not np.all(np.isfinite(result.t_s)):
+        raise RuntimeError('non-finite prediction time')
+    # The basis: the time the estimator predicts, from its first to its last prediction's
+    # t_model (the trip ends at speed where the bus leaves the network; the last (N - 1)/2
+    # samples have no prediction yet).
+    first, last = float(result.t_s[0]), float(result.t_s[-1])
+    held = np.where((t[:-1] >= first - 1e-9) & (t[1:] <= last + 1e-9), np.diff(t), 0.0)
+    meas = split_j(trip.power_w[1:], held)
+    model = result.live.model
+    rho = np.full(len(t), SUMO_RHO)
+    floor = split_j(floor_power_w(model, v, a)[1:], held)
+    plant = split_j(p[1:], held)
+    est = result.live.estimator
+    row: dict[str, Any] = {
+        'group': group, 'seed': seed, 'sigma_v': sigma_v, 'duration_s': float(t[-1]),
+        'measured_kwh': [x / 3.6e6 for x in meas],
+        'floor_err_pct': [100.0 * (f - m) / m for f, m in zip(floor, meas, strict=True)],
+        'floor_vs_plant_pct': [100.0 * (f - q) / q for f, q in zip(floor, plant, strict=True)],
+        'streaming': bias_pp(est.predicted.discharged_j, est.predicted.regenerated_j, floor,
+                             meas)}
+    for window in WINDOWS:
+        fs = dataclasses.replace(base, filter_window_samples=window)
+        pred = predict_trip(model, t, trip.velocity_mps, rho, None, fs)
+        row[f'N={window}'] = bias_pp(pred.predicted.discharged_j, pred.predicted.regenerated_j,
+                                     floor, meas)
+    d, r, n = row['streaming']
+    print(f'# {group}, seed {seed}, speed noise {sigma_v:.2f}: {t[-1]:.0f} s, floor vs plant '
+          f'{row["floor_vs_plant_pct"][0]:+.2f} / {row["floor_vs_plant_pct"][1]:+.2f} %, '
+          f'streaming bias {d:+.2f} / {r:+.2f} / {n:+.2f} pp', file=sys.stderr, flush=True)
+    return row
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--seeds', type=int, default=3, help='trips per driver (default 3)')
@@ -176,86 +227,62 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     seeds = list(range(11, 11 + (2 if args.quick else args.seeds)))
     drivers = DRIVERS[:3] if args.quick else DRIVERS
-    settings = load_settings(ROOT / 'config' / 'estimator.yaml',
-                             overrides=declared_overrides())
-    base = FilterSettings.from_settings(settings.estimator)
     rows: list[dict[str, Any]] = []
+    groups: list[str] = []  # the table rows' labels, in order
     started = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix='bench_sumo_') as tmp:
         work = Path(args.workdir) if args.workdir else Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
         build_network(work, home)
-        for label, follow, sigma, action in drivers:
-            for seed in seeds:
-                t, v, a, p = simulate(work, home, seed, follow, sigma, action)
-                for sigma_v in SPEED_NOISE:
-                    trip = sensor_trip(t, v, p, sigma_v, seed)
-                    result = run_replay(trip, settings, adaptation=False)
-                    # The basis: the time the estimator predicts, from its first to its last
-                    # prediction's t_model (the trip ends at speed where the bus leaves the
-                    # network; the last (N - 1)/2 samples have no prediction yet).
-                    first, last = float(result.t_s[0]), float(result.t_s[-1])
-                    held = np.where((t[:-1] >= first - 1e-9) & (t[1:] <= last + 1e-9),
-                                    np.diff(t), 0.0)
-                    meas = split_j(trip.power_w[1:], held)
-                    model = result.live.model
-                    rho = np.full(len(t), SUMO_RHO)
-                    floor = split_j(floor_power_w(model, v, a)[1:], held)
-                    plant = split_j(p[1:], held)
-                    if not np.all(np.isfinite(result.t_s)):
-                        raise RuntimeError('non-finite prediction time')
-                    est = result.live.estimator
-                    row: dict[str, Any] = {
-                        'driver': label, 'seed': seed, 'sigma_v': sigma_v,
-                        'duration_s': float(t[-1]), 'measured_kwh': [x / 3.6e6 for x in meas],
-                        'floor_err_pct': [100.0 * (f - m) / m for f, m in zip(floor, meas,
-                                                                             strict=True)],
-                        'plant_err_pct': [100.0 * (f - m) / m for f, m in zip(plant, meas,
-                                                                             strict=True)],
-                        'streaming': bias_pp(est.predicted.discharged_j,
-                                             est.predicted.regenerated_j, floor, meas)}
-                    for window in WINDOWS:
-                        fs = dataclasses.replace(base, filter_window_samples=window)
-                        pred = predict_trip(model, t, trip.velocity_mps, rho, None, fs)
-                        row[f'N={window}'] = bias_pp(pred.predicted.discharged_j,
-                                                     pred.predicted.regenerated_j, floor, meas)
-                    rows.append(row)
-                    d, r, n = row['streaming']
-                    print(f'# {label}, seed {seed}, speed noise {sigma_v:.2f}: '
-                          f'{t[-1]:.0f} s, floor {row["floor_err_pct"][0]:+.2f} / '
-                          f'{row["floor_err_pct"][1]:+.2f} %, streaming bias {d:+.2f} / '
-                          f'{r:+.2f} / {n:+.2f} pp', file=sys.stderr, flush=True)
+        for plant_label, map_csv in PLANTS:
+            loss_map = LossMap.from_csv(map_csv) if map_csv is not None else None
+            settings = load_settings(ROOT / 'config' / 'estimator.yaml',
+                                     overrides=declared_overrides(loss_map_file=map_csv))
+            base = FilterSettings.from_settings(settings.estimator)
+            for label, follow, sigma, action in (drivers if map_csv is None
+                                                 else MMPEVEM_DRIVERS):
+                group = f'{plant_label}, {label}'
+                groups.append(group)
+                for seed in seeds:
+                    t, v, a, p = simulate(work, home, seed, follow, sigma, action,
+                                          loss_map=loss_map)
+                    for sigma_v in SPEED_NOISE:
+                        rows.append(fidelity_row(t, v, a, p, sigma_v, seed, settings, base,
+                                                 group))
         elapsed = time.perf_counter() - started
         diagnosed: list[dict[str, Any]] = []
         if not args.no_diagnose:
-            for k, case in enumerate(DIAGNOSE_CASES):
-                for driver in DIAGNOSE_DRIVERS:
-                    diagnosed.append(diagnose_case(work, home, driver, case, 31 + k))
-                    r = diagnosed[-1]
-                    print(f"# diagnose {r['driver']}, {r['case']}: {', '.join(r['found'])}, "
-                          f"net on B {r['net_before']:+.2f} -> {r['net_after']:+.2f} %",
-                          file=sys.stderr, flush=True)
+            for plant in PLANTS:
+                for k, case in enumerate(DIAGNOSE_CASES):
+                    if plant[1] is not None and case[0] == 'efficiency':
+                        continue
+                    for driver in DIAGNOSE_DRIVERS:
+                        diagnosed.append(diagnose_case(work, home, plant, driver, case, 31 + k))
+                        r = diagnosed[-1]
+                        print(f"# diagnose {r['plant']}, {r['driver']}, {r['case']}: "
+                              f"{', '.join(r['found'])}, net on B {r['net_before']:+.2f} -> "
+                              f"{r['net_after']:+.2f} %", file=sys.stderr, flush=True)
 
-    print('## The estimator on an Eclipse SUMO plant (SYNTHETIC; SUMO 1.28 Energy model, '
-          'IDM and Krauss drivers, 3 km signalised corridor)')
-    print(f'{len(seeds)} trips per driver and noise level; bias = estimator error - floor '
-          'error [pp], mean (worst trip); the floor\'s own error against the measured energy '
-          'in the last column')
+    print('## The estimator on an Eclipse SUMO plant (SYNTHETIC; SUMO 1.28 Energy and MMPEVEM '
+          'models, IDM and Krauss drivers, 3 km signalised corridor)')
+    print(f'{len(seeds)} trips per row and noise level; bias = estimator error - floor error '
+          '[pp], mean (worst trip); the last column: the floor (the declared model on SUMO\'s '
+          'speed) against SUMO\'s own power')
     print()
-    print('| driver | speed noise [m/s] | discharged | regenerated | net | floor error d / r '
-          '[%] |')
+    print('| plant, driver | speed noise [m/s] | discharged | regenerated | net | '
+          'floor vs plant d / r [%] |')
     print('|---|---|---|---|---|---|')
     figures: list[dict[str, Any]] = []
-    for label, *_ in drivers:
+    for label in groups:
         for sigma_v in SPEED_NOISE:
-            sel = [x for x in rows if x['driver'] == label and x['sigma_v'] == sigma_v]
+            sel = [x for x in rows if x['group'] == label and x['sigma_v'] == sigma_v]
             vals = np.array([x['streaming'] for x in sel])
-            fl = np.array([x['floor_err_pct'] for x in sel])
+            fl = np.array([x['floor_vs_plant_pct'] for x in sel])
             print(f'| {label} | {sigma_v:.2f} | ' + ' | '.join(mean_worst(vals[:, k])
                                                             for k in range(3))
                   + f' | {np.mean(fl[:, 0]):+.2f} / {np.mean(fl[:, 1]):+.2f} |')
             for k, what in enumerate(('discharged', 'regenerated', 'net')):
-                figures.append({'name': f'sumo_bias_{what}_pp', 'driver': label,
+                figures.append({'name': f'sumo_bias_{what}_pp', 'plant_driver': label,
                                 'speed_noise_mps': sigma_v,
                                 'value': round(float(np.mean(vals[:, k])), 3),
                                 'worst': round(float(vals[np.argmax(np.abs(vals[:, k])), k]),
@@ -265,11 +292,12 @@ def main(argv: list[str] | None = None) -> int:
           'streaming estimator at N=27): bias discharged / regenerated / net [pp], mean of the '
           'trips')
     print()
-    print('| driver | speed noise [m/s] | ' + ' | '.join(f'N={w}' for w in WINDOWS) + ' |')
+    print('| plant, driver | speed noise [m/s] | ' + ' | '.join(f'N={w}' for w in WINDOWS)
+          + ' |')
     print('|---|---|' + '---|' * len(WINDOWS))
-    for label, *_ in drivers:
+    for label in groups:
         for sigma_v in SPEED_NOISE:
-            sel = [x for x in rows if x['driver'] == label and x['sigma_v'] == sigma_v]
+            sel = [x for x in rows if x['group'] == label and x['sigma_v'] == sigma_v]
             cells = []
             for window in WINDOWS:
                 m = np.mean(np.array([x[f'N={window}'] for x in sel]), axis=0)

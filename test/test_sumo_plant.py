@@ -91,6 +91,30 @@ def bias_pp(trip: Any, settings: Any, t: np.ndarray, v: np.ndarray, a: np.ndarra
             100.0 * ((d - r) - (fd - fr)) / (md - mr))
 
 
+def test_declared_loss_map_model_reproduces_mmpevem(tmp_path: Path) -> None:
+    """SUMO's loss-map model (MMPEVEM) with the project's dynamometer map in SUMO's format
+    (``sumo_plant.mmpevem_loss_map``: a wrong axis order gives -51 % here) against the declared
+    loss-map model on the same IDM trip (measured: -0.53 % discharged, -0.003 % regenerated).
+    The discharged gap is MMPEVEM's motor loss below 0.1 m/s, where the declared model counts
+    the auxiliary load only (launches, and braking into a stop at full regeneration torque)."""
+    from busenergy_ros.core.powertrain import LossMap
+    map_csv = CONFIG.parent / 'loss_map.csv'
+    home = sumo_plant.sumo_home()
+    sumo_plant.build_network(tmp_path, home)
+    t, v, a, p = sumo_plant.simulate(tmp_path, home, 11, 'IDM', 0.0, 0.1,
+                                     loss_map=LossMap.from_csv(map_csv))
+    settings = load_settings(CONFIG, overrides=sumo_plant.declared_overrides(
+        loss_map_file=map_csv))
+    model = run_replay(sumo_plant.sensor_trip(t, v, p, 0.0, 11), settings,
+                       adaptation=False).live.model
+    held = np.diff(t)
+    d_ours, r_ours = split_j(sumo_plant.floor_power_w(model, v, a)[1:], held)
+    d_sumo, r_sumo = split_j(p[1:], held)
+    assert d_ours == pytest.approx(d_sumo, rel=0.008)
+    assert r_ours == pytest.approx(r_sumo, rel=0.001)
+    assert r_sumo > 0.2 * d_sumo  # a city trip that regenerates
+
+
 def test_estimator_meets_the_fidelity_target_on_a_smooth_driver(trips: dict[str, Any],
                                                                 settings: Any) -> None:
     """Issue 14's target, +-0.2 pp of the floor, from 10 Hz speed with sigma 0.05 m/s noise and

@@ -13,11 +13,21 @@ this module builds such trips without any of the generator's code, for
   (sigma 0.5, 1 s action step) and Krauss dawdling at every 0.1 s step (SUMO's default sigma
   with a 0.1 s step: a white acceleration of ~0.6 m/s^2 at cruise, which no 10 Hz speed signal
   resolves; the limit case).
-- **Plant power**: SUMO's ``Energy`` model (emission output, one value per step) with the
-  declared vehicle (:data:`VEHICLE`): mass, frontal area, C_d, f_r, rotating mass, auxiliary
-  power, constant drive and regeneration efficiencies, no torque limit (SUMO has none; the
-  declared limits are set out of reach, :func:`declared_overrides`) and SUMO's fixed air
-  density (:data:`SUMO_RHO`, given to the estimator as :data:`WEATHER`).
+- **Plant power** (emission output, one value per step), with the declared vehicle
+  (:data:`VEHICLE`): mass, frontal area, C_d, f_r, rotating mass, auxiliary power, and one of
+  two SUMO powertrain models:
+
+  - SUMO's ``Energy`` model: constant drive and regeneration efficiencies, no torque limit
+    (SUMO has none; the declared limits are set out of reach, :func:`declared_overrides`);
+  - ``MMPEVEM`` (``loss_map=``): the motor + inverter loss from a power-loss map over motor
+    speed and torque -- the project's dynamometer map, written in SUMO's format
+    (:func:`mmpevem_loss_map`) -- with the declared gear ratio and wheel radius, the motor
+    torque capped at the declared limit in both directions (the rest of a braking goes to the
+    friction brakes), a lossless gear (the map holds the whole driveline) and a battery
+    resistance of 0.1 mOhm (SUMO's smallest; at 650 V it adds < 10 W at 200 kW).
+
+  Both use SUMO's fixed air density (:data:`SUMO_RHO`, given to the estimator as
+  :data:`WEATHER`).
 - **Sensors** (:func:`sensor_trip`): the speed with white noise and a 0.01 m/s quantum, the
   measured power with 1.5 kW white noise, both at SUMO's steps.
 
@@ -38,13 +48,18 @@ import numpy as np
 import numpy.typing as npt
 
 from busenergy_ros.bagio import TripData
+from busenergy_ros.core.powertrain import LossMap
 
 FloatArray = npt.NDArray[np.float64]
 
 #: The declared vehicle, given to SUMO's Energy model and to the estimator alike.
 VEHICLE = {'mass_kg': 15000.0, 'frontal_area_m2': 8.2, 'drag_coefficient': 0.7,
            'rotating_mass_kg': 300.0, 'rolling_resistance': 0.0085, 'aux_power_w': 3000.0,
-           'drive_efficiency': 0.90, 'regen_efficiency': 0.85}
+           'drive_efficiency': 0.90, 'regen_efficiency': 0.85, 'wheel_radius_m': 0.48,
+           'gear_ratio': 6.2, 'max_motor_torque_nm': 2500.0}
+#: MMPEVEM's battery: nominal voltage [V] and internal resistance [Ohm] (SUMO's smallest).
+BATTERY_VOLTAGE_V = 650.0
+BATTERY_RESISTANCE_OHM = 1.0e-4
 #: SUMO's fixed air density [kg/m^3] and the weather that gives it to the estimator.
 SUMO_RHO = 1.2041
 WEATHER = (20.0, 101325.0, 0.0)
@@ -97,17 +112,47 @@ def build_network(work: Path, home: Path) -> None:
     (work / 'stops.add.xml').write_text(f'<additional>{stops}</additional>\n')
 
 
-def _vtype(follow: str, sigma: float, vehicle: Mapping[str, float]) -> str:
+def mmpevem_loss_map(loss_map: LossMap) -> str:
+    """A loss map in SUMO's ``powerLossMap`` format: ``2,1|rpm axis;torque axis|values``,
+    the speed index varying fastest (checked against MMPEVEM's own power, -0.002 % on the
+    regenerated energy of a trip: ``test/test_sumo_plant.py``)."""
+    rpm = loss_map.speeds_rad_s * (60.0 / (2.0 * np.pi))
+    values = loss_map.loss_w.T.ravel()  # loss_w is (speeds, torques): torque-major order
+    return ('2,1|' + ','.join(f'{x:.9g}' for x in rpm) + ';'
+            + ','.join(f'{x:.9g}' for x in loss_map.torques_nm) + '|'
+            + ','.join(f'{x:.9g}' for x in values))
+
+
+def _vtype(follow: str, sigma: float, vehicle: Mapping[str, float],
+           loss_map: LossMap | None) -> str:
     v = vehicle
-    params = {'vehicleMass': v['mass_kg'], 'frontSurfaceArea': v['frontal_area_m2'],
-              'airDragCoefficient': v['drag_coefficient'], 'rotatingMass': v['rotating_mass_kg'],
-              'radialDragCoefficient': 0.0, 'rollDragCoefficient': v['rolling_resistance'],
-              'constantPowerIntake': v['aux_power_w'],
-              'propulsionEfficiency': v['drive_efficiency'],
-              'recuperationEfficiency': v['regen_efficiency']}
+    params: dict[str, float | str] = {
+        'vehicleMass': v['mass_kg'], 'frontSurfaceArea': v['frontal_area_m2'],
+        'airDragCoefficient': v['drag_coefficient'], 'radialDragCoefficient': 0.0,
+        'rollDragCoefficient': v['rolling_resistance'], 'constantPowerIntake': v['aux_power_w']}
+    if loss_map is None:
+        model = 'Energy/unknown'
+        params.update({'rotatingMass': v['rotating_mass_kg'],
+                       'propulsionEfficiency': v['drive_efficiency'],
+                       'recuperationEfficiency': v['regen_efficiency']})
+    else:
+        model = 'MMPEVEM'
+        r = v['wheel_radius_m']
+        params.update({
+            'has.battery.device': 'true', 'device.battery.capacity': 500000.0,
+            'device.battery.maxPower': 5.0e6, 'wheelRadius': r,
+            # MMPEVEM's mass factor is 1 + Theta / (m r^2): the same rotating mass.
+            'internalMomentOfInertia': v['rotating_mass_kg'] * r * r,
+            'gearRatio': v['gear_ratio'], 'gearEfficiency': 1.0,
+            'maximumTorque': v['max_motor_torque_nm'], 'maximumPower': 5.0e6,
+            'maximumRecuperationTorque': v['max_motor_torque_nm'],
+            'maximumRecuperationPower': 5.0e6,
+            'internalBatteryResistance': BATTERY_RESISTANCE_OHM,
+            'nominalBatteryVoltage': BATTERY_VOLTAGE_V,
+            'powerLossMap': mmpevem_loss_map(loss_map)})
     body = ''.join(f'<param key="{k}" value="{x}"/>' for k, x in params.items())
     return (f'<vType id="bus" vClass="bus" carFollowModel="{follow}" accel="1.0" decel="1.6" '
-            f'sigma="{sigma}" length="12" maxSpeed="13.89" emissionClass="Energy/unknown" '
+            f'sigma="{sigma}" length="12" maxSpeed="13.89" emissionClass="{model}" '
             f'mass="{v["mass_kg"]}">{body}</vType>')
 
 
@@ -124,7 +169,7 @@ def _series(path: Path, attrs: tuple[str, ...]) -> dict[float, tuple[float, ...]
 
 
 def simulate(work: Path, home: Path, seed: int, follow: str, sigma: float, action_s: float,
-             vehicle: Mapping[str, float] = VEHICLE
+             vehicle: Mapping[str, float] = VEHICLE, loss_map: LossMap | None = None
              ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """One trip: times from the departure [s], speed [m/s], step acceleration [m/s^2] and
     SUMO's Energy-model power [W] (``electricity`` is given in Wh per s).
@@ -137,12 +182,14 @@ def simulate(work: Path, home: Path, seed: int, follow: str, sigma: float, actio
         sigma: Krauss's dawdling (0: none).
         action_s: The driver's action step [s] (0.1: every simulation step).
         vehicle: The plant's vehicle (:data:`VEHICLE` keys); default the declared one.
+        loss_map: The plant's loss map (MMPEVEM); None: constant efficiencies (Energy).
     """
-    tag = f'{seed}_{follow}_{sigma}_{action_s}'
+    tag = f'{seed}_{follow}_{sigma}_{action_s}_{"map" if loss_map is not None else "eff"}'
     stops = ''.join(f'<stop busStop="{s}" duration="{d}"/>' for s, _, _, d in STOPS)
+    vtype = _vtype(follow, sigma, vehicle, loss_map)
     (work / f'bus_{tag}.rou.xml').write_text(
-        f'<routes>{_vtype(follow, sigma, vehicle)}<vehicle id="bus0" type="bus" depart="60" '
-        f'departSpeed="0" departPos="1"><route edges="{EDGES}"/>{stops}</vehicle></routes>\n')
+        f'<routes>{vtype}<vehicle id="bus0" type="bus" depart="60" departSpeed="0" '
+        f'departPos="1"><route edges="{EDGES}"/>{stops}</vehicle></routes>\n')
     trips = work / f'bg_{seed}.trips.xml'
     if not trips.exists():
         _run([sys.executable, str(home / 'tools' / 'randomTrips.py'), '-n',
@@ -165,32 +212,49 @@ def simulate(work: Path, home: Path, seed: int, follow: str, sigma: float, actio
     v = np.array([motion[x][0] for x in times])
     a = np.array([motion[x][1] for x in times])
     p = np.array([energy[x][0] for x in times]) * 3600.0
+    if not np.all(np.isfinite(p)):
+        raise RuntimeError(f'SUMO trip {tag}: the powertrain model left {np.sum(~np.isfinite(p))} '
+                           'steps without a power (MMPEVEM: torque or power beyond its limits)')
     return t - t[0], v, a, p
 
 
-def declared_overrides(vehicle: Mapping[str, float] = VEHICLE) -> dict[str, Any]:
-    """Parameter overrides (dotted names) that declare ``vehicle`` to the estimator: the
-    constant efficiencies instead of a loss map, regeneration down to standstill, the torque,
-    power and regeneration limits out of reach (SUMO's Energy model has none), a flat road."""
+def declared_overrides(vehicle: Mapping[str, float] = VEHICLE,
+                       loss_map_file: str | Path | None = None) -> dict[str, Any]:
+    """Parameter overrides (dotted names) that declare ``vehicle`` to the estimator.
+
+    Regeneration down to standstill, the power and regeneration limits out of reach, a flat
+    road; with ``loss_map_file`` (the plant's map, MMPEVEM) the map, gear ratio, wheel radius
+    and torque limit, else the constant efficiencies with the torque limit out of reach too
+    (SUMO's Energy model has none).
+    """
     v = vehicle
-    return {'vehicle.mass_kg': v['mass_kg'], 'vehicle.frontal_area_m2': v['frontal_area_m2'],
-            'vehicle.drag_coefficient': v['drag_coefficient'],
-            'vehicle.rolling_resistance_coefficient': v['rolling_resistance'],
-            'vehicle.rotating_mass_factor': 1.0 + v['rotating_mass_kg'] / v['mass_kg'],
-            'powertrain.loss_map_file': '', 'powertrain.drive_efficiency': v['drive_efficiency'],
-            'powertrain.regen_efficiency': v['regen_efficiency'],
-            'powertrain.aux_power_w': v['aux_power_w'], 'powertrain.regen_min_speed_mps': 0.0,
-            'powertrain.max_regen_power_w': 2.0e6, 'powertrain.max_motor_torque_nm': 1.0e5,
-            'powertrain.max_motor_power_w': 5.0e6, 'route_file': ''}
+    out: dict[str, Any] = {
+        'vehicle.mass_kg': v['mass_kg'], 'vehicle.frontal_area_m2': v['frontal_area_m2'],
+        'vehicle.drag_coefficient': v['drag_coefficient'],
+        'vehicle.rolling_resistance_coefficient': v['rolling_resistance'],
+        'vehicle.rotating_mass_factor': 1.0 + v['rotating_mass_kg'] / v['mass_kg'],
+        'vehicle.wheel_radius_m': v['wheel_radius_m'], 'vehicle.gear_ratio': v['gear_ratio'],
+        'powertrain.aux_power_w': v['aux_power_w'], 'powertrain.regen_min_speed_mps': 0.0,
+        'powertrain.max_regen_power_w': 2.0e6, 'powertrain.max_motor_power_w': 5.0e6,
+        'route_file': ''}
+    if loss_map_file is None:
+        out.update({'powertrain.loss_map_file': '',
+                    'powertrain.drive_efficiency': v['drive_efficiency'],
+                    'powertrain.regen_efficiency': v['regen_efficiency'],
+                    'powertrain.max_motor_torque_nm': 1.0e5})
+    else:
+        out.update({'powertrain.loss_map_file': str(loss_map_file),
+                    'powertrain.max_motor_torque_nm': v['max_motor_torque_nm']})
+    return out
 
 
 def floor_power_w(model: Any, v: FloatArray, a: FloatArray) -> FloatArray:
     """The declared model on SUMO's noise-free speed and step acceleration [W].
 
     SUMO integrates each step with a constant acceleration, so the speed that goes with a
-    step's acceleration is the step's mean speed; pairing it with the step's end speed would
-    add ``m * dt/2 * sum(a^2 dt)`` of phantom energy (+2 to +3 % net on these trips). Flat
-    road, SUMO's air density.
+    step's acceleration is the step's mean speed (both of SUMO's models use it); pairing it
+    with the step's end speed would add ``m * dt/2 * sum(a^2 dt)`` of phantom energy (+2 to
+    +3 % net on these trips). Flat road, SUMO's air density.
     """
     mid = np.concatenate((v[:1], 0.5 * (v[1:] + v[:-1])))
     out: FloatArray = model.power_w(mid, a, np.zeros_like(v), np.full(len(v), SUMO_RHO))
