@@ -3,7 +3,8 @@
 Run: ``python bench/bench_sumo_plant.py [--seeds N] [--quick] [--workdir DIR]``. Needs Eclipse
 SUMO's PyPI wheel (``pip install -r requirements-test.txt``). Everything here is SYNTHETIC:
 SUMO simulates the trips (``busenergy_ros/synth/sumo_plant.py``: the corridor, the four
-drivers, SUMO's Energy model as the plant, the sensors); nothing is measured on a bus.
+drivers, SUMO's Energy model or its loss-map model MMPEVEM as the plant, the sensors); nothing
+is measured on a bus.
 
 ``bench_fidelity.py`` measures the estimator on the project's own generator, whose driver is
 jerk-limited. The issues' held-out trips come from another plant (SUMO's EV model); this
@@ -22,7 +23,8 @@ regenerated / net.
 
 A second part (skip it with ``--no-diagnose``) runs ``diagnose A --evaluate B --quiet`` as a
 user does on SUMO trip pairs (:data:`DIAGNOSE_CASES`: a control and four effects SUMO's Energy
-model can express, with both the IDM and the Krauss driver; the declared vehicle with a seeded
+model can express -- on MMPEVEM all but the efficiency --, with both the IDM and the Krauss
+driver; the declared vehicle with a seeded
 calibration error within +-1.5 % on mass, C_d and f_r) and prints what was named, the
 evaluation trip's energy errors before and after, and whether the parameter is within 25 %.
 
