@@ -24,9 +24,9 @@ regenerated / net.
 A second part (skip it with ``--no-diagnose``) runs ``diagnose A --evaluate B --quiet`` as a
 user does on SUMO trip pairs (:data:`DIAGNOSE_CASES`: a control and four effects SUMO's Energy
 model can express -- on MMPEVEM all but the efficiency --, with both the IDM and the Krauss
-driver; the declared vehicle with a seeded
-calibration error within +-1.5 % on mass, C_d and f_r) and prints what was named, the
-evaluation trip's energy errors before and after, and whether the parameter is within 25 %.
+driver; the declared vehicle with a seeded calibration error within +-1.5 % on mass, C_d and
+f_r) and prints what was named, the evaluation trip's energy errors before and after, and
+whether the parameter is within 25 %.
 
 The last lines are one JSON object per figure (CONTRACT section 6).
 """
