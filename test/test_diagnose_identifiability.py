@@ -158,3 +158,27 @@ def test_grade_stretch_carried_by_braking_alone_is_rejected(tmp_path: Path) -> N
     near = (series.s_m > s0 - 300.0) & (series.s_m < s1 + 300.0)
     local = series.subset(near)
     assert not grade_seen_outside_braking(local, base, s0, s1, 0.05)
+
+
+def test_grade_windows_find_a_hill_over_half_the_route() -> None:
+    """The profile's spread is taken without the stretches that stand out: a hill over half
+    the route (2.5 % up over 750 m, level, 2.5 % down over 750 m, on a 3 km profile with
+    0.002 of bin noise) was most of the spread and hid itself (sigma 0.024, threshold 0.14,
+    nothing found); pure noise still gives no window."""
+    from busenergy_ros.core.diagnose.grade import grade_windows
+    rng = np.random.default_rng(5)
+    centres = np.arange(5.0, 3000.0, 10.0)
+    info = np.ones_like(centres)
+    hill = np.where((centres > 750) & (centres < 1500), 0.025,
+                    np.where((centres > 1750) & (centres < 2500), -0.025, 0.0))
+    noise = rng.normal(0.0, 0.002, len(centres))
+    wins, sigma, thr = grade_windows(centres, hill + noise, info)
+    assert wins == [(750.0, 1500.0), (1750.0, 2500.0)]
+    assert sigma == pytest.approx(0.002, rel=0.25)
+    assert thr == pytest.approx(0.012, rel=0.3)
+    wins0, sigma0, _ = grade_windows(centres, noise, info)
+    assert wins0 == [] and sigma0 == pytest.approx(0.002, rel=0.25)
+    # A single short hill as before: found, and the spread barely moves.
+    bump = np.where((centres > 1200) & (centres < 1400), 0.03, 0.0)
+    wins1, sigma1, _ = grade_windows(centres, bump + noise, info)
+    assert wins1 == [(1200.0, 1400.0)] and sigma1 == pytest.approx(sigma0, rel=0.1)

@@ -38,6 +38,7 @@ from busenergy_ros.core.diagnose.series import (
     BoolArray,
     Series,
     autocorrelation_time_s,
+    energies_j,
     noise_std_w,
     segment_residual,
 )
@@ -656,6 +657,18 @@ class RoadGrade(Effect):
     name = 'road_grade'
     cross_validate = False
     n_params = 3
+
+    def relevant(self, fit: Fit, min_energy_pct: float,
+                 calibration_floor_pct: float = 0.0) -> bool:
+        """Does it matter: moves the trip's energy, or the energy to go along the route.
+
+        A grade that climbs and descends again moves the trip's totals little but the energy
+        to go by the potential energy of its elevation swing (``elevation_swing_energy_pct``,
+        of the measured discharged energy); either must reach the floor.
+        """
+        share = max(fit.evidence.get('energy_change_pct', 0.0),
+                    fit.evidence.get('elevation_swing_energy_pct', 0.0))
+        return share >= min_energy_pct
     located_in_distance = True
     changes_route = True
 
@@ -723,8 +736,17 @@ class RoadGrade(Effect):
             grades = [x for _, _, x in stretches]
             params = {'grade_min': min(grades), 'grade_max': max(grades),
                       'elevation_change_m': float(sum((b - a) * x for a, b, x in stretches))}
+        # Up and down a hill, the trip's totals hardly move (what the climb costs the descent
+        # largely returns), but the energy to go along the route does: by the potential
+        # energy of the elevation swing between the stretches' lowest and highest point.
+        rise = np.cumsum([0.0] + [(b - a) * x for a, b, x in stretches])
+        swing_j = (spec.model.mass_kg * spec.model.gravity_mps2
+                   * float(np.max(rise) - np.min(rise)))
+        discharged = energies_j(np.nan_to_num(series.meas_w) * mask, series.dt_s)[0]
         return Fit(self, cur, params, n_params=3 * max(len(stretches), 1),
-                   evidence={'profile_sigma': sigma, 'profile_threshold': thr,
+                   evidence={'elevation_swing_energy_pct': 100.0 * swing_j / max(discharged,
+                                                                                 1.0),
+                             'profile_sigma': sigma, 'profile_threshold': thr,
                              'stretches_only_in_braking': float(len(dropped)),
                              'profile_peak_z': (float(np.max(np.abs(g[info > 0]))) / sigma
                                                 if sigma > 0 else 0.0)},

@@ -21,6 +21,8 @@ GRADE_BIN_M = 10.0
 GRADE_Z = 6.0
 GRADE_MIN = 0.012
 GRADE_MIN_LENGTH_M = 40.0
+#: Least share of the profile's bins left to estimate its spread from (:func:`grade_windows`).
+GRADE_QUIET_SHARE = 0.25
 
 
 def grade_profile(series: Series, spec: Spec, mask: npt.NDArray[np.bool_] | None = None,
@@ -64,6 +66,25 @@ def grade_profile(series: Series, spec: Spec, mask: npt.NDArray[np.bool_] | None
     return centres, g, info
 
 
+def _hot_runs(centres: FloatArray, g: FloatArray, have: npt.NDArray[np.bool_], thr: float
+              ) -> list[tuple[int, int]]:
+    """Bin ranges ``[a, b)`` of one sign beyond ``thr``, at least GRADE_MIN_LENGTH_M long and
+    peaking at GRADE_MIN or more."""
+    bin_m = float(centres[1] - centres[0])
+    out: list[tuple[int, int]] = []
+    for sign in (1.0, -1.0):
+        hot = (sign * g > thr) & have
+        edges = np.flatnonzero(np.diff(np.concatenate(([0], hot.astype(np.int8), [0]))))
+        for a, b in zip(edges[::2], edges[1::2], strict=False):
+            if (b - a) * bin_m >= GRADE_MIN_LENGTH_M and float(np.max(sign * g[a:b])) >= GRADE_MIN:
+                out.append((int(a), int(b)))
+    return out
+
+
+def _mad_sigma(x: FloatArray) -> float:
+    return 1.4826 * float(np.median(np.abs(x - np.median(x))))
+
+
 def grade_windows(centres: FloatArray, g: FloatArray, info: FloatArray
                   ) -> tuple[list[tuple[float, float]], float, float]:
     """Stretches where the grade correction is significant.
@@ -72,24 +93,28 @@ def grade_windows(centres: FloatArray, g: FloatArray, info: FloatArray
     of the profile over the bins with data, the peak above ``GRADE_MIN``, one sign, at least
     :data:`GRADE_MIN_LENGTH_M` long.
 
+    The spread is taken without the bins of the stretches that stand out at the floor
+    (``GRADE_MIN / 2``), when at least :data:`GRADE_QUIET_SHARE` of the bins remain: a hill
+    over a large share of the route is itself most of the profile's spread, and would
+    otherwise raise the threshold above its own grade (a 2.5 % climb and descent over half of
+    a 3 km route: sigma 0.024, nothing found; ``test/test_sumo_plant.py``).
+
     Returns:
         ``(windows [(s_start, s_end)], sigma, threshold)``.
     """
     have = info > 0
     if have.sum() < 10:
         return [], 0.0, 0.0
-    gh = g[have]
-    sigma = 1.4826 * float(np.median(np.abs(gh - np.median(gh))))
+    sigma = _mad_sigma(g[have])
+    quiet = have.copy()
+    for a, b in _hot_runs(centres, g, have, 0.5 * GRADE_MIN):
+        quiet[a:b] = False
+    if quiet.sum() >= max(10, GRADE_QUIET_SHARE * have.sum()):
+        sigma = min(sigma, _mad_sigma(g[quiet]))
     thr = max(GRADE_Z * sigma, 0.5 * GRADE_MIN)
     bin_m = float(centres[1] - centres[0])
-    out: list[tuple[float, float]] = []
-    for sign in (1.0, -1.0):
-        hot = (sign * g > thr) & have
-        edges = np.flatnonzero(np.diff(np.concatenate(([0], hot.astype(np.int8), [0]))))
-        for a, b in zip(edges[::2], edges[1::2], strict=False):
-            s0, s1 = centres[a] - 0.5 * bin_m, centres[b - 1] + 0.5 * bin_m
-            if s1 - s0 >= GRADE_MIN_LENGTH_M and float(np.max(sign * g[a:b])) >= GRADE_MIN:
-                out.append((float(s0), float(s1)))
+    out = [(float(centres[a] - 0.5 * bin_m), float(centres[b - 1] + 0.5 * bin_m))
+           for a, b in _hot_runs(centres, g, have, thr)]
     out.sort()
     return out, sigma, thr
 

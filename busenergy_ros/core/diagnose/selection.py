@@ -332,7 +332,8 @@ def member_relevant(effect: Effect, fit: Fit, share_pct: float,
 
     ``floors``: the energy floor of every effect and that of a calibration look-alike [%].
     """
-    probe = Fit(effect, fit.spec, fit.parameters, evidence={'energy_change_pct': share_pct})
+    probe = Fit(effect, fit.spec, fit.parameters,
+                evidence={**fit.evidence, 'energy_change_pct': share_pct})
     return effect.relevant(probe, *floors)
 
 
