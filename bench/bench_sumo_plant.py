@@ -25,8 +25,13 @@ A second part (skip it with ``--no-diagnose``) runs ``diagnose A --evaluate B --
 user does on SUMO trip pairs (:data:`DIAGNOSE_CASES`: a control and four effects SUMO's Energy
 model can express -- on MMPEVEM all but the efficiency --, with both the IDM and the Krauss
 driver; the declared vehicle with a seeded calibration error within +-1.5 % on mass, C_d and
-f_r) and prints what was named, the evaluation trip's energy errors before and after, and
-whether the parameter is within 25 %.
+f_r; and :data:`HILL_CASES`, the corridor with a hill that the declared route holds or not)
+and prints what was named, the evaluation trip's energy errors before and after, whether the
+parameter is within 25 % and the grade windows' IoU with the true stretches.
+
+The fidelity part also runs the hill (IDM, Energy plant) with the hill declared: the estimator
+takes its grade from the declared route (its own position along it, the route's 40 m
+smoothing), the floor SUMO's lane grade.
 
 The last lines are one JSON object per figure (CONTRACT section 6).
 """
@@ -52,11 +57,12 @@ from busenergy_ros.core.params import load_params_file, params_to_yaml  # noqa: 
 from busenergy_ros.core.powertrain import LossMap  # noqa: E402
 from busenergy_ros.core.replay import run_replay  # noqa: E402
 from busenergy_ros.core.settings import load_settings  # noqa: E402
-from busenergy_ros.synth.sumo_plant import (DRIVERS, SUMO_RHO, VEHICLE,  # noqa: E402
-                                            SumoMissing, build_network, declared_overrides,
-                                            floor_power_w, sensor_trip, simulate, sumo_home)
+from busenergy_ros.synth.sumo_plant import (DRIVERS, HILL_STRETCHES, SUMO_RHO,  # noqa: E402
+                                            VEHICLE, SumoMissing, build_network,
+                                            declared_overrides, floor_power_w, sensor_trip,
+                                            simulate, simulate_trip, sumo_home, write_route)
 from busenergy_ros.tools.diagnose import main as diagnose_main  # noqa: E402
-from bench_diagnose import PARAM_TOLERANCE, param_of  # noqa: E402  (bench/: this folder)
+from bench_diagnose import PARAM_TOLERANCE, iou, param_of  # noqa: E402  (bench/: this folder)
 
 SPEED_NOISE = (0.0, 0.03, 0.05)
 WINDOWS = (11, 15, 19, 23, 27, 31)
@@ -88,21 +94,31 @@ DIAGNOSE_SPEED_NOISE_MPS = 0.05
 CALIBRATION_ERROR = 0.015
 
 
+#: The hill cases (SUMO's corridor with :data:`~busenergy_ros.synth.sumo_plant.HILL_ELEVATION_M`,
+#: Energy plant): (case, expected names, whether the declared route holds the hill).
+HILL_CASES = (('hill', ('road_grade',), False), ('hill, declared', ('none',), True))
+
+
 def diagnose_case(work: Path, home: Path, plant: tuple[str, Path | None],
                   driver: tuple[str, str, float, float],
                   case: tuple[str, tuple[str, ...], dict[str, float], dict[str, float],
-                              tuple[tuple[str, float], ...]], calibration_seed: int
+                              tuple[tuple[str, float], ...]], calibration_seed: int,
+                  network: Path | None = None, route_csv: Path | None = None
                   ) -> dict[str, Any]:
-    """Write trips A and B and the declared parameters of one case; diagnose as a user does."""
+    """Write trips A and B and the declared parameters of one case; diagnose as a user does.
+
+    ``network``: the folder of the SUMO network to drive (default ``work``'s); ``route_csv``:
+    the declared route (default none: flat).
+    """
     plant_label, map_csv = plant
     loss_map = LossMap.from_csv(map_csv) if map_csv is not None else None
     label, follow, sigma, action = driver
     name, expected, change_a, change_b, checks = case
-    d = work / f'diagnose_{plant_label}_{follow}_{name}'
+    d = work / f'diagnose_{plant_label}_{follow}_{name.replace(", ", "_")}'
     d.mkdir(parents=True, exist_ok=True)
     for which, seed, change in (('A', 11, change_a), ('B', 12, change_b)):
-        t, v, _, p = simulate(work, home, seed, follow, sigma, action, {**VEHICLE, **change},
-                              loss_map)
+        t, v, _, p = simulate(network or work, home, seed, follow, sigma, action,
+                              {**VEHICLE, **change}, loss_map)
         trip = sensor_trip(t, v, p, DIAGNOSE_SPEED_NOISE_MPS, seed)
         write_trip_bag(d / which, trip, t0_ns=1_766_620_800_000_000_000 + seed * 3_600_000_000_000,
                        overwrite=True, custom_data={
@@ -116,6 +132,8 @@ def diagnose_case(work: Path, home: Path, plant: tuple[str, Path | None],
                 'rolling_resistance': round(VEHICLE['rolling_resistance'] * (1.0 + err[2]), 6)}
     values = {**load_params_file(ROOT / 'config' / 'estimator.yaml').values,
               **declared_overrides(declared, map_csv)}
+    if route_csv is not None:
+        values['route_file'] = str(route_csv)
     (d / 'params.yaml').write_text(params_to_yaml(
         values, comments=f'SYNTHETIC SUMO case {name}: declared vehicle with calibration error'))
     report_path = d / 'report.json'
@@ -131,8 +149,12 @@ def diagnose_case(work: Path, home: Path, plant: tuple[str, Path | None],
     for key, true in checks:
         got = param_of(report, key)
         ok.append(got is not None and abs(got - true) <= PARAM_TOLERANCE * abs(true))
+    found_windows = [(w['s_start_m'], w['s_end_m']) for e in report['effects']
+                     if e['name'] == 'road_grade' for w in e['windows']]
     b, a = report['before']['energy'], report['after']['energy']
     return {'plant': plant_label, 'driver': label, 'case': name,
+            'grade_iou': (iou(found_windows, [(x, y) for x, y, _ in HILL_STRETCHES])
+                          if 'road_grade' in expected else None),
             'expected': sorted(expected), 'found': found,
             'exact': found == sorted(expected),
             'partly': bool(set(found) & set(expected)) and found != sorted(expected),
@@ -147,15 +169,16 @@ def diagnose_case(work: Path, home: Path, plant: tuple[str, Path | None],
 
 def diagnose_table(rows: list[dict[str, Any]]) -> list[str]:
     out = ['| plant | driver | case | calibration error mass / C_d / f_r [%] | expected | '
-           'found | net % on B before → after | regen % on B before → after | params ±25 % |',
-           '|---|---|---|---|---|---|---|---|---|']
+           'found | net % on B before → after | regen % on B before → after | params ±25 % | '
+           'grade IoU |', '|---|---|---|---|---|---|---|---|---|---|']
     for r in rows:
         par = '—' if r['params_ok'] is None else ('yes' if r['params_ok'] else 'no')
         cal = ' / '.join(f'{x:+.1f}' for x in r['calibration_pct'])
         out.append(f"| {r['plant']} | {r['driver']} | {r['case']} | {cal} | "
                    f"{', '.join(r['expected'])} | "
                    f"{', '.join(r['found'])} | {r['net_before']:+.1f} → {r['net_after']:+.1f} | "
-                   f"{r['regen_before']:+.1f} → {r['regen_after']:+.1f} | {par} |")
+                   f"{r['regen_before']:+.1f} → {r['regen_after']:+.1f} | {par} | "
+                   f"{'—' if r['grade_iou'] is None else format(r['grade_iou'], '.2f')} |")
     return out
 
 
@@ -177,8 +200,12 @@ def mean_worst(vals: np.ndarray) -> str:
 
 
 def fidelity_row(t: np.ndarray, v: np.ndarray, a: np.ndarray, p: np.ndarray, sigma_v: float,
-                 seed: int, settings: Any, base: FilterSettings, group: str) -> dict[str, Any]:
-    """One trip at one speed-noise level: the streaming estimator's and the windows' bias."""
+                 seed: int, settings: Any, base: FilterSettings, group: str,
+                 grade: np.ndarray | None = None) -> dict[str, Any]:
+    """One trip at one speed-noise level: the streaming estimator's and the windows' bias.
+
+    ``grade``: SUMO's lane grade for the floor (the estimator takes its own from the declared
+    route of ``settings``); None: flat."""
     trip = sensor_trip(t, v, p, sigma_v, seed)
     result = run_replay(trip, settings, adaptation=False)
     if not np.all(np.isfinite(result.t_s)):
@@ -191,7 +218,7 @@ def fidelity_row(t: np.ndarray, v: np.ndarray, a: np.ndarray, p: np.ndarray, sig
     meas = split_j(trip.power_w[1:], held)
     model = result.live.model
     rho = np.full(len(t), SUMO_RHO)
-    floor = split_j(floor_power_w(model, v, a)[1:], held)
+    floor = split_j(floor_power_w(model, v, a, grade)[1:], held)
     plant = split_j(p[1:], held)
     est = result.live.estimator
     row: dict[str, Any] = {
@@ -203,7 +230,7 @@ def fidelity_row(t: np.ndarray, v: np.ndarray, a: np.ndarray, p: np.ndarray, sig
                              meas)}
     for window in WINDOWS:
         fs = dataclasses.replace(base, filter_window_samples=window)
-        pred = predict_trip(model, t, trip.velocity_mps, rho, None, fs)
+        pred = predict_trip(model, t, trip.velocity_mps, rho, result.live.route, fs)
         row[f'N={window}'] = bias_pp(pred.predicted.discharged_j, pred.predicted.regenerated_j,
                                      floor, meas)
     d, r, n = row['streaming']
@@ -251,6 +278,23 @@ def main(argv: list[str] | None = None) -> int:
                     for sigma_v in SPEED_NOISE:
                         rows.append(fidelity_row(t, v, a, p, sigma_v, seed, settings, base,
                                                  group))
+        # The hill: the Energy plant and the IDM driver, the declared route with the hill.
+        hill_dir = work / 'hill'
+        hill_dir.mkdir(exist_ok=True)
+        build_network(hill_dir, home, hill=True)
+        write_route(hill_dir / 'route_hill.csv', True)
+        settings = load_settings(ROOT / 'config' / 'estimator.yaml', overrides={
+            **declared_overrides(), 'route_file': str(hill_dir / 'route_hill.csv')})
+        base = FilterSettings.from_settings(settings.estimator)
+        label, follow, sigma, action = DRIVERS[0]
+        group = f'{PLANTS[0][0]}, {label}, hill (declared)'
+        groups.append(group)
+        for seed in seeds:
+            hill = simulate_trip(hill_dir, home, seed, follow, sigma, action)
+            for sigma_v in SPEED_NOISE:
+                rows.append(fidelity_row(hill.t_s, hill.speed_mps, hill.accel_mps2,
+                                         hill.power_w, sigma_v, seed, settings, base, group,
+                                         hill.grade))
         elapsed = time.perf_counter() - started
         diagnosed: list[dict[str, Any]] = []
         if not args.no_diagnose:
@@ -264,6 +308,17 @@ def main(argv: list[str] | None = None) -> int:
                         print(f"# diagnose {r['plant']}, {r['driver']}, {r['case']}: "
                               f"{', '.join(r['found'])}, net on B {r['net_before']:+.2f} -> "
                               f"{r['net_after']:+.2f} %", file=sys.stderr, flush=True)
+            for k, (name, expected, declared_hill) in enumerate(HILL_CASES):
+                route_csv = hill_dir / f'route_{"hill" if declared_hill else "flat"}.csv'
+                write_route(route_csv, declared_hill)
+                for driver in DIAGNOSE_DRIVERS:
+                    diagnosed.append(diagnose_case(
+                        work, home, PLANTS[0], driver, (name, expected, {}, {}, ()),
+                        41 + k, network=hill_dir, route_csv=route_csv))
+                    r = diagnosed[-1]
+                    print(f"# diagnose hill, {r['driver']}, {r['case']}: "
+                          f"{', '.join(r['found'])}, net on B {r['net_before']:+.2f} -> "
+                          f"{r['net_after']:+.2f} %", file=sys.stderr, flush=True)
 
     print('## The estimator on an Eclipse SUMO plant (SYNTHETIC; SUMO 1.28 Energy and MMPEVEM '
           'models, IDM and Krauss drivers, 3 km signalised corridor)')
@@ -323,6 +378,9 @@ def main(argv: list[str] | None = None) -> int:
             {'name': 'sumo_diagnose_params_within_25pct_share',
              'value': round(sum(bool(r['params_ok']) for r in with_params) / len(with_params), 3)
              if with_params else None, 'unit': ''},
+            {'name': 'sumo_diagnose_grade_iou_min',
+             'value': min(r['grade_iou'] for r in diagnosed if r['grade_iou'] is not None),
+             'unit': ''},
             {'name': 'sumo_diagnose_seconds_max',
              'value': round(max(r['seconds'] for r in diagnosed), 1), 'unit': 's'}]
     for fig in figures:

@@ -167,3 +167,52 @@ def test_diagnose_finds_an_aux_load_on_sumos_trips(tmp_path: Path) -> None:
     assert out['before']['energy']['net_error_pct'] < -10.0
     assert abs(out['after']['energy']['net_error_pct']) <= 2.0
     assert abs(out['after']['energy']['regenerated_error_pct']) <= 2.0
+
+
+def test_diagnose_finds_an_undeclared_hill_on_sumos_trips(tmp_path: Path) -> None:
+    """SUMO's corridor with a hill (2.5 % up over 750-1500 m, down over 1750-2500 m) under a
+    route declared flat: ``road_grade`` with both stretches (measured 750-1510 m at +2.48 %,
+    1750-2510 m at -2.46 %; B's regenerated energy -3.5 % -> -0.3 %). The hill covers half the
+    route, which had hidden it from the profile's threshold, and up and down it moves the trip's
+    totals by less than the 2 % floor: its relevance is its elevation swing. With the hill
+    declared: ``none``."""
+    import json
+
+    from busenergy_ros.bagio import SYNTHETIC_KEY, write_trip_bag
+    from busenergy_ros.core.params import load_params_file, params_to_yaml
+    from busenergy_ros.tools.diagnose import main as diagnose_main
+    home = sumo_plant.sumo_home()
+    work = tmp_path / 'sumo'
+    work.mkdir()
+    sumo_plant.build_network(work, home, hill=True)
+    for which, seed in (('A', 11), ('B', 12)):
+        trip = sumo_plant.simulate_trip(work, home, seed, 'IDM', 0.0, 0.1)
+        assert np.max(trip.grade) == pytest.approx(0.025, rel=0.01)
+        write_trip_bag(tmp_path / which,
+                       sumo_plant.sensor_trip(trip.t_s, trip.speed_mps, trip.power_w, 0.05, seed),
+                       t0_ns=1_766_620_800_000_000_000 + seed * 3_600_000_000_000,
+                       custom_data={SYNTHETIC_KEY: 'true'})
+    found = {}
+    for declared in (False, True):
+        route = tmp_path / f'route_{declared}.csv'
+        sumo_plant.write_route(route, declared)
+        values = {**load_params_file(CONFIG).values, **sumo_plant.declared_overrides(),
+                  'route_file': str(route)}
+        params = tmp_path / f'params_{declared}.yaml'
+        params.write_text(params_to_yaml(values, comments='SYNTHETIC'))
+        report = tmp_path / f'report_{declared}.json'
+        assert diagnose_main([str(tmp_path / 'A'), '--params', str(params), '--report',
+                              str(report), '--evaluate', str(tmp_path / 'B'), '--quiet']) == 0
+        found[declared] = json.loads(report.read_text())
+    assert [e['name'] for e in found[True]['effects']] == ['none']
+    out = found[False]
+    assert [e['name'] for e in out['effects']] == ['road_grade']
+    windows = sorted((w['s_start_m'], w['s_end_m'], w['grade'])
+                     for w in out['effects'][0]['windows'])
+    assert len(windows) == 2
+    for (a, b, g), (ta, tb, tg) in zip(windows, sumo_plant.HILL_STRETCHES, strict=True):
+        assert abs(a - ta) <= 40.0 and abs(b - tb) <= 40.0
+        assert g == pytest.approx(tg, rel=0.1)
+    assert out['before']['energy']['regenerated_error_pct'] < -2.5
+    assert abs(out['after']['energy']['regenerated_error_pct']) <= 1.0
+    assert abs(out['after']['energy']['net_error_pct']) <= 1.0

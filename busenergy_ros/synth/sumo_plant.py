@@ -36,12 +36,13 @@ when it is missing. Everything here is simulated; nothing is measured on a bus.
 """
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 from xml.etree import ElementTree
 
 import numpy as np
@@ -101,12 +102,38 @@ def _run(cmd: list[str], home: Path, work: Path) -> None:
                            f'{done.stderr.strip()[-500:]}')
 
 
-def build_network(work: Path, home: Path) -> None:
-    """The corridor: a 13 x 3 grid, 250 m x 150 m blocks, traffic lights everywhere."""
+#: The hill of :func:`build_network` ``(hill=True)``: elevation [m] of each column of junctions
+#: (A..M, 250 m apart), so the bus's route climbs at 2.5 % from 750 to 1500 m, runs level to
+#: 1750 m and descends at 2.5 % to 2500 m.
+HILL_ELEVATION_M = dict(zip('ABCDEFGHIJKLM', (0.0, 0.0, 0.0, 0.0, 6.25, 12.5, 18.75, 18.75,
+                                              12.5, 6.25, 0.0, 0.0, 0.0), strict=True))
+#: The hill's graded stretches along the route: (start [m], end [m], grade).
+HILL_STRETCHES = ((750.0, 1500.0, 0.025), (1750.0, 2500.0, -0.025))
+JUNCTION_SPACING_M = 250.0
+
+
+def build_network(work: Path, home: Path, hill: bool = False) -> None:
+    """The corridor: a 13 x 3 grid, 250 m x 150 m blocks, traffic lights everywhere.
+
+    ``hill``: the junctions raised to :data:`HILL_ELEVATION_M` (the grid through netconvert's
+    plain files with a ``z`` on every node); SUMO then gives each lane its slope.
+    """
     _run([str(home / 'bin' / 'netgenerate'), '--grid', '--grid.x-number', '13',
           '--grid.y-number', '3', '--grid.x-length', '250', '--grid.y-length', '150',
           '--default.speed', '13.89', '--tls.guess', 'true', '--tls.guess.threshold', '0',
           '--no-turnarounds', 'true', '-o', str(work / 'grid.net.xml')], home, work)
+    if hill:
+        _run([str(home / 'bin' / 'netconvert'), '-s', str(work / 'grid.net.xml'),
+              '--plain-output-prefix', str(work / 'plain')], home, work)
+        nodes = ElementTree.parse(work / 'plain.nod.xml')
+        for node in nodes.getroot().iter('node'):
+            node.set('z', f'{HILL_ELEVATION_M[node.attrib["id"][0]]:g}')
+        nodes.write(work / 'hill.nod.xml')
+        _run([str(home / 'bin' / 'netconvert'), '--node-files', str(work / 'hill.nod.xml'),
+              '--edge-files', str(work / 'plain.edg.xml'),
+              '--connection-files', str(work / 'plain.con.xml'),
+              '--tllogic-files', str(work / 'plain.tll.xml'),
+              '-o', str(work / 'grid.net.xml')], home, work)
     stops = ''.join(f'<busStop id="{s}" lane="{e}_0" startPos="{p}" endPos="{p + 30}"/>'
                     for s, e, p, _ in STOPS)
     (work / 'stops.add.xml').write_text(f'<additional>{stops}</additional>\n')
@@ -168,11 +195,29 @@ def _series(path: Path, attrs: tuple[str, ...]) -> dict[float, tuple[float, ...]
     return out
 
 
+class SumoTrip(NamedTuple):
+    """One SUMO trip at SUMO's steps."""
+
+    t_s: FloatArray  # from the departure
+    speed_mps: FloatArray
+    accel_mps2: FloatArray  # the step's (constant) acceleration
+    power_w: FloatArray  # SUMO's power at the battery (``electricity`` in Wh per s x 3600)
+    grade: FloatArray  # the lane's slope as rise over run
+
+
 def simulate(work: Path, home: Path, seed: int, follow: str, sigma: float, action_s: float,
              vehicle: Mapping[str, float] = VEHICLE, loss_map: LossMap | None = None
              ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """One trip: times from the departure [s], speed [m/s], step acceleration [m/s^2] and
-    SUMO's Energy-model power [W] (``electricity`` is given in Wh per s).
+    """:func:`simulate_trip` without the grade: times, speed, acceleration, power."""
+    trip = simulate_trip(work, home, seed, follow, sigma, action_s, vehicle, loss_map)
+    return trip.t_s, trip.speed_mps, trip.accel_mps2, trip.power_w
+
+
+def simulate_trip(work: Path, home: Path, seed: int, follow: str, sigma: float,
+                  action_s: float, vehicle: Mapping[str, float] = VEHICLE,
+                  loss_map: LossMap | None = None) -> SumoTrip:
+    """One trip: times from the departure [s], speed [m/s], step acceleration [m/s^2],
+    SUMO's power [W] (``electricity`` is given in Wh per s) and the lane's grade.
 
     Args:
         work: Folder with the network (:func:`build_network`); SUMO's files go there.
@@ -203,7 +248,7 @@ def simulate(work: Path, home: Path, seed: int, follow: str, sigma: float, actio
           '--fcd-output.acceleration', '--device.fcd.explicit', 'bus0',
           '--emission-output', str(emis), '--device.emissions.explicit', 'bus0',
           '--end', '2400', '--no-step-log', '--duration-log.disable', '-W'], home, work)
-    motion = _series(fcd, ('speed', 'acceleration'))
+    motion = _series(fcd, ('speed', 'acceleration', 'slope'))
     energy = _series(emis, ('electricity',))
     times = sorted(motion)
     if not times or times[-1] - times[0] < 300.0:
@@ -211,11 +256,12 @@ def simulate(work: Path, home: Path, seed: int, follow: str, sigma: float, actio
     t = np.array(times)
     v = np.array([motion[x][0] for x in times])
     a = np.array([motion[x][1] for x in times])
+    grade = np.tan(np.radians([motion[x][2] for x in times]))  # FCD's slope is in degrees
     p = np.array([energy[x][0] for x in times]) * 3600.0
     if not np.all(np.isfinite(p)):
         raise RuntimeError(f'SUMO trip {tag}: the powertrain model left {np.sum(~np.isfinite(p))} '
                            'steps without a power (MMPEVEM: torque or power beyond its limits)')
-    return t - t[0], v, a, p
+    return SumoTrip(t - t[0], v, a, p, grade)
 
 
 def declared_overrides(vehicle: Mapping[str, float] = VEHICLE,
@@ -248,17 +294,40 @@ def declared_overrides(vehicle: Mapping[str, float] = VEHICLE,
     return out
 
 
-def floor_power_w(model: Any, v: FloatArray, a: FloatArray) -> FloatArray:
+def floor_power_w(model: Any, v: FloatArray, a: FloatArray,
+                  grade: FloatArray | None = None) -> FloatArray:
     """The declared model on SUMO's noise-free speed and step acceleration [W].
 
     SUMO integrates each step with a constant acceleration, so the speed that goes with a
     step's acceleration is the step's mean speed (both of SUMO's models use it); pairing it
     with the step's end speed would add ``m * dt/2 * sum(a^2 dt)`` of phantom energy (+2 to
-    +3 % net on these trips). Flat road, SUMO's air density.
+    +3 % net on these trips). The lane's grade (``grade``; None: flat), SUMO's air density.
     """
     mid = np.concatenate((v[:1], 0.5 * (v[1:] + v[:-1])))
-    out: FloatArray = model.power_w(mid, a, np.zeros_like(v), np.full(len(v), SUMO_RHO))
+    out: FloatArray = model.power_w(mid, a, np.zeros_like(v) if grade is None else grade,
+                                    np.full(len(v), SUMO_RHO))
     return out
+
+
+def write_route(path: Path, hill: bool) -> None:
+    """The bus route as a CONTRACT route CSV: a row per junction (250 m apart, the hill's
+    elevation with ``hill``, else none: flat), the 13.89 m/s limit, and the stops with their
+    dwell (at the middle of each stop's 30 m platform)."""
+    from busenergy_ros.core.route import Route
+    rows = {k * JUNCTION_SPACING_M: HILL_ELEVATION_M[c] if hill else math.nan
+            for k, c in enumerate('ABCDEFGHIJKLM')}
+    dwell = dict.fromkeys(rows, 0.0)
+    for _, edge, start, seconds in STOPS:
+        at = (ord(edge[0]) - ord('A')) * JUNCTION_SPACING_M + start + 15.0
+        rows[at] = math.nan
+        dwell[at] = float(seconds)
+    s = np.array(sorted(rows))
+    elevation = np.array([rows[x] for x in s])
+    if hill:  # the stops' rows on the hill: the elevation between their junctions
+        known = np.isin(s, [k * JUNCTION_SPACING_M for k in range(13)])
+        elevation = np.interp(s, s[known], elevation[known])
+    Route(s, elevation, np.full(len(s), 13.89), np.array([dwell[x] for x in s]),
+          source=str(path)).to_csv(path)
 
 
 def sensor_trip(t: FloatArray, v: FloatArray, p: FloatArray, sigma_v: float,
