@@ -657,6 +657,11 @@ class RoadGrade(Effect):
     name = 'road_grade'
     cross_validate = False
     n_params = 3
+    located_in_distance = True
+    changes_route = True
+
+    def undo(self, spec: Spec, base: Spec) -> Spec:
+        return replace(spec, route=base.route)
 
     def relevant(self, fit: Fit, min_energy_pct: float,
                  calibration_floor_pct: float = 0.0) -> bool:
@@ -669,11 +674,6 @@ class RoadGrade(Effect):
         share = max(fit.evidence.get('energy_change_pct', 0.0),
                     fit.evidence.get('elevation_swing_energy_pct', 0.0))
         return share >= min_energy_pct
-    located_in_distance = True
-    changes_route = True
-
-    def undo(self, spec: Spec, base: Spec) -> Spec:
-        return replace(spec, route=base.route)
 
     def learned(self, spec: Spec) -> dict[str, Any]:
         return {}
