@@ -67,18 +67,25 @@ def param_of(report: dict[str, Any], key: str) -> float | None:
     return None
 
 
-def run_scenario(sc: Scenario, work: Path, base_values: dict[str, Any]) -> dict[str, Any]:
-    """Build, diagnose and score one scenario."""
-    d = work / sc.name
-    truth = build(sc, d, base_values)
+def run_diagnose(d: Path) -> tuple[dict[str, Any] | None, float, int]:
+    """``diagnose A --params params.yaml --report report.json --evaluate B --quiet`` in the
+    folder ``d``, as a user runs it: the report (None if it exited non-zero), the seconds and
+    the exit status."""
     rep = d / 'report.json'
     t0 = time.perf_counter()
     rc = diagnose_main([str(d / 'A'), '--params', str(d / 'params.yaml'), '--report',
                         str(rep), '--evaluate', str(d / 'B'), '--quiet'])
     elapsed = time.perf_counter() - t0
-    if rc != 0:
+    return (json.loads(rep.read_text()) if rc == 0 else None), elapsed, rc
+
+
+def run_scenario(sc: Scenario, work: Path, base_values: dict[str, Any]) -> dict[str, Any]:
+    """Build, diagnose and score one scenario."""
+    d = work / sc.name
+    truth = build(sc, d, base_values)
+    report, elapsed, rc = run_diagnose(d)
+    if report is None:
         return {'name': sc.name, 'error': f'exit {rc}', 'seconds': elapsed}
-    report = json.loads(rep.read_text())
     names = sorted(e['name'] for e in report['effects'])
     want = sorted(sc.expected)
     exact = names == want

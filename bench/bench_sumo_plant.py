@@ -61,8 +61,7 @@ from busenergy_ros.synth.sumo_plant import (DRIVERS, HILL_STRETCHES, SUMO_RHO,  
                                             VEHICLE, SumoMissing, build_network,
                                             declared_overrides, floor_power_w, sensor_trip,
                                             simulate, simulate_trip, sumo_home, write_route)
-from busenergy_ros.tools.diagnose import main as diagnose_main  # noqa: E402
-from bench_diagnose import PARAM_TOLERANCE, iou, param_of  # noqa: E402  (bench/: this folder)
+from bench_diagnose import PARAM_TOLERANCE, iou, param_of, run_diagnose  # noqa: E402 (bench/)
 
 SPEED_NOISE = (0.0, 0.03, 0.05)
 WINDOWS = (11, 15, 19, 23, 27, 31)
@@ -136,14 +135,9 @@ def diagnose_case(work: Path, home: Path, plant: tuple[str, Path | None],
         values['route_file'] = str(route_csv)
     (d / 'params.yaml').write_text(params_to_yaml(
         values, comments=f'SYNTHETIC SUMO case {name}: declared vehicle with calibration error'))
-    report_path = d / 'report.json'
-    started = time.perf_counter()
-    rc = diagnose_main([str(d / 'A'), '--params', str(d / 'params.yaml'), '--report',
-                        str(report_path), '--evaluate', str(d / 'B'), '--quiet'])
-    seconds = time.perf_counter() - started
-    if rc != 0:
+    report, seconds, rc = run_diagnose(d)
+    if report is None:
         raise RuntimeError(f'diagnose of SUMO case {name} ({label}) exited {rc}')
-    report = json.loads(report_path.read_text())
     found = sorted(e['name'] for e in report['effects'])
     ok = []
     for key, true in checks:
