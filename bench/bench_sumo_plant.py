@@ -60,7 +60,7 @@ from busenergy_ros.core.settings import load_settings  # noqa: E402
 from busenergy_ros.synth.sumo_plant import (DRIVERS, HILL_STRETCHES, SUMO_RHO,  # noqa: E402
                                             VEHICLE, SumoMissing, build_network,
                                             declared_overrides, floor_power_w, sensor_trip,
-                                            simulate, simulate_trip, sumo_home, write_route)
+                                            simulate_trip, sumo_home, write_route)
 from bench_diagnose import PARAM_TOLERANCE, iou, param_of, run_diagnose  # noqa: E402 (bench/)
 
 SPEED_NOISE = (0.0, 0.03, 0.05)
@@ -116,11 +116,10 @@ def diagnose_case(work: Path, home: Path, plant: tuple[str, Path | None],
     d = work / f'diagnose_{plant_label}_{follow}_{name.replace(", ", "_")}'
     d.mkdir(parents=True, exist_ok=True)
     for which, seed, change in (('A', 11, change_a), ('B', 12, change_b)):
-        t, v, _, p = simulate(network or work, home, seed, follow, sigma, action,
-                              {**VEHICLE, **change}, loss_map)
-        trip = sensor_trip(t, v, p, DIAGNOSE_SPEED_NOISE_MPS, seed)
-        write_trip_bag(d / which, trip, t0_ns=1_766_620_800_000_000_000 + seed * 3_600_000_000_000,
-                       overwrite=True, custom_data={
+        sim = simulate_trip(network or work, home, seed, follow, sigma, action,
+                            {**VEHICLE, **change}, loss_map)
+        trip = sensor_trip(sim.t_s, sim.speed_mps, sim.power_w, DIAGNOSE_SPEED_NOISE_MPS, seed)
+        write_trip_bag(d / which, trip, overwrite=True, custom_data={
                            SYNTHETIC_KEY: 'true',
                            'busenergy_ros.generator': f'Eclipse SUMO 1.28, {label}, case {name} '
                                                       f'{which} (simulated, not a measurement)'})
@@ -267,10 +266,11 @@ def main(argv: list[str] | None = None) -> int:
                 group = f'{plant_label}, {label}'
                 groups.append(group)
                 for seed in seeds:
-                    t, v, a, p = simulate(work, home, seed, follow, sigma, action,
-                                          loss_map=loss_map)
+                    sim = simulate_trip(work, home, seed, follow, sigma, action,
+                                        loss_map=loss_map)
                     for sigma_v in SPEED_NOISE:
-                        rows.append(fidelity_row(t, v, a, p, sigma_v, seed, settings, base,
+                        rows.append(fidelity_row(sim.t_s, sim.speed_mps, sim.accel_mps2,
+                                                 sim.power_w, sigma_v, seed, settings, base,
                                                  group))
         # The hill: the Energy plant and the IDM driver, the declared route with the hill.
         hill_dir = work / 'hill'

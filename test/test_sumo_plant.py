@@ -27,7 +27,7 @@ def trips(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     home = sumo_plant.sumo_home()
     work = tmp_path_factory.mktemp('sumo')
     sumo_plant.build_network(work, home)
-    return {follow: sumo_plant.simulate(work, home, 11, follow, 0.0, 0.1)
+    return {follow: sumo_plant.simulate_trip(work, home, 11, follow, 0.0, 0.1)[:4]
             for follow in ('IDM', 'Krauss')}
 
 
@@ -101,8 +101,8 @@ def test_declared_loss_map_model_reproduces_mmpevem(tmp_path: Path) -> None:
     map_csv = CONFIG.parent / 'loss_map.csv'
     home = sumo_plant.sumo_home()
     sumo_plant.build_network(tmp_path, home)
-    t, v, a, p = sumo_plant.simulate(tmp_path, home, 11, 'IDM', 0.0, 0.1,
-                                     loss_map=LossMap.from_csv(map_csv))
+    t, v, a, p, _ = sumo_plant.simulate_trip(tmp_path, home, 11, 'IDM', 0.0, 0.1,
+                                             loss_map=LossMap.from_csv(map_csv))
     settings = load_settings(CONFIG, overrides=sumo_plant.declared_overrides(
         loss_map_file=map_csv))
     model = run_replay(sumo_plant.sensor_trip(t, v, p, 0.0, 11), settings,
@@ -150,10 +150,9 @@ def test_diagnose_finds_an_aux_load_on_sumos_trips(tmp_path: Path) -> None:
     work.mkdir()
     sumo_plant.build_network(work, home)
     for which, seed, aux in (('A', 11, 9000.0), ('B', 12, 7000.0)):
-        t, v, _, p = sumo_plant.simulate(work, home, seed, 'IDM', 0.0, 0.1,
-                                         {**sumo_plant.VEHICLE, 'aux_power_w': aux})
+        t, v, _, p, _ = sumo_plant.simulate_trip(work, home, seed, 'IDM', 0.0, 0.1,
+                                                 {**sumo_plant.VEHICLE, 'aux_power_w': aux})
         write_trip_bag(tmp_path / which, sumo_plant.sensor_trip(t, v, p, 0.05, seed),
-                       t0_ns=1_766_620_800_000_000_000 + seed * 3_600_000_000_000,
                        custom_data={SYNTHETIC_KEY: 'true'})
     values = {**load_params_file(CONFIG).values, **sumo_plant.declared_overrides()}
     (tmp_path / 'params.yaml').write_text(params_to_yaml(values, comments='SYNTHETIC'))
@@ -190,7 +189,6 @@ def test_diagnose_finds_an_undeclared_hill_on_sumos_trips(tmp_path: Path) -> Non
         assert np.max(trip.grade) == pytest.approx(0.025, rel=0.01)
         write_trip_bag(tmp_path / which,
                        sumo_plant.sensor_trip(trip.t_s, trip.speed_mps, trip.power_w, 0.05, seed),
-                       t0_ns=1_766_620_800_000_000_000 + seed * 3_600_000_000_000,
                        custom_data={SYNTHETIC_KEY: 'true'})
     found = {}
     for declared in (False, True):

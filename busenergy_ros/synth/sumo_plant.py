@@ -72,8 +72,14 @@ DRIVERS = (('IDM', 'IDM', 0.0, 0.1),
            ('Krauss sigma 0.5 at every 0.1 s step', 'Krauss', 0.5, 0.1))
 SPEED_QUANTUM_MPS = 0.01
 POWER_NOISE_W = 1500.0
+#: The grid's columns of junctions, west to east, 250 m apart (netgenerate's names A..M).
+COLUMNS = 'ABCDEFGHIJKLM'
+JUNCTION_SPACING_M = 250.0
 #: The bus's route: the middle row of the grid, west to east (12 x 250 m).
-EDGES = ' '.join(f'{a}1{b}1' for a, b in zip('ABCDEFGHIJKL', 'BCDEFGHIJKLM', strict=True))
+EDGES = ' '.join(f'{a}1{b}1' for a, b in zip(COLUMNS[:-1], COLUMNS[1:], strict=True))
+#: Log time of the first message of a seed's bags: 2025-12-25 00:00 UTC plus ``seed`` hours.
+T0_NS = 1_766_620_800_000_000_000
+HOUR_NS = 3_600_000_000_000
 #: (stop, edge, start [m] on the edge, dwell [s])
 STOPS = (('s1', 'B1C1', 150, 20), ('s2', 'D1E1', 120, 15), ('s3', 'E1F1', 180, 25),
          ('s4', 'G1H1', 100, 20), ('s5', 'I1J1', 150, 30), ('s6', 'K1L1', 160, 15))
@@ -105,11 +111,10 @@ def _run(cmd: list[str], home: Path, work: Path) -> None:
 #: The hill of :func:`build_network` ``(hill=True)``: elevation [m] of each column of junctions
 #: (A..M, 250 m apart), so the bus's route climbs at 2.5 % from 750 to 1500 m, runs level to
 #: 1750 m and descends at 2.5 % to 2500 m.
-HILL_ELEVATION_M = dict(zip('ABCDEFGHIJKLM', (0.0, 0.0, 0.0, 0.0, 6.25, 12.5, 18.75, 18.75,
-                                              12.5, 6.25, 0.0, 0.0, 0.0), strict=True))
+HILL_ELEVATION_M = dict(zip(COLUMNS, (0.0, 0.0, 0.0, 0.0, 6.25, 12.5, 18.75, 18.75, 12.5,
+                                     6.25, 0.0, 0.0, 0.0), strict=True))
 #: The hill's graded stretches along the route: (start [m], end [m], grade).
 HILL_STRETCHES = ((750.0, 1500.0, 0.025), (1750.0, 2500.0, -0.025))
-JUNCTION_SPACING_M = 250.0
 
 
 def build_network(work: Path, home: Path, hill: bool = False) -> None:
@@ -118,7 +123,7 @@ def build_network(work: Path, home: Path, hill: bool = False) -> None:
     ``hill``: the junctions raised to :data:`HILL_ELEVATION_M` (the grid through netconvert's
     plain files with a ``z`` on every node); SUMO then gives each lane its slope.
     """
-    _run([str(home / 'bin' / 'netgenerate'), '--grid', '--grid.x-number', '13',
+    _run([str(home / 'bin' / 'netgenerate'), '--grid', '--grid.x-number', str(len(COLUMNS)),
           '--grid.y-number', '3', '--grid.x-length', '250', '--grid.y-length', '150',
           '--default.speed', '13.89', '--tls.guess', 'true', '--tls.guess.threshold', '0',
           '--no-turnarounds', 'true', '-o', str(work / 'grid.net.xml')], home, work)
@@ -203,14 +208,6 @@ class SumoTrip(NamedTuple):
     accel_mps2: FloatArray  # the step's (constant) acceleration
     power_w: FloatArray  # SUMO's power at the battery (``electricity`` in Wh per s x 3600)
     grade: FloatArray  # the lane's slope as rise over run
-
-
-def simulate(work: Path, home: Path, seed: int, follow: str, sigma: float, action_s: float,
-             vehicle: Mapping[str, float] = VEHICLE, loss_map: LossMap | None = None
-             ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """:func:`simulate_trip` without the grade: times, speed, acceleration, power."""
-    trip = simulate_trip(work, home, seed, follow, sigma, action_s, vehicle, loss_map)
-    return trip.t_s, trip.speed_mps, trip.accel_mps2, trip.power_w
 
 
 def simulate_trip(work: Path, home: Path, seed: int, follow: str, sigma: float,
@@ -311,29 +308,23 @@ def floor_power_w(model: Any, v: FloatArray, a: FloatArray,
 
 def write_route(path: Path, hill: bool) -> None:
     """The bus route as a CONTRACT route CSV: a row per junction (250 m apart, the hill's
-    elevation with ``hill``, else none: flat), the 13.89 m/s limit, and the stops with their
-    dwell (at the middle of each stop's 30 m platform)."""
+    elevation with ``hill``, else none: flat) and per stop (at the middle of its 30 m platform,
+    with its dwell), the 13.89 m/s limit."""
     from busenergy_ros.core.route import Route
-    rows = {k * JUNCTION_SPACING_M: HILL_ELEVATION_M[c] if hill else math.nan
-            for k, c in enumerate('ABCDEFGHIJKLM')}
-    dwell = dict.fromkeys(rows, 0.0)
-    for _, edge, start, seconds in STOPS:
-        at = (ord(edge[0]) - ord('A')) * JUNCTION_SPACING_M + start + 15.0
-        rows[at] = math.nan
-        dwell[at] = float(seconds)
-    s = np.array(sorted(rows))
-    elevation = np.array([rows[x] for x in s])
-    if hill:  # the stops' rows on the hill: the elevation between their junctions
-        known = np.isin(s, [k * JUNCTION_SPACING_M for k in range(13)])
-        elevation = np.interp(s, s[known], elevation[known])
-    Route(s, elevation, np.full(len(s), 13.89), np.array([dwell[x] for x in s]),
+    junction_s = np.arange(len(COLUMNS)) * JUNCTION_SPACING_M
+    dwell = {COLUMNS.index(edge[0]) * JUNCTION_SPACING_M + start + 15.0: float(seconds)
+             for _, edge, start, seconds in STOPS}
+    s = np.union1d(junction_s, list(dwell))
+    elevation = (np.interp(s, junction_s, [HILL_ELEVATION_M[c] for c in COLUMNS]) if hill
+                 else np.full(len(s), math.nan))
+    Route(s, elevation, np.full(len(s), 13.89), np.array([dwell.get(x, 0.0) for x in s]),
           source=str(path)).to_csv(path)
 
 
 def sensor_trip(t: FloatArray, v: FloatArray, p: FloatArray, sigma_v: float,
                 seed: int) -> TripData:
     """The logged trip: noisy, quantised speed and noisy power at SUMO's steps; weather at
-    1 Hz (constant, SUMO's air density)."""
+    1 Hz (constant, SUMO's air density); starting ``seed`` hours after :data:`T0_NS`."""
     rng = np.random.default_rng([seed, int(round(1000 * sigma_v))])
     speed = v.copy()
     if sigma_v > 0.0:
@@ -342,7 +333,8 @@ def sensor_trip(t: FloatArray, v: FloatArray, p: FloatArray, sigma_v: float,
     power = p + rng.normal(0.0, POWER_NOISE_W, len(p))
     tw = np.arange(0.0, t[-1] + 1.0, 1.0)
     temp, pres, hum = WEATHER
-    return TripData(velocity_t_s=t, velocity_mps=speed, power_t_s=t, power_w=power,
+    return TripData(t0_ns=T0_NS + seed * HOUR_NS,
+                    velocity_t_s=t, velocity_mps=speed, power_t_s=t, power_w=power,
                     temperature_t_s=tw, temperature_c=np.full(len(tw), temp),
                     pressure_t_s=tw, pressure_pa=np.full(len(tw), pres),
                     humidity_t_s=tw, humidity_rel=np.full(len(tw), hum))
