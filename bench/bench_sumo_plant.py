@@ -57,11 +57,13 @@ from busenergy_ros.core.params import load_params_file, params_to_yaml  # noqa: 
 from busenergy_ros.core.powertrain import LossMap  # noqa: E402
 from busenergy_ros.core.replay import run_replay  # noqa: E402
 from busenergy_ros.core.settings import load_settings  # noqa: E402
+from busenergy_ros.synth.scenarios import calibration_draw  # noqa: E402
 from busenergy_ros.synth.sumo_plant import (DRIVERS, HILL_STRETCHES, SUMO_RHO,  # noqa: E402
                                             VEHICLE, SumoMissing, build_network,
                                             declared_overrides, floor_power_w, sensor_trip,
                                             simulate_trip, sumo_home, write_route)
 from bench_diagnose import PARAM_TOLERANCE, iou, param_of, run_diagnose  # noqa: E402 (bench/)
+from bench_fidelity import mean_worst, split_j  # noqa: E402
 
 SPEED_NOISE = (0.0, 0.03, 0.05)
 WINDOWS = (11, 15, 19, 23, 27, 31)
@@ -90,7 +92,6 @@ PLANTS: tuple[tuple[str, Path | None], ...] = (('Energy', None), ('MMPEVEM', LOS
 #: the drive efficiency (its map has no efficiency to change).
 MMPEVEM_DRIVERS = DRIVERS[:2]
 DIAGNOSE_SPEED_NOISE_MPS = 0.05
-CALIBRATION_ERROR = 0.015
 
 
 #: The hill cases (SUMO's corridor with :data:`~busenergy_ros.synth.sumo_plant.HILL_ELEVATION_M`,
@@ -123,11 +124,11 @@ def diagnose_case(work: Path, home: Path, plant: tuple[str, Path | None],
                            SYNTHETIC_KEY: 'true',
                            'busenergy_ros.generator': f'Eclipse SUMO 1.28, {label}, case {name} '
                                                       f'{which} (simulated, not a measurement)'})
-    err = np.random.default_rng([calibration_seed, 99]).uniform(-CALIBRATION_ERROR,
-                                                                 CALIBRATION_ERROR, 3)
-    declared = {**VEHICLE, 'mass_kg': round(VEHICLE['mass_kg'] * (1.0 + err[0]), 1),
-                'drag_coefficient': round(VEHICLE['drag_coefficient'] * (1.0 + err[1]), 5),
-                'rolling_resistance': round(VEHICLE['rolling_resistance'] * (1.0 + err[2]), 6)}
+    err = calibration_draw(calibration_seed)
+    declared = {**VEHICLE, 'mass_kg': round(VEHICLE['mass_kg'] * (1.0 + err['mass']), 1),
+                'drag_coefficient': round(VEHICLE['drag_coefficient'] * (1.0 + err['drag']), 5),
+                'rolling_resistance': round(VEHICLE['rolling_resistance']
+                                            * (1.0 + err['rolling']), 6)}
     values = {**load_params_file(ROOT / 'config' / 'estimator.yaml').values,
               **declared_overrides(declared, map_csv)}
     if route_csv is not None:
@@ -138,10 +139,9 @@ def diagnose_case(work: Path, home: Path, plant: tuple[str, Path | None],
     if report is None:
         raise RuntimeError(f'diagnose of SUMO case {name} ({label}) exited {rc}')
     found = sorted(e['name'] for e in report['effects'])
-    ok = []
-    for key, true in checks:
-        got = param_of(report, key)
-        ok.append(got is not None and abs(got - true) <= PARAM_TOLERANCE * abs(true))
+    params = {key: param_of(report, key) for key, _ in checks}
+    ok = [params[key] is not None and abs(params[key] - true) <= PARAM_TOLERANCE * abs(true)
+          for key, true in checks]
     found_windows = [(w['s_start_m'], w['s_end_m']) for e in report['effects']
                      if e['name'] == 'road_grade' for w in e['windows']]
     b, a = report['before']['energy'], report['after']['energy']
@@ -151,12 +151,12 @@ def diagnose_case(work: Path, home: Path, plant: tuple[str, Path | None],
             'expected': sorted(expected), 'found': found,
             'exact': found == sorted(expected),
             'partly': bool(set(found) & set(expected)) and found != sorted(expected),
-            'calibration_pct': [round(100.0 * x, 2) for x in err],
+            'calibration_pct': [round(100.0 * err[k], 2) for k in ('mass', 'drag', 'rolling')],
             'net_before': b['net_error_pct'], 'net_after': a['net_error_pct'],
             'regen_before': b['regenerated_error_pct'],
             'regen_after': a['regenerated_error_pct'],
             'params_ok': all(ok) if ok else None,
-            'params': {k: param_of(report, k) for k, _ in checks},
+            'params': params,
             'truth': dict(checks), 'seconds': seconds}
 
 
@@ -175,21 +175,11 @@ def diagnose_table(rows: list[dict[str, Any]]) -> list[str]:
     return out
 
 
-def split_j(power_w: np.ndarray, held_s: np.ndarray) -> tuple[float, float]:
-    return (float(np.sum(np.maximum(power_w, 0.0) * held_s)),
-            float(np.sum(np.maximum(-power_w, 0.0) * held_s)))
-
-
 def bias_pp(d: float, r: float, ref: tuple[float, float], meas: tuple[float, float]
             ) -> tuple[float, float, float]:
     md, mr = meas
     return (100.0 * (d - ref[0]) / md, 100.0 * (r - ref[1]) / mr,
             100.0 * ((d - r) - (ref[0] - ref[1])) / (md - mr))
-
-
-def mean_worst(vals: np.ndarray) -> str:
-    worst = vals[int(np.argmax(np.abs(vals)))]
-    return f'{np.mean(vals):+.2f} ({worst:+.2f})'
 
 
 def fidelity_row(t: np.ndarray, v: np.ndarray, a: np.ndarray, p: np.ndarray, sigma_v: float,

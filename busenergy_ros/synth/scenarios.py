@@ -194,11 +194,16 @@ def plant_config(sc: Scenario, which: str) -> P.PlantConfig:
     return P.PlantConfig.baseline(**knobs)
 
 
-def calibration_errors(sc: Scenario) -> dict[str, float]:
-    """Relative errors of the declared mass, C_d and f_r (seeded, uniform in +-1.5 %)."""
-    rng = np.random.default_rng([sc.seed, 99])
+def calibration_draw(seed: int) -> dict[str, float]:
+    """Relative errors of a declared mass, C_d and f_r (seeded, uniform in +-1.5 %)."""
+    rng = np.random.default_rng([seed, 99])
     e = rng.uniform(-CALIBRATION_ERROR, CALIBRATION_ERROR, 3)
     return {'mass': float(e[0]), 'drag': float(e[1]), 'rolling': float(e[2])}
+
+
+def calibration_errors(sc: Scenario) -> dict[str, float]:
+    """A scenario's calibration error (:func:`calibration_draw` of its seed)."""
+    return calibration_draw(sc.seed)
 
 
 def declared_values(sc: Scenario, base_values: dict[str, Any]) -> dict[str, Any]:
