@@ -1038,10 +1038,18 @@ def test_learn_route_property(base_dir: Path, case: dict[str, Any]) -> None:
 
 @pytest.fixture(scope='module')
 def scheduler() -> Any:
+    """A LocalCluster with one worker *process*, as ``fleet`` makes them.
+
+    Not an in-process worker: a Dask worker whose internal state breaks and that cannot close
+    within 30 s calls ``os._exit(1)`` once no scheduler is left in the process
+    (``distributed.worker._force_close``) -- in the pytest process that is a silent exit 1
+    with no report, a death seen (3 of 6 dev-profile rounds) when this module's cluster was
+    torn down on a loaded machine just before ``test_node_fuzz``.
+    """
     from distributed import LocalCluster
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')
-        cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+        cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
                                protocol='tcp', host='127.0.0.1', dashboard_address=None)
     try:
         yield cluster.scheduler_address
