@@ -125,13 +125,32 @@ def test_loss_map_driving_and_regenerating_branches() -> None:
     assert eta_brk == pytest.approx((abs(force * v) - loss) / abs(force * v))
 
 
-def test_loss_map_losses_exceeding_regen_give_zero() -> None:
+def test_loss_map_braking_below_the_losses_draws_them() -> None:
+    """Paper eq. 7 on both sides of zero: P_DC = P_wheel + P_loss, braking as driving.
+
+    A braking whose wheel power is smaller than the losses draws the difference (it is not
+    clamped to 0: the inverter and motor losses do not vanish because the torque is
+    negative), so the DC power is continuous where the wheel power crosses zero.
+    """
     m = const_eff_model(loss_map=_linear_loss_map())
-    # Very gentle braking at speed: |P_wheel| smaller than the losses -> nothing returns.
+    ratio = 10.0 / 0.5
     v = 15.0
     drag = 0.008 * 15000 * G + 0.5 * RHO * 0.7 * 8.2 * v * v
-    a = -(drag + 50.0) / (1.02 * 15000)  # P_wheel = -750 W < 1505 W loss
-    assert both(m, v, a) == 0.0
+    a = -(drag + 50.0) / (1.02 * 15000)  # P_wheel = -750 W, loss 300 + 4 w + 0.5 |T| = 1501.25
+    w, t = v * ratio, -50.0 / ratio
+    assert both(m, v, a) == pytest.approx(-750.0 + 300.0 + 4.0 * w + 0.5 * abs(t), rel=1e-9)
+    # Continuous at zero wheel power: just below and just above give the idle loss.
+    a0 = -drag / (1.02 * 15000)
+    idle = 300.0 + 4.0 * w
+    assert both(m, v, a0 - 1e-7) == pytest.approx(idle, abs=0.1)  # the old clamp: 0
+    assert both(m, v, a0 + 1e-7) == pytest.approx(idle, abs=0.1)
+    # The efficiency scales act on the sign of the DC power: a drawing braking is drawn power.
+    scaled = m.with_changes(drive_efficiency_scale=0.9, regen_efficiency_scale=1.1)
+    assert both(scaled, v, a) == pytest.approx(both(m, v, a) / 0.9, rel=1e-12)
+    hard = -0.5  # a real braking returns power (below the cap): the regeneration scale applies
+    assert both(scaled, v, hard) == pytest.approx(1.1 * both(m, v, hard), rel=1e-12)
+    # Below regen_min_speed_mps the friction brakes stop the bus: the motor is off.
+    assert both(m, 1.0, -1.0) == pytest.approx(m.aux_power_w)
 
 
 def test_torque_limit_curve() -> None:

@@ -53,7 +53,7 @@ def test_the_bundled_trip_passes(trip: Any, params: Any) -> None:
 
 @pytest.mark.parametrize(('fault', 'expect'), [
     ('negated', 'measured dc_power looks sign-inverted'),
-    ('kW', 'measured dc_power energy is 0.000994 times the predicted: logged in kW instead of W?'),
+    ('kW', 'measured dc_power energy is 0.000993 times the predicted: logged in kW instead of W?'),
     ('MW', 'logged in MW instead of W?'),
     ('negated kW', 'logged in kW instead of W?'),
 ])
@@ -429,7 +429,7 @@ def test_a_route_of_the_other_direction_is_named(trip: Any, params: Any, tmp_pat
 
 # ---- a power that never regenerates: logged as a magnitude, or clipped at 0 ------------------
 @pytest.mark.parametrize(('fault', 'expect', 'warn'), [
-    ('magnitude', 'matches the predicted discharged plus regenerated (0.994 times): logged as '
+    ('magnitude', 'matches the predicted discharged plus regenerated (0.993 times): logged as '
                   'a magnitude?', '(logged as a magnitude?)'),
     ('clipped', 'is exactly 0 on 37 % of its samples and never negative while the prediction '
                 'regenerates 8.03 kWh: negative values clipped to 0', '(negative values '

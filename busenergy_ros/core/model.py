@@ -10,7 +10,9 @@ curve, and the regeneration limits:
 
 - below ``regen_min_speed_mps`` nothing is regenerated (friction brakes);
 - regenerating motor torque is limited by the torque-limit curve (friction brakes take the rest);
-- if the powertrain's losses exceed the recoverable wheel power, nothing returns (``P_DC = 0``);
+- braking, ``P_DC = P_wheel + P_loss`` as when driving (paper eq. 7): where the powertrain's
+  losses exceed the recoverable wheel power (gentle braking, or full torque at low speed) the
+  difference is drawn, continuous with driving at zero wheel power;
 - the net power into the battery as ``dc_power`` measures it (powertrain + ``aux_power_w``) is
   capped at ``max_regen_power_w``.
 
@@ -224,16 +226,21 @@ class VehicleModel:
         t_motor = np.maximum(torque, t_lim, out=torque)
         p_pt = np.multiply(t_motor, omega, out=t_lim)  # p_mech
         if self.loss_map is not None:
+            # P_DC = P_wheel + P_loss on both sides of zero (paper eq. 7): a braking whose
+            # losses exceed the recoverable power draws the difference.
             p_pt += self.loss_map.loss(omega, t_motor)
-            regen = np.minimum(p_pt, 0.0, out=t_motor)
+            np.copyto(t_motor, p_pt)
+            regen = t_motor
         else:
             regen = np.multiply(p_pt, self.regen_efficiency, out=t_motor)
             p_pt /= self.drive_efficiency
         np.copyto(regen, 0.0, where=v < self.regen_min_speed_mps)
         if self.drive_efficiency_scale != 1.0:
             p_pt /= self.drive_efficiency_scale
+            # a braking that draws (its losses above the wheel power) is drawn power
+            np.divide(regen, self.drive_efficiency_scale, out=regen, where=regen > 0.0)
         if self.regen_efficiency_scale != 1.0:
-            regen *= self.regen_efficiency_scale
+            np.multiply(regen, self.regen_efficiency_scale, out=regen, where=regen < 0.0)
         np.copyto(p_pt, regen, where=braking)
         np.copyto(p_pt, 0.0, where=v < STANDSTILL_SPEED_MPS)
         return p_pt
@@ -352,11 +359,12 @@ class VehicleModel:
             t_brake = torque if torque > -t_lim else -t_lim
             if self.loss_map is not None:
                 p_pt = t_brake * omega + self.loss_map.loss_scalar(omega, t_brake)
-                if p_pt > 0.0:
-                    p_pt = 0.0
             else:
                 p_pt = t_brake * omega * self.regen_efficiency
-            if self.regen_efficiency_scale != 1.0:
+            if p_pt > 0.0:   # the losses exceed the recoverable power: drawn
+                if self.drive_efficiency_scale != 1.0:
+                    p_pt = p_pt / self.drive_efficiency_scale
+            elif self.regen_efficiency_scale != 1.0:
                 p_pt = p_pt * self.regen_efficiency_scale
         else:
             p_pt = 0.0

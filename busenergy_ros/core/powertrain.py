@@ -7,7 +7,9 @@ from the wheel through ``gear_ratio`` G and ``wheel_radius_m`` r: ``omega_m = V 
 
 Branches (paper eq. 8): driving (``P_wheel > 0``) ``P_DC = P_wheel + P_loss`` so
 ``eta_drv = P_wheel / (P_wheel + P_loss)``; regenerating (``P_wheel < 0``)
-``P_DC = -(|P_wheel| - P_loss)`` so ``eta_brk = (|P_wheel| - P_loss) / |P_wheel|``.
+``P_DC = -(|P_wheel| - P_loss)`` so ``eta_brk = (|P_wheel| - P_loss) / |P_wheel|``. Both are
+eq. 7 read on one side of zero: where the losses exceed the recoverable power ``eta_brk < 0``
+and the braking draws the difference (:mod:`busenergy_ros.core.model`).
 
 Outside the measured grid (flagged by :meth:`LossMap.outside`):
 - torque beyond the grid's largest |torque| on that side: the loss at the edge torque, scaled by

@@ -19,8 +19,11 @@ candidates the rank is the mean of the time-CV, the speed-band CV (fit below 7 m
 and vice versa) and the regime CV (fit on all but one of acceleration, cruise, braking and
 standstill, test on that one): a physical effect extrapolates across speeds and regimes, a
 look-alike does not. Pairs of the best single candidates are fitted jointly; a pair must beat
-the best single. Up to :data:`MAX_EFFECTS` effects; after the selection every chosen effect is
-re-fitted with the others in place, and one that no longer matters is dropped.
+the best single by :data:`MIN_CV_GAIN` / 2 on that rank and, when both members are validated
+over time, take :data:`MIN_CV_GAIN` of the time-blocked CV SSE the best accepted single leaves
+(what a second effect must take in a later round). Up to :data:`MAX_EFFECTS` effects; after
+the selection every chosen effect is re-fitted with the others in place, and one that no
+longer matters is dropped.
 
 Identifiability (``doc/diagnose.md``): an effect that alone acts on some samples (aux at
 standstill, :meth:`Effect.sole_signature`) is tried first when its residual there is
@@ -514,6 +517,11 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
         # (an aux load absorbs a headwind), so a pair must beat the best single by a CV gain
         # of its own.
         best_single = max((sc for sc, _ in accepted), default=0.0)
+        # What the best accepted single leaves of the time-blocked CV SSE: a pair's second
+        # member must take MIN_CV_GAIN of that, as an effect added in a later round must.
+        # (Pairs with a located member are validated on top of it instead, in passes().)
+        best_left = min((1.0 - c.evidence['cv_sse_drop_pct'] / 100.0 for _, c in accepted
+                         if c.members[0].cross_validate), default=1.0)
         if round_no + 1 < max_effects and not any(c.members[0] in first_choice
                                                   for _, c in accepted):
             pool = [c.members[0] for g, c in singles[:PAIR_POOL] if g >= PAIR_MIN_GAIN]
@@ -526,6 +534,9 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
             for _gain, cand in pairs:
                 good, score = passes(cand, sse_cur)
                 good = good and score >= best_single + MIN_CV_GAIN / 2
+                if good and all(e.cross_validate for e in cand.members):
+                    left = 1.0 - cand.evidence['cv_sse_drop_pct'] / 100.0
+                    good = left <= (1.0 - MIN_CV_GAIN) * best_left
                 candidates.append({'round': round_no, 'name': cand.name, 'accepted': False,
                                    'parameters': {k: v for f in cand.fits
                                                   for k, v in f.parameters.items()},
