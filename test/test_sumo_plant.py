@@ -91,17 +91,23 @@ def bias_pp(trip: Any, settings: Any, t: np.ndarray, v: np.ndarray, a: np.ndarra
             100.0 * ((d - r) - (fd - fr)) / (md - mr))
 
 
-def test_declared_loss_map_model_reproduces_mmpevem(tmp_path: Path) -> None:
+@pytest.mark.parametrize('follow', ['IDM', 'Krauss'])
+def test_declared_loss_map_model_reproduces_mmpevem(tmp_path: Path, follow: str) -> None:
     """SUMO's loss-map model (MMPEVEM) with the project's dynamometer map in SUMO's format
     (``sumo_plant.mmpevem_loss_map``: a wrong axis order gives -51 % here) against the declared
-    loss-map model on the same IDM trip (measured: -0.53 % discharged, -0.003 % regenerated).
-    The discharged gap is MMPEVEM's motor loss below 0.1 m/s, where the declared model counts
-    the auxiliary load only (launches, and braking into a stop at full regeneration torque)."""
+    loss-map model on the same trip (measured: IDM -0.40 % discharged, -0.003 % regenerated;
+    Krauss, braking at -3 m/s^2 into every stop, -0.31 % and +0.003 %).
+
+    Braking into a stop at the full 2500 N m, MMPEVEM's losses exceed what the motion returns
+    and it draws 75-84 kW: paper eq. 7 on the braking side, which the declared model follows
+    since 25 Dec 2026 (clamped to 0 before: -0.53 % and -1.86 % discharged). What is left is
+    MMPEVEM's motor loss below 0.05 m/s, where the declared model counts the auxiliary load
+    only."""
     from busenergy_ros.core.powertrain import LossMap
     map_csv = CONFIG.parent / 'loss_map.csv'
     home = sumo_plant.sumo_home()
     sumo_plant.build_network(tmp_path, home)
-    t, v, a, p, _ = sumo_plant.simulate_trip(tmp_path, home, 11, 'IDM', 0.0, 0.1,
+    t, v, a, p, _ = sumo_plant.simulate_trip(tmp_path, home, 11, follow, 0.0, 0.1,
                                              loss_map=LossMap.from_csv(map_csv))
     settings = load_settings(CONFIG, overrides=sumo_plant.declared_overrides(
         loss_map_file=map_csv))
@@ -110,7 +116,7 @@ def test_declared_loss_map_model_reproduces_mmpevem(tmp_path: Path) -> None:
     held = np.diff(t)
     d_ours, r_ours = split_j(sumo_plant.floor_power_w(model, v, a)[1:], held)
     d_sumo, r_sumo = split_j(p[1:], held)
-    assert d_ours == pytest.approx(d_sumo, rel=0.008)
+    assert d_ours == pytest.approx(d_sumo, rel=0.006)
     assert r_ours == pytest.approx(r_sumo, rel=0.001)
     assert r_sumo > 0.2 * d_sumo  # a city trip that regenerates
 
