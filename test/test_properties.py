@@ -992,6 +992,13 @@ def learn_route_cases(draw: Any) -> dict[str, Any]:
 
 @examples(20)
 @given(case=learn_route_cases())
+# Found by the dev profile: the route's elevations x 1000 (grades to ~20) were blamed on the
+# bag ("measured dc_power energy is 0.0881 times the predicted"); the route loader now refuses
+# a grade steeper than any road, naming the route file.
+@example(case={'bags': [BagSpec(n=261, seed=0, mutations=[], storage='mcap')],
+               'params': ParamsSpec(mutations=[], files={}),
+               'route_mut': [('header', 'swap'), ('scale', (1, 1000.0)), ('header', 'swap')],
+               'via_params': False, 'peak': None})
 def test_learn_route_property(base_dir: Path, case: dict[str, Any]) -> None:
     root = fresh(base_dir)
     ins, out = root / 'in', root / 'out'

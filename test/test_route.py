@@ -96,3 +96,30 @@ def test_bad_header_and_missing(tmp_path: Path) -> None:
         Route.from_csv(path)
     with pytest.raises(RouteError, match='cannot read'):
         Route.from_csv(tmp_path / 'none.csv')
+
+
+def test_a_grade_steeper_than_any_road_is_refused(tmp_path: Path) -> None:
+    """A 3 % slope with its elevations in millimetres (x 1000, what hypothesis's scaled column
+    was) is a 3000 % grade: refused by the route loader, naming the file and the grade, instead
+    of a bag blamed later for an energy 0.09 times the predicted."""
+    rows = [f'{s},{30.0 * s:.3f},13.89,0' for s in range(0, 251, 25)]
+    with pytest.raises(RouteError, match=r'route .*route\.csv: grade 30 at s_m = \d+ .*'
+                                         r'steeper than any road \(\|grade\| <= 0\.5\)'):
+        Route.from_csv(write(tmp_path, rows))
+    # Downhill as well; the bound is on the smoothed grade, which the model uses.
+    with pytest.raises(RouteError, match='grade -30 at'):
+        Route.from_csv(write(tmp_path, [f'{s},{7500 - 30.0 * s:.3f},13.89,0'
+                                        for s in range(0, 251, 25)]))
+    # Routes built in code too (a reversed or learned route goes through the same check).
+    with pytest.raises(RouteError, match='^route: grade'):
+        Route(np.array([0.0, 100.0]), np.array([0.0, 80.0]), np.array([10.0, 10.0]),
+              np.zeros(2))
+    # The steepest street (37 %) is a road; an 8 m height-map step is spread by the smoothing
+    # (and refused without it, with the parameter named).
+    steep = Route.from_csv(write(tmp_path, [f'{s},{0.37 * s:.3f},5,0'
+                                            for s in range(0, 501, 50)]))
+    assert steep.grade_scalar(250.0) == pytest.approx(0.37)
+    step = ['0,10,13.89,0', '500,10,13.89,0', '501,18,13.89,0', '1000,18,13.89,0']
+    assert Route.from_csv(write(tmp_path, step), grade_smoothing_m=40.0).grade_grid.max() < 0.2
+    with pytest.raises(RouteError, match='route.grade_smoothing_m = 0 m'):
+        Route.from_csv(write(tmp_path, step), grade_smoothing_m=0.0)

@@ -25,6 +25,12 @@ TEMPERATURE_RANGE_C = (-60.0, 70.0)
 PRESSURE_RANGE_PA = (50_000.0, 115_000.0)
 HUMIDITY_RANGE = (0.0, 1.0)
 
+#: Steepest grade (rise over run) a route may have after its smoothing: 0.5 (50 %, 26.6 deg),
+#: a third above the steepest public street (Ffordd Pen Llech, Harlech: 37.45 %, Guinness
+#: World Records 2019) and more than twice any bus route's. Steeper is an elevation in the
+#: wrong unit or column, or a height-map step that ``route.grade_smoothing_m`` does not spread.
+MAX_ROUTE_GRADE = 0.5
+
 #: Physical bounds of every numeric column of the CSV inputs: ``column: (lowest, highest)``.
 #: Route: 1000 km, the Dead Sea shore to above the highest road (5 800 m), 100 m/s, one day.
 #: Loss map and dyno points: motor speeds to 5000 rad/s (48 000 rpm), torques to 100 kN m,

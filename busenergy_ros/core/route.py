@@ -10,9 +10,11 @@ them ignores them, so older route files and older readers stay valid.
 Grade: the known elevations are interpolated linearly onto a uniform grid of
 :data:`GRADE_GRID_STEP_M`, smoothed with a centred moving average of ``route.grade_smoothing_m``
 (height maps and GPS have steps that would otherwise become spikes in the grade), and
-differentiated. Where an elevation is unknown (empty cell) the road is treated as flat: the grade
-there is 0. Beyond either end the grade is 0. The grade at a position is interpolated linearly
-between grid points, by :meth:`Route.grade_at` (vectorised) and :meth:`Route.grade_scalar`
+differentiated; a grade steeper than :data:`~busenergy_ros.core.constants.MAX_ROUTE_GRADE`
+is refused (no road is that steep; an elevation in the wrong unit is). Where an elevation is
+unknown (empty cell) the road is treated as flat: the grade there is 0. Beyond either end the
+grade is 0. The grade at a position is interpolated linearly between grid points, by
+:meth:`Route.grade_at` (vectorised) and :meth:`Route.grade_scalar`
 (plain floats) with the same arithmetic.
 """
 from __future__ import annotations
@@ -25,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from busenergy_ros.core.constants import CSV_BOUNDS
+from busenergy_ros.core.constants import CSV_BOUNDS, MAX_ROUTE_GRADE
 from busenergy_ros.core.csvfile import check_bounds, read_csv_rows
 
 FloatArray = npt.NDArray[np.float64]
@@ -113,6 +115,13 @@ class Route:
                           len(self.s_m) - 2)
             both_known = known[row] & known[row + 1]
             grade[~both_known] = 0.0
+        k = int(np.argmax(np.abs(grade)))  # the steepest point
+        if abs(grade[k]) > MAX_ROUTE_GRADE:
+            where = f'route {self.source}: ' if self.source else 'route: '
+            raise RouteError(where + f'grade {grade[k]:.3g} at s_m = {grid_s[k]:g} (elevation_m '
+                             f'smoothed over route.grade_smoothing_m = '
+                             f'{self.grade_smoothing_m:g} m) is steeper than any road '
+                             f'(|grade| <= {MAX_ROUTE_GRADE:g}): elevation in the wrong unit?')
         self.grade_grid = grade
         self._grade_above = np.ascontiguousarray(grade[1:])  # grid point i + 1, at index i
         self._grade_list = grade.tolist()
