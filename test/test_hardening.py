@@ -345,4 +345,67 @@ def test_velocity_stamp_zero_is_the_log_time(tmp_path: Path) -> None:
     assert trip.velocity_t_s == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4])
 
 
+# ---- a velocity stamp years before the others: memory by samples, not by duration ----------
+
+#: Virtual memory of a capped tool process [bytes]: a tool needs a few hundred MB; the 1 Hz grid
+#: over 1.7e9 s alone was 12.7 GiB.
+TOOL_MEMORY_CAP = 3 << 30
+CAPPED_TOOL = ('import resource, runpy, sys\n'
+               f'resource.setrlimit(resource.RLIMIT_AS, ({TOOL_MEMORY_CAP}, {TOOL_MEMORY_CAP}))\n'
+               "sys.argv = ['busenergy_ros', *sys.argv[1:]]\n"
+               "runpy.run_module('busenergy_ros', run_name='__main__')\n")
+
+
+def stamp_years_early_bag(path: Path, n: int = 300, early_s: float = 1.7e9) -> Path:
+    """A 30 s, 10 Hz trip whose first ``/velocity`` header stamp is ``early_s`` before its log
+    time, the others on time: test_properties' ``BagSpec(300, 0, [('stamp_shift',
+    (0, -1.7e9))])``. The power regenerates while braking (as ``base_trip``'s)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from busenergy_ros import cdr
+    t = np.arange(n) * 0.1
+    v = np.clip(np.minimum(t * 1.0, (t[-1] - t) * 1.2), 0.0, 12.0)
+    p = (1300.0 + 15300.0 * np.gradient(v, t)) * v
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        vel = writer.add_connection(bagio.VELOCITY_TOPIC, bagio.TWIST_STAMPED,
+                                    typestore=bagio.typestore())
+        pwr = writer.add_connection(bagio.POWER_TOPIC, bagio.FLOAT64,
+                                    typestore=bagio.typestore())
+        for k in range(n):
+            log_ns = T0 + k * 100_000_000
+            stamp_ns = log_ns - int(early_s * 1e9) if k == 0 else log_ns
+            writer.write(vel, log_ns, bagio.encode_twist_stamped(stamp_ns, float(v[k])))
+            writer.write(pwr, log_ns, cdr.encode_float64(float(p[k])))
+    return path
+
+
+@pytest.mark.parametrize('tool', ['replay', 'diagnose', 'learn_route'])
+def test_a_stamp_years_early_costs_memory_by_samples_not_by_duration(tmp_path: Path,
+                                                                     tool: str) -> None:
+    """The dev profile of test_properties grew pytest to 24 GB in ``test_replay_property``: the
+    first velocity stamp 1.7e9 s early makes a 300-sample trip span 54 years (the estimator
+    takes it as a timeline start, as the node does), and replay's lag check built a 1 Hz grid
+    over the span (12.7 GiB, then 16 lags of it); diagnose's 1 s residual bins and
+    learn_route's 10 s evaluation points did the same. Each now costs memory by the samples:
+    the tool runs in a process capped at TOOL_MEMORY_CAP."""
+    bag = stamp_years_early_bag(tmp_path / 'trip_bag')
+    params = params_file(tmp_path)
+    out = tmp_path / 'out'
+    argv = {'replay': [str(bag), '--params', str(params), '--report', str(out / 'r.json'),
+                       '--quiet'],
+            'diagnose': [str(bag), '--params', str(params), '--report', str(out / 'd.json'),
+                         '--quiet'],
+            'learn_route': [str(bag), '--params', str(params), '--route',
+                            str(tmp_path / 'route.csv'), '--out', str(out), '--quiet']}[tool]
+    (tmp_path / 'route.csv').write_text('s_m,elevation_m,speed_limit_mps,stop_dwell_s\n'
+                                        '0,0,13.9,0\n226.8,0,13.9,0\n')
+    proc = subprocess.run([sys.executable, '-c', CAPPED_TOOL, tool, *argv], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    if tool == 'replay':
+        report = json.loads((out / 'r.json').read_text())
+        assert report['samples'] == 300
+        assert report['duration_s'] == pytest.approx(1.7e9 + 29.9)
+
+
 # The kill test (SIGKILL at random moments, every tool) is test/test_kill.py.

@@ -76,6 +76,11 @@ FINE_POINTS = 8000
 MIN_OVERLAP = 0.5
 #: Lags per block of the 1 Hz search (its memory: grid points x this).
 LAG_CHUNK = 16
+#: Longest gap between predictions the 1 Hz grid bridges [s]. A longer one (a logger pause, a
+#: stamp years off the others) holds no prediction to compare, and a grid over it would cost
+#: memory by the trip's duration instead of its samples (hypothesis: one velocity stamp
+#: 1.7e9 s early asked the grid for 1.7e9 points, 12.7 GiB, and 16 times that for the lags).
+MAX_GRID_GAP_S = 10.0
 #: Largest lag ``estimator.power_lag_s`` takes [s] (its range in core.params).
 MAX_POWER_LAG_S = 5.0
 
@@ -295,23 +300,38 @@ def _rmse(t: FloatArray, pred: FloatArray, tp: FloatArray, pw: FloatArray, lag: 
     return float(np.sqrt(np.dot(d, d) / len(d)))
 
 
+def _seconds_grid(t: FloatArray) -> FloatArray:
+    """Every whole second from ``t[0]`` to ``t[-1]`` (the prediction times) except those inside
+    a gap of more than :data:`MAX_GRID_GAP_S` between consecutive predictions: never more than
+    ``len(t) * (MAX_GRID_GAP_S + 1)`` points, whatever the duration."""
+    if len(t) < 2 or np.all(np.diff(t) <= MAX_GRID_GAP_S):
+        whole: FloatArray = np.arange(math.ceil(t[0]), math.floor(t[-1]) + 1.0)
+        return whole
+    lo, hi = np.ceil(t[:-1]), np.floor(t[1:])
+    count = np.where(t[1:] - t[:-1] <= MAX_GRID_GAP_S, np.maximum(hi - lo + 1.0, 0.0),
+                     0.0).astype(np.intp)
+    first = np.repeat(lo, count)
+    offset = np.arange(len(first)) - np.repeat(np.cumsum(count) - count, count)
+    grid: FloatArray = np.unique(first + offset)
+    return grid
+
+
 def _whole_seconds_lag(t: FloatArray, p: FloatArray, tp: FloatArray, pw: FloatArray
                        ) -> int | None:
     """The whole-second lag in +-MAX_LAG_S with the least mean squared difference on a 1 Hz
-    grid (None: no lag pairs MIN_OVERLAP of the grid)."""
-    grid = np.arange(math.ceil(t[0]), math.floor(t[-1]) + 1.0)
+    grid (:func:`_seconds_grid`; None: no lag pairs MIN_OVERLAP of the grid)."""
+    grid = _seconds_grid(t)
     if len(grid) < 20:
         return None
     pred = np.interp(grid, t, p)
     lags = np.arange(-MAX_LAG_S, MAX_LAG_S + 1)
-    span = np.arange(grid[0] - MAX_LAG_S, grid[-1] + MAX_LAG_S + 1.0)
-    meas = np.interp(span, tp, pw)
-    meas[(span < tp[0]) | (span > tp[-1])] = np.nan
-    windows = np.lib.stride_tricks.sliding_window_view(meas, len(lags))  # [i, k]: lag k
     mse = np.empty(len(lags))
     count = np.empty(len(lags))
     for k0 in range(0, len(lags), LAG_CHUNK):  # chunks of lags: memory ~ grid x LAG_CHUNK
-        d = windows[:, k0:k0 + LAG_CHUNK] - pred[:, None]
+        shifted = grid[:, None] + lags[None, k0:k0 + LAG_CHUNK]  # [i, k]: lag k
+        d = np.interp(shifted, tp, pw)
+        d[(shifted < tp[0]) | (shifted > tp[-1])] = np.nan
+        d -= pred[:, None]
         valid = np.isfinite(d)
         count[k0:k0 + LAG_CHUNK] = valid.sum(axis=0)
         mse[k0:k0 + LAG_CHUNK] = np.where(valid, d * d, 0.0).sum(axis=0)

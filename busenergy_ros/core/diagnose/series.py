@@ -228,6 +228,26 @@ def autocorrelation_time_s(r: FloatArray, dt_s: float) -> float:
     return max(tau, 1.0) * dt_s
 
 
+def _occupied_bins(t_s: FloatArray, t_used: FloatArray, bin_s: float) -> FloatArray:
+    """The left edges of ``np.arange(t_s[0], t_s[-1] + bin_s, bin_s)`` (the same floats) that
+    the times ``t_used`` can fall in, with their neighbours: at most three per time, whatever
+    the trip's duration (one stamp years off the others made the full grid 12.7 GiB).
+
+    Searching these edges puts each time in the bin the full grid would, so the occupied bins
+    and their sums are the full grid's.
+    """
+    t0 = float(t_s[0])
+    n = max(math.ceil((float(t_s[-1]) + bin_s - t0) / bin_s), 1)  # np.arange's length
+    delta = (t0 + bin_s) - t0  # np.arange fills start + i * (second - first)
+    with np.errstate(invalid='ignore'):
+        k = np.floor((t_used - t0) / delta)
+    k = np.clip(np.concatenate((k - 1.0, k, k + 1.0)), 0, n - 1).astype(np.int64)
+    k = np.unique(k)
+    edges: FloatArray = t0 + k * delta
+    edges[k == 1] = t0 + bin_s  # np.arange's second element is start + step itself
+    return edges
+
+
 def segment_residual(t_s: FloatArray, r_w: FloatArray, noise_w: float,
                      bin_s: float = 1.0, max_segments: int = 40) -> list[dict[str, float]]:
     """Binary segmentation of the 1-s mean residual into segments of constant mean.
@@ -243,7 +263,7 @@ def segment_residual(t_s: FloatArray, r_w: FloatArray, noise_w: float,
     ok = np.isfinite(r_w)
     if ok.sum() < 10:
         return []
-    edges = np.arange(t_s[0], t_s[-1] + bin_s, bin_s)
+    edges = _occupied_bins(t_s, t_s[ok], bin_s)
     idx = np.clip(np.searchsorted(edges, t_s[ok], side='right') - 1, 0, len(edges) - 1)
     sums = np.bincount(idx, r_w[ok], minlength=len(edges))
     cnt = np.bincount(idx, minlength=len(edges))
