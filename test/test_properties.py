@@ -802,6 +802,11 @@ def _replay_example(base: Path, case: dict[str, Any]) -> tuple[Path, list[str], 
 @example(case={'bag': BagSpec(n=2, seed=1, mutations=[('flip', 1)]),
                'params': ParamsSpec(mutations=[], files={}), 'route': None, 'route_mut': [],
                'loss_map': False, 'loss_mut': [], 'output_bag': True, 'plot': True})
+# And a 5-sample trip whose noise-bias correction (three times the sample's share less twice
+# its probe's) summed below zero: the report said -1.3e-6 kWh discharged.
+@example(case={'bag': BagSpec(n=5, seed=0, mutations=[('speed_values', ([7], -0.0))]),
+               'params': ParamsSpec(mutations=[], files={}), 'route': None, 'route_mut': [],
+               'loss_map': False, 'loss_mut': [], 'output_bag': False, 'plot': False})
 def test_replay_property(base_dir: Path, case: dict[str, Any]) -> None:
     root, argv, names, validate = _replay_example(base_dir, case)
     before = snapshot(root)
