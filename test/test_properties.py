@@ -802,6 +802,11 @@ def _replay_example(base: Path, case: dict[str, Any]) -> tuple[Path, list[str], 
 @example(case={'bag': BagSpec(n=2, seed=1, mutations=[('flip', 1)]),
                'params': ParamsSpec(mutations=[], files={}), 'route': None, 'route_mut': [],
                'loss_map': False, 'loss_mut': [], 'output_bag': True, 'plot': True})
+# And a 5-sample trip whose noise-bias correction (three times the sample's share less twice
+# its probe's) summed below zero: the report said -1.3e-6 kWh discharged.
+@example(case={'bag': BagSpec(n=5, seed=0, mutations=[('speed_values', ([7], -0.0))]),
+               'params': ParamsSpec(mutations=[], files={}), 'route': None, 'route_mut': [],
+               'loss_map': False, 'loss_mut': [], 'output_bag': False, 'plot': False})
 def test_replay_property(base_dir: Path, case: dict[str, Any]) -> None:
     root, argv, names, validate = _replay_example(base_dir, case)
     before = snapshot(root)
@@ -992,6 +997,13 @@ def learn_route_cases(draw: Any) -> dict[str, Any]:
 
 @examples(20)
 @given(case=learn_route_cases())
+# Found by the dev profile: the route's elevations x 1000 (grades to ~20) were blamed on the
+# bag ("measured dc_power energy is 0.0881 times the predicted"); the route loader now refuses
+# a grade steeper than any road, naming the route file.
+@example(case={'bags': [BagSpec(n=261, seed=0, mutations=[], storage='mcap')],
+               'params': ParamsSpec(mutations=[], files={}),
+               'route_mut': [('header', 'swap'), ('scale', (1, 1000.0)), ('header', 'swap')],
+               'via_params': False, 'peak': None})
 def test_learn_route_property(base_dir: Path, case: dict[str, Any]) -> None:
     root = fresh(base_dir)
     ins, out = root / 'in', root / 'out'
