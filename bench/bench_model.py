@@ -469,7 +469,8 @@ def main() -> None:
         loss = ((map_l[i, j] * (1 - fx) + map_l[i + 1, j] * fx) * (1 - fy)
                 + (map_l[i, j + 1] * (1 - fx) + map_l[i + 1, j + 1] * fx) * fy)
         p_pt = torque * omega + loss
-        regen = np.where(v < model.regen_min_speed_mps, 0.0, np.minimum(p_pt, 0.0))
+        # (braking as driving, eq. 7: a braking whose losses exceed the wheel power draws them)
+        regen = np.where(v < model.regen_min_speed_mps, 0.0, p_pt)
         p = np.where(force > 0.0, p_pt, regen)
         p = np.where(v < 0.05, 0.0, p) + model.aux_power_w
         return np.maximum(p, -model.max_regen_power_w)
