@@ -300,20 +300,42 @@ def _rmse(t: FloatArray, pred: FloatArray, tp: FloatArray, pw: FloatArray, lag: 
     return float(np.sqrt(np.dot(d, d) / len(d)))
 
 
+def arange_within_runs(start: float, stop: float, step: float, t: FloatArray,
+                       max_gap_s: float) -> FloatArray:
+    """``np.arange(start, stop, step)`` (the same floats) without the points outside every
+    interval ``[t[i], t[i + 1]]`` of at most ``max_gap_s`` (the sample times ``t``, sorted).
+
+    A grid over a trip's time costs memory by its samples, not by its duration: a gap longer
+    than ``max_gap_s`` (a logger pause, a stamp years off the others) holds no sample to
+    evaluate, and is skipped (about ``max_gap_s / step + 3`` points per interval at most).
+    """
+    dt = np.diff(t)
+    keep = dt <= max_gap_s
+    if keep.all():
+        whole: FloatArray = np.arange(start, stop, step)
+        return whole
+    n = max(math.ceil((stop - start) / step), 0)  # np.arange's length
+    delta = (start + step) - start  # np.arange fills start + i * (second - first)
+    lo = np.ceil((t[:-1] - start) / delta) - 1.0  # each kept interval's points, one more each side
+    hi = np.floor((t[1:] - start) / delta) + 1.0
+    count = np.where(keep, np.maximum(hi - lo + 1.0, 0.0), 0.0).astype(np.intp)
+    k = np.repeat(lo, count) + (np.arange(int(count.sum()))
+                                - np.repeat(np.cumsum(count) - count, count))
+    k = np.unique(k[(k >= 0) & (k < n)]).astype(np.int64)
+    grid: FloatArray = start + k * delta
+    grid[k == 1] = start + step  # np.arange's second element is start + step itself
+    # Only the points on a kept interval (a sample time ends one interval and starts the next).
+    last = len(t) - 2
+    right = np.clip(np.searchsorted(t, grid, side='right') - 1, 0, last)
+    left = np.clip(np.searchsorted(t, grid, side='left') - 1, 0, last)
+    out: FloatArray = grid[keep[right] | keep[left]]
+    return out
+
+
 def _seconds_grid(t: FloatArray) -> FloatArray:
     """Every whole second from ``t[0]`` to ``t[-1]`` (the prediction times) except those inside
-    a gap of more than :data:`MAX_GRID_GAP_S` between consecutive predictions: never more than
-    ``len(t) * (MAX_GRID_GAP_S + 1)`` points, whatever the duration."""
-    if len(t) < 2 or np.all(np.diff(t) <= MAX_GRID_GAP_S):
-        whole: FloatArray = np.arange(math.ceil(t[0]), math.floor(t[-1]) + 1.0)
-        return whole
-    lo, hi = np.ceil(t[:-1]), np.floor(t[1:])
-    count = np.where(t[1:] - t[:-1] <= MAX_GRID_GAP_S, np.maximum(hi - lo + 1.0, 0.0),
-                     0.0).astype(np.intp)
-    first = np.repeat(lo, count)
-    offset = np.arange(len(first)) - np.repeat(np.cumsum(count) - count, count)
-    grid: FloatArray = np.unique(first + offset)
-    return grid
+    a gap of more than :data:`MAX_GRID_GAP_S` between consecutive predictions."""
+    return arange_within_runs(math.ceil(t[0]), math.floor(t[-1]) + 1.0, 1.0, t, MAX_GRID_GAP_S)
 
 
 def _whole_seconds_lag(t: FloatArray, p: FloatArray, tp: FloatArray, pw: FloatArray

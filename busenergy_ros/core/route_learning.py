@@ -63,7 +63,8 @@ from busenergy_ros.core.model import VehicleModel
 from busenergy_ros.core.plausibility import (ROUTE_MIN_STOP_SHARE, ROUTE_STANDSTILL_MPS,
                                             ROUTE_STANDSTILL_S, ROUTE_STOP_MATCH_M,
                                             ROUTE_TERMINAL_M, STANDSTILL_REGEN_MIN_S,
-                                            covered_by_power, energy_checks, median,
+                                            arange_within_runs, covered_by_power,
+                                            energy_checks, median,
                                             route_stop_match,
                                             speed_sign_check, standstill_regen,
                                             standstill_regen_note, standstills)
@@ -315,7 +316,8 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
             feats.mass_bins_kg = np.interp(grid, s_track, track[1])
         if measured_to_go is not None:
             # The node's view of this trip every EVAL_PERIOD_S (for the leave-one-out band).
-            te = _eval_times(t)
+            te = arange_within_runs(float(t[0]), float(t[-1]), EVAL_PERIOD_S, t,
+                                    EVAL_MAX_GAP_S)
             se = np.interp(te, t, np.maximum.accumulate(s))
             actual = measured - np.interp(te, pt, e_cum)
             rho_e = np.interp(te, pred.t_model_s, pred.rho_kg_m3)
@@ -327,34 +329,6 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
                 est[ok] = np.column_stack((track[1], track[2], track[3]))[k[ok]]
             feats.eval_points = np.column_stack((te, se, actual, rho_e, est))
     return feats
-
-
-def _eval_times(t: FloatArray) -> FloatArray:
-    """``np.arange(t[0], t[-1], EVAL_PERIOD_S)`` (the same floats) without the points in a gap
-    of more than :data:`EVAL_MAX_GAP_S` between consecutive samples ``t``: bounded by the
-    samples (about ``EVAL_MAX_GAP_S / EVAL_PERIOD_S + 3`` points each), not the duration."""
-    t0, t1 = float(t[0]), float(t[-1])
-    dt = np.diff(t)
-    if np.all(dt <= EVAL_MAX_GAP_S):
-        whole: FloatArray = np.arange(t0, t1, EVAL_PERIOD_S)
-        return whole
-    n = max(math.ceil((t1 - t0) / EVAL_PERIOD_S), 0)  # np.arange's length
-    delta = (t0 + EVAL_PERIOD_S) - t0  # np.arange fills start + i * (second - first)
-    keep = dt <= EVAL_MAX_GAP_S
-    lo = np.ceil((t[:-1] - t0) / delta) - 1.0  # each kept interval's points, one more each side
-    hi = np.floor((t[1:] - t0) / delta) + 1.0
-    count = np.where(keep, np.maximum(hi - lo + 1.0, 0.0), 0.0).astype(np.intp)
-    k = np.repeat(lo, count) + (np.arange(int(count.sum()))
-                                - np.repeat(np.cumsum(count) - count, count))
-    k = np.unique(k[(k >= 0) & (k < n)]).astype(np.int64)
-    te: FloatArray = t0 + k * delta
-    te[k == 1] = t0 + EVAL_PERIOD_S  # np.arange's second element is start + step itself
-    # Only the points on a kept interval (a sample time ends one interval and starts the next).
-    last = len(t) - 2
-    right = np.clip(np.searchsorted(t, te, side='right') - 1, 0, last)
-    left = np.clip(np.searchsorted(t, te, side='left') - 1, 0, last)
-    out: FloatArray = te[keep[right] | keep[left]]
-    return out
 
 
 def _adapt(adapter: OnlineAdapter, t_s: FloatArray, v: FloatArray, a: FloatArray,
