@@ -266,10 +266,6 @@ def run_replay(trip: TripSignals, settings: Settings,
                         velocity_raw_mps=np.asarray(trip.velocity_mps, dtype=np.float64))
 
 
-def _floor0(energy_j: float) -> float:
-    return energy_j if energy_j > 0.0 else 0.0
-
-
 def _pct(predicted: float, measured: float) -> float | None:
     return None if measured == 0.0 else 100.0 * (predicted - measured) / measured
 
@@ -284,15 +280,16 @@ def energy_block(result: ReplayResult) -> dict[str, Any]:
     # The noise-bias correction (EnergyTotals.add_corrected) is unbiased over a trip, but a few
     # samples can sum below zero; an energy in one direction is never negative, so the report
     # floors each at 0 (the running totals stay as they are: the correction keeps working).
-    all_pd, all_pr = _floor0(est.predicted.discharged_j), _floor0(est.predicted.regenerated_j)
+    all_pd = max(est.predicted.discharged_j, 0.0)
+    all_pr = max(est.predicted.regenerated_j, 0.0)
     all_time: dict[str, Any] = {
         'predicted_discharged_kwh': all_pd / J_PER_KWH,
         'predicted_regenerated_kwh': all_pr / J_PER_KWH,
         'predicted_s': est.predicted_s,
     }
     if result.has_power:
-        pd = _floor0(est.compared_predicted.discharged_j)
-        pr = _floor0(est.compared_predicted.regenerated_j)
+        pd = max(est.compared_predicted.discharged_j, 0.0)
+        pr = max(est.compared_predicted.regenerated_j, 0.0)
         md, mr = est.compared_measured.discharged_j, est.compared_measured.regenerated_j
         block: dict[str, Any] = {
             'predicted_discharged_kwh': pd / J_PER_KWH,
