@@ -430,10 +430,10 @@ def read_trip(path: str | os.PathLike[str],
                 progress(1.0)
             return trip
     store = typestore()
-    # Per topic: lists of (time_ns, value).
+    # Per topic: lists of sample time [ns], value and log time [ns].
     times: dict[str, list[int]] = {t: [] for t in INPUT_TOPICS}
     values: dict[str, list[float]] = {t: [] for t in INPUT_TOPICS}
-    velocity_log_ns: list[int] = []
+    logs: dict[str, list[int]] = {t: [] for t in INPUT_TOPICS}
     with _reading(bag) as reader:
         total = reader.message_count
         topics = {c.topic: c.msgtype for c in reader.connections}
@@ -446,6 +446,7 @@ def read_trip(path: str | os.PathLike[str],
         step = max(1, total // 100)
         for done, (conn, log_ns, raw) in enumerate(reader.messages(connections=conns), 1):
             topic = conn.topic
+            logs[topic].append(log_ns)
             if topic == POWER_TOPIC:
                 if raw[1:2] == b'\x01':
                     value = cdr.decode_float64(raw)
@@ -463,11 +464,7 @@ def read_trip(path: str | os.PathLike[str],
                     sec, nsec, value = decode_header_and_first_f64(raw)
                 else:
                     sec, nsec, value = _decode_generic(store, raw, conn.msgtype)
-                if topic == VELOCITY_TOPIC:  # stamp 0 = unstamped: the log time
-                    times[topic].append(_stamp_or_log(sec, nsec, log_ns))
-                    velocity_log_ns.append(log_ns)
-                else:
-                    times[topic].append(_stamp_or_log(sec, nsec, log_ns))
+                times[topic].append(_stamp_or_log(sec, nsec, log_ns))  # stamp 0: log time
                 values[topic].append(value)
             if progress is not None and done % step == 0:
                 progress(done / total)
@@ -479,11 +476,20 @@ def read_trip(path: str | os.PathLike[str],
     if progress is not None:
         progress(1.0)
 
+    # rosbags reads a split bag file by file in the order metadata.yaml lists them: put every
+    # topic in log order, as a one-file bag gives it (ties: the order read).
+    order = {t: np.argsort(np.asarray(logs[t], dtype=np.int64), kind='stable')
+             for t in INPUT_TOPICS}
+
+    def ns(series: dict[str, list[int]], topic: str) -> FloatArray:
+        arr = np.asarray(series[topic], dtype=np.int64)[order[topic]]
+        return (arr - t0_ns).astype(np.float64) * 1e-9
+
     def rel(topic: str) -> FloatArray:
-        return (np.asarray(times[topic], dtype=np.int64) - t0_ns).astype(np.float64) * 1e-9
+        return ns(times, topic)
 
     def val(topic: str) -> FloatArray:
-        return np.asarray(values[topic], dtype=np.float64)
+        return np.asarray(values[topic], dtype=np.float64)[order[topic]]
 
     return TripData(
         velocity_t_s=rel(VELOCITY_TOPIC), velocity_mps=val(VELOCITY_TOPIC),
@@ -493,9 +499,7 @@ def read_trip(path: str | os.PathLike[str],
         humidity_t_s=rel(HUMIDITY_TOPIC), humidity_rel=val(HUMIDITY_TOPIC),
         t0_ns=t0_ns, has_power=bool(times[POWER_TOPIC]), path=str(bag), topics=topics,
         battery_t_s=rel(BATTERY_TOPIC), battery_soc=val(BATTERY_TOPIC),
-        velocity_log_t_s=(np.asarray(velocity_log_ns, dtype=np.int64) - t0_ns
-                          ).astype(np.float64) * 1e-9,
-        custom_data=_custom_data(bag))
+        velocity_log_t_s=ns(logs, VELOCITY_TOPIC), custom_data=_custom_data(bag))
 
 
 def _load_yaml(text: str) -> Any:
@@ -615,8 +619,13 @@ def read_float64_topics(path: str | os.PathLike[str], topics: tuple[str, ...],
     for topic in (topics if required is None else required):
         if not times[topic]:
             raise BagError(f'{bag}: no {topic} messages (std_msgs/msg/Float64)')
-    return {t: ((np.asarray(times[t], dtype=np.int64) - t0_ns).astype(np.float64) * 1e-9,
-                np.asarray(values[t], dtype=np.float64)) for t in topics}
+    out = {}
+    for t in topics:  # in log order, also for a split bag listed out of order (see read_trip)
+        log = np.asarray(times[t], dtype=np.int64)
+        order = np.argsort(log, kind='stable')
+        out[t] = ((log[order] - t0_ns).astype(np.float64) * 1e-9,
+                  np.asarray(values[t], dtype=np.float64)[order])
+    return out
 
 
 def _float64_from_bulk(bag: Path, bulk: _Bulk, topics: tuple[str, ...],

@@ -255,3 +255,67 @@ def test_a_program_bug_is_not_reported_as_a_corrupt_bag(tmp_path: Path,
     with pytest.raises(BagError, match='corrupt or truncated') as info:
         bagio.read_trip(bag)
     assert str(bag) in str(info.value) and '\n' not in str(info.value)
+
+
+def _split_bag(path: Path, trip: TripData, edges_s: list[float], order: list[int]) -> None:
+    """``trip`` as a rosbag2 directory split into one MCAP file per time slice (``ros2 bag
+    record --max-bag-size``), ``metadata.yaml`` listing the files in ``order``."""
+    import yaml
+    path.mkdir()
+    infos = []
+    bounds = [-np.inf, *edges_s, np.inf]
+    for k in range(len(bounds) - 1):
+        def part(t: np.ndarray, v: np.ndarray, k: int = k) -> tuple[np.ndarray, np.ndarray]:
+            keep = (t >= bounds[k]) & (t < bounds[k + 1])
+            return t[keep], v[keep]
+        vt, vv = part(trip.velocity_t_s, trip.velocity_mps)
+        pt, pv = part(trip.power_t_s, trip.power_w)
+        tt, tv = part(trip.temperature_t_s, trip.temperature_c)
+        slice_ = TripData(velocity_t_s=vt, velocity_mps=vv, power_t_s=pt, power_w=pv,
+                          temperature_t_s=tt, temperature_c=tv, t0_ns=trip.t0_ns)
+        bagio.write_trip_bag(path / f'part{k}', slice_)
+        (path / f'part{k}' / 'bag.mcap').rename(path / f'trip_{k}.mcap')
+        infos.append(yaml.safe_load((path / f'part{k}' / 'metadata.yaml').read_text())[
+            'rosbag2_bagfile_information'])
+        shutil.rmtree(path / f'part{k}')
+    meta = dict(infos[0])
+    meta['relative_file_paths'] = [f'trip_{k}.mcap' for k in order]
+    meta['files'] = [{**infos[k]['files'][0], 'path': f'trip_{k}.mcap'} for k in order]
+    start = min(i['starting_time']['nanoseconds_since_epoch'] for i in infos)
+    meta['starting_time'] = {'nanoseconds_since_epoch': start}
+    meta['message_count'] = sum(i['message_count'] for i in infos)
+    counts: dict[str, int] = {}
+    for info in infos:
+        for item in info['topics_with_message_count']:
+            name = item['topic_metadata']['name']
+            counts[name] = counts.get(name, 0) + item['message_count']
+    meta['topics_with_message_count'] = [
+        {**item, 'message_count': counts[item['topic_metadata']['name']]}
+        for item in infos[0]['topics_with_message_count']]
+    (path / 'metadata.yaml').write_text(yaml.safe_dump({'rosbag2_bagfile_information': meta}))
+
+
+@pytest.mark.parametrize('order', [[0, 1, 2], [2, 0, 1], [2, 1, 0]])
+def test_split_bag_reads_in_log_order_whatever_order_metadata_lists(tmp_path: Path,
+                                                                    order: list[int]) -> None:
+    # rosbags reads a split bag file by file in the order of metadata.yaml's
+    # relative_file_paths; a list out of time order gave the messages out of log order, and
+    # diagnose on the bundled trip split in three, listed in reverse, found a road grade of
+    # -0.031..+0.021 instead of -0.041 (net error after 6.4 % instead of 3.4 %).
+    trip = _trip(300)
+    bag = tmp_path / 'split'
+    _split_bag(bag, trip, [10.0, 20.0], order)
+    got = bagio.read_trip(bag)
+    one = tmp_path / 'one'
+    bagio.write_trip_bag(one, TripData(velocity_t_s=trip.velocity_t_s,
+                                       velocity_mps=trip.velocity_mps,
+                                       power_t_s=trip.power_t_s, power_w=trip.power_w,
+                                       temperature_t_s=trip.temperature_t_s,
+                                       temperature_c=trip.temperature_c, t0_ns=T0_NS))
+    want = bagio.read_trip(one)
+    for name in ('velocity_t_s', 'velocity_mps', 'velocity_log_t_s', 'power_t_s', 'power_w',
+                 'temperature_t_s', 'temperature_c'):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    power = bagio.read_float64_topics(bag, (bagio.POWER_TOPIC,))[bagio.POWER_TOPIC]
+    np.testing.assert_array_equal(power[0], want.power_t_s)
+    np.testing.assert_array_equal(power[1], want.power_w)
