@@ -332,6 +332,7 @@ def test_the_bundled_trips_and_a_late_power_have_no_speed_fault(trip: Any, param
     for bag in ('reference_trip', 'second_trip'):
         report = replay_report(bagio.read_trip(ROOT / 'bags' / bag), params, bag=bag)
         assert report['speed_checks'] == {'negative_samples': 0, 'sign_inverted': False,
+                                          'stamp_offset_s': 0.0, 'stamp_steps': 0,
                                           'standstill_regen_s': 0.0,
                                           'standstill_regen_kwh': 0.0}
     status = _node_estimation_all(trip, params)
@@ -463,3 +464,120 @@ def test_regeneration_really_off_is_no_logger_fault() -> None:
     assert energy_checks(19.8 * kwh, 8.0 * kwh, 25.7 * kwh, 0.0).regen_missing is None
     # Some regeneration measured: no finding.
     assert energy_checks(19.8 * kwh, 8.0 * kwh, 27.7 * kwh, 1.0 * kwh, 0.3).regen_missing is None
+
+
+def _stepped(trip: Any, step_s: float, at_s: float = 1000.0) -> Any:
+    """The trip with the speed sensor's clock stepping by ``step_s`` at ``at_s``: the velocity
+    header stamps from there on, not their log times (the recorder's clock)."""
+    stamps = np.where(trip.velocity_log_t_s >= at_s, trip.velocity_t_s + step_s,
+                      trip.velocity_t_s)
+    return dataclasses.replace(trip, velocity_t_s=stamps)
+
+
+def _clock_notes(report: dict[str, Any]) -> list[str]:
+    return [n for n in report['notes'] if n.startswith('velocity header stamps step')]
+
+
+def test_stamp_clock_finds_steps_not_outliers_or_latency() -> None:
+    from busenergy_ros.core.plausibility import stamp_clock
+    rng = np.random.default_rng(5)
+    log = np.arange(2000) * 0.1
+    stamp = log - rng.uniform(0.0, 0.05, log.size)  # delivery latency
+    clock = stamp_clock(stamp, log)
+    assert clock is not None and clock.steps == () and abs(clock.offset_s) < 0.05
+    assert clock.note() is None
+    outlier = stamp.copy()
+    outlier[700] += 1e6  # one stamp far off: the estimator rejects it, no clock step
+    assert stamp_clock(outlier, log).steps == ()  # type: ignore[union-attr]
+    stepped = np.where(log >= 100.0, stamp - 2.0, stamp)
+    clock = stamp_clock(stepped, log)
+    assert clock is not None and len(clock.steps) == 1
+    assert clock.steps[0][0] == pytest.approx(100.0)
+    assert clock.steps[0][1] == pytest.approx(-2.0, abs=0.05)
+    assert stamp_clock(stamp[:30], log[:30]) is None  # too few to tell
+    assert stamp_clock(stamp, log[:-1]) is None
+
+
+@pytest.mark.parametrize('step_s', [-2.0, 3600.0])
+def test_a_step_of_the_speed_sensors_clock_is_named(trip: Any, params: Any,
+                                                    step_s: float) -> None:
+    # The velocity's header stamps stepping mid-trip against their log times (an NTP step or a
+    # time zone on the speed sensor). Back 2 s: 19 samples rejected and the rest paired 2 s off
+    # (RMSE 38.6 kW instead of 11.6) without a word, and diagnose learned a mass of -1933 kg
+    # (net error -8.7 % after instead of +8.0 % before). Forward 1 h: every later sample was
+    # rejected as stamped ahead, and the only note said the velocity covered part of the trip.
+    from busenergy_ros.tools.fleet import input_warnings
+    ok = replay_report(trip, params, bag='ok')
+    assert _clock_notes(ok) == [] and ok['speed_checks']['stamp_steps'] == 0
+    report = replay_report(_stepped(trip, step_s), params, bag='stepped')
+    notes = _clock_notes(report)
+    assert len(notes) == 1, report['notes']
+    assert notes[0].startswith(f'velocity header stamps step {step_s:+.4g} s against their log '
+                               'times at 1000 s')
+    assert report['speed_checks']['stamp_steps'] == 1
+    assert 'velocity_clock' in input_warnings(report)
+    if step_s > 0:
+        overlap = [n for n in report['notes'] if n.startswith('velocity and dc_power overlap')]
+        assert len(overlap) == 1
+        assert ('samples rejected: its header stamps step +3600 s against their log times at '
+                '1000 s') in overlap[0]
+
+
+def test_a_speed_sensor_clock_off_by_a_constant_is_named_not_the_power_clock(
+        trip: Any, params: Any) -> None:
+    # Header stamps 18 s behind their log times (a GPS-timed sensor, 18 leap seconds): the note
+    # said "correct the dc_power clock", whose log times are the recorder's and right.
+    report = replay_report(dataclasses.replace(trip, velocity_t_s=trip.velocity_t_s - 18.0),
+                           params, bag='gps')
+    notes = _checks(report)
+    assert len(notes) == 1, report['notes']
+    assert 'best paired 18.0' in notes[0]
+    assert notes[0].endswith('the velocity header stamps are 18 s behind their log times (the '
+                             "recorder's clock, which also times dc_power): correct the "
+                             "velocity sensor's clock")
+    assert report['speed_checks']['stamp_offset_s'] == pytest.approx(-18.0, abs=0.01)
+
+
+def _write_stamped_bag(path: Path, trip: Any) -> Path:
+    """``trip`` as a bag whose velocity header stamps are ``velocity_t_s`` and log times
+    ``velocity_log_t_s`` (``bagio.write_trip_bag`` stamps at the log time)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from busenergy_ros import cdr
+    events: list[tuple[int, int, bytes]] = []
+    for t, log, v in zip(trip.velocity_t_s.tolist(), trip.velocity_log_t_s.tolist(),
+                         trip.velocity_mps.tolist(), strict=True):
+        events.append((trip.t0_ns + round(log * 1e9), 0,
+                       bagio.encode_twist_stamped(trip.t0_ns + round(t * 1e9), v)))
+    for t, p in zip(trip.power_t_s.tolist(), trip.power_w.tolist(), strict=True):
+        events.append((trip.t0_ns + round(t * 1e9), 1, cdr.encode_float64(p)))
+    events.sort(key=lambda e: (e[0], e[1]))
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conns = [writer.add_connection(bagio.VELOCITY_TOPIC, bagio.TWIST_STAMPED,
+                                       typestore=bagio.typestore()),
+                 writer.add_connection(bagio.POWER_TOPIC, bagio.FLOAT64,
+                                       typestore=bagio.typestore())]
+        for log_ns, k, raw in events:
+            writer.write(conns[k], log_ns, raw)
+    return path
+
+
+def test_diagnose_and_learn_route_refuse_a_step_of_the_speed_sensors_clock(
+        trip: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from busenergy_ros.tools import diagnose, learn_route
+    bag = _write_stamped_bag(tmp_path / 'stepped', _stepped(trip, -2.0))
+    assert bagio.read_trip(bag).velocity_t_s[-1] == pytest.approx(trip.velocity_t_s[-1] - 2.0)
+    capsys.readouterr()
+    assert diagnose.main([str(bag), '--params', str(CONFIG), '--report',
+                          str(tmp_path / 'd.json')]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and 'velocity header stamps step -2 s' in err[0], err
+    assert 'not diagnosed: fix the logger first' in err[0]
+    assert not (tmp_path / 'd.json').exists()
+    assert learn_route.main([str(bag), str(ROOT / 'bags' / 'reference_trip'), '--params',
+                             str(CONFIG), '--out', str(tmp_path / 'lr'), '--quiet']) == 0
+    refused = json.loads((tmp_path / 'lr' / 'learn_route.json').read_text())['refused']
+    assert [r['bag'] for r in refused] == [str(bag)]
+    assert 'velocity header stamps step -2 s' in refused[0]['reason']

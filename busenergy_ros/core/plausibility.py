@@ -498,6 +498,68 @@ def standstill_regen_note(seconds: float, energy_j: float) -> str:
             'clocks apart?')
 
 
+#: The velocity's header stamp against its log time (the recorder's clock): an offset that
+#: changes by this much or more is a clock step [s] (a recorder's delivery latency and its jitter
+#: stay far below it; an estimator.power_lag_s of 1 s is already a large delay).
+STAMP_STEP_S = 1.0
+#: A step counts when the offset holds for this many samples on both sides of it (one stamp far
+#: off the others is an outlier, which the estimator rejects on its own).
+STAMP_STEP_SAMPLES = 20
+#: A constant offset of the stamps from their log times counts from this size on [s].
+STAMP_OFFSET_S = 1.0
+
+
+@dataclass(frozen=True)
+class StampClock:
+    """How the velocity's header stamps run against their log times (the recorder's clock,
+    which also stamps every ``Float64`` sample, the DC power's among them).
+
+    Attributes:
+        offset_s: Median of stamp minus log time over the trip [s] (negative: stamps behind).
+        steps: ``(log time [s], change of the offset [s])`` of each step of the offset by
+            :data:`STAMP_STEP_S` or more that holds :data:`STAMP_STEP_SAMPLES` samples on both
+            sides, in log order.
+    """
+
+    offset_s: float
+    steps: tuple[tuple[float, float], ...]
+
+    def note(self) -> str | None:
+        """The note for a step (None without one)."""
+        if not self.steps:
+            return None
+        t, delta = self.steps[0]
+        more = f' and {len(self.steps) - 1} more time(s)' if len(self.steps) > 1 else ''
+        return (f'velocity header stamps step {delta:+.4g} s against their log times at '
+                f'{t:.0f} s{more}: the velocity sensor\'s clock stepped (NTP, a time zone)? '
+                'speed and dc_power are paired off by it from there on')
+
+
+def stamp_clock(stamp_t_s: FloatArray, log_t_s: FloatArray) -> StampClock | None:
+    """:class:`StampClock` of the velocity's stamps and log times (same length, log order);
+    None without :data:`STAMP_STEP_SAMPLES` finite pairs on both sides of a possible step."""
+    stamp = np.asarray(stamp_t_s, dtype=np.float64)
+    log = np.asarray(log_t_s, dtype=np.float64)
+    if stamp.shape != log.shape:
+        return None
+    d = stamp - log
+    ok = np.isfinite(d)
+    d, log = d[ok], log[ok]
+    if len(d) < 2 * STAMP_STEP_SAMPLES:
+        return None
+    jumps = (np.flatnonzero(np.abs(np.diff(d)) >= STAMP_STEP_S) + 1).tolist()
+    bounds = [0, *jumps, len(d)]
+    runs = [(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+            if b - a >= STAMP_STEP_SAMPLES]  # shorter runs are outliers
+    steps = []
+    level = [median(d[a:b]) for a, b in runs]
+    for k in range(1, len(runs)):
+        delta = level[k] - level[k - 1]
+        if abs(delta) >= STAMP_STEP_S:
+            steps.append((float(log[runs[k][0]]), float(delta)))
+    return StampClock(median(d), tuple(steps))
+
+
 def median(x: FloatArray) -> float:
     """``np.median`` of a non-empty 1-D array, the same number (NaN if any is NaN).
 

@@ -42,10 +42,11 @@ from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
 from busenergy_ros.core.estimator import SampleResult, accept_speed_samples, nearest_samples
 from busenergy_ros.core.live import LiveEstimator
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
-from busenergy_ros.core.plausibility import (MAX_POWER_LAG_S, STANDSTILL_REGEN_MIN_S,
-                                            lag_check, median, route_note, route_stop_match,
+from busenergy_ros.core.plausibility import (MAX_POWER_LAG_S, STAMP_OFFSET_S, STAMP_STEP_S,
+                                            STANDSTILL_REGEN_MIN_S, StampClock, lag_check,
+                                            median, route_note, route_stop_match,
                                             speed_sign_check, speed_unit, speed_unit_scale,
-                                            split_checks, standstill_positions,
+                                            split_checks, stamp_clock, standstill_positions,
                                             standstill_regen, standstill_regen_note)
 from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
@@ -111,6 +112,8 @@ class ReplayResult:
     # Every velocity sample of the trip as read (stamps and speeds), for the speed checks.
     velocity_raw_t_s: FloatArray = field(default_factory=lambda: np.empty(0))
     velocity_raw_mps: FloatArray = field(default_factory=lambda: np.empty(0))
+    # Their log times (empty when the trip has none), for the stamps' clock check.
+    velocity_raw_log_t_s: FloatArray = field(default_factory=lambda: np.empty(0))
     _raw_accepted: npt.NDArray[np.bool_] | None = field(default=None, init=False, repr=False,
                                                         compare=False)
 
@@ -123,11 +126,23 @@ class ReplayResult:
                                                       self.live.estimator.settings)
         return self._raw_accepted
 
+    def stamp_clock(self) -> StampClock | None:
+        """How the velocity's header stamps run against their log times (None without log
+        times, :func:`~busenergy_ros.core.plausibility.stamp_clock`)."""
+        return stamp_clock(self.velocity_raw_t_s, self.velocity_raw_log_t_s)
+
     @property
     def duration_s(self) -> float:
         """Span of the accepted speed samples [s]."""
         t = self.sample_t_s if len(self.sample_t_s) == len(self.t_s) else self.t_s
         return float(t[-1] - t[0]) if len(t) > 1 else 0.0
+
+
+def _velocity_log_t_s(trip: TripSignals) -> FloatArray:
+    log_t = getattr(trip, 'velocity_log_t_s', None)
+    if log_t is None or len(log_t) != len(trip.velocity_t_s):
+        return np.empty(0)
+    return np.asarray(log_t, dtype=np.float64)
 
 
 def merged_order(trip: TripSignals) -> tuple[npt.NDArray[np.int8], npt.NDArray[np.intp],
@@ -263,7 +278,8 @@ def run_replay(trip: TripSignals, settings: Settings,
                         has_power, notes, etg_lower_j=a['etg_lo'], etg_upper_j=a['etg_hi'],
                         sample_t_s=a['ts'], power_w=a['pw_v'],
                         velocity_raw_t_s=np.asarray(trip.velocity_t_s, dtype=np.float64),
-                        velocity_raw_mps=np.asarray(trip.velocity_mps, dtype=np.float64))
+                        velocity_raw_mps=np.asarray(trip.velocity_mps, dtype=np.float64),
+                        velocity_raw_log_t_s=_velocity_log_t_s(trip))
 
 
 def _pct(predicted: float, measured: float) -> float | None:
@@ -597,6 +613,7 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
                      f'{energy.scale:.2f}; CONTRACT: m/s)']
     # A lag means something only for a power with the right sign and unit.
     lag_counts = lag is not None and lag.significant and not notes
+    clock = result.stamp_clock()
     if lag is not None and lag_counts:
         configured = est.settings.power_lag_s
         when = 'later' if lag.lag_s > 0.0 else 'earlier'
@@ -604,6 +621,15 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
         fix = (f'set estimator.power_lag_s {total:g}' if abs(total) <= MAX_POWER_LAG_S else
                f'correct the dc_power clock (estimator.power_lag_s covers '
                f'+-{MAX_POWER_LAG_S:g} s)')
+        if (clock is not None and not clock.steps and abs(clock.offset_s) >= STAMP_OFFSET_S
+                and abs(lag.lag_s + clock.offset_s) < STAMP_STEP_S):
+            # The velocity's own stamps are that far off their log times (the recorder's
+            # clock, which stamps the power too): the speed sensor's clock is the one off.
+            side = 'behind' if clock.offset_s < 0.0 else 'ahead of'
+            fix = (f'the velocity header stamps are {abs(clock.offset_s):.3g} s {side} their '
+                   'log times (the recorder\'s clock, which also times dc_power): correct the '
+                   'velocity sensor\'s clock' + (f' or set estimator.power_lag_s {total:g}'
+                                                 if abs(total) <= MAX_POWER_LAG_S else ''))
         rmse = (f'RMSE {lag.rmse_kw:.1f} -> {lag.rmse_at_lag_kw:.1f} kW'
                 if math.isfinite(lag.rmse_kw) else
                 f'RMSE {lag.rmse_at_lag_kw:.1f} kW there, no overlap without it')
@@ -626,10 +652,15 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
         elif overlap < MIN_OVERLAP_SHARE * (tp1 - tp0):
             # The mirror case: the speed stopped early or started late (its logger or sensor
             # failed) while the power kept coming; the report's duration is the speed's.
+            why = 'velocity covers only part of the trip'
+            rejected = est.counters.velocity_rejected
+            if clock is not None and clock.steps and rejected:
+                t_step, delta = clock.steps[0]
+                why += (f' ({rejected} samples rejected: its header stamps step {delta:+.4g} s '
+                        f'against their log times at {t_step:.0f} s)')
             notes.append(f'velocity and dc_power overlap for {overlap:.0f} of {tp1 - tp0:.0f} s '
                          f'of dc_power (velocity {tv0:.0f}..{tv1:.0f} s, dc_power '
-                         f'{tp0:.0f}..{tp1:.0f} s): velocity covers only part of the trip; only '
-                         'the overlap is compared')
+                         f'{tp0:.0f}..{tp1:.0f} s): {why}; only the overlap is compared')
     block = {
         'energy_scale': None if energy is None else energy.scale,
         'sign_inverted': None if energy is None else energy.sign_inverted,
@@ -647,7 +678,9 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
 def speed_checks(result: ReplayResult, power_notes: list[str]
                  ) -> tuple[dict[str, Any], list[str]]:
     """The report's ``speed_checks`` block and its notes: a velocity logged with the sign
-    inverted, a measured power that regenerates while the speed reads standstill
+    inverted, header stamps that step against their log times (a clock step of the speed
+    sensor, :func:`~busenergy_ros.core.plausibility.stamp_clock`), a measured power that
+    regenerates while the speed reads standstill
     (:func:`~busenergy_ros.core.plausibility.standstill_regen`; its note only when the power
     checks found nothing, whose causes -- a clock offset, a sign -- come first)."""
     settings = result.live.estimator.settings
@@ -655,6 +688,10 @@ def speed_checks(result: ReplayResult, power_notes: list[str]
     n_negative, sign_note = speed_sign_check(t, v, settings.negative_speed_tolerance_mps)
     inverted = sign_note is not None
     notes = [sign_note] if sign_note is not None else []
+    clock = result.stamp_clock()
+    clock_note = None if clock is None else clock.note()
+    if clock_note is not None:
+        notes.append(clock_note)
     regen_s: float | None = None
     regen_j: float | None = None
     if result.has_power and len(t):
@@ -664,6 +701,8 @@ def speed_checks(result: ReplayResult, power_notes: list[str]
         if regen_s >= STANDSTILL_REGEN_MIN_S and not power_notes and not inverted:
             notes.append(standstill_regen_note(regen_s, regen_j))
     block = {'negative_samples': n_negative, 'sign_inverted': inverted,
+             'stamp_offset_s': None if clock is None else clock.offset_s,
+             'stamp_steps': None if clock is None else len(clock.steps),
              'standstill_regen_s': regen_s,
              'standstill_regen_kwh': None if regen_j is None else regen_j / J_PER_KWH}
     return block, notes
@@ -1090,7 +1129,8 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
                         etg_lower_j=np.asarray(etg_lo), etg_upper_j=np.asarray(etg_hi),
                         sample_t_s=pred.t_s, power_w=ppa,
                         velocity_raw_t_s=np.asarray(trip.velocity_t_s, dtype=np.float64),
-                        velocity_raw_mps=np.asarray(trip.velocity_mps, dtype=np.float64))
+                        velocity_raw_mps=np.asarray(trip.velocity_mps, dtype=np.float64),
+                        velocity_raw_log_t_s=_velocity_log_t_s(trip))
 
 
 class UnusableTripError(ValueError):

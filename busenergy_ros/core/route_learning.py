@@ -66,8 +66,9 @@ from busenergy_ros.core.plausibility import (ROUTE_MIN_STOP_SHARE, ROUTE_STANDST
                                             arange_within_runs, covered_by_power,
                                             energy_checks, median,
                                             route_stop_match,
-                                            speed_sign_check, standstill_regen,
-                                            standstill_regen_note, standstills)
+                                            speed_sign_check, stamp_clock,
+                                            standstill_regen, standstill_regen_note,
+                                            standstills)
 from busenergy_ros.core.replay import TripSignals
 from busenergy_ros.core.route import Route
 
@@ -219,6 +220,12 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
     _, sign_note = speed_sign_check(t_all, v_all, settings.negative_speed_tolerance_mps)
     if sign_note is not None:
         raise LearnError(f'{name}: {sign_note}')
+    # A step of the speed sensor's clock pairs speed and power off by it (replay's note).
+    log_t = getattr(trip, 'velocity_log_t_s', None)
+    clock = None if log_t is None else stamp_clock(t_all, log_t)
+    clock_note = None if clock is None else clock.note()
+    if clock_note is not None:
+        raise LearnError(f'{name}: {clock_note}')
     t, v = t_all[ok], np.maximum(v_all[ok], 0.0)
     if len(t) < 10:
         raise LearnError(f'{name}: fewer than 10 usable speed samples')

@@ -341,7 +341,8 @@ def input_warnings(report: Mapping[str, Any]) -> list[str]:
     """Short codes of the replay report's input checks that failed: ``dc_power_sign``,
     ``dc_power_unit``, ``velocity_unit``, ``dc_power_never_negative`` (logged as a magnitude or
     clipped at 0), ``dc_power_lag`` (``power_checks``), ``velocity_sign``, ``velocity_stuck``
-    (``speed_checks``: negative, or standstill while the power regenerates),
+    (``speed_checks``: negative, or standstill while the power regenerates), ``velocity_clock``
+    (``speed_checks``: the header stamps step against their log times),
     ``route_mismatch`` (``route_checks``: the stops of the other direction or another route),
     ``input_rates`` (``sampling``)."""
     from busenergy_ros.core.plausibility import STANDSTILL_REGEN_MIN_S, off_by_unit
@@ -360,6 +361,8 @@ def input_warnings(report: Mapping[str, Any]) -> list[str]:
         codes.append('dc_power_never_negative')
     if checks.get('lag_significant'):
         codes.append('dc_power_lag')
+    if speed.get('stamp_steps'):
+        codes.append('velocity_clock')
     if speed.get('sign_inverted'):
         codes.append('velocity_sign')
     elif (speed.get('standstill_regen_s') or 0.0) >= STANDSTILL_REGEN_MIN_S and not codes:
