@@ -89,6 +89,27 @@ def test_a_speed_in_another_unit_is_named_instead_of_the_power(trip: Any, params
     assert len(notes) == 1 and notes[0].startswith(f'velocity looks logged in {unit}'), notes
 
 
+@pytest.mark.parametrize(('unit', 'per_mps', 'scale'), [('km/h', 3.6, 1.09e-4),
+                                                         ('mph', 2.23694, 2.49e-4)])
+def test_a_speed_and_a_power_both_in_other_units_are_both_named(
+        trip: Any, params: Any, unit: str, per_mps: float, scale: float) -> None:
+    # A logger writing kW and km/h: the energy scale (1e-4) is neither a unit prefix nor a speed
+    # unit alone, and the note said only "a unit or scale error?" without naming either.
+    report = replay_report(dataclasses.replace(trip, velocity_mps=trip.velocity_mps * per_mps,
+                                               power_w=trip.power_w / 1e3), params, bag=unit)
+    block = report['power_checks']
+    assert block['energy_scale'] == pytest.approx(scale, rel=0.05)
+    assert block['speed_unit_hint'] == unit and block['unit_hint'] == 'kW'
+    # As logged (the power in kW) the energy scale read in that unit is 1e-3 (SYNTHETIC: 1.02e-3).
+    assert block['energy_scale_in_speed_unit'] == pytest.approx(1e-3, rel=0.1)
+    notes = [n for n in report['notes'] if unit in n or 'dc_power' in n]
+    assert len(notes) == 1 and notes[0].startswith(
+        f'velocity looks logged in {unit} and dc_power in kW: read as {unit} and kW, the '
+        'predicted energy matches the measured (scale '), notes
+    from busenergy_ros.tools.fleet import input_warnings
+    assert input_warnings(report) == ['velocity_unit', 'dc_power_unit']
+
+
 def test_a_factor_that_is_no_unit_is_not_named(trip: Any, params: Any) -> None:
     double = replay_report(dataclasses.replace(trip, velocity_mps=trip.velocity_mps * 2.0),
                            params, bag='double')

@@ -13,7 +13,7 @@ sensor's convention, and name the likely cause:
   the measured energy is a power of 1000 off the predicted -> a unit prefix (kW, MW, mW).
 - :func:`speed_unit` (offline): when the energy is off by 2.5x or more and no unit prefix of
   the power explains it, the prediction with the speed read as km/h or mph: a match names the
-  velocity's unit instead.
+  velocity's unit instead, and the power's prefix too when it is a power of 1000 off as well.
 - :func:`lag_check` (offline, ``replay``): the shift of the measured power against the
   prediction that minimises the RMSE, from a coarse then a fine grid; when it is at least
   :data:`MIN_LAG_S` and lowers the RMSE by :data:`MIN_LAG_GAIN`, the note names
@@ -88,6 +88,8 @@ MAX_POWER_LAG_S = 5.0
 #: and the physics the model lacks stay well inside it).
 PREFIX_TOLERANCE = 2.0
 _PREFIX = {3: 'kW', 6: 'MW', 9: 'GW', -3: 'mW', -6: 'uW'}
+#: W per unit of each prefix (a value logged in kW is this many times too small).
+_PREFIX_FACTOR = {name: 10.0 ** k for k, name in _PREFIX.items()}
 
 
 @dataclass(frozen=True)
@@ -257,21 +259,64 @@ def speed_unit_scale(power_w: Callable[[FloatArray, FloatArray], FloatArray],
     return (meas_discharged_j + meas_regenerated_j) / total
 
 
+@dataclass(frozen=True)
+class SpeedUnit:
+    """The unit the speed looks logged in, and the power's with it.
+
+    Attributes:
+        unit: The speed's unit, from :data:`SPEED_UNITS` (``'km/h'``, ``'mph'``).
+        scale: Measured / predicted energy with the speed read in ``unit`` [-] (as logged:
+            with the power in kW too, about 0.001).
+        power_unit: The power's unit prefix (``'kW'`` etc., as :func:`unit_prefix` names it)
+            when the power is off by a power of 1000 as well, else None (in W).
+    """
+
+    unit: str
+    scale: float
+    power_unit: str | None = None
+
+    @property
+    def residual(self) -> float:
+        """``scale`` with the power read in ``power_unit``: about 1 when both units fit."""
+        return self.scale * (1.0 if self.power_unit is None else _PREFIX_FACTOR[self.power_unit])
+
+    def note(self, energy_scale: float) -> str:
+        """The report's note (``energy_scale``: the measured / predicted energy as logged)."""
+        if self.power_unit is None:
+            return (f'velocity looks logged in {self.unit}: read as {self.unit}, the predicted '
+                    f'energy matches the measured (scale {self.residual:.2f} instead of '
+                    f'{energy_scale:.2f}; CONTRACT: m/s)')
+        return (f'velocity looks logged in {self.unit} and dc_power in {self.power_unit}: read '
+                f'as {self.unit} and {self.power_unit}, the predicted energy matches the '
+                f'measured (scale {self.residual:.2f} instead of {energy_scale:.3g}; CONTRACT: '
+                'm/s and W)')
+
+
 def speed_unit(check: EnergyCheck, scale_in: Callable[[float], float | None]
-               ) -> tuple[str, float] | None:
-    """The unit of :data:`SPEED_UNITS` the speed looks logged in, and the energy scale with it
-    (``scale_in(per_mps)``: :func:`speed_unit_scale` of the trip); None when the energy scale
-    is within :data:`SPEED_CHECK_FACTOR`, the power is sign-inverted or a unit prefix of the
-    power explains it, or no unit brings the scale within :data:`SPEED_MATCH` of 1."""
+               ) -> SpeedUnit | None:
+    """The unit of :data:`SPEED_UNITS` the speed looks logged in (``scale_in(per_mps)``:
+    :func:`speed_unit_scale` of the trip), and the power's unit prefix when it is off by a
+    power of 1000 as well (a logger that writes kW and km/h: the energy scale, about 1e-4, is
+    neither a prefix nor a speed unit alone, and both had gone unnamed). None when the energy
+    scale is within :data:`SPEED_CHECK_FACTOR`, the power is sign-inverted or a unit prefix of
+    the power explains it alone (within :data:`PREFIX_TOLERANCE`: these speed units move the
+    energy by 4 and 9 times, so they cannot hide behind it), or no unit brings the scale within
+    :data:`SPEED_MATCH` of 1, or of a power of 1000."""
     if (check.sign_inverted or check.unit_hint is not None
             or 1.0 / SPEED_CHECK_FACTOR <= check.scale <= SPEED_CHECK_FACTOR):
         return None
-    best: tuple[str, float] | None = None
+    best: SpeedUnit | None = None
     for unit, per_mps in SPEED_UNITS:
         scale = scale_in(per_mps)
-        if scale is not None and 1.0 / SPEED_MATCH <= scale <= SPEED_MATCH and (
-                best is None or abs(math.log(scale)) < abs(math.log(best[1]))):
-            best = (unit, scale)
+        if scale is None or not (scale > 0.0 and math.isfinite(scale)):
+            continue
+        k = 3 * round(math.log10(1.0 / scale) / 3)  # the nearest power of 1000
+        if k != 0 and k not in _PREFIX:
+            continue
+        found = SpeedUnit(unit, scale, _PREFIX[k] if k else None)
+        if 1.0 / SPEED_MATCH <= found.residual <= SPEED_MATCH and (
+                best is None or abs(math.log(found.residual)) < abs(math.log(best.residual))):
+            best = found
     return best
 
 

@@ -608,9 +608,7 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
             lambda v, a: model.power_w(v, a, grade, rho), result.t_s, result.speed_mps[:n],
             result.accel_mps2[:n], per_mps, est.settings.max_gap_s, result.power_t_s, md, mr))
         if unit is not None:
-            notes = [f'velocity looks logged in {unit[0]}: read as {unit[0]}, the predicted '
-                     f'energy matches the measured (scale {unit[1]:.2f} instead of '
-                     f'{energy.scale:.2f}; CONTRACT: m/s)']
+            notes = [unit.note(energy.scale)]
     # A lag means something only for a power with the right sign and unit.
     lag_counts = lag is not None and lag.significant and not notes
     clock = result.stamp_clock()
@@ -664,10 +662,12 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
     block = {
         'energy_scale': None if energy is None else energy.scale,
         'sign_inverted': None if energy is None else energy.sign_inverted,
-        'unit_hint': None if energy is None else energy.unit_hint,
+        # The power's unit prefix alone, or the one found with the speed's unit.
+        'unit_hint': (None if energy is None else
+                      energy.unit_hint if unit is None else unit.power_unit),
         'regen_missing': None if energy is None else energy.regen_missing,
-        'speed_unit_hint': None if unit is None else unit[0],
-        'energy_scale_in_speed_unit': None if unit is None else unit[1],
+        'speed_unit_hint': None if unit is None else unit.unit,
+        'energy_scale_in_speed_unit': None if unit is None else unit.scale,
         'best_lag_s': None if lag is None else lag.lag_s,
         'rmse_at_best_lag_kw': None if lag is None else lag.rmse_at_lag_kw,
         'lag_significant': None if lag is None else lag_counts,

@@ -353,9 +353,12 @@ def input_warnings(report: Mapping[str, Any]) -> list[str]:
     codes = []
     if checks.get('sign_inverted'):
         codes.append('dc_power_sign')
-    if checks.get('speed_unit_hint'):
+    speed_unit = bool(checks.get('speed_unit_hint'))
+    if speed_unit:
         codes.append('velocity_unit')
-    elif checks.get('unit_hint') or (scale is not None and off_by_unit(scale)):
+    # A speed unit explains an energy off by a factor; a prefix found with it is the power's.
+    if checks.get('unit_hint') or (not speed_unit and scale is not None
+                                   and off_by_unit(scale)):
         codes.append('dc_power_unit')
     if checks.get('regen_missing'):
         codes.append('dc_power_never_negative')
