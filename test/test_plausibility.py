@@ -420,13 +420,17 @@ def test_a_route_of_the_other_direction_is_named(trip: Any, params: Any, tmp_pat
     ok = replay_report(trip, params, bag='ok')
     # SYNTHETIC reference trip: it stands at all 24 declared stops (and at lights).
     assert ok['route_checks'] == {'declared_stops': 24, 'stood_at_declared_stops': 24,
-                                  'stood_at_reversed_stops': 6, 'fits': True}
+                                  'stood_at_reversed_stops': 6, 'fits': True,
+                                  'max_position_m': pytest.approx(11199.6, abs=0.1),
+                                  'beyond_route_end_at_s': None}
     rev = tmp_path / 'reversed.csv'
     params.route.route.reversed().to_csv(rev)
     wrong = load_settings(CONFIG, overrides={'route_file': str(rev)})
     report = replay_report(trip, wrong, bag='reversed')
     assert report['route_checks'] == {'declared_stops': 24, 'stood_at_declared_stops': 6,
-                                      'stood_at_reversed_stops': 24, 'fits': False}
+                                      'stood_at_reversed_stops': 24, 'fits': False,
+                                      'max_position_m': pytest.approx(11199.6, abs=0.1),
+                                      'beyond_route_end_at_s': None}
     notes = [n for n in report['notes'] if n.startswith('route looks driven in the other')]
     assert 'stood at 24 of the route\'s 24 stops counted from its end, at 6' in notes[0]
     assert len(notes) == 1 and 'the route file of the opposite direction?' in notes[0]
@@ -447,6 +451,60 @@ def test_a_route_of_the_other_direction_is_named(trip: Any, params: Any, tmp_pat
     err = capsys.readouterr().err.strip()
     assert err.startswith('diagnose:') and '\n' not in err
     assert 'route looks driven in the other direction' in err and not out.exists()
+
+
+def _laps(trip: Any, n: int) -> Any:
+    """``n`` copies of the trip one after the other (0.1 s apart): a service day never reset."""
+    end = max(float(trip.velocity_t_s[-1]), float(trip.power_t_s[-1])) + 0.1
+    fields = {}
+    for name, value in (('velocity', 'velocity_mps'), ('power', 'power_w'),
+                        ('temperature', 'temperature_c'), ('pressure', 'pressure_pa'),
+                        ('humidity', 'humidity_rel')):
+        t = getattr(trip, f'{name}_t_s')
+        fields[f'{name}_t_s'] = np.concatenate([t + k * end for k in range(n)])
+        fields[value] = np.tile(getattr(trip, value), n)
+    fields['velocity_log_t_s'] = fields['velocity_t_s'].copy()
+    return dataclasses.replace(trip, **fields)
+
+
+def test_a_bag_of_several_trips_on_a_one_lap_route_is_named(
+        trip: Any, params: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Two laps of the reference trip with its one-lap route: the node warned (diagnostics
+    # 'energy to go'), replay reported energy-to-go figures against the route's end without a
+    # word (on ten laps: an error of 49 % of the trip, band coverage 0).
+    two = _laps(trip, 2)
+    report = replay_report(two, params, bag='two laps')
+    block = report['route_checks']
+    assert block['fits'] is True  # it did stand at every stop, twice
+    assert block['max_position_m'] == pytest.approx(2 * 11199.6, abs=1.0)
+    # 11.2 km and 2 % + 50 m: past 11.474 km, 2167 s + the first minute of the second lap.
+    assert 2168.0 < block['beyond_route_end_at_s'] < 2300.0
+    notes = [n for n in report['notes'] if 'route end' in n]
+    assert len(notes) == 1 and notes[0].startswith(
+        "position beyond the route end (wrong route or the trip was not reset): it passes the "
+        "route's 11.2 km at 22"), notes
+    assert notes[0].endswith('energy to go is not meaningful past the route end (49 % of its '
+                             '1 Hz points)'), notes
+    assert score(run_replay(two, params), 'two laps')['route_checks'] == block
+    from busenergy_ros.tools.fleet import input_warnings
+    assert input_warnings(report) == ['beyond_route_end']
+    # The node's diagnostics by the same rule (Route.end_limit_m).
+    live = LiveEstimator(params)
+    for t, v in zip(two.velocity_t_s.tolist(), two.velocity_mps.tolist(), strict=True):
+        live.on_velocity(t, v)
+    assert 'position beyond the route end' in live.task_statuses(
+        float(two.velocity_t_s[-1]))['energy to go'].message
+    # diagnose refuses it: past the route's end its grade is no road's (it learned a tailwind
+    # of 5.2 m/s from the ten laps instead of the downhill).
+    bag = tmp_path / 'two_laps'
+    bagio.write_trip_bag(bag, two)
+    out = tmp_path / 'd.json'
+    from busenergy_ros.tools.diagnose import main as diagnose_main
+    assert diagnose_main([str(bag), '--params', str(CONFIG), '--report', str(out),
+                          '--quiet']) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith('diagnose:') and '\n' not in err
+    assert 'position beyond the route end' in err and not out.exists()
 
 
 # ---- a power that never regenerates: logged as a magnitude, or clipped at 0 ------------------

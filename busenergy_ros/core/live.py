@@ -1022,7 +1022,7 @@ class LiveEstimator:
         else:
             length = self.route.length_m
             gv['route_length_m'] = _fmt(length)
-            if est.position_m > 1.02 * length + 50.0:
+            if est.position_m > self.route.end_limit_m:
                 etg_task.add(WARN, 'position beyond the route end (wrong route or the trip '
                                    'was not reset)')
         gv['route_file'] = self.route_source

@@ -710,11 +710,13 @@ def speed_checks(result: ReplayResult, power_notes: list[str]
 
 def route_checks(result: ReplayResult, input_notes: list[str] | None = None
                  ) -> tuple[dict[str, Any] | None, list[str]]:
-    """The report's ``route_checks`` block and its note: did the bus stand at the route's
+    """The report's ``route_checks`` block and its notes: did the bus stand at the route's
     declared stops, or at the stops counted from the route's end (the route of the other
     direction)? None without a route (:func:`~busenergy_ros.core.plausibility.route_note`).
-    No note (``fits`` stays true) when ``input_notes`` already name a fault of the speed or
-    the power, which comes first (a speed in km/h puts every standstill elsewhere)."""
+    And did the position along the route pass its end (:func:`route_end_note`)? No notes
+    (``fits`` stays true) when ``input_notes`` already name a fault of the speed or the power,
+    which comes first (a speed in km/h puts every standstill elsewhere and the route's end
+    at a third of the trip)."""
     route = result.live.route
     if route is None or not len(result.velocity_raw_t_s):
         return None, []
@@ -726,9 +728,33 @@ def route_checks(result: ReplayResult, input_notes: list[str] | None = None
     inner, hits, hits_reversed = route_stop_match(route.stops[0], route.length_m, stood)
     note = None if input_notes else route_note(inner, hits, hits_reversed, distance,
                                                 route.length_m)
+    past = np.flatnonzero(result.position_m > route.end_limit_m)
+    beyond_at = float(result.t_s[past[0]]) if len(past) and not input_notes else None
     block = {'declared_stops': inner, 'stood_at_declared_stops': hits,
-             'stood_at_reversed_stops': hits_reversed, 'fits': note is None}
-    return block, [] if note is None else [note]
+             'stood_at_reversed_stops': hits_reversed, 'fits': note is None,
+             'max_position_m': (float(np.max(result.position_m)) if len(result.position_m)
+                                else None),
+             'beyond_route_end_at_s': beyond_at}
+    notes = [] if note is None else [note]
+    if beyond_at is not None:
+        notes.append(route_end_note(result, route, beyond_at))
+    return block, notes
+
+
+def route_end_note(result: ReplayResult, route: Route, beyond_at_s: float) -> str:
+    """The note for a position along the route past its end (:attr:`Route.end_limit_m`) from
+    ``beyond_at_s`` on: the node's WARN in its diagnostics (``energy to go``), and what it
+    means for the report's figures. Energy to go is the prediction to the *route's* end against
+    the measured energy to the end of the *bag*: with several trips in one bag (a service day
+    never reset) or the wrong route, it is compared with energy the route does not hold (on ten
+    laps of the SYNTHETIC reference route read as one: 49 % of the trip, band coverage 0)."""
+    etg_t = result.etg_t_s
+    share = (f' ({100.0 * float(np.mean(etg_t >= beyond_at_s)):.0f} % of its 1 Hz points)'
+             if len(etg_t) else '')
+    return (f'position beyond the route end (wrong route or the trip was not reset): it passes '
+            f'the route\'s {route.length_m / 1e3:.3g} km at {beyond_at_s:.0f} s and reaches '
+            f'{float(np.max(result.position_m)) / 1e3:.4g} km (several trips in one bag?); '
+            f'energy to go is not meaningful past the route end{share}')
 
 
 def score(result: ReplayResult, bag: str) -> dict[str, Any]:

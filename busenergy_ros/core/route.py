@@ -34,6 +34,11 @@ FloatArray = npt.NDArray[np.float64]
 
 ROUTE_HEADER = ('s_m', 'elevation_m', 'speed_limit_mps', 'stop_dwell_s')
 GRADE_GRID_STEP_M = 5.0
+#: A position counts as beyond the route's end past this share of its length plus
+#: END_MARGIN_M: the odometry's scale error (per mille) and a bus pulling up past the terminal
+#: stop stay inside, a second lap of a bag that holds several trips does not.
+END_MARGIN_SHARE = 0.02
+END_MARGIN_M = 50.0
 
 
 class RouteError(ValueError):
@@ -99,6 +104,13 @@ class Route:
     def length_m(self) -> float:
         """Length of the route [m]."""
         return float(self.s_m[-1])
+
+    @property
+    def end_limit_m(self) -> float:
+        """Position [m] beyond which a trip has left the route (:data:`END_MARGIN_SHARE`):
+        the wrong route, or a trip that was not reset (a bag of several trips). The node warns
+        of it and ``replay`` notes it, by this one rule; energy to go means nothing there."""
+        return (1.0 + END_MARGIN_SHARE) * self.length_m + END_MARGIN_M
 
     def _build_grade(self) -> None:
         n = int(math.ceil(self.length_m / GRADE_GRID_STEP_M)) + 1

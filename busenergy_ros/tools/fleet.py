@@ -344,6 +344,8 @@ def input_warnings(report: Mapping[str, Any]) -> list[str]:
     (``speed_checks``: negative, or standstill while the power regenerates), ``velocity_clock``
     (``speed_checks``: the header stamps step against their log times),
     ``route_mismatch`` (``route_checks``: the stops of the other direction or another route),
+    ``beyond_route_end`` (``route_checks``: the position passed the route's end: the wrong
+    route, or several trips in one bag),
     ``input_rates`` (``sampling``)."""
     from busenergy_ros.core.plausibility import STANDSTILL_REGEN_MIN_S, off_by_unit
     checks = report.get('power_checks') or {}
@@ -370,8 +372,11 @@ def input_warnings(report: Mapping[str, Any]) -> list[str]:
         codes.append('velocity_sign')
     elif (speed.get('standstill_regen_s') or 0.0) >= STANDSTILL_REGEN_MIN_S and not codes:
         codes.append('velocity_stuck')  # as the note: only when the power checks passed
-    if (report.get('route_checks') or {}).get('fits') is False:
+    route = report.get('route_checks') or {}
+    if route.get('fits') is False:
         codes.append('route_mismatch')
+    if route.get('beyond_route_end_at_s') is not None:
+        codes.append('beyond_route_end')
     if sampling.get('fits') is False:
         codes.append('input_rates')
     return codes
