@@ -83,6 +83,56 @@ def test_regen_speed_cut_and_torque_limit() -> None:
     assert both(m2, 5.0, -3.0) == pytest.approx(-1000.0 * 100.0 * 0.8)
 
 
+def test_regen_fade_scales_the_torque_limit_between_the_two_speeds() -> None:
+    """The low-speed fade: between regen_min_speed_mps (1.0) and regen_fade_speed_mps (2.5)
+    the regenerating torque limit is the curve times (V - 1.0) / 1.5; the friction brakes take
+    the rest. Hand values at 1.75 m/s (half the limit) for a braking beyond it."""
+    m = const_eff_model(regen_min_speed_mps=1.0, regen_fade_speed_mps=2.5, max_regen_power_w=1e6)
+    ratio = 10.0 / 0.5
+    v, a = 1.75, -2.0  # wheel torque 1.02 * 15000 * 2 * 0.5 / 10 = 1530 N m (minus road load)
+    force = 1.02 * 15000 * a + 0.008 * 15000 * G + 0.5 * RHO * 0.7 * 8.2 * v * v
+    assert -force / ratio > 0.5 * 2500.0  # beyond the faded limit of 1250 N m
+    assert both(m, v, a) == pytest.approx(-0.5 * 2500.0 * v * ratio * 0.8, rel=1e-12)
+    # A braking within the faded limit is not touched: as without the fade.
+    hard_cut = m.with_changes(regen_fade_speed_mps=0.0)
+    assert both(m, v, -0.5) == pytest.approx(both(hard_cut, v, -0.5), rel=1e-12)
+    # Continuous at both ends: full limit from 2.5 m/s up, nothing at 1.0 m/s and below.
+    assert both(m, 2.5, -4.0) == pytest.approx(both(hard_cut, 2.5, -4.0), rel=1e-12)
+    assert both(m, 2.5 - 1e-9, -4.0) == pytest.approx(both(hard_cut, 2.5, -4.0), rel=1e-6)
+    assert both(m, 1.0 + 1e-9, -4.0) == pytest.approx(0.0, abs=1e-3)
+    assert both(m, 0.9, -4.0) == 0.0
+    # At most the hard cut's limit, above it nowhere: the fade only ever takes regeneration away.
+    speeds = np.linspace(0.0, 4.0, 81)
+    for acc in (-0.3, -1.0, -3.0):
+        faded = m.power_w(speeds, np.full_like(speeds, acc), 0.0, RHO)
+        cut = hard_cut.power_w(speeds, np.full_like(speeds, acc), 0.0, RHO)
+        assert np.all(faded >= cut - 1e-9)
+    # A fade speed at or below the cut speed is the hard cut alone.
+    for fade in (0.0, 0.5, 1.0):
+        same = m.with_changes(regen_fade_speed_mps=fade)
+        np.testing.assert_array_equal(same.power_w(speeds, np.full_like(speeds, -1.0), 0.0, RHO),
+                                      hard_cut.power_w(speeds, np.full_like(speeds, -1.0), 0.0,
+                                                       RHO))
+
+
+def test_regen_fade_on_the_loss_map_and_vector_equals_scalar() -> None:
+    """The fade on the loss-map branch, and power_w equal to power_scalar over a grid of
+    braking states inside and around the fade (1e-12 relative)."""
+    m = const_eff_model(loss_map=_linear_loss_map(), regen_min_speed_mps=0.8,
+                        regen_fade_speed_mps=3.0, max_regen_power_w=1e6, aux_power_w=2000.0)
+    ratio = 10.0 / 0.5
+    v, a = 2.0, -3.0
+    t_lim = 2500.0 * (2.0 - 0.8) / (3.0 - 0.8)
+    w = v * ratio
+    expected = -t_lim * w + 300.0 + 4.0 * w + 0.5 * t_lim + 2000.0
+    assert both(m, v, a) == pytest.approx(expected, rel=1e-12)
+    speeds, accels = np.meshgrid(np.linspace(0.0, 4.0, 41), np.linspace(-3.0, 0.5, 15))
+    vec = m.power_w(speeds.ravel(), accels.ravel(), 0.01, RHO)
+    scal = [m.power_scalar(float(s), float(x), 0.01, RHO)
+            for s, x in zip(speeds.ravel(), accels.ravel(), strict=True)]
+    np.testing.assert_allclose(vec, scal, rtol=1e-12, atol=1e-9)
+
+
 def test_standstill_is_aux_power() -> None:
     m = const_eff_model(aux_power_w=7500.0)
     assert both(m, 0.0, 0.0) == 7500.0

@@ -9,7 +9,11 @@
 curve, and the regeneration limits:
 
 - below ``regen_min_speed_mps`` nothing is regenerated (friction brakes);
-- regenerating motor torque is limited by the torque-limit curve (friction brakes take the rest);
+- regenerating motor torque is limited by the torque-limit curve (friction brakes take the rest),
+  and below ``regen_fade_speed_mps`` (when it is above ``regen_min_speed_mps``) by that curve
+  times ``(V - regen_min_speed_mps) / (regen_fade_speed_mps - regen_min_speed_mps)``: the
+  linear low-speed fade of a drive controller, which hands the braking over to the friction
+  brakes gradually instead of at one speed;
 - braking, ``P_DC = P_wheel + P_loss`` as when driving (paper eq. 7): where the powertrain's
   losses exceed the recoverable wheel power (gentle braking, or full torque at low speed) the
   difference is drawn, continuous with driving at zero wheel power;
@@ -122,6 +126,7 @@ class VehicleModel:
     loss_map: LossMap | None = None
     drive_efficiency_scale: float = 1.0
     regen_efficiency_scale: float = 1.0
+    regen_fade_speed_mps: float = 0.0
 
     @classmethod
     def from_settings(cls, settings: Settings) -> VehicleModel:
@@ -148,13 +153,14 @@ class VehicleModel:
             loss_map=p.loss_map,
             drive_efficiency_scale=p.drive_efficiency_scale,
             regen_efficiency_scale=p.regen_efficiency_scale,
+            regen_fade_speed_mps=p.regen_fade_speed_mps,
         )
 
     def with_changes(self, **changes: Any) -> VehicleModel:
         """A copy with some parameters replaced (e.g. an adapted mass).
 
         What :func:`dataclasses.replace` does (the class has no ``__post_init__`` and no
-        ``InitVar``), without re-running the generated ``__init__`` over all 19 fields: the
+        ``InitVar``), without re-running the generated ``__init__`` over all 20 fields: the
         online adaptation builds ~600 models per 36-minute replay, where ``replace`` was ~8 %
         of a fleet job.
 
@@ -223,6 +229,13 @@ class VehicleModel:
         t_lim = np.maximum(omega, 1e-300)
         np.divide(-self.max_motor_power_w, t_lim, out=t_lim)
         np.maximum(t_lim, -self.max_motor_torque_nm, out=t_lim)
+        v_min, v_fade = self.regen_min_speed_mps, self.regen_fade_speed_mps
+        if v_fade > v_min:
+            # The low-speed fade: the limit times (v - v_min) / (v_fade - v_min) in [0, 1].
+            share = np.subtract(v, v_min)
+            share *= 1.0 / (v_fade - v_min)
+            np.clip(share, 0.0, 1.0, out=share)
+            t_lim *= share
         t_motor = np.maximum(torque, t_lim, out=torque)
         p_pt = np.multiply(t_motor, omega, out=t_lim)  # p_mech
         if self.loss_map is not None:
@@ -356,6 +369,10 @@ class VehicleModel:
             if self.drive_efficiency_scale != 1.0:
                 p_pt = p_pt / self.drive_efficiency_scale
         elif v >= self.regen_min_speed_mps:
+            if v < self.regen_fade_speed_mps:  # the low-speed fade (power_w's arithmetic)
+                t_lim *= min((v - self.regen_min_speed_mps)
+                             * (1.0 / (self.regen_fade_speed_mps - self.regen_min_speed_mps)),
+                             1.0)
             t_brake = torque if torque > -t_lim else -t_lim
             if self.loss_map is not None:
                 p_pt = t_brake * omega + self.loss_map.loss_scalar(omega, t_brake)

@@ -104,6 +104,10 @@ PARAMS: tuple[ParamSpec, ...] = (
        'the friction brakes take the rest.'),
     _d('powertrain.regen_min_speed_mps', 1.5, 'm/s', 0.0, 15.0,
        'Below this speed nothing is regenerated (hard cut; friction brakes stop the bus).'),
+    _d('powertrain.regen_fade_speed_mps', 0.0, 'm/s', 0.0, 15.0,
+       'Below this speed the regenerating torque limit fades linearly to zero at '
+       'regen_min_speed_mps (a drive controller\'s low-speed regeneration fade; the friction '
+       'brakes take the rest); 0 or at most regen_min_speed_mps: the hard cut alone.'),
     _d('powertrain.aux_power_w', 0.0, 'W', 0.0, 2.0e5,
        'Constant auxiliary load on the same DC link, included in the measured dc_power.',
        read_only=False),

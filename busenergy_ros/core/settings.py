@@ -75,6 +75,7 @@ class PowertrainSettings:
     regen_efficiency: float = _p('powertrain.regen_efficiency')
     max_regen_power_w: float = _p('powertrain.max_regen_power_w')
     regen_min_speed_mps: float = _p('powertrain.regen_min_speed_mps')
+    regen_fade_speed_mps: float = _p('powertrain.regen_fade_speed_mps')
     aux_power_w: float = _p('powertrain.aux_power_w')
     max_motor_torque_nm: float = _p('powertrain.max_motor_torque_nm')
     max_motor_power_w: float = _p('powertrain.max_motor_power_w')
