@@ -59,9 +59,10 @@ from busenergy_ros.core.replay import run_replay  # noqa: E402
 from busenergy_ros.core.settings import load_settings  # noqa: E402
 from busenergy_ros.synth.scenarios import calibration_draw  # noqa: E402
 from busenergy_ros.synth.sumo_plant import (DRIVERS, HILL_STRETCHES, SUMO_RHO,  # noqa: E402
-                                            VEHICLE, SumoMissing, build_network,
+                                            VEHICLE, PlantEvent, SumoMissing, build_network,
                                             declared_overrides, floor_power_w, sensor_trip,
-                                            simulate_trip, sumo_home, write_route)
+                                            simulate_trip, simulate_trip_with_events,
+                                            sumo_home, write_route)
 from bench_diagnose import PARAM_TOLERANCE, iou, param_of, run_diagnose  # noqa: E402 (bench/)
 from bench_fidelity import mean_worst, split_j  # noqa: E402
 
@@ -84,6 +85,47 @@ DIAGNOSE_CASES: tuple[tuple[str, tuple[str, ...], dict[str, float], dict[str, fl
      (('one_minus:drive_efficiency_scale', 0.10),)),
 )
 DIAGNOSE_DRIVERS = DRIVERS[:2]
+
+#: Effects that change within the trip and small ones, as issue 10 lists them for its held-out
+#: trips (``--events``): the plant changes at the stops (passengers board and alight; SUMO
+#: under TraCI, :class:`~busenergy_ros.synth.sumo_plant.PlantEvent`) or at a time (the HVAC),
+#: or carries a small constant effect. Same layout as :data:`DIAGNOSE_CASES`; a change may hold
+#: ``events``, and a check's truth may be ``'moving_mass_delta'`` (trip A's mass while moving,
+#: mean, minus the declared mass) or ``'mean_aux'`` (trip A's mean aux load).
+M0 = VEHICLE['mass_kg']
+A0 = VEHICLE['aux_power_w']
+
+
+def _per_stop(loads_kg: tuple[float, ...]) -> tuple[PlantEvent, ...]:
+    return tuple(PlantEvent(k, None, {'mass_kg': M0 + x}) for k, x in enumerate(loads_kg, 1))
+
+
+EVENT_CASES: tuple[tuple[str, tuple[str, ...], dict[str, Any], dict[str, Any],
+                         tuple[tuple[str, Any], ...]], ...] = (
+    ('passengers per stop', ('mass',),
+     {'mass_kg': M0 + 500.0, 'events': _per_stop((2500.0, 4000.0, 3000.0, 1500.0, 2500.0,
+                                                  1000.0))},
+     {'mass_kg': M0 + 1000.0, 'events': _per_stop((3000.0, 3500.0, 2000.0, 2500.0, 1500.0,
+                                                   500.0))},
+     (('delta_mass_kg', 'moving_mass_delta'),)),
+    ('group rides stops 2-5', ('mass',),
+     {'events': (PlantEvent(2, None, {'mass_kg': M0 + 3000.0}),
+                 PlantEvent(5, None, {'mass_kg': M0}))},
+     {'events': (PlantEvent(1, None, {'mass_kg': M0 + 3000.0}),
+                 PlantEvent(4, None, {'mass_kg': M0}))},
+     (('delta_mass_kg', 'moving_mass_delta'),)),
+    ('HVAC on half-way', ('aux_power',),
+     {'events': (PlantEvent(None, 300.0, {'aux_power_w': A0 + 6000.0}),)},
+     {'events': (PlantEvent(None, 250.0, {'aux_power_w': A0 + 5000.0}),)},
+     (('aux_power_w', 'mean_aux'),)),
+    ('small mass +440 kg', ('mass',), {'mass_kg': M0 + 440.0}, {'mass_kg': M0 + 600.0},
+     (('delta_mass_kg', 'moving_mass_delta'),)),
+    ('small aux +1.6 kW', ('aux_power',), {'aux_power_w': A0 + 1600.0},
+     {'aux_power_w': A0 + 2000.0}, (('aux_power_w', 'mean_aux'),)),
+)
+#: The pair on the hill corridor (Energy plant, the hill missing from the declared route).
+EVENT_HILL_CASE = ('hill + passengers per stop', ('mass', 'road_grade'),
+                   EVENT_CASES[0][2], EVENT_CASES[0][3], EVENT_CASES[0][4])
 #: The two SUMO powertrain models: (label, the loss map of MMPEVEM or None for Energy). The
 #: MMPEVEM plant uses the project's dynamometer map, so the declared map is the plant's.
 LOSS_MAP_CSV = ROOT / 'config' / 'loss_map.csv'
@@ -101,8 +143,8 @@ HILL_CASES = (('hill', ('road_grade',), False), ('hill, declared', ('none',), Tr
 
 def diagnose_case(work: Path, home: Path, plant: tuple[str, Path | None],
                   driver: tuple[str, str, float, float],
-                  case: tuple[str, tuple[str, ...], dict[str, float], dict[str, float],
-                              tuple[tuple[str, float], ...]], calibration_seed: int,
+                  case: tuple[str, tuple[str, ...], dict[str, Any], dict[str, Any],
+                              tuple[tuple[str, Any], ...]], calibration_seed: int,
                   network: Path | None = None, route_csv: Path | None = None
                   ) -> dict[str, Any]:
     """Write trips A and B and the declared parameters of one case; diagnose as a user does.
@@ -113,22 +155,32 @@ def diagnose_case(work: Path, home: Path, plant: tuple[str, Path | None],
     plant_label, map_csv = plant
     loss_map = LossMap.from_csv(map_csv) if map_csv is not None else None
     label, follow, sigma, action = driver
-    name, expected, change_a, change_b, checks = case
-    d = work / f'diagnose_{plant_label}_{follow}_{name.replace(", ", "_")}'
+    name, expected, change_a, change_b, case_checks = case
+    d = work / f'diagnose_{plant_label}_{follow}_{name.replace(", ", "_").replace(" ", "_")}'
     d.mkdir(parents=True, exist_ok=True)
-    for which, seed, change in (('A', 11, change_a), ('B', 12, change_b)):
-        sim = simulate_trip(network or work, home, seed, follow, sigma, action,
-                            {**VEHICLE, **change}, loss_map)
-        trip = sensor_trip(sim.t_s, sim.speed_mps, sim.power_w, DIAGNOSE_SPEED_NOISE_MPS, seed)
-        write_trip_bag(d / which, trip, overwrite=True, custom_data={
-                           SYNTHETIC_KEY: 'true',
-                           'busenergy_ros.generator': f'Eclipse SUMO 1.28, {label}, case {name} '
-                                                      f'{which} (simulated, not a measurement)'})
     err = calibration_draw(calibration_seed)
     declared = {**VEHICLE, 'mass_kg': round(VEHICLE['mass_kg'] * (1.0 + err['mass']), 1),
                 'drag_coefficient': round(VEHICLE['drag_coefficient'] * (1.0 + err['drag']), 5),
                 'rolling_resistance': round(VEHICLE['rolling_resistance']
                                             * (1.0 + err['rolling']), 6)}
+    truth_a: dict[str, float] = {}
+    for which, seed, change in (('A', 11, change_a), ('B', 12, change_b)):
+        plant_change = {k: x for k, x in change.items() if k != 'events'}
+        sim, states = simulate_trip_with_events(network or work, home, seed, follow, sigma,
+                                                action, {**VEHICLE, **plant_change}, loss_map,
+                                                change.get('events', ()))
+        if which == 'A':
+            moving = sim.speed_mps > 0.5
+            truth_a = {'moving_mass_delta': float(np.mean(states.mass_kg[moving]))
+                       - declared['mass_kg'],
+                       'mean_aux': float(np.mean(states.aux_power_w))}
+        trip = sensor_trip(sim.t_s, sim.speed_mps, sim.power_w, DIAGNOSE_SPEED_NOISE_MPS, seed)
+        write_trip_bag(d / which, trip, overwrite=True, custom_data={
+                           SYNTHETIC_KEY: 'true',
+                           'busenergy_ros.generator': f'Eclipse SUMO 1.28, {label}, case {name} '
+                                                      f'{which} (simulated, not a measurement)'})
+    checks = tuple((key, truth_a[true] if isinstance(true, str) else float(true))
+                   for key, true in case_checks)
     values = {**load_params_file(ROOT / 'config' / 'estimator.yaml').values,
               **declared_overrides(declared, map_csv)}
     if route_csv is not None:
@@ -173,6 +225,25 @@ def diagnose_table(rows: list[dict[str, Any]]) -> list[str]:
                    f"{r['regen_before']:+.1f} → {r['regen_after']:+.1f} | {par} | "
                    f"{'—' if r['grade_iou'] is None else format(r['grade_iou'], '.2f')} |")
     return out
+
+
+def diagnose_figures(rows: list[dict[str, Any]], prefix: str) -> list[dict[str, Any]]:
+    """The JSON figures of a diagnose table: shares named exactly, within +-2 % on B (net and
+    regenerated), with the parameter within 25 %, the smallest grade IoU, the slowest run."""
+    within = [abs(r['net_after']) <= 2.0 and abs(r['regen_after']) <= 2.0 for r in rows]
+    with_params = [r for r in rows if r['params_ok'] is not None]
+    ious = [r['grade_iou'] for r in rows if r['grade_iou'] is not None]
+    return [
+        {'name': f'{prefix}_named_exactly_share',
+         'value': round(sum(r['exact'] for r in rows) / len(rows), 3), 'unit': ''},
+        {'name': f'{prefix}_within_2pct_share', 'value': round(sum(within) / len(rows), 3),
+         'unit': ''},
+        {'name': f'{prefix}_params_within_25pct_share',
+         'value': round(sum(bool(r['params_ok']) for r in with_params) / len(with_params), 3)
+         if with_params else None, 'unit': ''},
+        {'name': f'{prefix}_grade_iou_min', 'value': min(ious) if ious else None, 'unit': ''},
+        {'name': f'{prefix}_seconds_max', 'value': round(max(r['seconds'] for r in rows), 1),
+         'unit': 's'}]
 
 
 def bias_pp(d: float, r: float, ref: tuple[float, float], meas: tuple[float, float]
@@ -231,6 +302,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--workdir', help='keep SUMO\'s files here (default: a temporary dir)')
     parser.add_argument('--no-diagnose', action='store_true',
                         help='skip diagnose A --evaluate B on the SUMO cases')
+    parser.add_argument('--events-only', action='store_true',
+                        help='only diagnose A --evaluate B on the cases that change within the '
+                             'trip, the small ones and the pair (EVENT_CASES)')
     args = parser.parse_args(argv)
     try:
         home = sumo_home()
@@ -246,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
         work = Path(args.workdir) if args.workdir else Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
         build_network(work, home)
-        for plant_label, map_csv in PLANTS:
+        for plant_label, map_csv in (() if args.events_only else PLANTS):
             loss_map = LossMap.from_csv(map_csv) if map_csv is not None else None
             settings = load_settings(ROOT / 'config' / 'estimator.yaml',
                                      overrides=declared_overrides(loss_map_file=map_csv))
@@ -272,8 +346,9 @@ def main(argv: list[str] | None = None) -> int:
         base = FilterSettings.from_settings(settings.estimator)
         label, follow, sigma, action = DRIVERS[0]
         group = f'{PLANTS[0][0]}, {label}, hill (declared)'
-        groups.append(group)
-        for seed in seeds:
+        if not args.events_only:
+            groups.append(group)
+        for seed in (() if args.events_only else seeds):
             hill = simulate_trip(hill_dir, home, seed, follow, sigma, action)
             for sigma_v in SPEED_NOISE:
                 rows.append(fidelity_row(hill.t_s, hill.speed_mps, hill.accel_mps2,
@@ -281,7 +356,8 @@ def main(argv: list[str] | None = None) -> int:
                                          hill.grade))
         elapsed = time.perf_counter() - started
         diagnosed: list[dict[str, Any]] = []
-        if not args.no_diagnose:
+        changing: list[dict[str, Any]] = []  # EVENT_CASES
+        if not args.no_diagnose and not args.events_only:
             for plant in PLANTS:
                 for k, case in enumerate(DIAGNOSE_CASES):
                     if plant[1] is not None and case[0] == 'efficiency':
@@ -303,6 +379,20 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"# diagnose hill, {r['driver']}, {r['case']}: "
                           f"{', '.join(r['found'])}, net on B {r['net_before']:+.2f} -> "
                           f"{r['net_after']:+.2f} %", file=sys.stderr, flush=True)
+        if not args.no_diagnose:
+            flat_route = hill_dir / 'route_flat.csv'
+            write_route(flat_route, False)
+            jobs = [(plant, driver, case, 51 + k, None, None) for plant in PLANTS
+                    for k, case in enumerate(EVENT_CASES) for driver in DIAGNOSE_DRIVERS]
+            jobs += [(PLANTS[0], driver, EVENT_HILL_CASE, 61, hill_dir, flat_route)
+                     for driver in DIAGNOSE_DRIVERS]
+            for plant, driver, case, cal_seed, network, route_csv in jobs:
+                changing.append(diagnose_case(work, home, plant, driver, case, cal_seed,
+                                              network=network, route_csv=route_csv))
+                r = changing[-1]
+                print(f"# diagnose {r['plant']}, {r['driver']}, {r['case']}: "
+                      f"{', '.join(r['found'])}, net on B {r['net_before']:+.2f} -> "
+                      f"{r['net_after']:+.2f} %", file=sys.stderr, flush=True)
 
     print('## The estimator on an Eclipse SUMO plant (SYNTHETIC; SUMO 1.28 Energy and MMPEVEM '
           'models, IDM and Krauss drivers, 3 km signalised corridor)')
@@ -346,27 +436,18 @@ def main(argv: list[str] | None = None) -> int:
             print(f'| {label} | {sigma_v:.2f} | ' + ' | '.join(cells) + ' |')
     print()
     print(f'({len(rows)} trips x noise levels in {elapsed:.0f} s)')
-    if diagnosed:
+    for rows_d, prefix, title in (
+            (diagnosed, 'sumo_diagnose', 'diagnose A --evaluate B on SUMO trips'),
+            (changing, 'sumo_events_diagnose', 'diagnose A --evaluate B on SUMO trips: effects '
+             'that change within the trip (TraCI), small effects, a pair')):
+        if not rows_d:
+            continue
         print()
-        print('## diagnose A --evaluate B on SUMO trips (SYNTHETIC; speed noise '
-              f'{DIAGNOSE_SPEED_NOISE_MPS} m/s, declared vehicle with calibration error)')
+        print(f'## {title} (SYNTHETIC; speed noise {DIAGNOSE_SPEED_NOISE_MPS} m/s, declared '
+              'vehicle with calibration error)')
         print()
-        print('\n'.join(diagnose_table(diagnosed)))
-        within = [abs(r['net_after']) <= 2.0 and abs(r['regen_after']) <= 2.0 for r in diagnosed]
-        with_params = [r for r in diagnosed if r['params_ok'] is not None]
-        figures += [
-            {'name': 'sumo_diagnose_named_exactly_share',
-             'value': round(sum(r['exact'] for r in diagnosed) / len(diagnosed), 3), 'unit': ''},
-            {'name': 'sumo_diagnose_within_2pct_share',
-             'value': round(sum(within) / len(diagnosed), 3), 'unit': ''},
-            {'name': 'sumo_diagnose_params_within_25pct_share',
-             'value': round(sum(bool(r['params_ok']) for r in with_params) / len(with_params), 3)
-             if with_params else None, 'unit': ''},
-            {'name': 'sumo_diagnose_grade_iou_min',
-             'value': min(r['grade_iou'] for r in diagnosed if r['grade_iou'] is not None),
-             'unit': ''},
-            {'name': 'sumo_diagnose_seconds_max',
-             'value': round(max(r['seconds'] for r in diagnosed), 1), 'unit': 's'}]
+        print('\n'.join(diagnose_table(rows_d)))
+        figures += diagnose_figures(rows_d, prefix)
     for fig in figures:
         print(json.dumps(fig))
     return 0

@@ -77,6 +77,54 @@ def test_declared_model_reproduces_sumos_energy_model(trips: dict[str, Any],
     assert d_end - r_end > 1.02 * (d_sumo - r_sumo)
 
 
+def test_plant_events_change_mass_at_stops_and_aux_at_a_time(
+        tmp_path: Path, trips: dict[str, Any], settings: Any) -> None:
+    """Passengers and the HVAC changing within a trip (SUMO under TraCI): the mass as the bus
+    leaves stops 1 and 3, the aux load at 300 s. The driving is the same trip's to the bit (the
+    car-following does not see the mass); SUMO's power follows the changes exactly as the
+    declared model with the plant's per-step mass and aux load predicts (energy within 0.2 %,
+    as without events)."""
+    home = sumo_plant.sumo_home()
+    sumo_plant.build_network(tmp_path, home)
+    events = (sumo_plant.PlantEvent(1, None, {'mass_kg': 17000.0}),
+              sumo_plant.PlantEvent(3, None, {'mass_kg': 19500.0}),
+              sumo_plant.PlantEvent(None, 300.0, {'aux_power_w': 9000.0}))
+    sim, states = sumo_plant.simulate_trip_with_events(tmp_path, home, 11, 'IDM', 0.0, 0.1,
+                                                       events=events)
+    t0, v0, _, p0 = trips['IDM']
+    np.testing.assert_array_equal(sim.speed_mps, v0)
+    np.testing.assert_array_equal(states.t_s, sim.t_s)
+    # The mass steps where the bus leaves a stop, as it moves off (measured: from 0.3 s after
+    # its last standstill sample, at 0.3 m/s: the stop ends in TraCI as the bus rolls), the aux
+    # at 300 s.
+    steps = np.flatnonzero(np.diff(states.mass_kg)) + 1
+    assert states.mass_kg[steps].tolist() == [17000.0, 19500.0]
+    for k in steps:
+        stood = np.flatnonzero(v0[:k] < 0.01)[-1]
+        assert sim.t_s[k] - sim.t_s[stood] <= 0.5 and v0[k] < 0.5
+    aux_step = np.flatnonzero(np.diff(states.aux_power_w)) + 1
+    assert len(aux_step) == 1 and 300.0 <= sim.t_s[aux_step[0]] < 300.3
+    standing = (v0 < 0.01) & (sim.t_s > 310.0)
+    assert np.median(sim.power_w[standing]) == pytest.approx(9000.0, rel=1e-3)
+    # SUMO's power against the declared model with the plant's state at every step.
+    model = run_replay(sumo_plant.sensor_trip(t0, v0, p0, 0.0, 11), settings,
+                       adaptation=False).live.model
+    ours = np.empty(len(sim.t_s))
+    for mass in np.unique(states.mass_kg):
+        for aux in np.unique(states.aux_power_w):
+            sel = (states.mass_kg == mass) & (states.aux_power_w == aux)
+            m = model.with_changes(mass_kg=mass, aux_power_w=aux,
+                                   rotating_mass_factor=1.0 + 300.0 / mass)
+            mid = np.concatenate((sim.speed_mps[:1], 0.5 * (sim.speed_mps[1:]
+                                                            + sim.speed_mps[:-1])))
+            ours[sel] = m.power_w(mid[sel], sim.accel_mps2[sel], 0.0, sumo_plant.SUMO_RHO)
+    held = np.diff(sim.t_s)
+    for mine, theirs in zip(split_j(ours[1:], held), split_j(sim.power_w[1:], held),
+                            strict=True):
+        assert mine == pytest.approx(theirs, rel=0.002)
+    assert split_j(sim.power_w[1:], held)[0] > 1.1 * split_j(p0[1:], np.diff(t0))[0]
+
+
 def bias_pp(trip: Any, settings: Any, t: np.ndarray, v: np.ndarray, a: np.ndarray
             ) -> tuple[float, float, float]:
     """The streaming estimator's error minus the floor's [pp], on the time it predicts."""

@@ -40,6 +40,7 @@ import math
 import os
 import subprocess
 import sys
+import zlib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -210,11 +211,40 @@ class SumoTrip(NamedTuple):
     grade: FloatArray  # the lane's slope as rise over run
 
 
+class PlantEvent(NamedTuple):
+    """A change of the plant during a trip (passengers boarding, the HVAC switching).
+
+    Attributes:
+        stop: Applied as the bus leaves its ``stop``-th bus stop (1-based; the doors close,
+            the boarding passengers are in), or None.
+        time_s: Applied at this time after the bus departs [s] (when ``stop`` is None).
+        changes: The new values of :data:`VEHICLE` keys: ``mass_kg`` (the vehicle's mass,
+            passengers included) and/or ``aux_power_w`` (the constant load).
+    """
+
+    stop: int | None
+    time_s: float | None
+    changes: Mapping[str, float]
+
+
+class PlantStates(NamedTuple):
+    """The plant's mass and auxiliary load at each step of a trip (as :class:`SumoTrip`)."""
+
+    t_s: FloatArray
+    mass_kg: FloatArray
+    aux_power_w: FloatArray
+
+
+#: Plant keys that a :class:`PlantEvent` may change during a trip.
+EVENT_KEYS = frozenset({'mass_kg', 'aux_power_w'})
+
+
 def simulate_trip(work: Path, home: Path, seed: int, follow: str, sigma: float,
                   action_s: float, vehicle: Mapping[str, float] = VEHICLE,
                   loss_map: LossMap | None = None) -> SumoTrip:
     """One trip: times from the departure [s], speed [m/s], step acceleration [m/s^2],
     SUMO's power [W] (``electricity`` is given in Wh per s) and the lane's grade.
+    (:func:`simulate_trip_with_events` with none: SUMO run from its command line.)
 
     Args:
         work: Folder with the network (:func:`build_network`); SUMO's files go there.
@@ -226,9 +256,33 @@ def simulate_trip(work: Path, home: Path, seed: int, follow: str, sigma: float,
         vehicle: The plant's vehicle (:data:`VEHICLE` keys); default the declared one.
         loss_map: The plant's loss map (MMPEVEM); None: constant efficiencies (Energy).
     """
+    return simulate_trip_with_events(work, home, seed, follow, sigma, action_s, vehicle,
+                                     loss_map)[0]
+
+
+def simulate_trip_with_events(work: Path, home: Path, seed: int, follow: str, sigma: float,
+                              action_s: float, vehicle: Mapping[str, float] = VEHICLE,
+                              loss_map: LossMap | None = None,
+                              events: tuple[PlantEvent, ...] = ()
+                              ) -> tuple[SumoTrip, PlantStates]:
+    """:func:`simulate_trip` with the plant changing during the trip (:class:`PlantEvent`).
+
+    With events SUMO runs under TraCI, stepped from here: a new mass goes to the bus with
+    ``vehicle.setMass`` and a new auxiliary load by switching the bus to a vehicle type that
+    differs only in ``constantPowerIntake`` (SUMO reads it from the type), then the mass again.
+    Without events SUMO runs from its command line (the same trip to the last bit).
+    """
+    unknown = {k for e in events for k in e.changes} - EVENT_KEYS
+    if unknown:
+        raise ValueError(f'plant events may change {sorted(EVENT_KEYS)}, not {sorted(unknown)}')
     tag = f'{seed}_{follow}_{sigma}_{action_s}_{"map" if loss_map is not None else "eff"}'
+    if events:
+        tag += f'_ev{zlib.crc32(repr(events).encode()):08x}'
     stops = ''.join(f'<stop busStop="{s}" duration="{d}"/>' for s, _, _, d in STOPS)
-    vtype = _vtype(follow, sigma, vehicle, loss_map)
+    auxes = sorted({e.changes['aux_power_w'] for e in events if 'aux_power_w' in e.changes})
+    vtype = _vtype(follow, sigma, vehicle, loss_map) + ''.join(
+        _vtype(follow, sigma, {**vehicle, 'aux_power_w': x}, loss_map).replace(
+            '<vType id="bus"', f'<vType id="bus_aux{k}"', 1) for k, x in enumerate(auxes))
     (work / f'bus_{tag}.rou.xml').write_text(
         f'<routes>{vtype}<vehicle id="bus0" type="bus" depart="60" departSpeed="0" '
         f'departPos="1"><route edges="{EDGES}"/>{stops}</vehicle></routes>\n')
@@ -238,13 +292,18 @@ def simulate_trip(work: Path, home: Path, seed: int, follow: str, sigma: float,
               str(work / 'grid.net.xml'), '-o', str(trips), '-e', '1500', '-p', '2.0',
               '--seed', str(seed), '--fringe-factor', '5'], home, work)
     fcd, emis = work / f'fcd_{tag}.xml', work / f'emis_{tag}.xml'
-    _run([str(home / 'bin' / 'sumo'), '-n', str(work / 'grid.net.xml'), '-r',
-          f'{trips},{work / f"bus_{tag}.rou.xml"}', '-a', str(work / 'stops.add.xml'),
-          '--step-length', str(STEP_S), '--default.action-step-length', str(action_s),
-          '--seed', str(seed), '--precision', '6', '--fcd-output', str(fcd),
-          '--fcd-output.acceleration', '--device.fcd.explicit', 'bus0',
-          '--emission-output', str(emis), '--device.emissions.explicit', 'bus0',
-          '--end', '2400', '--no-step-log', '--duration-log.disable', '-W'], home, work)
+    cmd = [str(home / 'bin' / 'sumo'), '-n', str(work / 'grid.net.xml'), '-r',
+           f'{trips},{work / f"bus_{tag}.rou.xml"}', '-a', str(work / 'stops.add.xml'),
+           '--step-length', str(STEP_S), '--default.action-step-length', str(action_s),
+           '--seed', str(seed), '--precision', '6', '--fcd-output', str(fcd),
+           '--fcd-output.acceleration', '--device.fcd.explicit', 'bus0',
+           '--emission-output', str(emis), '--device.emissions.explicit', 'bus0',
+           '--end', str(END_S), '--no-step-log', '--duration-log.disable', '-W']
+    states: dict[float, tuple[float, float]] = {}
+    if events:
+        states = _run_with_events(cmd, home, work, tag, events, vehicle, auxes)
+    else:
+        _run(cmd, home, work)
     motion = _series(fcd, ('speed', 'acceleration', 'slope'))
     energy = _series(emis, ('electricity',))
     times = sorted(motion)
@@ -258,7 +317,67 @@ def simulate_trip(work: Path, home: Path, seed: int, follow: str, sigma: float,
     if not np.all(np.isfinite(p)):
         raise RuntimeError(f'SUMO trip {tag}: the powertrain model left {np.sum(~np.isfinite(p))} '
                            'steps without a power (MMPEVEM: torque or power beyond its limits)')
-    return SumoTrip(t - t[0], v, a, p, grade)
+    held = [states.get(x, (vehicle['mass_kg'], vehicle['aux_power_w'])) for x in times]
+    plant = PlantStates(t - t[0], np.array([m for m, _ in held]), np.array([x for _, x in held]))
+    return SumoTrip(t - t[0], v, a, p, grade), plant
+
+
+#: The simulation's end [s] (the bus departs at 60 s and needs 15-25 min).
+END_S = 2400.0
+
+
+def _run_with_events(cmd: list[str], home: Path, work: Path, tag: str,
+                     events: tuple[PlantEvent, ...], vehicle: Mapping[str, float],
+                     auxes: list[float]) -> dict[float, tuple[float, float]]:
+    """Run SUMO under TraCI and apply ``events`` to ``bus0``; return the plant's mass and
+    aux per step time while the bus is in the network (the state that step's power used)."""
+    sys.path.append(str(home / 'tools'))
+    os.environ.setdefault('SUMO_HOME', str(home))
+    import traci  # type: ignore[import-not-found, import-untyped, unused-ignore]
+    cwd = os.getcwd()
+    os.chdir(work)  # as _run: SUMO's side files go to the work folder
+    try:
+        traci.start(cmd, label=tag, stdout=subprocess.DEVNULL)
+        conn = traci.getConnection(tag)
+    finally:
+        os.chdir(cwd)
+    mass, aux = float(vehicle['mass_kg']), float(vehicle['aux_power_w'])
+    pending = sorted(events, key=lambda e: (e.stop is None, e.stop or 0, e.time_s or 0.0))
+    states: dict[float, tuple[float, float]] = {}
+    departed: float | None = None
+    stops_left = 0
+    was_stopped = False
+    try:
+        while conn.simulation.getTime() < END_S - 0.5 * STEP_S:
+            conn.simulationStep()
+            now = round(conn.simulation.getTime(), 3)
+            if departed is None:
+                if 'bus0' not in conn.simulation.getDepartedIDList():
+                    continue
+                departed = now
+            if 'bus0' in conn.simulation.getArrivedIDList():
+                break
+            stopped = bool(conn.vehicle.isStopped('bus0'))
+            if was_stopped and not stopped:
+                stops_left += 1
+            was_stopped = stopped
+            states[now] = (mass, aux)  # what this step's power was computed with
+            due = [e for e in pending
+                   if (e.stop is not None and e.stop <= stops_left)
+                   or (e.stop is None and e.time_s is not None and now - departed >= e.time_s)]
+            for e in due:
+                pending.remove(e)
+                if 'aux_power_w' in e.changes:
+                    aux = float(e.changes['aux_power_w'])
+                    conn.vehicle.setType('bus0', f'bus_aux{auxes.index(aux)}')
+                mass = float(e.changes.get('mass_kg', mass))
+                conn.vehicle.setMass('bus0', mass)
+    finally:
+        conn.close()
+    if pending:
+        raise RuntimeError(f'SUMO trip {tag}: {len(pending)} plant event(s) never came due '
+                           f'(the bus left {stops_left} stops)')
+    return states
 
 
 def declared_overrides(vehicle: Mapping[str, float] = VEHICLE,
