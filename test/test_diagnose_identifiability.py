@@ -15,6 +15,7 @@ trips the bench does not contain:
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -182,3 +183,85 @@ def test_grade_windows_find_a_hill_over_half_the_route() -> None:
     bump = np.where((centres > 1200) & (centres < 1400), 0.03, 0.0)
     wins1, sigma1, _ = grade_windows(centres, bump + noise, info)
     assert wins1 == [(1200.0, 1400.0)] and sigma1 == pytest.approx(sigma0, rel=0.1)
+
+
+# ---- a speed sensor with noise at standstill; a trip effect that is off in part of the trip ----
+def _noisy_standstill(trip: Any, sigma: float, seed: int) -> Any:
+    """The trip with the speed reading noise around zero where the bus stands (GNSS speed),
+    quantised to 0.01 m/s as the generator's sensor: the generator's wheel-speed sensor reads
+    exactly 0 there."""
+    rng = np.random.default_rng(seed)
+    v = np.array(trip.velocity_mps, dtype=np.float64)
+    still = v <= 0.0
+    v[still] = np.round(rng.normal(0.0, sigma, int(still.sum())) / 0.01) * 0.01
+    return dataclasses.replace(trip, velocity_mps=v)
+
+
+def _series_of(tmp_path: Path, sc: Scenario, noisy: bool) -> tuple[D.Series, D.Spec, Any]:
+    from busenergy_ros.tools.common import load_diagnose_trip as _load_trip
+    base = dict(load_params_file(ROOT / 'config' / 'estimator.yaml').values)
+    truth = build(sc, tmp_path / sc.name, base)
+    settings = load_settings(tmp_path / sc.name / 'params.yaml')
+    trip = _load_trip(str(tmp_path / sc.name / 'A'))
+    if noisy:
+        trip = _noisy_standstill(trip, 0.05, sc.seed)
+    series = D.build_series(trip, FilterSettings.from_settings(settings.estimator))
+    assert settings.route.route is not None
+    return series, D.Spec(VehicleModel.from_settings(settings), settings.route.route), truth
+
+
+def test_stops_are_found_when_the_speed_reads_noise_at_standstill(tmp_path: Path) -> None:
+    # Runs of raw zeros of 2 s were the only standstills: with sigma 0.05 m/s around zero
+    # (SYNTHETIC SUMO trips) no stop was found, so neither the aux signature nor the mass
+    # change points existed. The same trip with a clean and a noisy standstill: the same stops.
+    sc = Scenario('t_still', 'control', ('none',), {}, {}, seed=71)
+    clean, _, _ = _series_of(tmp_path, sc, noisy=False)
+    noisy, _, _ = _series_of(tmp_path, sc, noisy=True)
+    assert len(clean.stops) >= 10
+    assert len(noisy.stops) == len(clean.stops)
+    # Each stop loses about 0.7 s at its edges, where the centred line reaches over the
+    # braking or the start (measured: 96.5 % of the clean standstill samples kept).
+    both = clean.standstill_mask() & noisy.standstill_mask()
+    assert both.sum() >= 0.95 * clean.standstill_mask().sum()
+    assert noisy.standstill_mask().sum() <= 1.03 * clean.standstill_mask().sum()
+
+
+@pytest.mark.slow
+def test_hvac_switched_on_late_is_named_with_its_step(tmp_path: Path) -> None:
+    # +6 kW from 60 % of the trip on, speed noise at standstill. Without stops found the aux
+    # was validated on contiguous time folds, those before the step could not improve, and it
+    # failed the 4-of-5-folds rule (named `none`, as on SUMO's trips); with the stops, its
+    # folds hold a block of every stop-to-stop segment.
+    probe = Scenario('t_probe', 'control', ('none',), {}, {}, seed=72)
+    series0, _, _ = _series_of(tmp_path, probe, noisy=False)
+    t_on = 0.6 * float(series0.t_s[-1])
+    sc = Scenario('t_hvac_late', 'HVAC +6 kW late', ('aux_power',),
+                  {'aux_steps': ((t_on, 6000.0),)}, {'aux_steps': ((t_on, 6000.0),)}, seed=72)
+    series, spec, _ = _series_of(tmp_path, sc, noisy=True)
+    diag = D.diagnose(series, spec)
+    assert diag.names == ['aux_power']
+    fit = diag.effects[0]
+    assert len(fit.windows) == 2
+    late = fit.windows[1]
+    assert abs(late['t_start_s'] - t_on) <= 30.0
+    assert _close(late['aux_power_w'] - fit.windows[0]['aux_power_w'], 6000.0)
+
+
+@pytest.mark.slow
+def test_small_aux_load_is_named_by_its_standstill_signature_under_driving_misfit(
+        tmp_path: Path) -> None:
+    # +1.6 kW, with 15 kW of extra power noise while moving (as the misfit of SUMO's Krauss
+    # driver, power RMSE 18 kW): the aux takes half the standstill SSE but about 1 % of the
+    # trip's, under the 3 % CV rule; the blocked CV on its own signature names it.
+    sc = Scenario('t_aux_small', 'aux +1.6 kW', ('aux_power',), {'aux_power_w': 1600.0},
+                  {'aux_power_w': 1600.0}, seed=73)
+    series, spec, truth = _series_of(tmp_path, sc, noisy=True)
+    rng = np.random.default_rng(73)
+    moving = series.v_mps > 0.5
+    series.meas_w = series.meas_w + np.where(moving, rng.normal(0.0, 15e3, len(moving)), 0.0)
+    diag = D.diagnose(series, spec)
+    assert diag.names == ['aux_power']
+    cand = [c for c in diag.candidates if c['name'] == 'aux_power'][0]
+    assert cand['evidence']['cv_sse_drop_pct'] < 3.0
+    assert cand['evidence']['signature_cv_sse_drop_pct'] >= 20.0
+    assert _close(_param(diag, 'aux_power_w') - spec.model.aux_power_w, 1600.0)

@@ -27,7 +27,9 @@ longer matters is dropped.
 
 Identifiability (``doc/diagnose.md``): an effect that alone acts on some samples (aux at
 standstill, :meth:`Effect.sole_signature`) is tried first when its residual there is
-significant (:func:`signature_significant`); the free scalars of a pair are polished jointly
+significant (:func:`signature_significant`), and may pass (a) by the blocked CV on those
+samples (:data:`SIGNATURE_MIN_CV_GAIN`) when the driving samples' misfit drowns it in the
+whole trip's; the free scalars of a pair are polished jointly
 (:func:`polish_jointly`); the other member of a pair with a located effect must pass the
 blocked CV on top of it; a located effect is re-fitted against the trip means of the
 piecewise effects (:func:`refine`).
@@ -104,14 +106,16 @@ def cross_validate(series: Series, effect: Effect, spec: Spec, base_mask: BoolAr
 
 
 def _blocked_cv(series: Series, spec: Spec, mask: BoolArray, folds: list[BoolArray],
-                fit_on: Callable[[BoolArray], Spec]) -> tuple[float, float, int]:
+                fit_on: Callable[[BoolArray], Spec], test_within: BoolArray | None = None
+                ) -> tuple[float, float, int]:
     """SSE on each held-out fold of ``spec`` and of ``fit_on(training mask)``, summed; and the
-    number of folds the fitted spec improved."""
+    number of folds the fitted spec improved. With ``test_within`` the held-out SSE is taken on
+    those samples of each fold only."""
     sse0 = sse1 = 0.0
     better = 0
     p0 = predict(series, spec)
     for fm in folds:
-        test = fm & mask
+        test = fm & mask if test_within is None else fm & mask & test_within
         p1 = predict(series, fit_on(~fm & mask))
         a = float(np.sum((series.meas_w[test] - p0[test]) ** 2))
         b = float(np.sum((series.meas_w[test] - p1[test]) ** 2))
@@ -259,6 +263,13 @@ def fit_members(series: Series, spec: Spec, start: Spec, members: tuple[Effect, 
 
 JOINT_MAX_EVALUATIONS = 120
 SIGNATURE_Z = 5.0
+#: An effect tried first for its significant sole signature (aux at standstill) whose CV gain
+#: over the whole trip falls short of MIN_CV_GAIN (the driving samples' misfit dominates the
+#: SSE) still passes (a) when the blocked CV on its signature samples drops by this share,
+#: over as many folds, and the whole trip's CV SSE drops at all. On a SYNTHETIC SUMO trip
+#: with Krauss's instant accelerations (power RMSE 18 kW) an aux load of +1.6 kW took 53 %
+#: of the standstill SSE and 1.1 % of the trip's: it was named `none`, B's net -9.2 %.
+SIGNATURE_MIN_CV_GAIN = 0.2
 
 
 def polish_jointly(series: Series, spec: Spec, fits: Sequence[Fit], mask: BoolArray) -> Spec:
@@ -341,9 +352,11 @@ def member_relevant(effect: Effect, fit: Fit, share_pct: float,
 
 
 def _cv_members(series: Series, members: tuple[Effect, ...], spec: Spec, start: Spec,
-                mask: BoolArray, folds: list[BoolArray]) -> tuple[float, float, int]:
+                mask: BoolArray, folds: list[BoolArray], test_within: BoolArray | None = None
+                ) -> tuple[float, float, int]:
     return _blocked_cv(series, spec, mask, folds,
-                       lambda train: fit_members(series, spec, start, members, train)[1])
+                       lambda train: fit_members(series, spec, start, members, train)[1],
+                       test_within)
 
 
 def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
@@ -462,6 +475,17 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
             cv_gain = (c0 - c1) / c0 if c0 > 0 else 0.0
             ev.update({'cv_sse_drop_pct': 100.0 * cv_gain, 'cv_folds_improved': float(better)})
             ok_ = cv_gain >= MIN_CV_GAIN and better >= MIN_FOLDS_IMPROVED
+            where = (first.sole_signature(series) if len(cand.members) == 1
+                     and ev.get('sole_signature_significant') else None)
+            if not ok_ and where is not None and cv_gain > 0.0 and better >= MIN_FOLDS_IMPROVED:
+                # Its own signature: where no other effect acts (aux at standstill), the
+                # blocked CV on those samples is the test that the driving samples' misfit
+                # cannot drown (SIGNATURE_MIN_CV_GAIN).
+                w0, w1, w_better = _cv_members(series, cand.members, spec, start, ok,
+                                               first.cv_folds(series, folds), where)
+                sig_gain = (w0 - w1) / w0 if w0 > 0 else 0.0
+                ev['signature_cv_sse_drop_pct'] = 100.0 * sig_gain
+                ok_ = sig_gain >= SIGNATURE_MIN_CV_GAIN and w_better >= MIN_FOLDS_IMPROVED
             if ok_ and all(e.speed_band_cv for e in cand.members):
                 s0_, s1_, _ = _cv_members(series, cand.members, spec, start, ok, speed_bands)
                 ev['speed_cv_sse_drop_pct'] = 100.0 * (s0_ - s1_) / s0_

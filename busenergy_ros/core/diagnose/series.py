@@ -27,6 +27,13 @@ FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
 MIN_STOP_S = 2.0
+#: A sample stands still when its raw speed is zero, or when the centred line through the
+#: speed stays below the model's :data:`~busenergy_ros.core.model.STANDSTILL_SPEED_MPS` and
+#: the raw speed below this: a speed sensor with noise at standstill (GNSS speed, or a noisy
+#: wheel-speed chain) reads around zero, not zero (SYNTHETIC SUMO trips with sigma 0.05 m/s:
+#: no run of raw zeros lasted 2 s, so no stop was found and an aux load of +1.6 kW was named
+#: `none`; the centred line of 27 samples reads 0.02 +- 0.01 m/s there).
+NOISY_STILL_MAX_MPS = 0.25
 
 
 class DiagnoseError(ValueError):
@@ -181,8 +188,8 @@ def build_series(trip: Any, settings: FilterSettings) -> Series:
     rho = rho_at(t, (np.asarray(trip.temperature_t_s), np.asarray(trip.temperature_c)),
                  (np.asarray(trip.pressure_t_s), np.asarray(trip.pressure_pa)),
                  (np.asarray(trip.humidity_t_s), np.asarray(trip.humidity_rel)))
-    # Standstills: runs of zero raw speed of at least 2 s.
-    still = v <= 0.0
+    # Standstills: runs of zero raw speed (or of speed noise around zero) of at least 2 s.
+    still = (v <= 0.0) | ((vc < STANDSTILL_SPEED_MPS) & (v < NOISY_STILL_MAX_MPS))
     stops: list[tuple[int, int]] = []
     edges = np.flatnonzero(np.diff(np.concatenate(([0], still.astype(np.int8), [0]))))
     for a, b in zip(edges[::2], edges[1::2], strict=False):
