@@ -15,7 +15,8 @@ import pytest
 
 from busenergy_ros import bagio
 from busenergy_ros.core.live import LiveEstimator
-from busenergy_ros.core.plausibility import MIN_ENERGY_J, energy_checks, lag_check, unit_prefix
+from busenergy_ros.core.plausibility import (MIN_ENERGY_J, energy_checks, lag_check, speed_sources,
+                                            unit_prefix)
 from busenergy_ros.core.replay import replay_report, run_replay, score
 from busenergy_ros.core.settings import load_settings
 
@@ -354,6 +355,10 @@ def test_the_bundled_trips_and_a_late_power_have_no_speed_fault(trip: Any, param
         report = replay_report(bagio.read_trip(ROOT / 'bags' / bag), params, bag=bag)
         assert report['speed_checks'] == {'negative_samples': 0, 'sign_inverted': False,
                                           'stamp_offset_s': 0.0, 'stamp_steps': 0,
+                                          'two_sources': False,
+                                          'scatter_mps': pytest.approx(0.030, abs=0.002),
+                                          'stream_scatter_mps': pytest.approx(0.030,
+                                                                              abs=0.002),
                                           'standstill_regen_s': 0.0,
                                           'standstill_regen_kwh': 0.0}
     status = _node_estimation_all(trip, params)
@@ -575,6 +580,89 @@ def test_stamp_clock_finds_steps_not_outliers_or_latency() -> None:
     assert clock.steps[0][1] == pytest.approx(-2.0, abs=0.05)
     assert stamp_clock(stamp[:30], log[:30]) is None  # too few to tell
     assert stamp_clock(stamp, log[:-1]) is None
+
+
+def _two_sources(trip: Any, second: Any, offset_s: float) -> Any:
+    """The trip's velocity with a second publisher's samples ``offset_s`` after each one."""
+    t, v = np.asarray(trip.velocity_t_s), np.asarray(trip.velocity_mps)
+    tt = np.concatenate([t, t + offset_s])
+    vv = np.concatenate([v, second(t, v)])
+    order = np.argsort(tt, kind='stable')
+    return dataclasses.replace(trip, velocity_t_s=tt[order], velocity_mps=vv[order],
+                               velocity_log_t_s=tt[order])
+
+
+@pytest.mark.parametrize(('second', 'offset_s', 'named'), [
+    ('lagged 0.6 s', 0.05, True), ('scaled 1.04', 0.05, True), ('scaled 1.04', 0.02, True),
+    ('same sensor, own noise', 0.05, False)])
+def test_two_publishers_on_velocity_are_named(trip: Any, params: Any, tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str], second: str,
+                                              offset_s: float, named: bool) -> None:
+    # A second publisher on /velocity (another speed sensor, a bridge that republishes) puts
+    # two readings on the topic that alternate sample by sample. Nothing was said: the speed
+    # noise estimate took the alternation for noise (0.40 m/s for 0.03) and the energy split's
+    # variance correction removed it (lagged 0.6 s: discharged -59 %, regenerated -49 %;
+    # scaled: -32 / -29 %), and at 0.02 s apart the only note advised a 131-sample filter for
+    # a "50 Hz" speed. A second sensor of the same calibration is a faster speed, not a fault.
+    rng = np.random.default_rng(3)
+    make = {'lagged 0.6 s': lambda t, v: np.interp(t - 0.6, t, v),
+            'scaled 1.04': lambda t, v: 1.04 * v,
+            'same sensor, own noise': lambda t, v: np.maximum(
+                v + (v > 0) * np.round(rng.normal(0.0, 0.03, len(v)) / 0.01) * 0.01, 0.0)}
+    two = _two_sources(trip, make[second], offset_s)
+    report = replay_report(two, params, bag='two')
+    block = report['speed_checks']
+    notes = [n for n in report['notes'] if n.startswith('velocity looks published by two')]
+    from busenergy_ros.tools.fleet import input_warnings
+    assert block['two_sources'] is named
+    assert block['stream_scatter_mps'] == pytest.approx(0.03, abs=0.01)
+    if not named:
+        assert notes == [] and block['scatter_mps'] < 0.06
+        assert 'velocity_sources' not in input_warnings(report)
+        return
+    assert block['scatter_mps'] > 0.25
+    assert len(notes) == 1 and 'publish one speed on /velocity' in notes[0], report['notes']
+    assert 'velocity_sources' in input_warnings(report)
+    # diagnose and learn_route refuse such a trip (one line, nothing written).
+    bag = tmp_path / 'two'
+    bagio.write_trip_bag(bag, two)
+    from busenergy_ros.tools.diagnose import main as diagnose_main
+    out = tmp_path / 'd.json'
+    assert diagnose_main([str(bag), '--params', str(CONFIG), '--report', str(out),
+                          '--quiet']) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith('diagnose:') and '\n' not in err and not out.exists()
+    assert 'velocity looks published by two sources' in err
+    from busenergy_ros.tools.learn_route import main as learn_main
+    learned = tmp_path / 'learned'
+    assert learn_main([str(bag), '--params', str(CONFIG), '--out', str(learned)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert 'velocity looks published by two sources' in err and not learned.exists()
+
+
+def test_speed_sources_on_a_regular_and_an_irregular_grid() -> None:
+    # White noise at 10 Hz and at 20 Hz: one source. Two sensors 0.5 m/s apart: two, with
+    # the grid regular (0.05 s apart) or not (0.02 / 0.08 s); too few moving samples: None.
+    rng = np.random.default_rng(5)
+    t = np.arange(0.0, 300.0, 0.1)
+    v = 8.0 + 2.0 * np.sin(t / 20.0)
+    one = speed_sources(t, v + rng.normal(0.0, 0.03, len(t)))
+    assert one is not None and not one.two_sources
+    assert one.scatter_mps == pytest.approx(0.03, rel=0.1)
+    assert one.stream_scatter_mps == pytest.approx(0.03, rel=0.1)
+    t2 = np.arange(0.0, 300.0, 0.05)
+    fast = speed_sources(t2, 8.0 + 2.0 * np.sin(t2 / 20.0) + rng.normal(0.0, 0.03, len(t2)))
+    assert fast is not None and not fast.two_sources
+    for offset in (0.05, 0.02):
+        tt = np.sort(np.concatenate([t, t + offset]))
+        vv = 8.0 + 2.0 * np.sin(tt / 20.0) + rng.normal(0.0, 0.03, len(tt))
+        vv[1::2] += 0.5
+        two = speed_sources(tt, vv)
+        assert two is not None and two.two_sources, offset
+        assert two.stream_scatter_mps == pytest.approx(0.03, rel=0.15)
+        assert two.step_mps == pytest.approx(0.5, abs=0.05)
+    assert speed_sources(t[:300], v[:300]) is None
+    assert speed_sources(t, np.zeros(len(t))) is None  # standing all the time
 
 
 @pytest.mark.parametrize('step_s', [-2.0, 3600.0])

@@ -605,6 +605,109 @@ def stamp_clock(stamp_t_s: FloatArray, log_t_s: FloatArray) -> StampClock | None
     return StampClock(median(d), tuple(steps))
 
 
+
+#: Two speed sources on one topic (:func:`speed_sources`): named when the speed's scatter
+#: around its neighbours (all samples) is SOURCES_MIN_RATIO times the scatter of every other
+#: sample's own stream, and at least SOURCES_MIN_SCATTER_MPS, over SOURCES_MIN_SAMPLES moving
+#: samples (above SOURCES_MIN_SPEED_MPS). White sensor noise gives a ratio of 1 at any rate, a
+#: second sensor of the same calibration too (a 20 Hz speed, for the estimator's purpose).
+SOURCES_MIN_RATIO = 3.0
+SOURCES_MIN_SCATTER_MPS = 0.1
+SOURCES_MIN_SAMPLES = 200
+SOURCES_MIN_SPEED_MPS = 0.5
+#: Third differences of white noise have 20 times its variance; a sample less the straight
+#: line through its two neighbours, sum(w_k^2) times (1.5 on a regular grid).
+_THIRD_DIFF_VARIANCE = 20.0
+_REGULAR_DT_RATIO = 1.25
+
+
+@dataclass(frozen=True)
+class SpeedSources:
+    """Does ``/velocity`` interleave two sources (two publishers on one topic, each with its
+    own calibration, lag or stamps)?
+
+    Attributes:
+        scatter_mps: Noise level of the speed read from every sample and its two neighbours
+            (the straight line through them, at the sample's time) [m/s].
+        stream_scatter_mps: Noise level of every other sample's stream alone (third
+            differences on its regular grid) [m/s].
+        step_mps: Median change between consecutive samples while moving [m/s].
+        stream_step_mps: The same within every other sample's stream [m/s].
+        two_sources: The rule of :data:`SOURCES_MIN_RATIO` holds.
+    """
+
+    scatter_mps: float
+    stream_scatter_mps: float
+    step_mps: float
+    stream_step_mps: float
+    two_sources: bool
+
+    def note(self) -> str | None:
+        """The note for two sources (None for one)."""
+        if not self.two_sources:
+            return None
+        return (f'velocity looks published by two sources at once: consecutive samples '
+                f'alternate between two readings (median step {self.step_mps:.3g} m/s, '
+                f'{self.stream_step_mps:.3g} m/s within every other sample; scatter '
+                f'{self.scatter_mps:.3g} m/s against {self.stream_scatter_mps:.3g} m/s): '
+                'the estimator takes the alternation for sensor noise, which its energy '
+                'split\'s variance correction removes, and any rate advice is for one sensor '
+                'at the combined rate; publish one speed on /velocity (CONTRACT section 2)')
+
+
+def _stream_scatter(t: FloatArray, v: FloatArray) -> tuple[float, int]:
+    """Noise level of one regular stream from its third differences while moving."""
+    if len(t) < 4:
+        return math.nan, 0
+    dt = np.diff(t)
+    w = np.lib.stride_tricks.sliding_window_view(dt, 3)
+    regular = (w.min(axis=1) > 0.0) & (w.max(axis=1) <= _REGULAR_DT_RATIO * w.min(axis=1))
+    moving = np.lib.stride_tricks.sliding_window_view(v, 4).min(axis=1) > SOURCES_MIN_SPEED_MPS
+    d3 = (v[3:] - 3.0 * v[2:-1] + 3.0 * v[1:-2] - v[:-3])[regular & moving]
+    if not len(d3):
+        return math.nan, 0
+    return math.sqrt(float(np.mean(d3 * d3)) / _THIRD_DIFF_VARIANCE), len(d3)
+
+
+def speed_sources(t_s: FloatArray, v_mps: FloatArray) -> SpeedSources | None:
+    """:class:`SpeedSources` of the accepted velocity samples (time order); None with fewer
+    than :data:`SOURCES_MIN_SAMPLES` moving samples for either figure.
+
+    Two sources on one topic alternate sample by sample, so each sample stands off the line
+    through its neighbours by the difference of the sources (a calibration, a lag: 0.3-1 m/s),
+    while every other sample on its own is one sensor with its own small noise. The grid may
+    be irregular (two publishers a few ms apart): the neighbours' line is taken at the sample's
+    own time."""
+    t = np.asarray(t_s, dtype=np.float64)
+    v = np.asarray(v_mps, dtype=np.float64)
+    ok = np.isfinite(t) & np.isfinite(v)
+    t, v = t[ok], v[ok]
+    if len(t) < 2 * SOURCES_MIN_SAMPLES:
+        return None
+    span = t[2:] - t[:-2]
+    w = np.divide(t[1:-1] - t[:-2], span, out=np.full(len(span), 0.5), where=span > 0.0)
+    z = v[1:-1] - ((1.0 - w) * v[:-2] + w * v[2:])
+    moving = (np.lib.stride_tricks.sliding_window_view(v, 3).min(axis=1)
+              > SOURCES_MIN_SPEED_MPS) & (span > 0.0)
+    if moving.sum() < SOURCES_MIN_SAMPLES:
+        return None
+    gain = 1.0 + w[moving] ** 2 + (1.0 - w[moving]) ** 2
+    scatter = math.sqrt(float(np.mean(z[moving] ** 2 / gain)))
+    streams = [_stream_scatter(t[k::2], v[k::2]) for k in (0, 1)]
+    n_streams = sum(n for _, n in streams)
+    if n_streams < SOURCES_MIN_SAMPLES or any(math.isnan(x) for x, n in streams if n):
+        return None
+    stream = math.sqrt(sum(x * x * n for x, n in streams if n) / n_streams)
+    step = median(np.abs(np.diff(v))[(v[1:] > SOURCES_MIN_SPEED_MPS)
+                                     & (v[:-1] > SOURCES_MIN_SPEED_MPS)])
+    within = np.concatenate([np.abs(np.diff(v[k::2]))[(v[k::2][1:] > SOURCES_MIN_SPEED_MPS)
+                                                      & (v[k::2][:-1] > SOURCES_MIN_SPEED_MPS)]
+                             for k in (0, 1)])
+    two = (scatter >= SOURCES_MIN_SCATTER_MPS
+           and scatter >= SOURCES_MIN_RATIO * max(stream, 1e-6))
+    return SpeedSources(scatter, stream, step, median(within) if len(within) else math.nan,
+                        two)
+
 def median(x: FloatArray) -> float:
     """``np.median`` of a non-empty 1-D array, the same number (NaN if any is NaN).
 

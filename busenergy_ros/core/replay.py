@@ -46,7 +46,8 @@ from busenergy_ros.core.plausibility import (MAX_POWER_LAG_S, STAMP_OFFSET_S, ST
                                             STANDSTILL_REGEN_MIN_S, StampClock, lag_check,
                                             median, route_note, route_stop_match,
                                             speed_sign_check, speed_unit, speed_unit_scale,
-                                            split_checks, stamp_clock, standstill_positions,
+                                            speed_sources, split_checks, stamp_clock,
+                                            standstill_positions,
                                             standstill_regen, standstill_regen_note)
 from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
@@ -679,7 +680,8 @@ def speed_checks(result: ReplayResult, power_notes: list[str]
                  ) -> tuple[dict[str, Any], list[str]]:
     """The report's ``speed_checks`` block and its notes: a velocity logged with the sign
     inverted, header stamps that step against their log times (a clock step of the speed
-    sensor, :func:`~busenergy_ros.core.plausibility.stamp_clock`), a measured power that
+    sensor, :func:`~busenergy_ros.core.plausibility.stamp_clock`), two sources interleaved on
+    the topic (:func:`~busenergy_ros.core.plausibility.speed_sources`), a measured power that
     regenerates while the speed reads standstill
     (:func:`~busenergy_ros.core.plausibility.standstill_regen`; its note only when the power
     checks found nothing, whose causes -- a clock offset, a sign -- come first)."""
@@ -692,10 +694,14 @@ def speed_checks(result: ReplayResult, power_notes: list[str]
     clock_note = None if clock is None else clock.note()
     if clock_note is not None:
         notes.append(clock_note)
+    accepted = result.raw_accepted() if len(t) else np.zeros(0, dtype=bool)
+    sources = speed_sources(t[accepted], v[accepted]) if len(t) else None
+    sources_note = None if sources is None or inverted else sources.note()
+    if sources_note is not None:
+        notes.append(sources_note)
     regen_s: float | None = None
     regen_j: float | None = None
     if result.has_power and len(t):
-        accepted = result.raw_accepted()
         regen_s, regen_j = standstill_regen(t[accepted], v[accepted], result.power_t_s,
                                             result.power_w, settings.max_gap_s)
         if regen_s >= STANDSTILL_REGEN_MIN_S and not power_notes and not inverted:
@@ -703,6 +709,9 @@ def speed_checks(result: ReplayResult, power_notes: list[str]
     block = {'negative_samples': n_negative, 'sign_inverted': inverted,
              'stamp_offset_s': None if clock is None else clock.offset_s,
              'stamp_steps': None if clock is None else len(clock.steps),
+             'two_sources': None if sources is None else sources.two_sources,
+             'scatter_mps': None if sources is None else sources.scatter_mps,
+             'stream_scatter_mps': None if sources is None else sources.stream_scatter_mps,
              'standstill_regen_s': regen_s,
              'standstill_regen_kwh': None if regen_j is None else regen_j / J_PER_KWH}
     return block, notes

@@ -66,7 +66,7 @@ from busenergy_ros.core.plausibility import (ROUTE_MIN_STOP_SHARE, ROUTE_STANDST
                                             arange_within_runs, covered_by_power,
                                             energy_checks, median,
                                             route_stop_match,
-                                            speed_sign_check, stamp_clock,
+                                            speed_sign_check, speed_sources, stamp_clock,
                                             standstill_regen, standstill_regen_note,
                                             standstills)
 from busenergy_ros.core.replay import TripSignals
@@ -227,6 +227,11 @@ def trip_features(name: str, trip: TripInput, route: Route, model: VehicleModel,
     if clock_note is not None:
         raise LearnError(f'{name}: {clock_note}')
     t, v = t_all[ok], np.maximum(v_all[ok], 0.0)
+    # Two speed sources on one topic: the speed along the route alternates between them.
+    sources = speed_sources(t, v)
+    sources_note = None if sources is None else sources.note()
+    if sources_note is not None:
+        raise LearnError(f'{name}: {sources_note}')
     if len(t) < 10:
         raise LearnError(f'{name}: fewer than 10 usable speed samples')
     found = standstills(t, v, settings.max_gap_s)

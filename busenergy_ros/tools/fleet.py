@@ -342,7 +342,8 @@ def input_warnings(report: Mapping[str, Any]) -> list[str]:
     ``dc_power_unit``, ``velocity_unit``, ``dc_power_never_negative`` (logged as a magnitude or
     clipped at 0), ``dc_power_lag`` (``power_checks``), ``velocity_sign``, ``velocity_stuck``
     (``speed_checks``: negative, or standstill while the power regenerates), ``velocity_clock``
-    (``speed_checks``: the header stamps step against their log times),
+    (``speed_checks``: the header stamps step against their log times), ``velocity_sources``
+    (``speed_checks``: two publishers interleaved on /velocity),
     ``route_mismatch`` (``route_checks``: the stops of the other direction or another route),
     ``beyond_route_end`` (``route_checks``: the position passed the route's end: the wrong
     route, or several trips in one bag),
@@ -368,6 +369,8 @@ def input_warnings(report: Mapping[str, Any]) -> list[str]:
         codes.append('dc_power_lag')
     if speed.get('stamp_steps'):
         codes.append('velocity_clock')
+    if speed.get('two_sources'):
+        codes.append('velocity_sources')
     if speed.get('sign_inverted'):
         codes.append('velocity_sign')
     elif (speed.get('standstill_regen_s') or 0.0) >= STANDSTILL_REGEN_MIN_S and not codes:
