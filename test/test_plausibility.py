@@ -665,6 +665,33 @@ def test_speed_sources_on_a_regular_and_an_irregular_grid() -> None:
     assert speed_sources(t, np.zeros(len(t))) is None  # standing all the time
 
 
+def test_the_nodes_speed_sources_meter_equals_the_offline_check(trip: Any, params: Any) -> None:
+    # One rule: the node's streaming meter (LiveEstimator.speed_sources_meter, fed the accepted
+    # samples) gives replay's figures to 1e-9, on the bundled trip and with a second publisher;
+    # the node's diagnostics warn on the second.
+    from busenergy_ros.core.estimator import accept_speed_samples
+    from busenergy_ros.core.plausibility import SpeedSourcesMeter
+    for data, two in ((trip, False), (_two_sources(trip, lambda t, v: 1.04 * v, 0.02), True)):
+        t, v = np.asarray(data.velocity_t_s), np.asarray(data.velocity_mps)
+        keep = accept_speed_samples(t, v, LiveEstimator(params).estimator.settings)
+        offline = speed_sources(t[keep], v[keep])
+        meter = SpeedSourcesMeter()
+        for x, y in zip(t[keep].tolist(), v[keep].tolist(), strict=True):
+            meter.add(x, y)
+        streamed = meter.result()
+        assert offline is not None and streamed is not None and offline.two_sources is two
+        for name in ('scatter_mps', 'stream_scatter_mps', 'step_mps', 'stream_step_mps'):
+            assert getattr(streamed, name) == pytest.approx(getattr(offline, name), rel=1e-9)
+        assert streamed.two_sources is two
+        live = LiveEstimator(params)
+        for x, y in zip(t.tolist(), v.tolist(), strict=True):
+            live.on_velocity(x, y)
+        status = live.task_statuses(float(t[-1]))['estimation']
+        assert ('velocity looks published by two sources' in status.message) is two
+        assert float(status.values['velocity_scatter_mps']) == pytest.approx(
+            offline.scatter_mps, rel=1e-3)
+
+
 @pytest.mark.parametrize('step_s', [-2.0, 3600.0])
 def test_a_step_of_the_speed_sensors_clock_is_named(trip: Any, params: Any,
                                                     step_s: float) -> None:

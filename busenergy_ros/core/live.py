@@ -54,8 +54,8 @@ from busenergy_ros.core.energy_to_go import (ALL_CLASS, BAND_SIGMA, DrivingClass
 from busenergy_ros.core.estimator import SampleResult, StreamingEstimator, reject_speed_reason
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.params import ParamError
-from busenergy_ros.core.plausibility import (STANDSTILL_REGEN_MIN_S, speed_sign_inverted,
-                                            split_checks)
+from busenergy_ros.core.plausibility import (STANDSTILL_REGEN_MIN_S, SpeedSourcesMeter,
+                                            speed_sign_inverted, split_checks)
 from busenergy_ros.core.route import Route
 from busenergy_ros.core.sampling import MIN_INTERVALS, WindowFit, window_fit
 from busenergy_ros.core.settings import Settings
@@ -197,6 +197,8 @@ class LiveEstimator:
         # diagnostics (sampling_fit).
         self._velocity_intervals: deque[float] = deque(maxlen=RATE_INTERVALS)
         self._velocity_prev_t: float | None = None
+        # Two publishers interleaved on /velocity (replay's speed_checks.two_sources).
+        self.speed_sources_meter = SpeedSourcesMeter()
         # Battery state.
         self.soc_now: float | None = None
         self.capacity_ah: float | None = None
@@ -264,6 +266,7 @@ class LiveEstimator:
         self.estimator.reset()
         self._power_buf.clear()
         self._velocity_prev_t = None
+        self.speed_sources_meter = SpeedSourcesMeter()
         self._jump = None  # the state before a jump belongs to the old trip
         self._class_pending = True
         for tracker in self._trackers:
@@ -466,6 +469,7 @@ class LiveEstimator:
         res = est.on_velocity(t_s, v_mps)
         if res is None:
             return None
+        self.speed_sources_meter.add(t_s, v_mps)
         t_prev = self._velocity_prev_t
         if t_prev is not None and t_s > t_prev:
             self._velocity_intervals.append(t_s - t_prev)
@@ -988,6 +992,14 @@ class LiveEstimator:
               and not (check is not None and check.logger_fault)):
             estimation.add(WARN, 'measured dc_power regenerates while the velocity reads '
                                  'standstill (velocity stuck at 0?)')
+        sources = self.speed_sources_meter.result()
+        ev['velocity_scatter_mps'] = _fmt(None if sources is None else sources.scatter_mps)
+        ev['velocity_stream_scatter_mps'] = _fmt(None if sources is None
+                                                 else sources.stream_scatter_mps)
+        if sources is not None and sources.two_sources:
+            estimation.add(WARN, 'velocity looks published by two sources at once (samples '
+                                 'alternate between two readings: two publishers on '
+                                 '/velocity?)')
         ev['filter_lag_s'] = _fmt(est.filter_lag_s)
         ev['air_density_kg_m3'] = _fmt(est.rho_kg_m3)
         ev['aux_power_w'] = _fmt(self.model.aux_power_w)

@@ -33,6 +33,7 @@ one, the unit check a factor of :data:`UNIT_FACTOR` or more.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
@@ -631,7 +632,7 @@ class SpeedSources:
             (the straight line through them, at the sample's time) [m/s].
         stream_scatter_mps: Noise level of every other sample's stream alone (third
             differences on its regular grid) [m/s].
-        step_mps: Median change between consecutive samples while moving [m/s].
+        step_mps: Mean change between consecutive samples while moving [m/s].
         stream_step_mps: The same within every other sample's stream [m/s].
         two_sources: The rule of :data:`SOURCES_MIN_RATIO` holds.
     """
@@ -642,31 +643,96 @@ class SpeedSources:
     stream_step_mps: float
     two_sources: bool
 
+    @classmethod
+    def of(cls, scatter_mps: float, stream_scatter_mps: float, step_mps: float,
+           stream_step_mps: float) -> SpeedSources:
+        """The figures with the rule applied."""
+        two = (scatter_mps >= SOURCES_MIN_SCATTER_MPS
+               and scatter_mps >= SOURCES_MIN_RATIO * max(stream_scatter_mps, 1e-6))
+        return cls(scatter_mps, stream_scatter_mps, step_mps, stream_step_mps, two)
+
     def note(self) -> str | None:
         """The note for two sources (None for one)."""
         if not self.two_sources:
             return None
         return (f'velocity looks published by two sources at once: consecutive samples '
-                f'alternate between two readings (median step {self.step_mps:.3g} m/s, '
+                f'alternate between two readings (mean step {self.step_mps:.3g} m/s, '
                 f'{self.stream_step_mps:.3g} m/s within every other sample; scatter '
                 f'{self.scatter_mps:.3g} m/s against {self.stream_scatter_mps:.3g} m/s): '
                 'the estimator takes the alternation for sensor noise, which its energy '
                 'split\'s variance correction removes, and any rate advice is for one sensor '
-                'at the combined rate; publish one speed on /velocity (CONTRACT section 2)')
+                'at the combined rate; publish one speed on /velocity (CONTRACT section 1: the '
+                'longitudinal vehicle speed)')
 
 
-def _stream_scatter(t: FloatArray, v: FloatArray) -> tuple[float, int]:
-    """Noise level of one regular stream from its third differences while moving."""
+def _stream_d3(t: FloatArray, v: FloatArray) -> FloatArray:
+    """Third differences of one stream where its grid is regular and it moves."""
     if len(t) < 4:
-        return math.nan, 0
+        return np.zeros(0)
     dt = np.diff(t)
     w = np.lib.stride_tricks.sliding_window_view(dt, 3)
     regular = (w.min(axis=1) > 0.0) & (w.max(axis=1) <= _REGULAR_DT_RATIO * w.min(axis=1))
     moving = np.lib.stride_tricks.sliding_window_view(v, 4).min(axis=1) > SOURCES_MIN_SPEED_MPS
-    d3 = (v[3:] - 3.0 * v[2:-1] + 3.0 * v[1:-2] - v[:-3])[regular & moving]
-    if not len(d3):
-        return math.nan, 0
-    return math.sqrt(float(np.mean(d3 * d3)) / _THIRD_DIFF_VARIANCE), len(d3)
+    d3: FloatArray = (v[3:] - 3.0 * v[2:-1] + 3.0 * v[1:-2] - v[:-3])[regular & moving]
+    return d3
+
+
+class SpeedSourcesMeter:
+    """:func:`speed_sources` one accepted sample at a time (the node): the same sums, so the
+    same figures (to rounding)."""
+
+    __slots__ = ('_all', '_streams', '_parity', '_n', '_z2', '_nz', '_d3', '_nd3', '_step',
+                 '_nstep', '_within', '_nwithin')
+
+    def __init__(self) -> None:
+        self._all: deque[tuple[float, float]] = deque(maxlen=3)
+        self._streams: tuple[deque[tuple[float, float]], deque[tuple[float, float]]] = (
+            deque(maxlen=4), deque(maxlen=4))
+        self._parity = 0
+        self._n = 0
+        self._z2 = self._d3 = self._step = self._within = 0.0
+        self._nz = self._nd3 = self._nstep = self._nwithin = 0
+
+    def add(self, t_s: float, v_mps: float) -> None:
+        """One accepted sample (finite, in time order)."""
+        lo = SOURCES_MIN_SPEED_MPS
+        last = self._all
+        if last and v_mps > lo and last[-1][1] > lo:
+            self._step += abs(v_mps - last[-1][1])
+            self._nstep += 1
+        last.append((t_s, v_mps))
+        if len(last) == 3:
+            (t0, v0), (t1, v1), (t2, v2) = last
+            span = t2 - t0
+            if span > 0.0 and min(v0, v1, v2) > lo:
+                w = (t1 - t0) / span
+                z = v1 - ((1.0 - w) * v0 + w * v2)
+                self._z2 += z * z / (1.0 + w * w + (1.0 - w) * (1.0 - w))
+                self._nz += 1
+        stream = self._streams[self._parity]
+        self._parity ^= 1
+        if stream and v_mps > lo and stream[-1][1] > lo:
+            self._within += abs(v_mps - stream[-1][1])
+            self._nwithin += 1
+        stream.append((t_s, v_mps))
+        if len(stream) == 4:
+            (a0, u0), (a1, u1), (a2, u2), (a3, u3) = stream
+            d = (a1 - a0, a2 - a1, a3 - a2)
+            if min(d) > 0.0 and max(d) <= _REGULAR_DT_RATIO * min(d) and min(u0, u1, u2, u3) > lo:
+                d3 = u3 - 3.0 * u2 + 3.0 * u1 - u0
+                self._d3 += d3 * d3
+                self._nd3 += 1
+        self._n += 1
+
+    def result(self) -> SpeedSources | None:
+        """The figures so far (None while :func:`speed_sources` would say None)."""
+        if (self._n < 2 * SOURCES_MIN_SAMPLES or self._nz < SOURCES_MIN_SAMPLES
+                or self._nd3 < SOURCES_MIN_SAMPLES):
+            return None
+        return SpeedSources.of(math.sqrt(self._z2 / self._nz),
+                               math.sqrt(self._d3 / (_THIRD_DIFF_VARIANCE * self._nd3)),
+                               self._step / self._nstep if self._nstep else math.nan,
+                               self._within / self._nwithin if self._nwithin else math.nan)
 
 
 def speed_sources(t_s: FloatArray, v_mps: FloatArray) -> SpeedSources | None:
@@ -693,20 +759,19 @@ def speed_sources(t_s: FloatArray, v_mps: FloatArray) -> SpeedSources | None:
         return None
     gain = 1.0 + w[moving] ** 2 + (1.0 - w[moving]) ** 2
     scatter = math.sqrt(float(np.mean(z[moving] ** 2 / gain)))
-    streams = [_stream_scatter(t[k::2], v[k::2]) for k in (0, 1)]
-    n_streams = sum(n for _, n in streams)
-    if n_streams < SOURCES_MIN_SAMPLES or any(math.isnan(x) for x, n in streams if n):
+    streams = [_stream_d3(t[k::2], v[k::2]) for k in (0, 1)]
+    n_streams = sum(len(d3) for d3 in streams)
+    if n_streams < SOURCES_MIN_SAMPLES:
         return None
-    stream = math.sqrt(sum(x * x * n for x, n in streams if n) / n_streams)
-    step = median(np.abs(np.diff(v))[(v[1:] > SOURCES_MIN_SPEED_MPS)
-                                     & (v[:-1] > SOURCES_MIN_SPEED_MPS)])
+    stream = math.sqrt(sum(float(np.sum(d3 * d3)) for d3 in streams)
+                       / (_THIRD_DIFF_VARIANCE * n_streams))
+    steps = np.abs(np.diff(v))[(v[1:] > SOURCES_MIN_SPEED_MPS)
+                               & (v[:-1] > SOURCES_MIN_SPEED_MPS)]
     within = np.concatenate([np.abs(np.diff(v[k::2]))[(v[k::2][1:] > SOURCES_MIN_SPEED_MPS)
                                                       & (v[k::2][:-1] > SOURCES_MIN_SPEED_MPS)]
                              for k in (0, 1)])
-    two = (scatter >= SOURCES_MIN_SCATTER_MPS
-           and scatter >= SOURCES_MIN_RATIO * max(stream, 1e-6))
-    return SpeedSources(scatter, stream, step, median(within) if len(within) else math.nan,
-                        two)
+    return SpeedSources.of(scatter, stream, float(np.mean(steps)) if len(steps) else math.nan,
+                           float(np.mean(within)) if len(within) else math.nan)
 
 def median(x: FloatArray) -> float:
     """``np.median`` of a non-empty 1-D array, the same number (NaN if any is NaN).
