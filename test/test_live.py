@@ -56,7 +56,7 @@ def test_all_inputs_and_route_is_ok(tmp_path: Path) -> None:
     assert float(st.values['energy_to_go_kwh']) > 0.0
     # Every key carries its unit as a suffix, or is one of the named dimensionless keys (counts,
     # texts, flags, ratios). Whole suffixes, not substrings: 'used' must not pass as '_s'.
-    unit_suffixes = ('_hz', '_s', '_m', '_kwh', '_pct', '_kg', '_n', '_kg_m3', '_w')
+    unit_suffixes = ('_hz', '_s', '_m', '_kwh', '_pct', '_kg', '_n', '_kg_m3', '_w', '_mps')
     counts = ('_received', '_in_window', '_since_start')
     dimensionless = {'resets', 'trips_started', 'adaptation_samples_used', 'adaptation_outliers',
                      'last_reject_reason', 'last_reset_reason', 'weather_source', 'route_file',
