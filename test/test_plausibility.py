@@ -458,6 +458,19 @@ def test_a_route_of_the_other_direction_is_named(trip: Any, params: Any, tmp_pat
     assert 'route looks driven in the other direction' in err and not out.exists()
 
 
+def _diagnose_refuses(trip: Any, bag: Path, capsys: pytest.CaptureFixture[str]) -> str:
+    """Write ``trip`` to ``bag``; ``diagnose`` must refuse it with one line on stderr and
+    write nothing. Returns that line."""
+    bagio.write_trip_bag(bag, trip)
+    out = bag.parent / f'{bag.name}_diagnose.json'
+    from busenergy_ros.tools.diagnose import main as diagnose_main
+    assert diagnose_main([str(bag), '--params', str(CONFIG), '--report', str(out),
+                          '--quiet']) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith('diagnose:') and '\n' not in err and not out.exists()
+    return err
+
+
 def _laps(trip: Any, n: int) -> Any:
     """``n`` copies of the trip one after the other (0.1 s apart): a service day never reset."""
     end = max(float(trip.velocity_t_s[-1]), float(trip.power_t_s[-1])) + 0.1
@@ -501,15 +514,8 @@ def test_a_bag_of_several_trips_on_a_one_lap_route_is_named(
         float(two.velocity_t_s[-1]))['energy to go'].message
     # diagnose refuses it: past the route's end its grade is no road's (it learned a tailwind
     # of 5.2 m/s from the ten laps instead of the downhill).
-    bag = tmp_path / 'two_laps'
-    bagio.write_trip_bag(bag, two)
-    out = tmp_path / 'd.json'
-    from busenergy_ros.tools.diagnose import main as diagnose_main
-    assert diagnose_main([str(bag), '--params', str(CONFIG), '--report', str(out),
-                          '--quiet']) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith('diagnose:') and '\n' not in err
-    assert 'position beyond the route end' in err and not out.exists()
+    assert 'position beyond the route end' in _diagnose_refuses(two, tmp_path / 'two_laps',
+                                                               capsys)
 
 
 # ---- a power that never regenerates: logged as a magnitude, or clipped at 0 ------------------
@@ -625,14 +631,7 @@ def test_two_publishers_on_velocity_are_named(trip: Any, params: Any, tmp_path: 
     assert 'velocity_sources' in input_warnings(report)
     # diagnose and learn_route refuse such a trip (one line, nothing written).
     bag = tmp_path / 'two'
-    bagio.write_trip_bag(bag, two)
-    from busenergy_ros.tools.diagnose import main as diagnose_main
-    out = tmp_path / 'd.json'
-    assert diagnose_main([str(bag), '--params', str(CONFIG), '--report', str(out),
-                          '--quiet']) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith('diagnose:') and '\n' not in err and not out.exists()
-    assert 'velocity looks published by two sources' in err
+    assert 'velocity looks published by two sources' in _diagnose_refuses(two, bag, capsys)
     from busenergy_ros.tools.learn_route import main as learn_main
     learned = tmp_path / 'learned'
     assert learn_main([str(bag), '--params', str(CONFIG), '--out', str(learned)]) == 2
