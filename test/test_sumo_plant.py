@@ -268,3 +268,59 @@ def test_diagnose_finds_an_undeclared_hill_on_sumos_trips(tmp_path: Path) -> Non
     assert out['before']['energy']['regenerated_error_pct'] < -2.5
     assert abs(out['after']['energy']['regenerated_error_pct']) <= 1.0
     assert abs(out['after']['energy']['net_error_pct']) <= 1.0
+
+
+def test_diagnose_names_effects_that_change_within_sumos_trips(tmp_path: Path) -> None:
+    """Issue 10's held-out kinds on SUMO's plant under TraCI (``PlantEvent``), with SUMO's
+    speed noise at standstill (sigma 0.05 m/s): the HVAC switched on half-way (+6 kW at 300 s;
+    B +5 kW at 250 s) is ``aux_power`` with a step, and a group riding from stop 2 to stop 5
+    (+3 t; B from stop 1 to 4) is ``mass``; both evaluation trips within +-2 %. Before the stops
+    were found under the speed noise both were named ``none`` (B -11.3 % and -4.3 % net)."""
+    import json
+
+    from busenergy_ros.bagio import SYNTHETIC_KEY, write_trip_bag
+    from busenergy_ros.core.params import load_params_file, params_to_yaml
+    from busenergy_ros.tools.diagnose import main as diagnose_main
+    home = sumo_plant.sumo_home()
+    work = tmp_path / 'sumo'
+    work.mkdir()
+    sumo_plant.build_network(work, home)
+    m0, a0 = sumo_plant.VEHICLE['mass_kg'], sumo_plant.VEHICLE['aux_power_w']
+    Ev = sumo_plant.PlantEvent
+    cases = {'hvac': ((Ev(None, 300.0, {'aux_power_w': a0 + 6000.0}),),
+                      (Ev(None, 250.0, {'aux_power_w': a0 + 5000.0}),)),
+             'group': ((Ev(2, None, {'mass_kg': m0 + 3000.0}), Ev(5, None, {'mass_kg': m0})),
+                       (Ev(1, None, {'mass_kg': m0 + 3000.0}), Ev(4, None, {'mass_kg': m0})))}
+    values = {**load_params_file(CONFIG).values, **sumo_plant.declared_overrides()}
+    params = tmp_path / 'params.yaml'
+    params.write_text(params_to_yaml(values, comments='SYNTHETIC'))
+    found = {}
+    for name, events in cases.items():
+        for which, seed, ev in (('A', 11, events[0]), ('B', 12, events[1])):
+            sim, _ = sumo_plant.simulate_trip_with_events(work, home, seed, 'IDM', 0.0, 0.1,
+                                                          events=ev)
+            write_trip_bag(tmp_path / f'{name}_{which}',
+                           sumo_plant.sensor_trip(sim.t_s, sim.speed_mps, sim.power_w, 0.05,
+                                                  seed),
+                           custom_data={SYNTHETIC_KEY: 'true'})
+        report = tmp_path / f'{name}.json'
+        assert diagnose_main([str(tmp_path / f'{name}_A'), '--params', str(params), '--report',
+                              str(report), '--evaluate', str(tmp_path / f'{name}_B'),
+                              '--quiet']) == 0
+        found[name] = json.loads(report.read_text())
+    hvac, group = found['hvac'], found['group']
+    assert [e['name'] for e in hvac['effects']] == ['aux_power']
+    # The step (measured: at 300.3 s, 3.01 -> 9.23 kW; two more steps of 0.3-0.6 kW after it
+    # split the rest of the trip, measured 9.56 and 9.01 kW).
+    windows = hvac['effects'][0]['windows']
+    jumps = [(b['aux_power_w'] - a['aux_power_w'], b['t_start_s'])
+             for a, b in zip(windows[:-1], windows[1:], strict=True)]
+    jump, at = max(jumps)
+    assert abs(at - 300.0) <= 30.0 and jump == pytest.approx(6000.0, rel=0.25)
+    assert all(abs(x) <= 1000.0 for x, t in jumps if t != at)
+    assert windows[0]['aux_power_w'] == pytest.approx(a0, abs=500.0)
+    assert [e['name'] for e in group['effects']] == ['mass']
+    for out in (hvac, group):
+        assert out['before']['energy']['net_error_pct'] < -3.0
+        assert abs(out['after']['energy']['net_error_pct']) <= 2.0
+        assert abs(out['after']['energy']['regenerated_error_pct']) <= 2.0
