@@ -773,6 +773,7 @@ def speed_sources(t_s: FloatArray, v_mps: FloatArray) -> SpeedSources | None:
     return SpeedSources.of(scatter, stream, float(np.mean(steps)) if len(steps) else math.nan,
                            float(np.mean(within)) if len(within) else math.nan)
 
+
 def median(x: FloatArray) -> float:
     """``np.median`` of a non-empty 1-D array, the same number (NaN if any is NaN).
 
