@@ -33,7 +33,6 @@ one, the unit check a factor of :data:`UNIT_FACTOR` or more.
 from __future__ import annotations
 
 import math
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
@@ -679,15 +678,15 @@ def _stream_d3(t: FloatArray, v: FloatArray) -> FloatArray:
 
 class SpeedSourcesMeter:
     """:func:`speed_sources` one accepted sample at a time (the node): the same sums, so the
-    same figures (to rounding)."""
+    same figures (to rounding). Plain scalars, no containers: about 1 us per sample."""
 
-    __slots__ = ('_all', '_streams', '_parity', '_n', '_z2', '_nz', '_d3', '_nd3', '_step',
-                 '_nstep', '_within', '_nwithin')
+    __slots__ = ('_ta', '_va', '_tb', '_vb', '_streams', '_parity', '_n', '_z2', '_nz',
+                 '_d3', '_nd3', '_step', '_nstep', '_within', '_nwithin')
 
     def __init__(self) -> None:
-        self._all: deque[tuple[float, float]] = deque(maxlen=3)
-        self._streams: tuple[deque[tuple[float, float]], deque[tuple[float, float]]] = (
-            deque(maxlen=4), deque(maxlen=4))
+        self._ta = self._va = self._tb = self._vb = 0.0  # the two previous samples
+        # Per stream (every other sample): [samples, t1, v1, t2, v2, t3, v3] (t3 the newest).
+        self._streams = ([0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
         self._parity = 0
         self._n = 0
         self._z2 = self._d3 = self._step = self._within = 0.0
@@ -696,33 +695,38 @@ class SpeedSourcesMeter:
     def add(self, t_s: float, v_mps: float) -> None:
         """One accepted sample (finite, in time order)."""
         lo = SOURCES_MIN_SPEED_MPS
-        last = self._all
-        if last and v_mps > lo and last[-1][1] > lo:
-            self._step += abs(v_mps - last[-1][1])
+        n = self._n
+        tb, vb = self._tb, self._vb
+        if n and v_mps > lo and vb > lo:
+            self._step += abs(v_mps - vb)
             self._nstep += 1
-        last.append((t_s, v_mps))
-        if len(last) == 3:
-            (t0, v0), (t1, v1), (t2, v2) = last
-            span = t2 - t0
-            if span > 0.0 and min(v0, v1, v2) > lo:
-                w = (t1 - t0) / span
-                z = v1 - ((1.0 - w) * v0 + w * v2)
+        if n >= 2:
+            ta, va = self._ta, self._va
+            span = t_s - ta
+            if span > 0.0 and va > lo and vb > lo and v_mps > lo:
+                w = (tb - ta) / span
+                z = vb - ((1.0 - w) * va + w * v_mps)
                 self._z2 += z * z / (1.0 + w * w + (1.0 - w) * (1.0 - w))
                 self._nz += 1
-        stream = self._streams[self._parity]
+        self._ta, self._va, self._tb, self._vb = tb, vb, t_s, v_mps
+        st = self._streams[self._parity]
         self._parity ^= 1
-        if stream and v_mps > lo and stream[-1][1] > lo:
-            self._within += abs(v_mps - stream[-1][1])
+        k = st[0]
+        if k and v_mps > lo and st[6] > lo:
+            self._within += abs(v_mps - st[6])
             self._nwithin += 1
-        stream.append((t_s, v_mps))
-        if len(stream) == 4:
-            (a0, u0), (a1, u1), (a2, u2), (a3, u3) = stream
-            d = (a1 - a0, a2 - a1, a3 - a2)
-            if min(d) > 0.0 and max(d) <= _REGULAR_DT_RATIO * min(d) and min(u0, u1, u2, u3) > lo:
-                d3 = u3 - 3.0 * u2 + 3.0 * u1 - u0
+        if k >= 3:
+            a0, u0, a1, u1, a2, u2 = st[1], st[2], st[3], st[4], st[5], st[6]
+            d0, d1, d2 = a1 - a0, a2 - a1, t_s - a2
+            dmin = min(d0, d1, d2)
+            if (dmin > 0.0 and max(d0, d1, d2) <= _REGULAR_DT_RATIO * dmin
+                    and min(u0, u1, u2, v_mps) > lo):
+                d3 = v_mps - 3.0 * u2 + 3.0 * u1 - u0
                 self._d3 += d3 * d3
                 self._nd3 += 1
-        self._n += 1
+        st[0] = k + 1
+        st[1], st[2], st[3], st[4], st[5], st[6] = st[3], st[4], st[5], st[6], t_s, v_mps
+        self._n = n + 1
 
     def result(self) -> SpeedSources | None:
         """The figures so far (None while :func:`speed_sources` would say None)."""
