@@ -12,6 +12,9 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import settings as hyp_settings
+from hypothesis import strategies as st
 
 from busenergy_ros import bagio
 from busenergy_ros.core.live import LiveEstimator
@@ -774,3 +777,33 @@ def test_diagnose_and_learn_route_refuse_a_step_of_the_speed_sensors_clock(
     refused = json.loads((tmp_path / 'lr' / 'learn_route.json').read_text())['refused']
     assert [r['bag'] for r in refused] == [str(bag)]
     assert 'velocity header stamps step -2 s' in refused[0]['reason']
+
+
+@hyp_settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 2500),
+       offset=st.floats(0.0, 0.6), jitter=st.floats(0.0, 0.5), standing=st.floats(0.0, 0.5))
+def test_speed_sources_meter_equals_the_vectorised_check_on_any_sequence(
+        seed: int, n: int, offset: float, jitter: float, standing: float) -> None:
+    # Random time grids (regular, jittered, duplicated stamps), speeds that stand, crawl and
+    # drive, with or without a second source's offset: the streaming meter and the vectorised
+    # check agree on None, on the verdict and on every figure (1e-9 relative).
+    from busenergy_ros.core.plausibility import SpeedSourcesMeter
+    rng = np.random.default_rng(seed)
+    dt = 0.1 * (1.0 + jitter * rng.uniform(-1.0, 1.0, n))
+    dt[rng.uniform(size=n) < 0.02] = 0.0  # repeated stamps
+    t = np.cumsum(dt)
+    v = np.clip(6.0 + 5.0 * np.sin(t / 15.0) + rng.normal(0.0, 0.05, n), 0.0, None)
+    v[rng.uniform(size=n) < standing] = 0.0
+    v[1::2] += offset
+    offline = speed_sources(t, v)
+    meter = SpeedSourcesMeter()
+    for x, y in zip(t.tolist(), v.tolist(), strict=True):
+        meter.add(x, y)
+    streamed = meter.result()
+    assert (offline is None) == (streamed is None)
+    if offline is None or streamed is None:
+        return
+    assert streamed.two_sources is offline.two_sources
+    for name in ('scatter_mps', 'stream_scatter_mps', 'step_mps', 'stream_step_mps'):
+        a, b = getattr(streamed, name), getattr(offline, name)
+        assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, rel=1e-9, abs=1e-12)
