@@ -14,6 +14,15 @@ J_PER_KWH = 3.6e6
 #: neighbour and never one two periods away.
 POWER_PAIRING_S = 0.15
 
+#: The speed-noise rule (``core.estimator``'s noise estimate, ``core.plausibility``'s
+#: two-sources check): third differences of the raw speed count while moving above
+#: NOISE_MIN_SPEED_MPS [m/s] and on a regular grid (longest / shortest interval at most
+#: NOISE_MAX_DT_RATIO); white noise gives them THIRD_DIFF_VARIANCE times its variance
+#: (1 + 9 + 9 + 1).
+NOISE_MIN_SPEED_MPS = 0.5
+NOISE_MAX_DT_RATIO = 1.25
+THIRD_DIFF_VARIANCE = 20.0
+
 #: ISA sea-level air density [kg/m^3] (ICAO Doc 7488, 15 degC, 101 325 Pa, dry air: 1.225),
 #: the density used before any weather has been received.
 ISA_AIR_DENSITY_KG_M3 = 1.225

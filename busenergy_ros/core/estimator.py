@@ -83,7 +83,9 @@ import numpy.typing as npt
 from busenergy_ros.core.atmosphere import (STANDARD_PRESSURE_PA, STANDARD_RELATIVE_HUMIDITY,
                                            STANDARD_TEMPERATURE_C, air_density_kg_m3,
                                            air_density_scalar)
-from busenergy_ros.core.constants import HUMIDITY_RANGE, PRESSURE_RANGE_PA, TEMPERATURE_RANGE_C
+from busenergy_ros.core.constants import (HUMIDITY_RANGE, NOISE_MAX_DT_RATIO, NOISE_MIN_SPEED_MPS,
+                                          PRESSURE_RANGE_PA, TEMPERATURE_RANGE_C,
+                                          THIRD_DIFF_VARIANCE)
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS, VehicleModel
 from busenergy_ros.core.plausibility import (STANDSTILL_EDGE_S, STANDSTILL_READ_MPS,
                                             STANDSTILL_REGEN_W)
@@ -147,14 +149,10 @@ class FilterSettings:
                    power_lag_s=est.power_lag_s)
 
 
-#: Moving speed above which third differences feed the noise estimate [m/s].
-NOISE_MIN_SPEED_MPS = 0.5
 #: Weight of the prior ``estimator.speed_noise_mps``, in samples of the running estimate.
+#: (The noise rule's NOISE_MIN_SPEED_MPS, NOISE_MAX_DT_RATIO and THIRD_DIFF_VARIANCE are in
+#: ``core.constants``, shared with the two-sources check of ``core.plausibility``.)
 NOISE_PRIOR_SAMPLES = 600.0
-#: Third differences count only on a regular grid: longest / shortest interval at most this.
-NOISE_MAX_DT_RATIO = 1.25
-#: Variance of the third difference of white noise, in units of its variance.
-THIRD_DIFF_VARIANCE = 20.0
 _INF = math.inf
 #: Prediction intervals kept waiting for measured power (at 10 Hz: 7 min); older ones are left
 #: out of the comparison.

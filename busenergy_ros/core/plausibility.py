@@ -40,6 +40,8 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
+from busenergy_ros.core.constants import (NOISE_MAX_DT_RATIO, NOISE_MIN_SPEED_MPS,
+                                          THIRD_DIFF_VARIANCE)
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS
 
 FloatArray = npt.NDArray[np.float64]
@@ -605,20 +607,18 @@ def stamp_clock(stamp_t_s: FloatArray, log_t_s: FloatArray) -> StampClock | None
     return StampClock(median(d), tuple(steps))
 
 
-
 #: Two speed sources on one topic (:func:`speed_sources`): named when the speed's scatter
 #: around its neighbours (all samples) is SOURCES_MIN_RATIO times the scatter of every other
 #: sample's own stream, and at least SOURCES_MIN_SCATTER_MPS, over SOURCES_MIN_SAMPLES moving
 #: samples (above SOURCES_MIN_SPEED_MPS). White sensor noise gives a ratio of 1 at any rate, a
 #: second sensor of the same calibration too (a 20 Hz speed, for the estimator's purpose).
+#: The streams' scatter is the estimator's noise rule (``core.constants``: third differences
+#: on a regular grid while moving); a sample less the straight line through its two
+#: neighbours has sum(w_k^2) times the noise variance (1.5 on a regular grid).
 SOURCES_MIN_RATIO = 3.0
 SOURCES_MIN_SCATTER_MPS = 0.1
 SOURCES_MIN_SAMPLES = 200
-SOURCES_MIN_SPEED_MPS = 0.5
-#: Third differences of white noise have 20 times its variance; a sample less the straight
-#: line through its two neighbours, sum(w_k^2) times (1.5 on a regular grid).
-_THIRD_DIFF_VARIANCE = 20.0
-_REGULAR_DT_RATIO = 1.25
+SOURCES_MIN_SPEED_MPS = NOISE_MIN_SPEED_MPS
 
 
 @dataclass(frozen=True)
@@ -670,7 +670,7 @@ def _stream_d3(t: FloatArray, v: FloatArray) -> FloatArray:
         return np.zeros(0)
     dt = np.diff(t)
     w = np.lib.stride_tricks.sliding_window_view(dt, 3)
-    regular = (w.min(axis=1) > 0.0) & (w.max(axis=1) <= _REGULAR_DT_RATIO * w.min(axis=1))
+    regular = (w.min(axis=1) > 0.0) & (w.max(axis=1) <= NOISE_MAX_DT_RATIO * w.min(axis=1))
     moving = np.lib.stride_tricks.sliding_window_view(v, 4).min(axis=1) > SOURCES_MIN_SPEED_MPS
     d3: FloatArray = (v[3:] - 3.0 * v[2:-1] + 3.0 * v[1:-2] - v[:-3])[regular & moving]
     return d3
@@ -719,7 +719,7 @@ class SpeedSourcesMeter:
             a0, u0, a1, u1, a2, u2 = st[1], st[2], st[3], st[4], st[5], st[6]
             d0, d1, d2 = a1 - a0, a2 - a1, t_s - a2
             dmin = min(d0, d1, d2)
-            if (dmin > 0.0 and max(d0, d1, d2) <= _REGULAR_DT_RATIO * dmin
+            if (dmin > 0.0 and max(d0, d1, d2) <= NOISE_MAX_DT_RATIO * dmin
                     and min(u0, u1, u2, v_mps) > lo):
                 d3 = v_mps - 3.0 * u2 + 3.0 * u1 - u0
                 self._d3 += d3 * d3
@@ -734,7 +734,7 @@ class SpeedSourcesMeter:
                 or self._nd3 < SOURCES_MIN_SAMPLES):
             return None
         return SpeedSources.of(math.sqrt(self._z2 / self._nz),
-                               math.sqrt(self._d3 / (_THIRD_DIFF_VARIANCE * self._nd3)),
+                               math.sqrt(self._d3 / (THIRD_DIFF_VARIANCE * self._nd3)),
                                self._step / self._nstep if self._nstep else math.nan,
                                self._within / self._nwithin if self._nwithin else math.nan)
 
@@ -768,7 +768,7 @@ def speed_sources(t_s: FloatArray, v_mps: FloatArray) -> SpeedSources | None:
     if n_streams < SOURCES_MIN_SAMPLES:
         return None
     stream = math.sqrt(sum(float(np.sum(d3 * d3)) for d3 in streams)
-                       / (_THIRD_DIFF_VARIANCE * n_streams))
+                       / (THIRD_DIFF_VARIANCE * n_streams))
     steps = np.abs(np.diff(v))[(v[1:] > SOURCES_MIN_SPEED_MPS)
                                & (v[:-1] > SOURCES_MIN_SPEED_MPS)]
     within = np.concatenate([np.abs(np.diff(v[k::2]))[(v[k::2][1:] > SOURCES_MIN_SPEED_MPS)
