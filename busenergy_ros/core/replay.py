@@ -117,6 +117,9 @@ class ReplayResult:
     velocity_raw_log_t_s: FloatArray = field(default_factory=lambda: np.empty(0))
     _raw_accepted: npt.NDArray[np.bool_] | None = field(default=None, init=False, repr=False,
                                                         compare=False)
+    # stamp_clock()'s answer once computed (a 1-tuple: the answer itself may be None).
+    _stamp_clock: tuple[StampClock | None] | None = field(default=None, init=False, repr=False,
+                                                          compare=False)
 
     def raw_accepted(self) -> npt.NDArray[np.bool_]:
         """Which of the raw velocity samples the estimator's acceptance keeps (the speed and
@@ -129,8 +132,11 @@ class ReplayResult:
 
     def stamp_clock(self) -> StampClock | None:
         """How the velocity's header stamps run against their log times (None without log
-        times, :func:`~busenergy_ros.core.plausibility.stamp_clock`)."""
-        return stamp_clock(self.velocity_raw_t_s, self.velocity_raw_log_t_s)
+        times, :func:`~busenergy_ros.core.plausibility.stamp_clock`; the power and the speed
+        checks both need it: computed once)."""
+        if self._stamp_clock is None:
+            self._stamp_clock = (stamp_clock(self.velocity_raw_t_s, self.velocity_raw_log_t_s),)
+        return self._stamp_clock[0]
 
     @property
     def duration_s(self) -> float:
@@ -694,8 +700,8 @@ def speed_checks(result: ReplayResult, power_notes: list[str]
     clock_note = None if clock is None else clock.note()
     if clock_note is not None:
         notes.append(clock_note)
-    accepted = result.raw_accepted() if len(t) else np.zeros(0, dtype=bool)
-    sources = speed_sources(t[accepted], v[accepted]) if len(t) else None
+    accepted = result.raw_accepted()
+    sources = speed_sources(t[accepted], v[accepted])  # None for too few samples
     sources_note = None if sources is None or inverted else sources.note()
     if sources_note is not None:
         notes.append(sources_note)
