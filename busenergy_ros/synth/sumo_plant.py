@@ -331,7 +331,9 @@ def _run_with_events(cmd: list[str], home: Path, work: Path, tag: str,
                      auxes: list[float]) -> dict[float, tuple[float, float]]:
     """Run SUMO under TraCI and apply ``events`` to ``bus0``; return the plant's mass and
     aux per step time while the bus is in the network (the state that step's power used)."""
-    sys.path.append(str(home / 'tools'))
+    tools = str(home / 'tools')  # SUMO's own Python tools (traci)
+    if tools not in sys.path:  # once, not once per trip
+        sys.path.append(tools)
     os.environ.setdefault('SUMO_HOME', str(home))
     import traci  # type: ignore[import-not-found, import-untyped, unused-ignore]
     cwd = os.getcwd()
