@@ -185,6 +185,29 @@ def test_grade_windows_find_a_hill_over_half_the_route() -> None:
     assert wins1 == [(1200.0, 1400.0)] and sigma1 == pytest.approx(sigma0, rel=0.1)
 
 
+def test_overlapping_grade_offsets_are_reported_as_the_road_grade_per_piece() -> None:
+    """A fit's stretches are offsets whose moved ends may overlap (SUMO's hill with
+    passengers: 740-870 m at +2.51 % and 770-840 m at +0.58 %); the report gives the road's
+    grade per non-overlapping piece, the same route and elevation change."""
+    from busenergy_ros.core.diagnose.grade import grade_pieces, route_with_grades
+    from busenergy_ros.core.route import Route
+    offsets = [(740.0, 870.0, 0.0251), (770.0, 840.0, 0.0058), (900.0, 1150.0, 0.04),
+               (1150.0, 1300.0, 0.04), (1810.0, 2180.0, -0.025), (1900.0, 2000.0, 0.025)]
+    pieces = grade_pieces(offsets)
+    assert pieces == [(740.0, 770.0, 0.0251), (770.0, 840.0, pytest.approx(0.0309)),
+                      (840.0, 870.0, 0.0251), (900.0, 1300.0, 0.04),
+                      (1810.0, 1900.0, -0.025), (2000.0, 2180.0, -0.025)]
+    assert all(b0 >= a1 for (_, a1, _), (b0, _, _) in zip(pieces, pieces[1:], strict=False))
+    s = np.linspace(0.0, 3000.0, 7)
+    route = Route(s, np.zeros_like(s), np.full_like(s, 13.9), np.zeros_like(s))
+    probe = np.arange(0.0, 3000.0, 5.0)
+    np.testing.assert_allclose(route_with_grades(route, pieces).grade_at(probe),
+                               route_with_grades(route, offsets).grade_at(probe), atol=1e-12)
+    assert sum((b - a) * g for a, b, g in pieces) == pytest.approx(
+        sum((b - a) * g for a, b, g in offsets))
+    assert grade_pieces([]) == []
+
+
 # ---- a speed sensor with noise at standstill; a trip effect that is off in part of the trip ----
 def _noisy_standstill(trip: Any, sigma: float, seed: int) -> Any:
     """The trip with the speed reading noise around zero where the bus stands (GNSS speed),

@@ -30,6 +30,7 @@ import numpy as np
 
 from busenergy_ros.core.diagnose.grade import (
     GRADE_MIN_LENGTH_M,
+    grade_pieces,
     grade_profile,
     grade_windows,
     route_with_grades,
@@ -728,7 +729,8 @@ class RoadGrade(Effect):
                 dropped.append((s0, s1, gr))
                 continue
             stretches.append((s0, s1, gr))
-        stretches.sort()
+        # Reported and applied as the road's grade per piece: the offsets may overlap.
+        stretches = grade_pieces(stretches)
         route = route_with_grades(route0, stretches) if stretches else route0
         cur = replace(spec, route=route)
         params: dict[str, float] = {}

@@ -119,6 +119,31 @@ def grade_windows(centres: FloatArray, g: FloatArray, info: FloatArray
     return out, sigma, thr
 
 
+def grade_pieces(stretches: Sequence[tuple[float, float, float]]
+                 ) -> list[tuple[float, float, float]]:
+    """Grade offsets ``(s0, s1, grade)`` as non-overlapping pieces of the road's grade.
+
+    The stretches of a fit are offsets added one after another, and their ends may overlap
+    (each stretch's ends are moved while its fit improves): 740-870 m at +2.5 % and 770-840 m
+    at +0.6 % is a road at +2.5, +3.1 and +2.5 %. The pieces are the ranges between all
+    the ends, each with the sum of the offsets over it; pieces where they sum to zero are
+    left out, touching pieces of the same grade are joined. The elevation they give is the
+    stretches' (:func:`route_with_grades` of either is the same route).
+    """
+    ends = sorted({x for s0, s1, _ in stretches for x in (s0, s1)})
+    out: list[tuple[float, float, float]] = []
+    for a, b in zip(ends[:-1], ends[1:], strict=True):
+        mid = 0.5 * (a + b)
+        gr = math.fsum(x for s0, s1, x in stretches if s0 <= mid <= s1)
+        if gr == 0.0:
+            continue
+        if out and out[-1][1] == a and out[-1][2] == gr:
+            out[-1] = (out[-1][0], b, gr)
+        else:
+            out.append((a, b, gr))
+    return out
+
+
 def route_with_grades(route: Route, windows: Sequence[tuple[float, float, float]]) -> Route:
     """The route with undeclared grade stretches ``(s0, s1, grade)`` added to its elevation."""
     extra = [x for s0, s1, _ in windows for x in (s0, s1)]
