@@ -37,6 +37,7 @@ from busenergy_ros.core.diagnose.grade import (
 )
 from busenergy_ros.core.diagnose.series import (
     BoolArray,
+    FloatArray,
     Series,
     autocorrelation_time_s,
     energies_j,
@@ -700,14 +701,30 @@ class RoadGrade(Effect):
             local_spec = replace(spec, route=route_with_grades(route0, stretches)
                                  if stretches else route0)
 
-            def fit_grade(a: float, b: float, local: Series = local,
-                          local_ok: BoolArray = local_ok,
-                          local_spec: Spec = local_spec) -> tuple[float, float]:
-                inside = ((local.s_m >= a) & (local.s_m <= b)).astype(np.float64)
+            # Without a time shift a grade offset on [a, b] changes the prediction there only:
+            # the SSE is that of the samples outside (fixed) plus the inside's, which alone are
+            # evaluated per trial grade (the end moves take ~2,000 evaluations per stretch).
+            local_r = (local.meas_w - predict(local, local_spec) if not local_spec.lag_s
+                       else local.meas_w)
 
-                def f(x: float) -> float:
-                    r = local.meas_w - predict(local, local_spec, grade_delta=x * inside)
-                    return float(np.dot(r[local_ok], r[local_ok]))
+            def fit_grade(a: float, b: float, local: Series = local,
+                          local_ok: BoolArray = local_ok, local_r: FloatArray = local_r,
+                          local_spec: Spec = local_spec) -> tuple[float, float]:
+                inside = (local.s_m >= a) & (local.s_m <= b)
+                if local_spec.lag_s:
+                    delta = inside.astype(np.float64)
+
+                    def f(x: float) -> float:
+                        r = local.meas_w - predict(local, local_spec, grade_delta=x * delta)
+                        return float(np.dot(r[local_ok], r[local_ok]))
+                else:
+                    out_r = local_r[local_ok & ~inside]
+                    out_sse = float(np.dot(out_r, out_r))
+                    sub = local.subset(inside & local_ok)
+
+                    def f(x: float) -> float:
+                        r = sub.meas_w - predict(sub, local_spec, grade_delta=x)
+                        return out_sse + float(np.dot(r, r))
                 x = search(f, -0.12, 0.12, grid=13)
                 return x, f(x)
             gr, best = fit_grade(s0, s1)

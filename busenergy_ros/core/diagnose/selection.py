@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -253,8 +253,12 @@ def fit_members(series: Series, spec: Spec, start: Spec, members: tuple[Effect, 
     second = members[1].fit(series, first.spec, mask)
     again = members[0].fit(series, members[0].undo(second.spec, start), mask)
     fits = [again, second]
-    joint = polish_jointly(series, again.spec, fits, mask)
-    if joint is not again.spec:
+    joint_spec = again.spec
+    if any(not e.cross_validate for e in members):
+        # A located member and a free one: alternate to the joint fit (alternate()).
+        joint_spec = alternate(series, start, fits, joint_spec, mask, (1, 0))
+    joint = polish_jointly(series, joint_spec, fits, mask)
+    if joint is not joint_spec:
         fits = [Fit(f.effect, joint, f.effect.report(joint.model, spec.model),
                     n_params=f.n_params, windows=f.windows, evidence=f.evidence,
                     extra=f.extra, report_extra=f.report_extra, free=f.free) for f in fits]
@@ -620,35 +624,74 @@ def timing_nuisance(series: Series, spec: Spec, mask: BoolArray) -> dict[str, fl
     return {'power_lag_s': lag, 'sse_drop_pct': drop}
 
 
+#: Alternating re-fits of a located and a per-segment effect (:func:`refine`): at most this
+#: many rounds, and only while a round lowers the SSE by this share.
+REFINE_MAX_ROUNDS = 6
+REFINE_MIN_GAIN = 0.002
+
+
 def refine(series: Series, start: Spec, chosen: list[Fit], spec: Spec,
            mask: BoolArray) -> Spec:
     """Re-fit every chosen effect with the others in place, in the found order.
 
-    A located effect (a grade stretch) found after a trip effect was fitted on what that
-    effect left: a mass per stop-to-stop segment absorbs part of a grade inside its segment
-    (and all of it when the segment is the graded stretch). So the located effect is
-    re-fitted with the others in place but with every per-segment value back at its trip
-    mean (a grade is tied to a place, not to a segment), and then the others are re-fitted
-    with it in place.
+    With a located effect (a grade stretch) among them, the located effect first and then
+    the others, alternating while it pays (:func:`alternate`): a grade found after a trip
+    effect was fitted on what that effect left, and a mass per stop-to-stop segment on what
+    the grade left. Until 25 Dec 2026 the grade was re-fitted once with every per-segment
+    value back at its trip mean (against a segment mass absorbing the grade inside its
+    segment); but the mass of a segment is fixed by its accelerations, which a grade does not
+    change, and with the mean the heavier segments of a climb were read as a steeper climb
+    (SYNTHETIC SUMO trip, 2.5 % hill, 1-4 t of passengers per segment: 4.0 % found).
     """
     if len(chosen) == 1:
         return spec
     free = [k for k, f in enumerate(chosen) if f.effect.cross_validate]
     located = [k for k, f in enumerate(chosen) if not f.effect.cross_validate]
-    order = located + free if located and free else free
-    for k in order:
+    if located and free:
+        return alternate(series, start, chosen, spec, mask, located + free, keep_evidence=True)
+    for k in free:
         fit = chosen[k]
-        without = fit.effect.undo(spec, start)
-        if fit.effect.cross_validate:
-            new = fit.effect.fit(series, without, mask)
-            spec = new.spec
-        else:
-            pieces = without.varying
-            new = fit.effect.fit(series, replace(without, varying=()), mask)
-            spec = replace(new.spec, varying=pieces)
-            new.spec = spec
+        new = fit.effect.fit(series, fit.effect.undo(spec, start), mask)
+        spec = new.spec
         new.evidence = fit.evidence
         chosen[k] = new
+    return spec
+
+
+def alternate(series: Series, start: Spec, fits: list[Fit], spec: Spec, mask: BoolArray,
+              order: Sequence[int], keep_evidence: bool = False) -> Spec:
+    """Re-fit ``fits`` in ``order``, each with the others in place, while it pays.
+
+    A located effect and one that is free over time (a grade and the passengers) are
+    coupled: the mass of a segment on a climb is fitted on what the grade left and the grade
+    on what the mass left. One pass each stops short of the joint fit (SYNTHETIC SUMO trip,
+    a 2.5 % hill with 1-4 t of passengers per segment: the climb found at 4.0 % and the
+    descent in half, B's net energy +15 % after the loop). Each round re-fits every member
+    with the others' values in place (per segment too: the mass is fixed by the
+    accelerations, which a grade does not change); at most :data:`REFINE_MAX_ROUNDS`
+    rounds, while a round lowers the SSE by :data:`REFINE_MIN_GAIN`. ``fits`` is updated
+    in place; returns the joint spec. ``keep_evidence``: the new fits keep the old ones'
+    evidence (the selection's).
+    """
+    cur = sse(series, spec, mask)
+    for _ in range(REFINE_MAX_ROUNDS):
+        trial = list(fits)
+        new_spec = spec
+        for k in order:
+            fit = trial[k]
+            new = fit.effect.fit(series, fit.effect.undo(new_spec, start), mask)
+            if keep_evidence:
+                new.evidence = fit.evidence
+            new_spec = new.spec
+            trial[k] = new
+        val = sse(series, new_spec, mask)
+        if not val < cur:
+            break
+        gain = (cur - val) / cur
+        fits[:] = trial
+        spec, cur = new_spec, val
+        if gain < REFINE_MIN_GAIN:
+            break
     return spec
 
 
