@@ -577,7 +577,7 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
         if not accepted:
             break
         accepted.sort(key=lambda x: -x[0])
-        _, best = accepted[0]
+        best = _tie_break(accepted)
         for c in candidates:
             if c['round'] == round_no and c['name'] == best.name:
                 c['accepted'] = True
@@ -599,6 +599,31 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
               else timing_nuisance(series, spec, ok))
     return Diagnosis(chosen, spec, base, noise, tau, candidates, segs, profile, pwins,
                      calibration, start, timing)
+
+
+#: Pairs with a located member (a grade) are ranked by their in-sample SSE drop (the located
+#: one cannot be cross-validated over time); within this many points of the best the SSE is
+#: no evidence, and the pair with the larger autocorrelation-aware BIC drop is taken.
+LOCATED_PAIR_TIE = 0.01
+
+
+def _tie_break(accepted: Sequence[tuple[float, _Candidate]]) -> _Candidate:
+    """The best of the accepted candidates (sorted by score, best first).
+
+    Two pairs with the same located member whose SSE drops are within
+    :data:`LOCATED_PAIR_TIE` differ in the other member only; their in-sample SSE cannot tell
+    a look-alike from the effect (a passenger mass per segment and an efficiency scale on a
+    hilly 36-min SYNTHETIC trip: 69.07 and 69.12 % with a grade, BIC drop 19 and 17), so the
+    larger BIC drop decides.
+    """
+    score0, best = accepted[0]
+    located = [e for e in best.members if not e.cross_validate]
+    if len(best.members) < 2 or not located:
+        return best
+    ties = [c for sc, c in accepted
+            if score0 - sc <= LOCATED_PAIR_TIE and len(c.members) == len(best.members)
+            and [e for e in c.members if not e.cross_validate] == located]
+    return max(ties, key=lambda c: c.evidence.get('bic_drop', -math.inf))
 
 
 def timing_nuisance(series: Series, spec: Spec, mask: BoolArray) -> dict[str, float]:
