@@ -688,9 +688,10 @@ class RoadGrade(Effect):
         stretches: list[tuple[float, float, float]] = []
         dropped: list[tuple[float, float, float]] = []
         route0 = spec.route
-        # The strongest stretches first; at most MAX_STRETCHES.
-        wins = sorted(wins, key=lambda w: -float(np.max(np.abs(
-            g[(centres >= w[0]) & (centres <= w[1])]), initial=0.0)))[:MAX_STRETCHES]
+        # The largest elevation changes first (what a stretch moves the energy by; a long
+        # descent at 2 % before a short bump at 3 %); at most MAX_STRETCHES.
+        wins = sorted(wins, key=lambda w: -float(np.sum(np.abs(
+            g[(centres >= w[0]) & (centres <= w[1])]))))[:MAX_STRETCHES]
         for s0, s1 in wins:
             near = mask & (series.s_m > s0 - GRADE_FIT_MARGIN_M) & (
                 series.s_m < s1 + GRADE_FIT_MARGIN_M)

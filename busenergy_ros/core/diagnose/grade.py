@@ -19,6 +19,9 @@ from busenergy_ros.core.route import Route
 
 GRADE_BIN_M = 10.0
 GRADE_Z = 6.0
+#: Hysteresis of the stretches (:func:`grade_windows`): a stretch is found where the profile
+#: passes GRADE_Z sigma and extends while it stays beyond GRADE_Z_LOW sigma.
+GRADE_Z_LOW = 3.0
 GRADE_MIN = 0.012
 GRADE_MIN_LENGTH_M = 40.0
 #: Least share of the profile's bins left to estimate its spread from (:func:`grade_windows`).
@@ -66,18 +69,35 @@ def grade_profile(series: Series, spec: Spec, mask: npt.NDArray[np.bool_] | None
     return centres, g, info
 
 
-def _hot_runs(centres: FloatArray, g: FloatArray, have: npt.NDArray[np.bool_], thr: float
-              ) -> list[tuple[int, int]]:
+def _hot_runs(centres: FloatArray, g: FloatArray, have: npt.NDArray[np.bool_], thr: float,
+              thr_low: float | None = None) -> list[tuple[int, int]]:
     """Bin ranges ``[a, b)`` of one sign beyond ``thr``, at least GRADE_MIN_LENGTH_M long and
-    peaking at GRADE_MIN or more."""
+    peaking at GRADE_MIN or more.
+
+    ``thr_low`` (hysteresis, :data:`GRADE_Z_LOW`): a run is the range beyond ``thr_low``
+    around its bins beyond ``thr``, and bins without samples inside it (a stop on the hill:
+    the regularized profile carries the grade across) do not cut it; its ends are bins with
+    samples. A hill whose profile dips under ``thr`` here and there stays one stretch. The
+    length rule applies to the span of the bins beyond ``thr``.
+    """
     bin_m = float(centres[1] - centres[0])
     out: list[tuple[int, int]] = []
     for sign in (1.0, -1.0):
-        hot = (sign * g > thr) & have
+        x = sign * g
+        hot = x > (thr if thr_low is None else thr_low)
+        if thr_low is None:
+            hot &= have
         edges = np.flatnonzero(np.diff(np.concatenate(([0], hot.astype(np.int8), [0]))))
         for a, b in zip(edges[::2], edges[1::2], strict=False):
-            if (b - a) * bin_m >= GRADE_MIN_LENGTH_M and float(np.max(sign * g[a:b])) >= GRADE_MIN:
-                out.append((int(a), int(b)))
+            inside = np.flatnonzero(have[a:b])
+            if inside.size == 0:
+                continue
+            a, b = a + int(inside[0]), a + int(inside[-1]) + 1  # ends with samples
+            core = np.flatnonzero((x[a:b] > thr) & have[a:b])
+            if (core.size == 0 or (core[-1] - core[0] + 1) * bin_m < GRADE_MIN_LENGTH_M
+                    or float(np.max(x[a:b][have[a:b]])) < GRADE_MIN):
+                continue
+            out.append((int(a), int(b)))
     return out
 
 
@@ -112,9 +132,10 @@ def grade_windows(centres: FloatArray, g: FloatArray, info: FloatArray
     if quiet.sum() >= max(10, GRADE_QUIET_SHARE * have.sum()):
         sigma = min(sigma, _mad_sigma(g[quiet]))
     thr = max(GRADE_Z * sigma, 0.5 * GRADE_MIN)
+    thr_low = max(GRADE_Z_LOW * sigma, 0.25 * GRADE_MIN)
     bin_m = float(centres[1] - centres[0])
     out = [(float(centres[a] - 0.5 * bin_m), float(centres[b - 1] + 0.5 * bin_m))
-           for a, b in _hot_runs(centres, g, have, thr)]
+           for a, b in _hot_runs(centres, g, have, thr, thr_low)]
     out.sort()
     return out, sigma, thr
 
