@@ -288,3 +288,53 @@ def test_small_aux_load_is_named_by_its_standstill_signature_under_driving_misfi
     assert cand['evidence']['cv_sse_drop_pct'] < 3.0
     assert cand['evidence']['signature_cv_sse_drop_pct'] >= 20.0
     assert _close(_param(diag, 'aux_power_w') - spec.model.aux_power_w, 1600.0)
+
+
+def test_grade_windows_keep_a_hill_whole_across_its_stops_and_dips() -> None:
+    """Hysteresis: a 3 % climb over 800 m with a stop in it (bins without samples) and a 2 %
+    descent whose profile hovers around the 6-sigma threshold are one stretch each (they came
+    out as two and four fragments: with at most six stretches fitted, the descent never was);
+    a 30 m bump at 3 sigma next to flat road stays out."""
+    from busenergy_ros.core.diagnose.grade import grade_windows
+    rng = np.random.default_rng(8)
+    centres = np.arange(5.0, 11000.0, 10.0)
+    info = np.ones_like(centres)
+    truth = np.where((centres > 1500) & (centres < 2300), 0.03,
+                     np.where((centres > 8200) & (centres < 8900), -0.019, 0.0))
+    g = truth + rng.normal(0.0, 0.003, len(centres))
+    info[(centres > 1890) & (centres < 1900)] = 0.0   # a stop on the climb
+    info[(centres > 2060) & (centres < 2090)] = 0.0   # a red light
+    g[(centres > 5000) & (centres < 5030)] += 0.012   # a short 4-sigma bump
+    wins, sigma, thr = grade_windows(centres, g, info)
+    assert sigma == pytest.approx(0.003, rel=0.2)
+    climb = [w for w in wins if w[0] < 2300 and w[1] > 1500]
+    descent = [w for w in wins if w[0] < 8900 and w[1] > 8200]
+    assert len(climb) == 1 and abs(climb[0][0] - 1500) <= 30 and abs(climb[0][1] - 2300) <= 30
+    assert len(descent) == 1 and abs(descent[0][0] - 8200) <= 60
+    assert abs(descent[0][1] - 8900) <= 60
+    assert not [w for w in wins if w[0] < 5030 and w[1] > 5000]
+
+
+@pytest.mark.slow
+def test_hill_with_passengers_is_named_grade_and_mass(tmp_path: Path) -> None:
+    """A 2.5 % hill up and down that the declared route lacks, with 0.5-4 t of passengers
+    per stop-to-stop segment (heavier on the climb). Fitted one after the other, the heavy
+    segments of the climb were read as a steeper climb (3.5 % found in pieces) and a third
+    effect, `efficiency`, made up the rest; alternated to the joint fit (`alternate`), the
+    grade and the masses come out."""
+    hills = ((750.0, 1500.0, 0.025), (1750.0, 2500.0, -0.025))
+    sc = Scenario('t_hill_passengers', 'hill + load per segment', ('road_grade', 'mass'),
+                  {'hidden_grades': hills,
+                   'segment_loads_kg': (500.0, 2500.0, 4000.0, 3000.0, 1500.0, 2500.0, 1000.0)},
+                  {}, grades=hills, seed=41)
+    _, diag, truth = _diagnose(tmp_path, sc)
+    assert sorted(diag.names) == ['mass', 'road_grade']
+    grade = next(f for f in diag.effects if f.effect.name == 'road_grade')
+    up = [w for w in grade.windows if w['grade'] > 0]
+    down = [w for w in grade.windows if w['grade'] < 0]
+    assert len(up) == 1 and len(down) == 1
+    assert up[0]['s_start_m'] == pytest.approx(750.0, abs=40.0)
+    assert up[0]['s_end_m'] == pytest.approx(1500.0, abs=40.0)
+    assert up[0]['grade'] == pytest.approx(0.025, abs=0.003)
+    assert down[0]['grade'] == pytest.approx(-0.025, abs=0.003)
+    assert _close(_param(diag, 'delta_mass_kg'), truth['delta_mass_kg'])

@@ -164,6 +164,11 @@ class Effect:
         """Fit on the samples in ``mask``; the returned spec includes the effect."""
         raise NotImplementedError
 
+    def refit(self, series: Series, spec: Spec, mask: BoolArray, previous: Fit) -> Fit:
+        """Fit again on ``spec`` (the other effects changed), knowing the ``previous`` fit;
+        by default afresh (:meth:`RoadGrade.refit` keeps its stretches)."""
+        return self.fit(series, spec, mask)
+
     def sole_signature(self, series: Series) -> BoolArray | None:
         """Samples where no other effect of the library acts (None: no such samples).
 
@@ -681,6 +686,28 @@ class RoadGrade(Effect):
         return {}
 
     def fit(self, series: Series, spec: Spec, mask: BoolArray) -> Fit:
+        return self._fit(series, spec, mask, ())
+
+    def refit(self, series: Series, spec: Spec, mask: BoolArray, previous: Fit) -> Fit:
+        """The previous fit's stretches re-fitted (grade and ends) on ``spec``, plus any
+        stretch the profile finds elsewhere.
+
+        With another effect now in place (a passenger mass), the profile's spread, which
+        holds the model's misfit, can rise and hide a stretch that is there (SUMO hill with
+        passengers: the -2.3 % descent under a 2.8 % threshold once a trip-mean mass was
+        added), so a stretch once found is not dropped by the threshold again; it still must
+        be seen outside regenerative braking. Overlapping stretches are re-fitted as one.
+        """
+        merged: list[tuple[float, float]] = []
+        for a, b in sorted(previous.extra.get('windows', ())):
+            if merged and a <= merged[-1][1]:  # overlapping stretches: one, re-fitted whole
+                merged[-1] = (merged[-1][0], max(merged[-1][1], b))
+            else:
+                merged.append((a, b))
+        return self._fit(series, spec, mask, tuple(merged))
+
+    def _fit(self, series: Series, spec: Spec, mask: BoolArray,
+             keep: tuple[tuple[float, float], ...]) -> Fit:
         if spec.route is None:
             return Fit(self, spec, {}, evidence={'no_route': 1.0})
         centres, g, info = grade_profile(series, spec, mask)
@@ -689,9 +716,11 @@ class RoadGrade(Effect):
         dropped: list[tuple[float, float, float]] = []
         route0 = spec.route
         # The largest elevation changes first (what a stretch moves the energy by; a long
-        # descent at 2 % before a short bump at 3 %); at most MAX_STRETCHES.
-        wins = sorted(wins, key=lambda w: -float(np.sum(np.abs(
-            g[(centres >= w[0]) & (centres <= w[1])]))))[:MAX_STRETCHES]
+        # descent at 2 % before a short bump at 3 %); at most MAX_STRETCHES. Stretches to keep
+        # come first, new ones only where none is kept.
+        wins = [w for w in wins if not any(w[0] < b and a < w[1] for a, b in keep)]
+        wins = list(keep) + sorted(wins, key=lambda w: -float(np.sum(np.abs(
+            g[(centres >= w[0]) & (centres <= w[1])]))))[:max(MAX_STRETCHES - len(keep), 0)]
         for s0, s1 in wins:
             near = mask & (series.s_m > s0 - GRADE_FIT_MARGIN_M) & (
                 series.s_m < s1 + GRADE_FIT_MARGIN_M)
@@ -747,6 +776,7 @@ class RoadGrade(Effect):
                 dropped.append((s0, s1, gr))
                 continue
             stretches.append((s0, s1, gr))
+        windows = [(a, b) for a, b, _ in stretches]
         # Reported and applied as the road's grade per piece: the offsets may overlap.
         stretches = grade_pieces(stretches)
         route = route_with_grades(route0, stretches) if stretches else route0
@@ -770,7 +800,8 @@ class RoadGrade(Effect):
                              'stretches_only_in_braking': float(len(dropped)),
                              'profile_peak_z': (float(np.max(np.abs(g[info > 0]))) / sigma
                                                 if sigma > 0 else 0.0)},
-                   extra={'stretches': stretches, 'profile': (centres, g, info)})
+                   extra={'stretches': stretches, 'windows': windows,
+                          'profile': (centres, g, info)})
 
     def finish(self, series: Series, base: Spec, spec: Spec, fit: Fit,
                mask: BoolArray) -> None:

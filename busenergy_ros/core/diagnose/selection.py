@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -251,9 +251,15 @@ def fit_members(series: Series, spec: Spec, start: Spec, members: tuple[Effect, 
     if len(members) == 1:
         return [first], first.spec
     second = members[1].fit(series, first.spec, mask)
-    again = members[0].fit(series, members[0].undo(second.spec, start), mask)
-    fits = [again, second]
-    joint_spec = again.spec
+    again = members[0].refit(series, members[0].undo(second.spec, start), mask, first)
+    # The first again on top of the second, unless that fits worse (a grade re-fitted on a
+    # trip mass may lose a stretch that the mass made look less significant).
+    if sse(series, again.spec, mask) <= sse(series, second.spec, mask):
+        fits = [again, second]
+        joint_spec = again.spec
+    else:
+        fits = [first, second]
+        joint_spec = second.spec
     if any(not e.cross_validate for e in members):
         # A located member and a free one: alternate to the joint fit (alternate()).
         joint_spec = alternate(series, start, fits, joint_spec, mask, (1, 0))
@@ -659,27 +665,36 @@ def refine(series: Series, start: Spec, chosen: list[Fit], spec: Spec,
            mask: BoolArray) -> Spec:
     """Re-fit every chosen effect with the others in place, in the found order.
 
-    With a located effect (a grade stretch) among them, the located effect first and then
-    the others, alternating while it pays (:func:`alternate`): a grade found after a trip
-    effect was fitted on what that effect left, and a mass per stop-to-stop segment on what
-    the grade left. Until 25 Dec 2026 the grade was re-fitted once with every per-segment
-    value back at its trip mean (against a segment mass absorbing the grade inside its
-    segment); but the mass of a segment is fixed by its accelerations, which a grade does not
-    change, and with the mean the heavier segments of a climb were read as a steeper climb
-    (SYNTHETIC SUMO trip, 2.5 % hill, 1-4 t of passengers per segment: 4.0 % found).
+    A located effect (a grade stretch) found after a trip effect was fitted on what that
+    effect left: a mass per stop-to-stop segment absorbs part of a grade inside its segment
+    (and all of it when the segment is the graded stretch). So the located effect is
+    re-fitted first with the others in place but with every per-segment value back at its
+    trip mean (a grade is tied to a place, not to a segment), then the others with it; and
+    then all are alternated to the joint fit (:func:`alternate`): where a hill spans several
+    segments of different loads, the trip mean reads the heavier segments of a climb as a
+    steeper climb (SYNTHETIC SUMO trip, 2.5 % hill, 1-4 t of passengers per segment: 4.0 %
+    found with the first pass alone, 2.5 % alternated).
     """
     if len(chosen) == 1:
         return spec
     free = [k for k, f in enumerate(chosen) if f.effect.cross_validate]
     located = [k for k, f in enumerate(chosen) if not f.effect.cross_validate]
-    if located and free:
-        return alternate(series, start, chosen, spec, mask, located + free, keep_evidence=True)
-    for k in free:
+    order = located + free if located and free else free
+    for k in order:
         fit = chosen[k]
-        new = fit.effect.fit(series, fit.effect.undo(spec, start), mask)
-        spec = new.spec
+        without = fit.effect.undo(spec, start)
+        if fit.effect.cross_validate:
+            new = fit.effect.fit(series, without, mask)
+            spec = new.spec
+        else:
+            pieces = without.varying
+            new = fit.effect.refit(series, replace(without, varying=()), mask, fit)
+            spec = replace(new.spec, varying=pieces)
+            new.spec = spec
         new.evidence = fit.evidence
         chosen[k] = new
+    if located and free:
+        spec = alternate(series, start, chosen, spec, mask, order, keep_evidence=True)
     return spec
 
 
@@ -704,7 +719,7 @@ def alternate(series: Series, start: Spec, fits: list[Fit], spec: Spec, mask: Bo
         new_spec = spec
         for k in order:
             fit = trial[k]
-            new = fit.effect.fit(series, fit.effect.undo(new_spec, start), mask)
+            new = fit.effect.refit(series, fit.effect.undo(new_spec, start), mask, fit)
             if keep_evidence:
                 new.evidence = fit.evidence
             new_spec = new.spec
