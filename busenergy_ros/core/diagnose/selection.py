@@ -655,8 +655,9 @@ def timing_nuisance(series: Series, spec: Spec, mask: BoolArray) -> dict[str, fl
     return {'power_lag_s': lag, 'sse_drop_pct': drop}
 
 
-#: Alternating re-fits of a located and a per-segment effect (:func:`refine`): at most this
-#: many rounds, and only while a round lowers the SSE by this share.
+#: Alternating re-fits of a located effect and the others (:func:`alternate`, for a pair and
+#: in :func:`refine`): at most this many rounds, and only while a round lowers the SSE by
+#: this share.
 REFINE_MAX_ROUNDS = 6
 REFINE_MIN_GAIN = 0.002
 
@@ -707,11 +708,12 @@ def alternate(series: Series, start: Spec, fits: list[Fit], spec: Spec, mask: Bo
     on what the mass left. One pass each stops short of the joint fit (SYNTHETIC SUMO trip,
     a 2.5 % hill with 1-4 t of passengers per segment: the climb found at 4.0 % and the
     descent in half, B's net energy +15 % after the loop). Each round re-fits every member
-    with the others' values in place (per segment too: the mass is fixed by the
-    accelerations, which a grade does not change); at most :data:`REFINE_MAX_ROUNDS`
-    rounds, while a round lowers the SSE by :data:`REFINE_MIN_GAIN`. ``fits`` is updated
-    in place; returns the joint spec. ``keep_evidence``: the new fits keep the old ones'
-    evidence (the selection's).
+    with the others' values in place (per segment too; a grade keeps its stretches,
+    :meth:`~busenergy_ros.core.diagnose.effects.Effect.refit`); a round is taken only if it
+    lowers the SSE, at most :data:`REFINE_MAX_ROUNDS` rounds, and the next only while the
+    last lowered it by :data:`REFINE_MIN_GAIN`. ``fits`` is updated in place; returns the
+    joint spec. ``keep_evidence``: the new fits keep the old ones' evidence (the
+    selection's).
     """
     cur = sse(series, spec, mask)
     for _ in range(REFINE_MAX_ROUNDS):
