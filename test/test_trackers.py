@@ -202,3 +202,39 @@ def test_outlier_gate_follows_the_innovations_spread_not_only_the_sensor_noise(
     assert tr.theta == pytest.approx(true_fr, rel=0.02)
     # Without the spikes skipped the estimate would be ~+1.8x off (3 kW of mean shift).
     assert tr.samples < n - 0.8 * int(spikes.sum())
+
+
+def test_aux_tracker_ignores_the_launch_power_before_the_speed_reads_it(tmp_path: Path) -> None:
+    """The motor's torque, and the newest power with it, rises before the speed sensor reads
+    the launch: the last 'standstill' samples of every stop carry 30-60 kW. The effect's own
+    tracker (AuxPower.tracker) uses a standstill sample only inside 1 s of standstill on
+    both sides, so it stays at the 5 kW load; the same tracker without that rule takes the
+    launch as an aux step and jumps."""
+    from busenergy_ros.core.diagnose.effects import EFFECTS, Fit
+    settings = _params(tmp_path)
+    model = VehicleModel.from_settings(settings).with_changes(aux_power_w=0.0)
+    aux = next(e for e in EFFECTS if e.name == 'aux_power')
+    tracker = aux.tracker(model, settings, 1000.0, Fit(aux, None, {}))  # type: ignore[arg-type]
+    assert isinstance(tracker, ScalarTracker)
+    plain = ScalarTracker('aux_power', 'aux_power_w', 0.0, 20000.0, 100.0, 1000.0,
+                          (0.0, 2e5), lambda v, a, p: v <= 0.0, forgetting=0.9999,
+                          detect_steps=True)
+    rng = np.random.default_rng(4)
+    t = 0.0
+    for _stop in range(6):
+        for k in range(200):   # 20 s at standstill, the last 0.3 s already launching
+            p = 5000.0 + 1000.0 * rng.standard_normal() + (45000.0 if k >= 197 else 0.0)
+            for tr in (tracker, plain):
+                tr.update(model.with_changes(**tr.changes()), TrackerSample(t, 0.0, 0.0, 0.0,
+                                                                             1.2, p))
+            t += 0.1
+        for _k in range(300):  # 30 s moving: no standstill samples
+            for tr in (tracker, plain):
+                tr.update(model.with_changes(**tr.changes()),
+                          TrackerSample(t, 8.0, 0.0, 0.0, 1.2, 40000.0))
+            t += 0.1
+        assert tracker.theta == pytest.approx(5000.0, abs=400.0)   # through every drive
+    assert len(tracker.change_times_s()) <= 1   # no step but, at most, the first load
+    # Without the rule every launch reads as a step: the estimate jumps at each one.
+    assert len(plain.change_times_s()) >= 5
+    assert plain.theta > 8000.0

@@ -57,6 +57,9 @@ MIN_LAG_S = 0.2
 #: The cruise trackers (rolling resistance, wind) use a sample only when the speed has been in
 #: cruise for this long before and after it [s] (ScalarTracker.steady_s).
 CRUISE_STEADY_S = 1.0
+#: The standstill tracker (aux) uses a sample only when the speed has read standstill for this
+#: long before and after it [s] (ScalarTracker.steady_s).
+STANDSTILL_STEADY_S = 1.0
 MIN_SEGMENT_SAMPLES = 50
 MIN_SEGMENT_SPEED_MPS = 3.0
 MIN_DOOR_STD_KG = 300.0
@@ -349,9 +352,15 @@ class AuxPower(Effect):
 
     def tracker(self, start: VehicleModel, settings: Settings, noise_w: float,
                 fit: Fit) -> EffectTracker | None:
+        # A standstill sample counts only once the speed has read standstill for
+        # STANDSTILL_STEADY_S before and after it: the motor's torque, and with it the newest
+        # power, rises before the speed sensor reads the launch (SYNTHETIC hill + HVAC trip:
+        # one such sample per launch set off the step detector, the estimate jumped to 14 kW
+        # for a true 5.3 kW and held through the climb that followed, B +4.7 % net).
         return ScalarTracker(self.name, 'aux_power_w', start.aux_power_w, 20000.0, 100.0,
                              max(noise_w, 500.0), (0.0, self.MAX_AUX_W),
-                             lambda v, a, p: v <= 0.0, forgetting=0.9999, detect_steps=True)
+                             lambda v, a, p: v <= 0.0, forgetting=0.9999, detect_steps=True,
+                             steady_s=STANDSTILL_STEADY_S)
 
 
 def within_stop_folds(series: Series, k: int) -> list[BoolArray]:
