@@ -118,6 +118,28 @@ def test_mass_tracker_reopens_only_after_a_stop(tmp_path: Path) -> None:
     assert tr.adapter.mass_std_kg > std0
 
 
+def test_live_aux_tracker_reads_a_noisy_standstill(tmp_path: Path) -> None:
+    """A GNSS-like speed reads sigma 0.05 m/s around zero at standstill: half of the samples
+    are above zero. The effect's aux tracker in the LiveEstimator still takes the stop (raw
+    speed below NOISY_STILL_MAX_MPS, the filtered one at standstill, for 1 s on both
+    sides); with the raw-zero rule of before it took none of it once its 1 s rule was on
+    (SUMO's HVAC trips: B after = B before, -11 %)."""
+    from busenergy_ros.core.diagnose.effects import EFFECTS, Fit
+    settings = _params(tmp_path)
+    live = LiveEstimator(settings, adaptation=False)
+    aux = next(e for e in EFFECTS if e.name == 'aux_power')
+    tracker = aux.tracker(live.model, settings, 1000.0, Fit(aux, None, {}))  # type: ignore[arg-type]
+    assert tracker is not None
+    live.track_effects([tracker])
+    rng = np.random.default_rng(9)
+    base = live.model.aux_power_w
+    for k in range(600):   # 60 s at standstill drawing 5 kW more than declared
+        t = 0.1 * k
+        live.on_power(t, base + 5000.0 + 1000.0 * rng.standard_normal())
+        live.on_velocity(t, round(float(rng.normal(0.0, 0.05)), 2))
+    assert live.tracked_changes()['aux_power_w'] == pytest.approx(base + 5000.0, abs=400.0)
+
+
 def test_live_estimator_predicts_with_tracked_effects(tmp_path: Path) -> None:
     live = LiveEstimator(_params(tmp_path), adaptation=False)
     live.track_effects([_aux_tracker(live.model)])

@@ -61,3 +61,9 @@ CSV_BOUNDS: dict[str, tuple[float, float]] = {
     'pressure_pa': PRESSURE_RANGE_PA,
     'relative_humidity': HUMIDITY_RANGE,
 }
+#: A sample stands still when its raw speed is zero, or when the speed filtered about it stays
+#: below the model's standstill speed and the raw speed below this: a speed sensor with noise
+#: at standstill (GNSS speed, or a noisy wheel-speed chain) reads around zero, not zero
+#: (SYNTHETIC SUMO trips with sigma 0.05 m/s). Used by diagnose's stops and the live aux
+#: tracker's standstill samples.
+NOISY_STILL_MAX_MPS = 0.25

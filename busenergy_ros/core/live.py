@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from busenergy_ros.core.adaptation import WARMUP_SAMPLES, OnlineAdapter
-from busenergy_ros.core.constants import J_PER_KWH, POWER_PAIRING_S
+from busenergy_ros.core.constants import J_PER_KWH, NOISY_STILL_MAX_MPS, POWER_PAIRING_S
 from busenergy_ros.core.energy_to_go import (ALL_CLASS, BAND_SIGMA, DrivingClass,
                                              EnergyToGoPredictor, ProfileSettings, coverage_z,
                                              driving_classes, observed_ratio,
@@ -516,9 +516,12 @@ class LiveEstimator:
             newest = None
             if p_new is not None and t_p is not None and abs(t_s - t_p) <= POWER_PAIRING_S:
                 # Standstill at the filter's (delayed) window centre but moving now: not a
-                # standstill sample (the newest power is already the start-up's).
+                # standstill sample (the newest power is already the start-up's). A noisy
+                # sensor reads around zero at standstill (NOISY_STILL_MAX_MPS); the first
+                # samples of a launch that still read below it are left out by the aux
+                # tracker's own rule (standstill for 1 s before and after, steady_s).
                 v = (res.speed_mps if res.speed_mps >= STANDSTILL_SPEED_MPS
-                     else (0.0 if v_mps <= 0.0 else STANDSTILL_SPEED_MPS))
+                     else (0.0 if v_mps < NOISY_STILL_MAX_MPS else STANDSTILL_SPEED_MPS))
                 newest = TrackerSample(res.t_model_s, v, res.accel_mps2, res.grade,
                                        est.rho_kg_m3, p_new)
             for tracker in trackers:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from busenergy_ros.core.constants import NOISY_STILL_MAX_MPS as NOISY_STILL_MAX_MPS
 from busenergy_ros.core.constants import POWER_PAIRING_S as POWER_PAIRING_S
 from busenergy_ros.core.estimator import FilterSettings, accept_speed_samples, rho_at
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS
@@ -27,13 +28,12 @@ FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
 MIN_STOP_S = 2.0
-#: A sample stands still when its raw speed is zero, or when the centred line through the
-#: speed stays below the model's :data:`~busenergy_ros.core.model.STANDSTILL_SPEED_MPS` and
-#: the raw speed below this: a speed sensor with noise at standstill (GNSS speed, or a noisy
-#: wheel-speed chain) reads around zero, not zero (SYNTHETIC SUMO trips with sigma 0.05 m/s:
-#: no run of raw zeros lasted 2 s, so no stop was found and an aux load of +1.6 kW was named
-#: `none`; the centred line of 27 samples reads 0.02 +- 0.01 m/s there).
-NOISY_STILL_MAX_MPS = 0.25
+# A sample stands still when its raw speed is zero, or when the centred line through the
+# speed stays below the model's STANDSTILL_SPEED_MPS and the raw speed below
+# core.constants.NOISY_STILL_MAX_MPS: a speed sensor with noise at standstill reads around
+# zero, not zero (SYNTHETIC SUMO trips with sigma 0.05 m/s: no run of raw zeros lasted 2 s,
+# so no stop was found and an aux load of +1.6 kW was named `none`; the centred line of 27
+# samples reads 0.02 +- 0.01 m/s there).
 
 
 class DiagnoseError(ValueError):
