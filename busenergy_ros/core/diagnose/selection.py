@@ -31,8 +31,9 @@ significant (:func:`signature_significant`), and may pass (a) by the blocked CV 
 samples (:data:`SIGNATURE_MIN_CV_GAIN`) when the driving samples' misfit drowns it in the
 whole trip's; the free scalars of a pair are polished jointly
 (:func:`polish_jointly`); the other member of a pair with a located effect must pass the
-blocked CV on top of it; a located effect is re-fitted against the trip means of the
-piecewise effects (:func:`refine`).
+blocked CV on top of it; a located effect and the others are alternated to their joint fit
+(:func:`alternate`, in a pair and in :func:`refine`, whose first pass re-fits the located
+effect against the trip means of the piecewise effects).
 """
 from __future__ import annotations
 
@@ -254,15 +255,17 @@ def fit_members(series: Series, spec: Spec, start: Spec, members: tuple[Effect, 
     again = members[0].refit(series, members[0].undo(second.spec, start), mask, first)
     # The first again on top of the second, unless that fits worse (a grade re-fitted on a
     # trip mass may lose a stretch that the mass made look less significant).
-    if sse(series, again.spec, mask) <= sse(series, second.spec, mask):
+    sse_again, sse_second = sse(series, again.spec, mask), sse(series, second.spec, mask)
+    if sse_again <= sse_second:
         fits = [again, second]
-        joint_spec = again.spec
+        joint_spec, joint_sse = again.spec, sse_again
     else:
         fits = [first, second]
-        joint_spec = second.spec
+        joint_spec, joint_sse = second.spec, sse_second
     if any(not e.cross_validate for e in members):
         # A located member and a free one: alternate to the joint fit (alternate()).
-        joint_spec = alternate(series, start, fits, joint_spec, mask, (1, 0))
+        joint_spec = alternate(series, start, fits, joint_spec, mask, (1, 0),
+                               sse_spec=joint_sse)
     joint = polish_jointly(series, joint_spec, fits, mask)
     if joint is not joint_spec:
         fits = [Fit(f.effect, joint, f.effect.report(joint.model, spec.model),
@@ -700,7 +703,8 @@ def refine(series: Series, start: Spec, chosen: list[Fit], spec: Spec,
 
 
 def alternate(series: Series, start: Spec, fits: list[Fit], spec: Spec, mask: BoolArray,
-              order: Sequence[int], keep_evidence: bool = False) -> Spec:
+              order: Sequence[int], keep_evidence: bool = False,
+              sse_spec: float | None = None) -> Spec:
     """Re-fit ``fits`` in ``order``, each with the others in place, while it pays.
 
     A located effect and one that is free over time (a grade and the passengers) are
@@ -713,9 +717,9 @@ def alternate(series: Series, start: Spec, fits: list[Fit], spec: Spec, mask: Bo
     lowers the SSE, at most :data:`REFINE_MAX_ROUNDS` rounds, and the next only while the
     last lowered it by :data:`REFINE_MIN_GAIN`. ``fits`` is updated in place; returns the
     joint spec. ``keep_evidence``: the new fits keep the old ones' evidence (the
-    selection's).
+    selection's). ``sse_spec``: ``spec``'s SSE on ``mask`` when the caller has it.
     """
-    cur = sse(series, spec, mask)
+    cur = sse(series, spec, mask) if sse_spec is None else sse_spec
     for _ in range(REFINE_MAX_ROUNDS):
         trial = list(fits)
         new_spec = spec

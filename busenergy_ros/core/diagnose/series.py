@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from busenergy_ros.core.constants import NOISY_STILL_MAX_MPS as NOISY_STILL_MAX_MPS
+from busenergy_ros.core.constants import NOISY_STILL_MAX_MPS
 from busenergy_ros.core.constants import POWER_PAIRING_S as POWER_PAIRING_S
 from busenergy_ros.core.estimator import FilterSettings, accept_speed_samples, rho_at
 from busenergy_ros.core.model import STANDSTILL_SPEED_MPS
@@ -28,12 +28,6 @@ FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
 MIN_STOP_S = 2.0
-# A sample stands still when its raw speed is zero, or when the centred line through the
-# speed stays below the model's STANDSTILL_SPEED_MPS and the raw speed below
-# core.constants.NOISY_STILL_MAX_MPS: a speed sensor with noise at standstill reads around
-# zero, not zero (SYNTHETIC SUMO trips with sigma 0.05 m/s: no run of raw zeros lasted 2 s,
-# so no stop was found and an aux load of +1.6 kW was named `none`; the centred line of 27
-# samples reads 0.02 +- 0.01 m/s there).
 
 
 class DiagnoseError(ValueError):
@@ -188,7 +182,11 @@ def build_series(trip: Any, settings: FilterSettings) -> Series:
     rho = rho_at(t, (np.asarray(trip.temperature_t_s), np.asarray(trip.temperature_c)),
                  (np.asarray(trip.pressure_t_s), np.asarray(trip.pressure_pa)),
                  (np.asarray(trip.humidity_t_s), np.asarray(trip.humidity_rel)))
-    # Standstills: runs of zero raw speed (or of speed noise around zero) of at least 2 s.
+    # Standstills: runs of at least 2 s of zero raw speed, or of speed noise around zero (the
+    # centred line at standstill, the raw speed below NOISY_STILL_MAX_MPS; on SYNTHETIC SUMO
+    # trips with sigma 0.05 m/s no run of raw zeros lasted 2 s, so no stop was found and an
+    # aux load of +1.6 kW was named `none`; the centred line of 27 samples reads 0.02 +- 0.01
+    # m/s there).
     still = (v <= 0.0) | ((vc < STANDSTILL_SPEED_MPS) & (v < NOISY_STILL_MAX_MPS))
     stops: list[tuple[int, int]] = []
     edges = np.flatnonzero(np.diff(np.concatenate(([0], still.astype(np.int8), [0]))))
