@@ -130,7 +130,8 @@ def diagnose_trip(trip: TripSignals, settings: Settings, *, bag: str,
         checked_power(evaluate or 'evaluation trip', trip2)
     base = D.Spec(model, route)
     diag = D.diagnose(series, base,
-                      calibration_uncertainty=settings.diagnose.calibration_uncertainty)
+                      calibration_uncertainty=settings.diagnose.calibration_uncertainty,
+                      refine_calibration=settings.diagnose.refine_calibration)
 
     # ---- learned parameters -------------------------------------------------------------
     values = D.learned_values(declared, diag)
@@ -186,7 +187,8 @@ def diagnose_trip(trip: TripSignals, settings: Settings, *, bag: str,
         'carry_over': {f.name: f.kind for f in diag.effects},
         'reestimated_on_evaluation': reestimated,
         'noise_std_w': diag.noise_w,
-        'calibration': diag.calibration,
+        'calibration': {**diag.calibration,
+                        'refined_relative_change': dict(diag.refinement)},
         'timing': diag.timing,
         'residual_autocorrelation_s': diag.tau_s,
         'residual_segments': [s for s in diag.residual_segments if s['significant']],

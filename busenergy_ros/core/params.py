@@ -229,6 +229,11 @@ PARAMS: tuple[ParamSpec, ...] = (
        'an effect must explain more of the residual, and move the trip energy by more (x 1.5), '
        'than mass, C_d and f_r moved within this uncertainty could; calibration error is never '
        'named.'),
+    ParamSpec('diagnose.refine_calibration', 'bool', True, '', None, None,
+              'After the selection, refine the declared mass, C_d and f_r that no found effect '
+              'owns on the diagnosed model, each within diagnose.calibration_uncertainty, and '
+              'carry them into the learned parameters (the calibration error is never named, '
+              'but it is the same on every trip); false: keep the declared values.'),
     _d('diagnostics.stale_timeout_s', 2.0, 's', 0.05, 3600.0,
        'An input silent for longer than this (or never received) is reported STALE.',
        read_only=False),

@@ -164,6 +164,7 @@ class DiagnoseSettings:
     """The ``diagnose`` method (``diagnose.*``)."""
 
     calibration_uncertainty: float = _p('diagnose.calibration_uncertainty')
+    refine_calibration: bool = _p('diagnose.refine_calibration')
 
 
 @dataclass(frozen=True, kw_only=True)

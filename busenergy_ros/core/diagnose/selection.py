@@ -34,6 +34,11 @@ whole trip's; the free scalars of a pair are polished jointly
 blocked CV on top of it; a located effect and the others are alternated to their joint fit
 (:func:`alternate`, in a pair and in :func:`refine`, whose first pass re-fits the located
 effect against the trip means of the piecewise effects).
+
+After the selection (which is unchanged by it), the calibrated fields that no chosen effect
+owns are refined on the diagnosed model within the calibration uncertainty
+(:func:`calibration_refinement`) and carried into the learned values: the calibration error is
+not named, but it is the same on every trip of the bus.
 """
 from __future__ import annotations
 
@@ -71,6 +76,9 @@ CALIBRATION_UNCERTAINTY = 0.015
 CALIBRATION_SSE_FACTOR = 1.0
 CALIBRATION_FLOOR_FACTOR = 1.5
 CALIBRATED_FIELDS = ('mass_kg', 'drag_coefficient', 'rolling_resistance_coefficient')
+#: Their parameter names.
+CALIBRATED_KEYS = {'mass_kg': 'vehicle.mass_kg', 'drag_coefficient': 'vehicle.drag_coefficient',
+                   'rolling_resistance_coefficient': 'vehicle.rolling_resistance_coefficient'}
 #: A sub-sample lag of the measured power at least this far from the declared
 #: ``estimator.power_lag_s`` is carried over as the logger's timing (:func:`timing_nuisance`) [s].
 TIMING_MIN_S = 0.01
@@ -132,7 +140,7 @@ class Diagnosis:
 
     Attributes:
         effects: The chosen fits (joint parameters).
-        spec: The declared model with the chosen effects (and the calibration nuisance).
+        spec: The declared model with the chosen effects (and the calibration refinement).
         base: The declared model.
         noise_w: Power noise [W].
         tau_s: Autocorrelation time of the declared model's residual [s].
@@ -145,6 +153,9 @@ class Diagnosis:
         start: The declared model with the calibration nuisance (where selection starts).
         timing: The sub-sample lag of the measured power behind the diagnosed model
             (:func:`timing_nuisance`); empty when ``time_shift`` was named.
+        refinement: The calibration refined on the diagnosed model
+            (:func:`calibration_refinement`): relative change of each calibrated field no
+            effect owns, in ``spec`` and carried into the learned values; empty when off.
     """
 
     effects: list[Fit]
@@ -159,6 +170,7 @@ class Diagnosis:
     calibration: dict[str, float] = field(default_factory=dict)
     start: Spec | None = None
     timing: dict[str, float] = field(default_factory=dict)
+    refinement: dict[str, float] = field(default_factory=dict)
 
     @property
     def names(self) -> list[str]:
@@ -167,19 +179,31 @@ class Diagnosis:
 
 
 def calibration_nuisance(series: Series, base: Spec, uncertainty: float,
-                         mask: BoolArray) -> tuple[Spec, dict[str, float]]:
+                         mask: BoolArray, *, declared: Spec | None = None,
+                         fields: Sequence[str] = CALIBRATED_FIELDS
+                         ) -> tuple[Spec, dict[str, float]]:
     """Fit mass, C_d and f_r within ``+-uncertainty`` of the declared values (not an effect).
 
     A calibration is never exact; what is left of it must not be named as an effect, nor stop
     a real effect from being seen. Returns the adjusted spec and the relative adjustments.
+
+    Args:
+        series: The trip.
+        base: The model the adjustment is fitted on top of.
+        uncertainty: Relative uncertainty of the declared values.
+        mask: Samples to fit.
+        declared: The model whose values the bounds and the relative changes refer to
+            (default ``base``).
+        fields: The model fields to adjust (any of :data:`CALIBRATED_FIELDS`).
     """
+    ref = base if declared is None else declared
     spec = base
-    out: dict[str, float] = {}
-    if uncertainty <= 0.0:
-        return spec, {f: 0.0 for f in CALIBRATED_FIELDS}
+    out: dict[str, float] = {f: 0.0 for f in fields}
+    if uncertainty <= 0.0 or not fields:
+        return spec, out
     for _ in range(2):
-        for f in CALIBRATED_FIELDS:
-            b = float(getattr(base.model, f))
+        for f in fields:
+            b = float(getattr(ref.model, f))
 
             def cost(x: float, f: str = f, spec: Spec = spec) -> float:
                 return sse(series, spec.with_model(**{f: x}), mask)
@@ -187,6 +211,28 @@ def calibration_nuisance(series: Series, base: Spec, uncertainty: float,
             spec = spec.with_model(**{f: x})
             out[f] = x / b - 1.0
     return spec, out
+
+
+def calibration_refinement(series: Series, spec: Spec, base: Spec, chosen: Sequence[Fit],
+                           uncertainty: float, mask: BoolArray
+                           ) -> tuple[Spec, dict[str, float]]:
+    """The declared calibration refined on the diagnosed model (carried into the learned values).
+
+    After the selection, the fields of :data:`CALIBRATED_FIELDS` that no chosen effect owns
+    (``Effect.fields``) are fitted on top of the diagnosed model ``spec``, each within
+    ``+-uncertainty`` of its declared value in ``base``: the calibration error the diagnosis
+    trip shows, which is not an effect (never named, no evidence rules) but is the same on
+    every trip of the bus. An owned field (a fitted mass, a f_r x 1.35) is the effect's;
+    a trip effect's field is re-estimated on another trip anyway.
+
+    Returns:
+        The spec with the refinement, and the relative change of each refined field.
+    """
+    owned = {f for fit in chosen for f in fit.effect.fields}
+    free = tuple(f for f in CALIBRATED_FIELDS if f not in owned)
+    refined, rel = calibration_nuisance(series, spec, uncertainty, mask, declared=base,
+                                        fields=free)
+    return refined, rel
 
 
 def calibration_floor_pct(series: Series, spec: Spec, uncertainty: float,
@@ -375,7 +421,8 @@ def _cv_members(series: Series, members: tuple[Effect, ...], spec: Spec, start: 
 def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
              max_effects: int = MAX_EFFECTS,
              progress: Callable[[str], None] | None = None,
-             calibration_uncertainty: float = CALIBRATION_UNCERTAINTY) -> Diagnosis:
+             calibration_uncertainty: float = CALIBRATION_UNCERTAINTY,
+             refine_calibration: bool = True) -> Diagnosis:
     """Forward selection over single effects and pairs (module docstring).
 
     Args:
@@ -385,6 +432,8 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
         max_effects: At most this many effects.
         progress: Called with a line per round.
         calibration_uncertainty: Relative uncertainty of the declared mass, C_d and f_r.
+        refine_calibration: Refine the calibrated fields no effect owns on the diagnosed
+            model, within the uncertainty (:func:`calibration_refinement`).
     """
     ok = series.ok
     dt_med = float(np.median(np.diff(series.t_s)))
@@ -604,10 +653,14 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
         chosen, spec = prune(series, start, chosen, spec, ok, floors, energy_share)
     for fit in chosen:
         fit.effect.finish(series, base, spec, fit, ok)
+    refinement: dict[str, float] = {}
+    if refine_calibration and calibration_uncertainty > 0.0:
+        spec, refinement = calibration_refinement(series, spec, base, chosen,
+                                                  calibration_uncertainty, ok)
     timing = ({} if any(isinstance(f.effect, TimeShift) for f in chosen)
               else timing_nuisance(series, spec, ok))
     return Diagnosis(chosen, spec, base, noise, tau, candidates, segs, profile, pwins,
-                     calibration, start, timing)
+                     calibration, start, timing, refinement)
 
 
 #: Pairs with a located member (a grade) are ranked by their in-sample SSE drop (the located
@@ -765,6 +818,8 @@ def learned_values(values: dict[str, Any], diag: Diagnosis) -> dict[str, Any]:
     out = dict(values)
     for fit in diag.effects:
         out.update(fit.effect.learned(diag.spec))
+    for f in diag.refinement:
+        out[CALIBRATED_KEYS[f]] = float(getattr(diag.spec.model, f))
     lag = diag.timing.get('power_lag_s')
     declared = float(values.get('estimator.power_lag_s') or 0.0)
     if (lag is not None and abs(declared) < MIN_LAG_S

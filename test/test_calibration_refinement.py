@@ -1,0 +1,105 @@
+"""diagnose refines the declared calibration that no effect owns (SYNTHETIC scenario suite).
+
+The scenarios' declared mass, C_d and f_r are off by a seeded draw within +-1.5 %, as after a
+real calibration. Calibration error is never named; after the selection the fields no effect
+owns are refined on the diagnosed model within ``diagnose.calibration_uncertainty`` and carried
+into the learned parameters (``diagnose.refine_calibration``).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from busenergy_ros.core.params import load_params_file
+from busenergy_ros.synth import scenarios as S
+from busenergy_ros.tools.diagnose import main as diagnose_main
+
+ROOT = Path(__file__).resolve().parents[1]
+KEYS = {'mass_kg': 'vehicle.mass_kg', 'drag_coefficient': 'vehicle.drag_coefficient',
+        'rolling_resistance_coefficient': 'vehicle.rolling_resistance_coefficient'}
+
+
+def _scenario(name: str, d: Path) -> dict[str, Any]:
+    base = dict(load_params_file(ROOT / 'config' / 'estimator.yaml').values)
+    return S.build(S.by_name(name), d, base)
+
+
+def _with_refinement(d: Path, on: bool) -> Path:
+    doc = yaml.safe_load((d / 'params.yaml').read_text())
+    doc['estimator']['ros__parameters'].setdefault('diagnose', {})['refine_calibration'] = on
+    out = d / f'params_{"on" if on else "off"}.yaml'
+    out.write_text(yaml.safe_dump(doc))
+    return out
+
+
+def _diagnose(d: Path, params: Path, tag: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    rep = d / f'report_{tag}.json'
+    learned = d / f'learned_{tag}'
+    assert diagnose_main([str(d / 'A'), '--params', str(params), '--report', str(rep),
+                          '--evaluate', str(d / 'B'), '--learned', str(learned),
+                          '--quiet']) == 0
+    return json.loads(rep.read_text()), dict(load_params_file(learned / 'params.yaml').values)
+
+
+@pytest.fixture(scope='module')
+def headwind(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    d = tmp_path_factory.mktemp('headwind')
+    truth = _scenario('headwind', d)
+    declared = dict(load_params_file(d / 'params.yaml').values)
+    on = _diagnose(d, _with_refinement(d, True), 'on')
+    off = _diagnose(d, _with_refinement(d, False), 'off')
+    return {'truth': truth, 'declared': declared, 'on': on, 'off': off}
+
+
+def test_refinement_is_bounded_and_carried_into_the_learned_parameters(
+        headwind: dict[str, Any]) -> None:
+    report, learned = headwind['on']
+    declared = headwind['declared']
+    assert [e['name'] for e in report['effects']] == ['headwind']   # nothing else named
+    refined = report['calibration']['refined_relative_change']
+    # Headwind owns no calibrated field: all three are refined, each within +-1.5 %.
+    assert set(refined) == set(KEYS)
+    for field, rel in refined.items():
+        assert abs(rel) <= 0.015 + 1e-12, field
+        assert learned[KEYS[field]] == pytest.approx(declared[KEYS[field]] * (1.0 + rel),
+                                                     rel=1e-9)
+    # The declared mass is 1.4 % light here (seeded calibration draw); the trip says so.
+    assert headwind['truth']['calibration_errors']['mass'] < -0.01
+    assert refined['mass_kg'] > 0.005
+
+
+def test_refinement_brings_the_evaluation_trip_within_2_percent(
+        headwind: dict[str, Any]) -> None:
+    # Measured (25 Dec 2026): without the refinement B after the loop is -2.57 % net,
+    # -2.49 % regenerated (the declared mass and C_d stay light); with it -1.79 / -1.39 %.
+    on = headwind['on'][0]['after']['energy']
+    off = headwind['off'][0]['after']['energy']
+    assert headwind['off'][0]['calibration']['refined_relative_change'] == {}
+    assert abs(on['net_error_pct']) <= 2.0 and abs(on['regenerated_error_pct']) <= 2.0
+    assert abs(on['net_error_pct']) < abs(off['net_error_pct']) - 0.4
+    assert abs(off['net_error_pct']) > 2.0
+    # Same selection and parameters either way: the refinement comes after it.
+    p_on = headwind['on'][0]['effects'][0]['parameters']
+    p_off = headwind['off'][0]['effects'][0]['parameters']
+    assert p_on == p_off
+    # With it off the learned vehicle is the declared one.
+    for key in KEYS.values():
+        assert headwind['off'][1][key] == headwind['declared'][key]
+
+
+def test_a_field_an_effect_owns_is_not_refined(tmp_path: Path) -> None:
+    _scenario('mass_const', tmp_path)
+    report, learned = _diagnose(tmp_path, tmp_path / 'params.yaml', 'on')
+    assert [e['name'] for e in report['effects']] == ['mass']
+    refined = report['calibration']['refined_relative_change']
+    assert set(refined) == {'drag_coefficient', 'rolling_resistance_coefficient'}
+    mass = next(e for e in report['effects'] if e['name'] == 'mass')
+    # the learned mass is the effect's (a trip effect: its trip mean), not a refinement of it
+    assert 'mass_kg' not in refined
+    assert learned['vehicle.mass_kg'] == pytest.approx(
+        report['learned_parameters']['vehicle.mass_kg'], rel=1e-9)
+    assert mass['kind'] == 'trip'
