@@ -1,9 +1,10 @@
-"""diagnose refines the declared calibration that no effect owns (SYNTHETIC scenario suite).
+"""diagnose refines the declared mass unless an effect owns it (SYNTHETIC scenario suite).
 
 The scenarios' declared mass, C_d and f_r are off by a seeded draw within +-1.5 %, as after a
-real calibration. Calibration error is never named; after the selection the fields no effect
-owns are refined on the diagnosed model within ``diagnose.calibration_uncertainty`` and carried
-into the learned parameters (``diagnose.refine_calibration``).
+real calibration. Calibration error is never named; after the selection the declared mass (C_d
+and f_r are not refined: doc/diagnose.md) is refined on the diagnosed model within
+``diagnose.calibration_uncertainty`` and carried into the learned parameters
+(``diagnose.refine_calibration``).
 """
 from __future__ import annotations
 
@@ -19,8 +20,7 @@ from busenergy_ros.synth import scenarios as S
 from busenergy_ros.tools.diagnose import main as diagnose_main
 
 ROOT = Path(__file__).resolve().parents[1]
-KEYS = {'mass_kg': 'vehicle.mass_kg', 'drag_coefficient': 'vehicle.drag_coefficient',
-        'rolling_resistance_coefficient': 'vehicle.rolling_resistance_coefficient'}
+KEYS = ('vehicle.mass_kg', 'vehicle.drag_coefficient', 'vehicle.rolling_resistance_coefficient')
 
 
 def _scenario(name: str, d: Path) -> dict[str, Any]:
@@ -61,21 +61,24 @@ def test_refinement_is_bounded_and_carried_into_the_learned_parameters(
     declared = headwind['declared']
     assert [e['name'] for e in report['effects']] == ['headwind']   # nothing else named
     refined = report['calibration']['refined_relative_change']
-    # Headwind owns no calibrated field: all three are refined, each within +-1.5 %.
-    assert set(refined) == set(KEYS)
-    for field, rel in refined.items():
-        assert abs(rel) <= 0.015 + 1e-12, field
-        assert learned[KEYS[field]] == pytest.approx(declared[KEYS[field]] * (1.0 + rel),
-                                                     rel=1e-9)
+    # Headwind owns no calibrated field: the mass is refined, within +-1.5 %; C_d and f_r
+    # are kept as declared.
+    assert set(refined) == {'mass_kg'}
+    rel = refined['mass_kg']
+    assert abs(rel) <= 0.015 + 1e-12
+    assert learned['vehicle.mass_kg'] == pytest.approx(declared['vehicle.mass_kg'] * (1.0 + rel),
+                                                       rel=1e-9)
+    for key in ('vehicle.drag_coefficient', 'vehicle.rolling_resistance_coefficient'):
+        assert learned[key] == declared[key]
     # The declared mass is 1.4 % light here (seeded calibration draw); the trip says so.
     assert headwind['truth']['calibration_errors']['mass'] < -0.01
-    assert refined['mass_kg'] > 0.005
+    assert rel > 0.005
 
 
 def test_refinement_brings_the_evaluation_trip_within_2_percent(
         headwind: dict[str, Any]) -> None:
     # Measured (25 Dec 2026): without the refinement B after the loop is -2.57 % net,
-    # -2.49 % regenerated (the declared mass and C_d stay light); with it -1.79 / -1.39 %.
+    # -2.49 % regenerated (the declared mass stays 1.4 % light); with it -1.88 / -1.56 %.
     on = headwind['on'][0]['after']['energy']
     off = headwind['off'][0]['after']['energy']
     assert headwind['off'][0]['calibration']['refined_relative_change'] == {}
@@ -87,19 +90,18 @@ def test_refinement_brings_the_evaluation_trip_within_2_percent(
     p_off = headwind['off'][0]['effects'][0]['parameters']
     assert p_on == p_off
     # With it off the learned vehicle is the declared one.
-    for key in KEYS.values():
+    for key in KEYS:
         assert headwind['off'][1][key] == headwind['declared'][key]
 
 
-def test_a_field_an_effect_owns_is_not_refined(tmp_path: Path) -> None:
+def test_a_mass_the_effect_owns_is_not_refined(tmp_path: Path) -> None:
     _scenario('mass_const', tmp_path)
     report, learned = _diagnose(tmp_path, tmp_path / 'params.yaml', 'on')
     assert [e['name'] for e in report['effects']] == ['mass']
-    refined = report['calibration']['refined_relative_change']
-    assert set(refined) == {'drag_coefficient', 'rolling_resistance_coefficient'}
-    mass = next(e for e in report['effects'] if e['name'] == 'mass')
-    # the learned mass is the effect's (a trip effect: its trip mean), not a refinement of it
-    assert 'mass_kg' not in refined
+    assert report['calibration']['refined_relative_change'] == {}
+    # the learned mass is the effect's (a trip effect: its trip mean), C_d and f_r declared
+    declared = dict(load_params_file(tmp_path / 'params.yaml').values)
     assert learned['vehicle.mass_kg'] == pytest.approx(
         report['learned_parameters']['vehicle.mass_kg'], rel=1e-9)
-    assert mass['kind'] == 'trip'
+    for key in ('vehicle.drag_coefficient', 'vehicle.rolling_resistance_coefficient'):
+        assert learned[key] == declared[key]

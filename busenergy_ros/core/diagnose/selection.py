@@ -35,8 +35,8 @@ blocked CV on top of it; a located effect and the others are alternated to their
 (:func:`alternate`, in a pair and in :func:`refine`, whose first pass re-fits the located
 effect against the trip means of the piecewise effects).
 
-After the selection (which is unchanged by it), the calibrated fields that no chosen effect
-owns are refined on the diagnosed model within the calibration uncertainty
+After the selection (which is unchanged by it), the declared mass, unless a chosen effect owns
+it, is refined on the diagnosed model within the calibration uncertainty
 (:func:`calibration_refinement`) and carried into the learned values: the calibration error is
 not named, but it is the same on every trip of the bus.
 """
@@ -76,6 +76,12 @@ CALIBRATION_UNCERTAINTY = 0.015
 CALIBRATION_SSE_FACTOR = 1.0
 CALIBRATION_FLOOR_FACTOR = 1.5
 CALIBRATED_FIELDS = ('mass_kg', 'drag_coefficient', 'rolling_resistance_coefficient')
+#: The calibrated fields refined after the selection (:func:`calibration_refinement`): the
+#: mass only. C_d and f_r trade against each other on a city trip and against what the
+#: declared model lacks structurally: refined as well, both sat at their +1.5 % bound on
+#: nearly every trip of the generator's suite and of SUMO, and carried to the evaluation trip
+#: they took SUMO's constant-effect cases within +-2 % from 22 to 19 of 22 (doc/diagnose.md).
+REFINED_FIELDS = ('mass_kg',)
 #: Their parameter names.
 CALIBRATED_KEYS = {'mass_kg': 'vehicle.mass_kg', 'drag_coefficient': 'vehicle.drag_coefficient',
                    'rolling_resistance_coefficient': 'vehicle.rolling_resistance_coefficient'}
@@ -154,8 +160,9 @@ class Diagnosis:
         timing: The sub-sample lag of the measured power behind the diagnosed model
             (:func:`timing_nuisance`); empty when ``time_shift`` was named.
         refinement: The calibration refined on the diagnosed model
-            (:func:`calibration_refinement`): relative change of each calibrated field no
-            effect owns, in ``spec`` and carried into the learned values; empty when off.
+            (:func:`calibration_refinement`): relative change of each refined field (the mass
+            unless an effect owns it), in ``spec`` and carried into the learned values; empty
+            when off or owned.
     """
 
     effects: list[Fit]
@@ -201,7 +208,7 @@ def calibration_nuisance(series: Series, base: Spec, uncertainty: float,
     out: dict[str, float] = {f: 0.0 for f in fields}
     if uncertainty <= 0.0 or not fields:
         return spec, out
-    for _ in range(2):
+    for _ in range(2 if len(fields) > 1 else 1):
         for f in fields:
             b = float(getattr(ref.model, f))
 
@@ -218,21 +225,19 @@ def calibration_refinement(series: Series, spec: Spec, base: Spec, chosen: Seque
                            ) -> tuple[Spec, dict[str, float]]:
     """The declared calibration refined on the diagnosed model (carried into the learned values).
 
-    After the selection, the fields of :data:`CALIBRATED_FIELDS` that no chosen effect owns
-    (``Effect.fields``) are fitted on top of the diagnosed model ``spec``, each within
-    ``+-uncertainty`` of its declared value in ``base``: the calibration error the diagnosis
+    After the selection, the fields of :data:`REFINED_FIELDS` (the mass) that no chosen effect
+    owns (``Effect.fields``) are fitted on top of the diagnosed model ``spec``, within
+    ``+-uncertainty`` of the declared value in ``base``: the calibration error the diagnosis
     trip shows, which is not an effect (never named, no evidence rules) but is the same on
-    every trip of the bus. An owned field (a fitted mass, a f_r x 1.35) is the effect's;
-    a trip effect's field is re-estimated on another trip anyway.
+    every trip of the bus. An owned field (a fitted passenger mass) is the effect's, and a trip
+    effect's field is re-estimated on another trip anyway.
 
     Returns:
         The spec with the refinement, and the relative change of each refined field.
     """
     owned = {f for fit in chosen for f in fit.effect.fields}
-    free = tuple(f for f in CALIBRATED_FIELDS if f not in owned)
-    refined, rel = calibration_nuisance(series, spec, uncertainty, mask, declared=base,
-                                        fields=free)
-    return refined, rel
+    free = tuple(f for f in REFINED_FIELDS if f not in owned)
+    return calibration_nuisance(series, spec, uncertainty, mask, declared=base, fields=free)
 
 
 def calibration_floor_pct(series: Series, spec: Spec, uncertainty: float,
@@ -432,8 +437,8 @@ def diagnose(series: Series, base: Spec, effects: Sequence[Effect] = EFFECTS,
         max_effects: At most this many effects.
         progress: Called with a line per round.
         calibration_uncertainty: Relative uncertainty of the declared mass, C_d and f_r.
-        refine_calibration: Refine the calibrated fields no effect owns on the diagnosed
-            model, within the uncertainty (:func:`calibration_refinement`).
+        refine_calibration: Refine the declared mass (unless an effect owns it) on the
+            diagnosed model, within the uncertainty (:func:`calibration_refinement`).
     """
     ok = series.ok
     dt_med = float(np.median(np.diff(series.t_s)))
