@@ -31,6 +31,7 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from busenergy_ros.core.diagnose.grade import merge_intervals  # noqa: E402
 from busenergy_ros.core.params import load_params_file  # noqa: E402
 from busenergy_ros.synth.scenarios import SCENARIOS, Scenario, build  # noqa: E402
 from busenergy_ros.tools.diagnose import main as diagnose_main  # noqa: E402
@@ -42,17 +43,9 @@ IOU_MIN = 0.5
 
 def iou(found: list[tuple[float, float]], true: list[tuple[float, float]]) -> float:
     """Intersection over union of two sets of distance intervals [m] (overlaps merged)."""
-    def merged(iv: list[tuple[float, float]]) -> list[tuple[float, float]]:
-        out: list[tuple[float, float]] = []
-        for a, b in sorted(iv):
-            if out and a <= out[-1][1]:
-                out[-1] = (out[-1][0], max(out[-1][1], b))
-            elif b > a:
-                out.append((a, b))
-        return out
-    f, t = merged(found), merged(true)
+    f, t = merge_intervals(found), merge_intervals(true)
     inter = sum(max(0.0, min(b, d) - max(a, c)) for a, b in f for c, d in t)
-    union = sum(b - a for a, b in merged(f + t))
+    union = sum(b - a for a, b in merge_intervals(f + t))
     return inter / union if union > 0 else 0.0
 
 

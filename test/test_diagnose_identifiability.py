@@ -208,6 +208,16 @@ def test_overlapping_grade_offsets_are_reported_as_the_road_grade_per_piece() ->
     assert grade_pieces([]) == []
 
 
+def test_merge_intervals() -> None:
+    """Stretches kept from an earlier fit are re-fitted whole where they overlap (RoadGrade.
+    refit); the suite's IoU merges the same way."""
+    from busenergy_ros.core.diagnose.grade import merge_intervals
+    assert merge_intervals([(900.0, 1150.0), (740.0, 870.0), (770.0, 880.0),
+                            (1150.0, 1300.0), (2000.0, 2000.0)]) == [
+        (740.0, 880.0), (900.0, 1300.0)]
+    assert merge_intervals([]) == []
+
+
 # ---- a speed sensor with noise at standstill; a trip effect that is off in part of the trip ----
 def _noisy_standstill(trip: Any, sigma: float, seed: int) -> Any:
     """The trip with the speed reading noise around zero where the bus stands (GNSS speed),

@@ -33,6 +33,7 @@ from busenergy_ros.core.diagnose.grade import (
     grade_pieces,
     grade_profile,
     grade_windows,
+    merge_intervals,
     route_with_grades,
 )
 from busenergy_ros.core.diagnose.series import (
@@ -707,13 +708,9 @@ class RoadGrade(Effect):
         added), so a stretch once found is not dropped by the threshold again; it still must
         be seen outside regenerative braking. Overlapping stretches are re-fitted as one.
         """
-        merged: list[tuple[float, float]] = []
-        for a, b in sorted(previous.extra.get('windows', ())):
-            if merged and a <= merged[-1][1]:  # overlapping stretches: one, re-fitted whole
-                merged[-1] = (merged[-1][0], max(merged[-1][1], b))
-            else:
-                merged.append((a, b))
-        return self._fit(series, spec, mask, tuple(merged))
+        # overlapping stretches: one, re-fitted whole
+        return self._fit(series, spec, mask,
+                         tuple(merge_intervals(previous.extra.get('windows', ()))))
 
     def _fit(self, series: Series, spec: Spec, mask: BoolArray,
              keep: tuple[tuple[float, float], ...]) -> Fit:
@@ -743,14 +740,14 @@ class RoadGrade(Effect):
             # Without a time shift a grade offset on [a, b] changes the prediction there only:
             # the SSE is that of the samples outside (fixed) plus the inside's, which alone are
             # evaluated per trial grade (the end moves take ~2,000 evaluations per stretch).
-            local_r = (local.meas_w - predict(local, local_spec) if not local_spec.lag_s
-                       else local.meas_w)
+            local_r = (None if local_spec.lag_s
+                       else local.meas_w - predict(local, local_spec))
 
             def fit_grade(a: float, b: float, local: Series = local,
-                          local_ok: BoolArray = local_ok, local_r: FloatArray = local_r,
+                          local_ok: BoolArray = local_ok, local_r: FloatArray | None = local_r,
                           local_spec: Spec = local_spec) -> tuple[float, float]:
                 inside = (local.s_m >= a) & (local.s_m <= b)
-                if local_spec.lag_s:
+                if local_r is None:   # a time shift moves samples across the ends
                     delta = inside.astype(np.float64)
 
                     def f(x: float) -> float:

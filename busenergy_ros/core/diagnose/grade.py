@@ -140,6 +140,17 @@ def grade_windows(centres: FloatArray, g: FloatArray, info: FloatArray
     return out, sigma, thr
 
 
+def merge_intervals(intervals: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Intervals [m] sorted, overlapping (or touching) ones merged; empty ones dropped."""
+    out: list[tuple[float, float]] = []
+    for a, b in sorted(intervals):
+        if out and a <= out[-1][1]:
+            out[-1] = (out[-1][0], max(out[-1][1], b))
+        elif b > a:
+            out.append((a, b))
+    return out
+
+
 def grade_pieces(stretches: Sequence[tuple[float, float, float]]
                  ) -> list[tuple[float, float, float]]:
     """Grade offsets ``(s0, s1, grade)`` as non-overlapping pieces of the road's grade.
