@@ -105,3 +105,14 @@ def test_a_mass_the_effect_owns_is_not_refined(tmp_path: Path) -> None:
         report['learned_parameters']['vehicle.mass_kg'], rel=1e-9)
     for key in ('vehicle.drag_coefficient', 'vehicle.rolling_resistance_coefficient'):
         assert learned[key] == declared[key]
+
+
+def test_the_mass_beside_a_fitted_rolling_resistance_is_not_refined(tmp_path: Path) -> None:
+    # f_r m g: with f_r fitted, the mass is not identified apart from it on cruise (on SUMO's
+    # loss-map plant the refinement took -1.0 % for a mass declared right, doc/diagnose.md).
+    _scenario('rolling_resistance', tmp_path)
+    report, learned = _diagnose(tmp_path, tmp_path / 'params.yaml', 'on')
+    assert [e['name'] for e in report['effects']] == ['rolling_resistance']
+    assert report['calibration']['refined_relative_change'] == {}
+    declared = dict(load_params_file(tmp_path / 'params.yaml').values)
+    assert learned['vehicle.mass_kg'] == declared['vehicle.mass_kg']

@@ -163,6 +163,10 @@ class Effect:
     #: Its residual looks like a calibration error of mass, C_d or f_r (so it must move the
     #: energy by more than the calibration uncertainty can).
     calibration_lookalike = False
+    #: Calibrated model fields that the calibration refinement after the selection leaves as
+    #: declared when this effect is found: its fit already absorbs them (besides the fields it
+    #: owns, :attr:`fields`).
+    absorbs: tuple[str, ...] = ()
 
     def fit(self, series: Series, spec: Spec, mask: BoolArray) -> Fit:
         """Fit on the samples in ``mask``; the returned spec includes the effect."""
@@ -387,6 +391,10 @@ class RollingResistance(_ModelParamEffect):
     kind = TRIP_KIND
     fields = ('rolling_resistance_coefficient',)
     param_keys = {'rolling_resistance_coefficient': 'vehicle.rolling_resistance_coefficient'}
+    # The rolling force is f_r m g: with f_r fitted, a mass error is in it on every moving
+    # sample, and the mass refined beside it is not identified apart from it (SUMO's loss-map
+    # plant, f_r x 1.3 with the mass declared right: refined -1.0 %, B -1.8 -> -2.4 % net).
+    absorbs = ('mass_kg',)
     bounds = (lambda m: (max(0.0005, 0.3 * m.rolling_resistance_coefficient),
                          min(0.05, 3.0 * m.rolling_resistance_coefficient)),)
 

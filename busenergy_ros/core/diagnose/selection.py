@@ -230,12 +230,13 @@ def calibration_refinement(series: Series, spec: Spec, base: Spec, chosen: Seque
     ``+-uncertainty`` of the declared value in ``base``: the calibration error the diagnosis
     trip shows, which is not an effect (never named, no evidence rules) but is the same on
     every trip of the bus. An owned field (a fitted passenger mass) is the effect's, and a trip
-    effect's field is re-estimated on another trip anyway.
+    effect's field is re-estimated on another trip anyway; a field an effect's fit absorbs
+    (:attr:`Effect.absorbs`: the mass beside a fitted f_r) is left as declared.
 
     Returns:
         The spec with the refinement, and the relative change of each refined field.
     """
-    owned = {f for fit in chosen for f in fit.effect.fields}
+    owned = {f for fit in chosen for f in fit.effect.fields + fit.effect.absorbs}
     free = tuple(f for f in REFINED_FIELDS if f not in owned)
     return calibration_nuisance(series, spec, uncertainty, mask, declared=base, fields=free)
 
