@@ -162,7 +162,7 @@ class Diagnosis:
         refinement: The calibration refined on the diagnosed model
             (:func:`calibration_refinement`): relative change of each refined field (the mass
             unless an effect owns it), in ``spec`` and carried into the learned values; empty
-            when off or owned.
+            when off, owned or absorbed (:attr:`Effect.absorbs`).
     """
 
     effects: list[Fit]
