@@ -94,25 +94,24 @@ def test_refinement_brings_the_evaluation_trip_within_2_percent(
         assert headwind['off'][1][key] == headwind['declared'][key]
 
 
-def test_a_mass_the_effect_owns_is_not_refined(tmp_path: Path) -> None:
-    _scenario('mass_const', tmp_path)
-    report, learned = _diagnose(tmp_path, tmp_path / 'params.yaml', 'on')
-    assert [e['name'] for e in report['effects']] == ['mass']
-    assert report['calibration']['refined_relative_change'] == {}
-    # the learned mass is the effect's (a trip effect: its trip mean), C_d and f_r declared
-    declared = dict(load_params_file(tmp_path / 'params.yaml').values)
-    assert learned['vehicle.mass_kg'] == pytest.approx(
-        report['learned_parameters']['vehicle.mass_kg'], rel=1e-9)
-    for key in ('vehicle.drag_coefficient', 'vehicle.rolling_resistance_coefficient'):
-        assert learned[key] == declared[key]
-
-
-def test_the_mass_beside_a_fitted_rolling_resistance_is_not_refined(tmp_path: Path) -> None:
+@pytest.mark.parametrize('name, effect', [
+    ('mass_const', 'mass'),   # the effect owns the mass: its value is the effect's trip mean
     # f_r m g: with f_r fitted, the mass is not identified apart from it on cruise (on SUMO's
-    # loss-map plant the refinement took -1.0 % for a mass declared right, doc/diagnose.md).
-    _scenario('rolling_resistance', tmp_path)
+    # loss-map plant the refinement took -1.0 % for a mass declared right, doc/diagnose.md)
+    ('rolling_resistance', 'rolling_resistance'),
+])
+def test_a_mass_an_effect_owns_or_absorbs_is_not_refined(tmp_path: Path, name: str,
+                                                         effect: str) -> None:
+    _scenario(name, tmp_path)
     report, learned = _diagnose(tmp_path, tmp_path / 'params.yaml', 'on')
-    assert [e['name'] for e in report['effects']] == ['rolling_resistance']
+    assert [e['name'] for e in report['effects']] == [effect]
     assert report['calibration']['refined_relative_change'] == {}
     declared = dict(load_params_file(tmp_path / 'params.yaml').values)
-    assert learned['vehicle.mass_kg'] == declared['vehicle.mass_kg']
+    # the learned mass is the effect's or the declared one, never a refinement of it
+    mass = report['learned_parameters'].get('vehicle.mass_kg', declared['vehicle.mass_kg'])
+    assert (effect == 'mass') == ('vehicle.mass_kg' in report['learned_parameters'])
+    assert learned['vehicle.mass_kg'] == pytest.approx(mass, rel=1e-9)
+    kept = ['vehicle.drag_coefficient'] + ([] if effect == 'rolling_resistance'
+                                           else ['vehicle.rolling_resistance_coefficient'])
+    for key in kept:   # C_d, and f_r unless the effect fitted it, as declared
+        assert learned[key] == declared[key]
