@@ -230,10 +230,11 @@ PARAMS: tuple[ParamSpec, ...] = (
        'than mass, C_d and f_r moved within this uncertainty could; calibration error is never '
        'named.'),
     ParamSpec('diagnose.refine_calibration', 'bool', True, '', None, None,
-              'After the selection, refine the declared mass (unless a found effect owns it) '
-              'on the diagnosed model within diagnose.calibration_uncertainty and carry it into '
-              'the learned parameters (the calibration error is never named, but it is the '
-              'same on every trip); false: keep the declared mass.'),
+              'After the selection, refine the declared mass (unless a found effect owns it, '
+              'mass, or absorbs it, rolling_resistance) on the diagnosed model within '
+              'diagnose.calibration_uncertainty and carry it into the learned parameters (the '
+              'calibration error is never named, but it is the same on every trip); false: '
+              'keep the declared mass.'),
     _d('diagnostics.stale_timeout_s', 2.0, 's', 0.05, 3600.0,
        'An input silent for longer than this (or never received) is reported STALE.',
        read_only=False),
