@@ -81,10 +81,8 @@ CALIBRATED_FIELDS = ('mass_kg', 'drag_coefficient', 'rolling_resistance_coeffici
 #: declared model lacks structurally: refined as well, both sat at their +1.5 % bound on
 #: nearly every trip of the generator's suite and of SUMO, and carried to the evaluation trip
 #: they took SUMO's constant-effect cases within +-2 % from 22 to 19 of 22 (doc/diagnose.md).
-REFINED_FIELDS = ('mass_kg',)
-#: Their parameter names.
-CALIBRATED_KEYS = {'mass_kg': 'vehicle.mass_kg', 'drag_coefficient': 'vehicle.drag_coefficient',
-                   'rolling_resistance_coefficient': 'vehicle.rolling_resistance_coefficient'}
+#: Model field -> its parameter name.
+REFINED_FIELDS = {'mass_kg': 'vehicle.mass_kg'}
 #: A sub-sample lag of the measured power at least this far from the declared
 #: ``estimator.power_lag_s`` is carried over as the logger's timing (:func:`timing_nuisance`) [s].
 TIMING_MIN_S = 0.01
@@ -825,7 +823,7 @@ def learned_values(values: dict[str, Any], diag: Diagnosis) -> dict[str, Any]:
     for fit in diag.effects:
         out.update(fit.effect.learned(diag.spec))
     for f in diag.refinement:
-        out[CALIBRATED_KEYS[f]] = float(getattr(diag.spec.model, f))
+        out[REFINED_FIELDS[f]] = float(getattr(diag.spec.model, f))
     lag = diag.timing.get('power_lag_s')
     declared = float(values.get('estimator.power_lag_s') or 0.0)
     if (lag is not None and abs(declared) < MIN_LAG_S
