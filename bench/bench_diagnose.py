@@ -188,8 +188,31 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, float]:
                                                / max(len(with_params), 1)),
         'diagnose_grade_iou_ge_0_5_share': (sum((r['grade_iou'] or 0.0) >= IOU_MIN
                                                 for r in with_grade) / max(len(with_grade), 1)),
+        # Mean and largest absolute error on B after the loop [%].
+        'diagnose_mean_abs_net_error_after_pct': (sum(abs(r['net_after']) for r in ok)
+                                                  / max(len(ok), 1)),
+        'diagnose_max_abs_net_error_after_pct': max((abs(r['net_after']) for r in ok),
+                                                    default=0.0),
+        'diagnose_mean_abs_regenerated_error_after_pct': (sum(abs(r['regen_after']) for r in ok)
+                                                          / max(len(ok), 1)),
         'diagnose_scenarios': float(len(rows)),
     }
+
+
+def declared_base(sets: list[str]) -> dict[str, Any]:
+    """``config/estimator.yaml``'s parameters with each ``--set KEY=VALUE`` (a YAML value).
+
+    Raises:
+        ValueError: an item is not ``KEY=VALUE`` with a parameter of that file (named).
+    """
+    base = dict(load_params_file(ROOT / 'config' / 'estimator.yaml').values)
+    for item in sets:
+        key, sep, text = item.partition('=')
+        if not sep or key not in base:
+            raise ValueError(f'--set {item!r}: expected KEY=VALUE with a parameter of '
+                             'config/estimator.yaml')
+        base[key] = yaml.safe_load(text)
+    return base
 
 
 def time_reference(work: Path) -> tuple[float, float]:
@@ -220,13 +243,10 @@ def main() -> int:
                          'config/estimator.yaml\'s (repeatable; e.g. '
                          'estimator.filter_window_samples=27; not the 36-minute timing)')
     args = ap.parse_args()
-    base = dict(load_params_file(ROOT / 'config' / 'estimator.yaml').values)
-    for item in args.set:
-        key, sep, text = item.partition('=')
-        if not sep or key not in base:
-            ap.error(f'--set {item!r}: expected KEY=VALUE with a parameter of '
-                     'config/estimator.yaml')
-        base[key] = yaml.safe_load(text)
+    try:
+        base = declared_base(args.set)
+    except ValueError as err:
+        ap.error(str(err))
     chosen = [s for s in SCENARIOS if args.only is None or s.name in args.only]
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(args.out) if args.out else Path(tmp)
@@ -246,7 +266,8 @@ def main() -> int:
         Path(args.json).write_text(json.dumps(rows, indent=1) + '\n')
     figures = summary(rows)
     for name, value in figures.items():
-        unit = 'scenarios' if name == 'diagnose_scenarios' else 'share'
+        unit = ('scenarios' if name == 'diagnose_scenarios'
+                else '%' if name.endswith('_pct') else 'share')
         print(json.dumps({'name': name, 'value': round(value, 4), 'unit': unit}))
     if seconds is not None:
         print(json.dumps({'name': 'diagnose_36min_trip_with_evaluate',

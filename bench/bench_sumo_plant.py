@@ -1,6 +1,7 @@
 """Power fidelity on an independent plant: a bus driven and powered by Eclipse SUMO.
 
-Run: ``python bench/bench_sumo_plant.py [--seeds N] [--quick] [--workdir DIR]``. Needs Eclipse
+Run: ``python bench/bench_sumo_plant.py [--seeds N] [--quick] [--workdir DIR] [--events-only]
+[--set KEY=VALUE ...]``. Needs Eclipse
 SUMO's PyPI wheel (``pip install -r requirements-test.txt``). Everything here is SYNTHETIC:
 SUMO simulates the trips (``busenergy_ros/synth/sumo_plant.py``: the corridor, the four
 drivers, SUMO's Energy model or its loss-map model MMPEVEM as the plant, the sensors); nothing
@@ -27,7 +28,8 @@ model can express -- on MMPEVEM all but the efficiency --, with both the IDM and
 driver; the declared vehicle with a seeded calibration error within +-1.5 % on mass, C_d and
 f_r; and :data:`HILL_CASES`, the corridor with a hill that the declared route holds or not)
 and prints what was named, the evaluation trip's energy errors before and after, whether the
-parameter is within 25 % and the grade windows' IoU with the true stretches.
+parameter is within 25 % and the grade windows' IoU with the true stretches; the figures add
+the mean absolute discharged, regenerated and net error on B before and after the loop.
 
 The fidelity part also runs the hill (IDM, Energy plant) with the hill declared: the estimator
 takes its grade from the declared route (its own position along it, the route's 40 m
@@ -53,7 +55,7 @@ sys.path.insert(0, str(ROOT))
 
 from busenergy_ros.bagio import SYNTHETIC_KEY, write_trip_bag  # noqa: E402
 from busenergy_ros.core.estimator import FilterSettings, predict_trip  # noqa: E402
-from busenergy_ros.core.params import load_params_file, params_to_yaml  # noqa: E402
+from busenergy_ros.core.params import params_to_yaml  # noqa: E402
 from busenergy_ros.core.powertrain import LossMap  # noqa: E402
 from busenergy_ros.core.replay import run_replay  # noqa: E402
 from busenergy_ros.core.settings import load_settings  # noqa: E402
@@ -63,7 +65,13 @@ from busenergy_ros.synth.sumo_plant import (DRIVERS, HILL_STRETCHES, SUMO_RHO,  
                                             declared_overrides, floor_power_w, sensor_trip,
                                             simulate_trip, simulate_trip_with_events,
                                             sumo_home, write_route)
-from bench_diagnose import PARAM_TOLERANCE, iou, param_of, run_diagnose  # noqa: E402 (bench/)
+from bench_diagnose import (  # noqa: E402 (bench/)
+    PARAM_TOLERANCE,
+    declared_base,
+    iou,
+    param_of,
+    run_diagnose,
+)
 from bench_fidelity import mean_worst, split_j  # noqa: E402
 
 SPEED_NOISE = (0.0, 0.03, 0.05)
@@ -145,12 +153,13 @@ def diagnose_case(work: Path, home: Path, plant: tuple[str, Path | None],
                   driver: tuple[str, str, float, float],
                   case: tuple[str, tuple[str, ...], dict[str, Any], dict[str, Any],
                               tuple[tuple[str, Any], ...]], calibration_seed: int,
-                  network: Path | None = None, route_csv: Path | None = None
-                  ) -> dict[str, Any]:
+                  network: Path | None = None, route_csv: Path | None = None,
+                  base_values: dict[str, Any] | None = None) -> dict[str, Any]:
     """Write trips A and B and the declared parameters of one case; diagnose as a user does.
 
     ``network``: the folder of the SUMO network to drive (default ``work``'s); ``route_csv``:
-    the declared route (default none: flat).
+    the declared route (default none: flat); ``base_values``: the parameters the declared
+    vehicle goes into (default ``config/estimator.yaml``'s, :func:`declared_base`).
     """
     plant_label, map_csv = plant
     loss_map = LossMap.from_csv(map_csv) if map_csv is not None else None
@@ -181,7 +190,7 @@ def diagnose_case(work: Path, home: Path, plant: tuple[str, Path | None],
                                                       f'{which} (simulated, not a measurement)'})
     checks = tuple((key, truth_a[true] if isinstance(true, str) else float(true))
                    for key, true in case_checks)
-    values = {**load_params_file(ROOT / 'config' / 'estimator.yaml').values,
+    values = {**(declared_base([]) if base_values is None else base_values),
               **declared_overrides(declared, map_csv)}
     if route_csv is not None:
         values['route_file'] = str(route_csv)
@@ -205,6 +214,8 @@ def diagnose_case(work: Path, home: Path, plant: tuple[str, Path | None],
             'partly': bool(set(found) & set(expected)) and found != sorted(expected),
             'calibration_pct': [round(100.0 * err[k], 2) for k in ('mass', 'drag', 'rolling')],
             'net_before': b['net_error_pct'], 'net_after': a['net_error_pct'],
+            'disch_before': b['discharged_error_pct'],
+            'disch_after': a['discharged_error_pct'],
             'regen_before': b['regenerated_error_pct'],
             'regen_after': a['regenerated_error_pct'],
             'params_ok': all(ok) if ok else None,
@@ -229,7 +240,8 @@ def diagnose_table(rows: list[dict[str, Any]]) -> list[str]:
 
 def diagnose_figures(rows: list[dict[str, Any]], prefix: str) -> list[dict[str, Any]]:
     """The JSON figures of a diagnose table: shares named exactly, within +-2 % on B (net and
-    regenerated), with the parameter within 25 %, the smallest grade IoU, the slowest run."""
+    regenerated), with the parameter within 25 %, the mean absolute energy errors on B before
+    and after the loop, the smallest grade IoU, the slowest run."""
     within = [abs(r['net_after']) <= 2.0 and abs(r['regen_after']) <= 2.0 for r in rows]
     with_params = [r for r in rows if r['params_ok'] is not None]
     ious = [r['grade_iou'] for r in rows if r['grade_iou'] is not None]
@@ -241,6 +253,10 @@ def diagnose_figures(rows: list[dict[str, Any]], prefix: str) -> list[dict[str, 
         {'name': f'{prefix}_params_within_25pct_share',
          'value': round(sum(bool(r['params_ok']) for r in with_params) / len(with_params), 3)
          if with_params else None, 'unit': ''},
+        *({'name': f'{prefix}_mean_abs_{what}_error_{when}_pct',
+           'value': round(sum(abs(r[f'{what}_{when}']) for r in rows) / len(rows), 3),
+           'unit': '%'}
+          for what in ('net', 'disch', 'regen') for when in ('before', 'after')),
         {'name': f'{prefix}_grade_iou_min', 'value': min(ious) if ious else None, 'unit': ''},
         {'name': f'{prefix}_seconds_max', 'value': round(max(r['seconds'] for r in rows), 1),
          'unit': 's'}]
@@ -305,7 +321,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--events-only', action='store_true',
                         help='only diagnose A --evaluate B on the cases that change within the '
                              'trip, the small ones and the pair (EVENT_CASES)')
+    parser.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                        help="a parameter of the diagnose cases' declared files instead of "
+                             "config/estimator.yaml's (repeatable; e.g. "
+                             'diagnose.refine_calibration=false)')
     args = parser.parse_args(argv)
+    try:
+        case_base = declared_base(args.set)
+    except ValueError as err:
+        parser.error(str(err))
     try:
         home = sumo_home()
     except SumoMissing as exc:
@@ -363,7 +387,8 @@ def main(argv: list[str] | None = None) -> int:
                     if plant[1] is not None and case[0] == 'efficiency':
                         continue
                     for driver in DIAGNOSE_DRIVERS:
-                        diagnosed.append(diagnose_case(work, home, plant, driver, case, 31 + k))
+                        diagnosed.append(diagnose_case(work, home, plant, driver, case, 31 + k,
+                                                       base_values=case_base))
                         r = diagnosed[-1]
                         print(f"# diagnose {r['plant']}, {r['driver']}, {r['case']}: "
                               f"{', '.join(r['found'])}, net on B {r['net_before']:+.2f} -> "
@@ -374,7 +399,7 @@ def main(argv: list[str] | None = None) -> int:
                 for driver in DIAGNOSE_DRIVERS:
                     diagnosed.append(diagnose_case(
                         work, home, PLANTS[0], driver, (name, expected, {}, {}, ()),
-                        41 + k, network=hill_dir, route_csv=route_csv))
+                        41 + k, network=hill_dir, route_csv=route_csv, base_values=case_base))
                     r = diagnosed[-1]
                     print(f"# diagnose hill, {r['driver']}, {r['case']}: "
                           f"{', '.join(r['found'])}, net on B {r['net_before']:+.2f} -> "
@@ -388,7 +413,8 @@ def main(argv: list[str] | None = None) -> int:
                      for driver in DIAGNOSE_DRIVERS]
             for plant, driver, case, cal_seed, network, route_csv in jobs:
                 changing.append(diagnose_case(work, home, plant, driver, case, cal_seed,
-                                              network=network, route_csv=route_csv))
+                                              network=network, route_csv=route_csv,
+                                              base_values=case_base))
                 r = changing[-1]
                 print(f"# diagnose {r['plant']}, {r['driver']}, {r['case']}: "
                       f"{', '.join(r['found'])}, net on B {r['net_before']:+.2f} -> "
