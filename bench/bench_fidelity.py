@@ -29,6 +29,10 @@ A fifth table (:func:`resolution_bound`, the clean trips) asks what the 10 Hz sa
 give at all: the floor with only its acceleration replaced by the slope of the noise-free speed
 samples (differentiators down to the centred difference), with each one's noise gain.
 
+With ``--restoration``, a last table (:func:`restoration_study`; clean, bundled and sigma 0.05
+trips) tries to add the filter's smoothing loss back as a variance through the model, with
+two oracles that know the true acceleration (tried and not adopted; README).
+
 Bias = (estimator error - floor error) in percentage points of the measured energy, for the
 discharged, regenerated and net energy. Power RMSE is taken at the prediction's own time
 (``t_model``) against the measured sample nearest to it, as ``replay`` pairs them. The *noise
@@ -54,8 +58,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from busenergy_ros.core.constants import POWER_PAIRING_S  # noqa: E402
-from busenergy_ros.core.estimator import (FilterSettings, nearest_samples,  # noqa: E402
-                                          predict_trip, rho_at)
+from busenergy_ros.core.estimator import (FilterSettings, filter_kernels,  # noqa: E402
+                                          nearest_samples, predict_trip, rho_at)
+from busenergy_ros.core.model import STANDSTILL_SPEED_MPS  # noqa: E402
 from busenergy_ros.core.replay import run_replay, score  # noqa: E402
 from busenergy_ros.core.settings import Settings, load_settings  # noqa: E402
 from busenergy_ros.synth.driver import generate_trip  # noqa: E402
@@ -258,6 +263,105 @@ def resolution_bound(trip: Any, truth: Any, live: Any, floor: dict[str, float],
     return out
 
 
+#: Window [samples] over which the restoration study averages the lost variance.
+RESTORATION_WINDOW = 27
+
+
+def restoration_study(trip: Any, truth: Any, live: Any, settings: FilterSettings,
+                      meas: tuple[float, float]) -> dict[str, tuple[float, float, float]]:
+    """Can the smoothing loss be added back as variance? (Tried, not adopted; README.)
+
+    The filter removes the true acceleration's fast content ``r = a_true - a_hat``; if that
+    loss were a variance, the energy split could be restored as the noise is removed, with the
+    two-point probe through the model at ``sqrt(|delta|)`` and ``delta = var(r) - sigma_a^2``.
+    ``var(r)`` is estimated without the speed noise's bias from the product of two
+    differentiators with disjoint samples, ``d1 = a(c-1, c+1) - a_hat`` and
+    ``d2 = a(c-2, c+2) - a_hat`` (their noise covariance, known from the kernels and the noise
+    estimate, subtracted), averaged over :data:`RESTORATION_WINDOW` samples, trailing (causal)
+    or centred. Two oracles bound what any such estimate can do: the true local variance of
+    ``r`` (centred window) and each sample's own ``|r|``. Bias [pp] against the declared model
+    at the true inputs at ``t_model`` (as :func:`bias_sources`); the last entry is the
+    regenerated energy the filter loses within 1.5 s of braking spans (true power < 0 while
+    moving) shorter than 1 s.
+    """
+    model, route = live.model, live.route
+    t = trip.velocity_t_s
+    pred = predict_trip(model, t, trip.velocity_mps, trip_rho(trip, t), route, settings)
+    tm = pred.t_model_s - settings.power_lag_s
+    v_true = np.interp(tm, truth.t_s, truth.speed_mps)
+    a_true = np.interp(tm, truth.t_s, truth.accel_mps2)
+    grade = (route.grade_at(np.interp(tm, truth.t_s, truth.s_m)) if route is not None
+             else np.zeros_like(tm))
+    v_hat, a_hat, rho, held = pred.speed_mps, pred.accel_mps2, pred.rho_kg_m3, pred.held_s
+    ref = model.power_w(v_true, a_true, grade, rho)
+    ref_d, ref_r = split_j(ref, held)
+    md, mr = meas
+
+    def bias(d: float, r: float) -> tuple[float, float, float]:
+        return (100.0 * (d - ref_d) / md, 100.0 * (r - ref_r) / mr,
+                100.0 * ((d - r) - (ref_d - ref_r)) / (md - mr))
+
+    n, window, m = len(tm), settings.filter_window_samples, RESTORATION_WINDOW
+    c = (window - 1) // 2
+    g_h = np.array(filter_kernels(window, settings.polynomial_order)[window - 1].slope)
+    g_1, g_2 = np.zeros(window), np.zeros(window)
+    g_1[[c - 1, c + 1]] = -0.5, 0.5
+    g_2[[c - 2, c + 2]] = -0.25, 0.25
+    v = np.maximum(trip.velocity_mps[pred.accepted], 0.0)
+    vw = np.lib.stride_tricks.sliding_window_view(v, window)
+    tw = np.lib.stride_tricks.sliding_window_view(pred.t_s, window)
+    prod = np.zeros(n)  # d1 * d2 on full windows (row i: newest sample i)
+    prod[window - 1:] = (((vw @ g_1) / (tw @ g_1) - a_hat[window - 1:])
+                         * ((vw @ g_2) / (tw @ g_2) - a_hat[window - 1:]))
+    step = np.ones(n)
+    step[window - 1:] = tw @ g_h
+    noise_var = pred.speed_noise_mps ** 2 / step ** 2
+    sigma_a2 = noise_var * float(g_h @ g_h)
+    cov_noise = noise_var * float((g_1 - g_h) @ (g_2 - g_h))
+    trailing = np.zeros(n)
+    cs = np.cumsum(np.r_[0.0, prod])
+    trailing[m:] = (cs[m + 1:] - cs[1:n - m + 1]) / m
+    valid = ((pred.position_in_segment >= window - 1 + m) & (v_hat >= STANDSTILL_SPEED_MPS)
+             & (np.arange(n) % 2 == 0))
+    sign = np.where(np.arange(n) % 4 == 0, 1.0, -1.0)
+    pos, neg = np.maximum(pred.power_w, 0.0), np.maximum(-pred.power_w, 0.0)
+
+    def restored(delta: np.ndarray) -> tuple[float, float]:
+        """Energy with the two-point change of variance ``delta`` on every second sample."""
+        probe = model.power_w(v_hat, a_hat + sign * np.sqrt(np.abs(delta)), grade, rho)
+        w = 2.0 * np.sign(delta) * valid
+        d = pos + w * (np.maximum(probe, 0.0) - pos)
+        r = neg + w * (np.maximum(-probe, 0.0) - neg)
+        return float(np.sum(d * held)), float(np.sum(r * held))
+
+    kernel = np.ones(m) / m
+    resid = a_true - a_hat
+    out = {'filter as is (variance correction)':
+           bias(pred.predicted.discharged_j, pred.predicted.regenerated_j),
+           'restored, var(r) from d1 d2, trailing': restored(trailing - cov_noise - sigma_a2),
+           'restored, var(r) from d1 d2, centred (not causal)':
+           restored(np.roll(trailing, -(m // 2)) - cov_noise - sigma_a2),
+           'oracle: true local var(r), centred':
+           restored(np.convolve(resid * resid, kernel, mode='same') - sigma_a2)}
+    for key in list(out)[1:]:
+        out[key] = bias(*out[key])
+    plus = model.power_w(v_hat, a_hat + np.abs(resid), grade, rho)
+    minus = model.power_w(v_hat, a_hat - np.abs(resid), grade, rho)
+    (dp, rp), (dm, rm) = split_j(plus, held), split_j(minus, held)
+    out["oracle: each sample's own |r|, +- (no noise term)"] = bias(0.5 * (dp + dm),
+                                                                     0.5 * (rp + rm))
+    braking = (ref < 0.0) & (v_true > 0.5)
+    edges = np.flatnonzero(np.diff(np.r_[0, braking.astype(np.int8), 0]))
+    near = np.zeros(n)
+    for s0, e0 in zip(edges[::2], edges[1::2], strict=True):
+        if tm[e0 - 1] - tm[s0] < 1.0:
+            near[max(s0 - 15, 0):e0 + 15] = 1.0
+    lost = split_j(pred.power_w, held * near)[1] - split_j(ref, held * near)[1]
+    out['regenerated lost near braking spans < 1 s'] = (float('nan'), 100.0 * lost / mr,
+                                                         float('nan'))
+    return out
+
+
 def table_head(title: str, header: str) -> None:
     """Print a markdown table's title, header row and separator (``header``: cells by ``|``)."""
     print()
@@ -276,6 +380,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--seeds', type=int, default=3, help='trips per case (default 3)')
     parser.add_argument('--quick', action='store_true', help='2 seeds, fewer cases')
+    parser.add_argument('--restoration', action='store_true',
+                        help='add the smoothing-loss restoration study (tried, not adopted)')
     args = parser.parse_args(argv)
     seeds = list(range(501, 501 + (2 if args.quick else args.seeds)))
     cases = CASES[:3] + CASES[5:6] if args.quick else CASES
@@ -287,6 +393,7 @@ def main(argv: list[str] | None = None) -> int:
     variants: dict[tuple[str, str], list[dict[str, float]]] = {}
     sources: dict[str, list[dict[str, tuple[float, float]]]] = {}
     resolution: list[dict[str, tuple[float, float, float, float]]] = []
+    restoration: dict[str, list[dict[str, tuple[float, float, float]]]] = {}
     for label, sigma, quantum, dropped in cases:
         for seed in seeds:
             plant = PlantConfig.baseline(speed_noise_mps=sigma, speed_quantum_mps=quantum)
@@ -310,6 +417,9 @@ def main(argv: list[str] | None = None) -> int:
             if dropped == 0.0 and quantum <= 0.01:
                 sources.setdefault(label, []).append(
                     bias_sources(trip, truth, live, base_settings, meas))
+            if args.restoration and label in ('clean', 'bundled', '0.05'):
+                restoration.setdefault(label, []).append(
+                    restoration_study(trip, truth, live, base_settings, meas))
             if label == 'clean':
                 resolution.append(resolution_bound(trip, truth, live, floor, meas))
             if label in ('bundled', '0.05'):
@@ -397,6 +507,18 @@ def main(argv: list[str] | None = None) -> int:
         gain = resolution[0][dlabel][3]
         print(f"| {dlabel} | {' | '.join(cells)} | {gain:.2f} | "
               f"{0.03 * gain:.3f} / {0.05 * gain:.3f} |")
+    if restoration:
+        labels = list(restoration)
+        table_head('The smoothing loss restored as a variance (tried, not adopted; default '
+                   'filter; declared model at the true inputs at t_model = reference) [pp], '
+                   'discharged / regenerated / net, mean of the trips',
+                   'restoration | ' + ' | '.join(labels))
+        for key in restoration[labels[0]][0]:
+            cells = []
+            for lab in labels:
+                m = np.mean([x[key] for x in restoration[lab]], axis=0)
+                cells.append(' / '.join('—' if np.isnan(x) else f'{x:+.2f}' for x in m))
+            print(f'| {key} | ' + ' | '.join(cells) + ' |')
     print(f'\n# {len(rows)} trips in {time.perf_counter() - t_start:.0f} s')
     figures = [
         ('fidelity_bias_worst_abs_bundled_noise', summary['bundled']['worst_abs_pp'], 'pp'),
