@@ -1,6 +1,7 @@
 """Power fidelity benchmark: energy bias and power RMSE of the estimator from noisy speed.
 
-Run: ``python bench/bench_fidelity.py [--seeds N] [--quick]``. Everything here is SYNTHETIC:
+Run: ``python bench/bench_fidelity.py [--seeds N] [--quick] [--power-windows]
+[--restoration]``. Everything here is SYNTHETIC:
 trips from the project's generator (``busenergy_ros.synth``) on the city route, with the
 *baseline* plant (no undeclared effect beyond the small declared-vs-true differences: C_d, f_r,
 loss map +3 %, regen fade, rotating mass), so the declared model is as right as it gets and
@@ -29,7 +30,9 @@ A fifth table (:func:`resolution_bound`, the clean trips) asks what the 10 Hz sa
 give at all: the floor with only its acceleration replaced by the slope of the noise-free speed
 samples (differentiators down to the centred difference), with each one's noise gain.
 
-With ``--restoration``, a last table (:func:`restoration_study`; clean, bundled and sigma 0.05
+With ``--power-windows``, a table of the power RMSE with wider fixed windows and the adaptive
+ICI rule (:func:`power_window_study`; tried offline, not the estimator). With
+``--restoration``, a last table (:func:`restoration_study`; clean, bundled and sigma 0.05
 trips) tries to add the filter's smoothing loss back as a variance through the model, with
 two oracles that know the true acceleration (tried and not adopted; README).
 
@@ -362,6 +365,82 @@ def restoration_study(trip: Any, truth: Any, live: Any, settings: FilterSettings
     return out
 
 
+#: Windows of the power-window study (odd; the largest sets the common centre) and the ICI
+#: rule's confidence multipliers.
+POWER_WINDOWS = (11, 15, 19, 27, 35, 43, 51)
+POWER_STUDY_FIXED = (27, 35, 43, 51)
+ICI_GAMMAS = (2.0, 3.0)
+
+
+def power_window_study(trip: Any, live: Any, rho: np.ndarray, settings: FilterSettings
+                       ) -> dict[str, float]:
+    """Power RMSE [kW] of the published power with wider or adaptive acceleration windows.
+
+    Not what the estimator does (tried offline, README): every window is centred at one
+    instant, ``(max(POWER_WINDOWS) - 1) / 2`` samples before the newest, with the filter's own
+    speed, grade and air density there (the default filter's ``predict_trip`` row of that
+    centre); the acceleration is the order-5 slope of a fixed window, or the ICI rule
+    (intersection of confidence intervals, Katkovnik): going from the shortest window up, the
+    largest window whose interval ``a_N +- gamma * sigma_a(N)`` (the filter's noise estimate)
+    still meets every shorter one's. Paired with the nearest measured sample at the centre's
+    ``t_model``, as ``replay`` pairs. Also the mean window the ICI rule picks.
+    """
+    base = predict_trip(live.model, trip.velocity_t_s, trip.velocity_mps, rho, live.route,
+                        settings)
+    t = base.t_s
+    v = np.maximum(trip.velocity_mps[base.accepted], 0.0)
+    wmax = max(POWER_WINDOWS)
+    half = (wmax - 1) // 2
+    rows = np.arange(wmax - 1, len(t))
+    # The default filter's row whose window centre is the same sample (full windows, one
+    # segment: the study runs on trips without gaps).
+    centre = rows - (half - (settings.filter_window_samples - 1) // 2)
+    vw = np.lib.stride_tricks.sliding_window_view(v, wmax)
+    tw = np.lib.stride_tricks.sliding_window_view(t, wmax)
+    sigma_v = base.speed_noise_mps[centre]
+    est, std = {}, {}
+    for window in POWER_WINDOWS:
+        g = np.zeros(wmax)
+        k = (window - 1) // 2
+        g[half - k:half + k + 1] = filter_kernels(window, 5)[window - 1].slope
+        step = tw @ g
+        est[window] = (vw @ g) / step
+        std[window] = sigma_v * float(np.sqrt(g @ g)) / step
+    speed, grade = base.speed_mps[centre], base.grade[centre]
+    rho_c, t_model = base.rho_kg_m3[centre], base.t_model_s[centre]
+
+    def rmse(accel: np.ndarray) -> float:
+        return paired_rmse_kw(trip, t_model, live.model.power_w(speed, accel, grade, rho_c))
+
+    out = {f'N={w}': rmse(est[w]) for w in POWER_STUDY_FIXED}
+    for gamma in ICI_GAMMAS:
+        lo = np.full(len(rows), -np.inf)
+        hi = np.full(len(rows), np.inf)
+        alive = np.ones(len(rows), dtype=bool)
+        chosen = np.zeros(len(rows), dtype=np.intp)
+        for j, window in enumerate(POWER_WINDOWS):
+            np.maximum(lo, est[window] - gamma * std[window], out=lo)
+            np.minimum(hi, est[window] + gamma * std[window], out=hi)
+            alive &= lo <= hi
+            chosen[alive] = j
+        accel = np.choose(chosen, [est[w] for w in POWER_WINDOWS])
+        out[f'ICI gamma={gamma:g}'] = rmse(accel)
+        out[f'ICI gamma={gamma:g}: mean N'] = float(np.mean(np.array(POWER_WINDOWS)[chosen]))
+    return out
+
+
+def power_window_table(title: str, studies: dict[str, list[dict[str, float]]]) -> None:
+    """Print :func:`power_window_study`'s results, mean over the trips of each case."""
+    keys = [k for k in next(iter(studies.values()))[0] if not k.endswith('mean N')]
+    table_head(title, 'case | ' + ' | '.join(keys) + ' | ICI mean N (' +
+               ', '.join(f'gamma={g:g}' for g in ICI_GAMMAS) + ')')
+    for case, sel in studies.items():
+        cells = [f'{np.mean([x[k] for x in sel]):.2f}' for k in keys]
+        picked = ' / '.join(f"{np.mean([x[f'ICI gamma={g:g}: mean N'] for x in sel]):.0f}"
+                            for g in ICI_GAMMAS)
+        print(f'| {case} | ' + ' | '.join(cells) + f' | {picked} |')
+
+
 def table_head(title: str, header: str) -> None:
     """Print a markdown table's title, header row and separator (``header``: cells by ``|``)."""
     print()
@@ -380,6 +459,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--seeds', type=int, default=3, help='trips per case (default 3)')
     parser.add_argument('--quick', action='store_true', help='2 seeds, fewer cases')
+    parser.add_argument('--power-windows', action='store_true',
+                        help='add the power RMSE of wider and adaptive (ICI) windows (tried '
+                             'offline, not the estimator)')
     parser.add_argument('--restoration', action='store_true',
                         help='add the smoothing-loss restoration study (tried, not adopted)')
     args = parser.parse_args(argv)
@@ -394,6 +476,7 @@ def main(argv: list[str] | None = None) -> int:
     sources: dict[str, list[dict[str, tuple[float, float]]]] = {}
     resolution: list[dict[str, tuple[float, float, float, float]]] = []
     restoration: dict[str, list[dict[str, tuple[float, float, float]]]] = {}
+    power_windows: dict[str, list[dict[str, float]]] = {}
     for label, sigma, quantum, dropped in cases:
         for seed in seeds:
             plant = PlantConfig.baseline(speed_noise_mps=sigma, speed_quantum_mps=quantum)
@@ -417,6 +500,10 @@ def main(argv: list[str] | None = None) -> int:
             if dropped == 0.0 and quantum <= 0.01:
                 sources.setdefault(label, []).append(
                     bias_sources(trip, truth, live, base_settings, meas))
+            if args.power_windows and dropped == 0.0 and quantum <= 0.01:
+                power_windows.setdefault(label, []).append(
+                    power_window_study(trip, live, trip_rho(trip, trip.velocity_t_s),
+                                       base_settings))
             if args.restoration and label in ('clean', 'bundled', '0.05'):
                 restoration.setdefault(label, []).append(
                     restoration_study(trip, truth, live, base_settings, meas))
@@ -507,6 +594,10 @@ def main(argv: list[str] | None = None) -> int:
         gain = resolution[0][dlabel][3]
         print(f"| {dlabel} | {' | '.join(cells)} | {gain:.2f} | "
               f"{0.03 * gain:.3f} / {0.05 * gain:.3f} |")
+    if power_windows:
+        power_window_table('Power RMSE [kW] with wider or adaptive acceleration windows, all '
+                           f'centred {(max(POWER_WINDOWS) - 1) // 2} samples back (tried '
+                           'offline, not the estimator)', power_windows)
     if restoration:
         labels = list(restoration)
         table_head('The smoothing loss restored as a variance (tried, not adopted; default '

@@ -1,7 +1,7 @@
 """Power fidelity on an independent plant: a bus driven and powered by Eclipse SUMO.
 
 Run: ``python bench/bench_sumo_plant.py [--seeds N] [--quick] [--workdir DIR] [--events-only]
-[--set KEY=VALUE ...]``. Needs Eclipse
+[--power-windows] [--set KEY=VALUE ...]``. Needs Eclipse
 SUMO's PyPI wheel (``pip install -r requirements-test.txt``). Everything here is SYNTHETIC:
 SUMO simulates the trips (``busenergy_ros/synth/sumo_plant.py``: the corridor, the four
 drivers, SUMO's Energy model or its loss-map model MMPEVEM as the plant, the sensors); nothing
@@ -20,7 +20,9 @@ samples have no prediction yet):
 - **windows**: :func:`predict_trip` (the vectorised twin) with other filter windows.
 
 Bias = (estimator error - floor error) in percentage points of the measured energy, discharged /
-regenerated / net.
+regenerated / net. Power RMSE is taken at each prediction's own time against the nearest measured
+sample, as ``replay`` pairs them; the floor's at the sample times; the *noise floor* is the
+measured power against SUMO's own (the sensor's white noise).
 
 A second part (skip it with ``--no-diagnose``) runs ``diagnose A --evaluate B --quiet`` as a
 user does on SUMO trip pairs (:data:`DIAGNOSE_CASES`: a control and four effects SUMO's Energy
@@ -30,6 +32,9 @@ f_r; and :data:`HILL_CASES`, the corridor with a hill that the declared route ho
 and prints what was named, the evaluation trip's energy errors before and after, whether the
 parameter is within 25 % and the grade windows' IoU with the true stretches; the figures add
 the mean absolute discharged, regenerated and net error on B before and after the loop.
+
+With ``--power-windows`` the fidelity part adds the power RMSE of wider and adaptive (ICI)
+windows (``bench_fidelity.power_window_study``; tried offline, not the estimator).
 
 The fidelity part also runs the hill (IDM, Energy plant) with the hill declared: the estimator
 takes its grade from the declared route (its own position along it, the route's 40 m
@@ -72,7 +77,8 @@ from bench_diagnose import (  # noqa: E402 (bench/)
     param_of,
     run_diagnose,
 )
-from bench_fidelity import mean_worst, split_j  # noqa: E402
+from bench_fidelity import (mean_worst, paired_rmse_kw, power_window_study,  # noqa: E402
+                            power_window_table, split_j)
 
 SPEED_NOISE = (0.0, 0.03, 0.05)
 WINDOWS = (11, 15, 19, 23, 27, 31)
@@ -271,11 +277,13 @@ def bias_pp(d: float, r: float, ref: tuple[float, float], meas: tuple[float, flo
 
 def fidelity_row(t: np.ndarray, v: np.ndarray, a: np.ndarray, p: np.ndarray, sigma_v: float,
                  seed: int, settings: Any, base: FilterSettings, group: str,
-                 grade: np.ndarray | None = None) -> dict[str, Any]:
+                 grade: np.ndarray | None = None, power_windows: bool = False
+                 ) -> dict[str, Any]:
     """One trip at one speed-noise level: the streaming estimator's and the windows' bias.
 
     ``grade``: SUMO's lane grade for the floor (the estimator takes its own from the declared
-    route of ``settings``); None: flat."""
+    route of ``settings``); None: flat. ``power_windows``: add
+    :func:`~bench_fidelity.power_window_study` (row key ``power_windows``)."""
     trip = sensor_trip(t, v, p, sigma_v, seed)
     result = run_replay(trip, settings, adaptation=False)
     if not np.all(np.isfinite(result.t_s)):
@@ -288,7 +296,8 @@ def fidelity_row(t: np.ndarray, v: np.ndarray, a: np.ndarray, p: np.ndarray, sig
     meas = split_j(trip.power_w[1:], held)
     model = result.live.model
     rho = np.full(len(t), SUMO_RHO)
-    floor = split_j(floor_power_w(model, v, a, grade)[1:], held)
+    floor_w = floor_power_w(model, v, a, grade)
+    floor = split_j(floor_w[1:], held)
     plant = split_j(p[1:], held)
     est = result.live.estimator
     row: dict[str, Any] = {
@@ -297,12 +306,21 @@ def fidelity_row(t: np.ndarray, v: np.ndarray, a: np.ndarray, p: np.ndarray, sig
         'floor_err_pct': [100.0 * (f - m) / m for f, m in zip(floor, meas, strict=True)],
         'floor_vs_plant_pct': [100.0 * (f - q) / q for f, q in zip(floor, plant, strict=True)],
         'streaming': bias_pp(est.predicted.discharged_j, est.predicted.regenerated_j, floor,
-                             meas)}
+                             meas),
+        # Power RMSE at each prediction's own time against the nearest measured sample (as
+        # replay pairs them); the floor's at the sample times; the noise floor: the measured
+        # power against SUMO's own.
+        'rmse_kw': paired_rmse_kw(trip, result.t_s, result.predicted_w),
+        'floor_rmse_kw': paired_rmse_kw(trip, t, floor_w),
+        'noise_floor_kw': float(np.sqrt(np.mean((trip.power_w - p) ** 2))) / 1e3}
     for window in WINDOWS:
         fs = dataclasses.replace(base, filter_window_samples=window)
         pred = predict_trip(model, t, trip.velocity_mps, rho, result.live.route, fs)
         row[f'N={window}'] = bias_pp(pred.predicted.discharged_j, pred.predicted.regenerated_j,
                                      floor, meas)
+        row[f'rmse N={window}'] = paired_rmse_kw(trip, pred.t_model_s, pred.power_w)
+    if power_windows:
+        row['power_windows'] = power_window_study(trip, result.live, rho, base)
     d, r, n = row['streaming']
     print(f'# {group}, seed {seed}, speed noise {sigma_v:.2f}: {t[-1]:.0f} s, floor vs plant '
           f'{row["floor_vs_plant_pct"][0]:+.2f} / {row["floor_vs_plant_pct"][1]:+.2f} %, '
@@ -321,6 +339,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--events-only', action='store_true',
                         help='only diagnose A --evaluate B on the cases that change within the '
                              'trip, the small ones and the pair (EVENT_CASES)')
+    parser.add_argument('--power-windows', action='store_true',
+                        help='add the power RMSE of wider and adaptive (ICI) windows (tried '
+                             'offline, not the estimator)')
     parser.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                         help="a parameter of the diagnose cases' declared files instead of "
                              "config/estimator.yaml's (repeatable; e.g. "
@@ -359,7 +380,7 @@ def main(argv: list[str] | None = None) -> int:
                     for sigma_v in SPEED_NOISE:
                         rows.append(fidelity_row(sim.t_s, sim.speed_mps, sim.accel_mps2,
                                                  sim.power_w, sigma_v, seed, settings, base,
-                                                 group))
+                                                 group, power_windows=args.power_windows))
         # The hill: the Energy plant and the IDM driver, the declared route with the hill.
         hill_dir = work / 'hill'
         hill_dir.mkdir(exist_ok=True)
@@ -377,7 +398,7 @@ def main(argv: list[str] | None = None) -> int:
             for sigma_v in SPEED_NOISE:
                 rows.append(fidelity_row(hill.t_s, hill.speed_mps, hill.accel_mps2,
                                          hill.power_w, sigma_v, seed, settings, base, group,
-                                         hill.grade))
+                                         hill.grade, power_windows=args.power_windows))
         elapsed = time.perf_counter() - started
         diagnosed: list[dict[str, Any]] = []
         changing: list[dict[str, Any]] = []  # EVENT_CASES
@@ -427,8 +448,8 @@ def main(argv: list[str] | None = None) -> int:
           'speed) against SUMO\'s own power')
     print()
     print('| plant, driver | speed noise [m/s] | discharged | regenerated | net | '
-          'floor vs plant d / r [%] |')
-    print('|---|---|---|---|---|---|')
+          'floor vs plant d / r [%] | power RMSE [kW] | floor RMSE [kW] | noise floor [kW] |')
+    print('|---|---|---|---|---|---|---|---|---|')
     figures: list[dict[str, Any]] = []
     for label in groups:
         for sigma_v in SPEED_NOISE:
@@ -437,17 +458,25 @@ def main(argv: list[str] | None = None) -> int:
             fl = np.array([x['floor_vs_plant_pct'] for x in sel])
             print(f'| {label} | {sigma_v:.2f} | ' + ' | '.join(mean_worst(vals[:, k])
                                                             for k in range(3))
-                  + f' | {np.mean(fl[:, 0]):+.2f} / {np.mean(fl[:, 1]):+.2f} |')
+                  + f' | {np.mean(fl[:, 0]):+.2f} / {np.mean(fl[:, 1]):+.2f} | '
+                  + ' | '.join(f'{np.mean([x[k] for x in sel]):.2f}'
+                               for k in ('rmse_kw', 'floor_rmse_kw', 'noise_floor_kw'))
+                  + ' |')
             for k, what in enumerate(('discharged', 'regenerated', 'net')):
                 figures.append({'name': f'sumo_bias_{what}_pp', 'plant_driver': label,
                                 'speed_noise_mps': sigma_v,
                                 'value': round(float(np.mean(vals[:, k])), 3),
                                 'worst': round(float(vals[np.argmax(np.abs(vals[:, k])), k]),
                                                3), 'unit': 'pp'})
+            for key in ('rmse_kw', 'floor_rmse_kw', 'noise_floor_kw'):
+                figures.append({'name': f'sumo_{key[:-3]}', 'plant_driver': label,
+                                'speed_noise_mps': sigma_v,
+                                'value': round(float(np.mean([x[key] for x in sel])), 3),
+                                'unit': 'kW'})
     print()
     print('Filter window (order 5, variance correction on; `predict_trip`, equal to the '
-          'streaming estimator at N=27): bias discharged / regenerated / net [pp], mean of the '
-          'trips')
+          'streaming estimator at N=27): bias discharged / regenerated / net [pp] and power '
+          'RMSE [kW], mean of the trips; the lag is (N - 1)/2 samples (0.1 s each)')
     print()
     print('| plant, driver | speed noise [m/s] | ' + ' | '.join(f'N={w}' for w in WINDOWS)
           + ' |')
@@ -458,8 +487,18 @@ def main(argv: list[str] | None = None) -> int:
             cells = []
             for window in WINDOWS:
                 m = np.mean(np.array([x[f'N={window}'] for x in sel]), axis=0)
-                cells.append(f'{m[0]:+.2f} / {m[1]:+.2f} / {m[2]:+.2f}')
+                rmse = float(np.mean([x[f'rmse N={window}'] for x in sel]))
+                cells.append(f'{m[0]:+.2f} / {m[1]:+.2f} / {m[2]:+.2f}; {rmse:.2f}')
             print(f'| {label} | {sigma_v:.2f} | ' + ' | '.join(cells) + ' |')
+    if args.power_windows:
+        power_window_table(
+            'Power RMSE [kW] with wider or adaptive acceleration windows (tried offline, not '
+            'the estimator; bench_fidelity.power_window_study)',
+            {f'{label}, {sigma_v:.2f}': [x['power_windows'] for x in rows
+                                         if x['group'] == label and x['sigma_v'] == sigma_v
+                                         and 'power_windows' in x]
+             for label in groups for sigma_v in SPEED_NOISE
+             if any('power_windows' in x and x['group'] == label for x in rows)})
     print()
     print(f'({len(rows)} trips x noise levels in {elapsed:.0f} s)')
     for rows_d, prefix, title in (
