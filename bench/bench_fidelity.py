@@ -365,11 +365,11 @@ def restoration_study(trip: Any, truth: Any, live: Any, settings: FilterSettings
     return out
 
 
-#: Windows of the power-window study (odd; the largest sets the common centre) and the ICI
-#: rule's confidence multipliers.
+#: Windows of the power-window study's ICI rule (odd, order 5; the largest sets the common
+#: centre), its confidence multipliers, and the fixed (window, order) pairs beside it.
 POWER_WINDOWS = (11, 15, 19, 27, 35, 43, 51)
-POWER_STUDY_FIXED = (27, 35, 43, 51)
 ICI_GAMMAS = (2.0, 3.0)
+POWER_STUDY_FIXED = ((27, 5), (27, 3), (27, 1), (35, 5), (43, 5), (51, 5))
 
 
 def power_window_study(trip: Any, live: Any, rho: np.ndarray, settings: FilterSettings
@@ -379,7 +379,9 @@ def power_window_study(trip: Any, live: Any, rho: np.ndarray, settings: FilterSe
     Not what the estimator does (tried offline, README): every window is centred at one
     instant, ``(max(POWER_WINDOWS) - 1) / 2`` samples before the newest, with the filter's own
     speed, grade and air density there (the default filter's ``predict_trip`` row of that
-    centre); the acceleration is the order-5 slope of a fixed window, or the ICI rule
+    centre); the acceleration is the slope of a fixed window and order
+    (:data:`POWER_STUDY_FIXED`; a lower order over the default's 27 samples keeps its lag), or
+    the ICI rule over order-5 windows
     (intersection of confidence intervals, Katkovnik): going from the shortest window up, the
     largest window whose interval ``a_N +- gamma * sigma_a(N)`` (the filter's noise estimate)
     still meets every shorter one's. Paired with the nearest measured sample at the centre's
@@ -399,31 +401,31 @@ def power_window_study(trip: Any, live: Any, rho: np.ndarray, settings: FilterSe
     tw = np.lib.stride_tricks.sliding_window_view(t, wmax)
     sigma_v = base.speed_noise_mps[centre]
     est, std = {}, {}
-    for window in POWER_WINDOWS:
+    for window, order in {*((w, 5) for w in POWER_WINDOWS), *POWER_STUDY_FIXED}:
         g = np.zeros(wmax)
         k = (window - 1) // 2
-        g[half - k:half + k + 1] = filter_kernels(window, 5)[window - 1].slope
+        g[half - k:half + k + 1] = filter_kernels(window, order)[window - 1].slope
         step = tw @ g
-        est[window] = (vw @ g) / step
-        std[window] = sigma_v * float(np.sqrt(g @ g)) / step
+        est[window, order] = (vw @ g) / step
+        std[window, order] = sigma_v * float(np.sqrt(g @ g)) / step
     speed, grade = base.speed_mps[centre], base.grade[centre]
     rho_c, t_model = base.rho_kg_m3[centre], base.t_model_s[centre]
 
     def rmse(accel: np.ndarray) -> float:
         return paired_rmse_kw(trip, t_model, live.model.power_w(speed, accel, grade, rho_c))
 
-    out = {f'N={w}': rmse(est[w]) for w in POWER_STUDY_FIXED}
+    out = {f'N={w} p={p}': rmse(est[w, p]) for w, p in POWER_STUDY_FIXED}
     for gamma in ICI_GAMMAS:
         lo = np.full(len(rows), -np.inf)
         hi = np.full(len(rows), np.inf)
         alive = np.ones(len(rows), dtype=bool)
         chosen = np.zeros(len(rows), dtype=np.intp)
         for j, window in enumerate(POWER_WINDOWS):
-            np.maximum(lo, est[window] - gamma * std[window], out=lo)
-            np.minimum(hi, est[window] + gamma * std[window], out=hi)
+            np.maximum(lo, est[window, 5] - gamma * std[window, 5], out=lo)
+            np.minimum(hi, est[window, 5] + gamma * std[window, 5], out=hi)
             alive &= lo <= hi
             chosen[alive] = j
-        accel = np.choose(chosen, [est[w] for w in POWER_WINDOWS])
+        accel = np.choose(chosen, [est[w, 5] for w in POWER_WINDOWS])
         out[f'ICI gamma={gamma:g}'] = rmse(accel)
         out[f'ICI gamma={gamma:g}: mean N'] = float(np.mean(np.array(POWER_WINDOWS)[chosen]))
     return out
