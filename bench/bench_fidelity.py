@@ -385,8 +385,9 @@ def power_window_study(trip: Any, live: Any, rho: np.ndarray, settings: FilterSe
     (intersection of confidence intervals, Katkovnik): going from the shortest window up, the
     largest window whose interval ``a_N +- gamma * sigma_a(N)`` (the filter's noise estimate)
     still meets every shorter one's. Paired with the nearest measured sample at the centre's
-    ``t_model``, as ``replay`` pairs. Also the mean window the ICI rule picks, and
-    :func:`power_selection` (the order chosen from the data, on the filter's own rows).
+    ``t_model``, as ``replay`` pairs. Also the mean window the ICI rule picks. (The estimator's
+    own published power, whose slope order is chosen from the data among the 27-sample ones,
+    is the main table's power RMSE.)
     """
     base = predict_trip(live.model, trip.velocity_t_s, trip.velocity_mps, rho, live.route,
                         settings)
@@ -429,76 +430,19 @@ def power_window_study(trip: Any, live: Any, rho: np.ndarray, settings: FilterSe
         accel = np.choose(chosen, [est[w, 5] for w in POWER_WINDOWS])
         out[f'ICI gamma={gamma:g}'] = rmse(accel)
         out[f'ICI gamma={gamma:g}: mean N'] = float(np.mean(np.array(POWER_WINDOWS)[chosen]))
-    selected = power_selection(trip, live, rho, settings)
-    out['order chosen from the data'] = selected['order chosen from the data']
-    out['order chosen: share of the filter order'] = selected[
-        'order chosen: share of the filter order']
-    return out
-
-
-#: The selection rule of :func:`power_selection`: candidate slope orders over the default
-#: filter's own window (the first is the filter's), a pair every SELECT_EVERY samples, no
-#: choice before SELECT_MIN_PAIRS pairs, a switch only when it lowers the SSE by SELECT_MARGIN.
-SELECT_ORDERS = (5, 3, 1)
-SELECT_EVERY = 3
-SELECT_MIN_PAIRS = 100
-SELECT_MARGIN = 0.05
-
-
-def power_selection(trip: Any, live: Any, rho: np.ndarray, settings: FilterSettings
-                    ) -> dict[str, float]:
-    """Power RMSE [kW] with the acceleration's slope order chosen from the data as it comes.
-
-    Not what the estimator does (tried offline, README). The candidates are slopes of orders
-    :data:`SELECT_ORDERS` over the default filter's window, so they share its time and lag;
-    energies stay the filter's. At every :data:`SELECT_EVERY`-th prediction the candidates'
-    squared errors against the nearest measured sample are added up, and from
-    :data:`SELECT_MIN_PAIRS` pairs on the published power takes the candidate with the least
-    sum, switching only when that is :data:`SELECT_MARGIN` below the current one's. Returns
-    the RMSE of each candidate alone, of the published (selected) power, and the share of the
-    trip on the filter's own order.
-    """
-    preds = [predict_trip(live.model, trip.velocity_t_s, trip.velocity_mps, rho, live.route,
-                          dataclasses.replace(settings, polynomial_order=order))
-             for order in SELECT_ORDERS]
-    t_model = preds[0].t_model_s
-    power = np.array([pred.power_w for pred in preds])
-    meas = nearest_samples(t_model, trip.power_t_s, trip.power_w, POWER_PAIRING_S)
-    n = len(t_model)
-    choice = np.zeros(n, dtype=np.intp)
-    sse = np.zeros(len(SELECT_ORDERS))
-    pairs, current, start = 0, 0, 0
-    for i in range(0, n, SELECT_EVERY):
-        if not np.isfinite(meas[i]):
-            continue
-        sse += (power[:, i] - meas[i]) ** 2
-        pairs += 1
-        best = int(np.argmin(sse))
-        if pairs >= SELECT_MIN_PAIRS and sse[best] < (1.0 - SELECT_MARGIN) * sse[current]:
-            choice[start:i + 1] = current
-            current, start = best, i + 1
-    choice[start:] = current
-    out = {f'N={settings.filter_window_samples} p={order}, alone': paired_rmse_kw(
-        trip, t_model, power[k]) for k, order in enumerate(SELECT_ORDERS)}
-    out['order chosen from the data'] = paired_rmse_kw(trip, t_model,
-                                                       power[choice, np.arange(n)])
-    out['order chosen: share of the filter order'] = float(np.mean(choice == 0))
     return out
 
 
 def power_window_table(title: str, studies: dict[str, list[dict[str, float]]]) -> None:
     """Print :func:`power_window_study`'s results, mean over the trips of each case."""
-    keys = [k for k in next(iter(studies.values()))[0]
-            if not k.endswith('mean N') and 'share' not in k]
+    keys = [k for k in next(iter(studies.values()))[0] if not k.endswith('mean N')]
     table_head(title, 'case | ' + ' | '.join(keys) + ' | ICI mean N (' +
-               ', '.join(f'gamma={g:g}' for g in ICI_GAMMAS) + ') | share on order '
-               f'{SELECT_ORDERS[0]}')
+               ', '.join(f'gamma={g:g}' for g in ICI_GAMMAS) + ')')
     for case, sel in studies.items():
         cells = [f'{np.mean([x[k] for x in sel]):.2f}' for k in keys]
         picked = ' / '.join(f"{np.mean([x[f'ICI gamma={g:g}: mean N'] for x in sel]):.0f}"
                             for g in ICI_GAMMAS)
-        share = np.mean([x['order chosen: share of the filter order'] for x in sel])
-        print(f'| {case} | ' + ' | '.join(cells) + f' | {picked} | {share:.2f} |')
+        print(f'| {case} | ' + ' | '.join(cells) + f' | {picked} |')
 
 
 def table_head(title: str, header: str) -> None:

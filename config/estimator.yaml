@@ -57,6 +57,8 @@ estimator:
       speed_noise_mps: 0.03
       # Remove the acceleration-noise bias from the discharged/regenerated energy split.
       energy_variance_correction: true
+      # Published power: the slope order (5, 3 or 1) that fits the measured power best so far.
+      power_order_selection: true
       negative_speed_tolerance_mps: 0.2
       max_speed_mps: 40.0
       max_gap_s: 1.0

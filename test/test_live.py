@@ -54,6 +54,9 @@ def test_all_inputs_and_route_is_ok(tmp_path: Path) -> None:
     assert float(st.values['route_position_m']) == pytest.approx(99.0, rel=1e-6)
     assert float(st.values['route_length_m']) == 2000.0
     assert float(st.values['energy_to_go_kwh']) > 0.0
+    # Constant speed and power for 10 s: too few pairs to choose, the filter's own order.
+    assert st.values['power_slope_order'] == '5'
+    assert 0 < int(st.values['power_slope_order_pairs']) < 75
     # Every key carries its unit as a suffix, or is one of the named dimensionless keys (counts,
     # texts, flags, ratios). Whole suffixes, not substrings: 'used' must not pass as '_s'.
     unit_suffixes = ('_hz', '_s', '_m', '_kwh', '_pct', '_kg', '_n', '_kg_m3', '_w', '_mps')
@@ -64,7 +67,7 @@ def test_all_inputs_and_route_is_ok(tmp_path: Path) -> None:
                      'rolling_resistance_estimate', 'rolling_resistance_std', 'soc_now',
                      'soc_at_route_end', 'soc_at_route_end_lower', 'soc_at_route_end_upper',
                      'dc_power_energy_scale', 'dc_power_unit_hint', 'sampling_suggested',
-                     'negative_speed_samples'}
+                     'negative_speed_samples', 'power_slope_order', 'power_slope_order_pairs'}
     unlabelled = [key for key in st.values
                   if not (key.endswith(unit_suffixes) or key.endswith(counts)
                           or key in dimensionless)]

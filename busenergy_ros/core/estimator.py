@@ -42,6 +42,23 @@ energy are therefore taken as ``2 f(P) - (f(P+) + f(P-)) / 2`` with ``P+-`` = th
 removed through the full model (exact for a locally quadratic ``f``). ``predicted_power`` itself
 stays the model at ``(v_hat, a_hat)``.
 
+**The published power's slope order** (``estimator.power_order_selection``). The energy split
+needs the order-``p`` slope (above), but how much smoothing gives the least power error depends
+on how the bus is driven: a smooth driver's acceleration is resolved by the least-squares line
+over the same window, whose noise gain is several times lower, while a driver who modulates the
+pedal within a few tenths of a second needs order 5 (``bench_fidelity.py``,
+``bench_sumo_plant.py``; README). So the ring product also gives the slopes of orders 3 and 1
+over the same samples, at the same ``t_model``, and the published power is
+``P + dP/da (a_order - a_hat)``, with ``dP/da`` the model's slope from the variance probe
+(every second moving sample; held in between). Every fourth sample with a probe pairs each
+candidate with the measured sample held over its time (:meth:`StreamingEstimator._measured_at`)
+and :class:`OrderSelector` leaves order ``p`` for the order whose mean squared error over the
+trip is lower by :data:`SELECT_Z` standard errors of the paired difference (from
+:data:`SELECT_MIN_PAIRS` pairs on), and takes ``p`` back as soon as its error is the lower.
+Without measured power the published power is the order-``p`` one. The energies, the trackers,
+the adaptation and the input checks always use order ``p``; :func:`published_power` is the
+vectorised twin.
+
 Every prediction carries its ``t_model_s`` (plus ``estimator.power_lag_s`` when the measured
 power is known to lag the speed signal); comparisons with measured power are made at that time.
 The predicted energy is integrated over the prediction's own time: each prediction holds from
@@ -68,6 +85,7 @@ stream's own time.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import math
 import os
@@ -128,6 +146,7 @@ class FilterSettings:
     polynomial_order: int = 5
     speed_noise_mps: float = 0.03
     variance_correction: bool = True
+    power_order_selection: bool = True
     max_gap_s: float = 1.0
     max_speed_mps: float = 40.0
     negative_speed_tolerance_mps: float = 0.2
@@ -142,6 +161,7 @@ class FilterSettings:
                    polynomial_order=est.filter_polynomial_order,
                    speed_noise_mps=est.speed_noise_mps,
                    variance_correction=est.energy_variance_correction,
+                   power_order_selection=est.power_order_selection,
                    max_gap_s=est.max_gap_s,
                    max_speed_mps=est.max_speed_mps,
                    negative_speed_tolerance_mps=est.negative_speed_tolerance_mps,
@@ -160,6 +180,87 @@ MAX_PENDING_INTERVALS = 4096
 # Time differences below this are ties when pairing a model time with a measured sample
 # (nearest_samples) [s]: 1 ns, the stamp resolution of a bag.
 PAIRING_TIE_S = 1e-9
+#: The published power's order selection (``estimator.power_order_selection``): the lower
+#: candidate orders beside the filter's, a pair every SELECT_EVERY_SAMPLES samples of a
+#: segment, no choice before SELECT_MIN_PAIRS pairs (30 s at 10 Hz). Leaving the filter's
+#: order needs evidence: another order's mean squared error over the trip's pairs lower than
+#: the current order's by SELECT_Z standard errors of the paired difference; the filter's
+#: order is taken back as soon as its own is the lower. Justified by ``bench_fidelity.py``
+#: and ``bench_sumo_plant.py`` (README: a plain lowest-error rule switched on noise and
+#: raised the RMSE of some generated trips).
+SELECT_LOWER_ORDERS = (3, 1)
+SELECT_EVERY_SAMPLES = 4
+SELECT_MIN_PAIRS = 75
+SELECT_Z = 3.0
+
+
+def power_orders(order: int, selection: bool) -> tuple[int, ...]:
+    """The published power's candidate slope orders: the filter's first, then the lower ones
+    of :data:`SELECT_LOWER_ORDERS` (just the filter's without selection)."""
+    if not selection:
+        return (order,)
+    return (order,) + tuple(o for o in SELECT_LOWER_ORDERS if o < order)
+
+
+class OrderSelector:
+    """Which slope order the published power takes: another than the filter's only where its
+    power fits the measured power better by a paired comparison of the squared errors (see
+    :data:`SELECT_Z`). One rule for the streaming estimator and the vectorised replay
+    (:func:`published_power`)."""
+
+    __slots__ = ('orders', 'sse', 'cross', 'pairs', 'choice')
+
+    def __init__(self, orders: tuple[int, ...]) -> None:
+        k = len(orders)
+        self.orders = orders
+        self.sse = [0.0] * k  # sums of each order's squared error [W^2]
+        self.cross = [[0.0] * k for _ in range(k)]  # sums of e_j^2 e_k^2 [W^4]
+        self.pairs = 0
+        self.choice = 0  # index into orders; 0: the filter's own order
+
+    def __copy__(self) -> OrderSelector:
+        out = OrderSelector(self.orders)
+        out.sse = list(self.sse)
+        out.cross = [list(row) for row in self.cross]
+        out.pairs, out.choice = self.pairs, self.choice
+        return out
+
+    def add(self, errors_w: list[float]) -> None:
+        """One pair: each candidate's prediction minus the measured power [W]."""
+        sq = [e * e for e in errors_w]
+        sse, cross = self.sse, self.cross
+        for j, qj in enumerate(sq):
+            sse[j] += qj
+            row = cross[j]
+            for k, qk in enumerate(sq):
+                row[k] += qj * qk
+        self.pairs = n = self.pairs + 1
+        if n < SELECT_MIN_PAIRS:
+            return
+        c = self.choice
+        if c and sse[0] < sse[c]:  # the filter's own order back in front over the trip
+            self.choice = 0
+            return
+        best, best_gain = c, 0.0
+        for k in range(1, len(sq)):  # leaving the filter's order needs evidence
+            if k == c:
+                continue
+            gain = (sse[c] - sse[k]) / n  # mean of e_c^2 - e_k^2
+            var = (cross[c][c] - 2.0 * cross[c][k] + cross[k][k]) / n - gain * gain
+            # gain > SELECT_Z standard errors, sqrt(var / n)
+            if gain > best_gain and gain * gain * n > SELECT_Z * SELECT_Z * max(var, 0.0):
+                best, best_gain = k, gain
+        self.choice = best
+
+    @property
+    def order(self) -> int:
+        """The slope order the published power takes now."""
+        return self.orders[self.choice]
+
+    def rmse_kw(self) -> dict[str, float | None]:
+        """Each candidate order's RMSE against the measured power over the pairs [kW]."""
+        return {str(o): (math.sqrt(e / self.pairs) / 1e3 if self.pairs else None)
+                for o, e in zip(self.orders, self.sse, strict=True)}
 
 
 @dataclass(frozen=True)
@@ -209,6 +310,24 @@ def ring_kernel_matrices(window_samples: int, order: int) -> tuple[FloatArray, .
     Computed once per ``(window_samples, order)`` and shared (read-only arrays).
     """
     return _compute_ring_matrices(filter_kernels(window_samples, order))
+
+
+@functools.lru_cache(maxsize=16)
+def ring_kernel_matrices_with(window_samples: int, order: int, extra_orders: tuple[int, ...]
+                              ) -> tuple[FloatArray, ...]:
+    """:func:`ring_kernel_matrices` with one slope column more per order of
+    ``extra_orders`` (columns 3, 4, ...: that order's slope kernel, laid out alike), so that the
+    one ring product also gives the published power's candidate slopes and their steps."""
+    base = ring_kernel_matrices(window_samples, order)
+    if not extra_orders:
+        return base
+    extra = [ring_kernel_matrices(window_samples, o) for o in extra_orders]
+    out = []
+    for k, mat in enumerate(base):
+        combined = np.hstack([mat] + [e[k][:, 1:2] for e in extra])
+        combined.setflags(write=False)
+        out.append(combined)
+    return tuple(out)
 
 
 # Outputs per block of the whole-trip filter's banded product (see full_window_sums): 16 was
@@ -416,6 +535,9 @@ class SampleResult:
     position_m: float
     grade: float
     restarted: bool
+    #: The filter's own power (order ``estimator.filter_polynomial_order``), that of the
+    #: energies; ``predicted_power_w`` is the published one (see the module docstring).
+    filter_power_w: float
 
 
 @dataclass
@@ -458,8 +580,13 @@ class StreamingEstimator:
     def reset(self) -> None:
         """Forget the trip: filter, noise estimate, position, energies, counters (weather kept)."""
         n = self.settings.filter_window_samples
-        self._kernels = filter_kernels(n, self.settings.polynomial_order)
-        self._ring_kernels = ring_kernel_matrices(n, self.settings.polynomial_order)
+        order = self.settings.polynomial_order
+        self._kernels = filter_kernels(n, order)
+        orders = power_orders(order, self.settings.power_order_selection)
+        # The ring product's columns 3, ...: the published power's candidate slopes.
+        self._ring_kernels = ring_kernel_matrices_with(n, order, orders[1:])
+        self._selector = OrderSelector(orders)
+        self._dpda = 0.0  # the model's dP/da at the last variance probe [W s^2/m]
         # The filter's window (see ring_kernel_matrices): row 0 the sample times minus the
         # segment start [s], row 1 the accepted (clamped) speeds [m/s].
         self._ring: FloatArray = np.zeros((2, n))
@@ -640,6 +767,7 @@ class StreamingEstimator:
             self._ring.fill(0.0)
             self._t_segment = t_seg = t_s
             self._t_model_last = None
+            self._dpda = 0.0
             count = 0
             dt = 0.0
         else:
@@ -672,13 +800,15 @@ class StreamingEstimator:
         else:
             size = n
             kernels = self._ring_kernels[n + slot]
-        (x_model, step_s, span_s), (v_hat, slope_v, _) = ring.dot(kernels).tolist()
+        (x_model, step_s, span_s, *steps_x), (v_hat, slope_v, _, *slopes_x) = \
+            ring.dot(kernels).tolist()
         if size > 1:
             mean_step_s = span_s / (size - 1)
             if step_s < 0.5 * mean_step_s:  # pathological timing: use the mean period
                 step_s = mean_step_s
             a_hat = slope_v / step_s
         else:
+            mean_step_s = 1.0
             a_hat = 0.0
         if v_hat < 0.0:
             v_hat = 0.0
@@ -687,23 +817,44 @@ class StreamingEstimator:
         route = self.route
         grade = route.grade_scalar(s_model) if route is not None else 0.0
         rho = self.rho_kg_m3
+        selector = self._selector
         if (count & 1 == 0 and size > 1 and v_hat >= STANDSTILL_SPEED_MPS
-                and settings.variance_correction):
+                and (settings.variance_correction or steps_x)):
             prior = settings.speed_noise_mps
             sigma_a = (math.sqrt((NOISE_PRIOR_SAMPLES * prior * prior
                                   + self._noise_sum / THIRD_DIFF_VARIANCE)
                                  / (NOISE_PRIOR_SAMPLES + self._noise_count))
                        * self._kernels[size - 1].slope_norm / step_s)
-            corrected = sigma_a > 0.0
+            probed = sigma_a > 0.0
         else:
-            corrected = False
-        if corrected:
-            power, probe = self.model.power_probe_scalar(
-                v_hat, a_hat, sigma_a if count & 2 == 0 else -sigma_a, grade, rho)
+            probed = False
+        if probed:
+            delta = sigma_a if count & 2 == 0 else -sigma_a
+            power, probe = self.model.power_probe_scalar(v_hat, a_hat, delta, grade, rho)
+            self._dpda = dpda = (probe - power) / delta
         else:
             power = self.model.power_scalar(v_hat, a_hat, grade, rho)
-        t_prev = self._t_model_last
+            dpda = self._dpda
+        corrected = probed and settings.variance_correction
         lag = settings.power_lag_s
+        published = power
+        if steps_x:  # the published power's order (see published_power, its twin)
+            if probed and count % SELECT_EVERY_SAMPLES == 0:
+                p_meas = self._measured_at(t_model + lag)
+                if p_meas is not None:
+                    errors = [power - p_meas]
+                    for st, sl in zip(steps_x, slopes_x, strict=True):
+                        if st < 0.5 * mean_step_s:
+                            st = mean_step_s
+                        errors.append(power + dpda * (sl / st - a_hat) - p_meas)
+                    selector.add(errors)
+            k = selector.choice
+            if k and size > 1 and v_hat >= STANDSTILL_SPEED_MPS:
+                st = steps_x[k - 1]
+                if st < 0.5 * mean_step_s:
+                    st = mean_step_s
+                published = power + dpda * (slopes_x[k - 1] / st - a_hat)
+        t_prev = self._t_model_last
         if t_prev is not None:
             held = t_model - t_prev
             if held < 0.0:
@@ -739,9 +890,34 @@ class StreamingEstimator:
         self.v_last_mps = v
         if v >= STANDSTILL_READ_MPS:
             self.t_moving_s = t_s
-        self.last_predicted_power_w = power
+        self.last_predicted_power_w = published
         self.counters.velocity_accepted += 1
-        return SampleResult(t_s, t_model + lag, power, v_hat, a_hat, s_model, grade, restarted)
+        return SampleResult(t_s, t_model + lag, published, v_hat, a_hat, s_model, grade,
+                            restarted, power)
+
+    def _measured_at(self, t_s: float) -> float | None:
+        """The measured power sample held over ``t_s`` (the first one at or after it, bridged
+        from the one before), if it has arrived (None otherwise). A sample within
+        :data:`PAIRING_TIE_S` before ``t_s`` counts as at it: on regular stamps a model time
+        falls on a sample, and its last bit must not choose."""
+        t_s -= PAIRING_TIE_S
+        t_power = self.power_t_last_s
+        if t_power is None or t_power < t_s:
+            return None
+        for t0, t1, p in reversed(self._holds):
+            if t0 < t_s:
+                return p if t_s <= t1 else None
+        return None
+
+    @property
+    def power_order(self) -> int:
+        """The slope order the published power takes now (``estimator.power_order_selection``)."""
+        return self._selector.order
+
+    @property
+    def power_order_selector(self) -> OrderSelector:
+        """The published power's order selection (candidates, squared errors, pairs)."""
+        return self._selector
 
     def _settle(self, t_power_s: float) -> None:
         """Compare every pending interval that ends at or before the newest power sample.
@@ -803,6 +979,11 @@ class TripPrediction:
     regenerated_j: FloatArray
     distance_m: FloatArray  # trapezoidal integral of the accepted speed up to each sample
     position_in_segment: npt.NDArray[np.intp]
+    #: Samples with a variance probe (every second one while moving; with the correction or
+    #: the published power's order selection on).
+    probed: npt.NDArray[np.bool_]
+    #: The model's dP/da at the last probe of the segment [W s^2/m] (0 without selection).
+    dpda: FloatArray
 
 
 def accept_speed_samples(t_s: FloatArray, v_mps: FloatArray,
@@ -1037,34 +1218,105 @@ def predict_trip(model: VehicleModel, t_s: npt.ArrayLike, v_mps: npt.ArrayLike,
     pos_w = np.maximum(power, 0.0)
     neg_w = np.negative(power)
     np.maximum(neg_w, 0.0, out=neg_w)
-    if settings.variance_correction:
+    selecting = len(power_orders(settings.polynomial_order, settings.power_order_selection)) > 1
+    dpda = np.zeros(n)
+    probed = np.zeros(n, dtype=bool)
+    corr = np.zeros(0, dtype=np.intp)
+    if settings.variance_correction or selecting:
         pis = filt.position_in_segment
         corr = np.flatnonzero((pis & 1 == 0) & (filt.accel_std_mps2 > 0.0)
                               & (v_hat >= STANDSTILL_SPEED_MPS))
+        probed[corr] = True
         if corr.size:
-            std = filt.accel_std_mps2.take(corr)
-            np.copyto(std, -std, where=pis.take(corr) & 2 != 0)
-            std += a_hat.take(corr)  # the probe's acceleration: a_hat +- sigma_a
+            delta = filt.accel_std_mps2.take(corr)
+            np.copyto(delta, -delta, where=pis.take(corr) & 2 != 0)
+            std = delta + a_hat.take(corr)  # the probe's acceleration: a_hat +- sigma_a
             probe = model.power_w(v_hat.take(corr), std, grade.take(corr), rho.take(corr))
-            probe_pos = np.maximum(probe, 0.0)
-            probe_pos *= 2.0
-            np.negative(probe, out=probe)
-            np.maximum(probe, 0.0, out=probe)
-            probe *= 2.0
-            pos_c = pos_w.take(corr)
-            pos_c *= 3.0
-            pos_c -= probe_pos
-            pos_w[corr] = pos_c
-            neg_c = neg_w.take(corr)
-            neg_c *= 3.0
-            neg_c -= probe
-            neg_w[corr] = neg_c
+            if selecting:  # dP/da at each probe, held until the next one in the segment
+                slope_at = np.zeros(n)
+                slope_at[corr] = (probe - power.take(corr)) / delta
+                mark = probed | restarted
+                last = np.maximum.accumulate(np.where(mark, np.arange(n), 0))
+                dpda = slope_at[last]
+    if settings.variance_correction and corr.size:
+        probe_pos = np.maximum(probe, 0.0)
+        probe_pos *= 2.0
+        np.negative(probe, out=probe)
+        np.maximum(probe, 0.0, out=probe)
+        probe *= 2.0
+        pos_c = pos_w.take(corr)
+        pos_c *= 3.0
+        pos_c -= probe_pos
+        pos_w[corr] = pos_c
+        neg_c = neg_w.take(corr)
+        neg_c *= 3.0
+        neg_c -= probe
+        neg_w[corr] = neg_c
     e_pos = np.multiply(pos_w, held, out=pos_w)
     e_neg = np.multiply(neg_w, held, out=neg_w)
     totals = EnergyTotals(float(np.sum(e_pos)), float(np.sum(e_neg)))
     return TripPrediction(accepted, t, t_model + settings.power_lag_s, v_hat, a_hat, position,
                           grade, rho, power, restarted, totals, held, filt.speed_noise_mps,
-                          e_pos, e_neg, distance, filt.position_in_segment)
+                          e_pos, e_neg, distance, filt.position_in_segment, probed, dpda)
+
+
+def published_power(pred: TripPrediction, v_mps: FloatArray, settings: FilterSettings,
+                    power_t_s: FloatArray, power_w: FloatArray,
+                    n_received: npt.NDArray[np.intp]) -> tuple[FloatArray, OrderSelector]:
+    """Vectorised twin of the streaming estimator's published power and its order selection.
+
+    Args:
+        pred: :func:`predict_trip` of the accepted speed samples ``v_mps`` [m/s].
+        settings: The filter settings of ``pred``.
+        power_t_s, power_w: The accepted measured power samples, in arrival order.
+        n_received: Per accepted speed sample, the measured samples received before it.
+
+    Returns:
+        The published power per sample [W] and the final :class:`OrderSelector`.
+
+    Every :data:`SELECT_EVERY_SAMPLES`-th sample of a segment that has a variance probe pairs
+    each candidate's power, ``P + dP/da (a_order - a)``, with the measured sample held over its
+    time if that has arrived; the selector's choice after a sample's pair serves that sample.
+    """
+    orders = power_orders(settings.polynomial_order, settings.power_order_selection)
+    selector = OrderSelector(orders)
+    power = pred.power_w
+    n = len(power)
+    if len(orders) == 1 or n == 0:
+        return power, selector
+    v = np.maximum(v_mps, 0.0)
+    accels = [filter_vectorized(pred.t_s, v, pred.restarted,
+                                dataclasses.replace(settings, polynomial_order=o)).accel_mps2
+              for o in orders[1:]]
+    a, dpda, pis = pred.accel_mps2, pred.dpda, pred.position_in_segment
+    rows = np.flatnonzero(pred.probed & (pis % SELECT_EVERY_SAMPLES == 0))
+    switches: list[tuple[int, int]] = []
+    if rows.size and len(power_t_s):
+        t = pred.t_model_s[rows] - PAIRING_TIE_S  # (a sample within the tie counts as at t)
+        j = np.searchsorted(power_t_s, t, side='left')  # the sample held over t
+        jc = np.clip(j, 1, len(power_t_s) - 1)
+        ok = ((j >= 1) & (j < n_received[rows])
+              & (power_t_s[jc] - power_t_s[jc - 1] <= settings.max_gap_s))
+        rows, meas = rows[ok], power_w[j[ok]]
+        p = power[rows]
+        errors = np.stack([p - meas] + [p + dpda[rows] * (acc[rows] - a[rows]) - meas
+                                        for acc in accels], axis=1)
+        for row, err in zip(rows.tolist(), errors.tolist(), strict=True):
+            before = selector.choice
+            selector.add(err)
+            if selector.choice != before:
+                switches.append((row, selector.choice))
+    if not switches:
+        return power, selector
+    choice = np.zeros(n, dtype=np.intp)
+    for row, k in switches:
+        choice[row:] = k
+    out = power.copy()
+    moving = (pis >= 1) & (pred.speed_mps >= STANDSTILL_SPEED_MPS)
+    for k, acc in enumerate(accels, start=1):
+        sel = np.flatnonzero((choice == k) & moving)
+        out[sel] = power[sel] + dpda[sel] * (acc[sel] - a[sel])
+    return out, selector
 
 
 class ArrivalClock:

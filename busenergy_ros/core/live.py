@@ -1004,6 +1004,9 @@ class LiveEstimator:
                                  'alternate between two readings: two publishers on '
                                  '/velocity?)')
         ev['filter_lag_s'] = _fmt(est.filter_lag_s)
+        selector = est.power_order_selector
+        ev['power_slope_order'] = str(selector.order)
+        ev['power_slope_order_pairs'] = str(selector.pairs)
         ev['air_density_kg_m3'] = _fmt(est.rho_kg_m3)
         ev['aux_power_w'] = _fmt(self.model.aux_power_w)
 

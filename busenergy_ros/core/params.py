@@ -147,6 +147,14 @@ PARAMS: tuple[ParamSpec, ...] = (
               'Remove the bias that acceleration noise adds to the discharged and regenerated '
               'energy (two-point correction through the model at a +- sigma_a); '
               'predicted_power itself is not corrected.'),
+    ParamSpec('estimator.power_order_selection', 'bool', True, '', None, None,
+              'Published predicted_power: the acceleration slope of the order (of '
+              'filter_polynomial_order, 3 and 1, over the same window and time) whose power '
+              'fits the measured dc_power best so far in the trip (a pair every 4th moving '
+              'sample, from 75 pairs on; leaving filter_polynomial_order needs a lower mean '
+              'squared error by 3 standard errors, it is taken back once its own is the '
+              "lower), taken through the model's slope dP/da. The energies always use "
+              'filter_polynomial_order; false: always filter_polynomial_order.'),
     _d('estimator.negative_speed_tolerance_mps', 0.2, 'm/s', 0.0, 5.0,
        'Speeds in (-tolerance, 0) are sensor noise at standstill and read as 0; more negative '
        'speeds are rejected.'),

@@ -115,6 +115,9 @@ class ReplayResult:
     velocity_raw_mps: FloatArray = field(default_factory=lambda: np.empty(0))
     # Their log times (empty when the trip has none), for the stamps' clock check.
     velocity_raw_log_t_s: FloatArray = field(default_factory=lambda: np.empty(0))
+    # The filter's own power (order estimator.filter_polynomial_order; predicted_w is the
+    # published one, whose slope order may be chosen from the data): the input checks use it.
+    filter_power_w: FloatArray = field(default_factory=lambda: np.empty(0))
     _raw_accepted: npt.NDArray[np.bool_] | None = field(default=None, init=False, repr=False,
                                                         compare=False)
     # stamp_clock()'s answer once computed (a 1-tuple: the answer itself may be None).
@@ -208,8 +211,9 @@ def run_replay(trip: TripSignals, settings: Settings,
     handlers = [live.on_temperature, live.on_pressure, live.on_humidity]
     # One list per recorded series; cleared when the trip resets (time went backwards), so the
     # series and the estimator's totals always cover the same pass.
-    names = ('ts', 't', 'pred', 'pos', 'spd', 'acc', 'grd', 'rho', 'cum_pd', 'cum_pr', 'pw_t',
-             'pw_v', 'cum_md', 'cum_mr', 'etg_t', 'etg_pred', 'etg_meas', 'etg_lo', 'etg_hi')
+    names = ('ts', 't', 'pred', 'filt', 'pos', 'spd', 'acc', 'grd', 'rho', 'cum_pd', 'cum_pr',
+             'pw_t', 'pw_v', 'cum_md', 'cum_mr', 'etg_t', 'etg_pred', 'etg_meas', 'etg_lo',
+             'etg_hi')
     col: dict[str, list[float]] = {name: [] for name in names}
     state = {'resets': live.resets, 'next_etg': -math.inf}
 
@@ -223,6 +227,7 @@ def run_replay(trip: TripSignals, settings: Settings,
             col['ts'].append(res.t_s)
             col['t'].append(res.t_model_s)
             col['pred'].append(res.predicted_power_w)
+            col['filt'].append(res.filter_power_w)
             col['pos'].append(res.position_m)
             col['spd'].append(res.speed_mps)
             col['acc'].append(res.accel_mps2)
@@ -286,7 +291,8 @@ def run_replay(trip: TripSignals, settings: Settings,
                         sample_t_s=a['ts'], power_w=a['pw_v'],
                         velocity_raw_t_s=np.asarray(trip.velocity_t_s, dtype=np.float64),
                         velocity_raw_mps=np.asarray(trip.velocity_mps, dtype=np.float64),
-                        velocity_raw_log_t_s=_velocity_log_t_s(trip))
+                        velocity_raw_log_t_s=_velocity_log_t_s(trip),
+                        filter_power_w=a['filt'])
 
 
 def _pct(predicted: float, measured: float) -> float | None:
@@ -481,7 +487,16 @@ def power_block(result: ReplayResult) -> dict[str, Any] | None:
             'r2': 1.0 - float(np.sum(resid ** 2)) / ss_tot if ss_tot > 0 else None,
             'paired_samples': int(ok.sum()),
             'filter_lag_s': filter_lag_s(result),
-            'power_lag_s': result.live.estimator.settings.power_lag_s}
+            'power_lag_s': result.live.estimator.settings.power_lag_s,
+            **power_order_block(result)}
+
+
+def power_order_block(result: ReplayResult) -> dict[str, Any]:
+    """The published power's slope order at the trip end (``estimator.power_order_selection``)
+    and each candidate's RMSE over the selection's pairs (moving samples only) [kW]."""
+    selector = result.live.estimator.power_order_selector
+    return {'slope_order': selector.order, 'slope_order_pairs': selector.pairs,
+            'slope_order_rmse_moving_kw': selector.rmse_kw()}
 
 
 def filter_lag_s(result: ReplayResult) -> float:
@@ -605,7 +620,7 @@ def power_checks(result: ReplayResult) -> tuple[dict[str, Any] | None, list[str]
     zeros = float(np.mean(result.power_w == 0.0)) if len(result.power_w) else 0.0
     energy = split_checks(est.compared_predicted, est.compared_measured, zeros)
     md, mr = est.compared_measured.discharged_j, est.compared_measured.regenerated_j
-    lag = lag_check(result.t_s, result.predicted_w, result.power_t_s, result.power_w)
+    lag = lag_check(result.t_s, result.filter_power_w, result.power_t_s, result.power_w)
     notes = [] if energy is None else list(energy.problems)
     unit = None
     if energy is not None:
@@ -965,7 +980,8 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
     from busenergy_ros.core.constants import (HUMIDITY_RANGE, PRESSURE_RANGE_PA,
                                               TEMPERATURE_RANGE_C)
     from busenergy_ros.core.estimator import (MAX_PENDING_INTERVALS, Counters, EnergyTotals,
-                                              accept_speed_samples, predict_trip)
+                                              accept_speed_samples, predict_trip,
+                                              published_power)
     live = LiveEstimator(settings, route, adaptation=adaptation)
     live.clock_offset_s = float(getattr(trip, 't0_ns', 0) or 0) * 1e-9
     est = live.estimator
@@ -1048,6 +1064,7 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
     est.predicted_s = float(np.sum(pred.held_s))
     # Sequential parts: the adaptation (RLS) and the 1 Hz energy to go, sample by sample.
     n_recv = np.searchsorted(q_pa, q_acc)
+    published_w, est._selector = published_power(pred, v_v[acc_v], filt, tpa, ppa, n_recv)
     window_full = pred.position_in_segment >= filt.filter_window_samples - 1
     adapt = np.zeros(n, dtype=bool)
     p_meas = np.full(n, np.nan)
@@ -1161,7 +1178,9 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
         notes.append('no usable /powertrain/dc_power: power and energy comparisons skipped')
     measured_w = nearest_samples(pred.t_model_s, tpa, ppa, POWER_PAIRING_S)
     del q_acc
-    return ReplayResult(pred.t_model_s, pred.power_w, measured_w, pred.position_m,
+    if n:
+        est.last_predicted_power_w = float(published_w[-1])
+    return ReplayResult(pred.t_model_s, published_w, measured_w, pred.position_m,
                         pred.speed_mps, pred.accel_mps2, pred.grade, pred.rho_kg_m3,
                         np.cumsum(pred.discharged_j), np.cumsum(pred.regenerated_j), tpa,
                         cum_mpos[:len(tpa)], cum_mneg[:len(tpa)], np.asarray(etg_t),
@@ -1171,7 +1190,8 @@ def replay_vectorized(trip: TripSignals, settings: Settings,
                         sample_t_s=pred.t_s, power_w=ppa,
                         velocity_raw_t_s=np.asarray(trip.velocity_t_s, dtype=np.float64),
                         velocity_raw_mps=np.asarray(trip.velocity_mps, dtype=np.float64),
-                        velocity_raw_log_t_s=_velocity_log_t_s(trip))
+                        velocity_raw_log_t_s=_velocity_log_t_s(trip),
+                        filter_power_w=pred.power_w)
 
 
 class UnusableTripError(ValueError):

@@ -116,6 +116,7 @@ class EstimatorSettings:
     filter_polynomial_order: int = _p('estimator.filter_polynomial_order')
     speed_noise_mps: float = _p('estimator.speed_noise_mps')
     energy_variance_correction: bool = _p('estimator.energy_variance_correction')
+    power_order_selection: bool = _p('estimator.power_order_selection')
     negative_speed_tolerance_mps: float = _p('estimator.negative_speed_tolerance_mps')
     max_speed_mps: float = _p('estimator.max_speed_mps')
     max_gap_s: float = _p('estimator.max_gap_s')
