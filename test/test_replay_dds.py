@@ -105,14 +105,20 @@ def stamp(t0_ns: int, t_s: float) -> Time:
 
 def test_bag_over_dds_matches_in_process_replay(tmp_path: Path) -> None:
     trip = truncated_trip()
-    expected = run_replay(trip, load_settings(CONFIG))
+    # The published power's slope order is chosen from the measured power
+    # (estimator.power_order_selection), whose Float64 samples take their time from the node's
+    # clock at receipt: over DDS a switch may come some pairs earlier or later than in the bag
+    # (test/test_power_order.py covers the choice). Here the filter's own power is compared.
+    expected = run_replay(trip, load_settings(CONFIG, overrides={
+        'estimator.power_order_selection': False}))
     env = dict(os.environ)
     env['PYTHONPATH'] = os.pathsep.join(p for p in (str(REPO), env.get('PYTHONPATH', '')) if p)
     log_path = tmp_path / 'node.log'
     with log_path.open('wb') as log:
         node_proc = subprocess.Popen(
             [sys.executable, '-m', 'busenergy_ros', 'estimator', '--ros-args', '--params-file',
-             str(CONFIG), '-p', 'use_sim_time:=true', *RELIABLE_INPUTS], cwd=REPO, env=env,
+             str(CONFIG), '-p', 'use_sim_time:=true', '-p',
+             'estimator.power_order_selection:=false', *RELIABLE_INPUTS], cwd=REPO, env=env,
             stdout=log,
             stderr=subprocess.STDOUT)
     context = Context()

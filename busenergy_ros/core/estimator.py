@@ -586,6 +586,7 @@ class StreamingEstimator:
         # The ring product's columns 3, ...: the published power's candidate slopes.
         self._ring_kernels = ring_kernel_matrices_with(n, order, orders[1:])
         self._selector = OrderSelector(orders)
+        self._selecting = len(orders) > 1
         self._dpda = 0.0  # the model's dP/da at the last variance probe [W s^2/m]
         # The filter's window (see ring_kernel_matrices): row 0 the sample times minus the
         # segment start [s], row 1 the accepted (clamped) speeds [m/s].
@@ -800,8 +801,11 @@ class StreamingEstimator:
         else:
             size = n
             kernels = self._ring_kernels[n + slot]
-        (x_model, step_s, span_s, *steps_x), (v_hat, slope_v, _, *slopes_x) = \
-            ring.dot(kernels).tolist()
+        # Row 0: model time, fitted step, span (then the candidate slopes' steps); row 1:
+        # speed, slope, - (then the candidate slopes).
+        sums_x, sums_v = ring.dot(kernels).tolist()
+        x_model, step_s, span_s = sums_x[0], sums_x[1], sums_x[2]
+        v_hat, slope_v = sums_v[0], sums_v[1]
         if size > 1:
             mean_step_s = span_s / (size - 1)
             if step_s < 0.5 * mean_step_s:  # pathological timing: use the mean period
@@ -819,7 +823,7 @@ class StreamingEstimator:
         rho = self.rho_kg_m3
         selector = self._selector
         if (count & 1 == 0 and size > 1 and v_hat >= STANDSTILL_SPEED_MPS
-                and (settings.variance_correction or steps_x)):
+                and (settings.variance_correction or self._selecting)):
             prior = settings.speed_noise_mps
             sigma_a = (math.sqrt((NOISE_PRIOR_SAMPLES * prior * prior
                                   + self._noise_sum / THIRD_DIFF_VARIANCE)
@@ -838,22 +842,23 @@ class StreamingEstimator:
         corrected = probed and settings.variance_correction
         lag = settings.power_lag_s
         published = power
-        if steps_x:  # the published power's order (see published_power, its twin)
+        if self._selecting:  # the published power's order (see published_power, its twin)
             if probed and count % SELECT_EVERY_SAMPLES == 0:
                 p_meas = self._measured_at(t_model + lag)
                 if p_meas is not None:
                     errors = [power - p_meas]
-                    for st, sl in zip(steps_x, slopes_x, strict=True):
+                    for col in range(3, len(sums_x)):
+                        st = sums_x[col]
                         if st < 0.5 * mean_step_s:
                             st = mean_step_s
-                        errors.append(power + dpda * (sl / st - a_hat) - p_meas)
+                        errors.append(power + dpda * (sums_v[col] / st - a_hat) - p_meas)
                     selector.add(errors)
             k = selector.choice
             if k and size > 1 and v_hat >= STANDSTILL_SPEED_MPS:
-                st = steps_x[k - 1]
+                st = sums_x[k + 2]
                 if st < 0.5 * mean_step_s:
                     st = mean_step_s
-                published = power + dpda * (slopes_x[k - 1] / st - a_hat)
+                published = power + dpda * (sums_v[k + 2] / st - a_hat)
         t_prev = self._t_model_last
         if t_prev is not None:
             held = t_model - t_prev
@@ -979,11 +984,12 @@ class TripPrediction:
     regenerated_j: FloatArray
     distance_m: FloatArray  # trapezoidal integral of the accepted speed up to each sample
     position_in_segment: npt.NDArray[np.intp]
-    #: Samples with a variance probe (every second one while moving; with the correction or
-    #: the published power's order selection on).
-    probed: npt.NDArray[np.bool_]
-    #: The model's dP/da at the last probe of the segment [W s^2/m] (0 without selection).
-    dpda: FloatArray
+    #: With the published power's order selection on: the samples with a variance probe
+    #: (every second one while moving), the model there at ``a + probe_delta_mps2`` [W] and
+    #: that signed step [m/s^2] (empty otherwise; :func:`published_power` takes dP/da from them).
+    probe_rows: npt.NDArray[np.intp]
+    probe_w: FloatArray
+    probe_delta_mps2: FloatArray
 
 
 def accept_speed_samples(t_s: FloatArray, v_mps: FloatArray,
@@ -1219,25 +1225,19 @@ def predict_trip(model: VehicleModel, t_s: npt.ArrayLike, v_mps: npt.ArrayLike,
     neg_w = np.negative(power)
     np.maximum(neg_w, 0.0, out=neg_w)
     selecting = len(power_orders(settings.polynomial_order, settings.power_order_selection)) > 1
-    dpda = np.zeros(n)
-    probed = np.zeros(n, dtype=bool)
     corr = np.zeros(0, dtype=np.intp)
+    delta = probe = probe_kept = np.zeros(0)
     if settings.variance_correction or selecting:
         pis = filt.position_in_segment
         corr = np.flatnonzero((pis & 1 == 0) & (filt.accel_std_mps2 > 0.0)
                               & (v_hat >= STANDSTILL_SPEED_MPS))
-        probed[corr] = True
         if corr.size:
             delta = filt.accel_std_mps2.take(corr)
             np.copyto(delta, -delta, where=pis.take(corr) & 2 != 0)
             std = delta + a_hat.take(corr)  # the probe's acceleration: a_hat +- sigma_a
             probe = model.power_w(v_hat.take(corr), std, grade.take(corr), rho.take(corr))
-            if selecting:  # dP/da at each probe, held until the next one in the segment
-                slope_at = np.zeros(n)
-                slope_at[corr] = (probe - power.take(corr)) / delta
-                mark = probed | restarted
-                last = np.maximum.accumulate(np.where(mark, np.arange(n), 0))
-                dpda = slope_at[last]
+            # The published power's dP/da (published_power); the correction below reuses probe.
+            probe_kept = probe.copy() if selecting else np.zeros(0)
     if settings.variance_correction and corr.size:
         probe_pos = np.maximum(probe, 0.0)
         probe_pos *= 2.0
@@ -1257,7 +1257,9 @@ def predict_trip(model: VehicleModel, t_s: npt.ArrayLike, v_mps: npt.ArrayLike,
     totals = EnergyTotals(float(np.sum(e_pos)), float(np.sum(e_neg)))
     return TripPrediction(accepted, t, t_model + settings.power_lag_s, v_hat, a_hat, position,
                           grade, rho, power, restarted, totals, held, filt.speed_noise_mps,
-                          e_pos, e_neg, distance, filt.position_in_segment, probed, dpda)
+                          e_pos, e_neg, distance, filt.position_in_segment,
+                          corr if selecting else np.zeros(0, dtype=np.intp), probe_kept,
+                          delta if selecting else np.zeros(0))
 
 
 def published_power(pred: TripPrediction, v_mps: FloatArray, settings: FilterSettings,
@@ -1288,8 +1290,15 @@ def published_power(pred: TripPrediction, v_mps: FloatArray, settings: FilterSet
     accels = [filter_vectorized(pred.t_s, v, pred.restarted,
                                 dataclasses.replace(settings, polynomial_order=o)).accel_mps2
               for o in orders[1:]]
-    a, dpda, pis = pred.accel_mps2, pred.dpda, pred.position_in_segment
-    rows = np.flatnonzero(pred.probed & (pis % SELECT_EVERY_SAMPLES == 0))
+    a, pis = pred.accel_mps2, pred.position_in_segment
+    # dP/da at each probe, held until the next one in the segment (0 before the first).
+    probes = pred.probe_rows
+    slope_at = np.zeros(n)
+    slope_at[probes] = (pred.probe_w - power[probes]) / pred.probe_delta_mps2
+    mark = pred.restarted.copy()
+    mark[probes] = True
+    dpda = slope_at[np.maximum.accumulate(np.where(mark, np.arange(n), 0))]
+    rows = probes[pis[probes] % SELECT_EVERY_SAMPLES == 0]
     switches: list[tuple[int, int]] = []
     if rows.size and len(power_t_s):
         t = pred.t_model_s[rows] - PAIRING_TIE_S  # (a sample within the tie counts as at t)
