@@ -821,7 +821,6 @@ class StreamingEstimator:
         route = self.route
         grade = route.grade_scalar(s_model) if route is not None else 0.0
         rho = self.rho_kg_m3
-        selector = self._selector
         if (count & 1 == 0 and size > 1 and v_hat >= STANDSTILL_SPEED_MPS
                 and (settings.variance_correction or self._selecting)):
             prior = settings.speed_noise_mps
@@ -843,6 +842,7 @@ class StreamingEstimator:
         lag = settings.power_lag_s
         published = power
         if self._selecting:  # the published power's order (see published_power, its twin)
+            selector = self._selector
             if probed and count % SELECT_EVERY_SAMPLES == 0:
                 p_meas = self._measured_at(t_model + lag)
                 if p_meas is not None:
@@ -1226,7 +1226,9 @@ def predict_trip(model: VehicleModel, t_s: npt.ArrayLike, v_mps: npt.ArrayLike,
     np.maximum(neg_w, 0.0, out=neg_w)
     selecting = len(power_orders(settings.polynomial_order, settings.power_order_selection)) > 1
     corr = np.zeros(0, dtype=np.intp)
-    delta = probe = probe_kept = np.zeros(0)
+    probe = np.zeros(0)
+    # published_power's dP/da: the probed samples, the probe power and its signed step.
+    probes: tuple[npt.NDArray[np.intp], FloatArray, FloatArray] = (corr, probe, probe)
     if settings.variance_correction or selecting:
         pis = filt.position_in_segment
         corr = np.flatnonzero((pis & 1 == 0) & (filt.accel_std_mps2 > 0.0)
@@ -1236,8 +1238,8 @@ def predict_trip(model: VehicleModel, t_s: npt.ArrayLike, v_mps: npt.ArrayLike,
             np.copyto(delta, -delta, where=pis.take(corr) & 2 != 0)
             std = delta + a_hat.take(corr)  # the probe's acceleration: a_hat +- sigma_a
             probe = model.power_w(v_hat.take(corr), std, grade.take(corr), rho.take(corr))
-            # The published power's dP/da (published_power); the correction below reuses probe.
-            probe_kept = probe.copy() if selecting else np.zeros(0)
+            if selecting:  # (a copy: the correction below works on probe in place)
+                probes = (corr, probe.copy(), delta)
     if settings.variance_correction and corr.size:
         probe_pos = np.maximum(probe, 0.0)
         probe_pos *= 2.0
@@ -1257,9 +1259,7 @@ def predict_trip(model: VehicleModel, t_s: npt.ArrayLike, v_mps: npt.ArrayLike,
     totals = EnergyTotals(float(np.sum(e_pos)), float(np.sum(e_neg)))
     return TripPrediction(accepted, t, t_model + settings.power_lag_s, v_hat, a_hat, position,
                           grade, rho, power, restarted, totals, held, filt.speed_noise_mps,
-                          e_pos, e_neg, distance, filt.position_in_segment,
-                          corr if selecting else np.zeros(0, dtype=np.intp), probe_kept,
-                          delta if selecting else np.zeros(0))
+                          e_pos, e_neg, distance, filt.position_in_segment, *probes)
 
 
 def published_power(pred: TripPrediction, v_mps: FloatArray, settings: FilterSettings,
