@@ -21,7 +21,10 @@ per figure as the last lines. Uses the bundled parameters, loss map and route.
   probe on every second sample), the grade lookup, the energy accounting and queueing, the
   rest of ``on_velocity`` (acceptance, segment, position, noise estimate, the result object),
   and ``on_power`` with the settling of the compared intervals, per power sample at 10 Hz; a
-  bare Python loop for scale.
+  bare Python loop for scale;
+- ``model_streaming_with_power_selection_{on,off}_cpu_cost``: ``on_velocity`` and ``on_power``
+  per speed sample on a generated trip where the published power's order selection leaves
+  order 5 (:func:`selection_cost`), with it on and off, alternating.
 
 Options: ``--streaming-only`` (the streaming figures alone, ~1 min); ``--compare-estimator
 PATH``: also ``on_velocity`` of another version of ``core/estimator.py`` (e.g. extracted
@@ -337,6 +340,41 @@ def compare_streaming(params: Settings, t: list[float], speed: list[float], path
     return {**best, 'ratio_median': ratios[len(ratios) // 2]}
 
 
+def selection_cost(params: Settings) -> dict[str, float]:
+    """CPU us per speed sample of ``on_velocity`` plus ``on_power``, merged by time, with the
+    published power's order selection (``estimator.power_order_selection``) on and off,
+    alternating (best of 3 rounds each), on a SYNTHETIC generated city trip at sigma 0.05 m/s,
+    where the selection leaves order 5 (``order_on``: the order at the end)."""
+    from busenergy_ros.synth.driver import generate_trip
+    from busenergy_ros.synth.plant import PlantConfig
+    from busenergy_ros.synth.route_gen import make_route
+    trip, _ = generate_trip(make_route('city'), PlantConfig.baseline(speed_noise_mps=0.05),
+                            seed=501)
+    events = sorted([(t, 0, v) for t, v in zip(trip.velocity_t_s.tolist(),
+                                               trip.velocity_mps.tolist(), strict=True)]
+                    + [(t, 1, p) for t, p in zip(trip.power_t_s.tolist(),
+                                                 trip.power_w.tolist(), strict=True)])
+    n = len(trip.velocity_t_s)
+    out: dict[str, float] = {'on': math.inf, 'off': math.inf}
+    for _ in range(3):
+        for key in ('off', 'on'):
+            settings = dataclasses.replace(
+                params, estimator=dataclasses.replace(params.estimator,
+                                                      power_order_selection=key == 'on'))
+            est = StreamingEstimator.from_settings(settings)
+            on_velocity, on_power = est.on_velocity, est.on_power
+            c0 = time.process_time()
+            for t, kind, x in events:
+                if kind:
+                    on_power(t, x)
+                else:
+                    on_velocity(t, x)
+            out[key] = min(out[key], (time.process_time() - c0) / n * 1e6)
+            if key == 'on':
+                out['order_on'] = float(est.power_order)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--compare-estimator', type=Path, metavar='ESTIMATOR_PY',
@@ -376,6 +414,7 @@ def main() -> None:
     parts = streaming_breakdown(params, t, speed)
     compared = (compare_streaming(params, t, speed, args.compare_estimator)
                 if args.compare_estimator else None)
+    selection = selection_cost(params)
     load_stream_end = os.getloadavg()
     stream_lines = [
         f'# streaming figures: load average {load_stream[0]:.2f} before, '
@@ -389,7 +428,10 @@ def main() -> None:
         f'{parts["grade"]:.2f}, energy accounting {parts["accounting"]:.2f}, the rest '
         f'{parts["rest"]:.2f} (of {parts["on_velocity"]:.2f}); on_power + settle '
         f'{parts["power_and_settle"]:.2f} per power sample; a bare loop iteration '
-        f'{parts["bare_loop"] * 1e3:.0f} ns']
+        f'{parts["bare_loop"] * 1e3:.0f} ns',
+        f'  on_velocity + on_power per speed sample (SYNTHETIC city trip, speed noise 0.05 m/s, '
+        f'alternating): power order selection on {selection["on"]:.2f} (order '
+        f'{selection["order_on"]:.0f} at the end), off {selection["off"]:.2f} CPU us']
     stream_figures = [
         ('model_streaming_cost', stream_us, 'us/sample'),
         ('model_streaming_cpu_cost', CPU['stream'] / N_STREAM * 1e6, 'CPU us/sample'),
@@ -402,7 +444,11 @@ def main() -> None:
         ('model_streaming_rest_cpu_cost', parts['rest'], 'CPU us/sample'),
         ('model_streaming_power_and_settle_cpu_cost', parts['power_and_settle'],
          'CPU us/sample'),
-        ('bare_python_loop_iteration_cpu_cost', parts['bare_loop'] * 1e3, 'CPU ns')]
+        ('bare_python_loop_iteration_cpu_cost', parts['bare_loop'] * 1e3, 'CPU ns'),
+        ('model_streaming_with_power_selection_on_cpu_cost', selection['on'],
+         'CPU us/sample'),
+        ('model_streaming_with_power_selection_off_cpu_cost', selection['off'],
+         'CPU us/sample')]
     if compared is not None:
         stream_lines.append(
             f'  on_velocity alternating with {args.compare_estimator} (best of 5 rounds, CPU '
